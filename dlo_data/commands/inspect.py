@@ -1,0 +1,51 @@
+"""`dlo-data info` and `dlo-data validate`: look at a dataset without writing anything."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def info(
+    path: Path = typer.Argument(..., help="Dataset folder (holds manifest.json)."),
+    as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+) -> None:
+    """Summarise a dataset: episodes, transitions, sources, ropes, action split, sizes."""
+    from dlo_data.info import dataset_info, format_info
+
+    data = dataset_info(path)
+    typer.echo(json.dumps(data, indent=2) if as_json else format_info(data))
+
+
+def validate(
+    path: Path = typer.Argument(..., help="Dataset folder to check."),
+    as_json: bool = typer.Option(False, "--json", help="Print a machine-readable report."),
+    no_mcap: bool = typer.Option(False, "--no-mcap", help="Skip the MCAP agreement check."),
+) -> None:
+    """Check every rule of a dataset; exit 0 only when all hold.
+
+    Manifest vs files (missing, extra, size, sha256), footers, schema version, column types,
+    finite values, step contiguity, action rules, physics sanity, Parquet/MCAP agreement.
+    """
+    from dlo_data.validate import validate_dataset
+
+    report = validate_dataset(path, check_mcap=not no_mcap)
+    if as_json:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for v in report.violations[:200]:
+            typer.echo(str(v))
+        if len(report.violations) > 200:
+            typer.echo(f"... and {len(report.violations) - 200} more")
+        c = report.checked
+        verdict = "OK" if report.ok else f"FAILED: {len(report.violations)} violation(s)"
+        typer.echo(f"{path}: {verdict} ({c.get('shards', 0)} shards, {c.get('episodes', 0)} "
+                   f"episodes, {c.get('transitions', 0)} transitions checked)")
+    raise typer.Exit(0 if report.ok else 1)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("info")(info)
+    app.command("validate")(validate)

@@ -1,0 +1,145 @@
+"""The transition schema: loaded from `schemas/transition-v<major>.json`, the single source of truth.
+
+Builds the Arrow schema used by every writer and reader and enforces the compatibility rule:
+a reader accepts any minor version of its own major version (older minors lack optional columns)
+and refuses a newer major version, naming the version it would need.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+
+import pyarrow as pa
+
+from dlo_data.errors import SchemaVersionError
+from dlo_data.resources import resource_dir
+
+SCHEMA_MAJOR = 1
+N_SEGMENTS = 70
+HANDS = ("left", "right")
+
+_SCALAR_TYPES = {
+    "int64": pa.int64(),
+    "int32": pa.int32(),
+    "int16": pa.int16(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
+    "bool": pa.bool_(),
+    "string": pa.string(),
+}
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One column: name, element type, per-row shape, unit and when it may be null."""
+
+    name: str
+    type: str
+    shape: tuple[int, ...]
+    scope: str  # step: every row; transition/diagnostic: null on the last row; quality: optional
+    unit: str | None
+    description: str
+    enum: tuple[str, ...] | None = None
+
+    @property
+    def size(self) -> int:
+        n = 1
+        for d in self.shape:
+            n *= d
+        return n
+
+    @property
+    def arrow_type(self) -> pa.DataType:
+        scalar = _SCALAR_TYPES[self.type]
+        # Fixed shapes are stored flat: zero-copy in pyarrow and fast in HF datasets (DESIGN.md).
+        return pa.list_(scalar, self.size) if self.shape else scalar
+
+    @property
+    def nullable(self) -> bool:
+        return self.scope != "step"
+
+
+@dataclass(frozen=True)
+class TransitionSchema:
+    """A parsed schema file plus its Arrow schema."""
+
+    version: str
+    n_segments: int
+    fields: tuple[FieldSpec, ...]
+
+    @property
+    def major(self) -> int:
+        return int(self.version.split(".")[0])
+
+    @property
+    def minor(self) -> int:
+        return int(self.version.split(".")[1])
+
+    def field(self, name: str) -> FieldSpec:
+        for f in self.fields:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+    @property
+    def names(self) -> list[str]:
+        return [f.name for f in self.fields]
+
+    def arrow(self) -> pa.Schema:
+        meta = {b"dlo_data.schema_version": self.version.encode()}
+        return pa.schema(
+            [pa.field(f.name, f.arrow_type, nullable=f.nullable) for f in self.fields],
+            metadata=meta,
+        )
+
+
+def _parse(doc: dict) -> TransitionSchema:
+    fields = tuple(
+        FieldSpec(
+            name=f["name"],
+            type=f["type"],
+            shape=tuple(f.get("shape", ())),
+            scope=f["scope"],
+            unit=f.get("unit"),
+            description=f["description"],
+            enum=tuple(f["enum"]) if f.get("enum") else None,
+        )
+        for f in doc["fields"]
+    )
+    return TransitionSchema(version=doc["version"], n_segments=doc["n_segments"], fields=fields)
+
+
+@cache
+def load_schema(major: int = SCHEMA_MAJOR) -> TransitionSchema:
+    """The schema of one major version, read from the shipped `schemas/` folder."""
+    path = resource_dir("schemas") / f"transition-v{major}.json"
+    if not path.exists():
+        raise SchemaVersionError(f"no schema file for major version {major}", file=str(path))
+    return _parse(json.loads(path.read_text()))
+
+
+def current_schema() -> TransitionSchema:
+    return load_schema(SCHEMA_MAJOR)
+
+
+def check_readable(version: str, *, file: str | None = None) -> None:
+    """Raise unless data written with schema `version` can be read by this installation."""
+    try:
+        major, minor = (int(x) for x in str(version).split(".")[:2])
+    except ValueError as exc:
+        raise SchemaVersionError(f"malformed schema version {version!r}", file=file) from exc
+    ours = current_schema()
+    if major > ours.major:
+        raise SchemaVersionError(
+            f"written with schema {version}, this dlo-data reads schema {ours.major}.x "
+            f"(up to {ours.version}); install a dlo-data release that reads schema {major}.x",
+            file=file,
+        )
+    if major < ours.major:
+        raise SchemaVersionError(
+            f"written with schema {version}, an older major version that this dlo-data "
+            f"({ours.version}) no longer reads; use dlo-data 0.x to convert it",
+            file=file,
+        )

@@ -1,0 +1,145 @@
+"""Episode records <-> Arrow tables in the schema's one-row-per-step layout.
+
+Row t of an episode holds state s_t and, for t < T, the action u_t and the diagnostics of the
+transition t -> t+1; those columns are null on the last row. Fixed shapes are flat
+fixed_size_list columns, so the reader gets zero-copy numpy views of the state buffer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+
+from dlo_data.records import DIAGNOSTIC_SHAPES, QUALITY_FIELDS, EpisodeRecord
+from dlo_data.schema import FieldSpec, TransitionSchema, current_schema
+
+_NP_DTYPES = {
+    "int64": np.int64,
+    "int32": np.int32,
+    "int16": np.int16,
+    "float32": np.float32,
+    "float64": np.float64,
+    "bool": np.bool_,
+}
+
+
+def _fixed_list(values: np.ndarray, spec: FieldSpec, mask: np.ndarray | None) -> pa.Array:
+    flat = np.ascontiguousarray(values, dtype=_NP_DTYPES[spec.type]).reshape(-1)
+    arr = pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size)
+    if mask is not None and mask.any():
+        # Rebuild with a validity bitmap: null rows keep zeroed child values.
+        arr = pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size, mask=pa.array(mask))
+    return arr
+
+
+def _column(values: np.ndarray, spec: FieldSpec, null_mask: np.ndarray | None) -> pa.Array:
+    if spec.shape:
+        return _fixed_list(values, spec, null_mask)
+    if spec.type == "string":
+        return pa.array(list(values), type=pa.string(), mask=null_mask)
+    return pa.array(np.asarray(values, dtype=_NP_DTYPES[spec.type]), mask=null_mask)
+
+
+def _pad_transition(arr: np.ndarray, rows: int) -> np.ndarray:
+    """(T, ...) -> (T+1, ...) with a zero last row (masked as null)."""
+    pad = np.zeros((rows - arr.shape[0], *arr.shape[1:]), dtype=arr.dtype)
+    return np.concatenate([arr, pad], axis=0)
+
+
+def records_to_table(
+    records: Sequence[EpisodeRecord], schema: TransitionSchema | None = None
+) -> pa.Table:
+    """Concatenate whole episodes into one Arrow table (one row per step)."""
+    schema = schema or current_schema()
+    cols: dict[str, list[np.ndarray]] = {name: [] for name in schema.names}
+    masks: dict[str, list[np.ndarray]] = {name: [] for name in schema.names}
+    for rec in records:
+        rows = rec.states.shape[0]
+        t = rows - 1
+        last_null = np.zeros(rows, dtype=bool)
+        last_null[-1] = True
+        none = np.zeros(rows, dtype=bool)
+        all_null = np.ones(rows, dtype=bool)
+        per_step = {
+            "episode_id": np.full(rows, rec.episode_id, dtype=np.int64),
+            "step": np.arange(rows, dtype=np.int32),
+            "source": np.array([rec.source] * rows, dtype=object),
+            "rope_id": np.array([rec.rope_id] * rows, dtype=object),
+            "recipe_id": np.array([rec.recipe_id] * rows, dtype=object),
+            "timestamp": rec.timestamps_or_default(),
+            "state": rec.states.reshape(rows, -1),
+        }
+        for name, v in per_step.items():
+            cols[name].append(v)
+            masks[name].append(none)
+        for h, hand in enumerate(("left", "right")):
+            for name, v in (
+                (f"{hand}_active", rec.active[:, h]),
+                (f"{hand}_index", rec.index[:, h]),
+                (f"{hand}_delta", rec.delta[:, h]),
+            ):
+                cols[name].append(_pad_transition(np.asarray(v), rows))
+                masks[name].append(last_null)
+        for name, shape in DIAGNOSTIC_SHAPES.items():
+            if name not in cols:
+                continue
+            spec = schema.field(name)
+            if name in rec.diagnostics:
+                v = np.asarray(rec.diagnostics[name], dtype=_NP_DTYPES[spec.type])
+                v = v.reshape(t, *shape)
+                cols[name].append(_pad_transition(v, rows))
+                masks[name].append(last_null)
+            else:
+                cols[name].append(np.zeros((rows, *shape), dtype=_NP_DTYPES[spec.type]))
+                masks[name].append(all_null)
+        for name in QUALITY_FIELDS:
+            if name not in cols:
+                continue
+            if name in rec.quality:
+                v = np.asarray(rec.quality[name])
+                cols[name].append(v.astype(object) if v.dtype.kind in "US" else v)
+                masks[name].append(none)
+            else:
+                fill = np.array([None] * rows, dtype=object) if name.endswith("status") else (
+                    np.zeros(rows, dtype=np.float32)
+                )
+                cols[name].append(fill)
+                masks[name].append(all_null)
+    arrays = []
+    for spec in schema.fields:
+        values = np.concatenate(cols[spec.name], axis=0)
+        mask = np.concatenate(masks[spec.name], axis=0)
+        arrays.append(_column(values, spec, mask if mask.any() else None))
+    return pa.Table.from_arrays(arrays, schema=schema.arrow())
+
+
+def fixed_list_view(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
+    """Zero-copy numpy view of a fixed_size_list column (one chunk), reshaped per row.
+
+    Null rows keep their (zeroed) child slots, so the view has one entry per row.
+    """
+    if isinstance(column, pa.ChunkedArray):
+        arr = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
+    else:
+        arr = column
+    size = arr.type.list_size
+    values = arr.values.slice(arr.offset * size, len(arr) * size)
+    if values.null_count:  # nullable columns (actions on last rows): small, copy with zeros
+        flat = values.fill_null(0).to_numpy(zero_copy_only=False)
+    else:
+        flat = values.to_numpy(zero_copy_only=True)
+    return flat.reshape(len(arr), *shape)
+
+
+def scalar_view(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """Numpy array of a scalar column; nulls become zeros (use the validity where it matters)."""
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if pa.types.is_boolean(arr.type):
+        return arr.fill_null(False).to_numpy(zero_copy_only=False)
+    if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):
+        return np.asarray(arr.to_pylist(), dtype=object)
+    if arr.null_count:
+        arr = arr.fill_null(0)
+    return arr.to_numpy(zero_copy_only=False)

@@ -1,0 +1,64 @@
+"""Crash-safe file commits: write under a temporary name, fsync, rename, fsync the folder."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from dlo_data.store.layout import TMP_PREFIX
+
+
+def tmp_path_for(final: Path) -> Path:
+    return final.with_name(f"{TMP_PREFIX}{os.getpid()}-{final.name}")
+
+
+def fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def commit_file(tmp: Path, final: Path) -> None:
+    """Make a finished temporary file visible under its final name, durably."""
+    fsync_file(tmp)
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+
+
+def write_bytes_atomic(final: Path, data: bytes) -> None:
+    tmp = tmp_path_for(final)
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def remove_stale_tmp(root: Path) -> list[Path]:
+    """Delete temporaries a killed writer left behind; they never hold committed data."""
+    removed = []
+    for p in root.rglob(f"{TMP_PREFIX}*"):
+        if p.is_file():
+            p.unlink()
+            removed.append(p)
+    return removed

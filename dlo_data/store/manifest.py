@@ -1,0 +1,189 @@
+"""The dataset manifest: what is committed, where, with what checksums, under which rules.
+
+The manifest is the commit record: a shard exists for readers only once the manifest names it.
+It round-trips JSON and is always replaced atomically.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dlo_data.errors import DatasetCorruptError
+from dlo_data.schema import check_readable
+from dlo_data.store.atomic import write_bytes_atomic
+from dlo_data.store.layout import FORMAT_NAME, MANIFEST
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+@dataclass
+class FileEntry:
+    path: str
+    bytes: int
+    sha256: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "bytes": self.bytes, "sha256": self.sha256}
+
+
+@dataclass
+class ShardEntry:
+    """One committed shard: the Parquet file, its MCAP twin, and what they hold."""
+
+    id: int
+    rows: int
+    episodes: int
+    transitions: int
+    parquet: FileEntry
+    mcap: FileEntry | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "rows": self.rows,
+            "episodes": self.episodes,
+            "transitions": self.transitions,
+            "parquet": self.parquet.to_dict(),
+            "mcap": self.mcap.to_dict() if self.mcap else None,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ShardEntry:
+        return cls(
+            id=int(d["id"]),
+            rows=int(d["rows"]),
+            episodes=int(d["episodes"]),
+            transitions=int(d["transitions"]),
+            parquet=FileEntry(**d["parquet"]),
+            mcap=FileEntry(**d["mcap"]) if d.get("mcap") else None,
+        )
+
+
+@dataclass
+class EpisodeIndex:
+    """Columnar episode index: episode id -> shard, first row, row count, source, rope."""
+
+    id: list[int] = field(default_factory=list)
+    shard: list[int] = field(default_factory=list)
+    row: list[int] = field(default_factory=list)
+    rows: list[int] = field(default_factory=list)
+    source: list[str] = field(default_factory=list)
+    rope_id: list[str] = field(default_factory=list)
+    recipe_id: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.id)
+
+    def append(
+        self, eid: int, shard: int, row: int, rows: int, source: str, rope: str, recipe: str
+    ) -> None:
+        self.id.append(int(eid))
+        self.shard.append(int(shard))
+        self.row.append(int(row))
+        self.rows.append(int(rows))
+        self.source.append(source)
+        self.rope_id.append(rope)
+        self.recipe_id.append(recipe)
+
+    def to_dict(self) -> dict[str, list]:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list]) -> EpisodeIndex:
+        keys = cls().__dict__.keys()
+        return cls(**{k: list(d.get(k, [])) for k in keys})
+
+
+@dataclass
+class Manifest:
+    schema_version: str
+    producer: dict[str, Any]
+    source: dict[str, Any]
+    rules: dict[str, Any]
+    shards: list[ShardEntry] = field(default_factory=list)
+    episodes: EpisodeIndex = field(default_factory=EpisodeIndex)
+    stats: dict[str, Any] = field(default_factory=dict)
+    events: dict[str, Any] = field(default_factory=dict)
+    episode_meta: dict[str, Any] = field(default_factory=dict)
+    created: str = field(default_factory=_now)
+    updated: str = field(default_factory=_now)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def n_transitions(self) -> int:
+        return sum(s.transitions for s in self.shards)
+
+    @property
+    def n_rows(self) -> int:
+        return sum(s.rows for s in self.shards)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_NAME,
+            "schema_version": self.schema_version,
+            "producer": self.producer,
+            "source": self.source,
+            "rules": self.rules,
+            "created": self.created,
+            "updated": self.updated,
+            "totals": {
+                "episodes": self.n_episodes,
+                "transitions": self.n_transitions,
+                "rows": self.n_rows,
+                "shards": len(self.shards),
+            },
+            "shards": [s.to_dict() for s in self.shards],
+            "episodes": self.episodes.to_dict(),
+            "episode_meta": self.episode_meta,
+            "events": self.events,
+            "stats": self.stats,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], *, file: str | None = None) -> Manifest:
+        if d.get("format") != FORMAT_NAME:
+            raise DatasetCorruptError(f"not a {FORMAT_NAME} manifest (format field)", file=file)
+        check_readable(d.get("schema_version", "?"), file=file)
+        try:
+            return cls(
+                schema_version=d["schema_version"],
+                producer=d.get("producer", {}),
+                source=d.get("source", {}),
+                rules=d.get("rules", {}),
+                shards=[ShardEntry.from_dict(s) for s in d.get("shards", [])],
+                episodes=EpisodeIndex.from_dict(d.get("episodes", {})),
+                stats=d.get("stats", {}),
+                events=d.get("events", {}),
+                episode_meta=d.get("episode_meta", {}),
+                created=d.get("created", ""),
+                updated=d.get("updated", ""),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetCorruptError(f"malformed manifest: {exc!r}", file=file) from exc
+
+    def save(self, root: Path) -> None:
+        self.updated = _now()
+        data = json.dumps(self.to_dict(), indent=1, sort_keys=False).encode()
+        write_bytes_atomic(root / MANIFEST, data)
+
+
+def load_manifest(root: Path) -> Manifest:
+    path = root / MANIFEST
+    if not root.exists():
+        raise DatasetCorruptError("dataset folder does not exist", file=str(root))
+    if not path.exists():
+        raise DatasetCorruptError(f"no {MANIFEST}: not a dlo-data dataset", file=str(root))
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetCorruptError(f"manifest is not valid JSON ({exc})", file=str(path)) from exc
+    return Manifest.from_dict(doc, file=str(path))

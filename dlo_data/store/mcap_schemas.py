@@ -1,0 +1,109 @@
+"""JSON Schemas of the MCAP topics; the foxglove.* names make Foxglove draw them natively."""
+
+from __future__ import annotations
+
+_VEC3 = {
+    "type": "object",
+    "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+}
+_QUAT = {
+    "type": "object",
+    "properties": {k: {"type": "number"} for k in ("x", "y", "z", "w")},
+}
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+}
+_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+_COLOR = {
+    "type": "object",
+    "properties": {k: {"type": "number"} for k in ("r", "g", "b", "a")},
+}
+
+POINT_CLOUD = {
+    "title": "foxglove.PointCloud",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": _POSE,
+        "point_stride": {"type": "integer"},
+        "fields": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "name": {"type": "string"},
+                    "offset": {"type": "integer"},
+                    "type": {"type": "integer"},
+                },
+            },
+        },
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+
+SCENE_UPDATE = {
+    "title": "foxglove.SceneUpdate",
+    "type": "object",
+    "properties": {
+        "deletions": {"type": "array", "items": {"type": "object"}},
+        "entities": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "frame_id": {"type": "string"},
+                    "id": {"type": "string"},
+                    "lifetime": _TIME,
+                    "frame_locked": {"type": "boolean"},
+                    "lines": {"type": "array", "items": {"type": "object"}},
+                    "arrows": {"type": "array", "items": {"type": "object"}},
+                    "spheres": {"type": "array", "items": {"type": "object"}},
+                },
+            },
+        },
+    },
+}
+
+ROPE_STATE = {
+    "title": "dlo_data.RopeState",
+    "type": "object",
+    "properties": {
+        "episode_id": {"type": "integer"},
+        "step": {"type": "integer"},
+        "source": {"type": "string"},
+        "rope_id": {"type": "string"},
+        "recipe_id": {"type": "string"},
+        "timestamp": {"type": "number", "description": "seconds"},
+        "n_segments": {"type": "integer"},
+    },
+}
+
+_HAND = {
+    "type": "object",
+    "properties": {
+        "active": {"type": "boolean"},
+        "index": {"type": "integer"},
+        "delta": {"type": "array", "items": {"type": "number"}, "description": "metres"},
+    },
+}
+
+BIMANUAL_ACTION = {
+    "title": "dlo_data.BimanualAction",
+    "type": "object",
+    "properties": {
+        "episode_id": {"type": "integer"},
+        "step": {"type": "integer"},
+        "left": _HAND,
+        "right": _HAND,
+    },
+}
+
+TOPICS = {
+    "/rope/points": ("foxglove.PointCloud", POINT_CLOUD),
+    "/rope/scene": ("foxglove.SceneUpdate", SCENE_UPDATE),
+    "/rope/state": ("dlo_data.RopeState", ROPE_STATE),
+    "/rope/action": ("dlo_data.BimanualAction", BIMANUAL_ACTION),
+}

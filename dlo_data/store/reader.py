@@ -1,0 +1,298 @@
+"""Read a dataset folder: episodes, transitions and K-step windows as numpy views.
+
+Each Parquet row group (whole episodes by construction) is decoded once into Arrow buffers; the
+state arrays handed out are zero-copy numpy views of those buffers, and transitions / windows
+are slices and stride tricks over them, never copies.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from dlo_data.errors import DatasetCorruptError, SchemaVersionError
+from dlo_data.records import ActionRules, EpisodeRecord
+from dlo_data.schema import check_readable, current_schema
+from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+from dlo_data.store.manifest import Manifest, load_manifest
+from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
+
+N_SEG = current_schema().n_segments
+
+
+@dataclass
+class Block:
+    """One decoded row group: columns as numpy (states zero-copy) plus its Arrow table."""
+
+    table: pa.Table
+    first_row: int  # row offset of this block within its shard
+    states: np.ndarray  # (rows, 70, 3) float32 view
+    episode_id: np.ndarray
+    step: np.ndarray
+    active: np.ndarray  # (rows, 2) bool; False on last rows
+    index: np.ndarray  # (rows, 2) int16
+    delta: np.ndarray  # (rows, 2, 2) float32 view
+
+    @classmethod
+    def from_table(cls, table: pa.Table, first_row: int) -> Block:
+        def col(name: str) -> Any:
+            return table.column(name)
+
+        return cls(
+            table=table,
+            first_row=first_row,
+            states=fixed_list_view(col("state"), (N_SEG, 3)),
+            episode_id=scalar_view(col("episode_id")),
+            step=scalar_view(col("step")),
+            active=np.stack([scalar_view(col("left_active")), scalar_view(col("right_active"))], 1),
+            index=np.stack([scalar_view(col("left_index")), scalar_view(col("right_index"))], 1),
+            delta=np.stack(
+                [fixed_list_view(col("left_delta"), (2,)), fixed_list_view(col("right_delta"), (2,))],
+                axis=1,
+            ),
+        )
+
+
+@dataclass
+class Episode:
+    """One episode: states (T+1, 70, 3) view and actions (T, ...)."""
+
+    episode_id: int
+    states: np.ndarray
+    active: np.ndarray
+    index: np.ndarray
+    delta: np.ndarray
+    timestamps: np.ndarray
+    source: str
+    rope_id: str
+    recipe_id: str
+    diagnostics: dict[str, np.ndarray] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_transitions(self) -> int:
+        return self.states.shape[0] - 1
+
+    def to_record(self) -> EpisodeRecord:
+        return EpisodeRecord(
+            episode_id=self.episode_id, states=np.array(self.states), active=self.active.copy(),
+            index=self.index.copy(), delta=self.delta.copy(), source=self.source,
+            rope_id=self.rope_id, recipe_id=self.recipe_id, timestamps=self.timestamps.copy(),
+            diagnostics={k: v.copy() for k, v in self.diagnostics.items()}, meta=dict(self.meta),
+        )
+
+
+@dataclass
+class Transitions:
+    """(s_t, u_t, s_t+1) of one episode as views: state[t] -> next_state[t] under action t."""
+
+    episode_id: int
+    state: np.ndarray  # (T, 70, 3)
+    next_state: np.ndarray  # (T, 70, 3)
+    active: np.ndarray  # (T, 2)
+    index: np.ndarray  # (T, 2)
+    delta: np.ndarray  # (T, 2, 2)
+
+
+@dataclass
+class Windows:
+    """All K-step windows of one episode as strided views (no copies)."""
+
+    episode_id: int
+    states: np.ndarray  # (W, K+1, 70, 3)
+    active: np.ndarray  # (W, K, 2)
+    index: np.ndarray  # (W, K, 2)
+    delta: np.ndarray  # (W, K, 2, 2)
+
+
+_DIAGNOSTIC_COLUMNS = (
+    "settle_time", "settle_timed_out", "max_motion", "left_release_pos", "left_settled_pos",
+    "left_target_error", "right_release_pos", "right_settled_pos", "right_target_error",
+    "perception_quality", "perception_status",
+)
+
+
+class Dataset:
+    """A dataset folder opened for reading; shards are decoded lazily and cached."""
+
+    def __init__(self, root: str | Path, *, check_files: bool = True) -> None:
+        self.root = Path(root)
+        self.manifest: Manifest = load_manifest(self.root)
+        self.rules = ActionRules.from_dict(self.manifest.rules)
+        self._blocks: dict[int, list[Block]] = {}
+        idx = self.manifest.episodes
+        self.episode_ids = np.asarray(idx.id, dtype=np.int64)
+        self._ep_shard = np.asarray(idx.shard, dtype=np.int64)
+        self._ep_row = np.asarray(idx.row, dtype=np.int64)
+        self._ep_rows = np.asarray(idx.rows, dtype=np.int64)
+        self._pos = {int(e): i for i, e in enumerate(self.episode_ids)}
+        self._shards = {s.id: s for s in self.manifest.shards}
+        if check_files:
+            for s in self.manifest.shards:
+                p = self.root / s.parquet.path
+                if not p.exists():
+                    raise DatasetCorruptError("shard named in the manifest is missing", file=str(p))
+                if p.stat().st_size != s.parquet.bytes:
+                    raise DatasetCorruptError(
+                        f"size {p.stat().st_size} B differs from the manifest's "
+                        f"{s.parquet.bytes} B (truncated or replaced)", file=str(p),
+                    )
+
+    # -- sizes ------------------------------------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ids)
+
+    @property
+    def n_transitions(self) -> int:
+        return int((self._ep_rows - 1).sum())
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    def __repr__(self) -> str:
+        return (f"Dataset({str(self.root)!r}, episodes={self.n_episodes}, "
+                f"transitions={self.n_transitions}, schema={self.manifest.schema_version})")
+
+    # -- shard access -----------------------------------------------------------------------
+    def shard_path(self, shard_id: int) -> Path:
+        return self.root / self._shards[shard_id].parquet.path
+
+    def blocks(self, shard_id: int) -> list[Block]:
+        """Decoded row groups of one shard (cached)."""
+        if shard_id not in self._blocks:
+            path = self.shard_path(shard_id)
+            pf = open_parquet_shard(path)
+            version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"?")
+            check_readable(version.decode(), file=str(path))
+            tables = read_row_groups(path)
+            blocks, first = [], 0
+            for t in tables:
+                try:
+                    blocks.append(Block.from_table(t, first))
+                except (KeyError, pa.ArrowInvalid) as exc:
+                    raise DatasetCorruptError(f"column layout differs from the schema ({exc})",
+                                              file=str(path)) from exc
+                first += t.num_rows
+            self._blocks[shard_id] = blocks
+        return self._blocks[shard_id]
+
+    def _locate(self, episode_id: int) -> tuple[Block, int, int]:
+        try:
+            i = self._pos[int(episode_id)]
+        except KeyError:
+            raise DatasetCorruptError(f"no episode {episode_id} in this dataset",
+                                      file=str(self.root)) from None
+        shard, row, rows = int(self._ep_shard[i]), int(self._ep_row[i]), int(self._ep_rows[i])
+        for b in self.blocks(shard):
+            if b.first_row <= row < b.first_row + len(b.step):
+                local = row - b.first_row
+                if local + rows > len(b.step):
+                    break
+                return b, local, rows
+        raise DatasetCorruptError(
+            f"episode {episode_id} not found at rows {row}..{row + rows} of its shard",
+            file=str(self.shard_path(shard)),
+        )
+
+    # -- episodes / transitions / windows ---------------------------------------------------
+    def episode(self, episode_id: int, *, diagnostics: bool = True) -> Episode:
+        b, r, n = self._locate(episode_id)
+        sl = slice(r, r + n)
+        t = b.table.slice(r, n)
+        if int(b.episode_id[r]) != int(episode_id) or not np.array_equal(b.step[sl], np.arange(n)):
+            raise DatasetCorruptError(
+                f"rows of episode {episode_id} do not match the manifest's episode index",
+                file=str(self.shard_path(int(self._ep_shard[self._pos[int(episode_id)]]))),
+            )
+        diag: dict[str, np.ndarray] = {}
+        if diagnostics:
+            for name in _DIAGNOSTIC_COLUMNS:
+                if name not in t.column_names:
+                    continue
+                c = t.column(name)
+                if c.null_count == len(c):
+                    continue
+                if pa.types.is_fixed_size_list(c.type):
+                    v = fixed_list_view(c, (c.type.list_size,))
+                else:
+                    v = scalar_view(c)
+                diag[name] = v if name.startswith("perception") else v[:-1]
+        return Episode(
+            episode_id=int(episode_id),
+            states=b.states[sl],
+            active=b.active[r : r + n - 1],
+            index=b.index[r : r + n - 1],
+            delta=b.delta[r : r + n - 1],
+            timestamps=scalar_view(t.column("timestamp")),
+            source=t.column("source")[0].as_py(),
+            rope_id=t.column("rope_id")[0].as_py(),
+            recipe_id=t.column("recipe_id")[0].as_py(),
+            diagnostics=diag,
+            meta=self.manifest.episode_meta.get(str(int(episode_id)), {}),
+        )
+
+    def episodes(self, *, diagnostics: bool = False) -> Iterator[Episode]:
+        for e in self.episode_ids:
+            yield self.episode(int(e), diagnostics=diagnostics)
+
+    def transitions(self) -> Iterator[Transitions]:
+        """Per episode: (s_t, u_t, s_t+1) as views."""
+        for e in self.episode_ids:
+            b, r, n = self._locate(int(e))
+            yield Transitions(
+                int(e), b.states[r : r + n - 1], b.states[r + 1 : r + n],
+                b.active[r : r + n - 1], b.index[r : r + n - 1], b.delta[r : r + n - 1],
+            )
+
+    def windows(self, k: int) -> Iterator[Windows]:
+        """Per episode: every window of k consecutive transitions (episodes shorter are skipped)."""
+        from numpy.lib.stride_tricks import sliding_window_view as swv
+
+        if k < 1:
+            raise ValueError("k must be >= 1")
+        for e in self.episode_ids:
+            b, r, n = self._locate(int(e))
+            if n - 1 < k:
+                continue
+            states = swv(b.states[r : r + n], k + 1, axis=0)  # (W, 70, 3, k+1)
+            yield Windows(
+                int(e),
+                np.moveaxis(states, -1, 1),
+                np.moveaxis(swv(b.active[r : r + n - 1], k, axis=0), -1, 1),
+                np.moveaxis(swv(b.index[r : r + n - 1], k, axis=0), -1, 1),
+                np.moveaxis(swv(b.delta[r : r + n - 1], k, axis=0), -1, 1),
+            )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The whole dataset as contiguous arrays (one copy): states (rows, 70, 3) and friends.
+
+        Also `transition_rows`: the row of s_t for every transition (s_t+1 is the next row).
+        """
+        parts: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("states", "episode_id", "step", "active", "index", "delta")
+        }
+        for sid in sorted(self._shards):
+            for b in self.blocks(sid):
+                for k in parts:
+                    parts[k].append(getattr(b, k))
+        out = {k: np.concatenate(v) if v else np.zeros((0,)) for k, v in parts.items()}
+        if len(out["episode_id"]):
+            nxt = np.r_[out["episode_id"][1:] == out["episode_id"][:-1], False]
+            out["transition_rows"] = np.flatnonzero(nxt)
+        else:
+            out["transition_rows"] = np.zeros(0, dtype=np.int64)
+        return out
+
+
+def open_dataset(path: str | Path, *, check_files: bool = True) -> Dataset:
+    """Open a dataset folder written by dlo-data (raises `DloDataError` subclasses)."""
+    try:
+        return Dataset(path, check_files=check_files)
+    except SchemaVersionError:
+        raise

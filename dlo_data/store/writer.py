@@ -1,0 +1,235 @@
+"""The dataset writer: takes whole episode records, commits them shard by shard.
+
+Commit protocol per shard: Parquet and MCAP written under temporary names, fsynced, renamed into
+place, then the manifest (the commit record) replaced atomically. A crash at any point leaves the
+previous manifest and every shard it names intact; stale temporaries are removed on reopen.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from dlo_data import __version__
+from dlo_data.checks import check_record
+from dlo_data.errors import DloDataError, InvalidRecordError
+from dlo_data.records import ActionRules, EpisodeRecord
+from dlo_data.schema import current_schema
+from dlo_data.stats import StatsAccumulator
+from dlo_data.store.arrow_table import records_to_table
+from dlo_data.store.atomic import commit_file, remove_stale_tmp, sha256_file, tmp_path_for
+from dlo_data.store.layout import (
+    MANIFEST,
+    MCAP_DIR,
+    PARQUET_DIR,
+    mcap_shard_path,
+    parquet_shard_path,
+)
+from dlo_data.store.manifest import FileEntry, Manifest, ShardEntry, load_manifest
+from dlo_data.store.mcap_shard import write_mcap_shard
+from dlo_data.store.parquet_shard import write_parquet_shard
+
+_BYTES_PER_ROW = 900  # ~0.8 KB per stored state plus action/diagnostics
+DEFAULT_SHARD_BYTES = 128 << 20
+DEFAULT_ROW_GROUP_BYTES = 8 << 20
+
+
+class DatasetWriter:
+    """Append episodes to a dataset folder; use as a context manager."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        producer: dict[str, Any] | None = None,
+        source: dict[str, Any] | None = None,
+        rules: ActionRules | None = None,
+        resume: bool = False,
+        overwrite: bool = False,
+        target_shard_bytes: int = DEFAULT_SHARD_BYTES,
+        row_group_bytes: int = DEFAULT_ROW_GROUP_BYTES,
+        commit_interval_s: float = 60.0,
+        write_mcap: bool = True,
+    ) -> None:
+        self.root = Path(root)
+        self.schema = current_schema()
+        self.target_shard_bytes = target_shard_bytes
+        self.row_group_bytes = row_group_bytes
+        self.commit_interval_s = commit_interval_s
+        self.write_mcap = write_mcap
+        self._buffer: list[EpisodeRecord] = []
+        self._buffer_rows = 0
+        self._buffer_since: float | None = None
+        manifest_path = self.root / MANIFEST
+        if manifest_path.exists() and not (resume or overwrite):
+            raise DloDataError(
+                "a dataset already exists here; pass resume to continue it or choose another "
+                "output folder",
+                file=str(self.root),
+            )
+        if manifest_path.exists() and resume:
+            self.manifest = load_manifest(self.root)
+            remove_stale_tmp(self.root)
+            self.rules = ActionRules.from_dict(self.manifest.rules)
+            self._check_resume_source(source)
+        else:
+            if overwrite and self.root.exists():
+                self._clear()
+            self.root.mkdir(parents=True, exist_ok=True)
+            self.rules = rules or ActionRules()
+            self.manifest = Manifest(
+                schema_version=self.schema.version,
+                producer={"tool": "dlo-data", "version": __version__, **(producer or {})},
+                source=dict(source or {}),
+                rules=self.rules.to_dict(),
+            )
+        (self.root / PARQUET_DIR).mkdir(exist_ok=True)
+        (self.root / MCAP_DIR).mkdir(exist_ok=True)
+        self._ids = set(self.manifest.episodes.id)
+        self._stats = StatsAccumulator.from_dict(self.manifest.stats)
+        if not manifest_path.exists():
+            self.manifest.save(self.root)
+
+    # -- public API -------------------------------------------------------------------------
+    @property
+    def committed_episode_ids(self) -> set[int]:
+        return set(self.manifest.episodes.id)
+
+    def add(self, record: EpisodeRecord) -> None:
+        """Validate one episode and buffer it; commits a shard when the buffer is full or old."""
+        problems = check_record(record, self.rules)
+        if problems:
+            p = problems[0]
+            more = f" (+{len(problems) - 1} more problems)" if len(problems) > 1 else ""
+            raise InvalidRecordError(
+                f"{p.rule}: {p.message}{more}; nothing written",
+                file=str(self.root), episode=record.episode_id, step=p.step,
+            )
+        if record.episode_id in self._ids:
+            raise InvalidRecordError(
+                "episode id already in this dataset; nothing written",
+                file=str(self.root), episode=record.episode_id,
+            )
+        self._ids.add(record.episode_id)
+        self._buffer.append(record)
+        self._buffer_rows += record.states.shape[0]
+        if self._buffer_since is None:
+            self._buffer_since = time.monotonic()
+        if self._buffer_rows * _BYTES_PER_ROW >= self.target_shard_bytes or (
+            time.monotonic() - self._buffer_since >= self.commit_interval_s
+        ):
+            self.commit()
+
+    def add_many(self, records: Iterable[EpisodeRecord]) -> None:
+        for r in records:
+            self.add(r)
+
+    def record_event(self, name: str, count: int = 1, detail: dict[str, Any] | None = None) -> None:
+        """Count an event (e.g. a regenerated episode) in the manifest at the next commit."""
+        ev = self.manifest.events.setdefault(name, {"count": 0, "details": []})
+        ev["count"] += count
+        if detail is not None and len(ev["details"]) < 10_000:
+            ev["details"].append(detail)
+
+    def set_episode_meta(self, episode_id: int, meta: dict[str, Any]) -> None:
+        self.manifest.episode_meta[str(episode_id)] = meta
+
+    def commit(self) -> ShardEntry | None:
+        """Write the buffered episodes as one shard and record it in the manifest."""
+        if not self._buffer:
+            self.manifest.save(self.root)  # events may have changed
+            return None
+        records = sorted(self._buffer, key=lambda r: r.episode_id)
+        shard_id = max((s.id for s in self.manifest.shards), default=-1) + 1
+        table = records_to_table(records, self.schema)
+        bounds, rows_so_far, group_rows = [], 0, 0
+        for rec in records:
+            n = rec.states.shape[0]
+            if not bounds or group_rows * _BYTES_PER_ROW >= self.row_group_bytes:
+                bounds.append(rows_so_far)
+                group_rows = 0
+            rows_so_far += n
+            group_rows += n
+        pq_final = self.root / parquet_shard_path(shard_id)
+        pq_tmp = tmp_path_for(pq_final)
+        write_parquet_shard(table, pq_tmp, bounds, {"dlo_data.shard_id": str(shard_id)})
+        commit_file(pq_tmp, pq_final)
+        mcap_entry = None
+        if self.write_mcap:
+            mc_final = self.root / mcap_shard_path(shard_id)
+            mc_tmp = tmp_path_for(mc_final)
+            write_mcap_shard(records, mc_tmp)
+            commit_file(mc_tmp, mc_final)
+            mcap_entry = FileEntry(
+                mcap_shard_path(shard_id), mc_final.stat().st_size, sha256_file(mc_final)
+            )
+        entry = ShardEntry(
+            id=shard_id,
+            rows=table.num_rows,
+            episodes=len(records),
+            transitions=sum(r.n_transitions for r in records),
+            parquet=FileEntry(
+                parquet_shard_path(shard_id), pq_final.stat().st_size, sha256_file(pq_final)
+            ),
+            mcap=mcap_entry,
+        )
+        row = 0
+        for rec in records:
+            self.manifest.episodes.append(
+                rec.episode_id, shard_id, row, rec.states.shape[0],
+                rec.source, rec.rope_id, rec.recipe_id,
+            )
+            if rec.meta:
+                self.manifest.episode_meta[str(rec.episode_id)] = rec.meta
+            row += rec.states.shape[0]
+            self._stats.add_record(rec)
+        self.manifest.shards.append(entry)
+        self.manifest.stats = self._stats.to_dict()
+        self.manifest.save(self.root)
+        self._buffer.clear()
+        self._buffer_rows = 0
+        self._buffer_since = None
+        return entry
+
+    def close(self) -> Manifest:
+        self.commit()
+        return self.manifest
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        # Episodes already accepted are whole and valid: commit them even when interrupted.
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            self.close()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _check_resume_source(self, source: dict[str, Any] | None) -> None:
+        if not source:
+            return
+        old = self.manifest.source
+        for key in ("recipe_name", "seed", "kind"):
+            if key in source and key in old and source[key] != old[key]:
+                raise DloDataError(
+                    f"cannot resume: this dataset was made with {key}={old[key]!r}, "
+                    f"not {source[key]!r}",
+                    file=str(self.root / MANIFEST),
+                )
+
+    def _clear(self) -> None:
+        for sub in (PARQUET_DIR, MCAP_DIR):
+            d = self.root / sub
+            if d.is_dir():
+                for p in d.iterdir():
+                    p.unlink()
+        m = self.root / MANIFEST
+        if m.exists():
+            m.unlink()
