@@ -1,0 +1,113 @@
+"""The generation loop: keep every world busy with episodes, harvest, validate, regenerate.
+
+Episodes are handed out in id order to whichever world is free; a world whose physics failed
+(or whose finished episode breaks the dataset rules) gets the same episode back with the next
+attempt number, i.e. a fresh, recorded sub-seed. Output order follows completion, not id.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dlo_data.checks import check_record
+from dlo_data.errors import DloDataError
+from dlo_data.records import EpisodeRecord
+from dlo_data.sim.batch import DONE, FAILED, IDLE, BatchRunner, fault_text
+from dlo_data.sim.episodes import episode_load, plan_episode, sub_seed, to_record
+from dlo_data.sim.recipe import Recipe
+
+
+class RegenerationLimitError(DloDataError):
+    """An episode failed in simulation more often than the recipe allows."""
+
+    exit_code = 1
+
+
+@dataclass
+class _Slot:
+    episode: int
+    attempt: int
+    actions: Any
+
+
+EventSink = Callable[[str, dict[str, Any]], None]
+
+
+def run_episodes(
+    recipe: Recipe,
+    seed: int,
+    episodes: Iterable[int],
+    runner: BatchRunner,
+    *,
+    poll_frames: int = 10,
+    on_event: EventSink | None = None,
+    on_frames: Callable[[int], None] | None = None,
+) -> Iterator[EpisodeRecord]:
+    """Yield finished, rule-abiding episode records while keeping all worlds busy."""
+    todo: deque[tuple[int, int]] = deque((int(e), 0) for e in episodes)
+    slots: dict[int, _Slot] = {}
+    free = list(range(runner.n_worlds))
+    rules = recipe.rules()
+
+    def fill() -> None:
+        worlds, loads = [], []
+        while free and todo:
+            e, attempt = todo.popleft()
+            nodes, actions = plan_episode(recipe, seed, e, attempt)
+            w = free.pop(0)
+            slots[w] = _Slot(e, attempt, actions)
+            worlds.append(w)
+            loads.append(episode_load(recipe, nodes, actions))
+        runner.load(worlds, loads)
+        if free and not todo:
+            runner.park(free)
+
+    def retry(w: int, reason: str) -> None:
+        s = slots.pop(w)
+        nxt = s.attempt + 1
+        if nxt > recipe.health.max_regenerations:
+            raise RegenerationLimitError(
+                f"failed {nxt} times in simulation (last: {reason}); the recipe's physics "
+                "settings are unstable",
+                file=recipe.source_path or None, episode=s.episode,
+            )
+        if on_event:
+            on_event("regenerated", {"episode": s.episode, "attempt": nxt,
+                                     "sub_seed": sub_seed(seed, s.episode, nxt),
+                                     "reason": reason})
+        todo.appendleft((s.episode, nxt))
+        free.append(w)
+
+    fill()
+    while slots:
+        runner.run_frames(poll_frames)
+        if on_frames:
+            on_frames(poll_frames)
+        phase = runner.phases()
+        finished = np.flatnonzero((phase == DONE) | (phase == FAILED))
+        if finished.size == 0:
+            continue
+        faults = runner.faults() if (phase == FAILED).any() else None
+        for w in finished.tolist():
+            if w not in slots:
+                continue
+            if phase[w] == FAILED:
+                retry(w, fault_text(int(faults[w])))
+                continue
+            s = slots[w]
+            rec = to_record(recipe, s.episode, seed, s.attempt, s.actions, runner.harvest(w))
+            problems = check_record(rec, rules)
+            if problems:
+                p = problems[0]
+                retry(w, f"{p.rule} at step {p.step}: {p.message}")
+                continue
+            del slots[w]
+            free.append(w)
+            yield rec
+        fill()
+    runner.park([w for w in range(runner.n_worlds) if phase[w] != IDLE])

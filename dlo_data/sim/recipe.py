@@ -1,0 +1,257 @@
+"""Generation recipes: the TOML files under `generators/` parsed into typed, frozen settings.
+
+A recipe fixes one physics configuration, the action law and the episode shape; together with a
+seed it determines every initial shape and action of a dataset (DESIGN.md, "Determinism").
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from dlo_data.errors import RecipeError
+from dlo_data.records import ActionRules
+from dlo_data.resources import resource_dir
+
+BEND_CONVENTIONS = ("rigidity_EI", "per_joint")
+
+
+@dataclass(frozen=True)
+class RopeSpec:
+    """The rope of Table I and how it maps onto Newton's rod joints and capsule shapes."""
+
+    segments: int = 70
+    segment_length: float = 0.01
+    radius: float = 0.005
+    density: float = 1000.0
+    stiffness: float = 0.005
+    bend_stiffness_convention: str = "rigidity_EI"
+    bend_damping: float = 1.0e-2
+    stretch_stiffness: float = 1.0e5
+    stretch_damping: float = 0.0
+    friction: float = 0.8
+    contact_ke: float = 1.0e4
+    contact_kd: float = 0.0
+    contact_gap: float = 0.005
+
+    @property
+    def bend_stiffness_per_joint(self) -> float:
+        """Newton 1.8's `bend_stiffness` [N m/rad]: EI / L for a rigidity, else used as given."""
+        if self.bend_stiffness_convention == "rigidity_EI":
+            return self.stiffness / self.segment_length
+        return self.stiffness
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """Time stepping of Newton's VBD solver."""
+
+    fps: float = 60.0
+    substeps: int = 10
+    iterations: int = 10
+
+    @property
+    def frame_dt(self) -> float:
+        return 1.0 / self.fps
+
+
+@dataclass(frozen=True)
+class GraspSpec:
+    """The kinematic pick-lift-move-lower-release of one gripper (paper Sec. III)."""
+
+    lift_height: float = 0.02
+    lift_time: float = 0.4
+    move_time: float = 0.6
+    lower_time: float = 0.4
+    hold_time: float = 0.1
+
+
+@dataclass(frozen=True)
+class SettleSpec:
+    """When a rope counts as at rest: max segment motion over a window, several in a row."""
+
+    window_frames: int = 6
+    motion_threshold: float = 5.0e-5
+    quiet_windows: int = 2
+    max_frames: int = 600
+
+
+@dataclass(frozen=True)
+class ShapeSpec:
+    """The initial-shape law: a random planar curve without self-contact, rejection-sampled."""
+
+    law: str = "ar1_curvature"
+    curvature_std_max: float = 0.25
+    curvature_correlation: float = 0.9
+    min_clearance: float = 0.0105
+    center_jitter: float = 0.05
+    max_tries: int = 1000
+
+
+@dataclass(frozen=True)
+class ActionLawSpec:
+    """The paper's action law (Sec. IV-A)."""
+
+    p_left: float = 0.4
+    p_right: float = 0.4
+    p_both: float = 0.2
+    delta_min: float = 0.005
+    delta_max: float = 0.030
+    min_bimanual_gap: int = 10
+
+
+@dataclass(frozen=True)
+class HealthSpec:
+    """Limits beyond which a world is discarded and its episode regenerated."""
+
+    max_spacing_ratio: float = 1.25
+    min_z: float = -0.002
+    max_radius: float = 2.0
+    max_step: float = 0.05
+    max_regenerations: int = 5
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One generation recipe: name, episode shape and all the physics settings."""
+
+    name: str
+    episodes: int
+    transitions: int
+    seed: int
+    rope: RopeSpec
+    solver: SolverSpec
+    grasp: GraspSpec
+    settle: SettleSpec
+    shape: ShapeSpec
+    actions: ActionLawSpec
+    health: HealthSpec
+    source_path: str = ""
+    description: str = ""
+
+    @property
+    def manip_frames(self) -> int:
+        g = self.grasp
+        total = g.lift_time + g.move_time + g.lower_time + g.hold_time
+        return max(1, round(total * self.solver.fps))
+
+    def rules(self) -> ActionRules:
+        """The bounds the writer and `dlo-data validate` hold this recipe's episodes to."""
+        return ActionRules(
+            n_segments=self.rope.segments,
+            delta_min=self.actions.delta_min,
+            delta_max=self.actions.delta_max,
+            min_bimanual_gap=self.actions.min_bimanual_gap,
+            segment_length=self.rope.segment_length,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["rope"]["bend_stiffness_per_joint"] = self.rope.bend_stiffness_per_joint
+        return d
+
+
+_SECTIONS = {
+    "rope": RopeSpec,
+    "solver": SolverSpec,
+    "grasp": GraspSpec,
+    "settle": SettleSpec,
+    "initial_shape": ShapeSpec,
+    "actions": ActionLawSpec,
+    "health": HealthSpec,
+}
+
+
+def _section(doc: dict[str, Any], key: str, cls: type, path: str) -> Any:
+    raw = doc.get(key, {})
+    if not isinstance(raw, dict):
+        raise RecipeError(f"[{key}] must be a table", file=path)
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(raw) - set(known))
+    if unknown:
+        raise RecipeError(f"[{key}] has unknown keys {unknown}; known: {sorted(known)}", file=path)
+    values = {}
+    for name, value in raw.items():
+        default = getattr(cls(), name)
+        if isinstance(default, bool) or not isinstance(default, (int, float)):
+            values[name] = value
+        elif isinstance(default, int) and not isinstance(value, int):
+            raise RecipeError(f"[{key}] {name} must be an integer, got {value!r}", file=path)
+        elif not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise RecipeError(f"[{key}] {name} must be a number, got {value!r}", file=path)
+        else:
+            values[name] = type(default)(value)
+    return cls(**values)
+
+
+def _check(recipe: Recipe, path: str) -> None:
+    def fail(msg: str) -> None:
+        raise RecipeError(msg, file=path)
+
+    r, a, s = recipe.rope, recipe.actions, recipe.solver
+    if r.bend_stiffness_convention not in BEND_CONVENTIONS:
+        fail(f"[rope] bend_stiffness_convention must be one of {BEND_CONVENTIONS}")
+    if r.segments < 2 or r.segment_length <= 0 or r.radius <= 0:
+        fail("[rope] needs segments >= 2 and positive segment_length and radius")
+    if abs(a.p_left + a.p_right + a.p_both - 1.0) > 1e-9 or min(a.p_left, a.p_right, a.p_both) < 0:
+        fail("[actions] p_left + p_right + p_both must be 1 and each >= 0")
+    if not 0 <= a.delta_min <= a.delta_max:
+        fail("[actions] needs 0 <= delta_min <= delta_max")
+    if a.p_both > 0 and a.min_bimanual_gap >= r.segments:
+        fail("[actions] min_bimanual_gap leaves no room for bimanual grasps")
+    if s.substeps < 2 or s.substeps % 2:
+        fail("[solver] substeps must be even (the state ping-pong returns to state 0 each frame)")
+    if recipe.transitions < 1 or recipe.episodes < 1:
+        fail("[recipe] episodes and transitions must be >= 1")
+    if recipe.settle.window_frames < 1 or recipe.settle.quiet_windows < 1:
+        fail("[settle] window_frames and quiet_windows must be >= 1")
+
+
+def load_recipe(name_or_path: str) -> Recipe:
+    """A recipe by shipped name (`forwarddlo`, `quick`) or by path to a TOML file."""
+    candidate = Path(name_or_path)
+    if candidate.suffix == ".toml" or candidate.exists():
+        path = candidate
+    else:
+        path = resource_dir("generators") / f"{name_or_path}.toml"
+        if not path.exists():
+            shipped = sorted(p.stem for p in resource_dir("generators").glob("*.toml"))
+            raise RecipeError(
+                f"no recipe named {name_or_path!r}; shipped recipes: {shipped} "
+                "(or pass a path to a .toml file)",
+                file=str(path),
+            )
+    if not path.exists():
+        raise RecipeError("recipe file not found", file=str(path))
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise RecipeError(f"not valid TOML: {exc}", file=str(path)) from exc
+    head = doc.get("recipe", {})
+    spath = str(path)
+    unknown = sorted(set(doc) - set(_SECTIONS) - {"recipe"})
+    if unknown:
+        raise RecipeError(f"unknown tables {unknown}", file=spath)
+    try:
+        recipe = Recipe(
+            name=str(head.get("name", path.stem)),
+            episodes=int(head.get("episodes", 1)),
+            transitions=int(head.get("transitions", 56)),
+            seed=int(head.get("seed", 0)),
+            description=str(head.get("description", "")),
+            rope=_section(doc, "rope", RopeSpec, spath),
+            solver=_section(doc, "solver", SolverSpec, spath),
+            grasp=_section(doc, "grasp", GraspSpec, spath),
+            settle=_section(doc, "settle", SettleSpec, spath),
+            shape=_section(doc, "initial_shape", ShapeSpec, spath),
+            actions=_section(doc, "actions", ActionLawSpec, spath),
+            health=_section(doc, "health", HealthSpec, spath),
+            source_path=spath,
+        )
+    except (TypeError, ValueError) as exc:
+        raise RecipeError(f"malformed recipe: {exc}", file=spath) from exc
+    _check(recipe, spath)
+    return recipe
