@@ -1,4 +1,4 @@
-"""The transition schema: loaded from `schemas/transition-v<major>.json`, the single source of truth.
+"""The transition schema, loaded from `schemas/transition-v<major>.json` (single source of truth).
 
 Builds the Arrow schema used by every writer and reader and enforces the compatibility rule:
 a reader accepts any minor version of its own major version (older minors lack optional columns)

@@ -18,31 +18,9 @@ from dlo_data.checks import check_actions, check_finite, check_physics, check_ti
 from dlo_data.errors import DloDataError
 from dlo_data.records import ActionRules
 from dlo_data.schema import check_readable, current_schema
-from dlo_data.store.atomic import sha256_file
-from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.integrity import Violation, file_violations
+from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
-
-# Files a dataset folder may hold beside its shards (a release adds a card and checksums).
-ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes"}
-
-
-@dataclass
-class Violation:
-    rule: str
-    message: str
-    file: str | None = None
-    episode: int | None = None
-    step: int | None = None
-
-    def __str__(self) -> str:
-        where = [x for x in (self.file,) if x]
-        if self.episode is not None:
-            where.append(f"episode {self.episode}")
-        if self.step is not None:
-            where.append(f"step {self.step}")
-        return f"[{self.rule}] {', '.join(where)}: {self.message}" if where else (
-            f"[{self.rule}] {self.message}")
-
 
 @dataclass
 class Report:
@@ -51,42 +29,20 @@ class Report:
     checked: dict[str, int] = field(default_factory=dict)
 
     @property
+    def errors(self) -> list[Violation]:
+        return [v for v in self.violations if v.severity == "error"]
+
+    @property
+    def warnings(self) -> list[Violation]:
+        return [v for v in self.violations if v.severity != "error"]
+
+    @property
     def ok(self) -> bool:
-        return not self.violations
+        return not self.errors
 
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "ok": self.ok, "checked": self.checked,
                 "violations": [asdict(v) for v in self.violations]}
-
-
-def _check_files(root: Path, m: Manifest) -> Iterator[Violation]:
-    """Manifest vs files: missing, extra, size, sha256."""
-    named = {MANIFEST}
-    for s in m.shards:
-        for entry in (s.parquet, s.mcap):
-            if entry is None:
-                continue
-            named.add(entry.path)
-            p = root / entry.path
-            if not p.exists():
-                yield Violation("file_missing", "shard named in the manifest is missing", entry.path)
-                continue
-            size = p.stat().st_size
-            if size != entry.bytes:
-                yield Violation("file_size", f"{size} B on disk, manifest says {entry.bytes} B",
-                                entry.path)
-            elif sha256_file(p) != entry.sha256:
-                yield Violation("file_sha256", "sha256 differs from the manifest", entry.path)
-    for p in sorted(root.rglob("*")):
-        if not p.is_file():
-            continue
-        rel = p.relative_to(root).as_posix()
-        if rel in named or rel in ALLOWED_EXTRA or rel.startswith(("meta/", "figures/")):
-            continue
-        if p.name.startswith(TMP_PREFIX):
-            yield Violation("leftover_tmp", "temporary file of an unfinished commit", rel)
-        else:
-            yield Violation("file_extra", "file not named in the manifest", rel)
 
 
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules) -> Iterator[Violation]:
@@ -247,7 +203,7 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
         return report
     rules = ActionRules.from_dict(m.rules)
     v = report.violations
-    v += _check_files(root, m)
+    v += file_violations(root, m, hash_files=True)
     for s in m.shards:
         if (root / s.parquet.path).exists():
             v += _check_parquet_shard(root, s, rules)

@@ -40,7 +40,9 @@ def validate(
         if len(report.violations) > 200:
             typer.echo(f"... and {len(report.violations) - 200} more")
         c = report.checked
-        verdict = "OK" if report.ok else f"FAILED: {len(report.violations)} violation(s)"
+        verdict = "OK" if report.ok else f"FAILED: {len(report.errors)} violation(s)"
+        if report.warnings:
+            verdict += f", {len(report.warnings)} warning(s)"
         typer.echo(f"{path}: {verdict} ({c.get('shards', 0)} shards, {c.get('episodes', 0)} "
                    f"episodes, {c.get('transitions', 0)} transitions checked)")
     raise typer.Exit(0 if report.ok else 1)

@@ -1,7 +1,7 @@
 """MCAP shards: the same episodes as the Parquet twin, for inspection in Foxglove.
 
 Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, float32 x/y/z, exact copy of the
-state), `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, grasp arrows per hand),
+state), `/rope/scene` (foxglove.SceneUpdate: grasp sphere and delta arrow per active hand),
 `/rope/state` and `/rope/action` (readable JSON). Episodes are laid end to end on the log clock
 with a one-second gap so Foxglove's timeline plays them in order.
 """
@@ -22,7 +22,6 @@ from dlo_data.store.mcap_schemas import TOPICS
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
 _HAND_COLORS = {"left": {"r": 0.1, "g": 0.45, "b": 1.0, "a": 1.0},
                 "right": {"r": 1.0, "g": 0.35, "b": 0.1, "a": 1.0}}
-_ROPE_COLOR = {"r": 0.9, "g": 0.85, "b": 0.2, "a": 1.0}
 _EPISODE_GAP_S = 1.0
 
 
@@ -42,44 +41,37 @@ def _point_cloud(points: np.ndarray, t_ns: int) -> dict:
     }
 
 
-def _scene(points: np.ndarray, t_ns: int, action: dict | None) -> dict:
-    stamp = _time(t_ns)
-    pts = [{"x": float(p[0]), "y": float(p[1]), "z": float(p[2])} for p in points]
+def _scene(points: np.ndarray, t_ns: int, action: dict) -> dict:
+    """Grasp markers: a sphere on each grasped segment and an arrow along its commanded delta.
+
+    The rope itself is drawn from `/rope/points`; repeating its 70 points here as JSON would
+    triple the shard size and the write time.
+    """
     entity: dict = {
-        "timestamp": stamp,
-        "frame_id": "table",
-        "id": "rope",
-        "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": False,
-        "lines": [{"type": 0, "pose": {"position": {"x": 0, "y": 0, "z": 0},
-                                       "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                   "thickness": 0.01, "scale_invariant": False, "points": pts,
-                   "color": _ROPE_COLOR, "colors": [], "indices": []}],
-        "arrows": [],
-        "spheres": [],
+        "timestamp": _time(t_ns), "frame_id": "table", "id": "grasps",
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+        "lines": [], "arrows": [], "spheres": [],
     }
-    if action is not None:
-        for hand in ("left", "right"):
-            a = action[hand]
-            if not a["active"]:
-                continue
-            p = points[a["index"]]
-            dx, dy = a["delta"]
-            length = float(np.hypot(dx, dy))
-            yaw = float(np.arctan2(dy, dx))
-            entity["arrows"].append({
-                "pose": {"position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
-                         "orientation": {"x": 0, "y": 0, "z": float(np.sin(yaw / 2)),
-                                         "w": float(np.cos(yaw / 2))}},
-                "shaft_length": max(length * 0.7, 1e-4), "shaft_diameter": 0.003,
-                "head_length": max(length * 0.3, 1e-4), "head_diameter": 0.008,
-                "color": _HAND_COLORS[hand],
-            })
-            entity["spheres"].append({
-                "pose": {"position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
-                         "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
-                "size": {"x": 0.015, "y": 0.015, "z": 0.015}, "color": _HAND_COLORS[hand],
-            })
+    for hand in ("left", "right"):
+        a = action[hand]
+        if not a["active"]:
+            continue
+        p = [float(x) for x in points[a["index"]]]
+        dx, dy = a["delta"]
+        length = float(np.hypot(dx, dy))
+        yaw = float(np.arctan2(dy, dx))
+        position = {"x": p[0], "y": p[1], "z": p[2]}
+        entity["arrows"].append({
+            "pose": {"position": position, "orientation": {
+                "x": 0, "y": 0, "z": float(np.sin(yaw / 2)), "w": float(np.cos(yaw / 2))}},
+            "shaft_length": max(length * 0.7, 1e-4), "shaft_diameter": 0.003,
+            "head_length": max(length * 0.3, 1e-4), "head_diameter": 0.008,
+            "color": _HAND_COLORS[hand],
+        })
+        entity["spheres"].append({
+            "pose": {"position": position, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+            "size": {"x": 0.015, "y": 0.015, "z": 0.015}, "color": _HAND_COLORS[hand],
+        })
     return {"deletions": [], "entities": [entity]}
 
 
@@ -117,7 +109,6 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path) -> None:
                 action = _action_dict(rec, t) if t < rec.n_transitions else None
                 msgs = {
                     "/rope/points": _point_cloud(rec.states[t], t_ns),
-                    "/rope/scene": _scene(rec.states[t], t_ns, action),
                     "/rope/state": {
                         "episode_id": rec.episode_id, "step": t, "source": rec.source,
                         "rope_id": rec.rope_id, "recipe_id": rec.recipe_id,
@@ -126,6 +117,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path) -> None:
                 }
                 if action is not None:
                     msgs["/rope/action"] = action
+                    msgs["/rope/scene"] = _scene(rec.states[t], t_ns, action)
                 for topic, msg in msgs.items():
                     writer.add_message(
                         channel_id=channels[topic], log_time=t_ns, publish_time=t_ns,

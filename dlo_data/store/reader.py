@@ -19,6 +19,7 @@ from dlo_data.errors import DatasetCorruptError, SchemaVersionError
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.schema import check_readable, current_schema
 from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+from dlo_data.store.integrity import file_violations, footer_violations
 from dlo_data.store.manifest import Manifest, load_manifest
 from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
 
@@ -120,7 +121,7 @@ _DIAGNOSTIC_COLUMNS = (
 class Dataset:
     """A dataset folder opened for reading; shards are decoded lazily and cached."""
 
-    def __init__(self, root: str | Path, *, check_files: bool = True) -> None:
+    def __init__(self, root: str | Path, *, verify: str = "fast") -> None:
         self.root = Path(root)
         self.manifest: Manifest = load_manifest(self.root)
         self.rules = ActionRules.from_dict(self.manifest.rules)
@@ -132,16 +133,21 @@ class Dataset:
         self._ep_rows = np.asarray(idx.rows, dtype=np.int64)
         self._pos = {int(e): i for i, e in enumerate(self.episode_ids)}
         self._shards = {s.id: s for s in self.manifest.shards}
-        if check_files:
-            for s in self.manifest.shards:
-                p = self.root / s.parquet.path
-                if not p.exists():
-                    raise DatasetCorruptError("shard named in the manifest is missing", file=str(p))
-                if p.stat().st_size != s.parquet.bytes:
-                    raise DatasetCorruptError(
-                        f"size {p.stat().st_size} B differs from the manifest's "
-                        f"{s.parquet.bytes} B (truncated or replaced)", file=str(p),
-                    )
+        if verify not in ("none", "fast", "full"):
+            raise ValueError("verify must be 'none', 'fast' or 'full'")
+        if verify != "none":
+            self._verify(full=verify == "full")
+
+    def _verify(self, *, full: bool) -> None:
+        """Raise the first fault `dlo-data validate` would report about the files."""
+        problems = [v for v in file_violations(self.root, self.manifest, hash_files=full)
+                    if v.severity == "error"]
+        problems += footer_violations(self.root, self.manifest)
+        if problems:
+            p = problems[0]
+            more = f" (+{len(problems) - 1} more; run dlo-data validate)" if len(problems) > 1 else ""
+            cls = SchemaVersionError if p.rule == "schema_version" else DatasetCorruptError
+            raise cls(f"{p.message}{more}", file=str(self.root / p.file) if p.file else None)
 
     # -- sizes ------------------------------------------------------------------------------
     @property
@@ -290,9 +296,12 @@ class Dataset:
         return out
 
 
-def open_dataset(path: str | Path, *, check_files: bool = True) -> Dataset:
-    """Open a dataset folder written by dlo-data (raises `DloDataError` subclasses)."""
-    try:
-        return Dataset(path, check_files=check_files)
-    except SchemaVersionError:
-        raise
+def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
+    """Open a dataset folder written by dlo-data.
+
+    `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
+    unknown file is present and that every footer has a readable schema version; "full" adds
+    sha256 checksums; "none" trusts the manifest. Faults raise `DloDataError` subclasses with
+    the same message `dlo-data validate` prints.
+    """
+    return Dataset(path, verify=verify)

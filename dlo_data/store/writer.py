@@ -73,6 +73,7 @@ class DatasetWriter:
         if manifest_path.exists() and resume:
             self.manifest = load_manifest(self.root)
             remove_stale_tmp(self.root)
+            self._remove_uncommitted_shards()
             self.rules = ActionRules.from_dict(self.manifest.rules)
             self._check_resume_source(source)
         else:
@@ -153,15 +154,17 @@ class DatasetWriter:
                 group_rows = 0
             rows_so_far += n
             group_rows += n
+        # Both files are finished under temporary names before either gets its final name.
         pq_final = self.root / parquet_shard_path(shard_id)
         pq_tmp = tmp_path_for(pq_final)
         write_parquet_shard(table, pq_tmp, bounds, {"dlo_data.shard_id": str(shard_id)})
+        mc_final = self.root / mcap_shard_path(shard_id)
+        mc_tmp = tmp_path_for(mc_final)
+        if self.write_mcap:
+            write_mcap_shard(records, mc_tmp)
         commit_file(pq_tmp, pq_final)
         mcap_entry = None
         if self.write_mcap:
-            mc_final = self.root / mcap_shard_path(shard_id)
-            mc_tmp = tmp_path_for(mc_final)
-            write_mcap_shard(records, mc_tmp)
             commit_file(mc_tmp, mc_final)
             mcap_entry = FileEntry(
                 mcap_shard_path(shard_id), mc_final.stat().st_size, sha256_file(mc_final)
@@ -223,6 +226,15 @@ class DatasetWriter:
                     f"not {source[key]!r}",
                     file=str(self.root / MANIFEST),
                 )
+
+    def _remove_uncommitted_shards(self) -> None:
+        """Shard files renamed into place by a writer killed before its manifest commit."""
+        named = {s.parquet.path for s in self.manifest.shards}
+        named |= {s.mcap.path for s in self.manifest.shards if s.mcap}
+        for sub, pattern in ((PARQUET_DIR, "shard-*.parquet"), (MCAP_DIR, "shard-*.mcap")):
+            for p in (self.root / sub).glob(pattern):
+                if f"{sub}/{p.name}" not in named:
+                    p.unlink()
 
     def _clear(self) -> None:
         for sub in (PARQUET_DIR, MCAP_DIR):

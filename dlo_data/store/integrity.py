@@ -1,0 +1,100 @@
+"""Manifest-vs-files checks shared by `open_dataset` (raise the first) and `validate` (list all).
+
+Keeping one implementation means the reader and the validator name a fault in the same words.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from dlo_data.store.atomic import sha256_file
+from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.manifest import Manifest
+
+# Files a dataset folder may hold beside its shards (a release adds a card and checksums).
+ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes"}
+ALLOWED_EXTRA_DIRS = ("meta/", "figures/", "recipes/", "profiles/")
+_SHARD_NAME = re.compile(r"^(data/shard-\d{5}\.parquet|mcap/shard-\d{5}\.mcap)$")
+
+
+@dataclass
+class Violation:
+    rule: str
+    message: str
+    file: str | None = None
+    episode: int | None = None
+    step: int | None = None
+    severity: str = "error"  # "warning": reported, does not fail validation
+
+    def __str__(self) -> str:
+        where = [x for x in (self.file,) if x]
+        if self.episode is not None:
+            where.append(f"episode {self.episode}")
+        if self.step is not None:
+            where.append(f"step {self.step}")
+        tag = self.rule if self.severity == "error" else f"{self.rule}, warning"
+        return f"[{tag}] {', '.join(where)}: {self.message}" if where else (
+            f"[{tag}] {self.message}")
+
+
+def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iterator[Violation]:
+    """Missing, extra, wrong-size and (optionally) wrong-checksum files."""
+    named = {MANIFEST}
+    for s in m.shards:
+        for entry in (s.parquet, s.mcap):
+            if entry is None:
+                continue
+            named.add(entry.path)
+            p = root / entry.path
+            if not p.exists():
+                yield Violation("file_missing", "shard named in the manifest is missing",
+                                entry.path)
+                continue
+            size = p.stat().st_size
+            if size != entry.bytes:
+                yield Violation("file_size", f"{size} B on disk, the manifest says {entry.bytes} B "
+                                "(truncated or replaced)", entry.path)
+            elif hash_files and sha256_file(p) != entry.sha256:
+                yield Violation("file_sha256", "sha256 differs from the manifest (corrupted)",
+                                entry.path)
+    for p in sorted(root.rglob("*")):
+        if not p.is_file():
+            continue
+        rel = p.relative_to(root).as_posix()
+        if rel in named or rel in ALLOWED_EXTRA or rel.startswith(ALLOWED_EXTRA_DIRS):
+            continue
+        if p.name.startswith(TMP_PREFIX):
+            yield Violation("leftover_tmp", "temporary file of an interrupted commit (ignored; "
+                            "resuming the writer removes it)", rel, severity="warning")
+        elif _SHARD_NAME.match(rel):
+            yield Violation("uncommitted_shard", "shard file not yet recorded in the manifest by "
+                            "an interrupted writer (ignored; resuming removes it)", rel,
+                            severity="warning")
+        else:
+            yield Violation("file_extra", "file not named in the manifest", rel)
+
+
+def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
+    """Every Parquet footer readable and of a schema version this reader accepts."""
+    import pyarrow.parquet as pq
+
+    from dlo_data.errors import DloDataError
+    from dlo_data.schema import check_readable
+
+    for s in m.shards:
+        p = root / s.parquet.path
+        if not p.exists():
+            continue
+        try:
+            meta = pq.read_schema(p).metadata or {}
+        except Exception as exc:
+            yield Violation("parquet_footer", f"unreadable Parquet footer ({exc})", s.parquet.path)
+            continue
+        version = meta.get(b"dlo_data.schema_version", b"?").decode()
+        try:
+            check_readable(version, file=s.parquet.path)
+        except DloDataError as exc:
+            yield Violation("schema_version", exc.reason, s.parquet.path)

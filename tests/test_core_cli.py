@@ -1,0 +1,75 @@
+"""The CLI as a user meets it: info, validate (text and --json), clear errors, light imports."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dlo_data import DatasetWriter
+from dlo_data.synthetic import random_episode
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dlo_data.cli", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+@pytest.fixture()
+def small(tmp_path: Path) -> Path:
+    root = tmp_path / "ds"
+    with DatasetWriter(root, source={"kind": "test"}) as w:
+        for e in range(5):
+            w.add(random_episode(e, t=8, seed=2))
+    return root
+
+
+def test_info_prints_summary(small):
+    out = _run("info", str(small))
+    assert out.returncode == 0, out.stderr
+    assert "episodes       5" in out.stdout and "transitions 40" in out.stdout
+    assert "action split" in out.stdout and "mm" in out.stdout and "schema         1.0" in out.stdout
+    data = json.loads(_run("info", str(small), "--json").stdout)
+    assert data["episodes"] == 5 and data["transitions"] == 40
+    assert sum(v["count"] for v in data["action_split"].values()) == 40
+
+
+def test_validate_ok_and_json(small):
+    out = _run("validate", str(small))
+    assert out.returncode == 0 and "OK" in out.stdout
+    (small / "stray.bin").write_bytes(b"x")
+    out = _run("validate", str(small), "--json")
+    assert out.returncode == 1
+    rep = json.loads(out.stdout)
+    assert rep["ok"] is False and rep["violations"][0]["file"] == "stray.bin"
+
+
+def test_bad_path_is_a_clear_error_not_a_traceback(tmp_path):
+    out = _run("info", str(tmp_path / "nowhere"))
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr and "nowhere" in out.stderr
+
+
+def test_import_is_light():
+    code = ("import sys, dlo_data; from dlo_data import open_dataset; "
+            "bad = [m for m in ('warp', 'newton', 'cv2', 'torch', 'transformers') "
+            "if m in sys.modules]; print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_reading_shards_imports_no_heavy_modules(small):
+    code = (f"import sys; from dlo_data import open_dataset; ds = open_dataset({str(small)!r}); "
+            "ds.episode(0); list(ds.windows(3)); "
+            "print([m for m in ('warp', 'newton', 'cv2') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_resources_found():
+    from dlo_data.resources import resource_dir
+
+    assert (resource_dir("schemas") / "transition-v1.json").exists()
