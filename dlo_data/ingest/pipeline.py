@@ -1,0 +1,221 @@
+"""The ingest run: recordings -> reader -> checked episode records -> store writer -> summary.
+
+A recording is all or nothing: its episodes are read and checked against the writer's rules
+before the first one is handed to the writer, so a bad recording is reported and skipped
+(`strict` stops at the first) and never half-written. Recordings may be read in worker processes;
+episodes are numbered in recording order so the result does not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections import Counter, deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from dlo_data.checks import check_record
+from dlo_data.errors import DloDataError
+from dlo_data.ingest.base import IngestContext, Recording, Rejection
+from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.formats import detect_format, reader
+from dlo_data.records import ActionRules, EpisodeRecord
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    perception: str = "default"
+    rope: str | None = None
+    strict: bool = False
+
+
+@dataclass
+class RecordingOutcome:
+    """What one recording gave: its episodes (local ids) or the error that skipped it."""
+
+    recording: Recording
+    episodes: list[EpisodeRecord] = field(default_factory=list)
+    frames: int = 0
+    rejections: list[Rejection] = field(default_factory=list)
+    error: str | None = None
+    error_reason: str | None = None
+
+
+@dataclass
+class IngestSummary:
+    format: str
+    src: str
+    out: str
+    recordings: int = 0
+    recordings_ok: int = 0
+    episodes: int = 0
+    transitions: int = 0
+    frames: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    rejections: list[Rejection] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": self.format, "src": self.src, "out": self.out,
+            "recordings": self.recordings, "recordings_ok": self.recordings_ok,
+            "recordings_skipped": len(self.skipped), "episodes": self.episodes,
+            "transitions": self.transitions, "frames": self.frames,
+            "rejected": dict(self.rejected),
+            "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
+        }
+
+    def table(self) -> str:
+        """The closing table of `dlo-data ingest`."""
+        rows = [
+            ("recordings", f"{self.recordings_ok} ingested, {len(self.skipped)} skipped "
+                           f"of {self.recordings}"),
+            ("episodes", str(self.episodes)),
+            ("transitions", str(self.transitions)),
+            ("frames read", str(self.frames)),
+            ("frames rejected", str(sum(self.rejected.values()))),
+        ]
+        rows += [(f"  {reason}", str(n)) for reason, n in sorted(self.rejected.items())]
+        width = max(len(k) for k, _ in rows)
+        lines = [f"ingest {self.format}: {self.src} -> {self.out}"]
+        lines += [f"  {k.ljust(width)}  {v}" for k, v in rows]
+        for rec, msg in self.skipped[:20]:
+            lines.append(f"  skipped {rec}: {msg}")
+        return "\n".join(lines)
+
+
+def read_recording(
+    recording: Recording, options: IngestOptions, rules: ActionRules | None = None
+) -> RecordingOutcome:
+    """Read and check one recording; never raises for bad input (the outcome says why)."""
+    rules = rules or ActionRules.permissive()
+    ctx = IngestContext(perception=options.perception, rope=options.rope, strict=options.strict)
+    out = RecordingOutcome(recording)
+    try:
+        episodes = list(reader(recording.format).read(recording, ctx))
+        for ep in episodes:
+            problems = check_record(ep, rules)
+            if problems:
+                p = problems[0]
+                first = ep.meta.get("frames", [None])[0] if ep.meta.get("frames") else None
+                at = f" (episode from frame {first})" if first is not None else ""
+                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}",
+                                  file=str(recording.path), reason="invalid_record")
+        out.episodes = episodes
+    except DloDataError as e:
+        out.error, out.error_reason = str(e), getattr(e, "kind", type(e).__name__)
+    except MemoryError:
+        raise
+    except Exception as e:  # a library failing on a malformed file: report it, don't trace
+        out.error = f"{recording.path}: cannot read ({type(e).__name__}: {e})"
+        out.error_reason = "unreadable"
+    out.frames = ctx.frames_read
+    out.rejections = ctx.rejections
+    return out
+
+
+def _outcomes(
+    recordings: list[Recording], options: IngestOptions, workers: int
+) -> Iterator[RecordingOutcome]:
+    """Outcomes in recording order; at most 2 x workers recordings in flight (bounded memory)."""
+    if workers <= 1 or len(recordings) <= 1:
+        for r in recordings:
+            yield read_recording(r, options)
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pending: deque[Future[RecordingOutcome]] = deque()
+        todo = iter(recordings)
+        for r in todo:
+            pending.append(pool.submit(read_recording, r, options))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            yield pending.popleft().result()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append(pool.submit(read_recording, nxt, options))
+
+
+def ingest(
+    src: str | Path,
+    out: str | Path,
+    *,
+    fmt: str | None = None,
+    perception: str = "default",
+    rope: str | None = None,
+    strict: bool = False,
+    workers: int = 1,
+    progress: Callable[[RecordingOutcome], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
+) -> IngestSummary:
+    """Ingest every recording under `src` into a new dataset at `out`.
+
+    Raises IngestError before anything is written for an unknown layout or an empty folder,
+    and at the first bad recording or frame under `strict` (episodes of earlier recordings that
+    were already committed stay valid; a dataset with none is removed).
+    """
+    from dlo_data.store.writer import DatasetWriter
+
+    src, out = Path(src), Path(out)
+    if not src.exists():
+        raise IngestError("no such file or folder", file=str(src), reason="missing")
+    fmt = detect_format(src) if fmt in (None, "", "auto") else fmt
+    module = reader(fmt)
+    if src.is_dir() and next(src.iterdir(), None) is None:
+        raise IngestError("the folder is empty: no recordings to ingest", file=str(src),
+                          reason="empty")
+    recordings = module.discover(src)
+    if not recordings:
+        raise IngestError(f"no {fmt} recordings found (expected {module.DESCRIPTION})",
+                          file=str(src), reason="unknown_layout")
+    if on_start is not None:
+        on_start(len(recordings))
+    options = IngestOptions(perception=perception, rope=rope, strict=strict)
+    rules = ActionRules.permissive()
+    summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
+    created = not out.exists()
+    next_id = 0
+    source = {"kind": "real", "format": fmt, "src": str(src.resolve()),
+              "perception": perception if fmt != "tuples" else None}
+    writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules)
+    try:
+        with writer:
+            for outcome in _outcomes(recordings, options, workers):
+                _account(summary, outcome)
+                for rej in outcome.rejections:
+                    writer.record_event(f"rejected:{rej.reason}", detail={
+                        "file": rej.file, "frame": rej.frame, "message": rej.message})
+                if outcome.error is not None:
+                    if strict:
+                        raise IngestError(outcome.error, reason=outcome.error_reason or "bad")
+                    writer.record_event("skipped_recording", detail={
+                        "recording": outcome.recording.recording_id, "error": outcome.error})
+                else:
+                    for ep in outcome.episodes:
+                        ep.meta = {**ep.meta, "local_episode": ep.episode_id}
+                        ep.episode_id = next_id
+                        next_id += 1
+                        writer.add(ep)
+                if progress is not None:
+                    progress(outcome)
+    except BaseException:
+        if created and not writer.manifest.shards:
+            shutil.rmtree(out, ignore_errors=True)  # nothing committed: leave no empty dataset
+        raise
+    return summary
+
+
+def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
+    summary.frames += outcome.frames
+    summary.rejected.update(r.reason for r in outcome.rejections)
+    if len(summary.rejections) < 1000:
+        summary.rejections.extend(outcome.rejections[: 1000 - len(summary.rejections)])
+    if outcome.error is not None:
+        summary.skipped.append((outcome.recording.recording_id, outcome.error))
+        return
+    summary.recordings_ok += 1
+    summary.episodes += len(outcome.episodes)
+    summary.transitions += sum(e.n_transitions for e in outcome.episodes)

@@ -1,0 +1,174 @@
+"""Reader for the authors' rig: `collect_*/tuple_XXX.npz`, one file per control step.
+
+Each tuple holds s_obs and s_next (70, 3) in metres, the commanded targets tgtA/tgtB (NaN if idle)
+and links linkA/linkB (-1 if idle), mode, rc, execA/execB and the rope name (FACTS.md). Episodes
+are the chains where s_next of one tuple equals s_obs of the next. A flagged tuple (rc != 0, a hand
+not executed, a target off the table, a NaN state, a duplicate, an unreadable file) is dropped and
+reported; dropping it splits its chain, so no episode ever holds a transition that did not happen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlo_data.ingest.base import IngestContext, Recording
+from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
+from dlo_data.records import EpisodeRecord
+from dlo_data.schema import N_SEGMENTS
+
+FORMAT = "tuples"
+DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
+PATTERN = "tuple_*.npz"
+REQUIRED = ("s_obs", "s_next", "tgtA", "tgtB", "linkA", "linkB")
+CHAIN_ATOL_M = 1e-6  # s_next and the next s_obs are the same array saved twice
+
+
+def _natural_key(p: Path) -> tuple[Any, ...]:
+    return tuple(int(s) if s.isdigit() else s for s in re.split(r"(\d+)", p.name))
+
+
+def detect(src: Path) -> bool:
+    return src.is_dir() and next(src.rglob(PATTERN), None) is not None
+
+
+def discover(src: Path) -> list[Recording]:
+    """Every folder holding tuple files is one recording (a collect_* run)."""
+    if not src.is_dir():
+        raise IngestError("expected a folder of tuple_*.npz files (or of collect_* folders)",
+                          file=str(src), reason="unknown_layout")
+    folders = sorted({p.parent for p in src.rglob(PATTERN)})
+    return [
+        Recording(f, FORMAT, str(f.relative_to(src)) if f != src else src.name) for f in folders
+    ]
+
+
+@dataclass
+class _Chain:
+    states: list[np.ndarray] = field(default_factory=list)
+    active: list[np.ndarray] = field(default_factory=list)
+    index: list[np.ndarray] = field(default_factory=list)
+    delta: list[np.ndarray] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+    rope: str | None = None
+
+
+def _load(path: Path) -> dict[str, Any]:
+    """The tuple's arrays; raises IngestError (reason unreadable/missing_keys/bad_shape)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise IngestError(f"cannot read tuple: {e}", file=str(path), reason="unreadable") from None
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise IngestError(f"tuple lacks {', '.join(missing)} (has {sorted(data)})",
+                          file=str(path), reason="missing_keys")
+    for k in ("s_obs", "s_next"):
+        if data[k].shape != (N_SEGMENTS, 3):
+            raise IngestError(f"{k} has shape {data[k].shape}, expected ({N_SEGMENTS}, 3)",
+                              file=str(path), reason="bad_shape")
+    return data
+
+
+def _scalar(data: dict[str, Any], key: str, default: Any = None) -> Any:
+    if key not in data:
+        return default
+    v = np.asarray(data[key])
+    return v.item() if v.ndim == 0 else v
+
+
+def _fingerprint(data: dict[str, Any]) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for k in REQUIRED:
+        h.update(np.ascontiguousarray(np.asarray(data[k], dtype=np.float64)).tobytes())
+    return h.hexdigest()
+
+
+def read(
+    recording: Recording, ctx: IngestContext, limits: ActionLimits = ActionLimits()
+) -> Iterator[EpisodeRecord]:
+    files = sorted(recording.path.glob(PATTERN), key=_natural_key)
+    seen: dict[str, str] = {}
+    chain = _Chain()
+    local_id = 0
+
+    def close() -> Iterator[EpisodeRecord]:
+        nonlocal chain, local_id
+        if chain.active:
+            yield _episode(local_id, chain, recording, ctx)
+            local_id += 1
+        chain = _Chain()
+
+    for path in files:
+        ctx.frames_read += 1
+        try:
+            data = _load(path)
+        except IngestError as e:
+            ctx.reject(e.kind, e.reason, file=path, frame=None)
+            yield from close()
+            continue
+        s_obs = np.asarray(data["s_obs"], dtype=np.float64)
+        s_next = np.asarray(data["s_next"], dtype=np.float64)
+        if not (np.all(np.isfinite(s_obs)) and np.all(np.isfinite(s_next))):
+            which = "s_obs" if not np.all(np.isfinite(s_obs)) else "s_next"
+            ctx.reject("nan_state", f"{which} has non-finite values; tuple dropped",
+                       file=path, frame=None)
+            yield from close()
+            continue
+        fp = _fingerprint(data)
+        if fp in seen:
+            ctx.reject("duplicate", f"duplicates {seen[fp]}; dropped", file=path, frame=None)
+            continue  # a duplicate is a second copy of a transition: the chain goes on without it
+        seen[fp] = path.name
+        rope = _scalar(data, "rope")
+        rope = None if rope is None else str(rope)
+        step = rig_step({k: _scalar(data, k) for k in
+                         ("tgtA", "tgtB", "linkA", "linkB", "execA", "execB", "rc", "mode")
+                         if k in data})
+        try:
+            active, index, delta = resolve(step, s_obs, limits)
+        except RejectedAction as e:
+            ctx.reject(e.reason, f"{e.message}; tuple dropped, episode split here",
+                       file=path, frame=None)
+            yield from close()
+            continue
+        continues = (
+            chain.states
+            and rope == chain.rope
+            and np.allclose(chain.states[-1], s_obs, rtol=0.0, atol=CHAIN_ATOL_M)
+        )
+        if not continues:
+            yield from close()
+            chain.states.append(s_obs)
+            chain.rope = rope
+        chain.active.append(active)
+        chain.index.append(index)
+        chain.delta.append(delta)
+        chain.states.append(s_next)
+        chain.files.append(path.name)
+    yield from close()
+
+
+def _episode(
+    local_id: int, chain: _Chain, recording: Recording, ctx: IngestContext
+) -> EpisodeRecord:
+    return EpisodeRecord.from_actions(
+        local_id,
+        np.stack(chain.states),
+        np.stack(chain.active),
+        np.stack(chain.index),
+        np.stack(chain.delta),
+        source="real",
+        rope_id=ctx.rope_id(chain.rope),
+        recipe_id=recording.recording_id,
+        meta={"recording": recording.recording_id, "format": FORMAT, "tuples": chain.files},
+    )
