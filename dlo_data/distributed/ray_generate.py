@@ -1,0 +1,218 @@
+"""`dlo-data generate --ray`: Newton generation on a Ray cluster, one warm model per actor.
+
+Each actor (one per GPU, or one per CPU) builds its `BatchRunner` of W worlds once and runs units
+(episode ranges) on it. Actors only compute and return episode records; the driver validates,
+drops duplicates (a retried unit that also finished late), writes shards and commits the
+manifest, so `--resume` after a driver crash works exactly as on one machine.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dlo_data.distributed.mirror import FsspecMirror, is_url
+from dlo_data.distributed.units import Unit, make_units
+from dlo_data.errors import DloDataError, MissingDependencyError
+
+
+def _ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise MissingDependencyError("--ray needs Ray: pip install 'dlo-data[ray]'") from exc
+    return ray
+
+
+class GeneratorWorker:
+    """Body of the Ray actor: a warm Newton model that turns units into episode records."""
+
+    def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str) -> None:
+        from dlo_data.sim.recipe import load_recipe
+
+        self.recipe = load_recipe(recipe_ref)
+        self.seed = seed
+        self.worlds = worlds
+        self.device = device
+        self.runner: Any = None
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run_unit(self, unit: Unit) -> dict[str, Any]:
+        from dlo_data.sim.batch import BatchRunner
+        from dlo_data.sim.driver import run_episodes
+
+        t0 = time.perf_counter()
+        if self.runner is None:
+            self.runner = BatchRunner(self.recipe, self.worlds, self.device)
+        events: list[tuple[str, dict[str, Any]]] = []
+        records = list(run_episodes(
+            self.recipe, self.seed, unit.episodes, self.runner,
+            on_event=lambda name, detail: events.append((name, detail)),
+        ))
+        return {"unit": unit.unit_id, "records": records, "events": events, "pid": os.getpid(),
+                "seconds": time.perf_counter() - t0}
+
+
+@dataclass
+class RaySummary:
+    out: str
+    episodes_written: int = 0
+    transitions_written: int = 0
+    duplicates_dropped: int = 0
+    units: int = 0
+    workers: int = 0
+    seconds: float = 0.0
+    per_worker_seconds: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def transitions_per_s(self) -> float:
+        return self.transitions_written / max(self.seconds, 1e-9)
+
+
+def init_ray(address: str | None, num_cpus: int | None = None) -> Any:
+    """Connect to a cluster (`auto` or an address) or start a local one (`local` / None)."""
+    ray = _ray()
+    if ray.is_initialized():
+        return ray
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                              "ignore_reinit_error": True}
+    if address in (None, "", "local"):
+        ray.init(num_cpus=num_cpus, **kwargs)
+    else:
+        ray.init(address=address, **kwargs)
+    return ray
+
+
+def generate_on_ray(
+    recipe_ref: str,
+    out: str,
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
+    worlds: int = 8,
+    device: str = "cpu",
+    address: str | None = "local",
+    actors: int | None = None,
+    unit_size: int | None = None,
+    resume: bool = False,
+    staging: str | None = None,
+    progress: bool = True,
+    on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
+) -> RaySummary:
+    """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL)."""
+    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.store.writer import DatasetWriter
+
+    recipe = load_recipe(recipe_ref)
+    seed = recipe.seed if seed is None else int(seed)
+    n_episodes = recipe.episodes if episodes is None else int(episodes)
+    mirror = None
+    local = Path(out)
+    if is_url(out):
+        local = Path(staging or tempfile.mkdtemp(prefix="dlo-data-staging-"))
+        mirror = FsspecMirror(local, out)
+        if resume:
+            mirror.pull_manifest()
+    ray = init_ray(address)
+    gpu = device.startswith("cuda")
+    resources = ray.cluster_resources()
+    n_actors = actors or max(1, int(resources.get("GPU" if gpu else "CPU", 1)))
+    writer = DatasetWriter(
+        local,
+        producer={"command": "generate", "mode": "ray", "device": device, "worlds": worlds,
+                  "actors": n_actors},
+        source={"kind": "sim", "recipe_name": recipe.name, "recipe": recipe.to_dict(),
+                "seed": seed},
+        rules=recipe.rules(),
+        resume=resume and (local / "manifest.json").exists(),
+        commit_interval_s=float("inf"),
+    )
+    done = writer.committed_episode_ids
+    todo = [e for e in range(n_episodes) if e not in done]
+    size = unit_size or max(1, min(worlds, -(-len(todo) // max(n_actors, 1)) or 1))
+    units = make_units(todo, size)
+    summary = RaySummary(out=str(out), units=len(units), workers=n_actors)
+    if not units:
+        writer.close()
+        if mirror:
+            mirror.sync()
+        return summary
+
+    remote_cls = ray.remote(GeneratorWorker).options(
+        num_cpus=0 if gpu else 1, num_gpus=1 if gpu else 0, max_restarts=4, max_task_retries=4,
+    )
+    actor_device = "cuda:0" if gpu else device  # Ray pins one GPU per actor
+    pool = [remote_cls.remote(recipe_ref, seed, min(worlds, size), actor_device)
+            for _ in range(min(n_actors, len(units)))]
+    queue = list(units)
+    inflight: dict[Any, tuple[Unit, int]] = {}
+
+    def submit(actor_idx: int) -> None:
+        if queue:
+            u = queue.pop(0)
+            inflight[pool[actor_idx].run_unit.remote(u)] = (u, actor_idx)
+
+    for i in range(len(pool)):
+        for _ in range(2):  # two units in flight per actor hides the driver's write time
+            submit(i)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_episodes, initial=len(done), unit="ep", desc="generate (ray)",
+                   dynamic_ncols=True)
+    t0 = time.perf_counter()
+    written: set[int] = set(done)
+    try:
+        while inflight:
+            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=5.0)
+            for ref in ready:
+                unit, actor_idx = inflight.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as exc:  # the actor died more often than Ray retries
+                    raise DloDataError(f"unit {unit.unit_id} (episodes {unit.episodes[0]}.."
+                                       f"{unit.episodes[-1]}) failed on Ray: {exc}") from exc
+                fresh = [r for r in result["records"] if r.episode_id not in written]
+                summary.duplicates_dropped += len(result["records"]) - len(fresh)
+                if len(fresh) < len(result["records"]):
+                    writer.record_event("duplicate_unit_dropped", 1, {"unit": unit.unit_id})
+                for name, detail in result["events"]:
+                    writer.record_event(name, 1, detail)
+                for rec in fresh:
+                    writer.add(rec)
+                    written.add(rec.episode_id)
+                    summary.episodes_written += 1
+                    summary.transitions_written += rec.n_transitions
+                writer.commit()
+                if mirror:
+                    mirror.sync()
+                pid = int(result["pid"])
+                summary.per_worker_seconds[pid] = (
+                    summary.per_worker_seconds.get(pid, 0.0) + result["seconds"])
+                if bar is not None:
+                    bar.update(len(fresh))
+                    el = time.perf_counter() - t0
+                    bar.set_postfix(tr_s=f"{summary.transitions_written / max(el, 1e-9):.1f}",
+                                    workers=len(pool))
+                if on_unit_done is not None:
+                    on_unit_done(result, pool)
+                submit(actor_idx)
+    finally:
+        if bar is not None:
+            bar.close()
+        writer.close()
+        if mirror:
+            mirror.sync()
+        for a in pool:
+            ray.kill(a)
+    summary.seconds = time.perf_counter() - t0
+    return summary

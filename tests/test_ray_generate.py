@@ -1,0 +1,134 @@
+"""Generation on a local Ray instance (2 CPUs): equal to one process, survives a killed worker,
+and a killed driver resumes with no duplicate and no missing episode."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+pytest.importorskip("newton")
+
+from dlo_data import open_dataset  # noqa: E402
+from dlo_data.validate import validate_dataset  # noqa: E402
+
+pytestmark = pytest.mark.slow
+RECIPE = "quick"
+N_EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def single_process(tmp_path_factory) -> Path:
+    """The same recipe and seed generated in one process, the reference."""
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.store.writer import DatasetWriter
+
+    out = tmp_path_factory.mktemp("single") / "ds"
+    recipe = load_recipe(RECIPE)
+    runner = BatchRunner(recipe, 2, "cpu")
+    with DatasetWriter(out, source={"kind": "sim", "recipe_name": recipe.name, "seed": 0},
+                       rules=recipe.rules()) as w:
+        for rec in run_episodes(recipe, 0, range(N_EPISODES), runner):
+            w.add(rec)
+    return out
+
+
+def _assert_same(a: Path, b: Path, *, exact_states: bool) -> None:
+    da, db = open_dataset(a), open_dataset(b)
+    assert sorted(da.episode_ids.tolist()) == sorted(db.episode_ids.tolist())
+    for e in da.episode_ids.tolist():
+        ea, eb = da.episode(e), db.episode(e)
+        np.testing.assert_array_equal(ea.active, eb.active)
+        np.testing.assert_array_equal(ea.index, eb.index)
+        np.testing.assert_array_equal(ea.delta, eb.delta)
+        np.testing.assert_array_equal(ea.states[0], eb.states[0])  # initial shape: exact
+        if exact_states:
+            np.testing.assert_array_equal(ea.states, eb.states)
+        else:
+            np.testing.assert_allclose(ea.states, eb.states, atol=2e-3)
+
+
+def test_ray_generation_equals_single_process(ray_local, single_process, tmp_path):
+    from dlo_data.distributed.ray_generate import generate_on_ray
+
+    out = tmp_path / "ray"
+    s = generate_on_ray(RECIPE, str(out), episodes=N_EPISODES, seed=0, worlds=1, unit_size=1,
+                        progress=False)
+    assert s.episodes_written == N_EPISODES and s.duplicates_dropped == 0
+    assert validate_dataset(out).ok
+    _assert_same(single_process, out, exact_states=True)
+
+
+def test_killed_worker_is_retried(ray_local, single_process, tmp_path):
+    from dlo_data.distributed.ray_generate import generate_on_ray
+
+    killed: list[int] = []
+
+    def kill_one(result, pool):
+        if not killed:
+            pid = ray.get(pool[-1].pid.remote())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    out = tmp_path / "ray-kill"
+    s = generate_on_ray(RECIPE, str(out), episodes=N_EPISODES, seed=0, worlds=1, unit_size=1,
+                        progress=False, on_unit_done=kill_one)
+    assert killed
+    assert s.episodes_written == N_EPISODES
+    report = validate_dataset(out)
+    assert report.ok, [str(v) for v in report.errors]
+    _assert_same(single_process, out, exact_states=True)
+
+
+_DRIVER = textwrap.dedent(
+    """
+    import sys
+    from dlo_data.distributed.ray_generate import generate_on_ray
+    generate_on_ray("quick", sys.argv[1], episodes=int(sys.argv[2]), seed=0, worlds=1,
+                    unit_size=1, resume="--resume" in sys.argv, progress=False,
+                    address="local")
+    """
+)
+
+
+def test_driver_killed_then_resumed(single_process, tmp_path):
+    out = tmp_path / "ray-resume"
+    env = dict(os.environ, RAY_ADDRESS="")
+    proc = subprocess.Popen([sys.executable, "-c", _DRIVER, str(out), str(N_EPISODES)], env=env)
+    deadline = time.time() + 600
+    manifest = out / "manifest.json"
+    while time.time() < deadline:
+        if manifest.exists() and json.loads(manifest.read_text())["totals"]["episodes"] >= 1:
+            break  # at least one unit committed: kill the driver mid-run
+        if proc.poll() is not None:
+            break
+        time.sleep(0.5)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = open_dataset(out).n_episodes
+    subprocess.run([sys.executable, "-c", _DRIVER, str(out), str(N_EPISODES), "--resume"],
+                   env=env, check=True, timeout=900)
+    ds = open_dataset(out)
+    assert ds.n_episodes == N_EPISODES and done_before <= N_EPISODES
+    assert sorted(ds.episode_ids.tolist()) == list(range(N_EPISODES))
+    assert validate_dataset(out).ok
+    _assert_same(single_process, out, exact_states=True)
