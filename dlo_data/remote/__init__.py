@@ -1,0 +1,79 @@
+"""Remote datasets: any fsspec URL (http(s)://, s3://, gs://, file://) read through a local cache.
+
+`resolve_dataset_path(url)` mirrors a dataset (manifest first, then every Parquet shard, each
+verified against the manifest's sha256, retried when broken, renamed into place only when whole)
+and returns a local folder that `open_dataset` and the torch datasets read like any other.
+`open_remote_dataset(url)` fetches shards lazily instead, on first read. Plain paths pass
+through untouched. Served datasets (`dlo-data serve`) are at `http://HOST:PORT/d/<dataset id>`.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dlo_data.remote.errors import ChecksumMismatchError, DownloadError, RemoteError
+from dlo_data.remote.fetch import RetryPolicy
+
+if TYPE_CHECKING:  # pragma: no cover
+    from dlo_data.remote.dataset import RemoteDataset
+
+__all__ = [
+    "ChecksumMismatchError",
+    "DownloadError",
+    "RemoteError",
+    "RetryPolicy",
+    "is_url",
+    "open_remote_dataset",
+    "resolve_dataset_path",
+]
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def is_url(path_or_url: object) -> bool:
+    """True for 'scheme://...' strings (file:// included); False for paths and Path objects."""
+    return isinstance(path_or_url, str) and bool(_URL.match(path_or_url))
+
+
+def resolve_dataset_path(
+    path_or_url: str | Path,
+    cache_dir: str | Path | None = None,
+    *,
+    token: str | None = None,
+    storage_options: dict[str, Any] | None = None,
+    with_mcap: bool = False,
+    workers: int = 4,
+    policy: RetryPolicy = RetryPolicy(),
+) -> Path:
+    """A local dataset folder for a path or URL; URLs are mirrored (verified) into the cache.
+
+    `cache_dir` defaults to `$DLO_DATA_CACHE` or `~/.cache/dlo-data/remote`; `token` (or
+    `$DLO_DATA_TOKEN`) is sent as a bearer token to http(s) servers; `storage_options` go to
+    fsspec (e.g. s3 credentials). Already-verified shards are not downloaded again. Offline,
+    a complete earlier mirror is returned with a warning.
+    """
+    if not is_url(path_or_url):
+        return Path(path_or_url)
+    from dlo_data.remote.mirror import Mirror
+
+    m = Mirror(str(path_or_url), cache_dir, token=token, storage_options=storage_options,
+               policy=policy, with_mcap=with_mcap)
+    m.sync_manifest()
+    return m.fetch_all(workers=workers)
+
+
+def open_remote_dataset(
+    url: str,
+    cache_dir: str | Path | None = None,
+    *,
+    token: str | None = None,
+    storage_options: dict[str, Any] | None = None,
+    policy: RetryPolicy = RetryPolicy(),
+) -> RemoteDataset:
+    """Open a URL with shards fetched on first read (one manifest download up front)."""
+    from dlo_data.remote.dataset import RemoteDataset
+
+    return RemoteDataset(url, cache_dir, token=token, storage_options=storage_options,
+                         policy=policy)

@@ -1,0 +1,170 @@
+"""Which datasets a server exposes, and the only files it will ever hand out.
+
+Served folders are scanned (symlinks not followed) for dataset folders (those holding
+`manifest.json`). A dataset id is the served folder's name plus the relative path, e.g.
+`lab/sim/quick`. A file request is answered only when its path is exactly `manifest.json` or a
+shard path named in that dataset's manifest *and* the real path (symlinks resolved) lies inside
+the served folder: `..`, encoded traversal and symlinks out of the folder match nothing.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+from dlo_data.errors import DloDataError
+from dlo_data.store.layout import MANIFEST
+from dlo_data.store.manifest import Manifest, load_manifest
+from dlo_data.store.reader import Dataset, open_dataset
+
+_SKIP_DIRS = {"data", "mcap", "meta", "figures", "__pycache__", "node_modules"}
+
+
+class NotFound(DloDataError):
+    """Nothing servable at this dataset id or path (also the answer to every traversal)."""
+
+
+@dataclass(frozen=True)
+class ServedDataset:
+    """One dataset folder under one served root."""
+
+    id: str
+    path: Path  # resolved dataset folder
+    root: Path  # resolved served folder it was found under
+
+
+def _inside(path: Path, root: Path) -> bool:
+    try:
+        path.relative_to(root)
+    except ValueError:
+        return False
+    return True
+
+
+class Catalog:
+    """Datasets under the served folders (rescanned at most every `rescan_s`), opened lazily."""
+
+    def __init__(self, roots: list[Path], *, max_depth: int = 4, rescan_s: float = 5.0,
+                 max_open: int = 8) -> None:
+        self.roots: list[tuple[str, Path]] = []
+        names: set[str] = set()
+        for r in roots:
+            real = Path(r).expanduser().resolve()
+            if not real.is_dir():
+                raise DloDataError("served path is not a folder", file=str(r))
+            name, k = real.name or "root", 2
+            while name in names:
+                name, k = f"{real.name}-{k}", k + 1
+            names.add(name)
+            self.roots.append((name, real))
+        self.max_depth = max_depth
+        self.rescan_s = rescan_s
+        self.max_open = max_open
+        self._lock = threading.Lock()
+        self._scanned_at = -1e9
+        self._datasets: dict[str, ServedDataset] = {}
+        self._manifests: dict[str, tuple[tuple[int, int], Manifest, frozenset[int]]] = {}
+        self._open: OrderedDict[str, tuple[tuple[int, int], Dataset, threading.Lock]] = (
+            OrderedDict())
+
+    # -- discovery --------------------------------------------------------------------------
+    def _scan(self) -> dict[str, ServedDataset]:
+        found: dict[str, ServedDataset] = {}
+        for name, root in self.roots:
+            for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+                here = Path(dirpath)
+                depth = len(here.relative_to(root).parts)
+                if MANIFEST in filenames and not (here / MANIFEST).is_symlink():
+                    rel = here.relative_to(root).as_posix()
+                    ds_id = name if rel == "." else f"{name}/{rel}"
+                    found[ds_id] = ServedDataset(ds_id, here, root)
+                    dirnames[:] = []  # a dataset's own folders hold no datasets
+                    continue
+                dirnames[:] = sorted(d for d in dirnames if not d.startswith(".")
+                                     and d not in _SKIP_DIRS and depth < self.max_depth)
+        return found
+
+    def datasets(self) -> list[ServedDataset]:
+        with self._lock:
+            if time.monotonic() - self._scanned_at > self.rescan_s:
+                self._datasets = self._scan()
+                self._scanned_at = time.monotonic()
+            return [self._datasets[k] for k in sorted(self._datasets)]
+
+    def split(self, rest: str) -> tuple[ServedDataset, str]:
+        """'<dataset id>/<remainder>' -> (dataset, remainder), longest id first."""
+        by_id = {d.id: d for d in self.datasets()}
+        parts = rest.strip("/").split("/")
+        for n in range(len(parts), 0, -1):
+            ds = by_id.get("/".join(parts[:n]))
+            if ds is not None:
+                return ds, "/".join(parts[n:])
+        raise NotFound(f"no dataset {rest.strip('/')!r} is served here")
+
+    def get(self, ds_id: str) -> ServedDataset:
+        ds, remainder = self.split(ds_id)
+        if remainder:
+            raise NotFound(f"no dataset {ds_id!r} is served here")
+        return ds
+
+    # -- reading ----------------------------------------------------------------------------
+    def manifest(self, ds: ServedDataset) -> Manifest:
+        """The dataset's manifest, parsed once per version of the file."""
+        return self._manifest_entry(ds)[1]
+
+    def episode_ids(self, ds: ServedDataset) -> frozenset[int]:
+        return self._manifest_entry(ds)[2]
+
+    def _manifest_entry(self, ds: ServedDataset) -> tuple[tuple[int, int], Manifest,
+                                                          frozenset[int]]:
+        try:
+            st = (ds.path / MANIFEST).stat()
+        except OSError:
+            raise NotFound(f"dataset {ds.id} is gone") from None
+        stamp = (st.st_mtime_ns, st.st_size)
+        with self._lock:
+            hit = self._manifests.get(ds.id)
+        if hit is not None and hit[0] == stamp:
+            return hit
+        m = load_manifest(ds.path)
+        entry = (stamp, m, frozenset(int(e) for e in m.episodes.id))
+        with self._lock:
+            self._manifests[ds.id] = entry
+        return entry
+
+    def open(self, ds: ServedDataset) -> tuple[Dataset, threading.Lock]:
+        """The opened dataset (reopened when its manifest changed) and a lock for decoding."""
+        st = (ds.path / MANIFEST).stat()
+        stamp = (st.st_mtime_ns, st.st_size)
+        with self._lock:
+            hit = self._open.get(ds.id)
+            if hit is not None and hit[0] == stamp:
+                self._open.move_to_end(ds.id)
+                return hit[1], hit[2]
+        opened = open_dataset(ds.path, verify="fast")
+        with self._lock:
+            entry = (stamp, opened, threading.Lock())
+            self._open[ds.id] = entry
+            self._open.move_to_end(ds.id)
+            while len(self._open) > self.max_open:
+                self._open.popitem(last=False)
+            return entry[1], entry[2]
+
+    def file(self, ds: ServedDataset, rel: str) -> Path:
+        """The real path of an allowed file of `ds`; `NotFound` for anything else."""
+        allowed = {MANIFEST}
+        if rel != MANIFEST:
+            for s in self.manifest(ds).shards:
+                allowed.add(s.parquet.path)
+                if s.mcap is not None:
+                    allowed.add(s.mcap.path)
+        if rel not in allowed:
+            raise NotFound(f"{ds.id}/{rel} is not a file of this dataset")
+        real = (ds.path / rel).resolve()
+        if not (_inside(real, ds.root) and real.is_file()):
+            raise NotFound(f"{ds.id}/{rel} is not a file of this dataset")
+        return real
