@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -73,3 +75,97 @@ def write_chain(
         out.append({"s_obs": s, "s_next": s2, "la": la, "lb": lb, "da": da, "db": db})
         s = s2
     return out
+
+
+# --- rendered RGB-D episodes (through the ingest adapter, so tests follow the perception API) ---
+@dataclass
+class RenderedEpisode:
+    camera: object
+    states: list[np.ndarray]
+    colors: list[np.ndarray]
+    depths: list[np.ndarray]
+    actions: list[dict]  # schema form, one per transition
+
+
+@lru_cache(maxsize=4)
+def rendered_episode(n_frames: int = 4, seed: int = 11) -> RenderedEpisode:
+    """n_frames rest frames of one rope pushed about, rendered with depth noise (cached)."""
+    from dlo_data.ingest import perceive_frames as pf
+
+    rng = np.random.default_rng(seed)
+    camera = pf.preset_camera("d435")
+    s = pf.random_state(rng)
+    states, colors, depths, actions = [], [], [], []
+    for k in range(n_frames):
+        c, d = pf.render_frame(s, camera, seed=seed * 100 + k)
+        states.append(s)
+        colors.append(c)
+        depths.append(d)
+        if k < n_frames - 1:
+            actions.append({
+                "left_active": True, "left_index": 10 + k, "left_delta": [0.01, -0.005],
+                "right_active": k % 2 == 1, "right_index": 55 if k % 2 else 0,
+                "right_delta": [0.0, 0.012] if k % 2 else [0.0, 0.0],
+            })
+            s = nudge(s, rng, step=0.015)
+    return RenderedEpisode(camera, states, colors, depths, actions)
+
+
+def ordering_invariant_error(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Median per-point distance (m), taking the better of the two end orders."""
+    a = np.linalg.norm(pred - truth, axis=1)
+    b = np.linalg.norm(pred[::-1] - truth, axis=1)
+    return float(min(np.median(a), np.median(b)))
+
+
+def write_rgbd_episode(folder: Path, ep: RenderedEpisode, *, jpeg: bool = False,
+                       actions: str = "schema") -> Path:
+    """An rgbd recording folder: camera.json, color/, depth/ and actions.jsonl or frames.jsonl."""
+    import json
+
+    from dlo_data.ingest.images import encode_jpeg, encode_png
+
+    (folder / "color").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    ep.camera.to_json(folder / "camera.json")
+    for k, (c, d) in enumerate(zip(ep.colors, ep.depths)):
+        ext = "jpg" if jpeg else "png"
+        (folder / "color" / f"{k:06d}.{ext}").write_bytes(encode_jpeg(c) if jpeg
+                                                           else encode_png(c))
+        (folder / "depth" / f"{k:06d}.png").write_bytes(encode_png(d))
+    if actions == "schema":
+        rows = [{**a, "timestamp": 0.5 * k} for k, a in enumerate(ep.actions)]
+        (folder / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (folder / "timestamps.txt").write_text(
+            "\n".join(str(0.5 * k) for k in range(len(ep.colors))) + "\n")
+    else:
+        lines = []
+        for k in range(len(ep.colors)):
+            row: dict = {"t": 1.0 + 2.0 * k, "positions": [0.0] * 14,
+                         "action_requested": [0.0] * 14, "action_sent": [0.0] * 14}
+            if k < len(ep.actions):
+                a, s = ep.actions[k], ep.states[k]
+                for hand, rig in (("left", "A"), ("right", "B")):
+                    if a[f"{hand}_active"]:
+                        i = a[f"{hand}_index"]
+                        tgt = [s[i, 0] + a[f"{hand}_delta"][0], s[i, 1] + a[f"{hand}_delta"][1],
+                               0.05]
+                        row[f"tgt{rig}"], row[f"link{rig}"] = [float(x) for x in tgt], int(i)
+                    else:
+                        row[f"tgt{rig}"], row[f"link{rig}"] = None, -1
+            lines.append(json.dumps(row) + "\n")
+        (folder / "frames.jsonl").write_text("".join(lines))
+    return folder
+
+
+def use_truth_perception(monkeypatch, ep: RenderedEpisode) -> None:
+    """Stand-in for perception while it is being built: the nearest rendered frame's state."""
+    from dlo_data.ingest import perceive_frames as pf
+
+    def perceive(self, color, depth, camera, previous=None, *, file="", frame=None):
+        err = [np.abs(color.astype(np.int16) - c).mean() for c in ep.colors]
+        k = int(np.argmin(err))
+        return pf.Perceived(np.asarray(ep.states[k], dtype=np.float64), 0.9, "ok", "")
+
+    monkeypatch.setattr(pf.FramePerceiver, "__init__", lambda self, profile="default": None)
+    monkeypatch.setattr(pf.FramePerceiver, "perceive", perceive)

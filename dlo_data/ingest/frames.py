@@ -1,0 +1,207 @@
+"""Frames + actions -> episodes: the part every camera layout (rgbd, HDF5, LeRobot, bag) shares.
+
+A camera recording is T+1 rest frames and T actions; action k leads from frame k to frame k+1.
+Frames stream through one at a time (only the 70 points of each are kept). A frame perception
+rejects, or an action that is flagged, is reported and splits the episode there; problems that
+make the whole recording untrustworthy (image sizes, depth unit, time going backwards, counts
+that disagree) raise IngestError naming the file and frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dlo_data.ingest import perceive_frames as pf
+from dlo_data.ingest.base import IngestContext, Recording
+from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, StepAction, resolve
+from dlo_data.records import EpisodeRecord
+from dlo_data.schema import N_SEGMENTS
+
+
+@dataclass
+class Frame:
+    """One rest frame as a reader produced it; `problem` marks a frame that could not be read."""
+
+    index: int  # position in the recording's frame sequence (named in messages)
+    file: str  # what to name in messages: an image path, or "file.hdf5:/dataset"
+    color: np.ndarray | None = None  # (H, W, 3) uint8 RGB
+    depth: np.ndarray | None = None  # (H, W) uint16 counts of camera.depth_scale
+    state: np.ndarray | None = None  # (70, 3) when the recording already holds states
+    timestamp: float | None = None
+    problem: tuple[str, str] | None = None  # (reason, message), e.g. a corrupt image
+
+
+def check_counts(n_frames: int, n_actions: int, *, file: str, actions_file: str) -> None:
+    """T+1 frames need T actions; anything else means the two streams are not aligned."""
+    if n_actions != n_frames - 1:
+        raise IngestError(
+            f"{n_frames} frames but {n_actions} actions in {actions_file}: expected "
+            f"{max(n_frames - 1, 0)} (one action between consecutive frames)",
+            file=file, reason="count_mismatch",
+        )
+
+
+@dataclass
+class _Episode:
+    frames: list[int] = field(default_factory=list)
+    states: list[np.ndarray] = field(default_factory=list)
+    times: list[float | None] = field(default_factory=list)
+    quality: list[float] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    active: list[np.ndarray] = field(default_factory=list)
+    index: list[np.ndarray] = field(default_factory=list)
+    delta: list[np.ndarray] = field(default_factory=list)
+
+
+def episodes_from_frames(
+    frames: Iterable[Frame],
+    actions: Sequence[StepAction],
+    *,
+    camera: Any,
+    recording: Recording,
+    ctx: IngestContext,
+    actions_file: str,
+    rope: str | None = None,
+    limits: ActionLimits = ActionLimits(),
+    meta: dict[str, Any] | None = None,
+) -> Iterator[EpisodeRecord]:
+    """Yield the episodes of one recording as soon as each is closed."""
+    ep = _Episode()
+    local_id = 0
+    last_time: float | None = None
+    checked_scale = False
+    previous: np.ndarray | None = None
+
+    def close() -> Iterator[EpisodeRecord]:
+        nonlocal ep, local_id
+        if ep.active:
+            yield _record(local_id, ep, recording, ctx, rope, meta)
+            local_id += 1
+        ep = _Episode()
+
+    for fr in frames:
+        ctx.frames_read += 1
+        if fr.timestamp is not None:
+            if last_time is not None and not fr.timestamp > last_time:
+                raise IngestError(
+                    f"time stamps are not increasing: {fr.timestamp!r} s after {last_time!r} s",
+                    file=fr.file, frame=fr.index, reason="timestamps",
+                )
+            last_time = fr.timestamp
+        if fr.problem is not None:
+            ctx.reject(fr.problem[0], fr.problem[1], file=fr.file, frame=fr.index)
+            yield from close()
+            continue
+        if fr.state is not None:
+            state = np.asarray(fr.state, dtype=np.float64)
+            quality, status = 1.0, "ok"
+            if state.shape != (N_SEGMENTS, 3):
+                raise IngestError(f"state has shape {state.shape}, expected ({N_SEGMENTS}, 3)",
+                                  file=fr.file, frame=fr.index, reason="bad_shape")
+        else:
+            _check_images(fr, camera)
+            if not checked_scale:
+                pf.check_depth_scale(camera, fr.depth, file=fr.file, frame=fr.index)
+                checked_scale = True
+            seen = ctx.perceiver.perceive(fr.color, fr.depth, camera, previous,
+                                          file=fr.file, frame=fr.index)
+            if seen.status == "fail":
+                ctx.reject("perception_fail", f"perception failed: {seen.reason}",
+                           file=fr.file, frame=fr.index)
+                yield from close()
+                continue
+            state, quality, status = seen.points, seen.quality, seen.status
+            if state.shape != (N_SEGMENTS, 3):
+                raise IngestError(
+                    f"perception profile {ctx.perception!r} gives {state.shape[0]} points; "
+                    f"the dataset schema needs {N_SEGMENTS}",
+                    file=fr.file, frame=fr.index, reason="bad_profile",
+                )
+        if not np.all(np.isfinite(state)):
+            ctx.reject("nan_state", "state has non-finite values", file=fr.file, frame=fr.index)
+            yield from close()
+            continue
+        previous = state
+        if ep.frames and ep.frames[-1] == fr.index - 1:
+            k = fr.index - 1
+            try:
+                active, index, delta = resolve(actions[k], ep.states[-1], limits)
+            except RejectedAction as e:
+                ctx.reject(e.reason, f"action {k}: {e.message}; episode split here",
+                           file=actions_file, frame=k)
+                yield from close()
+            else:
+                ep.active.append(active)
+                ep.index.append(index)
+                ep.delta.append(delta)
+        else:
+            yield from close()
+        ep.frames.append(fr.index)
+        ep.states.append(state)
+        ep.times.append(fr.timestamp)
+        ep.quality.append(quality)
+        ep.status.append(status)
+    yield from close()
+
+
+def _check_images(fr: Frame, camera: Any) -> None:
+    if fr.color is None:
+        raise IngestError("frame has no colour image", file=fr.file, frame=fr.index,
+                          reason="missing_color")
+    if fr.depth is None:
+        raise IngestError(
+            "frame has no depth image: perception needs aligned depth (or give states)",
+            file=fr.file, frame=fr.index, reason="missing_depth",
+        )
+    c, d = fr.color, fr.depth
+    if c.ndim != 3 or c.shape[2] != 3:
+        raise IngestError(f"colour image has shape {c.shape}, expected (H, W, 3)",
+                          file=fr.file, frame=fr.index, reason="bad_image")
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = fr.depth = d[:, :, 0]
+    if d.shape != c.shape[:2]:
+        raise IngestError(
+            f"depth is {d.shape[1]}x{d.shape[0]} but colour is {c.shape[1]}x{c.shape[0]}: depth "
+            "must be aligned to colour (same size)",
+            file=fr.file, frame=fr.index, reason="depth_size",
+        )
+    if d.dtype != np.uint16:
+        raise IngestError(f"depth has dtype {d.dtype}, expected uint16 counts",
+                          file=fr.file, frame=fr.index, reason="bad_depth")
+    h, w = pf.camera_size(camera)
+    if c.shape[:2] != (h, w):
+        raise IngestError(
+            f"image is {c.shape[1]}x{c.shape[0]} but the camera model is {w}x{h}",
+            file=fr.file, frame=fr.index, reason="camera_size",
+        )
+
+
+def _record(
+    local_id: int, ep: _Episode, recording: Recording, ctx: IngestContext,
+    rope: str | None, meta: dict[str, Any] | None,
+) -> EpisodeRecord:
+    times = None
+    if all(t is not None for t in ep.times):
+        times = np.asarray(ep.times, dtype=np.float64)
+    return EpisodeRecord.from_actions(
+        local_id,
+        np.stack(ep.states),
+        np.stack(ep.active),
+        np.stack(ep.index),
+        np.stack(ep.delta),
+        source="real",
+        rope_id=ctx.rope_id(rope),
+        recipe_id=recording.recording_id,
+        timestamps=times,
+        quality={
+            "perception_quality": np.asarray(ep.quality, dtype=np.float32),
+            "perception_status": np.asarray(ep.status, dtype=str),
+        },
+        meta={"recording": recording.recording_id, "format": recording.format,
+              "frames": [ep.frames[0], ep.frames[-1]], **(meta or {})},
+    )

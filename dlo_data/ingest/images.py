@@ -1,0 +1,84 @@
+"""Decoding of colour and depth images (PNG/JPEG files or bytes) with errors that name the frame.
+
+Colour becomes (H, W, 3) uint8 RGB; depth must be a single-channel 16-bit image of depth counts
+(an 8-bit or colour image is not depth). Pillow does the decoding; a truncated or corrupt file is
+an IngestError with reason `corrupt_image`, never a library traceback.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from dlo_data.ingest.errors import IngestError
+
+
+def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image
+    try:
+        from PIL import Image, UnidentifiedImageError
+    except ImportError:  # pragma: no cover - pillow ships with the ingest extra
+        raise IngestError("reading images needs Pillow: pip install pillow", file=file,
+                          frame=frame, reason="missing_dependency") from None
+    try:
+        img = Image.open(io.BytesIO(src) if isinstance(src, (bytes, bytearray, memoryview))
+                         else src)
+        img.load()  # decode now: a truncated file fails here, not later
+        return img
+    except FileNotFoundError:
+        raise IngestError("image file is missing", file=file, frame=frame,
+                          reason="missing_image") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise IngestError(f"corrupt image: {e}", file=file, frame=frame,
+                          reason="corrupt_image") from None
+
+
+def decode_color(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a colour image; palette/alpha/grey are converted to RGB."""
+    img = _open(src, file, frame)
+    if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+        raise IngestError(f"colour image is a {img.mode} (depth-like) image, expected RGB",
+                          file=file, frame=frame, reason="bad_image")
+    if img.mode != "RGB":
+        img = img.convert("RGB")
+    return np.asarray(img, dtype=np.uint8)
+
+
+def decode_depth(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
+    """(H, W) uint16 depth counts of a 16-bit single-channel PNG."""
+    img = _open(src, file, frame)
+    if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
+        raise IngestError(
+            f"depth image has mode {img.mode}; expected a 16-bit single-channel PNG of depth "
+            "counts (8-bit or colour images are not depth)",
+            file=file, frame=frame, reason="bad_depth",
+        )
+    arr = np.asarray(img)
+    if arr.dtype != np.uint16:
+        if arr.size and (arr.min() < 0 or arr.max() > 65535):
+            raise IngestError("depth values do not fit 16 bits", file=file, frame=frame,
+                              reason="bad_depth")
+        arr = arr.astype(np.uint16)
+    return arr
+
+
+def encode_png(arr: np.ndarray, compress_level: int = 1) -> bytes:
+    """PNG bytes of an RGB uint8 or a 16-bit depth array (used by tests and converters).
+
+    Level 1 is ~10x faster than Pillow's default on noisy sensor images for ~10 % more bytes.
+    """
+    from PIL import Image
+
+    buf = io.BytesIO()
+    img = Image.fromarray(arr if arr.dtype == np.uint16 else np.asarray(arr, dtype=np.uint8))
+    img.save(buf, format="PNG", compress_level=compress_level)
+    return buf.getvalue()
+
+
+def encode_jpeg(arr: np.ndarray, quality: int = 95) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(arr, dtype=np.uint8)).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()

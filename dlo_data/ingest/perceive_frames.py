@@ -1,0 +1,151 @@
+"""The one door from ingest into `dlo_data.perception`: cameras, per-frame perception, rendering.
+
+Every call ingest makes into perception goes through this module, so a change of the perception
+API is a one-file fix here. It also holds the depth-unit sanity check: with the camera's pose the
+table's depth is known, so a depth_scale off by 10x (D405 0.0001 vs D400 0.001) is caught on the
+first frame instead of producing ropes 10x too far away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlo_data.ingest.errors import IngestError
+
+DEPTH_SCALE_TOLERANCE = 0.25  # measured/expected table depth outside 1 +/- this: wrong unit
+
+
+@dataclass(frozen=True)
+class Perceived:
+    """What ingest keeps of one frame's perception."""
+
+    points: np.ndarray  # (70, 3) float64, table frame, metres
+    quality: float  # [0, 1], stored as perception_quality
+    status: str  # ok / warn / fail, stored as perception_status
+    reason: str  # why warn/fail ("" when ok)
+
+
+# --- cameras -------------------------------------------------------------------------------
+def load_camera(path: str | Path) -> Any:
+    """CameraModel of a recording's camera.json (PerceptionError names the file if it is bad)."""
+    from dlo_data.perception.camera import CameraModel
+
+    return CameraModel.from_json(path)
+
+
+def camera_from_dict(d: dict[str, Any], *, file: str) -> Any:
+    from dlo_data.perception.camera import CameraModel
+
+    return CameraModel.from_dict(d, file=file)
+
+
+def camera_to_dict(camera: Any) -> dict[str, Any]:
+    return camera.to_dict()
+
+
+def camera_size(camera: Any) -> tuple[int, int]:
+    """(height, width) the camera's images must have."""
+    return int(camera.height), int(camera.width)
+
+
+def preset_camera(name: str = "d435", *, width: int = 640, height: int = 480,
+                  tilt_deg: float = 0.0) -> Any:
+    from dlo_data.perception.camera import CameraModel
+
+    return CameraModel.preset(name, width=width, height=height, tilt_deg=tilt_deg)
+
+
+def expected_table_depth(camera: Any, uv: np.ndarray) -> np.ndarray:
+    """Camera-frame z (m) at which the rays through pixels uv (M, 2) meet the table z = 0."""
+    rays = camera.rays(uv)  # table frame, camera-frame z = 1
+    oz = float(camera.origin[2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -oz / rays[:, 2]
+    return np.where(t > 0, t, np.nan)
+
+
+def check_depth_scale(camera: Any, depth: np.ndarray, *, file: str, frame: int) -> None:
+    """Raise IngestError when the depth unit cannot be right for this camera pose.
+
+    The rope covers a few percent of the image, so the median ratio of measured to expected
+    table depth over a pixel grid is ~1 for the right unit and ~10 or ~0.1 for a wrong one.
+    """
+    h, w = depth.shape
+    vv, uu = np.mgrid[h // 16 : h : h // 8, w // 16 : w : w // 8]
+    uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
+    counts = depth[vv.ravel(), uu.ravel()].astype(np.float64)
+    expected = expected_table_depth(camera, uv)
+    ok = (counts > 0) & np.isfinite(expected)
+    if ok.sum() < 8:
+        return  # too little valid depth or table out of view: nothing to compare against
+    ratio = float(np.median(counts[ok] * camera.depth_scale / expected[ok]))
+    if abs(ratio - 1.0) > DEPTH_SCALE_TOLERANCE:
+        suggested = camera.depth_scale / ratio
+        raise IngestError(
+            f"depth_scale {camera.depth_scale:g} m per count looks wrong: the table measures "
+            f"{ratio:.2f}x as far as the camera pose puts it (about {suggested:.2g} m per count "
+            "would fit; RealSense D400 and ROS use 0.001, a D405 0.0001)",
+            file=file, frame=frame, reason="bad_depth_scale",
+        )
+
+
+# --- perception ----------------------------------------------------------------------------
+class FramePerceiver:
+    """Perception with one profile: colour + depth + camera (+ previous state) -> 70 points."""
+
+    def __init__(self, profile: str = "default") -> None:
+        from dlo_data.perception.profile import PerceptionProfile
+
+        self.profile_name = profile
+        self.profile = PerceptionProfile.load(profile)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.profile.rope.n_points)
+
+    def default_camera(self, *, width: int = 640, height: int = 480) -> Any:
+        return preset_camera(self.profile.camera_preset, width=width, height=height)
+
+    def perceive(
+        self,
+        color: np.ndarray,
+        depth: np.ndarray,
+        camera: Any,
+        previous: np.ndarray | None = None,
+        *,
+        file: str = "",
+        frame: int | None = None,
+    ) -> Perceived:
+        from dlo_data.perception import perceive
+
+        result = perceive(color, depth, camera, self.profile, previous=previous)
+        q = result.quality
+        status = str(getattr(q, "status", "ok"))
+        reason = str(getattr(q, "reason", "") or "")
+        score = getattr(q, "score", None)
+        if score is None:
+            score = getattr(q, "backend_score", 1.0 if status == "ok" else 0.0)
+        pts = np.asarray(result.points, dtype=np.float64)
+        return Perceived(points=pts, quality=float(score), status=status, reason=reason)
+
+
+# --- ground truth for tests ----------------------------------------------------------------
+def render_frame(state: np.ndarray, camera: Any, *, seed: int = 0, scene: str | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(colour (H, W, 3) uint8, depth (H, W) uint16) of a rope state: the perception renderer."""
+    from dlo_data.perception.render import SCENES, render
+
+    frame = render(np.asarray(state, dtype=np.float64), camera,
+                   SCENES[scene] if scene else None, seed=seed)
+    return frame.color, frame.depth
+
+
+def random_state(rng: np.random.Generator) -> np.ndarray:
+    """A random flat rope state (70, 3) inside a 640x480 D435 view, for tests."""
+    from dlo_data.perception.synthetic import random_rope
+
+    return np.asarray(random_rope(rng, loop=False, lift=False).state, dtype=np.float64)

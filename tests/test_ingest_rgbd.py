@@ -1,0 +1,155 @@
+"""A user ingests raw RGB-D episode folders; perception turns rendered frames into states."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _ingest_helpers import (
+    ordering_invariant_error,
+    rendered_episode,
+    use_truth_perception,
+    write_rgbd_episode,
+)
+
+from dlo_data.ingest import IngestError, ingest
+from dlo_data.ingest.images import encode_png
+from dlo_data.store.reader import open_dataset
+from dlo_data.validate import validate_dataset
+
+
+@pytest.fixture()
+def ep(monkeypatch):
+    e = rendered_episode()
+    use_truth_perception(monkeypatch, e)
+    return e
+
+
+def _ingest_one(folder: Path, out: Path, **kw):
+    return ingest(folder, out, fmt="rgbd", **kw)
+
+
+@pytest.mark.parametrize("jpeg", [False, True])
+def test_rgbd_folder_becomes_an_episode(ep, tmp_path, jpeg):
+    folder = write_rgbd_episode(tmp_path / "rec" / "episode_000", ep, jpeg=jpeg)
+    summary = ingest(tmp_path / "rec", tmp_path / "ds", rope="blue")  # layout auto-detected
+    assert summary.format == "rgbd"
+    assert (summary.episodes, summary.transitions, summary.frames) == (1, 3, 4)
+    assert validate_dataset(tmp_path / "ds").ok
+    got = open_dataset(tmp_path / "ds").episode(0)
+    for k in range(4):
+        assert ordering_invariant_error(got.states[k], ep.states[k]) < 0.005
+    np.testing.assert_allclose(got.delta[0, 0], [0.01, -0.005], atol=1e-7)
+    assert got.active[0].tolist() == [True, False] and got.active[1].tolist() == [True, True]
+    np.testing.assert_allclose(got.timestamps, [0.0, 0.5, 1.0, 1.5])
+    assert folder.name == "episode_000"
+
+
+def test_rig_frames_jsonl_targets_become_deltas(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep, actions="rig")
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert summary.transitions == 3
+    got = open_dataset(tmp_path / "ds").episode(0)
+    np.testing.assert_allclose(got.delta[1], [[0.01, -0.005], [0.0, 0.012]], atol=2e-3)
+    np.testing.assert_allclose(got.timestamps, [1.0, 3.0, 5.0, 7.0])
+
+
+def test_joint_space_frames_jsonl_is_refused(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep, actions="rig")
+    rows = [json.loads(x) for x in (folder / "frames.jsonl").read_text().splitlines()]
+    for r in rows:
+        for k in ("tgtA", "tgtB", "linkA", "linkB"):
+            r.pop(k, None)
+    (folder / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    with pytest.raises(IngestError, match="frames.jsonl.*joint-space.*not the rope action"):
+        _ingest_one(folder, tmp_path / "ds", strict=True)
+
+
+def test_missing_depth(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    (folder / "depth" / "000002.png").unlink()
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert summary.rejected == {"missing_depth": 1}
+    assert "000002.png" in str(summary.rejections[0]) and "frame 2" in str(summary.rejections[0])
+    assert (summary.episodes, summary.transitions) == (1, 1)  # frames 0-1; frame 3 alone
+    for p in (folder / "depth").iterdir():
+        p.unlink()
+    (folder / "depth").rmdir()
+    with pytest.raises(IngestError, match=r"ep, frame 0: no depth/ folder"):
+        _ingest_one(folder, tmp_path / "ds2", strict=True)
+
+
+def test_depth_of_another_size(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    (folder / "depth" / "000001.png").write_bytes(encode_png(ep.depths[1][::2, ::2].copy()))
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert summary.episodes == 0 and len(summary.skipped) == 1
+    msg = summary.skipped[0][1]
+    assert "000001.png, frame 1" in msg and "depth is 320x240 but colour is 640x480" in msg
+    assert not (tmp_path / "ds" / "data").exists() or validate_dataset(tmp_path / "ds").ok
+
+
+@pytest.mark.parametrize(
+    ("scale", "words"),
+    [(None, "no depth_scale"), (0.0001, "depth_scale 0.0001 m per count looks wrong"),
+     (5.0, "outside")],
+)
+def test_wrong_or_missing_depth_scale(ep, tmp_path, scale, words):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    cam = json.loads((folder / "camera.json").read_text())
+    if scale is None:
+        del cam["depth_scale"]
+    else:
+        cam["depth_scale"] = scale
+    (folder / "camera.json").write_text(json.dumps(cam))
+    with pytest.raises(IngestError, match=words):
+        _ingest_one(folder, tmp_path / "ds", strict=True)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_corrupt_image(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    good = (folder / "color" / "000003.png").read_bytes()
+    (folder / "color" / "000003.png").write_bytes(good[: len(good) // 3])
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert summary.rejected == {"corrupt_image": 1}
+    assert "000003.png, frame 3: corrupt image" in str(summary.rejections[0])
+    assert summary.transitions == 2
+    assert validate_dataset(tmp_path / "ds").ok
+
+
+def test_frame_and_action_counts_disagree(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    lines = (folder / "actions.jsonl").read_text().splitlines()
+    (folder / "actions.jsonl").write_text("\n".join(lines[:-1]) + "\n")
+    with pytest.raises(IngestError, match=r"4 frames but 2 actions in .*actions.jsonl"):
+        _ingest_one(folder, tmp_path / "ds", strict=True)
+
+
+def test_non_monotonic_time_stamps(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    (folder / "timestamps.txt").write_text("0.0\n0.5\n0.4\n1.5\n")
+    with pytest.raises(IngestError, match=r"000002.png, frame 2: time stamps are not increasing"):
+        _ingest_one(folder, tmp_path / "ds", strict=True)
+
+
+def test_nan_state_from_perception_is_rejected(ep, tmp_path, monkeypatch):
+    from dlo_data.ingest import perceive_frames as pf
+
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    real = pf.FramePerceiver.perceive
+
+    def nan_on_frame_1(self, color, depth, camera, previous=None, *, file="", frame=None):
+        seen = real(self, color, depth, camera, previous, file=file, frame=frame)
+        if frame == 1:
+            pts = seen.points.copy()
+            pts[5] = np.nan
+            return pf.Perceived(pts, seen.quality, seen.status, seen.reason)
+        return seen
+
+    monkeypatch.setattr(pf.FramePerceiver, "perceive", nan_on_frame_1)
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert summary.rejected == {"nan_state": 1}
+    assert "000001.png, frame 1: state has non-finite values" in str(summary.rejections[0])
