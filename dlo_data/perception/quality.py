@@ -1,0 +1,68 @@
+"""Per-frame quality report: what perception saw and whether its state can be trusted.
+
+`status` is the verdict the store keeps (`perception_status`: ok / warn / fail) and `score` the
+number in [0, 1] (`perception_quality`); the other fields say why, so a rejected frame can be
+explained in the ingest summary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+from dlo_data.perception.profile import QualitySpec
+
+STATUSES = ("ok", "warn", "fail")
+
+
+@dataclass
+class FrameQuality:
+    status: str  # ok / warn / fail
+    reason: str  # why not ok ("" when ok)
+    score: float  # [0, 1]
+    backend: str
+    backend_score: float
+    mask_area_px: int
+    mask_components: int
+    n_endpoints: int
+    n_junctions: int
+    n_crossings: int
+    crossings_resolved: int
+    traversed: bool  # one chain end to end through every skeleton branch
+    chain_coverage: float
+    length_m: float  # 3D length of the rope seen, end caps included
+    nominal_length_m: float
+    length_error: float  # relative to nominal; 0 if the nominal is unknown
+    valid_depth_share: float  # chain points with measured depth (not missing, not occluded)
+    lifted_share: float  # chain points placed by measured depth rather than the table plane
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def assess(q: FrameQuality, spec: QualitySpec) -> FrameQuality:
+    """Fill status, reason and score of a report from its measurements."""
+    fails, warns = [], []
+    if q.mask_area_px == 0:
+        fails.append("no rope found in the mask")
+    if not q.traversed:
+        (fails if q.chain_coverage < spec.coverage_fail else warns).append(
+            f"no single chain through the skeleton (coverage {q.chain_coverage:.2f})")
+    elif q.chain_coverage < spec.coverage_warn:
+        warns.append(f"chain covers {q.chain_coverage:.2f} of the skeleton")
+    if q.nominal_length_m > 0:
+        if q.length_error > spec.length_fail:
+            fails.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m")
+        elif q.length_error > spec.length_warn:
+            warns.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m")
+    if q.valid_depth_share < spec.valid_depth_warn:
+        warns.append(f"only {q.valid_depth_share:.0%} of the chain has valid depth")
+    if q.backend_score < 0.2:
+        warns.append(f"{q.backend} backend score {q.backend_score:.2f}")
+    q.status = "fail" if fails else ("warn" if warns else "ok")
+    q.reason = "; ".join(fails + warns)
+    score = q.chain_coverage * (1.0 if q.traversed else 0.5)
+    score *= math.exp(-q.length_error / 0.1) * min(1.0, 0.5 + q.backend_score)
+    q.score = float(max(0.0, min(1.0, score)))
+    return q

@@ -1,0 +1,190 @@
+"""Rope segmentation behind one interface; the backend is named in the profile.
+
+The default (`classical`) needs no weights: CIE Lab distance from the table's colour thresholded by
+Otsu (or a profile's HSV range), minus pixels whose measured depth puts them far from the table
+(arms, grippers, the floor), morphological clean-up, then the pieces whose summed length best
+matches the rope's known length. SAM backends live in `sam.py` and are imported only when chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.profile import PerceptionProfile
+
+
+@dataclass
+class Segmentation:
+    """A rope mask and how sure the backend is of it."""
+
+    mask: np.ndarray  # (H, W) bool
+    score: float  # backend confidence in [0, 1]
+    backend: str
+    n_components: int  # foreground pieces after clean-up, before choosing the rope
+    area_px: int
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Segmenter(Protocol):
+    """What every backend offers: colour (+ optional depth and camera) -> rope mask."""
+
+    name: str
+
+    def segment(
+        self, color: np.ndarray, depth: np.ndarray | None = None,
+        camera: CameraModel | None = None,
+    ) -> Segmentation: ...
+
+
+def make_segmenter(profile: PerceptionProfile) -> Segmenter:
+    """The backend the profile names; SAM adapters import torch/transformers only here."""
+    backend = profile.segmentation.backend
+    if backend == "classical":
+        return ClassicalSegmenter(profile)
+    from dlo_data.perception import sam
+
+    return sam.make_sam_segmenter(profile)
+
+
+def _cv2():
+    from dlo_data.perception._deps import require
+
+    return require("cv2", "opencv-python-headless")
+
+
+def height_above_table(
+    uv: np.ndarray, depth_counts: np.ndarray, camera: CameraModel
+) -> np.ndarray:
+    """Table-frame z (m) of the surface seen at pixels uv (M, 2) with depth counts (M,)."""
+    rays = camera.rays(uv)
+    z = depth_counts.astype(np.float64) * camera.depth_scale
+    return camera.origin[2] + z * rays[:, 2]
+
+
+class ClassicalSegmenter:
+    """Lab distance from the table + Otsu (or HSV range), depth gating, length-matched pieces."""
+
+    name = "classical"
+
+    def __init__(self, profile: PerceptionProfile) -> None:
+        self.profile = profile
+        self.spec = profile.segmentation
+
+    # -- colour evidence --------------------------------------------------------------------
+    def _foreground(self, color: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
+        cv2 = _cv2()
+        spec = self.spec
+        if spec.method == "hsv_range":
+            hsv = cv2.cvtColor(color, cv2.COLOR_RGB2HSV)
+            lo, hi = np.asarray(spec.hsv_lower), np.asarray(spec.hsv_upper)
+            if lo[0] <= hi[0]:
+                fg = cv2.inRange(hsv, lo, hi) > 0
+            else:  # hue range wrapping through red
+                fg = (cv2.inRange(hsv, lo, np.array([179, hi[1], hi[2]])) > 0) | (
+                    cv2.inRange(hsv, np.array([0, lo[1], lo[2]]), hi) > 0)
+            return fg, 1.0, {"method": "hsv_range"}
+        lab = cv2.cvtColor(color, cv2.COLOR_RGB2LAB).astype(np.float32)
+        if spec.table_color is not None:
+            px = np.uint8([[list(spec.table_color)]])
+            table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
+        else:  # the dominant colour: the rope covers a few percent of the frame
+            table = np.median(lab[::4, ::4].reshape(-1, 3), axis=0)
+        dist = np.sqrt(((lab - table) ** 2).sum(axis=2))
+        if spec.blur_px > 0:
+            dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
+        d8 = np.clip(dist, 0, 255).astype(np.uint8)
+        thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        fg = binary > 0
+        # Otsu's separability: between-class over total variance, 1 = two clean classes.
+        total = float(d8.var()) or 1e-9
+        w1 = float(fg.mean())
+        if 0 < w1 < 1:
+            m0, m1 = float(d8[~fg].mean()), float(d8[fg].mean())
+            eta = w1 * (1 - w1) * (m1 - m0) ** 2 / total
+        else:
+            eta = 0.0
+        return fg, float(np.clip(eta, 0, 1)), {"method": "lab_otsu", "threshold": float(thr),
+                                               "table_lab": table.tolist()}
+
+    # -- the whole backend ------------------------------------------------------------------
+    def segment(
+        self, color: np.ndarray, depth: np.ndarray | None = None,
+        camera: CameraModel | None = None,
+    ) -> Segmentation:
+        cv2 = _cv2()
+        spec, rope = self.spec, self.profile.rope
+        fg, separability, info = self._foreground(color)
+        if depth is not None and camera is not None:
+            v, u = np.nonzero(fg & (depth > 0))
+            if len(v):
+                h = height_above_table(np.column_stack([u, v]), depth[v, u], camera)
+                off = (h < spec.min_height_m) | (h > spec.max_height_m)
+                fg[v[off], u[off]] = False
+                info["rejected_by_height"] = int(off.sum())
+        m = fg.astype(np.uint8)
+        if spec.open_px > 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        if spec.close_px > 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+        # length of a piece ~ area / rope width, in metres when the camera says how big a pixel is
+        if camera is not None and rope.length_m > 0:
+            mpp = camera.metres_per_pixel()
+            lengths = areas * mpp * mpp / (2 * rope.radius_m)
+            target: float | None = rope.length_m
+            min_piece = spec.min_piece_m
+        else:
+            lengths, target = areas, None
+            min_piece = 0.25 * float(areas.max()) if len(areas) else 0.0
+        order = np.argsort(-lengths)
+        keep: list[int] = []
+        total = 0.0
+        for i in order:
+            if lengths[i] < min_piece and keep:
+                break
+            if target is not None and keep and abs(total + lengths[i] - target) >= abs(total - target):
+                continue
+            keep.append(int(i))
+            total += float(lengths[i])
+        mask = np.isin(labels, np.asarray(keep) + 1) if keep else np.zeros(fg.shape, bool)
+        mask = _fill_small_holes(mask, max_area=int(4 * (_width_px(mask) ** 2) + 4))
+        length_match = 1.0
+        if target:
+            length_match = float(np.exp(-abs(total / target - 1) / 0.25))
+        info.update(pieces=len(keep), est_length=total)
+        return Segmentation(
+            mask=mask, score=float(separability * length_match), backend=self.name,
+            n_components=int(n - 1), area_px=int(mask.sum()), info=info,
+        )
+
+
+def _width_px(mask: np.ndarray) -> float:
+    """Typical rope width in pixels: twice the median distance-transform value on the ridge."""
+    if not mask.any():
+        return 0.0
+    cv2 = _cv2()
+    dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+    ridge = dt[dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6]
+    ridge = ridge[ridge > 0]
+    return float(2 * np.median(ridge)) if len(ridge) else 0.0
+
+
+def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
+    """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop."""
+    cv2 = _cv2()
+    inv = (~mask).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    if n <= 2:
+        return mask
+    small = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] <= max_area)
+    small = small[small != labels[0, 0]]
+    if not len(small):
+        return mask
+    return mask | np.isin(labels, small)

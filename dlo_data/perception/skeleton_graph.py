@@ -1,0 +1,282 @@
+"""Mask -> skeleton graph: nodes (free ends, junction clusters) joined by ordered pixel branches.
+
+The skeleton is cut at junction pixels (3+ branches by the crossing number); junction clusters
+closer than a few rope widths are merged (an X-crossing often thins into two Y's), and short end
+branches (spurs from a ragged silhouette) are pruned, as in mBEST and DLOFTBs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# crossing number (0->1 transitions around the 8-neighbourhood) for every neighbour code
+_OFFS = [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]  # circular order
+_LUT_TRANS = np.array(
+    [sum(((c >> k) & 1) == 0 and ((c >> ((k + 1) % 8)) & 1) == 1 for k in range(8))
+     for c in range(256)], dtype=np.uint8)
+_LUT_COUNT = np.array([bin(c).count("1") for c in range(256)], dtype=np.uint8)
+
+
+@dataclass
+class Branch:
+    pixels: np.ndarray  # (K, 2) float (row, col), ordered from node `a` to node `b`
+    a: int
+    b: int
+    length: float
+
+
+@dataclass
+class Node:
+    centre: np.ndarray  # (row, col)
+    junction: bool  # False: a free end of the skeleton
+    pixels: list[tuple[int, int]] = field(default_factory=list)
+
+
+@dataclass
+class SkeletonGraph:
+    nodes: dict[int, Node]
+    branches: dict[int, Branch]
+    width_px: float
+    n_raw_endpoints: int
+    n_raw_junctions: int
+
+    def degree(self, n: int) -> int:
+        return sum((b.a == n) + (b.b == n) for b in self.branches.values())
+
+    def incident(self, n: int) -> list[tuple[int, int]]:
+        """Half-edges (branch id, 0 = its start / 1 = its end) touching node n."""
+        out = []
+        for i, b in self.branches.items():
+            if b.a == n:
+                out.append((i, 0))
+            if b.b == n:
+                out.append((i, 1))
+        return out
+
+
+def _neighbour_code(skel: np.ndarray) -> np.ndarray:
+    p = np.pad(skel.astype(np.uint8), 1)
+    H, W = skel.shape
+    code = np.zeros((H, W), dtype=np.uint8)
+    for k, (dr, dc) in enumerate(_OFFS):
+        code |= p[1 + dr:1 + dr + H, 1 + dc:1 + dc + W] << k
+    return code
+
+
+def _walk(pixels: set[tuple[int, int]], start: tuple[int, int]) -> list[tuple[int, int]]:
+    """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases)."""
+    path = [start]
+    seen = {start}
+    cur = start
+    while True:
+        r, c = cur
+        nxt = None
+        for dr, dc in ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1)):
+            q = (r + dr, c + dc)
+            if q in pixels and q not in seen:
+                nxt = q
+                break
+        if nxt is None:
+            return path
+        path.append(nxt)
+        seen.add(nxt)
+        cur = nxt
+
+
+def _length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float = 2.0
+                ) -> SkeletonGraph:
+    """Skeletonise `mask` and return its pruned graph (pixel coords are those of `mask`)."""
+    from scipy import ndimage as ndi
+
+    from dlo_data.perception._deps import require
+
+    morph = require("skimage.morphology", "scikit-image")
+    cv2 = require("cv2", "opencv-python-headless")
+    skel = morph.skeletonize(mask)
+    dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+    sk_dt = dt[skel]
+    width = float(2 * np.median(sk_dt)) if len(sk_dt) else 1.0
+    code = _neighbour_code(skel)
+    trans = np.where(skel, _LUT_TRANS[code], 0)
+    count = np.where(skel, _LUT_COUNT[code], 0)
+    junction = skel & (trans >= 3)
+    endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
+    n_raw_end, n_raw_junc = int(endpoint.sum()), int(ndi.label(junction, np.ones((3, 3)))[1])
+
+    # node regions: junction pixels grown by one pixel along the skeleton
+    grown = ndi.binary_dilation(junction, np.ones((3, 3), bool)) & skel
+    node_lab, n_nodes = ndi.label(grown, np.ones((3, 3)))
+    rest = skel & ~grown
+    seg_lab, n_seg = ndi.label(rest, np.ones((3, 3)))
+
+    nodes: dict[int, Node] = {}
+    if n_nodes:
+        idx = ndi.find_objects(node_lab)
+        for k, sl in enumerate(idx, start=1):
+            rr, cc = np.nonzero(node_lab[sl] == k)
+            rr, cc = rr + sl[0].start, cc + sl[1].start
+            nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, list(zip(rr.tolist(), cc.tolist())))
+    next_id = n_nodes + 1
+    branches: dict[int, Branch] = {}
+    H, W = mask.shape
+    seg_slices = ndi.find_objects(seg_lab)
+    for k, sl in enumerate(seg_slices, start=1):
+        if sl is None:
+            continue
+        rr, cc = np.nonzero(seg_lab[sl] == k)
+        rr, cc = rr + sl[0].start, cc + sl[1].start
+        pix = set(zip(rr.tolist(), cc.tolist()))
+
+        def touching(p: tuple[int, int]) -> int:
+            for dr, dc in _OFFS:
+                q = (p[0] + dr, p[1] + dc)
+                if 0 <= q[0] < H and 0 <= q[1] < W and node_lab[q]:
+                    return int(node_lab[q])
+            return 0
+
+        # branch ends: pixels with one neighbour inside the branch
+        ends = [p for p in pix
+                if sum((p[0] + dr, p[1] + dc) in pix for dr, dc in _OFFS) <= 1]
+        if not ends:  # a closed ring without junctions: cut it anywhere
+            ends = [min(pix)]
+        # start from an end touching a node if any, so the walk covers the branch
+        ends.sort(key=lambda p: -touching(p))
+        path = _walk(pix, ends[0])
+        if len(path) < len(pix) * 0.5 and len(ends) > 1:
+            path = _walk(pix, ends[1])
+        arr = np.asarray(path, dtype=np.float64)
+        ids = []
+        for p in (path[0], path[-1]):
+            t = touching(p)
+            if t == 0:
+                nodes[next_id] = Node(np.asarray(p, dtype=np.float64), False, [p])
+                t = next_id
+                next_id += 1
+            ids.append(t)
+        if len(path) == 1 and ids[0] != ids[1] and not nodes[ids[1]].junction:
+            del nodes[ids[1]]
+            ids[1] = ids[0]
+        # join the branch to its nodes' centres so lengths and directions see the gap
+        pts = [arr]
+        if nodes[ids[0]].junction:
+            pts.insert(0, nodes[ids[0]].centre[None, :])
+        if nodes[ids[1]].junction:
+            pts.append(nodes[ids[1]].centre[None, :])
+        arr = np.concatenate(pts)
+        branches[len(branches) + 1] = Branch(arr, ids[0], ids[1], _length(arr))
+    g = SkeletonGraph(nodes, branches, width, n_raw_end, n_raw_junc)
+    _merge_near_junctions(g, 1.0 * width)
+    _merge_close_junctions(g, merge_factor * width)
+    _prune_spurs(g, spur_factor * width)
+    return g
+
+
+def _merge_nodes(g: SkeletonGraph, keep: int, gone: int) -> None:
+    na, nb = g.nodes[keep], g.nodes[gone]
+    wa, wb = len(na.pixels), len(nb.pixels)
+    na.pixels += nb.pixels
+    na.centre = (na.centre * wa + nb.centre * wb) / (wa + wb)
+    for other in g.branches.values():
+        if other.a == gone:
+            other.a = keep
+        if other.b == gone:
+            other.b = keep
+    del g.nodes[gone]
+    _rebase(g, keep)
+
+
+def _merge_near_junctions(g: SkeletonGraph, max_dist: float) -> None:
+    """Junction clusters a rope width apart are one crossing, joined by a branch or not."""
+    changed = True
+    while changed:
+        changed = False
+        js = [n for n, nd in g.nodes.items() if nd.junction]
+        for i, a in enumerate(js):
+            for b in js[i + 1:]:
+                if np.linalg.norm(g.nodes[a].centre - g.nodes[b].centre) < max_dist:
+                    _merge_nodes(g, a, b)
+                    changed = True
+                    break
+            if changed:
+                break
+
+
+def _merge_close_junctions(g: SkeletonGraph, max_len: float) -> None:
+    """Contract short branches between two junctions: the two Y's of one X become one node."""
+    changed = True
+    while changed:
+        changed = False
+        for i, b in list(g.branches.items()):
+            na, nb = g.nodes[b.a], g.nodes[b.b]
+            if b.a != b.b and na.junction and nb.junction and b.length < max_len:
+                del g.branches[i]
+                _merge_nodes(g, b.a, b.b)
+                changed = True
+                break
+
+
+def _rebase(g: SkeletonGraph, n: int) -> None:
+    """Make the branches touching junction n start/end exactly at its centre."""
+    c = g.nodes[n].centre
+    for b in g.branches.values():
+        if b.a == n:
+            b.pixels = b.pixels.copy()
+            b.pixels[0] = c
+        if b.b == n:
+            b.pixels = b.pixels.copy()
+            b.pixels[-1] = c
+        b.length = _length(b.pixels)
+
+
+def _prune_spurs(g: SkeletonGraph, max_len: float) -> None:
+    """Drop short branches from a free end to a junction, and tiny isolated bits."""
+    for _ in range(4):
+        removed = False
+        for i, b in list(g.branches.items()):
+            if len(g.branches) <= 1:
+                return
+            free_a = not g.nodes[b.a].junction
+            free_b = not g.nodes[b.b].junction
+            spur = (free_a != free_b) and b.length < max_len
+            speck = free_a and free_b and b.length < max_len
+            tiny_loop = b.a == b.b and b.length < 2.0 * max_len
+            if spur or speck or tiny_loop:
+                del g.branches[i]
+                for n in {b.a, b.b}:
+                    if not g.nodes[n].junction:
+                        del g.nodes[n]
+                removed = True
+        # a junction left with 2 branches is just a bend; with 1 it is a free end now
+        for n in [n for n, nd in g.nodes.items() if nd.junction]:
+            deg = g.degree(n)
+            if deg == 0:
+                del g.nodes[n]
+            elif deg == 1:
+                g.nodes[n].junction = False
+            elif deg == 2:
+                _dissolve(g, n)
+        if not removed:
+            return
+
+
+def _dissolve(g: SkeletonGraph, n: int) -> None:
+    """Join the two branches through a degree-2 node into one."""
+    inc = g.incident(n)
+    if len(inc) != 2 or inc[0][0] == inc[1][0]:
+        return  # a loop through n: leave it
+    (i, si), (j, sj) = inc
+    bi, bj = g.branches[i], g.branches[j]
+    pi = bi.pixels if si == 1 else bi.pixels[::-1]  # ends at n
+    pj = bj.pixels if sj == 0 else bj.pixels[::-1]  # starts at n
+    start = bi.a if si == 1 else bi.b
+    end = bj.b if sj == 0 else bj.a
+    pts = np.concatenate([pi, pj[1:]])
+    del g.branches[j]
+    g.branches[i] = Branch(pts, start, end, _length(pts))
+    del g.nodes[n]
