@@ -169,3 +169,54 @@ def use_truth_perception(monkeypatch, ep: RenderedEpisode) -> None:
 
     monkeypatch.setattr(pf.FramePerceiver, "__init__", lambda self, profile="default": None)
     monkeypatch.setattr(pf.FramePerceiver, "perceive", perceive)
+
+
+def write_aloha_episode(path: Path, ep: RenderedEpisode, *, compress: bool = False,
+                        depth: bool = True, rope_action: bool = True) -> Path:
+    """An ALOHA/ACT episode: rest frames at 0, 2, 4, ... with motion frames between them."""
+    import h5py
+
+    from dlo_data.ingest.images import encode_jpeg
+
+    n = len(ep.colors)
+    t_total = 2 * n - 1
+    order = [k // 2 if k % 2 == 0 else k // 2 for k in range(t_total)]  # motion frame = previous
+    colors = [ep.colors[i] for i in order]
+    depths = [ep.depths[i] for i in order]
+    with h5py.File(path, "w") as f:
+        f.attrs["sim"] = False
+        f.attrs["compress"] = compress
+        obs = f.create_group("observations")
+        for key in ("qpos", "qvel", "effort"):
+            obs.create_dataset(key, data=np.zeros((t_total, 14), np.float32))
+        f.create_dataset("action", data=np.zeros((t_total, 14), np.float32))
+        img = obs.create_group("images")
+        if compress:
+            jpgs = [np.frombuffer(encode_jpeg(c, quality=95), np.uint8) for c in colors]
+            pad = max(len(j) for j in jpgs) + 16
+            arr = np.zeros((t_total, pad), np.uint8)
+            for k, j in enumerate(jpgs):
+                arr[k, : len(j)] = j
+            img.create_dataset("cam_high", data=arr)
+            img.create_dataset("cam_low", data=arr)
+            lens = np.array([[len(j) for j in jpgs]] * 2)
+            f.create_dataset("compress_len", data=lens)
+        else:
+            img.create_dataset("cam_high", data=np.stack(colors), chunks=(1, 480, 640, 3))
+            img.create_dataset("cam_low", data=np.zeros((t_total, 4, 4, 3), np.uint8))
+        if depth:
+            obs.create_dataset("depth/cam_high", data=np.stack(depths), chunks=(1, 480, 640))
+        if rope_action:
+            g = f.create_group("rope_action")
+            g.create_dataset("frame", data=np.arange(0, t_total, 2))
+            g.create_dataset("active", data=np.array(
+                [[a["left_active"], a["right_active"]] for a in ep.actions]))
+            g.create_dataset("index", data=np.array(
+                [[a["left_index"], a["right_index"]] for a in ep.actions]))
+            g.create_dataset("delta", data=np.array(
+                [[a["left_delta"], a["right_delta"]] for a in ep.actions], dtype=np.float64))
+            g.attrs["camera"] = "cam_high"
+            import json
+
+            g.attrs["camera_json"] = json.dumps(ep.camera.to_dict())
+    return path
