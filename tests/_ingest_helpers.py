@@ -95,6 +95,8 @@ def rendered_episode(n_frames: int = 4, seed: int = 11) -> RenderedEpisode:
     rng = np.random.default_rng(seed)
     camera = pf.preset_camera("d435")
     s = pf.random_state(rng)
+    if s[0, 0] > s[-1, 0]:
+        s = s[::-1].copy()  # perception's canonical end order: smaller table x first
     states, colors, depths, actions = [], [], [], []
     for k in range(n_frames):
         c, d = pf.render_frame(s, camera, seed=seed * 100 + k)
@@ -156,19 +158,6 @@ def write_rgbd_episode(folder: Path, ep: RenderedEpisode, *, jpeg: bool = False,
             lines.append(json.dumps(row) + "\n")
         (folder / "frames.jsonl").write_text("".join(lines))
     return folder
-
-
-def use_truth_perception(monkeypatch, ep: RenderedEpisode) -> None:
-    """Stand-in for perception while it is being built: the nearest rendered frame's state."""
-    from dlo_data.ingest import perceive_frames as pf
-
-    def perceive(self, color, depth, camera, previous=None, *, file="", frame=None):
-        err = [np.abs(color.astype(np.int16) - c).mean() for c in ep.colors]
-        k = int(np.argmin(err))
-        return pf.Perceived(np.asarray(ep.states[k], dtype=np.float64), 0.9, "ok", "")
-
-    monkeypatch.setattr(pf.FramePerceiver, "__init__", lambda self, profile="default": None)
-    monkeypatch.setattr(pf.FramePerceiver, "perceive", perceive)
 
 
 def write_aloha_episode(path: Path, ep: RenderedEpisode, *, compress: bool = False,

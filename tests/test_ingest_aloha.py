@@ -8,7 +8,6 @@ import pytest
 from _ingest_helpers import (
     ordering_invariant_error,
     rendered_episode,
-    use_truth_perception,
     write_aloha_episode,
 )
 
@@ -18,10 +17,8 @@ from dlo_data.validate import validate_dataset
 
 
 @pytest.fixture()
-def ep(monkeypatch):
-    e = rendered_episode()
-    use_truth_perception(monkeypatch, e)
-    return e
+def ep():
+    return rendered_episode()
 
 
 @pytest.mark.parametrize("compress", [False, True])

@@ -10,7 +10,6 @@ import pytest
 from _ingest_helpers import (
     ordering_invariant_error,
     rendered_episode,
-    use_truth_perception,
     write_rgbd_episode,
 )
 
@@ -21,10 +20,8 @@ from dlo_data.validate import validate_dataset
 
 
 @pytest.fixture()
-def ep(monkeypatch):
-    e = rendered_episode()
-    use_truth_perception(monkeypatch, e)
-    return e
+def ep():
+    return rendered_episode()
 
 
 def _ingest_one(folder: Path, out: Path, **kw):

@@ -95,20 +95,21 @@ def check_depth_scale(camera: Any, depth: np.ndarray, *, file: str, frame: int) 
 
 # --- perception ----------------------------------------------------------------------------
 class FramePerceiver:
-    """Perception with one profile: colour + depth + camera (+ previous state) -> 70 points."""
+    """Perception with one profile: colour + depth + camera (+ previous state) -> 70 points.
+
+    Holds one `dlo_data.perception.Perceiver`, so a heavy (SAM) backend loads once per worker.
+    """
 
     def __init__(self, profile: str = "default") -> None:
-        from dlo_data.perception.profile import PerceptionProfile
+        from dlo_data.perception import Perceiver
 
         self.profile_name = profile
-        self.profile = PerceptionProfile.load(profile)
+        self._impl = Perceiver(profile)
+        self.profile = self._impl.profile
 
     @property
     def n_points(self) -> int:
         return int(self.profile.rope.n_points)
-
-    def default_camera(self, *, width: int = 640, height: int = 480) -> Any:
-        return preset_camera(self.profile.camera_preset, width=width, height=height)
 
     def perceive(
         self,
@@ -120,17 +121,16 @@ class FramePerceiver:
         file: str = "",
         frame: int | None = None,
     ) -> Perceived:
-        from dlo_data.perception import perceive
-
-        result = perceive(color, depth, camera, self.profile, previous=previous)
+        """One frame; a bad input raises PerceptionError naming file and frame."""
+        result = self._impl.perceive(color, depth, camera, previous, file=file or None,
+                                     frame=frame)
         q = result.quality
-        status = str(getattr(q, "status", "ok"))
-        reason = str(getattr(q, "reason", "") or "")
-        score = getattr(q, "score", None)
-        if score is None:
-            score = getattr(q, "backend_score", 1.0 if status == "ok" else 0.0)
-        pts = np.asarray(result.points, dtype=np.float64)
-        return Perceived(points=pts, quality=float(score), status=status, reason=reason)
+        return Perceived(
+            points=np.asarray(result.points, dtype=np.float64),
+            quality=float(q.score),
+            status=str(q.status),
+            reason=str(q.reason or ""),
+        )
 
 
 # --- ground truth for tests ----------------------------------------------------------------
