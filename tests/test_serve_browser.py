@@ -1,0 +1,82 @@
+"""A person opens the viewer in a real (headless) Chromium: the page lists the datasets, an
+episode plays, and a screenshot of the canvas shows the rope in its colour."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
+pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
+playwright_api = pytest.importorskip("playwright.sync_api",
+                                     reason="the browser test needs the playwright client")
+expect = playwright_api.expect
+
+from _serve_helpers import served_folder  # noqa: E402
+
+from dlo_data.serve import BackgroundServer  # noqa: E402
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+ROPE_RGB = np.array([0xE0, 0x7B, 0x00])  # COLORS.rope in viewer.js
+LEFT_RGB = np.array([0x1D, 0x4E, 0xD8])
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync",
+         "--disable-dev-shm-usage"]
+
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed "
+                                "(apt-get install -y chromium)")
+
+
+def _count(png: Path, rgb: np.ndarray, tol: int = 40) -> int:
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    return int((np.abs(img - rgb).max(axis=-1) <= tol).sum())
+
+
+def test_viewer_plays_an_episode_and_draws_the_rope(tmp_path: Path) -> None:
+    lab = served_folder(tmp_path)
+    shot = tmp_path / "viewer.png"
+    with BackgroundServer([lab], token="s3cret") as srv, playwright_api.sync_playwright() as p:
+        # A fresh profile folder; the page's strict CSP stays on (the test evaluates no JS).
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True,
+            args=FLAGS, viewport={"width": 1460, "height": 900})
+        try:
+            page = ctx.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{srv.url}/?token=s3cret")
+            rows = page.locator("#episodes tbody tr")
+            expect(rows).to_have_count(12, timeout=15_000)
+            options = page.locator("#dataset option").all_inner_texts()
+            assert any("lab/quick" in o for o in options)
+            assert any("lab/real/part1" in o for o in options)
+            page.select_option("#f-source", "sim")  # only the 6 'sim' episodes of lab/quick
+            expect(rows).to_have_count(6)
+            rows.nth(1).click()
+            status = page.locator("#status")
+            expect(status).to_have_attribute("data-episode", "3", timeout=15_000)
+            expect(status).to_have_attribute("data-playing", "true")
+            deadline = time.monotonic() + 15
+            while int(status.get_attribute("data-step") or 0) < 3:
+                assert time.monotonic() < deadline, "the episode did not advance"
+                time.sleep(0.1)
+            page.click("#play")  # pause, so the screenshot shows one state
+            expect(status).to_have_attribute("data-playing", "false")
+            page.locator("#rope").screenshot(path=str(shot))
+            page.screenshot(path=str(tmp_path / "page.png"))
+            assert not errors, errors
+        finally:
+            ctx.close()
+    out = Path(os.environ.get("DLO_DATA_SHOT_DIR", tmp_path))
+    if out != tmp_path:  # keep the pictures for a person to look at
+        shutil.copy(shot, out / "viewer.png")
+        shutil.copy(tmp_path / "page.png", out / "page.png")
+    assert _count(shot, ROPE_RGB) > 400, "no rope-coloured pixels in the canvas"
+    assert _count(tmp_path / "page.png", LEFT_RGB) > 20  # left-hand colour: legend, bars, grasp
