@@ -9,17 +9,20 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import uvicorn
 
 from dlo_data.serve.app import build_app
 
 
-def _config(roots: Sequence[str | Path], token: str | None, log_level: str) -> uvicorn.Config:
-    return uvicorn.Config(build_app(roots, token=token), log_level=log_level, access_log=False,
+def _config(roots: Sequence[str | Path], token: str | None, log_level: str,
+            wrap: Callable[[Any], Any] | None = None) -> uvicorn.Config:
+    app = build_app(roots, token=token)
+    return uvicorn.Config(wrap(app) if wrap else app, log_level=log_level, access_log=False,
                           lifespan="off", timeout_keep_alive=30, limit_concurrency=256)
 
 
@@ -35,12 +38,14 @@ class BackgroundServer:
     """`with BackgroundServer([folder]) as srv: srv.url` -> 'http://127.0.0.1:PORT'."""
 
     def __init__(self, roots: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 0,
-                 token: str | None = None, log_level: str = "warning") -> None:
+                 token: str | None = None, log_level: str = "warning",
+                 wrap: Callable[[Any], Any] | None = None) -> None:
+        """`wrap` puts ASGI middleware around the app (tests inject faults with it)."""
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
         self.host, self.port = self.sock.getsockname()[:2]
-        self.server = uvicorn.Server(_config(roots, token, log_level))
+        self.server = uvicorn.Server(_config(roots, token, log_level, wrap))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]},
                                        daemon=True, name="dlo-data-serve")
 
