@@ -209,3 +209,80 @@ def write_aloha_episode(path: Path, ep: RenderedEpisode, *, compress: bool = Fal
 
             g.attrs["camera_json"] = json.dumps(ep.camera.to_dict())
     return path
+
+
+def write_lerobot_dataset(root: Path, ep: RenderedEpisode, *, n_episodes: int = 2,
+                          depth: bool = True, video: bool = False) -> Path:
+    """A LeRobot v3 folder: n_episodes copies of the rendered episode in one data file."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from dlo_data.ingest.images import encode_png
+
+    n = len(ep.colors)
+    color_png = [encode_png(c) for c in ep.colors]
+    depth_png = [encode_png(d) for d in ep.depths]
+    img_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    cols: dict[str, list] = {k: [] for k in (
+        "index", "episode_index", "frame_index", "timestamp", "task_index", "action",
+        "observation.state", "observation.images.cam_high", "observation.images.cam_high_depth",
+        "rope_action")}
+    for e in range(n_episodes):
+        for k in range(n):
+            cols["index"].append(e * n + k)
+            cols["episode_index"].append(e)
+            cols["frame_index"].append(k)
+            cols["timestamp"].append(k / 30.0)
+            cols["task_index"].append(0)
+            cols["action"].append([0.0] * 14)
+            cols["observation.state"].append([0.0] * 14)
+            cols["observation.images.cam_high"].append({"bytes": color_png[k], "path": None})
+            cols["observation.images.cam_high_depth"].append({"bytes": depth_png[k],
+                                                               "path": None})
+            a = ep.actions[k] if k < n - 1 else {
+                "left_active": False, "left_index": 0, "left_delta": [0, 0],
+                "right_active": False, "right_index": 0, "right_delta": [0, 0]}
+            cols["rope_action"].append([float(a["left_active"]), a["left_index"],
+                                        *a["left_delta"], float(a["right_active"]),
+                                        a["right_index"], *a["right_delta"]])
+    types = {
+        "index": pa.int64(), "episode_index": pa.int64(), "frame_index": pa.int64(),
+        "timestamp": pa.float32(), "task_index": pa.int64(),
+        "action": pa.list_(pa.float32(), 14), "observation.state": pa.list_(pa.float32(), 14),
+        "observation.images.cam_high": img_type, "observation.images.cam_high_depth": img_type,
+        "rope_action": pa.list_(pa.float32(), 8),
+    }
+    if not depth:
+        del cols["observation.images.cam_high_depth"]
+    table = pa.table({k: pa.array(v, type=types[k]) for k, v in cols.items()})
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet", row_group_size=n)
+    pq.write_table(pa.table({"episode_index": list(range(n_episodes)),
+                             "length": [n] * n_episodes}),
+                   root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    img = {"dtype": "video" if video else "image", "shape": [480, 640, 3],
+           "names": ["height", "width", "channels"]}
+    features = {
+        "observation.images.cam_high": img,
+        "action": {"dtype": "float32", "shape": [14], "names": None},
+        "observation.state": {"dtype": "float32", "shape": [14], "names": None},
+        "rope_action": {"dtype": "float32", "shape": [8], "names": [
+            "left_active", "left_index", "left_dx", "left_dy",
+            "right_active", "right_index", "right_dx", "right_dy"]},
+        **{k: {"dtype": "int64", "shape": [1], "names": None}
+           for k in ("index", "episode_index", "frame_index", "task_index")},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    }
+    if depth:
+        features["observation.images.cam_high_depth"] = {
+            "dtype": "image", "shape": [480, 640, 1], "names": ["height", "width", "channels"]}
+    info = {"codebase_version": "v3.0", "robot_type": "trossen_ai_stationary", "fps": 30,
+            "total_episodes": n_episodes, "total_frames": n * n_episodes, "chunks_size": 1000,
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    ep.camera.to_json(root / "meta" / "camera.json")
+    return root

@@ -26,6 +26,7 @@ class Recording:
     path: Path
     format: str
     recording_id: str  # path relative to SRC: stored as the episodes' recipe_id
+    part: int | None = None  # one episode of a multi-episode file (LeRobot episode index)
 
     def __str__(self) -> str:
         return str(self.path)

@@ -1,0 +1,243 @@
+"""Reader for LeRobot v3 datasets with colour and depth image features.
+
+Read: `meta/info.json` (features, fps, data_path) and `data/chunk-*/file-*.parquet`, one
+recording per `episode_index`, streamed in small batches from the row groups that hold it.
+Images: features of dtype `image` (PNG/JPEG bytes in the Parquet column, HF `Image` struct or
+plain binary); depth is an image feature of shape (H, W, 1) holding 16-bit PNG. Features of dtype
+`video` are not decoded (lossy video is no depth, and no decoder is a dependency): a clear error.
+The rope action is not LeRobot's joint-space `action`; the dataset must add
+```
+rope_action   float32 [8]: left_active, left_index, left_dx, left_dy, right_active, right_index,
+              right_dx, right_dy (metres), on the row of the frame the action leaves
+rope_rest     bool [1], optional: which rows are rest states (default: every row)
+meta/camera.json   the camera model (intrinsics, depth_scale, T_table_from_camera); optional
+              keys color_key / depth_key pick the features when there are several
+```
+`observation.rope_state` float32 [210] (or [70, 3]) may replace images: states without perception.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlo_data.ingest import perceive_frames as pf
+from dlo_data.ingest.base import IngestContext, Recording
+from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
+from dlo_data.ingest.images import decode_color, decode_depth
+from dlo_data.ingest.rope_action import IDLE, HandCommand, StepAction
+from dlo_data.records import EpisodeRecord
+
+FORMAT = "lerobot"
+DESCRIPTION = "a LeRobot v3 folder (meta/info.json, data/*.parquet) with rope_action"
+INFO_PATH = "meta/info.json"
+CAMERA_PATH = "meta/camera.json"
+DATA_GLOB = "data/chunk-*/file-*.parquet"
+ROPE_ACTION = "rope_action"
+ROPE_REST = "rope_rest"
+ROPE_STATE = "observation.rope_state"
+BATCH_ROWS = 16
+
+
+def detect(src: Path) -> bool:
+    return (src / INFO_PATH).is_file()
+
+
+def _info(src: Path) -> dict[str, Any]:
+    try:
+        info = json.loads((src / INFO_PATH).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise IngestError(f"cannot read LeRobot info: {e}", file=str(src / INFO_PATH),
+                          reason="unknown_layout") from None
+    if not isinstance(info, dict) or "features" not in info:
+        raise IngestError("info.json has no features", file=str(src / INFO_PATH),
+                          reason="unknown_layout")
+    version = str(info.get("codebase_version", ""))
+    if version and not version.startswith("v3"):
+        raise IngestError(f"LeRobot {version} dataset; only v3 layouts are read",
+                          file=str(src / INFO_PATH), reason="unknown_layout")
+    return info
+
+
+def _data_files(src: Path) -> list[Path]:
+    return sorted(src.glob(DATA_GLOB))
+
+
+def discover(src: Path) -> list[Recording]:
+    import pyarrow.parquet as pq
+
+    _info(src)
+    episodes: set[int] = set()
+    for f in _data_files(src):
+        col = pq.read_table(f, columns=["episode_index"]).column(0)
+        episodes.update(int(e) for e in np.unique(col.to_numpy()))
+    return [Recording(src, FORMAT, f"episode_{e:06d}", part=e) for e in sorted(episodes)]
+
+
+def _features(info: dict[str, Any], camera_doc: dict[str, Any], file: str
+              ) -> tuple[str | None, str | None]:
+    feats = info["features"]
+    images = {k: v for k, v in feats.items() if v.get("dtype") in ("image", "video")}
+
+    def channels(v: dict[str, Any]) -> int:
+        shape = v.get("shape") or []
+        return int(shape[-1]) if len(shape) == 3 else 3
+
+    depth_keys = [k for k, v in images.items() if channels(v) == 1 or "depth" in k]
+    color_keys = [k for k in images if k not in depth_keys]
+    depth = camera_doc.get("depth_key") or (depth_keys[0] if len(depth_keys) == 1 else None)
+    color = camera_doc.get("color_key")
+    if color is None and depth is not None:
+        stem = depth.replace("_depth", "").replace(".depth", ".images")
+        color = stem if stem in color_keys else None
+    if color is None and len(color_keys) == 1:
+        color = color_keys[0]
+    if depth_keys and depth is None or color_keys and color is None:
+        raise IngestError(
+            f"several image features (colour {color_keys}, depth {depth_keys}): name them in "
+            "meta/camera.json as color_key and depth_key", file=file, reason="bad_camera")
+    for key in (color, depth):
+        if key is not None and images[key].get("dtype") == "video":
+            raise IngestError(
+                f"feature {key!r} is stored as video; only image features (PNG/JPEG bytes in "
+                "Parquet) are read: re-export with image features (depth must be lossless "
+                "16-bit PNG)", file=file, reason="unsupported_video")
+    return color, depth
+
+
+def _image_bytes(cell: Any) -> bytes | None:
+    if cell is None:
+        return None
+    if isinstance(cell, dict):
+        return cell.get("bytes")
+    return bytes(cell)
+
+
+def _hand(v: np.ndarray) -> HandCommand:
+    if not bool(round(float(v[0]))):
+        return IDLE
+    return HandCommand(True, int(round(float(v[1]))), (float(v[2]), float(v[3])))
+
+
+def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    src, ep_index = recording.path, int(recording.part or 0)
+    info = _info(src)
+    feats = info["features"]
+    info_file = str(src / INFO_PATH)
+    if ROPE_ACTION not in feats:
+        raise IngestError(
+            "no rope_action feature: LeRobot's `action` is the joint-space command, not the rope "
+            "action; add rope_action float32 [8] (left_active, left_index, left_dx, left_dy, "
+            "right_...)", file=info_file, reason="no_rope_action")
+    has_state = ROPE_STATE in feats
+    camera_doc: dict[str, Any] = {}
+    if (src / CAMERA_PATH).is_file():
+        camera_doc = json.loads((src / CAMERA_PATH).read_text())
+    color_key, depth_key = (None, None) if has_state else _features(info, camera_doc, info_file)
+    if not has_state and depth_key is None:
+        raise IngestError(
+            "no depth image feature (shape (H, W, 1)) and no observation.rope_state: depth "
+            "aligned to colour, or the states, are needed", file=info_file, frame=0,
+            reason="missing_depth")
+    if not has_state and color_key is None:
+        raise IngestError("no colour image feature", file=info_file, reason="missing_color")
+    camera = None if has_state else (
+        pf.load_camera(src / CAMERA_PATH) if (src / CAMERA_PATH).is_file() else None)
+    if not has_state and camera is None:
+        raise IngestError("no meta/camera.json (intrinsics, depth_scale, T_table_from_camera)",
+                          file=str(src), reason="no_camera")
+    # pass 1: the small columns of this episode's rows; images are read in pass 2, a few at once
+    rows: list[dict[str, Any]] = []  # per rest frame: action, time, and where its images are
+    for f in _data_files(src):
+        pqf = pq.ParquetFile(f)
+        names = pqf.schema_arrow.names
+        groups = _row_groups(pqf, ep_index)
+        if not groups:
+            continue
+        meta_cols = [c for c in ("episode_index", "frame_index", ROPE_ACTION, "timestamp",
+                                 ROPE_REST) if c in names]
+        offset = 0  # row position within the selected row groups
+        for batch in pqf.iter_batches(batch_size=1024, row_groups=groups, columns=meta_cols):
+            sel = pc.equal(batch.column("episode_index"), ep_index).to_numpy(
+                zero_copy_only=False)
+            for r in np.flatnonzero(sel):
+                rec = {c: batch.column(c)[int(r)].as_py() for c in meta_cols}
+                if rec.get(ROPE_REST, True) in (False, [False]):
+                    continue
+                rec["_file"], rec["_pos"] = f, offset + int(r)
+                rows.append(rec)
+            offset += batch.num_rows
+    if not rows:
+        raise IngestError(f"episode {ep_index} has no rows", file=str(src), reason="empty")
+    actions = [StepAction(_hand(np.asarray(r[ROPE_ACTION][:4], dtype=np.float64)),
+                          _hand(np.asarray(r[ROPE_ACTION][4:], dtype=np.float64)))
+               for r in rows[:-1]]
+    where = f"{src}:{ROPE_ACTION}"
+    check_counts(len(rows), len(actions), file=str(src), actions_file=where)
+
+    def frames() -> Iterator[Frame]:
+        wanted = [ROPE_STATE] if has_state else [color_key, depth_key]
+        by_file: dict[Path, list[tuple[int, dict[str, Any]]]] = {}
+        for k, r in enumerate(rows):
+            by_file.setdefault(r["_file"], []).append((k, r))
+        for f, items in by_file.items():
+            pqf = pq.ParquetFile(f)
+            groups = _row_groups(pqf, ep_index)
+            need = {r["_pos"]: k for k, r in items}
+            offset = 0
+            for batch in pqf.iter_batches(batch_size=BATCH_ROWS, row_groups=groups,
+                                          columns=wanted):
+                hits = [(p - offset, need[p]) for p in range(offset, offset + batch.num_rows)
+                        if p in need]
+                offset += batch.num_rows
+                for row, k in hits:
+                    r = rows[k]
+                    name = f"{f}:episode {ep_index}, frame_index {r['frame_index']}"
+                    t = r.get("timestamp")
+                    fr = Frame(index=k, file=name, timestamp=None if t is None else float(t))
+                    if has_state:
+                        fr.state = np.asarray(batch.column(ROPE_STATE)[row].as_py(),
+                                              dtype=np.float64).reshape(-1, 3)
+                        yield fr
+                        continue
+                    try:
+                        cb = _image_bytes(batch.column(color_key)[row].as_py())
+                        db = _image_bytes(batch.column(depth_key)[row].as_py())
+                        if cb is None:
+                            raise IngestError("colour image is empty", file=name, frame=k,
+                                              reason="corrupt_image")
+                        fr.color = decode_color(cb, file=name, frame=k)
+                        if db is not None:
+                            fr.depth = decode_depth(db, file=name, frame=k)
+                        else:
+                            fr.problem = ("missing_depth", f"no depth image in {depth_key}")
+                    except IngestError as e:
+                        if e.kind != "corrupt_image":
+                            raise
+                        fr.problem = (e.kind, e.reason)
+                    yield fr
+
+    yield from episodes_from_frames(
+        frames(), actions, camera=camera, recording=recording, ctx=ctx, actions_file=where,
+        meta={"episode_index": ep_index, "color_key": color_key, "depth_key": depth_key},
+    )
+
+
+def _row_groups(pqf: Any, ep_index: int) -> list[int]:
+    """Row groups whose episode_index statistics admit `ep_index` (all when unknown)."""
+    md = pqf.metadata
+    col = pqf.schema_arrow.get_field_index("episode_index")
+    out = []
+    for g in range(md.num_row_groups):
+        st = md.row_group(g).column(col).statistics
+        if st is None or not st.has_min_max or st.min <= ep_index <= st.max:
+            out.append(g)
+    return out

@@ -1,0 +1,37 @@
+"""A user ingests a LeRobot v3 dataset whose frames carry colour and depth image features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _ingest_helpers import ordering_invariant_error, rendered_episode, write_lerobot_dataset
+
+from dlo_data.ingest import IngestError, ingest
+from dlo_data.store.reader import open_dataset
+from dlo_data.validate import validate_dataset
+
+
+def test_lerobot_episodes_become_episodes(tmp_path):
+    ep = rendered_episode()
+    src = write_lerobot_dataset(tmp_path / "lr", ep, n_episodes=2)
+    summary = ingest(src, tmp_path / "ds")
+    assert summary.format == "lerobot"
+    assert (summary.recordings_ok, summary.episodes, summary.transitions) == (2, 2, 6)
+    assert validate_dataset(tmp_path / "ds").ok
+    ds = open_dataset(tmp_path / "ds")
+    got = ds.episode(1)
+    for k in range(4):
+        assert ordering_invariant_error(got.states[k], ep.states[k]) < 0.005
+    np.testing.assert_allclose(got.timestamps, np.arange(4, dtype=np.float32) / 30.0, atol=1e-6)
+    np.testing.assert_allclose(got.delta[1, 1], [0.0, 0.012], atol=1e-6)
+    assert ds.manifest.episodes.recipe_id[1] == "episode_000001"
+
+
+def test_lerobot_without_depth_or_with_video(tmp_path):
+    ep = rendered_episode()
+    src = write_lerobot_dataset(tmp_path / "nodepth", ep, n_episodes=1, depth=False)
+    with pytest.raises(IngestError, match=r"info.json, frame 0: no depth image feature"):
+        ingest(src, tmp_path / "ds", fmt="lerobot", strict=True)
+    src = write_lerobot_dataset(tmp_path / "video", ep, n_episodes=1, video=True)
+    with pytest.raises(IngestError, match=r"stored as video; only image features"):
+        ingest(src, tmp_path / "ds", fmt="lerobot", strict=True)
