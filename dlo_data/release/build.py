@@ -1,0 +1,405 @@
+"""`dlo-data release`: combine dataset folders (sim and real) into one publishable release.
+
+The release is built in a temporary sibling folder and renamed into place at the end, so an
+interrupted run never leaves a half release under the final name. Episodes get new ids (unique
+across inputs; the origin of each is recorded), are split by `splits.plan_splits` and rewritten
+as per-config, per-split shards; the manifest, stats, figures, card and checksums follow.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from dlo_data import __version__
+from dlo_data.errors import DloDataError
+from dlo_data.records import ActionRules
+from dlo_data.release import layout as L
+from dlo_data.release.card import write_card
+from dlo_data.release.checksums import write_checksums
+from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits
+from dlo_data.resources import resource_dir
+from dlo_data.schema import current_schema
+from dlo_data.stats import StatsAccumulator
+from dlo_data.store.atomic import commit_file, sha256_file, tmp_path_for, write_bytes_atomic
+from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
+from dlo_data.store.reader import Dataset, open_dataset
+
+_BYTES_PER_ROW = 900  # as the store writer estimates: ~0.8 KB per state plus the rest
+DEFAULT_SHARD_BYTES = 128 << 20
+_ROW_GROUP_BYTES = 8 << 20
+
+
+@dataclass
+class ReleaseOptions:
+    """What a release is called and how it is cut; every field lands in the manifest or card."""
+
+    name: str = "dlo-rope-dynamics"
+    version: str = "1.0.0"
+    pretty_name: str | None = None
+    license: str = "cc-by-4.0"
+    test_share: float = 0.10
+    val_share: float = 0.05
+    seed: int = 0
+    group_real_by: str = "run"  # "run": a run / recording stays whole; "episode": no grouping
+    mcap: bool = True
+    figures: bool = True
+    target_shard_bytes: int = DEFAULT_SHARD_BYTES
+    overwrite: bool = False
+
+
+@dataclass
+class _Input:
+    name: str
+    path: Path
+    ds: Dataset
+    manifest_sha256: str
+
+
+@dataclass
+class _Ep:
+    """One episode of one input on its way into the release."""
+
+    input: int
+    pos: int  # position in the input's episode index
+    orig_id: int
+    new_id: int
+    source: str
+    rope_id: str
+    recipe_id: str
+    rows: int
+    group: str
+    split: str = "train"
+
+
+@dataclass
+class _Bucket:
+    config: str
+    split: str
+    shards: list[list[_Ep]] = field(default_factory=list)
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _open_inputs(sources: Sequence[Path]) -> list[_Input]:
+    if not sources:
+        raise DloDataError("give at least one dataset folder to release")
+    inputs, names = [], set()
+    for src in sources:
+        src = Path(src)
+        ds = open_dataset(src, verify="full")  # a release seals data: hash every input shard
+        if ds.manifest.source.get("kind") == "release":
+            raise DloDataError("is already a release; give the dataset folders it was made from",
+                               file=str(src))
+        name = src.resolve().name or "dataset"
+        base, k = name, 2
+        while name in names:
+            name, k = f"{base}-{k}", k + 1
+        names.add(name)
+        inputs.append(_Input(name, src, ds, sha256_file(src / MANIFEST)))
+    return inputs
+
+
+def _group(inp: _Input, pos: int, source: str, orig: int, group_real_by: str) -> str:
+    m = inp.ds.manifest
+    if source != "real" or group_real_by == "episode":
+        return f"{inp.name}:episode:{orig}"
+    meta = m.episode_meta.get(str(orig), {})
+    run = meta.get("run_id") or meta.get("run") or m.episodes.recipe_id[pos] or f"episode:{orig}"
+    return f"{inp.name}:run:{run}"
+
+
+def _collect(inputs: list[_Input], opts: ReleaseOptions) -> list[_Ep]:
+    eps: list[_Ep] = []
+    for k, inp in enumerate(inputs):
+        idx = inp.ds.manifest.episodes
+        for pos, orig in enumerate(idx.id):
+            source = idx.source[pos]
+            if source not in L.CONFIGS:
+                raise DloDataError(f"source {source!r} is neither 'sim' nor 'real'",
+                                   file=str(inp.path / MANIFEST), episode=orig)
+            eps.append(_Ep(k, pos, int(orig), -1, source, idx.rope_id[pos], idx.recipe_id[pos],
+                           int(idx.rows[pos]),
+                           _group(inp, pos, source, int(orig), opts.group_real_by)))
+    eps.sort(key=lambda e: (L.CONFIGS.index(e.source), e.input, e.orig_id))
+    for new_id, e in enumerate(eps):
+        e.new_id = new_id
+    return eps
+
+
+def _merged_rules(inputs: list[_Input]) -> ActionRules:
+    """The loosest bounds of all inputs: every released episode passes `dlo-data validate`."""
+    rules = [ActionRules.from_dict(i.ds.manifest.rules) for i in inputs]
+    r0 = rules[0]
+    return ActionRules(
+        n_segments=r0.n_segments,
+        delta_min=min(r.delta_min for r in rules),
+        delta_max=max(r.delta_max for r in rules),
+        min_bimanual_gap=min(r.min_bimanual_gap for r in rules),
+        segment_length=r0.segment_length,
+        spacing_tolerance=max(r.spacing_tolerance for r in rules),
+        table_z_min=min(r.table_z_min for r in rules),
+        workspace_radius=max(r.workspace_radius for r in rules),
+        delta_slack=max(r.delta_slack for r in rules),
+    )
+
+
+def _buckets(eps: list[_Ep], target_bytes: int) -> list[_Bucket]:
+    out = []
+    for config in L.CONFIGS:
+        for split in SPLITS:
+            members = [e for e in eps if e.source == config and e.split == split]
+            if not members:
+                continue
+            b = _Bucket(config, split, [[]])
+            rows = 0
+            for e in members:
+                if b.shards[-1] and (rows + e.rows) * _BYTES_PER_ROW > target_bytes:
+                    b.shards.append([])
+                    rows = 0
+                b.shards[-1].append(e)
+                rows += e.rows
+            out.append(b)
+    return out
+
+
+def _episode_table(ds: Dataset, pos: int, new_id: int) -> pa.Table:
+    """The stored rows of one episode (every column, quality included), renumbered."""
+    idx = ds.manifest.episodes
+    shard, row, rows = idx.shard[pos], idx.row[pos], idx.rows[pos]
+    for b in ds.blocks(shard):
+        if b.first_row <= row < b.first_row + b.table.num_rows:
+            t = b.table.slice(row - b.first_row, rows)
+            break
+    else:
+        raise DloDataError("episode rows not found in its shard", file=str(ds.shard_path(shard)),
+                           episode=idx.id[pos])
+    schema = current_schema().arrow()
+    cols = []
+    for f in schema:
+        if f.name == "episode_id":
+            cols.append(pa.array([new_id] * rows, type=pa.int64()))
+        elif f.name in t.column_names:
+            cols.append(t.column(f.name).combine_chunks().cast(f.type))
+        else:  # written by an older minor version without this optional column
+            cols.append(pa.nulls(rows, type=f.type))
+    return pa.Table.from_arrays(cols, schema=schema)
+
+
+def _row_group_bounds(eps: list[_Ep]) -> list[int]:
+    bounds, rows_so_far, group_rows = [], 0, 0
+    for e in eps:
+        if not bounds or group_rows * _BYTES_PER_ROW >= _ROW_GROUP_BYTES:
+            bounds.append(rows_so_far)
+            group_rows = 0
+        rows_so_far += e.rows
+        group_rows += e.rows
+    return bounds
+
+
+def _write_shards(
+    root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
+    index: EpisodeIndex, stats: dict[str, StatsAccumulator], meta: dict[str, Any],
+) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
+    from dlo_data.store.mcap_shard import write_mcap_shard
+    from dlo_data.store.parquet_shard import write_parquet_shard
+
+    shards: list[ShardEntry] = []
+    summary: dict[str, dict[str, dict[str, Any]]] = {}
+    for b in buckets:
+        n = len(b.shards)
+        info = summary.setdefault(b.config, {}).setdefault(b.split, {
+            "episodes": 0, "transitions": 0, "rows": 0, "num_bytes": 0, "parquet_bytes": 0,
+            "files": [], "episode_ids": []})
+        for i, members in enumerate(b.shards):
+            sid = len(shards)
+            tables, records = [], []
+            for e in members:
+                ds = inputs[e.input].ds
+                tables.append(_episode_table(ds, e.pos, e.new_id))
+                ep = ds.episode(e.orig_id, diagnostics=False)
+                rec = ep.to_record()
+                rec.episode_id = e.new_id
+                records.append(rec)
+                stats[b.config].add_arrays(ep.states, ep.active, ep.index, ep.delta)
+                if ep.meta:
+                    meta[str(e.new_id)] = ep.meta
+            table = pa.concat_tables(tables)
+            rel = L.parquet_path(b.config, b.split, i, n)
+            final = root / rel
+            final.parent.mkdir(parents=True, exist_ok=True)
+            tmp = tmp_path_for(final)
+            write_parquet_shard(table, tmp, _row_group_bounds(members), {
+                "dlo_data.shard_id": str(sid), "dlo_data.release": f"{opts.name} {opts.version}",
+                "dlo_data.config": b.config, "dlo_data.split": b.split})
+            commit_file(tmp, final)
+            mcap_entry = None
+            if opts.mcap:
+                mrel = L.mcap_path(b.config, b.split, i, n)
+                mfinal = root / mrel
+                mfinal.parent.mkdir(parents=True, exist_ok=True)
+                mtmp = tmp_path_for(mfinal)
+                write_mcap_shard(records, mtmp)
+                commit_file(mtmp, mfinal)
+                mcap_entry = FileEntry(mrel, mfinal.stat().st_size, sha256_file(mfinal))
+            entry = ShardEntry(
+                id=sid, rows=table.num_rows, episodes=len(members),
+                transitions=sum(e.rows - 1 for e in members),
+                parquet=FileEntry(rel, final.stat().st_size, sha256_file(final)), mcap=mcap_entry)
+            shards.append(entry)
+            row = 0
+            for e in members:
+                index.append(e.new_id, sid, row, e.rows, e.source, e.rope_id, e.recipe_id)
+                row += e.rows
+            info["episodes"] += entry.episodes
+            info["transitions"] += entry.transitions
+            info["rows"] += entry.rows
+            info["num_bytes"] += int(table.nbytes)
+            info["parquet_bytes"] += entry.parquet.bytes
+            info["files"].append(rel)
+            info["episode_ids"] += [e.new_id for e in members]
+    return shards, summary
+
+
+def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, list[str]]:
+    """The generation recipes and perception profiles the inputs name, copied in as used."""
+    copied: dict[str, list[str]] = {"recipes": [], "profiles": []}
+    for inp in inputs:
+        src = inp.ds.manifest.source
+        name = src.get("recipe_name") or (src.get("recipe") or {}).get("name")
+        if name:
+            dest = root / L.RECIPES_DIR / f"{name}.toml"
+            candidates = [Path(p) for p in [(src.get("recipe") or {}).get("source_path")] if p]
+            candidates.append(resource_dir("generators") / f"{name}.toml")
+            found = next((p for p in candidates if p.is_file()), None)
+            if found is not None:
+                data = found.read_bytes()
+            else:  # the recipe file is gone: keep what the manifest recorded of it
+                dest = dest.with_suffix(".json")
+                data = json.dumps(src.get("recipe", {}), indent=2).encode()
+            if dest.relative_to(root).as_posix() not in copied["recipes"]:
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                write_bytes_atomic(dest, data)
+                copied["recipes"].append(dest.relative_to(root).as_posix())
+        prof = src.get("perception")
+        if prof:
+            p = Path(prof) if Path(prof).suffix == ".toml" else (
+                resource_dir("perception") / f"{prof}.toml")
+            if p.is_file():
+                dest = root / L.PROFILES_DIR / p.name
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                write_bytes_atomic(dest, p.read_bytes())
+                if dest.relative_to(root).as_posix() not in copied["profiles"]:
+                    copied["profiles"].append(dest.relative_to(root).as_posix())
+    return copied
+
+
+def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[str]]) -> dict:
+    ins = []
+    for inp in inputs:
+        m = inp.ds.manifest
+        src = m.source
+        ins.append({
+            "name": inp.name, "kind": src.get("kind"), "format": src.get("format"),
+            "recipe_name": src.get("recipe_name"), "seed": src.get("seed"),
+            "perception": src.get("perception"), "recipe": src.get("recipe"),
+            "episodes": m.n_episodes,
+            "transitions": m.n_transitions, "schema_version": m.schema_version,
+            "producer": m.producer, "manifest_sha256": inp.manifest_sha256,
+            "rules": m.rules, "events": {k: v.get("count", 0) for k, v in m.events.items()},
+        })
+    return {
+        "tool": "dlo-data", "tool_version": __version__,
+        "schema_version": current_schema().version, "created": _now(),
+        "seeds": {"split": plan.seed,
+                  "generation": sorted({i["seed"] for i in ins if i["seed"] is not None})},
+        "inputs": ins, "recipes": copied["recipes"], "profiles": copied["profiles"],
+    }
+
+
+def build_release(
+    sources: Sequence[str | Path], out: str | Path, options: ReleaseOptions | None = None
+) -> Manifest:
+    """Build a release folder at `out` from dataset folders; returns its manifest."""
+    opts = options or ReleaseOptions()
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not opts.overwrite:
+        raise DloDataError("output folder exists and is not empty (pass --overwrite)",
+                           file=str(out))
+    inputs = _open_inputs([Path(s) for s in sources])
+    eps = _collect(inputs, opts)
+    plan = plan_splits(
+        [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps],
+        test_share=opts.test_share, val_share=opts.val_share, seed=opts.seed)
+    for e in eps:
+        e.split = plan.assignment[e.new_id]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{out.name}")
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir()
+    try:
+        index = EpisodeIndex()
+        configs = sorted({e.source for e in eps}, key=L.CONFIGS.index)
+        stats = {c: StatsAccumulator() for c in configs}
+        episode_meta: dict[str, Any] = {}
+        shards, summary = _write_shards(work, inputs, _buckets(eps, opts.target_shard_bytes),
+                                        opts, index, stats, episode_meta)
+        copied = _copy_recipes_and_profiles(work, inputs)
+        total = StatsAccumulator()
+        for acc in stats.values():
+            total.merge(acc)
+        by_new = {e.new_id: e for e in eps}
+        release = {
+            "name": opts.name, "version": opts.version,
+            "pretty_name": opts.pretty_name or opts.name, "license": opts.license,
+            "configs": configs, "splits": summary, "split_rule": plan.rule(),
+            "origin": {"input": [inputs[by_new[i].input].name for i in index.id],
+                       "episode_id": [by_new[i].orig_id for i in index.id]},
+            "provenance": _provenance(inputs, plan, copied),
+        }
+        manifest = Manifest(
+            schema_version=current_schema().version,
+            producer={"tool": "dlo-data", "version": __version__, "stage": "release"},
+            source={"kind": "release", "name": opts.name, "version": opts.version,
+                    "release": release},
+            rules=_merged_rules(inputs).to_dict(), shards=shards, episodes=index,
+            stats=total.to_dict(), episode_meta=episode_meta,
+        )
+        manifest.save(work)
+        (work / "meta").mkdir(exist_ok=True)
+        write_bytes_atomic(work / L.STATS, json.dumps(
+            {c: acc.to_dict() for c, acc in stats.items()}).encode())
+        if opts.figures:
+            from dlo_data.views.figures import write_card_figures
+
+            write_card_figures(work)
+        write_card(work)
+        write_checksums(work)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(work, out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return manifest
+
+
+def release_block(manifest: Manifest, *, file: str | None = None) -> dict[str, Any]:
+    """The `release` section of a release manifest, or a clear error for a plain dataset."""
+    rel = manifest.source.get("release") if manifest.source.get("kind") == "release" else None
+    if not rel:
+        raise DloDataError("not a dlo-data release (manifest source.kind is not 'release'); "
+                           "build one with dlo-data release", file=file)
+    return rel
+

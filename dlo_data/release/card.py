@@ -1,0 +1,319 @@
+"""The dataset card (`README.md`): Hugging Face YAML metadata plus prose, from `cards/`.
+
+Everything the card states is computed from the release folder itself (manifest, meta/stats.json,
+the schema, the files on disk), so `dlo-data verify` can re-derive the metadata and compare.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from string import Template
+from typing import Any
+
+from dlo_data.errors import DloDataError
+from dlo_data.release import layout as L
+from dlo_data.resources import resource_dir
+from dlo_data.schema import current_schema
+from dlo_data.stats import StatsAccumulator
+from dlo_data.store.atomic import write_bytes_atomic
+from dlo_data.store.manifest import Manifest, load_manifest
+
+TEMPLATE = "dataset_card.md"
+TAGS = ["robotics", "deformable-linear-object", "rope", "dynamics-model", "bimanual",
+        "manipulation", "simulation", "newton-physics", "real-robot", "dlo-data"]
+_SIZE_BOUNDS = [(1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"),
+                (1_000_000, "100K<n<1M"), (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M")]
+
+
+def _release(m: Manifest) -> dict[str, Any]:
+    from dlo_data.release.build import release_block
+
+    return release_block(m)
+
+
+def size_category(rows: int) -> str:
+    for bound, name in _SIZE_BOUNDS:
+        if rows < bound:
+            return name
+    return "n>100M"
+
+
+def card_metadata(root: Path, manifest: Manifest | None = None) -> dict[str, Any]:
+    """The YAML block: what the Hub needs to show and load every config and split."""
+    m = manifest or load_manifest(root)
+    rel = _release(m)
+    splits: dict[str, dict[str, dict]] = rel["splits"]
+    default = next((c for c in L.CONFIGS if c in splits), None)
+    features = L.features_yaml()
+    info = []
+    for config, by_split in splits.items():
+        info.append({
+            "config_name": config,
+            "features": features,
+            "splits": [{"name": s, "num_bytes": d["num_bytes"], "num_examples": d["rows"]}
+                       for s, d in by_split.items()],
+            "download_size": sum(d["parquet_bytes"] for d in by_split.values()),
+            "dataset_size": sum(d["num_bytes"] for d in by_split.values()),
+        })
+    return {
+        "pretty_name": rel.get("pretty_name") or rel["name"],
+        "license": rel.get("license", "cc-by-4.0"),
+        "task_categories": ["robotics"],
+        "tags": TAGS,
+        "size_categories": [size_category(m.n_rows)],
+        "configs": L.configs_yaml({c: list(s) for c, s in splits.items()}, default),
+        "dataset_info": info,
+    }
+
+
+def _yaml(doc: dict[str, Any]) -> str:
+    try:
+        import yaml
+    except ImportError:  # JSON is valid YAML: the Hub reads it all the same
+        return json.dumps(doc, indent=1)
+
+    class _NoAliases(yaml.SafeDumper):  # repeated feature lists written out, not as &anchors
+        def ignore_aliases(self, data: Any) -> bool:
+            return True
+
+    return yaml.dump(doc, Dumper=_NoAliases, sort_keys=False, width=100).rstrip()
+
+
+def parse_card(text: str, *, file: str | None = None) -> dict[str, Any]:
+    """The YAML front matter of a card as a dict."""
+    import yaml
+
+    if not text.startswith("---\n"):
+        raise DloDataError("card has no YAML front matter ('---' on the first line)", file=file)
+    end = text.find("\n---\n", 4)
+    if end < 0:
+        raise DloDataError("card's YAML front matter is not closed by '---'", file=file)
+    try:
+        doc = yaml.safe_load(text[4:end])
+    except yaml.YAMLError as exc:
+        raise DloDataError(f"card's YAML front matter does not parse ({exc})", file=file) from exc
+    if not isinstance(doc, dict):
+        raise DloDataError("card's YAML front matter is not a mapping", file=file)
+    return doc
+
+
+# -- prose sections -----------------------------------------------------------------------
+def _n(x: int) -> str:
+    return f"{x:,}"
+
+
+def _mb(b: int) -> str:
+    return f"{b / 1e6:.1f} MB" if b >= 1e5 else f"{b / 1e3:.1f} kB"
+
+
+def _field_table() -> str:
+    scope = {"step": "every row", "transition": "all rows but the last",
+             "diagnostic": "all rows but the last (may be null)", "quality": "optional"}
+    rows = []
+    for f in current_schema().fields:
+        shape = "x".join(map(str, f.shape)) if f.shape else "scalar"
+        stored = f"list<{f.type}, {f.size}>" if f.shape else f.type
+        desc = f.description.replace("|", "\\|")
+        if f.enum:
+            desc += f" One of: {', '.join(f.enum)}."
+        rows.append(f"| `{f.name}` | {stored} | {shape} | {f.unit or '-'} | {scope[f.scope]} | "
+                    f"{desc} |")
+    return "\n".join(rows)
+
+
+def _physics_table(recipe: dict[str, Any]) -> str:
+    r, s = recipe.get("rope", {}), recipe.get("solver", {})
+    g, st, a = recipe.get("grasp", {}), recipe.get("settle", {}), recipe.get("actions", {})
+    sh = recipe.get("initial_shape") or recipe.get("shape", {})
+    rows: list[tuple[str, Any]] = [
+        ("engine / solver", "Newton, VBD (Vertex Block Descent) cable"),
+        ("segments", f"{r.get('segments', '?')} capsules"),
+        ("segment length", f"{r.get('segment_length', '?')} m"),
+        ("segment radius", f"{r.get('radius', '?')} m"),
+    ]
+    if "segments" in r and "segment_length" in r:
+        rows.append(("rope length", f"{r['segments'] * r['segment_length']:.2f} m"))
+    if "stiffness" in r:
+        conv = r.get("bend_stiffness_convention", "")
+        per_joint = r.get("bend_stiffness_per_joint")
+        extra = f" ({conv}; {per_joint:g} N m/rad per joint)" if per_joint is not None else ""
+        rows.append(("stiffness", f"{r['stiffness']}{extra}"))
+    for key, label, unit in (("friction", "friction", ""), ("density", "density", " kg/m^3"),
+                             ("stretch_stiffness", "stretch stiffness", " N/m"),
+                             ("bend_damping", "bend damping", " N m s/rad")):
+        if key in r:
+            rows.append((label, f"{r[key]}{unit}"))
+    if s:
+        rows.append(("time step", f"{s.get('fps', '?')} frames/s x {s.get('substeps', '?')} "
+                                  f"substeps, {s.get('iterations', '?')} VBD iterations"))
+    if g:
+        rows.append(("grasp", f"lift {g.get('lift_height', '?')} m in {g.get('lift_time', '?')} s,"
+                              f" move in {g.get('move_time', '?')} s, lower in "
+                              f"{g.get('lower_time', '?')} s, release"))
+    if st:
+        rows.append(("rest criterion", f"max segment motion < {st.get('motion_threshold', '?')} m"
+                     f" over {st.get('window_frames', '?')} frames, {st.get('quiet_windows', '?')}"
+                     f" times in a row (give up after {st.get('max_frames', '?')} frames)"))
+    if sh:
+        rows.append(("initial shape", f"{sh.get('law', '?')}, random planar curve without "
+                                      "self-contact, settled before step 0"))
+    if a:
+        rows.append(("action law", f"{a.get('p_left', '?'):.0%} left / {a.get('p_right', 0):.0%} "
+                     f"right / {a.get('p_both', 0):.0%} both; grasp index uniform over the "
+                     f"segments; direction uniform in [0, 2 pi); |delta| uniform in "
+                     f"[{a.get('delta_min', 0) * 1e3:g}, {a.get('delta_max', 0) * 1e3:g}] mm; "
+                     f"bimanual grasps >= {a.get('min_bimanual_gap', '?')} segments apart"))
+    return "| parameter | value |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+
+
+def _how_made(rel: dict[str, Any], m: Manifest) -> str:
+    inputs = rel["provenance"]["inputs"]
+    parts = []
+    for inp in (i for i in inputs if i.get("kind") == "sim"):
+        recipe = inp.get("recipe") or {}
+        parts.append(
+            f"### Simulation: `{inp['name']}`\n\nGenerated by `dlo-data generate` with the recipe "
+            f"`{inp.get('recipe_name')}` (seed {inp.get('seed')}; copied into `recipes/`). A rope "
+            "is placed at random on a flat ground plane; at every step one or both grippers grasp "
+            "a segment, lift it vertically, translate it in the plane by the commanded delta, "
+            "lower it and release; the next state is recorded once the rope is at rest (the "
+            "paper's Sec. III). Each episode's initial shape and actions are a pure function of "
+            "(recipe, seed, episode index).\n\n" + _physics_table(recipe))
+    for inp in (i for i in inputs if i.get("kind") == "real"):
+        prof = inp.get("perception")
+        perception = (f"Frames went through the perception profile `{prof}` (copied into "
+                      "`profiles/`): segmentation of the rope in RGB, lift of the segmented "
+                      "pixels to 3D with the aligned depth, 70 points resampled along the rope."
+                      if prof else
+                      "The recordings already held 70-point rope states (the rig's "
+                      "`tuple_*.npz` files): the rig's perception ran SAM3 segmentation and "
+                      "interpolated 70 points along the rope from the depth of the segmented "
+                      "area (paper Sec. IV-A; median repeatability 3.5 mm).")
+        parts.append(
+            f"### Real robot: `{inp['name']}`\n\nIngested by `dlo-data ingest` (format "
+            f"`{inp.get('format')}`) from recordings of a bimanual robot. {perception} Each "
+            "action is what the robot executed: per hand the grasped segment and the in-plane "
+            "displacement of its target; a hand that did not execute is idle. Steps the rig "
+            "flagged (non-zero return code, a hand not executed, non-finite states, duplicates) "
+            "were dropped and split their episode, so no episode holds a transition that did not"
+            " happen.")
+    return "\n\n".join(parts) if parts else "No inputs recorded."
+
+
+def _figures(root: Path) -> str:
+    captions = {
+        "action_split": "Action split per config: left hand only, right hand only, both hands.",
+        "delta_magnitude": "Commanded delta magnitude |delta| of the active hands (mm).",
+        "grasp_index": "Grasp index histogram: which segments were grasped (0..69).",
+        "examples": "Example episodes: rope states over time (light to dark), grasp points and "
+                    "commanded deltas (left blue, right orange).",
+    }
+    out = [f"![{captions[k]}]({p})\n\n*{captions[k]}*" for k, p in L.FIGURES.items()
+           if (root / p).exists()]
+    none = "Figures were not rendered (`dlo-data plot . --out figures`)."
+    return "\n\n".join(out) if out else none
+
+
+def _tree(rel: dict[str, Any], has_mcap: bool) -> str:
+    lines = ["README.md              this card", "manifest.json          dlo-data manifest: "
+             "shards, episode index, splits, provenance", "checksums.sha256       sha256 of every "
+             "file", "meta/stats.json        per-config statistics"]
+    for config, by_split in rel["splits"].items():
+        for split, d in by_split.items():
+            name = f"data/{config}/{split}-*.parquet"
+            lines.append(f"{name.ljust(23)}{len(d['files'])} file(s)")
+    if has_mcap:
+        lines.append("mcap/<config>/<split>-*.mcap  the same episodes for Foxglove")
+    lines += ["figures/*.png          the figures of this card",
+              "recipes/, profiles/    generation recipes and perception profiles used"]
+    return "\n".join(lines)
+
+
+def _stats_text(root: Path) -> str:
+    path = root / L.STATS
+    if not path.exists():
+        return "No statistics file."
+    doc = json.loads(path.read_text())
+    rows = []
+    for config, d in doc.items():
+        acc = StatsAccumulator.from_dict(d)
+        total = max(sum(acc.split.values()), 1)
+        split = ", ".join(f"{k} {v:,} ({v / total:.1%})" for k, v in acc.split.items())
+        st, mag = acc.fields["state"], acc.fields["delta_magnitude"]
+        disp = acc.fields["displacement"]
+        mean = ", ".join(f"{x:.3f}" for x in st.mean)
+        std = ", ".join(f"{x:.3f}" for x in st.std)
+        dmag = (f"{mag.mean[0] * 1e3:.1f} mm (min {mag.minimum[0] * 1e3:.1f}, max "
+                f"{mag.maximum[0] * 1e3:.1f})") if mag.count else "-"
+        dstd = ", ".join(f"{x * 1e3:.2f}" for x in disp.std)
+        rows.append(f"| {config} | {split} | ({mean}) m | ({std}) m | {dmag} | ({dstd}) mm |")
+    head = ("| config | action split (transitions) | state mean (x, y, z) | state std | "
+            "mean abs delta | per-step displacement std |\n|---|---|---|---|---|---|\n")
+    return ("Computed over all splits; `meta/stats.json` holds the full per-dimension moments, "
+            "quantiles and histograms (dlo-data's normaliser reads it; a zero-variance "
+            "dimension gets std 1 there).\n\n" + head + "\n".join(rows))
+
+
+def _splits_text(rel: dict[str, Any]) -> str:
+    r = rel["split_rule"]
+    return (f"Splits are by **episode**, deterministic (seed {r['seed']}), stratified by source "
+            f"and rope: in every (source, rope) stratum about {r['test_share']:.0%} of the "
+            f"episodes go to `test` (the paper holds out 10 %) and {r['val_share']:.0%} to "
+            "`validation`, the rest to `train`. Real episodes of one run or recording (an MPC "
+            "run) are kept whole in one split, so correlated transitions never straddle train "
+            "and test. The episode ids of every split are listed in `manifest.json` under "
+            "`source.release.splits`; no episode is in two splits.")
+
+
+def render_card(root: Path) -> str:
+    m = load_manifest(root)
+    rel = _release(m)
+    meta = card_metadata(root, m)
+    prov = rel["provenance"]
+    ropes: dict[str, set[str]] = {}
+    for src, rope in zip(m.episodes.source, m.episodes.rope_id):
+        ropes.setdefault(src, set()).add(rope)
+    summary_rows, split_rows = [], []
+    for config, by_split in rel["splits"].items():
+        tot = {k: sum(d[k] for d in by_split.values())
+               for k in ("episodes", "transitions", "rows", "parquet_bytes")}
+        summary_rows.append(f"| `{config}` | {_n(tot['episodes'])} | {_n(tot['transitions'])} | "
+                            f"{_n(tot['rows'])} | {', '.join(sorted(ropes.get(config, [])))} | "
+                            f"{_mb(tot['parquet_bytes'])} |")
+        for split, d in by_split.items():
+            split_rows.append(f"| `{config}` | `{split}` | {_n(d['episodes'])} | "
+                              f"{_n(d['transitions'])} | {_n(d['rows'])} | {len(d['files'])} |")
+    configs = " and ".join(f"`{c}`" for c in rel["splits"])
+    summary = (f"Rope (deformable linear object) dynamics: {_n(m.n_transitions)} transitions "
+               f"(s_t, u_t, s_t+1) in {_n(m.n_episodes)} episodes, configs {configs}. A rope of 70 "
+               "segments lies on a table and is manipulated by bimanual pick-lift-move-place "
+               "actions u_t = (u^L, u^R), u^A = (active, grasp index, in-plane delta), the "
+               "setting of ForwardDLO (see Citation). The state s_t is the 3D position of the 70 "
+               "segment centres, recorded at rest after each action.")
+    recipes = prov.get("recipes", []) + prov.get("profiles", [])
+    recipes_text = ("Recipes and profiles used: " + ", ".join(f"`{p}`" for p in recipes) + "."
+                    if recipes else "")
+    template = Template((resource_dir("cards") / TEMPLATE).read_text())
+    return template.substitute(
+        yaml=_yaml(meta), pretty_name=meta["pretty_name"], summary=summary,
+        summary_table="\n".join(summary_rows), name=rel["name"], version=rel["version"],
+        tool_version=prov["tool_version"], schema_version=prov["schema_version"],
+        repo_hint=f"<user>/{rel['name']}", tree=_tree(rel, any(s.mcap for s in m.shards)),
+        field_table=_field_table(), how_made=_how_made(rel, m), figures=_figures(root),
+        splits_text=_splits_text(rel), splits_table="\n".join(split_rows),
+        stats_text=_stats_text(root), recipes_text=recipes_text,
+        provenance=json.dumps(_public_provenance(prov), indent=2), license=meta["license"],
+    )
+
+
+def _public_provenance(prov: dict[str, Any]) -> dict[str, Any]:
+    """The provenance without bulky copies (recipes are in recipes/, rules in the manifest)."""
+    out = dict(prov)
+    out["inputs"] = [{k: v for k, v in i.items() if k not in ("recipe", "rules")}
+                     for i in prov["inputs"]]
+    return out
+
+
+def write_card(root: Path) -> None:
+    write_bytes_atomic(root / L.CARD, render_card(root).encode())

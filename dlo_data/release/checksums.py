@@ -1,0 +1,58 @@
+"""`checksums.sha256`: one `sha256sum`-compatible line per file of a release.
+
+`sha256sum -c checksums.sha256` checks a downloaded release without dlo-data installed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from dlo_data.errors import DloDataError
+from dlo_data.release.layout import CHECKSUMS
+from dlo_data.store.atomic import sha256_file, write_bytes_atomic
+from dlo_data.store.layout import TMP_PREFIX
+
+
+def release_files(root: Path) -> list[str]:
+    """Every file of the release but the checksum list itself, sorted, as posix paths."""
+    out = []
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and rel != CHECKSUMS and not p.name.startswith(TMP_PREFIX):
+            out.append(rel)
+    return out
+
+
+def write_checksums(root: Path) -> dict[str, str]:
+    sums = {rel: sha256_file(root / rel) for rel in release_files(root)}
+    text = "".join(f"{h}  {rel}\n" for rel, h in sums.items())
+    write_bytes_atomic(root / CHECKSUMS, text.encode())
+    return sums
+
+
+def read_checksums(root: Path) -> dict[str, str]:
+    path = root / CHECKSUMS
+    if not path.exists():
+        raise DloDataError(f"no {CHECKSUMS}: not a dlo-data release", file=str(root))
+    sums: dict[str, str] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        h, sep, rel = line.partition("  ")
+        if not sep or len(h) != 64:
+            raise DloDataError(f"line {n} is not '<sha256>  <path>'", file=str(path))
+        sums[rel] = h
+    return sums
+
+
+def checksum_problems(root: Path) -> list[str]:
+    """Files missing, unlisted or whose content changed, one message each (empty when intact)."""
+    listed = read_checksums(root)
+    present = set(release_files(root))
+    missing = sorted(set(listed) - present)
+    problems = [f"{rel}: listed in {CHECKSUMS} but missing" for rel in missing]
+    problems += [f"{rel}: file not listed in {CHECKSUMS}" for rel in sorted(present - set(listed))]
+    for rel in sorted(present & set(listed)):
+        if sha256_file(root / rel) != listed[rel]:
+            problems.append(f"{rel}: sha256 differs from {CHECKSUMS} (modified or corrupted)")
+    return problems

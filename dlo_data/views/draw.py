@@ -1,0 +1,81 @@
+"""Drawing one episode on a matplotlib axis: rope over time, grasp points, commanded deltas.
+
+Shared by `dlo-data view` and the card's example grid so both look the same. Hand colours match
+the MCAP scene markers: left blue, right orange.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+HAND_COLORS = ("#1a73ff", "#ff5a1a")  # left, right
+HAND_NAMES = ("left", "right")
+
+
+def pyplot() -> Any:
+    try:
+        import matplotlib
+    except ImportError as exc:
+        from dlo_data.errors import MissingDependencyError
+
+        raise MissingDependencyError("drawing needs matplotlib: pip install 'dlo-data[plot]'"
+                                     ) from exc
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+Box = tuple[tuple[float, float], tuple[float, float]]
+
+
+def limits(states: np.ndarray, pad: float = 0.03) -> Box:
+    """Square xy limits holding every state of an episode."""
+    xy = states[..., :2].reshape(-1, 2)
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    c, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2 + pad, 0.05)
+    return (c[0] - half, c[0] + half), (c[1] - half, c[1] + half)
+
+
+def draw_actions(ax: Any, state: np.ndarray, active: np.ndarray, index: np.ndarray,
+                 delta: np.ndarray, *, alpha: float = 1.0, size: float = 30) -> None:
+    """Grasp point and commanded delta arrow of each active hand, on `state`."""
+    for h in range(2):
+        if not active[h]:
+            continue
+        p = state[int(index[h]), :2]
+        ax.scatter([p[0]], [p[1]], s=size, color=HAND_COLORS[h], zorder=4, alpha=alpha,
+                   edgecolors="white", linewidths=0.5)
+        ax.annotate("", xy=(p[0] + delta[h, 0], p[1] + delta[h, 1]), xytext=(p[0], p[1]),
+                    arrowprops={"arrowstyle": "-|>", "color": HAND_COLORS[h], "lw": 1.4,
+                                "alpha": alpha, "shrinkA": 0, "shrinkB": 0}, zorder=5)
+
+
+def draw_episode(ax: Any, states: np.ndarray, active: np.ndarray, index: np.ndarray,
+                 delta: np.ndarray, *, title: str | None = None, legend: bool = False) -> None:
+    """All states light (t = 0) to dark (t = T), with every action drawn on its start state."""
+    plt = pyplot()
+    n = states.shape[0]
+    cmap = plt.get_cmap("Greys")
+    for t in range(n):
+        c = cmap(0.25 + 0.75 * t / max(n - 1, 1))
+        ax.plot(states[t, :, 0], states[t, :, 1], "-", color=c, lw=1.2, zorder=2)
+    ax.plot(states[0, 0, 0], states[0, 0, 1], "o", ms=3, color="#2ca02c", zorder=3)
+    for t in range(active.shape[0]):
+        draw_actions(ax, states[t], active[t], index[t], delta[t], alpha=0.85, size=14)
+    (x0, x1), (y0, y1) = limits(states)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    if title:
+        ax.set_title(title, fontsize=8)
+    if legend:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color=HAND_COLORS[h], marker="o", lw=1.4,
+                          label=f"{HAND_NAMES[h]} hand") for h in range(2)]
+        handles.append(Line2D([], [], color="0.3", lw=1.2, label="rope, light to dark = time"))
+        ax.legend(handles=handles, fontsize=7, loc="best")
