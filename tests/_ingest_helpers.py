@@ -286,3 +286,74 @@ def write_lerobot_dataset(root: Path, ep: RenderedEpisode, *, n_episodes: int = 
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
     ep.camera.to_json(root / "meta" / "camera.json")
     return root
+
+
+def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
+                 bgr: bool = False, float_depth: bool = False) -> Path:
+    """A ROS 2 MCAP bag: RealSense topics with a motion frame between rest frames, actions."""
+    import json
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    Image, Info, String = (T["sensor_msgs/msg/Image"], T["sensor_msgs/msg/CameraInfo"],
+                           T["std_msgs/msg/String"])
+    RoI = T["sensor_msgs/msg/RegionOfInterest"]
+    cam = ep.camera
+    ns = "/camera/camera"
+
+    def hdr(t: float, frame: str) -> object:
+        sec = int(t)
+        return Header(stamp=Time(sec=sec, nanosec=int(round((t - sec) * 1e9))), frame_id=frame)
+
+    def color_msg(img: np.ndarray, t: float) -> object:
+        data = img[:, :, ::-1] if bgr else img
+        return Image(header=hdr(t, "color"), height=img.shape[0], width=img.shape[1],
+                     encoding="bgr8" if bgr else "rgb8", is_bigendian=0, step=img.shape[1] * 3,
+                     data=np.ascontiguousarray(data).reshape(-1))
+
+    def depth_msg(d: np.ndarray, t: float) -> object:
+        if float_depth:
+            m = (d.astype(np.float32) * np.float32(cam.depth_scale))
+            return Image(header=hdr(t, "color"), height=d.shape[0], width=d.shape[1],
+                         encoding="32FC1", is_bigendian=0, step=d.shape[1] * 4,
+                         data=m.reshape(-1).view(np.uint8))
+        return Image(header=hdr(t, "color"), height=d.shape[0], width=d.shape[1],
+                     encoding="16UC1", is_bigendian=0, step=d.shape[1] * 2,
+                     data=np.ascontiguousarray(d).reshape(-1).view(np.uint8))
+
+    info = Info(header=hdr(0.5, "color"), height=cam.height, width=cam.width,
+                distortion_model="plumb_bob", d=np.zeros(5),
+                k=np.array([cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1], dtype=np.float64),
+                r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0,
+                roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c_col = w.add_connection(f"{ns}/color/image_raw", "sensor_msgs/msg/Image", typestore=ts)
+        c_dep = w.add_connection(f"{ns}/aligned_depth_to_color/image_raw",
+                                 "sensor_msgs/msg/Image", typestore=ts) if depth_topic else None
+        c_inf = w.add_connection(f"{ns}/color/camera_info", "sensor_msgs/msg/CameraInfo",
+                                 typestore=ts)
+        c_act = w.add_connection("/rope/action", "std_msgs/msg/String", typestore=ts)
+
+        def put(con, t, msg, typ):
+            w.write(con, int(round(t * 1e9)), ts.serialize_cdr(msg, typ))
+
+        put(c_inf, 0.5, info, "sensor_msgs/msg/CameraInfo")
+        n = len(ep.colors)
+        for k in range(n):
+            t = 1.0 + 2.0 * k
+            put(c_col, t, color_msg(ep.colors[k], t), "sensor_msgs/msg/Image")
+            if c_dep is not None:
+                put(c_dep, t + 0.001, depth_msg(ep.depths[k], t), "sensor_msgs/msg/Image")
+            if k < n - 1:
+                put(c_act, t + 0.1, String(data=json.dumps(ep.actions[k])),
+                    "std_msgs/msg/String")
+                tm = t + 1.0  # the rope moving: a frame that is not a rest state
+                put(c_col, tm, color_msg(ep.colors[k + 1][::-1].copy(), tm),
+                    "sensor_msgs/msg/Image")
+    (bag / "camera.json").write_text(json.dumps(
+        {"T_table_from_camera": cam.T_table_from_camera.tolist()}))
+    return bag
