@@ -24,7 +24,7 @@ import os
 import re
 import threading
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -206,11 +206,32 @@ class Mirror:
         with self._locked():
             verified = self._verified()
             todo = [e for e in self._wanted(manifest) if not self._is_current(e, verified)]
-            if todo:
-                with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-                    list(pool.map(self._fetch_unlocked, todo))
-                verified.update({e.path: e.sha256 for e in todo})
-                self._save_verified(verified)
+            if not todo:
+                return self.root
+            if workers <= 1 or len(todo) == 1:
+                try:
+                    for e in todo:
+                        self._fetch_unlocked(e)
+                        verified[e.path] = e.sha256
+                finally:
+                    self._save_verified(verified)
+                return self.root
+            pool = ThreadPoolExecutor(max_workers=max(1, workers))
+            futures = {pool.submit(self._fetch_unlocked, e): e for e in todo}
+            failure: BaseException | None = None
+            try:
+                for fut in as_completed(futures):
+                    exc = fut.exception()
+                    if exc is None:
+                        verified[futures[fut].path] = futures[fut].sha256
+                    elif failure is None:
+                        failure = exc
+                        pool.shutdown(wait=False, cancel_futures=True)
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+                self._save_verified(verified)  # what did arrive whole is kept
+            if failure is not None:
+                raise failure
         return self.root
 
     def _fetch_unlocked(self, entry: FileEntry) -> Path:
