@@ -1,103 +1,168 @@
-"""Streaming dataset statistics, computed at write time and stored in the manifest.
+"""Dataset statistics (streaming, at write time and on demand) and the normaliser built on them.
 
-Moments are kept as float64 (count, sum, sum of squares, min, max) so shards merge exactly in any
-order; quantiles come from fixed-range histograms. A zero-variance dimension gets a guarded std
-(never 0, never NaN), so normalisation cannot blow up.
+Moments are kept per dimension as (count, mean, M2) in float64 and merged with Chan's parallel
+update, so shards combine in any order without the cancellation of sum-of-squares; per-dimension
+fixed-range histograms give quantiles (linearly interpolated within a bin). A zero-variance
+dimension (e.g. z of a simulated rope resting on the table) gets a guarded std of 1: the
+normaliser then only centres it, instead of dividing noise by ~0 and producing huge values or NaN.
+
+Fields: `state` (x, y, z pooled over segments), `delta` (dx, dy of active hands),
+`delta_magnitude`, `displacement` (s_t+1 - s_t per segment). numpy only: no torch import here.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from dlo_data.records import EpisodeRecord
 
-STD_FLOOR = 1e-6  # metres: below this a dimension is treated as constant
-_HIST_BINS = 256
+STD_FLOOR = 1e-6  # below this std a dimension is treated as constant (units of the field)
+_HIST_BINS = 1024
 _RANGES = {  # histogram ranges per field, in the field's units
     "state": (-2.0, 2.0),
     "delta": (-0.05, 0.05),
     "delta_magnitude": (0.0, 0.05),
     "displacement": (-0.2, 0.2),
 }
+_DIMS = {"state": 3, "delta": 2, "delta_magnitude": 1, "displacement": 3}
+QUANTILES = (0.01, 0.05, 0.5, 0.95, 0.99)
+
+
+def _qname(q: float) -> str:
+    return f"q{round(q * 100):02d}"
 
 
 @dataclass
 class Moments:
-    """Per-dimension running moments plus a histogram for quantiles."""
+    """Per-dimension running moments plus one histogram per dimension for quantiles."""
 
     count: int
-    total: np.ndarray
-    total_sq: np.ndarray
+    mean_: np.ndarray  # (dims,)
+    m2: np.ndarray  # (dims,) sum of squared deviations from the mean
     minimum: np.ndarray
     maximum: np.ndarray
-    hist: np.ndarray
+    hist: np.ndarray  # (dims, bins) int64
     lo: float
     hi: float
 
     @classmethod
-    def empty(cls, dims: int, lo: float, hi: float) -> Moments:
+    def empty(cls, dims: int, lo: float, hi: float, bins: int = _HIST_BINS) -> Moments:
         return cls(0, np.zeros(dims), np.zeros(dims), np.full(dims, np.inf),
-                   np.full(dims, -np.inf), np.zeros(_HIST_BINS, dtype=np.int64), lo, hi)
+                   np.full(dims, -np.inf), np.zeros((dims, bins), dtype=np.int64), lo, hi)
+
+    @property
+    def dims(self) -> int:
+        return int(self.mean_.shape[0])
 
     def add(self, x: np.ndarray) -> None:
-        x = np.asarray(x, dtype=np.float64).reshape(-1, self.total.shape[0])
+        x = np.asarray(x, dtype=np.float64).reshape(-1, self.dims)
         if x.size == 0:
             return
-        self.count += x.shape[0]
-        self.total += x.sum(axis=0)
-        self.total_sq += np.square(x).sum(axis=0)
+        n_b = x.shape[0]
+        mean_b = x.mean(axis=0)
+        m2_b = np.square(x - mean_b).sum(axis=0)
+        self._merge(n_b, mean_b, m2_b)
         self.minimum = np.minimum(self.minimum, x.min(axis=0))
         self.maximum = np.maximum(self.maximum, x.max(axis=0))
-        h, _ = np.histogram(np.clip(x, self.lo, self.hi), bins=_HIST_BINS, range=(self.lo, self.hi))
-        self.hist += h
+        bins = self.hist.shape[1]
+        pos = np.clip((x - self.lo) / (self.hi - self.lo) * bins, 0, bins - 1).astype(np.int64)
+        for d in range(self.dims):
+            self.hist[d] += np.bincount(pos[:, d], minlength=bins)
+
+    def _merge(self, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
+        n_a = self.count
+        n = n_a + n_b
+        delta = mean_b - self.mean_
+        self.mean_ = self.mean_ + delta * (n_b / n)
+        self.m2 = self.m2 + m2_b + np.square(delta) * (n_a * n_b / n)
+        self.count = n
+
+    def merge(self, other: Moments) -> None:
+        """Fold another accumulator of the same field into this one (order does not matter)."""
+        if other.count == 0:
+            return
+        self._merge(other.count, other.mean_, other.m2)
+        self.minimum = np.minimum(self.minimum, other.minimum)
+        self.maximum = np.maximum(self.maximum, other.maximum)
+        self.hist = self.hist + other.hist
 
     @property
     def mean(self) -> np.ndarray:
-        return self.total / max(self.count, 1)
+        return self.mean_.copy()
 
     @property
     def std(self) -> np.ndarray:
-        var = self.total_sq / max(self.count, 1) - np.square(self.mean)
-        return np.sqrt(np.maximum(var, 0.0))
+        """Population std; 0 (never NaN) for a constant or empty dimension."""
+        return np.sqrt(np.maximum(self.m2 / max(self.count, 1), 0.0))
 
     def guarded_std(self) -> np.ndarray:
-        return np.maximum(self.std, STD_FLOOR)
+        """std where it is >= STD_FLOOR, else 1: dividing by it never explodes or gives NaN."""
+        s = self.std
+        return np.where(s >= STD_FLOOR, s, 1.0)
 
-    def quantiles(self, qs: tuple[float, ...] = (0.01, 0.05, 0.5, 0.95, 0.99)) -> dict[str, float]:
-        if self.hist.sum() == 0:
+    def quantiles(self, qs: tuple[float, ...] = QUANTILES) -> dict[str, list[float]]:
+        """Per-dimension quantiles from the histogram, interpolated within the bin."""
+        if self.count == 0:
             return {}
-        cdf = np.cumsum(self.hist) / self.hist.sum()
-        edges = np.linspace(self.lo, self.hi, _HIST_BINS + 1)
-        return {f"q{int(q * 100):02d}": float(edges[1:][np.searchsorted(cdf, q)]) for q in qs}
+        bins = self.hist.shape[1]
+        width = (self.hi - self.lo) / bins
+        out: dict[str, list[float]] = {}
+        for q in qs:
+            vals = []
+            for d in range(self.dims):
+                h = self.hist[d]
+                cdf = np.cumsum(h)
+                target = q * cdf[-1]
+                b = int(np.searchsorted(cdf, target, side="left"))
+                b = min(b, bins - 1)
+                below = cdf[b - 1] if b > 0 else 0
+                frac = (target - below) / h[b] if h[b] else 0.5
+                v = self.lo + (b + frac) * width
+                vals.append(float(np.clip(v, self.minimum[d], self.maximum[d])))
+            out[_qname(q)] = vals
+        return out
 
     def to_dict(self) -> dict[str, Any]:
+        std = self.std
         return {
             "count": self.count,
-            "mean": self.mean.tolist(),
+            "mean": self.mean_.tolist(),
             "std": self.guarded_std().tolist(),
+            "std_raw": std.tolist(),
+            "zero_variance": (std < STD_FLOOR).tolist() if self.count else [],
             "min": self.minimum.tolist() if self.count else [],
             "max": self.maximum.tolist() if self.count else [],
             "quantiles": self.quantiles(),
-            "_sum": self.total.tolist(),
-            "_sumsq": self.total_sq.tolist(),
+            "_m2": self.m2.tolist(),
+            "_sum": (self.mean_ * self.count).tolist(),
             "_hist": self.hist.tolist(),
             "_range": [self.lo, self.hi],
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Moments:
-        dims = len(d["_sum"])
-        m = cls.empty(dims, *d["_range"])
+    def from_dict(cls, d: Mapping[str, Any]) -> Moments:
+        dims = len(d["mean"]) if d.get("mean") else len(d["_sum"])
+        hist = np.asarray(d["_hist"], dtype=np.int64)
+        if hist.ndim == 1:  # first-cut format: one pooled histogram; spread it to every dim
+            hist = np.tile(hist, (dims, 1))
+        m = cls.empty(dims, *d["_range"], bins=hist.shape[1])
         m.count = int(d["count"])
-        m.total = np.asarray(d["_sum"], dtype=np.float64)
-        m.total_sq = np.asarray(d["_sumsq"], dtype=np.float64)
         if m.count:
+            if "_m2" in d:
+                m.mean_ = np.asarray(d["mean"], dtype=np.float64)
+                m.m2 = np.asarray(d["_m2"], dtype=np.float64)
+            else:  # first-cut format kept sums of squares
+                total = np.asarray(d["_sum"], dtype=np.float64)
+                m.mean_ = total / m.count
+                m.m2 = np.maximum(np.asarray(d["_sumsq"]) - total * m.mean_, 0.0)
             m.minimum = np.asarray(d["min"], dtype=np.float64)
             m.maximum = np.asarray(d["max"], dtype=np.float64)
-        m.hist = np.asarray(d["_hist"], dtype=np.int64)
+        m.hist = hist
         return m
 
 
@@ -109,28 +174,42 @@ class StatsAccumulator:
         self.transitions = 0
         self.split = {"left": 0, "right": 0, "both": 0}
         self.grasp_index_hist = np.zeros(70, dtype=np.int64)
-        self.fields = {
-            "state": Moments.empty(3, *_RANGES["state"]),
-            "delta": Moments.empty(2, *_RANGES["delta"]),
-            "delta_magnitude": Moments.empty(1, *_RANGES["delta_magnitude"]),
-            "displacement": Moments.empty(3, *_RANGES["displacement"]),
-        }
+        self.fields = {k: Moments.empty(_DIMS[k], *_RANGES[k]) for k in _DIMS}
 
-    def add_record(self, rec: EpisodeRecord) -> None:
+    def add_arrays(
+        self, states: np.ndarray, active: np.ndarray, index: np.ndarray, delta: np.ndarray
+    ) -> None:
+        """One episode given as arrays: states (T+1, N, 3), active/index (T, 2), delta (T, 2, 2)."""
         self.episodes += 1
-        self.transitions += rec.n_transitions
-        a = rec.active
+        self.transitions += int(active.shape[0])
+        a = np.asarray(active, dtype=bool)
         self.split["left"] += int((a[:, 0] & ~a[:, 1]).sum())
         self.split["right"] += int((~a[:, 0] & a[:, 1]).sum())
         self.split["both"] += int((a[:, 0] & a[:, 1]).sum())
-        idx = rec.index[a].astype(np.int64)
+        idx = np.asarray(index)[a].astype(np.int64)
         n = self.grasp_index_hist.shape[0]
         self.grasp_index_hist += np.bincount(idx[(idx >= 0) & (idx < n)], minlength=n)
-        self.fields["state"].add(rec.states.reshape(-1, 3))
-        deltas = rec.delta[a]
+        self.fields["state"].add(states.reshape(-1, 3))
+        deltas = np.asarray(delta)[a]
         self.fields["delta"].add(deltas)
         self.fields["delta_magnitude"].add(np.linalg.norm(deltas, axis=-1)[:, None])
-        self.fields["displacement"].add(np.diff(rec.states, axis=0).reshape(-1, 3))
+        self.fields["displacement"].add(np.diff(states, axis=0).reshape(-1, 3))
+
+    def add_record(self, rec: EpisodeRecord) -> None:
+        self.add_arrays(rec.states, rec.active, rec.index, rec.delta)
+
+    def merge(self, other: StatsAccumulator) -> None:
+        """Fold another dataset's statistics into this one (e.g. several folders)."""
+        self.episodes += other.episodes
+        self.transitions += other.transitions
+        for k, v in other.split.items():
+            self.split[k] = self.split.get(k, 0) + v
+        self.grasp_index_hist = self.grasp_index_hist + other.grasp_index_hist
+        for k, m in other.fields.items():
+            if k in self.fields:
+                self.fields[k].merge(m)
+            else:
+                self.fields[k] = m
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -142,7 +221,7 @@ class StatsAccumulator:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any] | None) -> StatsAccumulator:
+    def from_dict(cls, d: Mapping[str, Any] | None) -> StatsAccumulator:
         acc = cls()
         if not d or "fields" not in d:
             return acc
@@ -152,3 +231,115 @@ class StatsAccumulator:
         acc.grasp_index_hist = np.asarray(d["grasp_index_hist"], dtype=np.int64)
         acc.fields = {k: Moments.from_dict(v) for k, v in d["fields"].items()}
         return acc
+
+
+def compute_stats(path: str | Path) -> StatsAccumulator:
+    """Recompute a dataset's statistics from its shards (streaming, one episode at a time).
+
+    Use it for datasets whose manifest has no stats, or to check the stored ones.
+    """
+    from dlo_data.store.reader import open_dataset
+
+    ds = open_dataset(path)
+    acc = StatsAccumulator()
+    for ep in ds.episodes(diagnostics=False):
+        acc.add_arrays(np.asarray(ep.states), ep.active, ep.index, ep.delta)
+    return acc
+
+
+def dataset_stats(path: str | Path, *, recompute: bool = False) -> StatsAccumulator:
+    """The manifest's stats of a dataset folder, or recomputed when absent or asked for."""
+    from dlo_data.store.manifest import load_manifest
+
+    if not recompute:
+        m = load_manifest(Path(path))
+        if m.stats and "fields" in m.stats:
+            return StatsAccumulator.from_dict(m.stats)
+    return compute_stats(path)
+
+
+def merged_stats(paths: Iterable[str | Path], *, recompute: bool = False) -> StatsAccumulator:
+    """Statistics of several dataset folders taken together."""
+    acc = StatsAccumulator()
+    for p in paths:
+        acc.merge(dataset_stats(p, recompute=recompute))
+    return acc
+
+
+# Which statistics field normalises which item key.
+NORMALIZED_KEYS = {
+    "state": "state",
+    "next_state": "state",
+    "states": "state",
+    "target": "state",
+    "delta": "delta",
+    "displacement": "displacement",
+}
+
+
+class Normalizer:
+    """(x - mean) / std per field, with the guarded std; applies to numpy arrays or torch tensors.
+
+    `mean` and `std` map a field name (`state`, `delta`, `displacement`) to per-dimension vectors
+    that broadcast over the last axis. `normalize`/`denormalize` take a batch dict and transform
+    the keys in `NORMALIZED_KEYS` they find; `apply`/`invert` do one array.
+    """
+
+    def __init__(self, mean: Mapping[str, Any], std: Mapping[str, Any]) -> None:
+        self.mean = {k: np.asarray(v, dtype=np.float32) for k, v in mean.items()}
+        self.std = {k: np.where(np.asarray(std[k]) >= STD_FLOOR, np.asarray(std[k]), 1.0)
+                    .astype(np.float32) for k in mean}
+        self._cache: dict[tuple[str, str, str], tuple[Any, Any]] = {}
+
+    @classmethod
+    def from_stats(cls, stats: StatsAccumulator | Mapping[str, Any]) -> Normalizer:
+        acc = stats if isinstance(stats, StatsAccumulator) else StatsAccumulator.from_dict(stats)
+        fields = ("state", "delta", "displacement")
+        return cls({k: acc.fields[k].mean for k in fields},
+                   {k: acc.fields[k].guarded_std() for k in fields})
+
+    @classmethod
+    def from_dataset(cls, *paths: str | Path, recompute: bool = False) -> Normalizer:
+        return cls.from_stats(merged_stats(paths, recompute=recompute))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mean": {k: v.tolist() for k, v in self.mean.items()},
+                "std": {k: v.tolist() for k, v in self.std.items()}}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Normalizer:
+        return cls(d["mean"], d["std"])
+
+    def _params(self, field: str, x: Any) -> tuple[Any, Any]:
+        if isinstance(x, np.ndarray):
+            return self.mean[field], self.std[field]
+        key = (field, str(x.device), str(x.dtype))
+        if key not in self._cache:
+            import torch
+
+            self._cache[key] = (torch.as_tensor(self.mean[field], dtype=x.dtype, device=x.device),
+                                torch.as_tensor(self.std[field], dtype=x.dtype, device=x.device))
+        return self._cache[key]
+
+    def apply(self, field: str, x: Any) -> Any:
+        mean, std = self._params(field, x)
+        return (x - mean) / std
+
+    def invert(self, field: str, x: Any) -> Any:
+        mean, std = self._params(field, x)
+        return x * std + mean
+
+    def normalize(self, batch: dict[str, Any]) -> dict[str, Any]:
+        """A new dict with every known key normalised (others passed through)."""
+        return {k: self.apply(NORMALIZED_KEYS[k], v) if k in NORMALIZED_KEYS else v
+                for k, v in batch.items()}
+
+    def denormalize(self, batch: dict[str, Any]) -> dict[str, Any]:
+        return {k: self.invert(NORMALIZED_KEYS[k], v) if k in NORMALIZED_KEYS else v
+                for k, v in batch.items()}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"mean": self.mean, "std": self.std}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.mean, self.std, self._cache = state["mean"], state["std"], {}

@@ -1,0 +1,256 @@
+"""Loader throughput: dlo-data vs HF `datasets` vs a plain PyTorch Dataset over pyarrow rows.
+
+On the same shards, in one run: transitions/s and windows/s (k = 10) for batch sizes 32, 256 and
+4096, with 0 and 2 DataLoader workers. Every loader shuffles. Throughput is steady state: the
+clock starts after the first batch (worker start-up excluded) and runs for `--seconds` per cell.
+Torch runs with one intra-op thread, so the 0-worker figures are one core.
+
+Success criteria (issue 5): ours >= 1,000,000 transitions/s at batch 4096 with 0 workers, and
+>= 20x HF `datasets` at the same batch size. The script prints both checks.
+
+    python benchmarks/loader.py                      # builds 2,000 x 56 synthetic episodes
+    python benchmarks/loader.py --root /data/sim     # an existing dataset
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from dlo_data.torch_data import BatchSampler, TransitionDataset, WindowDataset, make_loader  # noqa: E402
+from dlo_data.torch_data.collate import passthrough  # noqa: E402
+from dlo_data.torch_data.hf import (  # noqa: E402
+    hf_transition_batch,
+    hf_transition_rows,
+    load_hf_dataset,
+    parquet_files,
+)
+
+K = 10
+N = 70
+ACTION_COLUMNS = [f"{h}_{c}" for h in ("left", "right") for c in ("active", "index", "delta")]
+
+
+def build(root: Path, episodes: int, transitions: int) -> float:
+    from loader_fixtures import make_records, write_dataset
+
+    t0 = time.perf_counter()
+    chunk = 250
+    recs = []
+    for c in range(0, episodes, chunk):
+        recs += make_records(min(chunk, episodes - c), transitions, seed=c, first_id=c)
+    write_dataset(root, recs)
+    return time.perf_counter() - t0
+
+
+def window_rows(trans_rows: np.ndarray, episode_of: np.ndarray, k: int) -> np.ndarray:
+    """Rows r such that r .. r+k-1 are transitions of one episode."""
+    ok = np.zeros(len(trans_rows), dtype=bool)
+    if len(trans_rows) >= k:
+        same = (trans_rows[k - 1 :] - trans_rows[: len(trans_rows) - k + 1] == k - 1) & (
+            episode_of[k - 1 :] == episode_of[: len(trans_rows) - k + 1])
+        ok[: len(same)] = same
+    return trans_rows[ok]
+
+
+# -- HF datasets: the fastest way it offers, a batched read of a torch-formatted dataset -----
+class HFBatches(Dataset):
+    def __init__(self, hf_torch, starts: np.ndarray, k: int | None) -> None:
+        self.starts, self.k = starts, k
+        self.hf = hf_torch.select_columns(["episode_id", "step", "state", *ACTION_COLUMNS])
+        self.state_only = hf_torch.select_columns(["state"])
+        self.actions = hf_torch.select_columns(ACTION_COLUMNS)
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, pos):
+        rows = self.starts[np.asarray(pos)]
+        if self.k is None:
+            return hf_transition_batch(self.hf, rows)
+        flat = (rows[:, None] + np.arange(self.k + 1)).reshape(-1)
+        states = self.state_only[flat.tolist()]["state"].reshape(len(rows), self.k + 1, N, 3)
+        act = self.actions[(rows[:, None] + np.arange(self.k)).reshape(-1).tolist()]
+        return {"states": states, **act}
+
+
+# -- plain PyTorch Dataset over pyarrow rows, default collate --------------------------------
+class ArrowRows(Dataset):
+    def __init__(self, table: pa.Table, starts: np.ndarray, k: int | None) -> None:
+        self.table, self.starts, self.k = table, starts, k
+        self.state = table.column("state")
+        self.cols = {c: table.column(c) for c in
+                     ("left_active", "left_index", "left_delta", "right_active", "right_index",
+                      "right_delta")}
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, i: int):
+        r = int(self.starts[i])
+        if self.k is None:
+            s = self.state[r].values.to_numpy().reshape(N, 3)
+            s1 = self.state[r + 1].values.to_numpy().reshape(N, 3)
+            item = {"state": torch.from_numpy(s), "next_state": torch.from_numpy(s1)}
+            for name, c in self.cols.items():
+                v = c[r]
+                item[name] = torch.as_tensor(v.values.to_numpy() if hasattr(v, "values")
+                                             else v.as_py())
+            return item
+        t = self.table.slice(r, self.k + 1)
+        st = t.column("state").combine_chunks().values.to_numpy().reshape(self.k + 1, N, 3)
+        d = t.column("left_delta").combine_chunks().values.to_numpy(zero_copy_only=False)
+        return {"states": torch.from_numpy(st.copy()),
+                "left_delta": torch.from_numpy(d[: 2 * self.k].reshape(self.k, 2).copy())}
+
+
+def throughput(make: Callable[[], Iterable], seconds: float) -> float:
+    """Items/s over whole epochs (re-iterated) until `seconds` pass, first batch excluded."""
+    loader = make()
+    n, t0, epoch = 0, None, 0
+    while True:
+        sampler = getattr(loader, "sampler", None)
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(epoch)
+        for b in loader:
+            if t0 is None:  # worker start-up and first fetch excluded
+                t0 = time.perf_counter()
+                continue
+            n += next(iter(b.values())).shape[0]
+            if time.perf_counter() - t0 >= seconds:
+                return n / (time.perf_counter() - t0)
+        epoch += 1
+
+
+class _Synced:
+    """Wraps a device loader so the clock sees finished GPU work."""
+
+    def __init__(self, loader) -> None:
+        self.loader, self.sampler = loader, loader.sampler
+
+    def __iter__(self):
+        for b in self.loader:
+            torch.cuda.synchronize()
+            yield b
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--root", type=Path, help="existing dataset folder (default: synthetic)")
+    ap.add_argument("--episodes", type=int, default=2000)
+    ap.add_argument("--transitions", type=int, default=56)
+    ap.add_argument("--seconds", type=float, default=1.0, help="measuring time per cell")
+    ap.add_argument("--batches", type=int, nargs="+", default=[32, 256, 4096])
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    ap.add_argument("--device", default=None, help="also time the device-resident path (cuda)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    tmp = Path(tempfile.mkdtemp(prefix="dlo-bench-"))
+    try:
+        root = args.root
+        if root is None:
+            root = tmp / "ds"
+            dt = build(root, args.episodes, args.transitions)
+            print(f"built {args.episodes} x {args.transitions} synthetic episodes in {dt:.1f} s")
+        cache = tmp / "cache"
+        t0 = time.perf_counter()
+        ours_t = TransitionDataset(root, cache_dir=cache)
+        ours_t.columns()
+        ours_w = WindowDataset(root, K, cache_dir=cache)
+        print(f"dlo-data column cache: {time.perf_counter() - t0:.2f} s, "
+              f"{len(ours_t):,} transitions, {len(ours_w):,} windows (k={K})")
+        t0 = time.perf_counter()
+        hf = load_hf_dataset(root, cache_dir=tmp / "hf").with_format("torch")
+        print(f"HF load_dataset('parquet'): {time.perf_counter() - t0:.2f} s")
+        table = pa.concat_tables([pq.read_table(f) for f in parquet_files(root)])
+        trows = hf_transition_rows(root)
+        ep = table.column("episode_id").to_numpy()[trows]
+        wrows = window_rows(trows, ep, K)
+        assert len(wrows) == len(ours_w) and len(trows) == len(ours_t)
+
+        def ours(ds):
+            return lambda b, w: make_loader(ds, b, seed=0, num_workers=w,
+                                           persistent_workers=w > 0)
+
+        def hf_loader(starts, k):
+            def make(b, w):
+                ds = HFBatches(hf, starts, k)
+                return DataLoader(ds, sampler=BatchSampler(len(ds), b, seed=0), batch_size=None,
+                                  collate_fn=passthrough, num_workers=w,
+                                  persistent_workers=w > 0)
+            return make
+
+        def arrow_loader(starts, k):
+            return lambda b, w: DataLoader(ArrowRows(table, starts, k), batch_size=b,
+                                           shuffle=True, num_workers=w,
+                                           persistent_workers=w > 0)
+
+        loaders = {
+            "transitions": {"dlo-data": ours(ours_t), "hf datasets": hf_loader(trows, None),
+                            "pyarrow rows": arrow_loader(trows, None)},
+            f"windows k={K}": {"dlo-data": ours(ours_w), "hf datasets": hf_loader(wrows, K),
+                               "pyarrow rows": arrow_loader(wrows, K)},
+        }
+        results: dict[tuple[str, str, int, int], float] = {}
+        for what, group in loaders.items():
+            for name, make in group.items():
+                for w in args.workers:
+                    for b in args.batches:
+                        r = throughput(lambda make=make, b=b, w=w: make(b, w), args.seconds)
+                        results[(what, name, b, w)] = r
+                        print(f"  {what:14s} {name:13s} batch {b:5d} workers {w}: {r:12,.0f}/s",
+                              flush=True)
+        if args.device:
+            from dlo_data.torch_data import DeviceDataset, DeviceLoader
+
+            for what, ds in (("transitions", ours_t), (f"windows k={K}", ours_w)):
+                dev = DeviceDataset(ds, args.device)
+                for b in args.batches:
+                    def make(dev=dev, b=b):
+                        return _Synced(DeviceLoader(dev, b, seed=0))
+                    results[(what, f"on {args.device}", b, 0)] = throughput(make, args.seconds)
+
+        print()
+        names = sorted({k[1] for k in results}, key=lambda s: (s != "dlo-data", s))
+        header = f"{'items/s':16s}{'loader':14s}" + "".join(
+            f"{f'b={b} w={w}':>13s}" for w in args.workers for b in args.batches)
+        print(header)
+        for what in loaders:
+            for name in names:
+                cells = [results.get((what, name, b, w)) for w in args.workers for b in
+                         args.batches]
+                if all(c is None for c in cells):
+                    continue
+                print(f"{what:16s}{name:14s}" + "".join(
+                    f"{c:13,.0f}" if c is not None else f"{'-':>13s}" for c in cells))
+        b = max(args.batches)
+        ours0 = results[("transitions", "dlo-data", b, 0)]
+        hf0 = results[("transitions", "hf datasets", b, 0)]
+        print(f"\nbatch {b}, 0 workers (one core): dlo-data {ours0:,.0f} transitions/s "
+              f"(goal 1,000,000: {'met' if ours0 >= 1e6 else 'NOT met'}); "
+              f"{ours0 / hf0:.0f}x HF datasets "
+              f"(goal 20x: {'met' if ours0 >= 20 * hf0 else 'NOT met'})")
+        ow, hw = results[(f"windows k={K}", "dlo-data", b, 0)], results[
+            (f"windows k={K}", "hf datasets", b, 0)]
+        print(f"windows k={K}: dlo-data {ow:,.0f}/s, {ow / hw:.0f}x HF datasets")
+        print(f"total benchmark time {time.perf_counter() - t_start:.0f} s")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

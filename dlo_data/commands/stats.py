@@ -1,0 +1,65 @@
+"""`dlo-data stats PATH`: per-field statistics of a dataset (manifest's, or recomputed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+_DIM_NAMES = {"state": "xyz", "delta": "xy", "delta_magnitude": ["|d|"], "displacement": "xyz"}
+_UNIT_SCALE = {"state": (1.0, "m"), "delta": (1000.0, "mm"), "delta_magnitude": (1000.0, "mm"),
+               "displacement": (1000.0, "mm")}
+
+
+def stats_report(path: Path, recompute: bool = False) -> dict[str, Any]:
+    """The JSON the command prints: counts, action split and per-field summaries (no histograms)."""
+    from dlo_data.stats import dataset_stats
+
+    acc = dataset_stats(path, recompute=recompute)
+    fields = {}
+    for name, m in acc.fields.items():
+        d = m.to_dict()
+        fields[name] = {k: d[k] for k in ("count", "mean", "std", "std_raw", "zero_variance",
+                                          "min", "max", "quantiles")}
+    return {"path": str(path), "recomputed": recompute, "episodes": acc.episodes,
+            "transitions": acc.transitions, "action_split": acc.split,
+            "grasp_index_hist": acc.grasp_index_hist.tolist(), "fields": fields}
+
+
+def format_report(rep: dict[str, Any]) -> str:
+    lines = [f"dataset {rep['path']}: {rep['episodes']:,} episodes, {rep['transitions']:,} "
+             f"transitions" + (" (recomputed from shards)" if rep["recomputed"] else ""),
+             "action split  " + "  ".join(f"{k} {v:,}" for k, v in rep["action_split"].items()),
+             ""]
+    qs = ("q01", "q50", "q99")
+    head = f"{'field':16s}{'dim':>4s}{'unit':>5s}{'mean':>10s}{'std':>10s}{'min':>10s}{'max':>10s}"
+    lines.append(head + "".join(f"{q:>10s}" for q in qs) + "  note")
+    for name, f in rep["fields"].items():
+        scale, unit = _UNIT_SCALE.get(name, (1.0, ""))
+        if not f["count"]:
+            lines.append(f"{name:16s}  (no values)")
+            continue
+        for d, dim in enumerate(_DIM_NAMES.get(name, [str(i) for i in range(len(f["mean"]))])):
+            vals = [f["mean"][d], f["std_raw"][d], f["min"][d], f["max"][d]] + [
+                f["quantiles"].get(q, [float("nan")] * (d + 1))[d] for q in qs]
+            note = "zero variance: std guarded to 1" if f["zero_variance"][d] else ""
+            lines.append(f"{name:16s}{dim:>4s}{unit:>5s}" + "".join(
+                f"{v * scale:10.4f}" for v in vals) + f"  {note}")
+    return "\n".join(lines)
+
+
+def stats(
+    path: Path = typer.Argument(..., help="Dataset folder (holds manifest.json)."),
+    as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+    recompute: bool = typer.Option(False, "--recompute",
+                                   help="Compute from the shards instead of the manifest."),
+) -> None:
+    """Mean, std, min, max and quantiles of states, deltas and displacements."""
+    rep = stats_report(path, recompute=recompute)
+    typer.echo(json.dumps(rep, indent=2) if as_json else format_report(rep))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("stats")(stats)

@@ -1,0 +1,331 @@
+"""The decoded columns of one or several dataset folders, as flat row arrays a loader gathers from.
+
+Parquet shards are zstd-compressed, so they cannot be memory-mapped as numbers. The first open
+decodes them once, streaming shard by shard, into a column cache of `.npy` files (states
+(R, 70, 3) float32, action (R, 2, 4) float32, meta (R, 3) int64 = episode id, step, folder);
+later opens, and every DataLoader worker, memory-map that cache, so workers share the page cache
+instead of each holding a decoded copy, and nothing big is ever pickled. The cache key hashes the
+manifests' shard checksums and episode index, so it follows the data, not the folder name.
+
+`storage="memory"` skips the cache and keeps the decoded arrays in RAM (workers decode again).
+No torch import here: columns are numpy.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from dlo_data.errors import DatasetCorruptError, DloDataError
+from dlo_data.schema import check_readable, current_schema
+from dlo_data.store.layout import MANIFEST
+from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
+from dlo_data.store.reader import Block, Dataset, open_dataset
+
+CACHE_VERSION = "1"
+N_SEG = current_schema().n_segments
+Storage = Literal["mmap", "memory"]
+PathsLike = str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
+
+
+def default_cache_dir() -> Path:
+    """`$DLO_DATA_CACHE`, else `$XDG_CACHE_HOME/dlo-data`, else `~/.cache/dlo-data`."""
+    env = os.environ.get("DLO_DATA_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dlo-data"
+
+
+def as_paths(paths: PathsLike) -> list[Path]:
+    if isinstance(paths, (str, os.PathLike)):
+        return [Path(paths)]
+    out = [Path(p) for p in paths]
+    if not out:
+        raise DloDataError("no dataset folder given")
+    return out
+
+
+@dataclass
+class EpisodeTable:
+    """Every episode of the opened folders, in row order (from the manifests; nothing decoded)."""
+
+    dataset: np.ndarray  # (E,) int64: which folder
+    episode_id: np.ndarray  # (E,) int64
+    start: np.ndarray  # (E,) int64: global row of s_0
+    rows: np.ndarray  # (E,) int64: T + 1
+    source: np.ndarray  # (E,) str
+    rope_id: np.ndarray  # (E,) str
+    recipe_id: np.ndarray  # (E,) str
+
+    def __len__(self) -> int:
+        return len(self.episode_id)
+
+
+def _episode_table(datasets: Sequence[Dataset]) -> tuple[EpisodeTable, int]:
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in EpisodeTable.__dataclass_fields__}
+    offset = 0
+    for d, ds in enumerate(datasets):
+        m = ds.manifest
+        shard_start, acc = {}, offset
+        for s in sorted(m.shards, key=lambda s: s.id):
+            shard_start[s.id] = acc
+            acc += s.rows
+        idx = m.episodes
+        start = np.asarray([shard_start[s] + r for s, r in zip(idx.shard, idx.row)], np.int64)
+        order = np.argsort(start, kind="stable")
+        parts["dataset"].append(np.full(len(idx), d, np.int64))
+        parts["episode_id"].append(np.asarray(idx.id, np.int64)[order])
+        parts["start"].append(start[order])
+        parts["rows"].append(np.asarray(idx.rows, np.int64)[order])
+        for k in ("source", "rope_id", "recipe_id"):
+            parts[k].append(np.asarray(getattr(idx, k), dtype=object)[order].astype(str))
+        offset = acc
+    cols = {k: np.concatenate(v) if v else np.zeros(0, np.int64) for k, v in parts.items()}
+    return EpisodeTable(**cols), offset
+
+
+def _cache_key(datasets: Sequence[Dataset]) -> str:
+    h = hashlib.sha256(f"dlo-data columns v{CACHE_VERSION}".encode())
+    for ds in datasets:
+        m = ds.manifest
+        h.update(m.schema_version.encode())
+        h.update(json.dumps([(s.id, s.rows, s.parquet.sha256) for s in m.shards]).encode())
+        h.update(json.dumps(m.episodes.to_dict(), sort_keys=True).encode())
+    return h.hexdigest()[:32]
+
+
+def _decode_into(
+    datasets: Sequence[Dataset], states: np.ndarray, action: np.ndarray, meta: np.ndarray
+) -> None:
+    """Stream every shard's row groups into the preallocated column arrays."""
+    row = 0
+    for d, ds in enumerate(datasets):
+        for s in sorted(ds.manifest.shards, key=lambda s: s.id):
+            path = ds.shard_path(s.id)
+            version = (open_parquet_shard(path).schema_arrow.metadata or {}).get(
+                b"dlo_data.schema_version", b"?")
+            check_readable(version.decode(), file=str(path))
+            got = 0
+            for table in read_row_groups(path):
+                b = Block.from_table(table, got)
+                n = len(b.step)
+                sl = slice(row + got, row + got + n)
+                states[sl] = b.states
+                action[sl, :, 0] = b.active
+                action[sl, :, 1] = b.index
+                action[sl, :, 2:] = b.delta
+                meta[sl, 0] = b.episode_id
+                meta[sl, 1] = b.step
+                meta[sl, 2] = d
+                got += n
+            if got != s.rows:
+                raise DatasetCorruptError(
+                    f"shard holds {got} rows, the manifest says {s.rows}", file=str(path))
+            row += got
+
+
+def _check_rows(table: EpisodeTable, meta: np.ndarray, roots: Sequence[Path]) -> None:
+    """Every row must sit where the manifests' episode index puts it (id and step 0..T)."""
+    expect_row = np.zeros(len(meta), dtype=bool)
+    rows = table.rows
+    ep_of_row = np.repeat(np.arange(len(table)), rows)
+    covered = np.concatenate([np.arange(s, s + n) for s, n in zip(table.start, rows)]) if len(
+        table) else np.zeros(0, np.int64)
+    expect_row[covered] = True
+    if not expect_row.all() or len(covered) != len(meta):
+        bad = int(np.flatnonzero(~expect_row)[0]) if not expect_row.all() else 0
+        d = int(meta[bad, 2])
+        raise DatasetCorruptError(
+            f"row {bad} belongs to no episode of the manifest's episode index",
+            file=str(roots[d] / MANIFEST))
+    step = covered - np.repeat(table.start, rows)
+    ok = (meta[covered, 0] == table.episode_id[ep_of_row]) & (meta[covered, 1] == step)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        e = ep_of_row[i]
+        raise DatasetCorruptError(
+            "rows do not match the manifest's episode index",
+            file=str(roots[int(table.dataset[e])] / MANIFEST),
+            episode=int(table.episode_id[e]), step=int(step[i]))
+
+
+_FILES = {"states": (np.float32, (N_SEG, 3)), "action": (np.float32, (2, 4)),
+          "meta": (np.int64, (3,))}
+
+
+class ColumnStore:
+    """Decoded columns of one or several dataset folders; picklable without its arrays."""
+
+    def __init__(
+        self,
+        paths: PathsLike,
+        *,
+        storage: Storage = "mmap",
+        cache_dir: str | os.PathLike[str] | None = None,
+    ) -> None:
+        if storage not in ("mmap", "memory"):
+            raise DloDataError(f"storage must be 'mmap' or 'memory', not {storage!r}")
+        self.roots = as_paths(paths)
+        self.storage = storage
+        self.cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        datasets = [open_dataset(r) for r in self.roots]
+        self.manifests_raw = [_raw_manifest(r) for r in self.roots]
+        self.episodes, self.n_rows = _episode_table(datasets)
+        self.key = _cache_key(datasets)
+        self._arrays: dict[str, np.ndarray] | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+    @property
+    def cache_path(self) -> Path:
+        return self.cache_root / self.key
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """states (R, 70, 3), action (R, 2, 4), meta (R, 3); opened lazily, once per process."""
+        if self._arrays is None:
+            self._arrays = self._open()
+        return self._arrays
+
+    def _open(self) -> dict[str, np.ndarray]:
+        if self.storage == "memory":
+            out = {k: np.empty((self.n_rows, *shp), dt) for k, (dt, shp) in _FILES.items()}
+            self._fill(out)
+            return out
+        if not (self.cache_path / "complete").exists():
+            self._build_cache()
+        out = {}
+        for k in _FILES:
+            p = self.cache_path / f"{k}.npy"
+            try:
+                # copy-on-write mapping: writable for torch.from_numpy, never writes the file
+                out[k] = np.load(p, mmap_mode="c")
+            except (OSError, ValueError) as exc:
+                raise DatasetCorruptError(f"unreadable column cache ({exc}); delete it",
+                                          file=str(p)) from exc
+            if out[k].shape[0] != self.n_rows:
+                raise DatasetCorruptError("column cache has the wrong row count; delete it",
+                                          file=str(p))
+        return out
+
+    def _fill(self, out: dict[str, np.ndarray]) -> None:
+        datasets = [open_dataset(r) for r in self.roots]
+        _decode_into(datasets, out["states"], out["action"], out["meta"])
+        _check_rows(self.episodes, out["meta"], self.roots)
+
+    def _build_cache(self) -> None:
+        """Decode into a temporary folder, then rename it into place (safe against races)."""
+        self.cache_root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.key}-", dir=self.cache_root))
+        try:
+            out = {
+                k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt,
+                                             shape=(self.n_rows, *shp))
+                for k, (dt, shp) in _FILES.items()
+            }
+            self._fill(out)
+            for a in out.values():
+                a.flush()
+            del out
+            info = {"roots": [str(r) for r in self.roots], "rows": self.n_rows,
+                    "version": CACHE_VERSION}
+            (tmp / "info.json").write_text(json.dumps(info))
+            (tmp / "complete").write_text("")
+            try:
+                os.replace(tmp, self.cache_path)
+            except OSError:
+                if not (self.cache_path / "complete").exists():
+                    raise
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_arrays"] = None  # workers reopen (memory-map) instead of unpickling arrays
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+    # -- selection --------------------------------------------------------------------------
+    def select(
+        self,
+        *,
+        source: str | Sequence[str] | None = None,
+        rope: str | Sequence[str] | None = None,
+        recipe: str | Sequence[str] | None = None,
+        episodes: Sequence[int] | Mapping[int, Sequence[int]] | None = None,
+        split: str | None = None,
+        splits: Mapping[str, Sequence[int]] | None = None,
+    ) -> np.ndarray:
+        """Positions (into `self.episodes`) of the episodes every given filter keeps."""
+        t = self.episodes
+        keep = np.ones(len(t), dtype=bool)
+        for values, col in ((source, t.source), (rope, t.rope_id), (recipe, t.recipe_id)):
+            if values is not None:
+                keep &= np.isin(col, [values] if isinstance(values, str) else list(values))
+        if episodes is not None:
+            keep &= _id_mask(t, episodes)
+        if split is not None:
+            keep &= _split_mask(t, split, splits, self.roots, self.manifests_raw)
+        elif splits is not None:
+            raise DloDataError("splits given without a split name to pick")
+        return np.flatnonzero(keep)
+
+
+def _id_mask(t: EpisodeTable, episodes: Sequence[int] | Mapping[int, Sequence[int]]) -> np.ndarray:
+    """A plain id list applies to every folder; a mapping {folder index: ids} to each folder."""
+    if isinstance(episodes, Mapping):
+        keep = np.zeros(len(t), dtype=bool)
+        for d, ids in episodes.items():
+            keep |= (t.dataset == int(d)) & np.isin(t.episode_id, np.asarray(list(ids), np.int64))
+        return keep
+    return np.isin(t.episode_id, np.asarray(list(episodes), np.int64))
+
+
+def _raw_manifest(root: Path) -> dict[str, Any]:
+    try:
+        return json.loads((root / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _split_ids(block: Any, split: str) -> list[int] | None:
+    if not isinstance(block, Mapping) or split not in block:
+        return None
+    v = block[split]
+    if isinstance(v, Mapping):
+        v = v.get("episodes", v.get("episode_ids"))
+    return [int(x) for x in v] if v is not None else None
+
+
+def _split_mask(
+    t: EpisodeTable,
+    split: str,
+    splits: Mapping[str, Sequence[int]] | None,
+    roots: Sequence[Path],
+    manifests: Sequence[Mapping[str, Any]],
+) -> np.ndarray:
+    """An explicit {split: ids} mapping wins; else each folder's manifest `splits` block."""
+    if splits is not None:
+        if split not in splits:
+            raise DloDataError(f"split {split!r} not among the given splits {sorted(splits)}")
+        return np.isin(t.episode_id, np.asarray(list(splits[split]), np.int64))
+    keep = np.zeros(len(t), dtype=bool)
+    for d, (root, m) in enumerate(zip(roots, manifests)):
+        ids = _split_ids(m.get("splits"), split)
+        if ids is None:
+            raise DloDataError(
+                f"no split {split!r} in the manifest's 'splits' block; pass splits={{...}}",
+                file=str(root / MANIFEST))
+        keep |= (t.dataset == d) & np.isin(t.episode_id, np.asarray(ids, np.int64))
+    return keep

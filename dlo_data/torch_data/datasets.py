@@ -1,0 +1,325 @@
+"""Map-style PyTorch datasets over dlo-data folders: transitions, k-step windows, whole episodes.
+
+Every dataset is an index (positions -> first row) over the flat columns of `ColumnStore`.
+`ds[i]` returns one item; `ds[positions]` (a 1-D int array, list or tensor) returns a whole batch,
+gathered with one `index_select` per column from strided views of the state buffer: the
+(s_t, s_t+1) pair or the k+1 states of a window are contiguous rows, so a batch is one gather of
+B blocks, not B * (k+1) lookups. Use `make_loader` (collate.py) to get a DataLoader on that path.
+
+Item keys (batched: a leading B), N = 70, dtypes float32 unless said:
+  TransitionDataset: state (N, 3), next_state (N, 3) [views of one (2, N, 3) buffer],
+    action (2, 4) raw command per hand (active, index, dx, dy), active (2,) bool,
+    index (2,) int64, delta (2, 2), episode_id () int64, step () int64 (t), dataset () int64.
+  WindowDataset(k): states (k+1, N, 3), action (k, 2, 4), active (k, 2), index (k, 2),
+    delta (k, 2, 2), mask (k,) bool (transition valid; all True unless pad), episode_id, step
+    (of the first state), dataset.
+  EpisodeDataset: as WindowDataset with k = T of the episode (a batch pads to its longest
+    episode; padded states repeat the last state, padded actions are 0) plus length () int64.
+  Optional `features`: "target" (.., 2, 3), "phi" (.., N, 12), "displacement" (.., N, 3) =
+    s_t+1 - s_t; per transition, see features.py.
+With a `normalizer`, states, target (re-zeroed for idle hands), delta and displacement are
+normalised; `action` stays raw; phi is built from the normalised target.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, get_worker_info
+
+from dlo_data.errors import DloDataError
+from dlo_data.stats import Normalizer, merged_stats
+from dlo_data.torch_data import features as F
+from dlo_data.torch_data.columns import ColumnStore, PathsLike, Storage
+
+FEATURES = ("target", "phi", "displacement")
+Batch = dict[str, torch.Tensor]
+
+
+@dataclass
+class TorchColumns:
+    """The column arrays as torch tensors on one device (CPU views of the memory map, or GPU)."""
+
+    states: torch.Tensor  # (R, N, 3) float32
+    action: torch.Tensor  # (R, 2, 4) float32
+    meta: torch.Tensor  # (R, 3) int64
+
+    @classmethod
+    def from_numpy(cls, arrays: Mapping[str, np.ndarray]) -> TorchColumns:
+        return cls(*(torch.from_numpy(arrays[k]) for k in ("states", "action", "meta")))
+
+    def to(self, device: torch.device | str) -> TorchColumns:
+        return TorchColumns(self.states.to(device), self.action.to(device), self.meta.to(device))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.states, self.action, self.meta))
+
+    def windows(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Strided views: states (R-k, k+1, N, 3) and actions (R-k+1, k, 2, 4), no copy."""
+        r, n, _ = self.states.shape
+        s = self.states.as_strided((max(r - k, 0), k + 1, n, 3), (n * 3, n * 3, 3, 1))
+        a = self.action.as_strided((max(r - k + 1, 0), k, 2, 4), (8, 8, 4, 1))
+        return s, a
+
+
+def _empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Output buffer; inside a DataLoader worker it lives in shared memory (saves one copy)."""
+    if device.type == "cpu" and get_worker_info() is not None:
+        numel = int(np.prod(shape))
+        storage = torch.empty(0, dtype=dtype).untyped_storage()._new_shared(
+            numel * torch.empty(0, dtype=dtype).element_size())
+        return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+    return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _take(src: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    out = _empty((rows.shape[0], *src.shape[1:]), src.dtype, src.device)
+    return torch.index_select(src, 0, rows, out=out)
+
+
+def _resolve_normalizer(
+    normalizer: Normalizer | bool | None, store: ColumnStore
+) -> Normalizer | None:
+    if normalizer is None or normalizer is False:
+        return None
+    if normalizer is True:
+        return Normalizer.from_stats(merged_stats(store.roots))
+    if isinstance(normalizer, Normalizer):
+        return normalizer
+    raise DloDataError(f"normalizer must be a Normalizer or a bool, not {type(normalizer)!r}")
+
+
+class _ColumnDataset(Dataset[Batch]):
+    """Shared machinery: filters, lazy columns, batch/item dispatch, features, normalisation."""
+
+    def __init__(
+        self,
+        paths: PathsLike,
+        *,
+        source: str | Sequence[str] | None = None,
+        rope: str | Sequence[str] | None = None,
+        recipe: str | Sequence[str] | None = None,
+        split: str | None = None,
+        splits: Mapping[str, Sequence[int]] | None = None,
+        episodes: Sequence[int] | Mapping[int, Sequence[int]] | None = None,
+        features: Sequence[str] = (),
+        normalizer: Normalizer | bool | None = None,
+        storage: Storage = "mmap",
+        cache_dir: str | os.PathLike[str] | None = None,
+        target_z: float | None = None,
+        tau: float = F.TAU,
+    ) -> None:
+        unknown = set(features) - set(FEATURES)
+        if unknown:
+            raise DloDataError(f"unknown features {sorted(unknown)}; choose from {FEATURES}")
+        self.store = ColumnStore(paths, storage=storage, cache_dir=cache_dir)
+        self.episode_positions = self.store.select(
+            source=source, rope=rope, recipe=recipe, episodes=episodes, split=split, splits=splits)
+        self.features = tuple(features)
+        self.normalizer = _resolve_normalizer(normalizer, self.store)
+        self.target_z, self.tau = target_z, tau
+        t = self.store.episodes
+        sel = self.episode_positions
+        self._tables = self._build_tables(t.start[sel], t.rows[sel] - 1)
+        self._cols: TorchColumns | None = None
+        self._tables_t: dict[str, torch.Tensor] | None = None
+
+    # -- subclass hooks ---------------------------------------------------------------------
+    def _build_tables(self, start: np.ndarray, n_trans: np.ndarray) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def gather(self, pos: torch.Tensor, cols: TorchColumns, tables: dict[str, torch.Tensor]
+               ) -> Batch:
+        raise NotImplementedError
+
+    # -- columns ----------------------------------------------------------------------------
+    def columns(self) -> TorchColumns:
+        """CPU tensors over the column arrays (memory-mapped); opened once per process."""
+        if self._cols is None:
+            self._cols = TorchColumns.from_numpy(self.store.arrays())
+        return self._cols
+
+    def tables(self) -> dict[str, torch.Tensor]:
+        if self._tables_t is None:
+            self._tables_t = {k: torch.from_numpy(v) for k, v in self._tables.items()}
+        return self._tables_t
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_positions)
+
+    def __len__(self) -> int:
+        return len(self._tables["start"])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_cols"] = None  # reopened lazily in the worker: nothing big is pickled
+        state["_tables_t"] = None
+        return state
+
+    def __getitem__(self, key: Any) -> Batch:
+        if isinstance(key, (int, np.integer)) or (isinstance(key, torch.Tensor) and key.ndim == 0):
+            i = int(key)
+            n = len(self)
+            if not -n <= i < n:
+                raise IndexError(f"index {i} out of range for {type(self).__name__} of {n}")
+            batch = self.batch(torch.tensor([i % n]))
+            return {k: v[0] for k, v in batch.items()}
+        return self.batch(key)
+
+    def batch(self, positions: Any) -> Batch:
+        """A whole batch for positions (1-D ints): one gather per column."""
+        if isinstance(positions, slice):
+            positions = range(*positions.indices(len(self)))
+        pos = torch.as_tensor(np.asarray(positions, dtype=np.int64)) if not isinstance(
+            positions, torch.Tensor) else positions.long()
+        if pos.ndim != 1:
+            raise IndexError("batch positions must be 1-D")
+        if pos.numel() and (int(pos.min()) < 0 or int(pos.max()) >= len(self)):
+            raise IndexError(f"positions outside 0..{len(self) - 1}")
+        return self.gather(pos, self.columns(), self.tables())
+
+    # -- shared post-processing -------------------------------------------------------------
+    def _finish(self, states: torch.Tensor, action: torch.Tensor, first: torch.Tensor,
+                pair: bool) -> Batch:
+        """Derive keys, features and normalisation from gathered states (.., S, N, 3) and actions.
+
+        `pair` means a transition batch (states (B, 2, N, 3), action (B, 2, 4)); otherwise
+        sequences (states (B, k+1, N, 3), action (B, k, 2, 4)).
+        """
+        active = action[..., 0] > 0.5
+        index = action[..., 1].long()
+        delta = action[..., 2:]
+        s_t = states[:, 0] if pair else states[:, :-1]
+        out: Batch = {}
+        if "displacement" in self.features:
+            out["displacement"] = states[:, 1] - states[:, 0] if pair else torch.diff(states, dim=1)
+        target = None
+        if "target" in self.features or "phi" in self.features:
+            target = F.grasp_targets(s_t, index, delta, active, z=self.target_z)
+        nz = self.normalizer
+        if nz is not None:
+            mean, std = nz._params("state", states)
+            states.sub_(mean).div_(std)  # our own fresh buffer: normalise in place
+            if target is not None:
+                target = nz.apply("state", target) * active[..., None]
+            if "displacement" in out:
+                out["displacement"] = nz.apply("displacement", out["displacement"])
+            delta = nz.apply("delta", delta) * active[..., None]
+        if pair:
+            out["state"], out["next_state"] = states[:, 0], states[:, 1]
+        else:
+            out["states"] = states
+        out.update(action=action, active=active, index=index, delta=delta)
+        if "target" in self.features:
+            out["target"] = target
+        if "phi" in self.features:
+            out["phi"] = F.phi(target, index, active, n_segments=states.shape[-2], tau=self.tau)
+        out["episode_id"], out["step"], out["dataset"] = first[:, 0], first[:, 1], first[:, 2]
+        return out
+
+
+def _starts(start: np.ndarray, counts: np.ndarray, stride: int = 1) -> np.ndarray:
+    """For each episode e, start[e] + stride * (0..counts[e]-1), concatenated (vectorised)."""
+    counts = np.maximum(counts, 0)
+    total = int(counts.sum())
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    return np.repeat(start, counts) + stride * (np.arange(total, dtype=np.int64) - first)
+
+
+def _gather_padded(cols: TorchColumns, rows: torch.Tensor, lengths: torch.Tensor, k: int
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """k-transition sequences from rows with `lengths` <= k valid transitions each.
+
+    States past the end repeat the last valid state; actions past the end are 0.
+    """
+    b = rows.shape[0]
+    dev = rows.device
+    t = torch.arange(k + 1, device=dev)
+    srows = rows[:, None] + torch.minimum(t[None, :], lengths[:, None])
+    states = _take(cols.states, srows.reshape(-1)).view(b, k + 1, *cols.states.shape[1:])
+    mask = t[None, :k] < lengths[:, None]
+    arows = rows[:, None] + torch.minimum(t[None, :k], (lengths[:, None] - 1).clamp(min=0))
+    action = _take(cols.action, arows.reshape(-1)).view(b, k, 2, 4)
+    action.mul_(mask[..., None, None].to(action.dtype))
+    return states, action, mask
+
+
+class TransitionDataset(_ColumnDataset):
+    """(s_t, u_t, s_t+1) of every transition of the selected episodes."""
+
+    def _build_tables(self, start: np.ndarray, n_trans: np.ndarray) -> dict[str, np.ndarray]:
+        return {"start": _starts(start, n_trans)}
+
+    def gather(self, pos: torch.Tensor, cols: TorchColumns, tables: dict[str, torch.Tensor]
+               ) -> Batch:
+        rows = tables["start"].index_select(0, pos.to(tables["start"].device))
+        pairs, _ = cols.windows(1)
+        states = _take(pairs, rows)  # (B, 2, N, 3): s_t and s_t+1 are adjacent rows
+        action = _take(cols.action, rows)
+        first = _take(cols.meta, rows)
+        return self._finish(states, action, first, pair=True)
+
+
+class WindowDataset(_ColumnDataset):
+    """Every run of k consecutive transitions inside one episode (never across a boundary).
+
+    `stride` spaces the window starts; `pad=True` also yields one window for each episode
+    shorter than k, padded, with `mask` marking the valid transitions.
+    """
+
+    def __init__(self, paths: PathsLike, k: int, *, pad: bool = False, stride: int = 1,
+                 **kwargs: Any) -> None:
+        if k < 1 or stride < 1:
+            raise DloDataError(f"window length k and stride must be >= 1 (k={k}, stride={stride})")
+        self.k, self.pad, self.stride = int(k), bool(pad), int(stride)
+        super().__init__(paths, **kwargs)
+
+    def _build_tables(self, start: np.ndarray, n_trans: np.ndarray) -> dict[str, np.ndarray]:
+        k = self.k
+        full = np.where(n_trans >= k, (n_trans - k) // self.stride + 1, 0)
+        short = (n_trans < k) & self.pad
+        counts = full + short
+        starts = _starts(start, counts, self.stride)
+        lengths = np.repeat(np.where(n_trans >= k, k, n_trans), counts).astype(np.int64)
+        return {"start": starts, "length": lengths}
+
+    def gather(self, pos: torch.Tensor, cols: TorchColumns, tables: dict[str, torch.Tensor]
+               ) -> Batch:
+        pos = pos.to(tables["start"].device)
+        rows = tables["start"].index_select(0, pos)
+        k = self.k
+        if self.pad and bool((tables["length"].index_select(0, pos) < k).any()):
+            lengths = tables["length"].index_select(0, pos)
+            states, action, mask = _gather_padded(cols, rows, lengths, k)
+        else:
+            s_win, a_win = cols.windows(k)
+            states, action = _take(s_win, rows), _take(a_win, rows)
+            mask = torch.ones((rows.shape[0], k), dtype=torch.bool, device=rows.device)
+        out = self._finish(states, action, _take(cols.meta, rows), pair=False)
+        out["mask"] = mask
+        return out
+
+
+class EpisodeDataset(_ColumnDataset):
+    """Whole episodes; a batch is padded to its longest episode (see `mask`, `length`)."""
+
+    def _build_tables(self, start: np.ndarray, n_trans: np.ndarray) -> dict[str, np.ndarray]:
+        return {"start": start.astype(np.int64), "length": n_trans.astype(np.int64)}
+
+    def gather(self, pos: torch.Tensor, cols: TorchColumns, tables: dict[str, torch.Tensor]
+               ) -> Batch:
+        pos = pos.to(tables["start"].device)
+        rows = tables["start"].index_select(0, pos)
+        lengths = tables["length"].index_select(0, pos)
+        k = int(lengths.max()) if lengths.numel() else 0
+        states, action, mask = _gather_padded(cols, rows, lengths, k)
+        out = self._finish(states, action, _take(cols.meta, rows), pair=False)
+        out["mask"], out["length"] = mask, lengths.clone()
+        return out

@@ -1,0 +1,84 @@
+"""Action encodings the field uses, computed per batch in torch (any leading dims, any device).
+
+- `command_vector`: the paper's raw command, per hand (active, index, dx, dy) -> (..., 2, 4).
+- `grasp_targets`: the commanded target position of each hand's grasped segment,
+  (x_i + dx, y_i + dy, z) -> (..., 2, 3). z is the grasped segment's own z in s_t by default:
+  the segment is picked from the table and placed back on it, so its resting height (about the
+  rope radius above z = 0) is where the target lies; pass `z=0.0` for the table plane instead.
+  An idle hand's target is (0, 0, 0), never a far-away sentinel.
+- `phi`: the per-segment block of Eq. 6, for each hand A: target (3), signed index distance
+  (i - i^A)/N, proximity exp(-|i - i^A|/tau), activity a^A; the whole block is zero when the
+  hand is idle. Layout (..., N, 12) = [left 6 | right 6], each [tx, ty, tz, dist, prox, a].
+"""
+
+from __future__ import annotations
+
+import torch
+
+TAU = 5.0
+PHI_PER_HAND = ("target_x", "target_y", "target_z", "index_distance", "proximity", "active")
+PHI_DIM = 2 * len(PHI_PER_HAND)
+
+
+def command_vector(active: torch.Tensor, index: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """(..., 2) bool, (..., 2) int, (..., 2, 2) float -> (..., 2, 4) float32."""
+    return torch.cat([active[..., None].to(delta.dtype), index[..., None].to(delta.dtype), delta],
+                     dim=-1)
+
+
+def grasp_targets(
+    state: torch.Tensor,
+    index: torch.Tensor,
+    delta: torch.Tensor,
+    active: torch.Tensor,
+    *,
+    z: float | None = None,
+) -> torch.Tensor:
+    """state (..., N, 3), index (..., 2), delta (..., 2, 2), active (..., 2) -> (..., 2, 3)."""
+    idx = index.long().clamp(0, state.shape[-2] - 1)
+    grasped = torch.gather(state, -2, idx[..., None].expand(*idx.shape, 3))  # (..., 2, 3)
+    xy = grasped[..., :2] + delta
+    zz = grasped[..., 2:] if z is None else torch.full_like(grasped[..., 2:], float(z))
+    target = torch.cat([xy, zz], dim=-1)
+    return target * active[..., None].to(target.dtype)
+
+
+def phi(
+    target: torch.Tensor,
+    index: torch.Tensor,
+    active: torch.Tensor,
+    *,
+    n_segments: int = 70,
+    tau: float = TAU,
+) -> torch.Tensor:
+    """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised."""
+    dtype = target.dtype
+    seg = torch.arange(n_segments, device=target.device, dtype=dtype)
+    d = seg[:, None] - index.to(dtype)[..., None, :]  # (..., N, 2)
+    a = active.to(dtype)[..., None, :]  # (..., 1, 2)
+    lead = d.shape
+    block = torch.cat(
+        [
+            target[..., None, :, :].expand(*lead, 3),
+            (d / n_segments)[..., None],
+            torch.exp(-d.abs() / tau)[..., None],
+            a.expand(lead)[..., None],
+        ],
+        dim=-1,
+    )  # (..., N, 2, 6)
+    block = block * a[..., None]
+    return block.reshape(*lead[:-1], PHI_DIM)
+
+
+def phi_from_state(
+    state: torch.Tensor,
+    index: torch.Tensor,
+    delta: torch.Tensor,
+    active: torch.Tensor,
+    *,
+    tau: float = TAU,
+    z: float | None = None,
+) -> torch.Tensor:
+    """phi straight from (s_t, u_t): targets from the grasped segments, then Eq. 6."""
+    target = grasp_targets(state, index, delta, active, z=z)
+    return phi(target, index, active, n_segments=state.shape[-2], tau=tau)

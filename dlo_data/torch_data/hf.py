@@ -1,0 +1,104 @@
+"""Hugging Face `datasets` view of the shards: one row per step, same columns as the schema.
+
+States keep the stored flat layout, `List(float32, length=210)`: DESIGN.md measured it 20x faster
+through `with_format("torch")` than HF's `Array2D` (0.048 s vs 0.97 s per 4,096 rows); reshape
+to (70, 3) after loading (`hf_transition_batch` shows how). `datasets` is an optional extra and
+is imported only here.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from dlo_data.errors import MissingDependencyError
+from dlo_data.schema import current_schema
+from dlo_data.store.reader import open_dataset
+
+
+def _datasets() -> Any:
+    try:
+        import datasets
+    except ImportError as exc:  # pragma: no cover - exercised only without the extra
+        raise MissingDependencyError("Hugging Face support needs the 'hf' extra "
+                                     "(pip install 'dlo-data[hf]')") from exc
+    return datasets
+
+
+def parquet_files(path: str | os.PathLike[str]) -> list[str]:
+    """The committed Parquet shards of a dataset folder, in shard order (manifest, not glob)."""
+    ds = open_dataset(path)
+    return [str(ds.shard_path(s.id)) for s in sorted(ds.manifest.shards, key=lambda s: s.id)]
+
+
+def hf_features() -> Any:
+    """`datasets.Features` matching schemas/transition-v1.json (fixed-length lists, no Array2D)."""
+    d = _datasets()
+    kinds = {"int64": "int64", "int32": "int32", "int16": "int16", "float32": "float32",
+             "float64": "float64", "bool": "bool", "string": "string"}
+    feats = {}
+    for f in current_schema().fields:
+        v = d.Value(kinds[f.type])
+        feats[f.name] = d.List(v, length=f.size) if f.shape else v
+    return d.Features(feats)
+
+
+def load_hf_dataset(
+    path: str | os.PathLike[str],
+    *,
+    cache_dir: str | os.PathLike[str] | None = None,
+    columns: list[str] | None = None,
+) -> Any:
+    """`datasets.load_dataset("parquet", ...)` over the shards with our `Features`."""
+    d = _datasets()
+    feats = hf_features()
+    if columns is not None:
+        feats = d.Features({k: feats[k] for k in columns})
+    return d.load_dataset(
+        "parquet", data_files=parquet_files(path), split="train", features=feats,
+        cache_dir=str(cache_dir) if cache_dir is not None else None, columns=columns,
+    )
+
+
+def hf_transition_rows(path: str | os.PathLike[str]) -> Any:
+    """Row numbers (of the HF dataset) of every s_t that starts a transition, in row order."""
+    import numpy as np
+
+    ds = open_dataset(path)
+    m = ds.manifest
+    starts, acc = {}, 0
+    for s in sorted(m.shards, key=lambda s: s.id):
+        starts[s.id] = acc
+        acc += s.rows
+    first = np.asarray([starts[s] + r for s, r in zip(m.episodes.shard, m.episodes.row)])
+    n = np.asarray(m.episodes.rows) - 1
+    order = np.argsort(first)
+    first, n = first[order], n[order]
+    return np.concatenate([np.arange(f, f + k) for f, k in zip(first, n)]) if len(n) else (
+        np.zeros(0, np.int64))
+
+
+def hf_transition_batch(hf_torch: Any, rows: Any) -> dict[str, Any]:
+    """(s_t, u_t, s_t+1) for HF rows `rows` from a `with_format("torch")` dataset: 2 reads."""
+    import numpy as np
+    import torch
+
+    rows = np.asarray(rows, dtype=np.int64)
+    cols = ["episode_id", "step", "state"] + [
+        f"{h}_{c}" for h in ("left", "right") for c in ("active", "index", "delta")]
+    cur = hf_torch.select_columns(cols)[rows.tolist()]
+    nxt = hf_torch.select_columns(["state"])[(rows + 1).tolist()]
+    n = current_schema().n_segments
+    return {
+        "state": cur["state"].reshape(-1, n, 3),
+        "next_state": nxt["state"].reshape(-1, n, 3),
+        "active": torch.stack([cur["left_active"], cur["right_active"]], 1),
+        "index": torch.stack([cur["left_index"], cur["right_index"]], 1).long(),
+        "delta": torch.stack([cur["left_delta"], cur["right_delta"]], 1),
+        "episode_id": cur["episode_id"],
+        "step": cur["step"].long(),
+    }
+
+
+__all__ = ["hf_features", "hf_transition_batch", "hf_transition_rows", "load_hf_dataset",
+           "parquet_files"]
