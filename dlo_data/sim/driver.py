@@ -17,7 +17,7 @@ import numpy as np
 from dlo_data.checks import check_record
 from dlo_data.errors import DloDataError
 from dlo_data.records import EpisodeRecord
-from dlo_data.sim.batch import DONE, FAILED, IDLE, BatchRunner, fault_text
+from dlo_data.sim.batch import DONE, FAILED, BatchRunner, fault_text
 from dlo_data.sim.episodes import episode_load, plan_episode, sub_seed, to_record
 from dlo_data.sim.recipe import Recipe
 
@@ -47,24 +47,36 @@ def run_episodes(
     poll_frames: int = 10,
     on_event: EventSink | None = None,
     on_frames: Callable[[int], None] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> Iterator[EpisodeRecord]:
-    """Yield finished, rule-abiding episode records while keeping all worlds busy."""
-    todo: deque[tuple[int, int]] = deque((int(e), 0) for e in episodes)
+    """Yield finished, rule-abiding episode records while keeping all worlds busy.
+
+    `stop()` is asked after every poll; when it says True the loop ends, leaving unfinished
+    episodes unrecorded (a resumed run redoes them from their seeds).
+    """
+    fresh = iter(episodes)
+    retries: deque[tuple[int, int]] = deque()
     slots: dict[int, _Slot] = {}
     free = list(range(runner.n_worlds))
     rules = recipe.rules()
 
     def fill() -> None:
         worlds, loads = [], []
-        while free and todo:
-            e, attempt = todo.popleft()
+        while free:
+            if retries:
+                e, attempt = retries.popleft()
+            else:
+                nxt = next(fresh, None)
+                if nxt is None:
+                    break
+                e, attempt = int(nxt), 0
             nodes, actions = plan_episode(recipe, seed, e, attempt)
             w = free.pop(0)
             slots[w] = _Slot(e, attempt, actions)
             worlds.append(w)
             loads.append(episode_load(recipe, nodes, actions))
         runner.load(worlds, loads)
-        if free and not todo:
+        if free:
             runner.park(free)
 
     def retry(w: int, reason: str) -> None:
@@ -80,11 +92,13 @@ def run_episodes(
             on_event("regenerated", {"episode": s.episode, "attempt": nxt,
                                      "sub_seed": sub_seed(seed, s.episode, nxt),
                                      "reason": reason})
-        todo.appendleft((s.episode, nxt))
+        retries.append((s.episode, nxt))
         free.append(w)
 
     fill()
     while slots:
+        if stop is not None and stop():
+            break
         runner.run_frames(poll_frames)
         if on_frames:
             on_frames(poll_frames)
@@ -110,4 +124,3 @@ def run_episodes(
             free.append(w)
             yield rec
         fill()
-    runner.park([w for w in range(runner.n_worlds) if phase[w] != IDLE])

@@ -58,7 +58,7 @@ def plan_episode(
 
 def episode_load(recipe: Recipe, nodes: np.ndarray, actions: EpisodeActions) -> EpisodeLoad:
     return EpisodeLoad(
-        poses=rope_poses(nodes, recipe.rope.radius),
+        poses=rope_poses(nodes),
         active=actions.active,
         index=actions.index,
         delta=actions.delta,

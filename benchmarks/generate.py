@@ -1,0 +1,135 @@
+"""Throughput of `dlo-data generate`: transitions/s against the number of worlds W.
+
+Prints, per W: model build time, kernel compile + graph capture time, substeps per transition,
+frame rate, transitions/s (measured over the steady part of the run, and estimated from the frame
+rate when too few transitions finish in the time budget, as on CPU), and GPU memory in use.
+The goal (issue 3) is the full forwarddlo recipe (2,419,200 transitions) in <= 30 min on one
+H100, i.e. >= 1,350 transitions/s.
+
+    python benchmarks/generate.py --device cpu                # W = 1, 8, 64, ~1 min each
+    python benchmarks/generate.py --device cuda:0             # W = 64, 512, 2048, 8192
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
+
+GOAL = 1350.0
+
+
+def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint: float | None):
+    import numpy as np
+    import warp as wp
+
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import run_episodes
+
+    t0 = time.perf_counter()
+    runner = BatchRunner(recipe, worlds, device)
+    setup = time.perf_counter() - t0
+    dev = wp.get_device(device)
+    mem = (dev.total_memory - dev.free_memory) / 2**30 if dev.is_cuda else float("nan")
+    T = recipe.transitions
+    records: list = []
+    samples: list[tuple[float, int, int]] = []  # (time, completed transitions, frames)
+    start = time.perf_counter()
+
+    def on_frames(_n: int) -> None:
+        wp.synchronize_device(dev)
+        done = T * len(records) + int(runner.steps().sum())
+        samples.append((time.perf_counter() - start, done, runner.timing.frames))
+
+    def stop() -> bool:
+        return time.perf_counter() - start > seconds
+
+    for rec in run_episodes(recipe, 0, itertools.count(), runner, poll_frames=poll,
+                            on_frames=on_frames, stop=stop):
+        records.append(rec)
+    wall = time.perf_counter() - start
+    settle = [float(s) for r in records for s in r.diagnostics["settle_time"]]
+    sf = runner.settle_frames.numpy()
+    steps = runner.steps()
+    for w in range(worlds):  # transitions finished by episodes still running
+        settle += [float(x) * recipe.solver.frame_dt for x in sf[w, : steps[w]]]
+    fpt = recipe.manip_frames + (np.mean(settle) / recipe.solver.frame_dt if settle else np.nan)
+    if not np.isfinite(fpt) and fpt_hint:
+        fpt = fpt_hint
+    fps = runner.timing.frames / wall
+    est = worlds * fps / fpt if np.isfinite(fpt) else float("nan")
+    measured = float("nan")
+    n_done = samples[-1][1] if samples else 0
+    if len(samples) > 2 and n_done >= 2 * worlds:
+        # steady state: from the first time every world has finished one transition
+        i0 = next((i for i, s in enumerate(samples) if s[1] >= worlds), 0)
+        (ta, ca, _), (tb, cb, _) = samples[i0], samples[-1]
+        if tb > ta:
+            measured = (cb - ca) / (tb - ta)
+    return {
+        "W": worlds,
+        "build_s": runner.world.build_seconds,
+        "compile_s": runner.timing.compile_seconds + runner.timing.capture_seconds,
+        "setup_s": setup,
+        "substeps_per_tr": fpt * recipe.solver.substeps,
+        "frames_per_s": fps,
+        "ms_per_substep": 1000.0 / (fps * recipe.solver.substeps),
+        "tr_done": n_done,
+        "tr_per_s": measured,
+        "tr_per_s_est": est,
+        "gpu_mem_gib": mem,
+        "graph": runner.graph is not None,
+        "fpt": fpt,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--worlds", type=int, nargs="*")
+    ap.add_argument("--seconds", type=float, default=None, help="wall budget per W")
+    ap.add_argument("--recipe", default="forwarddlo")
+    ap.add_argument("--poll", type=int, default=None, help="frames between host polls")
+    a = ap.parse_args()
+    import warp as wp
+
+    wp.config.quiet = True
+    from dlo_data.sim.recipe import load_recipe
+
+    cuda = a.device.startswith("cuda")
+    worlds = a.worlds or ([64, 512, 2048, 8192] if cuda else [1, 8, 64])
+    seconds = a.seconds or (60.0 if cuda else 45.0)
+    poll = a.poll or (20 if cuda else 1)
+    recipe = load_recipe(a.recipe)
+    print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
+          f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "
+          f"frames; device {a.device}; {seconds:g} s per W", flush=True)
+    rows, hint = [], None
+    for w in worlds:
+        r = bench(recipe, w, a.device, seconds, poll, hint)
+        if r["fpt"] == r["fpt"]:
+            hint = r["fpt"]
+        rows.append(r)
+        print(f"  W={w}: {r}", flush=True)
+    head = (f"{'W':>6} {'build s':>8} {'compile s':>9} {'substeps/tr':>11} {'ms/substep':>10} "
+            f"{'tr done':>8} {'tr/s meas':>9} {'tr/s est':>9} {'GPU GiB':>8}")
+    print("\n" + head)
+    for r in rows:
+        print(f"{r['W']:>6} {r['build_s']:>8.1f} {r['compile_s']:>9.1f} "
+              f"{r['substeps_per_tr']:>11.0f} {r['ms_per_substep']:>10.2f} {r['tr_done']:>8d} "
+              f"{r['tr_per_s']:>9.1f} {r['tr_per_s_est']:>9.1f} {r['gpu_mem_gib']:>8.2f}")
+    best = max((r["tr_per_s"] if r["tr_per_s"] == r["tr_per_s"] else r["tr_per_s_est"])
+               for r in rows)
+    total = recipe.episodes * recipe.transitions
+    print(f"\nbest {best:.1f} transitions/s -> full {recipe.name} ({total:,} transitions) in "
+          f"{total / best / 3600:.2f} h; goal {GOAL:g}/s (30 min)")
+
+
+if __name__ == "__main__":
+    main()

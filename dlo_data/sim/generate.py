@@ -1,0 +1,161 @@
+"""`dlo-data generate` as a library call: recipe + seed -> validated, committed dataset.
+
+Episode ids are 0..N-1. A resumed run asks the writer which episodes are committed and simulates
+only the rest, each from its own seed, so the finished dataset has the same ids and actions as an
+uninterrupted run. SIGINT stops stepping and commits every finished episode; SIGKILL loses at most
+the episodes since the last commit (`commit_interval_s`), never a committed one.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dlo_data.errors import DloDataError, MissingDependencyError
+from dlo_data.sim.recipe import Recipe
+
+STIFFNESS_DECISION = (
+    "Table I stiffness 0.005 read as a bending rigidity EI [N m^2] (Newton <= 1.1 convention), "
+    "i.e. Newton 1.8 add_rod(bend_stiffness = EI / segment_length); the literal per-joint 0.005 "
+    "gives a chain-like rope with 50-80 degree kinks and ~3x the grasp error"
+)
+
+
+@dataclass
+class GenerateSummary:
+    out: Path
+    episodes_total: int
+    episodes_done: int
+    episodes_skipped: int
+    transitions: int
+    regenerated: int
+    seconds: float
+    interrupted: bool
+    device: str
+    worlds: int
+
+
+def default_worlds(device: str, remaining: int) -> int:
+    """Worlds to batch: on CPU few (Warp's CPU backend is one thread), on GPU thousands."""
+    cap = 4096 if device.startswith("cuda") else 8
+    return max(1, min(cap, remaining))
+
+
+def _require_sim() -> None:
+    try:
+        import newton  # noqa: F401
+        import warp  # noqa: F401
+    except ImportError as exc:
+        raise MissingDependencyError(
+            f"generation needs Newton and Warp ({exc.name} is missing); "
+            "install them with: pip install 'dlo-data[sim]'"
+        ) from exc
+
+
+def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
+    return {
+        "kind": "sim",
+        "recipe_name": recipe.name,
+        "recipe_file": recipe.source_path,
+        "recipe": recipe.to_dict(),
+        "seed": int(seed),
+        "episodes": int(episodes),
+        "engine": "newton SolverVBD (rod capsules)",
+        "bend_stiffness_convention": recipe.rope.bend_stiffness_convention,
+        "bend_stiffness_per_joint": recipe.rope.bend_stiffness_per_joint,
+        "stiffness_decision": STIFFNESS_DECISION,
+    }
+
+
+def generate_dataset(
+    recipe: Recipe,
+    out: Path,
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
+    device: str = "cpu",
+    worlds: int | None = None,
+    resume: bool = False,
+    commit_interval_s: float = 60.0,
+    progress: bool = True,
+    poll_frames: int | None = None,
+) -> GenerateSummary:
+    """Simulate the missing episodes of `out` and commit them; returns what was done."""
+    _require_sim()
+    os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
+    import newton
+    import warp as wp
+    from tqdm import tqdm
+
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import run_episodes
+    from dlo_data.store.manifest import load_manifest
+    from dlo_data.store.writer import DatasetWriter
+
+    wp.config.quiet = True
+    out = Path(out)
+    if resume and (out / "manifest.json").exists():
+        old = load_manifest(out).source
+        seed = int(old.get("seed", recipe.seed)) if seed is None else seed
+        episodes = int(old.get("episodes", recipe.episodes)) if episodes is None else episodes
+    seed = recipe.seed if seed is None else int(seed)
+    episodes = recipe.episodes if episodes is None else int(episodes)
+    if episodes < 1:
+        raise DloDataError("--episodes must be >= 1")
+    if device.startswith("cuda") and not wp.is_cuda_available():
+        raise DloDataError(f"device {device!r} requested but Warp sees no CUDA device")
+    t0 = time.perf_counter()
+    with DatasetWriter(
+        out,
+        producer={"command": "generate", "device": device, "worlds": worlds,
+                  "newton": newton.__version__, "warp": wp.config.version},
+        source=source_info(recipe, seed, episodes),
+        rules=recipe.rules(),
+        resume=resume,
+        commit_interval_s=commit_interval_s,
+    ) as writer:
+        done_ids = writer.committed_episode_ids
+        todo = [e for e in range(episodes) if e not in done_ids]
+        n_worlds = worlds or default_worlds(device, len(todo))
+        writer.manifest.producer["worlds"] = n_worlds
+        summary = GenerateSummary(out, episodes, 0, episodes - len(todo), 0, 0, 0.0, False,
+                                  device, n_worlds)
+        if not todo:
+            summary.seconds = time.perf_counter() - t0
+            return summary
+        bar = tqdm(total=len(todo), unit="ep", disable=not progress, dynamic_ncols=True,
+                   desc=f"generate {recipe.name}")
+        bar.set_postfix_str("building worlds / compiling kernels")
+        runner = BatchRunner(recipe, min(n_worlds, len(todo)), device)
+        t_sim = time.perf_counter()
+        counts = {"records": 0}
+
+        def on_event(name: str, detail: dict[str, Any]) -> None:
+            summary.regenerated += 1
+            writer.record_event(name, 1, detail)
+
+        def on_frames(_n: int) -> None:
+            if not progress:
+                return
+            done_tr = counts["records"] * recipe.transitions + int(runner.steps().sum())
+            rate = done_tr / max(time.perf_counter() - t_sim, 1e-9)
+            bar.set_postfix_str(f"{done_tr} transitions, {rate:.2f} tr/s", refresh=False)
+
+        poll = poll_frames or (20 if device.startswith("cuda") else 1)
+        try:
+            for rec in run_episodes(recipe, seed, todo, runner, poll_frames=poll,
+                                    on_event=on_event, on_frames=on_frames):
+                writer.add(rec)
+                counts["records"] += 1
+                summary.episodes_done += 1
+                summary.transitions += rec.n_transitions
+                bar.update(1)
+        except KeyboardInterrupt:
+            summary.interrupted = True
+        finally:
+            bar.close()
+        summary.seconds = time.perf_counter() - t0
+    return summary
