@@ -23,8 +23,8 @@ histograms.
 
 Trainers open the dataset by URL, e.g.
 open_dataset("http://HOST:8642/d/rope/sim/forwarddlo") with DLO_DATA_TOKEN=T
-set. Shards are fetched once into a local cache ($DLO_DATA_CACHE, default
-~/.cache/dlo-data/remote) and each is checked against the manifest's sha256.
+set. Shards are fetched once into a local cache ($DLO_DATA_CACHE/remote,
+default ~/.cache/dlo-data/remote) and each is checked against the manifest's sha256.
 
 Scripts use the JSON API under /api (described at /openapi.json) or fetch the
 files under /d/ID/ with HTTP Range requests.

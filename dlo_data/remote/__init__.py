@@ -49,7 +49,7 @@ def resolve_dataset_path(
 ) -> Path:
     """A local dataset folder for a path or URL; URLs are mirrored (verified) into the cache.
 
-    `cache_dir` defaults to `$DLO_DATA_CACHE` or `~/.cache/dlo-data/remote`; `token` (or
+    `cache_dir` defaults to `$DLO_DATA_CACHE/remote` or `~/.cache/dlo-data/remote`; `token` (or
     `$DLO_DATA_TOKEN`) is sent as a bearer token to http(s) servers; `storage_options` go to
     fsspec (e.g. s3 credentials). Already-verified shards are not downloaded again. Offline,
     a complete earlier mirror is returned with a warning.

@@ -46,9 +46,10 @@ _thread_lock = threading.Lock()
 
 
 def default_cache_dir() -> Path:
-    """`$DLO_DATA_CACHE`, else `~/.cache/dlo-data/remote`."""
+    """`$DLO_DATA_CACHE/remote`, else `~/.cache/dlo-data/remote` (beside the column caches)."""
     env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "dlo-data" / "remote"
+    base = Path(env).expanduser() if env else Path.home() / ".cache" / "dlo-data"
+    return base / "remote"
 
 
 def mirror_name(url: str) -> str:
