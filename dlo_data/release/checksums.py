@@ -12,13 +12,18 @@ from dlo_data.release.layout import CHECKSUMS
 from dlo_data.store.atomic import sha256_file, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
 
+# `upload_large_folder` keeps its resumable upload state here; it is not part of the release.
+UPLOAD_CACHE = ".cache/"
+
 
 def release_files(root: Path) -> list[str]:
     """Every file of the release but the checksum list itself, sorted, as posix paths."""
     out = []
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root).as_posix()
-        if p.is_file() and rel != CHECKSUMS and not p.name.startswith(TMP_PREFIX):
+        if rel.startswith(UPLOAD_CACHE) or p.name.startswith(TMP_PREFIX):
+            continue
+        if p.is_file() and rel != CHECKSUMS:
             out.append(rel)
     return out
 

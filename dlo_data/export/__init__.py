@@ -1,0 +1,1 @@
+"""Exports of dlo-data datasets to other tools' layouts (`dlo-data export --format ...`)."""

@@ -1,0 +1,151 @@
+"""`dlo-data verify REL`: is this release exactly what its card and manifest say it is?
+
+Checks, in order: every file against `checksums.sha256`; the manifest and every dataset rule
+(`dlo-data validate`); the release block (splits disjoint, covering the episode index, their
+files, rows, bytes and episode ids as on disk); the card's YAML metadata against the metadata
+re-derived from the files. Any error makes the command exit non-zero.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dlo_data.errors import DloDataError
+from dlo_data.release import layout as L
+from dlo_data.release.checksums import checksum_problems, read_checksums
+from dlo_data.store.manifest import Manifest, load_manifest
+
+
+@dataclass
+class VerifyReport:
+    path: str
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    checked: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"path": self.path, "ok": self.ok, "errors": self.errors,
+                "warnings": self.warnings, "checked": self.checked}
+
+
+def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport) -> None:
+    import pyarrow.parquet as pq
+
+    err = report.errors.append
+    seen: dict[int, str] = {}
+    on_disk = {p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet")}
+    listed: set[str] = set()
+    for config, by_split in rel["splits"].items():
+        for split, d in by_split.items():
+            where = f"{config}/{split}"
+            pattern = L.data_files_glob(config, split)
+            matched = {f for f in on_disk if fnmatch.fnmatchcase(f, pattern)}
+            if matched != set(d["files"]):
+                err(f"{where}: files matching {pattern} are {sorted(matched)}, the manifest lists "
+                    f"{sorted(d['files'])}")
+            listed |= set(d["files"])
+            rows, nbytes, ids = 0, 0, set()
+            for f in d["files"]:
+                p = root / f
+                if not p.exists():
+                    continue  # reported by the checksum and file rules
+                try:
+                    pf = pq.ParquetFile(p)
+                    t = pf.read(columns=["episode_id", "source"])
+                except Exception as exc:
+                    err(f"{f}: unreadable Parquet ({exc})")
+                    continue
+                rows += pf.metadata.num_rows
+                nbytes += p.stat().st_size
+                ids |= set(t.column("episode_id").to_pylist())
+                sources = set(t.column("source").to_pylist())
+                if sources != {config}:
+                    err(f"{f}: holds source {sorted(sources)}, expected only {config!r}")
+            if rows != d["rows"]:
+                err(f"{where}: {rows} rows in its files, the manifest says {d['rows']}")
+            if nbytes != d["parquet_bytes"]:
+                err(f"{where}: {nbytes} B of Parquet, the manifest says {d['parquet_bytes']} B")
+            if ids != set(d["episode_ids"]) or len(ids) != d["episodes"]:
+                err(f"{where}: episode ids in the files differ from the manifest's split list "
+                    f"({len(ids)} in files, {len(d['episode_ids'])} listed)")
+            for e in d["episode_ids"]:
+                if e in seen:
+                    err(f"episode {e} is in both {seen[e]} and {where}")
+                seen[e] = where
+    stray = sorted(on_disk - listed)
+    if stray:
+        err(f"Parquet files outside every split: {stray}")
+    index = set(m.episodes.id)
+    if set(seen) != index:
+        err(f"splits hold {len(seen)} episodes, the episode index {len(index)}")
+    report.checked["episodes_in_splits"] = len(seen)
+
+
+def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
+    from dlo_data.release.card import card_metadata, parse_card, render_card
+
+    path = root / L.CARD
+    if not path.exists():
+        report.errors.append(f"{L.CARD}: missing (the dataset card)")
+        return
+    text = path.read_text()
+    try:
+        got = parse_card(text, file=str(path))
+    except DloDataError as exc:
+        report.errors.append(str(exc))
+        return
+    want = card_metadata(root, m)
+    for key, value in want.items():
+        if got.get(key) != value:
+            report.errors.append(f"{L.CARD}: YAML `{key}` does not match the files "
+                                 f"(card: {_short(got.get(key))}; files: {_short(value)})")
+    if "robotics" not in (got.get("task_categories") or []):
+        report.errors.append(f"{L.CARD}: task_categories lacks 'robotics'")
+    for fig in L.FIGURES.values():
+        if f"]({fig})" in text and not (root / fig).exists():
+            report.errors.append(f"{L.CARD}: embeds {fig}, which is missing")
+    if text != render_card(root):
+        report.warnings.append(f"{L.CARD}: prose differs from what dlo-data renders for these "
+                               "files (edited by hand?)")
+
+
+def _short(v: Any, n: int = 160) -> str:
+    s = repr(v)
+    return s if len(s) <= n else s[:n] + "..."
+
+
+def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport:
+    from dlo_data.release.build import release_block
+    from dlo_data.validate import validate_dataset
+
+    root = Path(path)
+    report = VerifyReport(str(root))
+    if not root.is_dir():
+        report.errors.append(f"{root}: no such release folder")
+        return report
+    try:
+        report.errors += checksum_problems(root)
+        report.checked["files"] = len(read_checksums(root))
+    except DloDataError as exc:
+        report.errors.append(str(exc))
+    try:
+        m = load_manifest(root)
+        rel = release_block(m, file=str(root / "manifest.json"))
+    except DloDataError as exc:
+        report.errors.append(str(exc))
+        return report
+    v = validate_dataset(root, check_mcap=check_mcap)
+    report.errors += [str(x) for x in v.errors]
+    report.warnings += [str(x) for x in v.warnings]
+    _split_files(root, rel, m, report)
+    _card(root, m, report)
+    report.checked.update({"episodes": m.n_episodes,
+                           "transitions": m.n_transitions, "configs": list(rel["splits"])})
+    return report

@@ -1,0 +1,139 @@
+"""`dlo-data view`: one episode as a still (.png) or an animation (.gif, .mp4).
+
+The still overlays every state (light to dark over time) with each action drawn on the state it
+leaves; an animation shows one transition per frame: s_t solid, s_t+1 dashed, the grasp points
+and the commanded delta arrows of u_t, left hand blue, right hand orange.
+"""
+
+from __future__ import annotations
+
+import io
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dlo_data.errors import DloDataError, MissingDependencyError
+from dlo_data.store.atomic import tmp_path_for
+from dlo_data.views.draw import HAND_COLORS, HAND_NAMES, draw_actions, draw_episode, limits, pyplot
+
+_FRAME_MS = 600
+
+
+def _frame(ep: Any, t: int, box: Any, title: str) -> Any:
+    """The figure of transition t (or of the last state when t == T)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 5), layout="constrained")
+    s = np.asarray(ep.states)
+    ax.plot(s[t, :, 0], s[t, :, 1], "-", color="0.15", lw=2.0, label=f"s_{t}")
+    ax.plot(s[t, 0, 0], s[t, 0, 1], "o", ms=4, color="#2ca02c")
+    if t < ep.n_transitions:
+        ax.plot(s[t + 1, :, 0], s[t + 1, :, 1], "--", color="0.6", lw=1.2, label=f"s_{t + 1}")
+        draw_actions(ax, s[t], ep.active[t], ep.index[t], ep.delta[t], size=40)
+        for h in range(2):
+            if ep.active[t, h]:
+                d = ep.delta[t, h] * 1e3
+                ax.plot([], [], color=HAND_COLORS[h], marker="o", label=(
+                    f"{HAND_NAMES[h]}: segment {int(ep.index[t, h])}, "
+                    f"delta ({d[0]:.1f}, {d[1]:.1f}) mm"))
+    (x0, x1), (y0, y1) = box
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{title} · step {t}/{ep.n_transitions}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+    return fig
+
+
+def _png_bytes(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    pyplot().close(fig)
+    return buf.getvalue()
+
+
+def _frames(ep: Any, title: str) -> list[Any]:
+    from PIL import Image
+
+    box = limits(np.asarray(ep.states))
+    imgs = []
+    for t in range(ep.n_transitions + 1):
+        img = Image.open(io.BytesIO(_png_bytes(_frame(ep, t, box, title))))
+        imgs.append(img.convert("RGB"))
+    return imgs
+
+
+def _write_gif(ep: Any, title: str, tmp: Path) -> None:
+    try:
+        import PIL  # noqa: F401
+    except ImportError as exc:
+        raise MissingDependencyError("a .gif needs pillow: pip install pillow") from exc
+    frames = _frames(ep, title)
+    frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+                   duration=_FRAME_MS, loop=0)
+
+
+def _write_mp4(ep: Any, title: str, tmp: Path) -> None:
+    try:
+        import imageio.v3 as iio
+    except ImportError:
+        iio = None
+    writer_ok = shutil.which("ffmpeg") is not None
+    if iio is not None and not writer_ok:
+        try:
+            import imageio_ffmpeg  # noqa: F401
+
+            writer_ok = True
+        except ImportError:
+            pass
+    if iio is None or not writer_ok:
+        raise MissingDependencyError("an .mp4 needs an ffmpeg writer (ffmpeg on PATH, or "
+                                     "pip install imageio imageio-ffmpeg); write a .gif instead")
+    frames = [np.asarray(f) for f in _frames(ep, title)]
+    h, w = (d - d % 2 for d in frames[0].shape[:2])  # h264 wants even sizes
+    iio.imwrite(tmp, [f[:h, :w] for f in frames], extension=".mp4",
+                fps=1000 / _FRAME_MS, plugin="pyav" if _has_pyav() else None)
+
+
+def _has_pyav() -> bool:
+    try:
+        import av  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def view_episode(path: str | Path, episode: int, out: str | Path) -> Path:
+    """Draw episode `episode` of the dataset at `path` into `out` (.png, .gif or .mp4)."""
+    from dlo_data.store.reader import open_dataset
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in (".png", ".gif", ".mp4"):
+        raise DloDataError(f"cannot write {suffix or 'a file without suffix'}: use .png, .gif or "
+                           ".mp4", file=str(out))
+    ds = open_dataset(path)
+    ep = ds.episode(episode, diagnostics=False)
+    title = f"episode {episode} · {ep.source} · {ep.rope_id}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path_for(out)
+    try:
+        if suffix == ".png":
+            plt = pyplot()
+            fig, ax = plt.subplots(figsize=(6, 6), layout="constrained")
+            draw_episode(ax, np.asarray(ep.states), ep.active, ep.index, ep.delta,
+                         title=f"{title} · {ep.n_transitions} transitions", legend=True)
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("y (m)")
+            tmp.write_bytes(_png_bytes(fig))
+        elif suffix == ".gif":
+            _write_gif(ep, title, tmp)
+        else:
+            _write_mp4(ep, title, tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
