@@ -150,3 +150,35 @@ def test_nan_state_from_perception_is_rejected(ep, tmp_path, monkeypatch):
     summary = _ingest_one(folder, tmp_path / "ds")
     assert summary.rejected == {"nan_state": 1}
     assert "000001.png, frame 1: state has non-finite values" in str(summary.rejections[0])
+
+
+def test_camera_without_table_transform(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep)
+    cam = json.loads((folder / "camera.json").read_text())
+    del cam["T_table_from_camera"]
+    (folder / "camera.json").write_text(json.dumps(cam))
+    with pytest.raises(IngestError, match=r"camera.json: camera model lacks T_table_from_camera"):
+        _ingest_one(folder, tmp_path / "ds", strict=True)
+
+
+def test_cli_ingests_then_validates_and_strict_fails_cleanly(ep, tmp_path):
+    import subprocess
+    import sys
+
+    good = write_rgbd_episode(tmp_path / "src" / "ep_good", ep)
+    bad = write_rgbd_episode(tmp_path / "src" / "ep_bad", ep)
+    (bad / "timestamps.txt").write_text("0\n1\n1\n2\n")
+    cli = [sys.executable, "-m", "dlo_data.cli"]
+    res = subprocess.run([*cli, "ingest", str(tmp_path / "src"), "--format", "rgbd", "--out",
+                          str(tmp_path / "ds"), "--rope", "blue"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "1 ingested, 1 skipped of 2" in res.stdout
+    assert "ep_bad" in res.stdout and "frame 2: time stamps are not increasing" in res.stdout
+    assert res.stdout.count("time stamps are not increasing") == 1  # no bar off a terminal
+    res = subprocess.run([*cli, "validate", str(tmp_path / "ds")], capture_output=True, text=True)
+    assert res.returncode == 0 and "OK" in res.stdout
+    res = subprocess.run([*cli, "ingest", str(tmp_path / "src"), "--out", str(tmp_path / "ds2"),
+                          "--strict", "--no-progress"], capture_output=True, text=True)
+    assert res.returncode == 2 and "time stamps are not increasing" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert good.is_dir()

@@ -46,7 +46,7 @@ def ingest(
     def progress(outcome: RecordingOutcome) -> None:
         if bar:
             bar[0].update(1)
-            if outcome.error is not None:
+            if outcome.error is not None and not bar[0].disable:
                 bar[0].write(f"skipped: {outcome.error}")
 
     try:

@@ -30,11 +30,26 @@ class Perceived:
 
 
 # --- cameras -------------------------------------------------------------------------------
-def load_camera(path: str | Path) -> Any:
-    """CameraModel of a recording's camera.json (PerceptionError names the file if it is bad)."""
+def load_camera(path: str | Path, *, require_pose: bool = True) -> Any:
+    """CameraModel of a recording's camera.json (PerceptionError names the file if it is bad).
+
+    Ingest requires the camera-to-table transform: without it the identity would put the table
+    through the lens and every state would be wrong without any error.
+    """
+    import json
+
     from dlo_data.perception.camera import CameraModel
 
-    return CameraModel.from_json(path)
+    camera = CameraModel.from_json(path)
+    if require_pose:
+        doc = json.loads(Path(path).read_text())
+        if "T_table_from_camera" not in doc:
+            raise IngestError(
+                "camera model lacks T_table_from_camera (4x4 camera-to-table transform, table "
+                "z = 0 up); states are in the table frame, so it is required",
+                file=str(path), reason="no_camera",
+            )
+    return camera
 
 
 def camera_from_dict(d: dict[str, Any], *, file: str) -> Any:
