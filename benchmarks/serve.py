@@ -183,6 +183,12 @@ def main() -> None:
             "machine": f"{os.cpu_count()} CPU(s), loopback", "episodes": m.n_episodes,
             "transitions": m.n_transitions, "parquet_MB": sum(s.parquet.bytes for s in m.shards)
             / 1e6, "episodes_base64": [], "episodes_json": [], "shard_files": []}
+        # Warm-up: the first request touching a shard decodes it (reported, then not counted).
+        t0 = time.perf_counter()
+        for path in ep_paths[: args.max_requests]:
+            urllib.request.urlopen(f"http://{HOST}:{port}{path}", timeout=60).read()
+        results["first_touch_s"] = time.perf_counter() - t0
+        print(f"warm-up: every episode once in {results['first_touch_s']:.2f} s", flush=True)
         for c in (int(x) for x in args.clients.split(",")):
             for key, paths in (("episodes_base64", ep_paths), ("episodes_json", ep_json),
                                ("shard_files", shard_paths)):
