@@ -93,18 +93,25 @@ class ClassicalSegmenter:
             table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
         else:  # the dominant colour: the rope covers a few percent of the frame
             table = np.median(lab[::4, ::4].reshape(-1, 3), axis=0)
-        dist = np.sqrt(((lab - table) ** 2).sum(axis=2))
+        diff = lab - table.astype(np.float32)
+        dist = cv2.sqrt(cv2.transform(cv2.multiply(diff, diff), np.ones((1, 3), np.float32)))
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
-        d8 = np.clip(dist, 0, 255).astype(np.uint8)
+        d8 = cv2.convertScaleAbs(dist)  # saturates at 255
         thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         fg = binary > 0
-        # Otsu's separability: between-class over total variance, 1 = two clean classes.
-        total = float(d8.var()) or 1e-9
-        w1 = float(fg.mean())
+        # Otsu's separability from the histogram: between-class over total variance
+        hist = cv2.calcHist([d8], [0], None, [256], [0, 256]).ravel().astype(np.float64)
+        levels = np.arange(256.0)
+        total_n = hist.sum()
+        mean = (hist * levels).sum() / total_n
+        var = (hist * (levels - mean) ** 2).sum() / total_n or 1e-9
+        hi = levels > thr
+        w1 = hist[hi].sum() / total_n
         if 0 < w1 < 1:
-            m0, m1 = float(d8[~fg].mean()), float(d8[fg].mean())
-            eta = w1 * (1 - w1) * (m1 - m0) ** 2 / total
+            m1 = (hist[hi] * levels[hi]).sum() / hist[hi].sum()
+            m0 = (hist[~hi] * levels[~hi]).sum() / hist[~hi].sum()
+            eta = w1 * (1 - w1) * (m1 - m0) ** 2 / var
         else:
             eta = 0.0
         return fg, float(np.clip(eta, 0, 1)), {"method": "lab_otsu", "threshold": float(thr),
@@ -153,8 +160,14 @@ class ClassicalSegmenter:
                 continue
             keep.append(int(i))
             total += float(lengths[i])
-        mask = np.isin(labels, np.asarray(keep) + 1) if keep else np.zeros(fg.shape, bool)
-        mask = _fill_small_holes(mask, max_area=int(4 * (_width_px(mask) ** 2) + 4))
+        mask = np.zeros(fg.shape, bool)
+        if keep:
+            st = stats[np.asarray(keep) + 1]
+            c0, r0 = st[:, 0].min(), st[:, 1].min()
+            c1 = (st[:, 0] + st[:, 2]).max()
+            r1 = (st[:, 1] + st[:, 3]).max()
+            sub = np.isin(labels[r0:r1, c0:c1], np.asarray(keep) + 1)
+            mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(4 * _width_px(sub) ** 2 + 4))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
@@ -179,12 +192,14 @@ def _width_px(mask: np.ndarray) -> float:
 def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
     """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop."""
     cv2 = _cv2()
-    inv = (~mask).astype(np.uint8)
+    inv = np.pad(~mask, 1, constant_values=True).astype(np.uint8)  # outside = one background
     n, labels, stats, _ = cv2.connectedComponentsWithStats(inv, connectivity=4)
+    outside = int(labels[0, 0])
+    labels = labels[1:-1, 1:-1]
     if n <= 2:
         return mask
     small = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] <= max_area)
-    small = small[small != labels[0, 0]]
+    small = small[(small != 0) & (small != outside)]
     if not len(small):
         return mask
     return mask | np.isin(labels, small)

@@ -114,6 +114,7 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     node_lab, n_nodes = ndi.label(grown, np.ones((3, 3)))
     rest = skel & ~grown
     seg_lab, n_seg = ndi.label(rest, np.ones((3, 3)))
+    rest_count = _LUT_COUNT[_neighbour_code(rest)]
 
     nodes: dict[int, Node] = {}
     if n_nodes:
@@ -141,8 +142,8 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
             return 0
 
         # branch ends: pixels with one neighbour inside the branch
-        ends = [p for p in pix
-                if sum((p[0] + dr, p[1] + dc) in pix for dr, dc in _OFFS) <= 1]
+        sel = rest_count[rr, cc] <= 1
+        ends = list(zip(rr[sel].tolist(), cc[sel].tolist()))
         if not ends:  # a closed ring without junctions: cut it anywhere
             ends = [min(pix)]
         # start from an end touching a node if any, so the walk covers the branch
