@@ -3,7 +3,9 @@ cached, broken downloads are retried and a bad shard is never used, not even hal
 
 from __future__ import annotations
 
+import json
 import logging
+import shutil
 import threading
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
@@ -247,3 +249,49 @@ def test_file_urls_and_unsafe_manifests(lab, tmp_path):
         resolve_dataset_path(evil.as_uri(), tmp_path / "c")
     with pytest.raises(DownloadError, match="not found"):
         resolve_dataset_path((tmp_path / "nothing").as_uri(), tmp_path / "c", policy=FAST)
+
+
+def test_row_group_mode_reads_only_the_episode(tmp_path):
+    src = tmp_path / "lab" / "big"
+    with DatasetWriter(src, source={"kind": "test"}, row_group_bytes=30_000) as w:
+        for e in range(40):
+            w.add(random_episode(e, t=20, seed=2))
+    size = (src / "data" / "shard-00000.parquet").stat().st_size
+    srv, faults = serve(tmp_path / "lab")
+    with srv:
+        ds = open_remote_dataset(f"{srv.url}/d/lab/big", tmp_path / "c", fetch="row_group")
+        local = open_dataset(src)
+        for e in (0, 17, 39):
+            np.testing.assert_array_equal(ds.episode(e).states, local.episode(e).states)
+            np.testing.assert_array_equal(ds.episode(e).index, local.episode(e).index)
+        reader = ds._readers[0]
+        assert faults.requests["shard-00000.parquet"] == reader.file.requests == 4  # footer + 3
+        assert sum(len(d) for _, d in reader.file._spans) < size / 2
+        assert not list((tmp_path / "c").rglob("*.parquet"))  # nothing cached half-way
+        a, b = ds.arrays(), local.arrays()  # whole-dataset reads fetch whole, verified shards
+        np.testing.assert_array_equal(a["states"], b["states"])
+    lying = tmp_path / "lying"
+    shutil.copytree(src, lying)
+    doc = json.loads((lying / "manifest.json").read_text())
+    doc["episodes"]["row"][3], doc["episodes"]["row"][4] = (doc["episodes"]["row"][4],
+                                                            doc["episodes"]["row"][3])
+    (lying / "manifest.json").write_text(json.dumps(doc))
+    ds = open_remote_dataset(lying.as_uri(), tmp_path / "c2", fetch="row_group")
+    with pytest.raises(DatasetCorruptError, match="does not hold episode 3"):
+        ds.episode(3)
+
+
+def test_torch_datasets_read_a_served_dataset(lab, tmp_path):
+    torch = pytest.importorskip("torch")
+    from dlo_data.torch_data import TransitionDataset
+
+    srv, _ = serve(lab)
+    with srv:
+        path = resolve_dataset_path(f"{srv.url}/d/lab/quick", tmp_path / "mirror")
+    remote = TransitionDataset(path, cache_dir=tmp_path / "cols-remote")
+    local = TransitionDataset(lab / "quick", cache_dir=tmp_path / "cols-local")
+    assert len(remote) == len(local) == 240
+    pos = torch.arange(len(local))
+    a, b = remote.batch(pos), local.batch(pos)
+    for k in b:
+        assert torch.equal(a[k], b[k]), k

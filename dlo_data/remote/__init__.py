@@ -3,7 +3,8 @@
 `resolve_dataset_path(url)` mirrors a dataset (manifest first, then every Parquet shard, each
 verified against the manifest's sha256, retried when broken, renamed into place only when whole)
 and returns a local folder that `open_dataset` and the torch datasets read like any other.
-`open_remote_dataset(url)` fetches shards lazily instead, on first read. Plain paths pass
+`open_remote_dataset(url)` fetches lazily instead, on first read: whole shards, or with
+`fetch="row_group"` just the episode's Parquet row group by byte range. Plain paths pass
 through untouched. Served datasets (`dlo-data serve`) are at `http://HOST:PORT/d/<dataset id>`.
 """
 
@@ -71,9 +72,14 @@ def open_remote_dataset(
     token: str | None = None,
     storage_options: dict[str, Any] | None = None,
     policy: RetryPolicy = RetryPolicy(),
+    fetch: str = "shard",
 ) -> RemoteDataset:
-    """Open a URL with shards fetched on first read (one manifest download up front)."""
+    """Open a URL with data fetched on first read (one manifest download up front).
+
+    `fetch="shard"`: whole shards, sha256-verified, cached; `fetch="row_group"`: only the
+    episode's row group by byte range (structural checks), for browsing large datasets.
+    """
     from dlo_data.remote.dataset import RemoteDataset
 
     return RemoteDataset(url, cache_dir, token=token, storage_options=storage_options,
-                         policy=policy)
+                         policy=policy, fetch=fetch)

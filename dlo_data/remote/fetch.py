@@ -146,6 +146,30 @@ def read_small(
                         file=url) from last_exc
 
 
+def fetch_range(fs: Any, remote_path: str, start: int, end: int, *, url: str,
+                policy: RetryPolicy = RetryPolicy()) -> bytes:
+    """Bytes [start, end) of a remote file, retried until exactly that many arrive."""
+    delay = policy.backoff_s
+    last_exc: BaseException | None = None
+    for attempt in range(1, policy.attempts + 1):
+        try:
+            data = bytes(fs.cat_file(remote_path, start=start, end=end))
+            if len(data) == end - start:
+                return data
+            last_exc = OSError(f"short read: {len(data)} B of {end - start} B at {start}")
+        except Exception as exc:
+            if isinstance(exc, FileNotFoundError) or _is_auth_error(exc):
+                raise DownloadError(f"cannot read bytes {start}-{end} ({exc})", file=url) from exc
+            last_exc = exc
+        log.warning("%s: range attempt %d of %d failed: %s", url, attempt, policy.attempts,
+                    last_exc)
+        if attempt < policy.attempts:
+            time.sleep(delay)
+            delay *= 2
+    raise DownloadError(f"bytes {start}-{end} unreadable after {policy.attempts} attempts "
+                        f"({last_exc})", file=url) from last_exc
+
+
 def _is_auth_error(exc: BaseException) -> bool:
     status = getattr(exc, "status", None) or getattr(exc, "code", None)
     return status in (401, 403) or "401" in str(exc)[:40] or "403" in str(exc)[:40]

@@ -126,6 +126,14 @@ class Mirror:
         doc = {"url": self.url, "verified": verified}
         write_bytes_atomic(self.root / REMOTE_META, json.dumps(doc, indent=1).encode())
 
+    def is_cached(self, entry: FileEntry) -> bool:
+        """Whether a verified copy of this file is in the mirror already."""
+        return self._is_current(entry, self._verified())
+
+    def remote(self, rel: str) -> tuple[str, str]:
+        """(filesystem path, URL) of a file of the remote dataset."""
+        return self._remote(rel)
+
     def _is_current(self, entry: FileEntry, verified: dict[str, str]) -> bool:
         p = self.root / entry.path
         return (verified.get(entry.path) == entry.sha256 and p.is_file()
