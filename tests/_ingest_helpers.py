@@ -256,12 +256,24 @@ def write_lerobot_dataset(root: Path, ep: RenderedEpisode, *, n_episodes: int = 
     }
     if not depth:
         del cols["observation.images.cam_high_depth"]
+    episodes_meta: dict[str, list] = {"episode_index": list(range(n_episodes)),
+                                      "length": [n] * n_episodes}
+    if video:
+        del cols["observation.images.cam_high"]
+        vkey = "observation.images.cam_high"
+        # two blank frames before each episode: a reader ignoring from_timestamp sees no rope
+        blank = np.full_like(ep.colors[0], 128)
+        write_mp4(root / "videos" / vkey / "chunk-000" / "file-000.mp4",
+                  [c for _ in range(n_episodes) for c in [blank, blank, *ep.colors]], fps=30)
+        episodes_meta[f"videos/{vkey}/chunk_index"] = [0] * n_episodes
+        episodes_meta[f"videos/{vkey}/file_index"] = [0] * n_episodes
+        episodes_meta[f"videos/{vkey}/from_timestamp"] = [
+            (e * (n + 2) + 2) / 30.0 for e in range(n_episodes)]
     table = pa.table({k: pa.array(v, type=types[k]) for k, v in cols.items()})
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet", row_group_size=n)
-    pq.write_table(pa.table({"episode_index": list(range(n_episodes)),
-                             "length": [n] * n_episodes}),
+    pq.write_table(pa.table(episodes_meta),
                    root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
     img = {"dtype": "video" if video else "image", "shape": [480, 640, 3],
            "names": ["height", "width", "channels"]}
@@ -280,6 +292,7 @@ def write_lerobot_dataset(root: Path, ep: RenderedEpisode, *, n_episodes: int = 
         features["observation.images.cam_high_depth"] = {
             "dtype": "image", "shape": [480, 640, 1], "names": ["height", "width", "channels"]}
     info = {"codebase_version": "v3.0", "robot_type": "trossen_ai_stationary", "fps": 30,
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
             "total_episodes": n_episodes, "total_frames": n * n_episodes, "chunks_size": 1000,
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
             "features": features}
@@ -357,3 +370,20 @@ def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
     (bag / "camera.json").write_text(json.dumps(
         {"T_table_from_camera": cam.T_table_from_camera.tolist()}))
     return bag
+
+
+def write_mp4(path: Path, frames: list[np.ndarray], *, fps: int = 30) -> None:
+    """H.264 (near-lossless, crf 10) MP4 of RGB frames, written with PyAV."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"crf": "10"}
+        for img in frames:
+            for pkt in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(pkt)
+        for pkt in stream.encode():
+            container.mux(pkt)

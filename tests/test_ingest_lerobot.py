@@ -27,11 +27,20 @@ def test_lerobot_episodes_become_episodes(tmp_path):
     assert ds.manifest.episodes.recipe_id[1] == "episode_000001"
 
 
-def test_lerobot_without_depth_or_with_video(tmp_path):
+def test_lerobot_without_depth(tmp_path):
     ep = rendered_episode()
     src = write_lerobot_dataset(tmp_path / "nodepth", ep, n_episodes=1, depth=False)
     with pytest.raises(IngestError, match=r"info.json, frame 0: no depth image feature"):
         ingest(src, tmp_path / "ds", fmt="lerobot", strict=True)
-    src = write_lerobot_dataset(tmp_path / "video", ep, n_episodes=1, video=True)
-    with pytest.raises(IngestError, match=r"stored as video; only image features"):
-        ingest(src, tmp_path / "ds", fmt="lerobot", strict=True)
+
+
+def test_lerobot_colour_video_with_depth_images(tmp_path):
+    pytest.importorskip("av", reason="video features are decoded only when PyAV is installed")
+    ep = rendered_episode()
+    src = write_lerobot_dataset(tmp_path / "video", ep, n_episodes=2, video=True)
+    assert list((src / "videos").rglob("*.mp4"))
+    summary = ingest(src, tmp_path / "ds", fmt="lerobot")
+    assert (summary.episodes, summary.transitions) == (2, 6), summary.skipped
+    got = open_dataset(tmp_path / "ds").episode(1)  # second episode: from_timestamp 8/30 s
+    for k in range(4):
+        assert ordering_invariant_error(got.states[k], ep.states[k]) < 0.005

@@ -3,8 +3,9 @@
 Read: `meta/info.json` (features, fps, data_path) and `data/chunk-*/file-*.parquet`, one
 recording per `episode_index`, streamed in small batches from the row groups that hold it.
 Images: features of dtype `image` (PNG/JPEG bytes in the Parquet column, HF `Image` struct or
-plain binary); depth is an image feature of shape (H, W, 1) holding 16-bit PNG. Features of dtype
-`video` are not decoded (lossy video is no depth, and no decoder is a dependency): a clear error.
+plain binary); depth is an image feature of shape (H, W, 1) holding 16-bit PNG. A colour feature
+of dtype `video` is decoded with PyAV when it is installed (`videos/<key>/chunk-*/file-*.mp4`,
+placed by `meta/episodes`' from_timestamp); depth stored as video is refused (lossy, not depth).
 The rope action is not LeRobot's joint-space `action`; the dataset must add
 ```
 rope_action   float32 [8]: left_active, left_index, left_dx, left_dy, right_active, right_index,
@@ -42,6 +43,8 @@ ROPE_ACTION = "rope_action"
 ROPE_REST = "rope_rest"
 ROPE_STATE = "observation.rope_state"
 BATCH_ROWS = 16
+EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 
 
 def detect(src: Path) -> bool:
@@ -101,13 +104,35 @@ def _features(info: dict[str, Any], camera_doc: dict[str, Any], file: str
         raise IngestError(
             f"several image features (colour {color_keys}, depth {depth_keys}): name them in "
             "meta/camera.json as color_key and depth_key", file=file, reason="bad_camera")
-    for key in (color, depth):
-        if key is not None and images[key].get("dtype") == "video":
-            raise IngestError(
-                f"feature {key!r} is stored as video; only image features (PNG/JPEG bytes in "
-                "Parquet) are read: re-export with image features (depth must be lossless "
-                "16-bit PNG)", file=file, reason="unsupported_video")
+    if depth is not None and images[depth].get("dtype") == "video":
+        raise IngestError(
+            f"depth feature {depth!r} is stored as video: lossy video cannot carry depth; "
+            "re-export it as an image feature of 16-bit PNG", file=file,
+            reason="unsupported_video")
     return color, depth
+
+
+def _video_place(src: Path, info: dict[str, Any], key: str, ep_index: int) -> tuple[Path, float]:
+    """(mp4 file, from_timestamp) of one episode's video of feature `key`."""
+    import pyarrow.parquet as pq
+
+    pre = f"videos/{key}/"
+    for f in sorted(src.glob(EPISODES_GLOB)):
+        t = pq.read_table(f).to_pylist()
+        for row in t:
+            if int(row.get("episode_index", -1)) != ep_index:
+                continue
+            try:
+                chunk, file_i = int(row[pre + "chunk_index"]), int(row[pre + "file_index"])
+                start = float(row.get(pre + "from_timestamp") or 0.0)
+            except (KeyError, TypeError, ValueError):
+                break
+            pattern = info.get("video_path", VIDEO_PATH)
+            return src / pattern.format(video_key=key, chunk_index=chunk, file_index=file_i), start
+    raise IngestError(
+        f"meta/episodes has no {pre}chunk_index/file_index/from_timestamp for episode "
+        f"{ep_index}: cannot place its video", file=str(src / "meta" / "episodes"),
+        reason="unknown_layout")
 
 
 def _image_bytes(cell: Any) -> bytes | None:
@@ -183,8 +208,16 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     where = f"{src}:{ROPE_ACTION}"
     check_counts(len(rows), len(actions), file=str(src), actions_file=where)
 
+    video = None
+    if not has_state and feats[color_key].get("dtype") == "video":
+        from dlo_data.ingest.video import VideoFrames
+
+        vpath, v_start = _video_place(src, info, color_key, ep_index)
+        video = VideoFrames(vpath, float(info.get("fps", 30.0)))
+
     def frames() -> Iterator[Frame]:
-        wanted = [ROPE_STATE] if has_state else [color_key, depth_key]
+        wanted = [ROPE_STATE] if has_state else (
+            [depth_key] if video is not None else [color_key, depth_key])
         by_file: dict[Path, list[tuple[int, dict[str, Any]]]] = {}
         for k, r in enumerate(rows):
             by_file.setdefault(r["_file"], []).append((k, r))
@@ -209,12 +242,15 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                         yield fr
                         continue
                     try:
-                        cb = _image_bytes(batch.column(color_key)[row].as_py())
+                        if video is not None:
+                            fr.color = video.at(v_start + float(t or 0.0), frame=k)
+                        else:
+                            cb = _image_bytes(batch.column(color_key)[row].as_py())
+                            if cb is None:
+                                raise IngestError("colour image is empty", file=name, frame=k,
+                                                  reason="corrupt_image")
+                            fr.color = decode_color(cb, file=name, frame=k)
                         db = _image_bytes(batch.column(depth_key)[row].as_py())
-                        if cb is None:
-                            raise IngestError("colour image is empty", file=name, frame=k,
-                                              reason="corrupt_image")
-                        fr.color = decode_color(cb, file=name, frame=k)
                         if db is not None:
                             fr.depth = decode_depth(db, file=name, frame=k)
                         else:
@@ -225,10 +261,14 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                         fr.problem = (e.kind, e.reason)
                     yield fr
 
-    yield from episodes_from_frames(
-        frames(), actions, camera=camera, recording=recording, ctx=ctx, actions_file=where,
-        meta={"episode_index": ep_index, "color_key": color_key, "depth_key": depth_key},
-    )
+    try:
+        yield from episodes_from_frames(
+            frames(), actions, camera=camera, recording=recording, ctx=ctx, actions_file=where,
+            meta={"episode_index": ep_index, "color_key": color_key, "depth_key": depth_key},
+        )
+    finally:
+        if video is not None:
+            video.close()
 
 
 def _row_groups(pqf: Any, ep_index: int) -> list[int]:
