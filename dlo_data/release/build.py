@@ -380,6 +380,10 @@ def build_release(
         (work / "meta").mkdir(exist_ok=True)
         write_bytes_atomic(work / L.STATS, json.dumps(
             {c: acc.to_dict() for c, acc in stats.items()}).encode())
+        if opts.mcap:
+            from dlo_data.views import FOXGLOVE_LAYOUT
+
+            write_bytes_atomic(work / L.FOXGLOVE, FOXGLOVE_LAYOUT.read_bytes())
         if opts.figures:
             from dlo_data.views.figures import write_card_figures
 

@@ -219,6 +219,8 @@ def _tree(rel: dict[str, Any], has_mcap: bool) -> str:
     lines = ["README.md              this card", "manifest.json          dlo-data manifest: "
              "shards, episode index, splits, provenance", "checksums.sha256       sha256 of every "
              "file", "meta/stats.json        per-config statistics"]
+    if has_mcap:
+        lines.append("meta/foxglove_layout.json  Foxglove layout for the MCAP files")
     for config, by_split in rel["splits"].items():
         for split, d in by_split.items():
             name = f"data/{config}/{split}-*.parquet"

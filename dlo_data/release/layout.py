@@ -16,6 +16,7 @@ from dlo_data.schema import FieldSpec, TransitionSchema, current_schema
 CARD = "README.md"
 CHECKSUMS = "checksums.sha256"
 STATS = "meta/stats.json"
+FOXGLOVE = "meta/foxglove_layout.json"
 FIGURES_DIR = "figures"
 RECIPES_DIR = "recipes"
 PROFILES_DIR = "profiles"

@@ -16,7 +16,7 @@ from dlo_data.errors import DloDataError, MissingDependencyError
 
 def push_release(
     path: str | Path, repo_id: str, *, token: str | None = None, private: bool = False,
-    revision: str | None = None, verify: bool = True,
+    revision: str | None = None, verify: bool = True, endpoint: str | None = None,
 ) -> str:
     """Upload the release folder to the dataset repo `repo_id`; returns the repo URL."""
     root = Path(path)
@@ -39,8 +39,8 @@ def push_release(
     if not token:
         raise DloDataError("no Hugging Face token: run `hf auth login` or set HF_TOKEN; "
                            "nothing uploaded")
-    api = HfApi(token=token)
-    endpoint = getattr(api, "endpoint", "https://huggingface.co")
+    api = HfApi(token=token, endpoint=endpoint)
+    endpoint = getattr(api, "endpoint", None) or "https://huggingface.co"
     try:
         api.whoami()
     except Exception as exc:  # the hub client raises HTTP or transport errors of several kinds

@@ -1,0 +1,293 @@
+"""A release from a sim and an ingested real dataset: load it, verify it, tamper with it.
+
+The sim input is synthetic (schema-valid random episodes written through the store with the
+`quick` recipe as its source): Newton generation on a CPU takes seconds per transition plus a
+two-minute kernel compile, too slow for this suite. The real input goes through the actual
+`dlo-data ingest --format tuples` path from rig tuple files.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from _ingest_helpers import rope_state, write_chain
+from typer.testing import CliRunner
+
+from dlo_data.cli import app
+from dlo_data.errors import DloDataError
+from dlo_data.release.card import parse_card
+from dlo_data.release.splits import SPLITS
+from dlo_data.release.verify import verify_release
+from dlo_data.schema import current_schema
+from dlo_data.sim.recipe import load_recipe
+from dlo_data.store.manifest import load_manifest
+from dlo_data.store.reader import open_dataset
+from dlo_data.store.writer import DatasetWriter
+from dlo_data.synthetic import random_episode
+
+runner = CliRunner()
+N_SIM, T_SIM = 60, 4
+
+
+def _cli(*args: str) -> object:
+    result = runner.invoke(app, [str(a) for a in args])
+    return result
+
+
+def _make_inputs(base: Path) -> tuple[Path, Path]:
+    recipe = load_recipe("quick")
+    sim = base / "sim"
+    source = {"kind": "sim", "recipe_name": "quick", "recipe": recipe.to_dict(), "seed": 7}
+    with DatasetWriter(sim, producer={"stage": "generate"}, source=source,
+                       rules=recipe.rules()) as w:
+        for e in range(N_SIM):
+            w.add(random_episode(e, T_SIM, seed=7, rope_id="sim"))
+    raw = base / "raw"
+    rng = np.random.default_rng(3)
+    for k in range(8):  # 8 recordings (MPC runs) of two episodes each, two ropes
+        folder = raw / f"collect_{k:02d}"
+        rope = "blue" if k % 2 else "white"
+        write_chain(folder, rng, 4, start=0, rope=rope)
+        write_chain(folder, rng, 3, start=4, rope=rope, state=rope_state(rng))
+    real = base / "real"
+    r = _cli("ingest", raw, "--format", "tuples", "--out", real, "--no-progress")
+    assert r.exit_code == 0, r.output
+    return sim, real
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("release")
+    sim, real = _make_inputs(base)
+    rel = base / "REL"
+    r = _cli("release", sim, real, "--out", rel, "--name", "rope-test", "--version", "0.1.0")
+    assert r.exit_code == 0, r.output
+    return {"base": base, "sim": sim, "real": real, "rel": rel}
+
+
+def _card_meta(rel: Path) -> dict:
+    return parse_card((rel / "README.md").read_text())
+
+
+def test_load_dataset_every_config_and_split_matches_card(built: dict[str, Path]) -> None:
+    datasets = pytest.importorskip("datasets")
+    rel = built["rel"]
+    meta = _card_meta(rel)
+    release = load_manifest(rel).source["release"]
+    assert [c["config_name"] for c in meta["configs"]] == ["sim", "real"]
+    for info in meta["dataset_info"]:
+        config = info["config_name"]
+        loaded = datasets.load_dataset(str(rel), config,
+                                       cache_dir=str(built["base"] / "hf-cache"))
+        want = {s["name"]: s["num_examples"] for s in info["splits"]}
+        assert {k: v.num_rows for k, v in loaded.items()} == want
+        for split, ds in loaded.items():
+            d = release["splits"][config][split]
+            assert ds.num_rows == d["rows"]
+            assert set(ds.unique("episode_id")) == set(d["episode_ids"])
+            assert set(ds.unique("source")) == {config}
+            row = ds.with_format("numpy")[0]
+            assert row["state"].reshape(70, 3).dtype == np.float32
+    sim_rows = sum(s["num_examples"] for s in meta["dataset_info"][0]["splits"])
+    assert sim_rows == N_SIM * (T_SIM + 1)
+
+
+def test_card_features_equal_datasets_own_rendering(built: dict[str, Path]) -> None:
+    datasets = pytest.importorskip("datasets")
+    want = datasets.Features.from_arrow_schema(current_schema().arrow())._to_yaml_list()
+    for info in _card_meta(built["rel"])["dataset_info"]:
+        assert info["features"] == want
+
+
+def test_splits_disjoint_cover_and_keep_runs_whole(built: dict[str, Path]) -> None:
+    rel = built["rel"]
+    m = load_manifest(rel)
+    release = m.source["release"]
+    seen: dict[int, str] = {}
+    for config, by_split in release["splits"].items():
+        assert set(by_split) <= set(SPLITS)
+        for split, d in by_split.items():
+            for e in d["episode_ids"]:
+                assert e not in seen, f"episode {e} in {seen[e]} and {config}/{split}"
+                seen[e] = f"{config}/{split}"
+    assert set(seen) == set(m.episodes.id)
+    sim_test = release["splits"]["sim"]["test"]["episodes"]
+    assert sim_test == round(0.1 * N_SIM)
+    # every recording (MPC run) of the real input lies in exactly one split
+    by_run: dict[str, set[str]] = {}
+    for e, src, rec in zip(m.episodes.id, m.episodes.source, m.episodes.recipe_id):
+        if src == "real":
+            by_run.setdefault(rec, set()).add(seen[e])
+    assert len(by_run) == 8 and all(len(s) == 1 for s in by_run.values())
+    assert "real/test" in {next(iter(s)) for s in by_run.values()}
+
+
+def test_release_is_deterministic(built: dict[str, Path], tmp_path: Path) -> None:
+    again = tmp_path / "again"
+    r = _cli("release", built["sim"], built["real"], "--out", again, "--name", "rope-test",
+             "--version", "0.1.0", "--no-figures", "--no-mcap")
+    assert r.exit_code == 0, r.output
+    a = load_manifest(built["rel"]).source["release"]["splits"]
+    b = load_manifest(again).source["release"]["splits"]
+    assert {c: {s: d["episode_ids"] for s, d in v.items()} for c, v in a.items()} == \
+        {c: {s: d["episode_ids"] for s, d in v.items()} for c, v in b.items()}
+    for config in a:
+        for split in a[config]:
+            for f in a[config][split]["files"]:
+                assert (built["rel"] / f).read_bytes() == (again / f).read_bytes(), f
+
+
+def test_release_is_a_valid_dataset_with_provenance(built: dict[str, Path]) -> None:
+    rel = built["rel"]
+    r = _cli("validate", rel)
+    assert r.exit_code == 0, r.output
+    ds = open_dataset(rel)
+    m = ds.manifest
+    release = m.source["release"]
+    prov = release["provenance"]
+    assert prov["schema_version"] == current_schema().version
+    assert prov["seeds"]["generation"] == [7]
+    assert [i["kind"] for i in prov["inputs"]] == ["sim", "real"]
+    assert (rel / "recipes" / "quick.toml").read_text() == (
+        Path(load_recipe("quick").source_path).read_text())
+    # episode origin: the release id maps back to the input episode with the same states
+    pos = m.episodes.id.index(m.episodes.id[-1])
+    name, orig = release["origin"]["input"][pos], release["origin"]["episode_id"][pos]
+    src = open_dataset(built["sim"] if name == "sim" else built["real"])
+    np.testing.assert_array_equal(ds.episode(m.episodes.id[-1]).states, src.episode(orig).states)
+    assert json.loads((rel / "meta" / "stats.json").read_text()).keys() == {"sim", "real"}
+
+
+def test_card_has_the_sections_and_numbers(built: dict[str, Path]) -> None:
+    rel = built["rel"]
+    text = (rel / "README.md").read_text()
+    meta = _card_meta(rel)
+    assert meta["task_categories"] == ["robotics"] and meta["size_categories"] == ["n<1K"]
+    assert meta["pretty_name"] and meta["license"]
+    for section in ("## Structure", "## How it was made", "## Splits", "## Intended use and limits",
+                    "## Citation", "## Provenance", "## Statistics"):
+        assert section in text
+    for f in current_schema().fields:
+        assert f"| `{f.name}` |" in text
+    assert "| `state` | list<float32, 210> | 70x3 | m |" in text
+    assert "| stiffness | 0.005" in text and "| friction | 0.8 |" in text
+    assert "S, U and J" in text and "ForwardDLO" in text
+    m = load_manifest(rel)
+    for config, by_split in m.source["release"]["splits"].items():
+        for split, d in by_split.items():
+            assert f"| `{config}` | `{split}` | {d['episodes']:,} | {d['transitions']:,} |" in text
+    for fig in ("action_split", "delta_magnitude", "grasp_index", "examples"):
+        assert f"](figures/{fig}.png)" in text
+        assert (rel / "figures" / f"{fig}.png").stat().st_size > 10_000
+
+
+def test_verify_passes_then_catches_tampering(built: dict[str, Path], tmp_path: Path) -> None:
+    rel = built["rel"]
+    r = _cli("verify", rel)
+    assert r.exit_code == 0, r.output
+    assert "OK" in r.output
+
+    shard = tmp_path / "shard"
+    shutil.copytree(rel, shard)
+    f = shard / load_manifest(shard).source["release"]["splits"]["sim"]["train"]["files"][0]
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    r = _cli("verify", shard)
+    assert r.exit_code == 1
+    assert "data/sim/train-00000-of-00001.parquet" in r.output and "sha256" in r.output
+
+    card = tmp_path / "card"
+    shutil.copytree(rel, card)
+    readme = card / "README.md"
+    want = _card_meta(card)["dataset_info"][0]["splits"][0]["num_examples"]
+    readme.write_text(readme.read_text().replace(f"num_examples: {want}\n",
+                                                 f"num_examples: {want + 1}\n", 1))
+    report = verify_release(card, check_mcap=False)
+    assert not report.ok
+    assert any("dataset_info" in e for e in report.errors)
+    assert any("README.md" in e and "sha256" in e for e in report.errors)
+
+    extra = tmp_path / "extra"
+    shutil.copytree(rel, extra)
+    (extra / "data" / "sim" / "train-00009-of-00009.parquet").write_bytes(b"x")
+    report = verify_release(extra, check_mcap=False)
+    assert any("not listed" in e for e in report.errors)
+    assert any("outside every split" in e or "files matching" in e for e in report.errors)
+
+
+def test_verify_refuses_a_plain_dataset(built: dict[str, Path]) -> None:
+    r = _cli("verify", built["sim"])
+    assert r.exit_code != 0
+
+
+def test_push_refuses_cleanly_without_token_or_network(
+    built: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("huggingface_hub")
+    from dlo_data.release.push import push_release
+
+    monkeypatch.delenv("HF_TOKEN", raising=False)
+    monkeypatch.delenv("HUGGING_FACE_HUB_TOKEN", raising=False)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setattr("huggingface_hub.get_token", lambda: None)
+    with pytest.raises(DloDataError, match="no Hugging Face token"):
+        push_release(built["rel"], "someone/rope", verify=False)
+    with pytest.raises(DloDataError, match="cannot reach"):
+        push_release(built["rel"], "someone/rope", token="hf_fake", verify=False,
+                     endpoint="http://127.0.0.1:9")
+    assert not (built["rel"] / ".cache").exists()
+
+
+def test_lerobot_export_layout(built: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "lerobot"
+    r = _cli("export", "--format", "lerobot", built["rel"], "--out", out)
+    assert r.exit_code == 0, r.output
+    info = json.loads((out / "meta" / "info.json").read_text())
+    m = load_manifest(built["rel"])
+    assert info["codebase_version"] == "v3.0"
+    assert info["total_episodes"] == m.n_episodes and info["total_frames"] == m.n_rows
+    assert info["features"]["observation.state"]["shape"] == [210]
+    assert info["features"]["action"]["names"][:4] == [
+        "left_active", "left_index", "left_dx", "left_dy"]
+    ranges = [tuple(map(int, v.split(":"))) for v in info["splits"].values()]
+    assert ranges[0][0] == 0 and ranges[-1][1] == m.n_episodes
+    data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet")
+    assert data.num_rows == m.n_rows
+    assert data.schema.field("observation.state").type.list_size == 210
+    eps = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    assert eps.column("episode_index").to_pylist() == list(range(m.n_episodes))
+    assert sum(eps.column("length").to_pylist()) == m.n_rows
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    assert set(stats) == set(info["features"])
+    assert stats["observation.state"]["count"] == [m.n_rows]
+    # the first episode's states equal the release's
+    first = data.slice(0, eps.column("length")[0].as_py())
+    eid = first.column("dlo.episode_id")[0].as_py()
+    states = np.stack(first.column("observation.state").to_numpy(zero_copy_only=False))
+    np.testing.assert_array_equal(states.reshape(-1, 70, 3),
+                                  open_dataset(built["rel"]).episode(eid).states)
+    pd = pytest.importorskip("pandas")
+    tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
+    assert list(tasks["task_index"]) == list(range(info["total_tasks"]))
+    assert all(isinstance(t, str) and "rope" in t for t in tasks.index)
+
+
+def test_lerobot_dataset_opens_the_export(built: dict[str, Path], tmp_path: Path) -> None:
+    pytest.importorskip("lerobot")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "lerobot"
+    assert _cli("export", "--format", "lerobot", built["rel"], "--out", out).exit_code == 0
+    ds = LeRobotDataset("local/dlo-rope", root=out)
+    m = load_manifest(built["rel"])
+    assert len(ds) == m.n_rows and ds.num_episodes == m.n_episodes
+    item = ds[1]
+    assert tuple(item["observation.state"].shape) == (210,) and tuple(item["action"].shape) == (8,)
+    assert "rope" in item["task"]
