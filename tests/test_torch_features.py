@@ -1,0 +1,135 @@
+"""Action encodings: vectorised phi (Eq. 6) against a slow per-item, per-segment reference."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from loader_fixtures import make_records, write_dataset
+
+from dlo_data.stats import Normalizer
+from dlo_data.torch_data import (
+    TransitionDataset,
+    WindowDataset,
+    command_vector,
+    grasp_targets,
+    phi,
+    phi_from_state,
+)
+
+N = 70
+
+
+def phi_reference(state: np.ndarray, active: np.ndarray, index: np.ndarray, delta: np.ndarray,
+                  tau: float = 5.0) -> np.ndarray:
+    """Eq. 6 written out literally, one segment and one hand at a time."""
+    out = np.zeros((N, 12))
+    for i in range(N):
+        for h in range(2):
+            if not active[h]:
+                continue  # the whole block stays zero for an idle hand
+            ia = int(index[h])
+            target = [state[ia, 0] + delta[h, 0], state[ia, 1] + delta[h, 1], state[ia, 2]]
+            out[i, 6 * h : 6 * h + 6] = [*target, (i - ia) / N, math.exp(-abs(i - ia) / tau), 1.0]
+    return out
+
+
+def random_batch(b: int, seed: int) -> tuple[torch.Tensor, ...]:
+    g = np.random.default_rng(seed)
+    state = g.normal(0, 0.2, (b, N, 3)).astype(np.float32)
+    active = g.random((b, 2)) < 0.6
+    index = g.integers(0, N, (b, 2))
+    delta = g.uniform(-0.03, 0.03, (b, 2, 2)).astype(np.float32)
+    return (torch.from_numpy(state), torch.from_numpy(active), torch.from_numpy(index),
+            torch.from_numpy(delta))
+
+
+def test_phi_matches_reference_on_random_data() -> None:
+    state, active, index, delta = random_batch(64, seed=0)
+    got = phi_from_state(state, index, delta, active)
+    assert got.shape == (64, N, 12) and got.dtype == torch.float32
+    for j in range(64):
+        ref = phi_reference(state[j].numpy(), active[j].numpy(), index[j].numpy(),
+                            delta[j].numpy())
+        np.testing.assert_allclose(got[j].numpy(), ref, rtol=1e-6, atol=1e-7)
+
+
+def test_phi_idle_hand_block_is_zero_and_leading_dims_work() -> None:
+    state, active, index, delta = random_batch(12, seed=1)
+    active[:, 1] = False
+    index[:, 1] = 33
+    got = phi_from_state(state.view(3, 4, N, 3), index.view(3, 4, 2), delta.view(3, 4, 2, 2),
+                         active.view(3, 4, 2))
+    assert got.shape == (3, 4, N, 12)
+    assert (got[..., 6:] == 0).all()
+    flat = phi_from_state(state, index, delta, active)
+    torch.testing.assert_close(got.view(12, N, 12), flat)
+    # the proximity weight peaks (1) at the grasped segment and decays with tau = 5
+    j = int(torch.nonzero(active[:, 0])[0])
+    i_a = int(index[j, 0])
+    prox = flat[j, :, 4]
+    assert float(prox[i_a]) == pytest.approx(1.0)
+    if i_a + 5 < N:
+        assert float(prox[i_a + 5]) == pytest.approx(math.exp(-1.0), rel=1e-6)
+
+
+def test_targets_and_command_vector() -> None:
+    state, active, index, delta = random_batch(16, seed=2)
+    tgt = grasp_targets(state, index, delta, active)
+    for j in range(16):
+        for h in range(2):
+            if active[j, h]:
+                s = state[j, index[j, h]]
+                torch.testing.assert_close(tgt[j, h, :2], s[:2] + delta[j, h])
+                assert tgt[j, h, 2] == s[2]
+            else:
+                assert (tgt[j, h] == 0).all()
+    table = grasp_targets(state, index, delta, active, z=0.0)
+    assert (table[..., 2] == 0).all()
+    cmd = command_vector(active, index, delta)
+    assert cmd.shape == (16, 2, 4)
+    torch.testing.assert_close(cmd[..., 0], active.float())
+    torch.testing.assert_close(cmd[..., 1], index.float())
+    torch.testing.assert_close(cmd[..., 2:], delta)
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("f") / "ds", make_records(6, 7, seed=5))
+
+
+def test_dataset_phi_equals_reference(root: Path, tmp_path: Path) -> None:
+    ds = TransitionDataset(root, cache_dir=tmp_path, features=("phi", "target"))
+    b = ds[np.arange(len(ds))]
+    for j in range(len(ds)):
+        ref = phi_reference(b["state"][j].numpy(), b["active"][j].numpy(),
+                            b["index"][j].numpy(), b["delta"][j].numpy())
+        np.testing.assert_allclose(b["phi"][j].numpy(), ref, rtol=1e-6, atol=1e-7)
+    # windows compute the same per-transition features
+    w = WindowDataset(root, 3, cache_dir=tmp_path, features=("phi",))
+    wb = w[np.arange(len(w))]
+    for j in range(0, len(w), 5):
+        for t in range(3):
+            ref = phi_reference(wb["states"][j, t].numpy(), wb["active"][j, t].numpy(),
+                                wb["index"][j, t].numpy(), wb["delta"][j, t].numpy())
+            np.testing.assert_allclose(wb["phi"][j, t].numpy(), ref, rtol=1e-6, atol=1e-7)
+
+
+def test_normalised_features_keep_idle_hands_zero(root: Path, tmp_path: Path) -> None:
+    nz = Normalizer.from_dataset(root)
+    raw = TransitionDataset(root, cache_dir=tmp_path, features=("phi", "target", "displacement"))
+    ds = TransitionDataset(root, cache_dir=tmp_path, features=("phi", "target", "displacement"),
+                           normalizer=nz)
+    r, b = raw[np.arange(len(raw))], ds[np.arange(len(ds))]
+    torch.testing.assert_close(b["state"], nz.apply("state", r["state"]))
+    torch.testing.assert_close(b["displacement"], nz.apply("displacement", r["displacement"]))
+    idle = ~b["active"]
+    assert (b["target"][idle] == 0).all() and (b["delta"][idle] == 0).all()
+    act = b["active"]
+    torch.testing.assert_close(b["target"][act], nz.apply("state", r["target"])[act])
+    rebuilt = phi(b["target"], b["index"], b["active"])
+    torch.testing.assert_close(b["phi"], rebuilt)
+    torch.testing.assert_close(b["action"], r["action"])  # the raw command stays raw
