@@ -302,7 +302,7 @@ def write_lerobot_dataset(root: Path, ep: RenderedEpisode, *, n_episodes: int = 
 
 
 def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
-                 bgr: bool = False, float_depth: bool = False) -> Path:
+                 bgr: bool = False, float_depth: bool = False, compressed: bool = False) -> Path:
     """A ROS 2 MCAP bag: RealSense topics with a motion frame between rest frames, actions."""
     import json
 
@@ -323,6 +323,12 @@ def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
         return Header(stamp=Time(sec=sec, nanosec=int(round((t - sec) * 1e9))), frame_id=frame)
 
     def color_msg(img: np.ndarray, t: float) -> object:
+        if compressed:
+            from dlo_data.ingest.images import encode_jpeg
+
+            return T["sensor_msgs/msg/CompressedImage"](
+                header=hdr(t, "color"), format="jpeg",
+                data=np.frombuffer(encode_jpeg(img), np.uint8))
         data = img[:, :, ::-1] if bgr else img
         return Image(header=hdr(t, "color"), height=img.shape[0], width=img.shape[1],
                      encoding="bgr8" if bgr else "rgb8", is_bigendian=0, step=img.shape[1] * 3,
@@ -344,7 +350,9 @@ def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
                 r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0, binning_y=0,
                 roi=RoI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
     with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        c_col = w.add_connection(f"{ns}/color/image_raw", "sensor_msgs/msg/Image", typestore=ts)
+        color_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+        c_col = w.add_connection(f"{ns}/color/image_raw" + ("/compressed" if compressed else ""),
+                                 color_type, typestore=ts)
         c_dep = w.add_connection(f"{ns}/aligned_depth_to_color/image_raw",
                                  "sensor_msgs/msg/Image", typestore=ts) if depth_topic else None
         c_inf = w.add_connection(f"{ns}/color/camera_info", "sensor_msgs/msg/CameraInfo",
@@ -358,15 +366,14 @@ def write_rosbag(bag: Path, ep: RenderedEpisode, *, depth_topic: bool = True,
         n = len(ep.colors)
         for k in range(n):
             t = 1.0 + 2.0 * k
-            put(c_col, t, color_msg(ep.colors[k], t), "sensor_msgs/msg/Image")
+            put(c_col, t, color_msg(ep.colors[k], t), color_type)
             if c_dep is not None:
                 put(c_dep, t + 0.001, depth_msg(ep.depths[k], t), "sensor_msgs/msg/Image")
             if k < n - 1:
                 put(c_act, t + 0.1, String(data=json.dumps(ep.actions[k])),
                     "std_msgs/msg/String")
                 tm = t + 1.0  # the rope moving: a frame that is not a rest state
-                put(c_col, tm, color_msg(ep.colors[k + 1][::-1].copy(), tm),
-                    "sensor_msgs/msg/Image")
+                put(c_col, tm, color_msg(ep.colors[k + 1][::-1].copy(), tm), color_type)
     (bag / "camera.json").write_text(json.dumps(
         {"T_table_from_camera": cam.T_table_from_camera.tolist()}))
     return bag

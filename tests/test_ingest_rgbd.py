@@ -53,6 +53,27 @@ def test_rig_frames_jsonl_targets_become_deltas(ep, tmp_path):
     np.testing.assert_allclose(got.timestamps, [1.0, 3.0, 5.0, 7.0])
 
 
+def test_rig_frames_taken_while_moving_are_skipped(ep, tmp_path):
+    folder = write_rgbd_episode(tmp_path / "ep", ep, actions="rig")
+    rows = [json.loads(x) for x in (folder / "frames.jsonl").read_text().splitlines()]
+    moving = {**rows[1], "rest": False, "t": 2.0}  # a frame between rest frames 0 and 1
+    for r in rows:
+        r["rest"] = True
+    rows.insert(1, moving)
+    (folder / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    names = sorted((folder / "color").iterdir())
+    for k in range(len(names) - 1, 0, -1):  # shift frames 1.. up by one to make room
+        names[k].rename(folder / "color" / f"{k + 1:06d}.png")
+        (folder / "depth" / names[k].name).rename(folder / "depth" / f"{k + 1:06d}.png")
+    (folder / "color" / "000001.png").write_bytes(encode_png(ep.colors[2]))
+    (folder / "depth" / "000001.png").write_bytes(encode_png(ep.depths[2]))
+    summary = _ingest_one(folder, tmp_path / "ds")
+    assert (summary.transitions, summary.frames) == (3, 4)
+    got = open_dataset(tmp_path / "ds").episode(0)
+    assert ordering_invariant_error(got.states[1], ep.states[1]) < 0.005
+    np.testing.assert_allclose(got.timestamps, [1.0, 3.0, 5.0, 7.0])
+
+
 def test_joint_space_frames_jsonl_is_refused(ep, tmp_path):
     folder = write_rgbd_episode(tmp_path / "ep", ep, actions="rig")
     rows = [json.loads(x) for x in (folder / "frames.jsonl").read_text().splitlines()]

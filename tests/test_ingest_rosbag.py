@@ -11,10 +11,12 @@ from dlo_data.store.reader import open_dataset
 from dlo_data.validate import validate_dataset
 
 
-@pytest.mark.parametrize(("bgr", "float_depth"), [(False, False), (True, True)])
-def test_bag_becomes_an_episode(tmp_path, bgr, float_depth):
+@pytest.mark.parametrize(("bgr", "float_depth", "compressed"),
+                         [(False, False, False), (True, True, False), (False, False, True)])
+def test_bag_becomes_an_episode(tmp_path, bgr, float_depth, compressed):
     ep = rendered_episode()
-    bag = write_rosbag(tmp_path / "bags" / "run_0", ep, bgr=bgr, float_depth=float_depth)
+    bag = write_rosbag(tmp_path / "bags" / "run_0", ep, bgr=bgr, float_depth=float_depth,
+                       compressed=compressed)
     assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.mcap"))
     summary = ingest(tmp_path / "bags", tmp_path / "ds")
     assert summary.format == "rosbag"
