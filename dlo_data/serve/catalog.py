@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dlo_data.errors import DloDataError
+from dlo_data.serve.episodes import RowGroupDataset
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, load_manifest
-from dlo_data.store.reader import Dataset, open_dataset
+from dlo_data.store.reader import Dataset
 
 _SKIP_DIRS = {"data", "mcap", "meta", "figures", "__pycache__", "node_modules"}
 
@@ -145,7 +146,7 @@ class Catalog:
             if hit is not None and hit[0] == stamp:
                 self._open.move_to_end(ds.id)
                 return hit[1], hit[2]
-        opened = open_dataset(ds.path, verify="fast")
+        opened = RowGroupDataset(ds.path, verify="fast")
         with self._lock:
             entry = (stamp, opened, threading.Lock())
             self._open[ds.id] = entry

@@ -1,0 +1,73 @@
+"""A lab runs `dlo-data serve` from the shell: it starts, says where, serves, and stops."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+
+import pytest
+
+pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
+pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
+
+from _serve_helpers import served_folder  # noqa: E402
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_help_says_how_a_lab_uses_it():
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", "--help"],
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "COLUMNS": "100"})
+    assert out.returncode == 0, out.stderr
+    for words in ("How a lab uses it", "--token", "--host", "--port", "open_dataset",
+                  "read-only", "/openapi.json", "DLO_DATA_SERVE_TOKEN"):
+        assert words in out.stdout, words
+
+
+def test_serve_command_serves_with_a_token_from_the_environment(tmp_path):
+    lab = served_folder(tmp_path)
+    port = _free_port()
+    env = {**os.environ, "DLO_DATA_SERVE_TOKEN": "from-env"}
+    proc = subprocess.Popen([sys.executable, "-m", "dlo_data.cli", "serve", str(lab),
+                             "--port", str(port), "--log-level", "warning"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                urllib.request.urlopen(f"{url}/api/health", timeout=1)
+            except urllib.error.HTTPError as exc:
+                assert exc.code == 401  # up, and the token from the environment is required
+                break
+            except OSError:
+                assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+                assert time.monotonic() < deadline, "dlo-data serve did not come up"
+                time.sleep(0.2)
+        req = urllib.request.Request(f"{url}/api/datasets",
+                                     headers={"Authorization": "Bearer from-env"})
+        ids = {d["id"] for d in json.loads(urllib.request.urlopen(req, timeout=10).read())[
+            "datasets"]}
+        assert ids == {"lab/quick", "lab/real/part1"}
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+    assert f"http://127.0.0.1:{port}/d/lab/quick" in out
+    assert "2 dataset(s)" in out
+
+
+def test_serve_refuses_a_missing_folder(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "not a folder" in out.stderr
