@@ -8,20 +8,23 @@ as per-config, per-split shards; the manifest, stats, figures, card and checksum
 
 from __future__ import annotations
 
+import bisect
 import datetime as _dt
 import json
 import os
 import shutil
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
-from dlo_data.records import ActionRules
+from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
@@ -29,6 +32,7 @@ from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
+from dlo_data.store.arrow_table import fixed_list_view, scalar_view
 from dlo_data.store.atomic import commit_file, sha256_file, tmp_path_for, write_bytes_atomic
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
@@ -174,18 +178,53 @@ def _buckets(eps: list[_Ep], target_bytes: int) -> list[_Bucket]:
     return out
 
 
-def _episode_table(ds: Dataset, pos: int, new_id: int) -> pa.Table:
+class _RowReader:
+    """Reads the rows of one episode straight from its input shard, a few row groups cached.
+
+    Episodes of a bucket come in input order, so a small LRU of decoded row groups suffices and
+    memory stays bounded however large the inputs are (the reader's whole-shard cache is not).
+    """
+
+    def __init__(self, keep: int = 4) -> None:
+        self.keep = keep
+        self._files: dict[Path, tuple[Any, list[int]]] = {}
+        self._groups: OrderedDict[tuple[Path, int], pa.Table] = OrderedDict()
+
+    def _file(self, path: Path) -> tuple[Any, list[int]]:
+        if path not in self._files:
+            from dlo_data.store.parquet_shard import open_parquet_shard
+
+            pf = open_parquet_shard(path)
+            starts = [0]
+            for i in range(pf.num_row_groups):
+                starts.append(starts[-1] + pf.metadata.row_group(i).num_rows)
+            self._files[path] = (pf, starts)
+        return self._files[path]
+
+    def _group(self, path: Path, i: int) -> pa.Table:
+        key = (path, i)
+        if key not in self._groups:
+            self._groups[key] = self._file(path)[0].read_row_group(i)
+            while len(self._groups) > self.keep:
+                self._groups.popitem(last=False)
+        self._groups.move_to_end(key)
+        return self._groups[key]
+
+    def rows(self, path: Path, row: int, rows: int) -> pa.Table:
+        _, starts = self._file(path)
+        first = bisect.bisect_right(starts, row) - 1
+        last = bisect.bisect_right(starts, row + rows - 1) - 1
+        if first < 0 or last >= len(starts) - 1:
+            raise DloDataError(f"rows {row}..{row + rows} are beyond the shard", file=str(path))
+        parts = [self._group(path, i) for i in range(first, last + 1)]
+        t = parts[0] if len(parts) == 1 else pa.concat_tables(parts)
+        return t.slice(row - starts[first], rows)
+
+
+def _episode_table(t: pa.Table, new_id: int) -> pa.Table:
     """The stored rows of one episode (every column, quality included), renumbered."""
-    idx = ds.manifest.episodes
-    shard, row, rows = idx.shard[pos], idx.row[pos], idx.rows[pos]
-    for b in ds.blocks(shard):
-        if b.first_row <= row < b.first_row + b.table.num_rows:
-            t = b.table.slice(row - b.first_row, rows)
-            break
-    else:
-        raise DloDataError("episode rows not found in its shard", file=str(ds.shard_path(shard)),
-                           episode=idx.id[pos])
     schema = current_schema().arrow()
+    rows = t.num_rows
     cols = []
     for f in schema:
         if f.name == "episode_id":
@@ -195,6 +234,26 @@ def _episode_table(ds: Dataset, pos: int, new_id: int) -> pa.Table:
         else:  # written by an older minor version without this optional column
             cols.append(pa.nulls(rows, type=f.type))
     return pa.Table.from_arrays(cols, schema=schema)
+
+
+def _record(t: pa.Table, new_id: int, n_seg: int) -> EpisodeRecord:
+    """The episode as a record (for the MCAP twin and the statistics)."""
+    n = t.num_rows
+
+    def col(name: str) -> np.ndarray:
+        return scalar_view(t.column(name))[: n - 1]
+
+    return EpisodeRecord(
+        episode_id=new_id,
+        states=fixed_list_view(t.column("state"), (n_seg, 3)),
+        active=np.stack([col("left_active"), col("right_active")], 1),
+        index=np.stack([col("left_index"), col("right_index")], 1),
+        delta=np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,))[: n - 1]
+                        for h in ("left", "right")], 1),
+        source=t.column("source")[0].as_py(), rope_id=t.column("rope_id")[0].as_py(),
+        recipe_id=t.column("recipe_id")[0].as_py(),
+        timestamps=scalar_view(t.column("timestamp")),
+    )
 
 
 def _row_group_bounds(eps: list[_Ep]) -> list[int]:
@@ -217,6 +276,9 @@ def _write_shards(
 
     shards: list[ShardEntry] = []
     summary: dict[str, dict[str, dict[str, Any]]] = {}
+    reader = _RowReader()
+    n_seg = current_schema().n_segments
+    shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
     for b in buckets:
         n = len(b.shards)
         info = summary.setdefault(b.config, {}).setdefault(b.split, {
@@ -226,15 +288,21 @@ def _write_shards(
             sid = len(shards)
             tables, records = [], []
             for e in members:
-                ds = inputs[e.input].ds
-                tables.append(_episode_table(ds, e.pos, e.new_id))
-                ep = ds.episode(e.orig_id, diagnostics=False)
-                rec = ep.to_record()
-                rec.episode_id = e.new_id
+                m = inputs[e.input].ds.manifest
+                idx = m.episodes
+                path = inputs[e.input].path / m.shards[shard_pos[e.input][idx.shard[e.pos]]
+                                                      ].parquet.path
+                raw = reader.rows(path, idx.row[e.pos], idx.rows[e.pos])
+                if scalar_view(raw.column("episode_id")[:1])[0] != e.orig_id:
+                    raise DloDataError("rows named by the episode index hold another episode",
+                                       file=str(path), episode=e.orig_id)
+                tables.append(_episode_table(raw, e.new_id))
+                rec = _record(raw, e.new_id, n_seg)
                 records.append(rec)
-                stats[b.config].add_arrays(ep.states, ep.active, ep.index, ep.delta)
-                if ep.meta:
-                    meta[str(e.new_id)] = ep.meta
+                stats[b.config].add_arrays(rec.states, rec.active, rec.index, rec.delta)
+                ep_meta = m.episode_meta.get(str(e.orig_id))
+                if ep_meta:
+                    meta[str(e.new_id)] = ep_meta
             table = pa.concat_tables(tables)
             rel = L.parquet_path(b.config, b.split, i, n)
             final = root / rel

@@ -8,7 +8,6 @@ and the commanded delta arrows of u_t, left hand blue, right hand orange.
 from __future__ import annotations
 
 import io
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -76,34 +75,36 @@ def _write_gif(ep: Any, title: str, tmp: Path) -> None:
                    duration=_FRAME_MS, loop=0)
 
 
-def _write_mp4(ep: Any, title: str, tmp: Path) -> None:
+def _mp4_plugin() -> str | None:
+    """An imageio plugin that can encode H.264 here: PyAV, else the ffmpeg binary."""
     try:
-        import imageio.v3 as iio
+        import imageio.v3  # noqa: F401
     except ImportError:
-        iio = None
-    writer_ok = shutil.which("ffmpeg") is not None
-    if iio is not None and not writer_ok:
+        return None
+    for module, plugin in (("av", "pyav"), ("imageio_ffmpeg", "FFMPEG")):
         try:
-            import imageio_ffmpeg  # noqa: F401
-
-            writer_ok = True
+            __import__(module)
+            return plugin
         except ImportError:
-            pass
-    if iio is None or not writer_ok:
-        raise MissingDependencyError("an .mp4 needs an ffmpeg writer (ffmpeg on PATH, or "
-                                     "pip install imageio imageio-ffmpeg); write a .gif instead")
+            continue
+    return None
+
+
+def _write_mp4(ep: Any, title: str, tmp: Path) -> None:
+    plugin = _mp4_plugin()
+    if plugin is None:
+        raise MissingDependencyError("an .mp4 needs imageio with PyAV or imageio-ffmpeg (pip "
+                                     "install imageio av); write a .gif instead")
+    import imageio.v3 as iio
+
     frames = [np.asarray(f) for f in _frames(ep, title)]
-    h, w = (d - d % 2 for d in frames[0].shape[:2])  # h264 wants even sizes
-    iio.imwrite(tmp, [f[:h, :w] for f in frames], extension=".mp4",
-                fps=1000 / _FRAME_MS, plugin="pyav" if _has_pyav() else None)
-
-
-def _has_pyav() -> bool:
-    try:
-        import av  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    h, w = (d - d % 2 for d in frames[0].shape[:2])  # H.264 wants even sizes
+    frames = [f[:h, :w] for f in frames]
+    fps = 1000 / _FRAME_MS
+    if plugin == "pyav":
+        iio.imwrite(tmp, frames, plugin="pyav", extension=".mp4", codec="libx264", fps=fps)
+    else:
+        iio.imwrite(tmp, frames, plugin="FFMPEG", extension=".mp4", fps=fps)
 
 
 def view_episode(path: str | Path, episode: int, out: str | Path) -> Path:

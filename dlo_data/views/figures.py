@@ -81,7 +81,8 @@ def plot_delta_magnitude(stats: dict[str, StatsAccumulator], path: Path, bins: i
     ax.axvline(5, color="0.4", lw=0.6, ls=":")
     ax.axvline(30, color="0.4", lw=0.6, ls=":")
     ax.set_xlabel("|delta| of an active hand (mm)")
-    ax.set_ylabel("share (%) per 1 mm bin")
+    width_mm = (mom.hi - mom.lo) * 1e3 / len(coarse) if stats else 1.0
+    ax.set_ylabel(f"share (%) per {width_mm:.2f} mm bin")
     ax.set_title("Commanded delta magnitude (dotted: the paper's 5-30 mm)", fontsize=9)
     ax.legend(fontsize=7)
     _save(fig, path)
