@@ -106,7 +106,7 @@ def test_depth_of_another_size(ep, tmp_path):
     assert summary.episodes == 0 and len(summary.skipped) == 1
     msg = summary.skipped[0][1]
     assert "000001.png, frame 1" in msg and "depth is 320x240 but colour is 640x480" in msg
-    assert not (tmp_path / "ds" / "data").exists() or validate_dataset(tmp_path / "ds").ok
+    assert not (tmp_path / "ds").exists()  # every recording skipped: no empty dataset left
 
 
 @pytest.mark.parametrize(

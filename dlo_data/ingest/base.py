@@ -54,6 +54,7 @@ class IngestContext:
     rope: str | None = None  # --rope: overrides whatever the recording says
     strict: bool = False
     frames_read: int = 0
+    warned: Counter[str] = field(default_factory=Counter)  # kept frames perception marked warn
     rejections: list[Rejection] = field(default_factory=list)
     _perceiver: Any = None
 

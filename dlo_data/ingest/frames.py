@@ -116,6 +116,8 @@ def episodes_from_frames(
                 yield from close()
                 continue
             state, quality, status = seen.points, seen.quality, seen.status
+            if status == "warn":
+                ctx.warned[seen.reason or "unspecified"] += 1
             if state.shape != (N_SEGMENTS, 3):
                 raise IngestError(
                     f"perception profile {ctx.perception!r} gives {state.shape[0]} points; "

@@ -40,6 +40,7 @@ class RecordingOutcome:
     episodes: list[EpisodeRecord] = field(default_factory=list)
     frames: int = 0
     rejections: list[Rejection] = field(default_factory=list)
+    warned: dict[str, int] = field(default_factory=dict)
     error: str | None = None
     error_reason: str | None = None
 
@@ -55,6 +56,7 @@ class IngestSummary:
     transitions: int = 0
     frames: int = 0
     rejected: Counter[str] = field(default_factory=Counter)
+    warned: Counter[str] = field(default_factory=Counter)
     rejections: list[Rejection] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
 
@@ -64,7 +66,7 @@ class IngestSummary:
             "recordings": self.recordings, "recordings_ok": self.recordings_ok,
             "recordings_skipped": len(self.skipped), "episodes": self.episodes,
             "transitions": self.transitions, "frames": self.frames,
-            "rejected": dict(self.rejected),
+            "rejected": dict(self.rejected), "perception_warn": dict(self.warned),
             "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
         }
 
@@ -79,6 +81,9 @@ class IngestSummary:
             ("frames rejected", str(sum(self.rejected.values()))),
         ]
         rows += [(f"  {reason}", str(n)) for reason, n in sorted(self.rejected.items())]
+        if self.warned:
+            rows.append(("kept with warnings", str(sum(self.warned.values()))))
+            rows += [(f"  {reason}", str(n)) for reason, n in sorted(self.warned.items())]
         width = max(len(k) for k, _ in rows)
         lines = [f"ingest {self.format}: {self.src} -> {self.out}"]
         lines += [f"  {k.ljust(width)}  {v}" for k, v in rows]
@@ -113,6 +118,7 @@ def read_recording(
         out.error = f"{recording.path}: cannot read ({type(e).__name__}: {e})"
         out.error_reason = "unreadable"
     out.frames = ctx.frames_read
+    out.warned = dict(ctx.warned)
     out.rejections = ctx.rejections
     return out
 
@@ -155,7 +161,7 @@ def ingest(
 
     Raises IngestError before anything is written for an unknown layout or an empty folder,
     and at the first bad recording or frame under `strict` (episodes of earlier recordings that
-    were already committed stay valid; a dataset with none is removed).
+    were already committed stay valid). A new dataset that ends with no episode is removed.
     """
     from dlo_data.store.writer import DatasetWriter
 
@@ -205,12 +211,16 @@ def ingest(
         if created and not writer.manifest.shards:
             shutil.rmtree(out, ignore_errors=True)  # nothing committed: leave no empty dataset
         raise
+    if created and summary.episodes == 0:
+        shutil.rmtree(out, ignore_errors=True)  # every recording skipped: no empty dataset
     return summary
 
 
 def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
     summary.frames += outcome.frames
     summary.rejected.update(r.reason for r in outcome.rejections)
+    if outcome.error is None:
+        summary.warned.update(outcome.warned)
     if len(summary.rejections) < 1000:
         summary.rejections.extend(outcome.rejections[: 1000 - len(summary.rejections)])
     if outcome.error is not None:
