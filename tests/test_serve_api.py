@@ -39,6 +39,11 @@ def site(tmp_path_factory):
     (tmp / "stolen.parquet").write_bytes(shard.read_bytes())
     shard.unlink()
     shard.symlink_to(tmp / "stolen.parquet")
+    # a forged manifest naming a file outside the folder as its shard
+    forged = write_dataset(lab / "forged", n=2, t=4)
+    doc = json.loads((forged / "manifest.json").read_text())
+    doc["shards"][0]["parquet"]["path"] = "../../secret.txt"
+    (forged / "manifest.json").write_text(json.dumps(doc))
     with BackgroundServer([lab], token=TOKEN) as srv:
         yield srv, lab, tmp
 
@@ -180,6 +185,8 @@ TRAVERSALS = [
     "/d/lab/evil_link/manifest.json",
     "/d/lab/evil_link/data/shard-00000.parquet",
     "/d/lab/sneaky/data/shard-00000.parquet",
+    "/d/lab/forged/../../secret.txt",
+    "/d/lab/forged/..%2f..%2fsecret.txt",
     "/d/lab/quick/data/",
     "/d/lab/quick/meta/../manifest.json/../../secret.txt",
     "/api/datasets/../../secret.txt",
