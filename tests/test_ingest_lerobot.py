@@ -44,3 +44,24 @@ def test_lerobot_colour_video_with_depth_images(tmp_path):
     got = open_dataset(tmp_path / "ds").episode(1)  # second episode: from_timestamp 8/30 s
     for k in range(4):
         assert ordering_invariant_error(got.states[k], ep.states[k]) < 0.005
+
+
+def test_round_trip_through_our_own_lerobot_export(tmp_path):
+    """dlo-data export --format lerobot, then ingest: the same states, actions and times."""
+    from _ingest_helpers import write_chain
+
+    from dlo_data.export.lerobot import export_lerobot
+
+    rng = np.random.default_rng(12)
+    write_chain(tmp_path / "rig" / "collect_0", rng, 5)
+    ingest(tmp_path / "rig", tmp_path / "ds", fmt="tuples")
+    export_lerobot(tmp_path / "ds", tmp_path / "lr")
+    summary = ingest(tmp_path / "lr", tmp_path / "back")
+    assert (summary.format, summary.episodes, summary.transitions) == ("lerobot", 1, 5)
+    a, b = open_dataset(tmp_path / "ds").episode(0), open_dataset(tmp_path / "back").episode(0)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.active, b.active)
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_allclose(a.delta, b.delta, atol=1e-7)
+    np.testing.assert_allclose(a.timestamps, b.timestamps)
+    assert validate_dataset(tmp_path / "back").ok

@@ -15,6 +15,10 @@ meta/camera.json   the camera model (intrinsics, depth_scale, T_table_from_camer
               keys color_key / depth_key pick the features when there are several
 ```
 `observation.rope_state` float32 [210] (or [70, 3]) may replace images: states without perception.
+A dataset written by `dlo-data export --format lerobot` is read too: there `action` [8] and
+`observation.state` [210] carry the rope action and state, recognised by their feature names
+(`left_active` ... `right_dy`, `s00_x` ... `s69_z`), never by shape alone; its `dlo.timestamp`
+holds the recorded times.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ DATA_GLOB = "data/chunk-*/file-*.parquet"
 ROPE_ACTION = "rope_action"
 ROPE_REST = "rope_rest"
 ROPE_STATE = "observation.rope_state"
+ROPE_ACTION_NAMES = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "dx", "dy")]
+ROPE_STATE_NAMES = [f"s{i:02d}_{c}" for i in range(70) for c in "xyz"]
 BATCH_ROWS = 16
 EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -157,12 +163,15 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     info = _info(src)
     feats = info["features"]
     info_file = str(src / INFO_PATH)
-    if ROPE_ACTION not in feats:
+    action_key = _named(feats, ROPE_ACTION, "action", ROPE_ACTION_NAMES)
+    state_key = _named(feats, ROPE_STATE, "observation.state", ROPE_STATE_NAMES)
+    time_key = "dlo.timestamp" if "dlo.timestamp" in feats else "timestamp"
+    if action_key is None:
         raise IngestError(
             "no rope_action feature: LeRobot's `action` is the joint-space command, not the rope "
             "action; add rope_action float32 [8] (left_active, left_index, left_dx, left_dy, "
             "right_...)", file=info_file, reason="no_rope_action")
-    has_state = ROPE_STATE in feats
+    has_state = state_key is not None
     camera_doc: dict[str, Any] = {}
     if (src / CAMERA_PATH).is_file():
         camera_doc = json.loads((src / CAMERA_PATH).read_text())
@@ -187,8 +196,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         groups = _row_groups(pqf, ep_index)
         if not groups:
             continue
-        meta_cols = [c for c in ("episode_index", "frame_index", ROPE_ACTION, "timestamp",
-                                 ROPE_REST) if c in names]
+        meta_cols = [c for c in dict.fromkeys(("episode_index", "frame_index", action_key,
+                                               time_key, "timestamp", ROPE_REST)) if c in names]
         offset = 0  # row position within the selected row groups
         for batch in pqf.iter_batches(batch_size=1024, row_groups=groups, columns=meta_cols):
             sel = pc.equal(batch.column("episode_index"), ep_index).to_numpy(
@@ -202,10 +211,10 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
             offset += batch.num_rows
     if not rows:
         raise IngestError(f"episode {ep_index} has no rows", file=str(src), reason="empty")
-    actions = [StepAction(_hand(np.asarray(r[ROPE_ACTION][:4], dtype=np.float64)),
-                          _hand(np.asarray(r[ROPE_ACTION][4:], dtype=np.float64)))
+    actions = [StepAction(_hand(np.asarray(r[action_key][:4], dtype=np.float64)),
+                          _hand(np.asarray(r[action_key][4:], dtype=np.float64)))
                for r in rows[:-1]]
-    where = f"{src}:{ROPE_ACTION}"
+    where = f"{src}:{action_key}"
     check_counts(len(rows), len(actions), file=str(src), actions_file=where)
 
     video = None
@@ -216,7 +225,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         video = VideoFrames(vpath, float(info.get("fps", 30.0)))
 
     def frames() -> Iterator[Frame]:
-        wanted = [ROPE_STATE] if has_state else (
+        wanted = [state_key] if has_state else (
             [depth_key] if video is not None else [color_key, depth_key])
         by_file: dict[Path, list[tuple[int, dict[str, Any]]]] = {}
         for k, r in enumerate(rows):
@@ -234,16 +243,17 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                 for row, k in hits:
                     r = rows[k]
                     name = f"{f}:episode {ep_index}, frame_index {r['frame_index']}"
-                    t = r.get("timestamp")
+                    t = r.get(time_key)
                     fr = Frame(index=k, file=name, timestamp=None if t is None else float(t))
                     if has_state:
-                        fr.state = np.asarray(batch.column(ROPE_STATE)[row].as_py(),
+                        fr.state = np.asarray(batch.column(state_key)[row].as_py(),
                                               dtype=np.float64).reshape(-1, 3)
                         yield fr
                         continue
                     try:
                         if video is not None:
-                            fr.color = video.at(v_start + float(t or 0.0), frame=k)
+                            fr.color = video.at(v_start + float(r.get("timestamp") or 0.0),
+                                                frame=k)
                         else:
                             cb = _image_bytes(batch.column(color_key)[row].as_py())
                             if cb is None:
@@ -269,6 +279,14 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     finally:
         if video is not None:
             video.close()
+
+
+def _named(feats: dict[str, Any], own: str, other: str, names: list[str]) -> str | None:
+    """Our own feature if present, else `other` when its names say it holds the same thing."""
+    if own in feats:
+        return own
+    f = feats.get(other) or {}
+    return other if list(f.get("names") or []) == names else None
 
 
 def _row_groups(pqf: Any, ep_index: int) -> list[int]:
