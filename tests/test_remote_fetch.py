@@ -3,6 +3,7 @@ cached, broken downloads are retried and a bad shard is never used, not even hal
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import shutil
@@ -25,6 +26,7 @@ from dlo_data.errors import DatasetCorruptError  # noqa: E402
 from dlo_data.remote import (  # noqa: E402
     ChecksumMismatchError,
     DownloadError,
+    RemoteError,
     RetryPolicy,
     open_remote_dataset,
     resolve_dataset_path,
@@ -295,3 +297,22 @@ def test_torch_datasets_read_a_served_dataset(lab, tmp_path):
     a, b = remote.batch(pos), local.batch(pos)
     for k in b:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_any_fsspec_filesystem_works_like_an_object_store(lab, tmp_path):
+    """memory:// stands in for s3:// and gs:// (same fsspec calls: cat_file with ranges)."""
+    import fsspec
+
+    mem = fsspec.filesystem("memory")
+    for p in (lab / "quick").rglob("*"):
+        if p.is_file():
+            mem.pipe_file(f"/bucket/quick/{p.relative_to(lab / 'quick').as_posix()}",
+                          p.read_bytes())
+    try:
+        assert_same_arrays(resolve_dataset_path("memory://bucket/quick", tmp_path / "c"),
+                           lab / "quick")
+    finally:
+        mem.rm("/bucket", recursive=True)
+    if importlib.util.find_spec("s3fs") is None:  # the error says what to install
+        with pytest.raises(RemoteError, match="s3fs"):
+            resolve_dataset_path("s3://bucket/quick", tmp_path / "c")
