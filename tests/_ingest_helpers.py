@@ -40,6 +40,7 @@ def write_tuple(
     exec_a: bool = True,
     exec_b: bool = True,
     rope: str = "blue",
+    **extra: object,
 ) -> None:
     nan = np.full(3, np.nan)
     if mode is None:
@@ -50,7 +51,7 @@ def write_tuple(
         tgtA=nan if tgt_a is None else np.asarray(tgt_a, dtype=np.float64),
         tgtB=nan if tgt_b is None else np.asarray(tgt_b, dtype=np.float64),
         linkA=np.int64(link_a), linkB=np.int64(link_b), mode=mode, rc=np.int64(rc),
-        execA=np.bool_(exec_a), execB=np.bool_(exec_b), rope=rope,
+        execA=np.bool_(exec_a), execB=np.bool_(exec_b), rope=rope, **extra,
     )
 
 

@@ -93,6 +93,17 @@ def test_duplicated_tuples_are_dropped_and_named(tmp_path):
     assert (summary.episodes, summary.transitions) == (1, 4)
 
 
+def test_a_repeated_command_on_a_resting_rope_is_not_a_duplicate(tmp_path):
+    rng = np.random.default_rng(9)
+    s = rope_state(rng)
+    (tmp_path / "c").mkdir()
+    for k in range(3):  # the rope did not move (e.g. the grasp slipped): same arrays each time
+        write_tuple(tmp_path / "c" / f"tuple_{k:03d}.npz", s, s, link_a=4,
+                    tgt_a=np.r_[s[4, :2] + 0.01, 0.05], step=np.int64(k))
+    summary = ingest(tmp_path / "c", tmp_path / "ds", fmt="tuples")
+    assert not summary.rejected and summary.transitions == 3
+
+
 @pytest.mark.parametrize(
     ("fields", "reason", "words"),
     [

@@ -117,19 +117,19 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
         steps = []
         for k in range(len(active)):
             hands = []
+            problem: tuple[str, str] | None = None
             for h in range(2):
                 if "target" in g:
                     t = np.asarray(g["target"][k, h], dtype=np.float64)
                     link = int(index[k, h]) if active[k, h] else -1
-                    cmd, problem = rig_hand(t if active[k, h] else None, link)
-                    if problem:
-                        raise IngestError(problem, file=where, frame=k, reason="bad_actions")
+                    cmd, flag = rig_hand(t if active[k, h] else None, link)
+                    problem = problem or flag  # flagged steps are dropped and split, as tuples
                 else:
                     d = np.asarray(g["delta"][k, h], dtype=np.float64)
                     cmd = HandCommand(True, int(index[k, h]), (float(d[0]), float(d[1]))) \
                         if active[k, h] else HandCommand(False)
                 hands.append(cmd)
-            steps.append(StepAction(hands[0], hands[1]))
+            steps.append(StepAction(hands[0], hands[1], problem=problem))
         return frames.astype(np.int64), steps, where, cam
     if sidecar.is_file():
         try:

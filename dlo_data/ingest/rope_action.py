@@ -135,8 +135,10 @@ def _float_or_nan(v: Any) -> float:
     return float(v)
 
 
-def rig_hand(target: Any, link: Any, executed: Any = True) -> tuple[HandCommand, str | None]:
-    """A hand from the rig's fields; (command, problem message or None)."""
+def rig_hand(
+    target: Any, link: Any, executed: Any = True
+) -> tuple[HandCommand, tuple[str, str] | None]:
+    """A hand from the rig's fields; (command, (reason, message) of a problem or None)."""
     t = np.array(
         [math.nan] * 3 if target is None else np.asarray(target, dtype=np.float64).reshape(-1)
     )
@@ -144,13 +146,14 @@ def rig_hand(target: Any, link: Any, executed: Any = True) -> tuple[HandCommand,
     has_target = t.size == 3 and bool(np.all(np.isfinite(t)))
     if link_i < 0:
         if np.any(np.isfinite(t)):
-            return IDLE, (
+            return IDLE, ("far_target", (
                 f"link is {link_i} (idle) but the target is {t.tolist()}: idle hands must have a "
                 "NaN target (an idle hand encoded as a far target?)"
-            )
+            ))
         return IDLE, None
     if not has_target:
-        return IDLE, f"link {link_i} is grasped but the target {t.tolist()} is not finite"
+        return IDLE, ("bad_target",
+                      f"link {link_i} is grasped but the target {t.tolist()} is not finite")
     cmd = HandCommand(
         active=True, index=link_i, target=(float(t[0]), float(t[1]), float(t[2])),
         executed=bool(executed),
@@ -163,10 +166,10 @@ def rig_step(fields: Mapping[str, Any], *, timestamp: float | None = None) -> St
     hands: list[HandCommand] = []
     problem: tuple[str, str] | None = None
     for h in RIG_HANDS:
-        cmd, msg = rig_hand(fields.get(f"tgt{h}"), fields.get(f"link{h}", -1),
-                            fields.get(f"exec{h}", True))
-        if msg and problem is None:
-            problem = ("far_target" if "far target" in msg else "bad_target", f"hand {h}: {msg}")
+        cmd, flag = rig_hand(fields.get(f"tgt{h}"), fields.get(f"link{h}", -1),
+                             fields.get(f"exec{h}", True))
+        if flag and problem is None:
+            problem = (flag[0], f"hand {h}: {flag[1]}")
         hands.append(cmd)
     mode = fields.get("mode")
     if mode is not None and problem is None:

@@ -29,6 +29,7 @@ FORMAT = "tuples"
 DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
 PATTERN = "tuple_*.npz"
 REQUIRED = ("s_obs", "s_next", "tgtA", "tgtB", "linkA", "linkB")
+IDENTITY = (*REQUIRED, "step")  # a repeated command on a resting rope differs in `step`
 CHAIN_ATOL_M = 1e-6  # s_next and the next s_obs are the same array saved twice
 
 
@@ -88,8 +89,10 @@ def _scalar(data: dict[str, Any], key: str, default: Any = None) -> Any:
 
 def _fingerprint(data: dict[str, Any]) -> str:
     h = hashlib.blake2b(digest_size=16)
-    for k in REQUIRED:
-        h.update(np.ascontiguousarray(np.asarray(data[k], dtype=np.float64)).tobytes())
+    for k in IDENTITY:
+        if k in data:
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(np.asarray(data[k], dtype=np.float64)).tobytes())
     return h.hexdigest()
 
 
