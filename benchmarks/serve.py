@@ -47,10 +47,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(folder: Path, port: int) -> subprocess.Popen[bytes]:
+def start_server(folder: Path, port: int, workers: int) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "dlo_data.cli", "serve", str(folder), "--host", HOST,
-         "--port", str(port), "--log-level", "warning"],
+         "--port", str(port), "--log-level", "warning", "--workers", str(workers)],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
@@ -157,6 +157,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=4.0, help="time bound of each load phase")
     ap.add_argument("--max-requests", type=int, default=4000, help="count bound of each phase")
     ap.add_argument("--clients", default="1,8,32")
+    ap.add_argument("--server-workers", type=int, default=1, help="dlo-data serve --workers")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
 
@@ -175,12 +176,13 @@ def main() -> None:
 
         m = load_manifest(local)
         port = free_port()
-        proc = start_server(served, port)
+        proc = start_server(served, port, args.server_workers)
         ep_paths = [f"/api/datasets/{ds_id}/episodes/{e}?encoding=base64" for e in m.episodes.id]
         ep_json = [f"/api/datasets/{ds_id}/episodes/{e}" for e in m.episodes.id]
         shard_paths = [f"/d/{ds_id}/{s.parquet.path}" for s in m.shards]
         results: dict[str, Any] = {
-            "machine": f"{os.cpu_count()} CPU(s), loopback", "episodes": m.n_episodes,
+            "machine": f"{os.cpu_count()} CPU(s), loopback",
+            "server_workers": args.server_workers, "episodes": m.n_episodes,
             "transitions": m.n_transitions, "parquet_MB": sum(s.parquet.bytes for s in m.shards)
             / 1e6, "episodes_base64": [], "episodes_json": [], "shard_files": []}
         # Warm-up: the first request touching a shard decodes it (reported, then not counted).

@@ -71,3 +71,30 @@ def test_serve_refuses_a_missing_folder(tmp_path):
     out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "not a folder" in out.stderr
+
+
+def test_serve_with_two_worker_processes(tmp_path):
+    lab = served_folder(tmp_path)
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "dlo_data.cli", "serve", str(lab),
+                             "--port", str(port), "--workers", "2", "--token", "w2",
+                             "--log-level", "warning"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        url = f"http://127.0.0.1:{port}/api/datasets/lab/quick/episodes/3"
+        deadline = time.monotonic() + 40
+        while True:
+            try:
+                req = urllib.request.Request(url, headers={"Authorization": "Bearer w2"})
+                body = json.loads(urllib.request.urlopen(req, timeout=5).read())
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline
+                time.sleep(0.3)
+        assert body["id"] == 3 and len(body["states"]) == 21
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(url, timeout=5)
+        assert exc.value.code == 401
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)

@@ -45,6 +45,8 @@ def serve(
     token: str = typer.Option(None, "--token", envvar="DLO_DATA_SERVE_TOKEN",
                               help="Access token required on every request (Bearer header, "
                                    "?token= or the viewer's cookie)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Server processes sharing the "
+                                "port (about one per core for many clients)."),
     log_level: str = typer.Option("info", "--log-level", help="uvicorn log level."),
 ) -> None:
     try:
@@ -71,7 +73,7 @@ def serve(
     shown = "?token=..." if token else ""
     typer.echo(f"viewer: http://{host}:{port}/{shown}   API: http://{host}:{port}/openapi.json")
     run(list(paths), host=host, port=port, token=token or os.environ.get("DLO_DATA_SERVE_TOKEN"),
-        log_level=log_level)
+        log_level=log_level, workers=workers)
 
 
 def register(app: typer.Typer) -> None:

@@ -6,6 +6,7 @@ first so a free port (port 0) is known before any client starts.
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -26,9 +27,30 @@ def _config(roots: Sequence[str | Path], token: str | None, log_level: str,
                           lifespan="off", timeout_keep_alive=30, limit_concurrency=256)
 
 
+ROOTS_ENV = "DLO_DATA_SERVE_ROOTS"
+
+
+def app_from_env() -> Any:
+    """App factory for worker processes: folders and token come through the environment."""
+    from dlo_data.serve.auth import TOKEN_ENV
+
+    roots = [r for r in os.environ.get(ROOTS_ENV, "").split(os.pathsep) if r]
+    return build_app(roots, token=os.environ.get(TOKEN_ENV) or None)
+
+
 def run(roots: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 8642,
-        token: str | None = None, log_level: str = "info") -> None:
-    """Serve until interrupted."""
+        token: str | None = None, log_level: str = "info", workers: int = 1) -> None:
+    """Serve until interrupted; `workers` > 1 runs that many processes on one port."""
+    if workers > 1:
+        from dlo_data.serve.auth import TOKEN_ENV
+
+        os.environ[ROOTS_ENV] = os.pathsep.join(str(Path(r).resolve()) for r in roots)
+        if token:
+            os.environ[TOKEN_ENV] = token
+        uvicorn.run("dlo_data.serve.runner:app_from_env", factory=True, host=host, port=port,
+                    workers=workers, log_level=log_level, access_log=False, lifespan="off",
+                    timeout_keep_alive=30, limit_concurrency=256)
+        return
     cfg = _config(roots, token, log_level)
     cfg.host, cfg.port = host, port
     uvicorn.Server(cfg).run()
