@@ -1,0 +1,100 @@
+"""Accuracy of the pipeline on rendered frames of random rope states with known truth.
+
+Shared by `benchmarks/perception.py` (>= 200 states) and the CI test (a smaller sample). Cameras
+cycle through the D435 and D405 presets looking straight down and a D435 tilted by 20 degrees;
+scenes cycle through the renderer's rope/table colour pairs; states include forced self-crossings
+and lifted stretches. Errors are per point, order-invariant (min over the two orders).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.pipeline import Perceiver
+from dlo_data.perception.profile import PerceptionProfile
+from dlo_data.perception.render import SCENES, Gripper, render
+from dlo_data.perception.resample import point_errors
+from dlo_data.perception.synthetic import random_rope
+
+
+def default_cameras() -> list[CameraModel]:
+    return [CameraModel.preset("d435"), CameraModel.preset("d405"),
+            CameraModel.preset("d435", tilt_deg=20.0)]
+
+
+@dataclass
+class EvaluationReport:
+    errors_m: np.ndarray  # (frames, N) per-point errors
+    traversed: np.ndarray  # (frames,) bool
+    status: list[str]
+    crossings: np.ndarray  # (frames,) self-crossings of the true state
+    lifted: np.ndarray  # (frames,) bool
+    cpu_seconds: np.ndarray  # (frames,) process CPU time of perceive()
+    camera: list[str] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.traversed)
+
+    def median_mm(self) -> float:
+        return float(np.median(self.errors_m) * 1000)
+
+    def p95_mm(self) -> float:
+        return float(np.percentile(self.errors_m, 95) * 1000)
+
+    def traversal_rate(self) -> float:
+        return float(self.traversed.mean())
+
+    def frames_per_cpu_second(self) -> float:
+        return float(self.n / self.cpu_seconds.sum())
+
+    def summary(self) -> str:
+        st = {s: self.status.count(s) for s in ("ok", "warn", "fail")}
+        return (f"frames {self.n} (with self-crossings {int((self.crossings > 0).sum())}, lifted "
+                f"{int(self.lifted.sum())}): median {self.median_mm():.2f} mm, p95 "
+                f"{self.p95_mm():.2f} mm, max {self.errors_m.max() * 1000:.1f} mm, traversal "
+                f"{self.traversal_rate():.1%}, status {st}, "
+                f"{self.frames_per_cpu_second():.1f} frames/s per core")
+
+
+def evaluate(
+    n: int = 200,
+    seed: int = 0,
+    profile: PerceptionProfile | str = "default",
+    cameras: list[CameraModel] | None = None,
+    gripper_share: float = 0.0,
+    single_thread: bool = True,
+) -> EvaluationReport:
+    """Render n random states, perceive them, compare with the truth."""
+    cameras = cameras or default_cameras()
+    scenes = list(SCENES.values())
+    rng = np.random.default_rng(seed)
+    perceiver = Perceiver(profile)
+    if single_thread:
+        from dlo_data.perception._deps import require
+
+        require("cv2", "opencv-python-headless").setNumThreads(1)
+    errs, trav, status, cross, lifted, cpu, cams = [], [], [], [], [], [], []
+    for k in range(n):
+        cam = cameras[k % len(cameras)]
+        rope = random_rope(rng)
+        grippers: tuple[Gripper, ...] = ()
+        if rope.lifted_index is not None and rng.random() < gripper_share:
+            grippers = (Gripper(tuple(rope.state[rope.lifted_index]), yaw=rng.uniform(0, np.pi)),)
+        frame = render(rope.state, cam, scenes[k % len(scenes)], grippers=grippers,
+                       seed=int(rng.integers(1 << 31)))
+        t0 = time.process_time()
+        res = perceiver.perceive(frame.color, frame.depth, cam, frame=k)
+        cpu.append(time.process_time() - t0)
+        errs.append(point_errors(res.points.astype(np.float64), rope.state.astype(np.float64)))
+        trav.append(res.quality.traversed)
+        status.append(res.quality.status)
+        cross.append(rope.crossings)
+        lifted.append(rope.lifted_index is not None)
+        cams.append(cam.name)
+    return EvaluationReport(np.asarray(errs), np.asarray(trav), status, np.asarray(cross),
+                            np.asarray(lifted), np.asarray(cpu), cams)
