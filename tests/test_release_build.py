@@ -9,7 +9,10 @@ two-minute kernel compile, too slow for this suite. The real input goes through 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -291,3 +294,32 @@ def test_lerobot_dataset_opens_the_export(built: dict[str, Path], tmp_path: Path
     item = ds[1]
     assert tuple(item["observation.state"].shape) == (210,) and tuple(item["action"].shape) == (8,)
     assert "rope" in item["task"]
+
+
+def test_profiles_copied_and_run_ids_grouped(tmp_path: Path) -> None:
+    real = tmp_path / "real"
+    source = {"kind": "real", "format": "rgbd", "perception": "default"}
+    with DatasetWriter(real, source=source) as w:
+        for e in range(40):
+            rec = random_episode(e, 3, seed=2, source="real", rope_id="blue")
+            rec.recipe_id = "session-1"  # one recording holding many runs
+            rec.meta = {"run_id": f"mpc-{e // 4}"}
+            w.add(rec)
+    rel = tmp_path / "REL"
+    env = {k: v for k, v in os.environ.items() if k not in ("HF_TOKEN", "HUGGING_FACE_HUB_TOKEN")}
+    env["HF_HOME"] = str(tmp_path / "hf-home")  # no stored token either
+    r = subprocess.run([sys.executable, "-m", "dlo_data.cli", "release", str(real), "--out",
+                        str(rel), "--no-figures", "--no-mcap", "--push", "me/rope"],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 2, r.stderr  # built and verified, then the push refused cleanly
+    assert "no Hugging Face token" in r.stderr and "Traceback" not in r.stderr
+    assert (rel / "profiles" / "default.toml").is_file()
+    m = load_manifest(rel)
+    split_of = {e: s for s, d in m.source["release"]["splits"]["real"].items()
+                for e in d["episode_ids"]}
+    runs: dict[str, set[str]] = {}
+    for e in m.episodes.id:
+        runs.setdefault(m.episode_meta[str(e)]["run_id"], set()).add(split_of[e])
+    assert len(runs) == 10 and all(len(v) == 1 for v in runs.values())
+    assert "test" in split_of.values()
+    assert verify_release(rel).ok
