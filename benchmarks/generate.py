@@ -89,6 +89,25 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
     }
 
 
+def override(recipe, settings: list[str]):
+    """Apply SECTION.KEY=VALUE overrides (values parsed as TOML scalars) to a recipe."""
+    import dataclasses
+
+    import tomllib
+
+    for item in settings:
+        key, value = item.split("=", 1)
+        section, name = key.split(".")
+        field = {"initial_shape": "shape"}.get(section, section)
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            v = value  # a bare string such as sap
+        sub = dataclasses.replace(getattr(recipe, field), **{name: v})
+        recipe = dataclasses.replace(recipe, **{field: sub})
+    return recipe
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
@@ -96,6 +115,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=None, help="wall budget per W")
     ap.add_argument("--recipe", default="forwarddlo")
     ap.add_argument("--poll", type=int, default=None, help="frames between host polls")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a recipe value, e.g. --set solver.broad_phase=sap")
     a = ap.parse_args()
     import warp as wp
 
@@ -106,7 +127,8 @@ def main() -> None:
     worlds = a.worlds or ([64, 512, 2048, 8192] if cuda else [1, 8, 64])
     seconds = a.seconds or (60.0 if cuda else 45.0)
     poll = a.poll or (20 if cuda else 1)
-    recipe = load_recipe(a.recipe)
+    recipe = override(load_recipe(a.recipe), a.set)
+    print(f"overrides: {a.set or 'none'}; solver {recipe.solver}")
     print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
           f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "
           f"frames; device {a.device}; {seconds:g} s per W", flush=True)

@@ -191,7 +191,8 @@ class BatchRunner:
                 device=self.device,
             )
             st0.clear_forces()
-            wld.pipeline.collide(st0, wld.contacts)
+            if sub % s.collide_every == 0:
+                wld.pipeline.collide(st0, wld.contacts)
             wld.solver.step(st0, st1, wld.control, wld.contacts, dt)
             wld.state_0, wld.state_1 = st1, st0
         body_q = wld.state_0.body_q

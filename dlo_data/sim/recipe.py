@@ -52,6 +52,10 @@ class SolverSpec:
     fps: float = 60.0
     substeps: int = 10
     iterations: int = 10
+    broad_phase: str = "sap"  # newton.CollisionPipeline broad_phase: explicit | nxn | sap
+    collide_every: int = 1  # substeps between collision detections
+    contact_matching: str = "sticky"  # CollisionPipeline: sticky | latest | disabled
+    contacts_per_world: int = 512  # rigid contact slots per rope (Newton's estimate: ~3,850)
 
     @property
     def frame_dt(self) -> float:
@@ -204,6 +208,10 @@ def _check(recipe: Recipe, path: str) -> None:
         fail("[actions] min_bimanual_gap leaves no room for bimanual grasps")
     if s.substeps < 2 or s.substeps % 2:
         fail("[solver] substeps must be even (the state ping-pong returns to state 0 each frame)")
+    if s.broad_phase not in ("explicit", "nxn", "sap"):
+        fail("[solver] broad_phase must be explicit, nxn or sap")
+    if s.collide_every < 1 or s.substeps % s.collide_every:
+        fail("[solver] collide_every must divide substeps")
     if recipe.transitions < 1 or recipe.episodes < 1:
         fail("[recipe] episodes and transitions must be >= 1")
     if recipe.settle.window_frames < 1 or recipe.settle.quiet_windows < 1:

@@ -84,11 +84,17 @@ def build_world(recipe: Recipe, n_worlds: int, device: str) -> World:
     seg = idx % r.segments
     main.body_color_groups = [idx[seg % 2 == 0], idx[seg % 2 == 1]]
     model = main.finalize(device=device)
-    pipeline = newton.CollisionPipeline(model, contact_matching="sticky")
+    s = recipe.solver
+    pipeline = newton.CollisionPipeline(
+        model,
+        broad_phase=s.broad_phase,
+        contact_matching=s.contact_matching,
+        rigid_contact_max=s.contacts_per_world * n_worlds,
+    )
     solver = newton.solvers.SolverVBD(
         model,
         iterations=recipe.solver.iterations,
-        rigid_contact_history=True,
+        rigid_contact_history=s.contact_matching != "disabled",
         rigid_body_contact_buffer_size=64,
     )
     world = World(
