@@ -69,6 +69,11 @@ def test_viewer_plays_an_episode_and_draws_the_rope(tmp_path: Path) -> None:
                 time.sleep(0.1)
             page.click("#play")  # pause, so the screenshot shows one state
             expect(status).to_have_attribute("data-playing", "false")
+            paused_at = int(status.get_attribute("data-step") or 0)
+            page.locator("#rope").click()
+            page.keyboard.press("ArrowLeft" if paused_at else "ArrowRight")
+            expect(status).to_have_attribute(
+                "data-step", str(paused_at - 1 if paused_at else 1))
             page.locator("#rope").screenshot(path=str(shot))
             page.screenshot(path=str(tmp_path / "page.png"))
             assert not errors, errors

@@ -330,6 +330,17 @@ function wire() {
   $("next-page").addEventListener("click", () => { state.offset += PAGE; loadEpisodes(); });
   $("play").addEventListener("click", () => play(!state.playing));
   $("step").addEventListener("input", (ev) => { play(false); state.step = Number(ev.target.value); draw(); });
+  // Keyboard: space plays/pauses, arrows step through the episode.
+  document.addEventListener("keydown", (ev) => {
+    if (!state.episode || ["INPUT", "SELECT"].includes(document.activeElement.tagName)) return;
+    if (ev.key === " ") { ev.preventDefault(); play(!state.playing); }
+    if (ev.key === "ArrowRight" || ev.key === "ArrowLeft") {
+      play(false);
+      const d = ev.key === "ArrowRight" ? 1 : -1;
+      state.step = Math.max(0, Math.min(state.episode.T, state.step + d));
+      draw();
+    }
+  });
 }
 
 wire();
