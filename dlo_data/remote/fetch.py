@@ -54,7 +54,7 @@ def fetch_verified(
     policy: RetryPolicy = RetryPolicy(),
     on_chunk: Callable[[int], None] | None = None,
 ) -> Path:
-    """Download `remote_path` to `dest` unless `dest` would differ from (size, sha256).
+    """Download `remote_path` to `dest`; `dest` appears only holding exactly (size, sha256).
 
     Raises `ChecksumMismatchError` when every attempt delivered wrong bytes and
     `DownloadError` when the transport kept failing; `dest` is untouched in both cases.
@@ -95,13 +95,15 @@ def fetch_verified(
             else:
                 commit_file(tmp, dest)
                 return dest
-        except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
-            last_exc = exc
-            log.warning("%s: download attempt %d of %d failed: %s", url, attempt,
-                        policy.attempts, exc)
-        except Exception as exc:  # aiohttp / botocore errors are not OSError subclasses
-            if type(exc).__module__.split(".")[0] not in ("aiohttp", "botocore", "fsspec",
-                                                          "gcsfs", "s3fs", "google"):
+        except Exception as exc:
+            if _is_auth_error(exc):
+                tmp.unlink(missing_ok=True)
+                raise DownloadError(f"access refused ({exc}); pass token= or set "
+                                    "DLO_DATA_TOKEN", file=url) from exc
+            transport = isinstance(exc, (OSError, ValueError, RuntimeError, TimeoutError)) or (
+                type(exc).__module__.split(".")[0] in ("aiohttp", "botocore", "fsspec", "gcsfs",
+                                                       "s3fs", "google"))
+            if not transport:
                 raise
             last_exc = exc
             log.warning("%s: download attempt %d of %d failed: %s", url, attempt,
@@ -171,5 +173,5 @@ def fetch_range(fs: Any, remote_path: str, start: int, end: int, *, url: str,
 
 
 def _is_auth_error(exc: BaseException) -> bool:
-    status = getattr(exc, "status", None) or getattr(exc, "code", None)
-    return status in (401, 403) or "401" in str(exc)[:40] or "403" in str(exc)[:40]
+    """401/403 from an HTTP server (aiohttp sets .status) or a filesystem's PermissionError."""
+    return isinstance(exc, PermissionError) or getattr(exc, "status", None) in (401, 403)

@@ -31,7 +31,7 @@ from typing import Any
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.errors import DownloadError, RemoteError
 from dlo_data.remote.fetch import RetryPolicy, fetch_verified, read_small
-from dlo_data.store.atomic import write_bytes_atomic
+from dlo_data.store.atomic import remove_stale_tmp, write_bytes_atomic
 from dlo_data.store.layout import MANIFEST, MCAP_DIR, PARQUET_DIR
 from dlo_data.store.manifest import FileEntry, Manifest
 
@@ -167,6 +167,7 @@ class Mirror:
                 s["mcap"] = None
         with self._locked():
             (self.root / "meta").mkdir(parents=True, exist_ok=True)
+            remove_stale_tmp(self.root)  # of killed downloads; live ones hold this lock
             write_bytes_atomic(self.root / REMOTE_MANIFEST, raw)
             local_doc = json.dumps(doc, indent=1).encode()
             if not (self.root / MANIFEST).is_file() or (
