@@ -323,3 +323,23 @@ def test_profiles_copied_and_run_ids_grouped(tmp_path: Path) -> None:
     assert len(runs) == 10 and all(len(v) == 1 for v in runs.values())
     assert "test" in split_of.values()
     assert verify_release(rel).ok
+
+
+def test_overwrite_never_deletes_a_folder_that_is_not_a_release(
+    built: dict[str, Path], tmp_path: Path
+) -> None:
+    from dlo_data.export.lerobot import export_lerobot
+    from dlo_data.release.build import ReleaseOptions, build_release
+
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    with pytest.raises(DloDataError, match="not empty"):
+        build_release([built["sim"]], precious)
+    with pytest.raises(DloDataError, match="not one"):
+        build_release([built["sim"]], precious, ReleaseOptions(overwrite=True))
+    with pytest.raises(DloDataError, match="only an earlier LeRobot export"):
+        export_lerobot(built["sim"], precious, overwrite=True)
+    with pytest.raises(DloDataError, match="already a release"):
+        build_release([built["rel"]], tmp_path / "nested")
+    assert (precious / "notes.txt").read_text() == "keep me"

@@ -144,9 +144,13 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
     from dlo_data.store.reader import open_dataset
 
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise DloDataError("output folder exists and is not empty (pass --overwrite)",
-                           file=str(out))
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
+                               file=str(out))
+        if not (out / INFO_PATH).is_file():  # --overwrite deletes: only an earlier export
+            raise DloDataError("--overwrite replaces only an earlier LeRobot export (with "
+                               f"{INFO_PATH}); choose another output folder", file=str(out))
     if fps < 1:
         raise DloDataError(f"--fps must be a positive integer, not {fps}")
     ds = open_dataset(src)

@@ -396,15 +396,27 @@ def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[st
     }
 
 
+def _is_release(path: Path) -> bool:
+    try:
+        doc = json.loads((path / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
+
+
 def build_release(
     sources: Sequence[str | Path], out: str | Path, options: ReleaseOptions | None = None
 ) -> Manifest:
     """Build a release folder at `out` from dataset folders; returns its manifest."""
     opts = options or ReleaseOptions()
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not opts.overwrite:
-        raise DloDataError("output folder exists and is not empty (pass --overwrite)",
-                           file=str(out))
+    if out.exists() and any(out.iterdir()):
+        if not opts.overwrite:
+            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
+                               file=str(out))
+        if not _is_release(out):  # --overwrite deletes the folder: only ever an old release
+            raise DloDataError("--overwrite replaces only an earlier release, and this folder "
+                               "is not one; choose another output folder", file=str(out))
     inputs = _open_inputs([Path(s) for s in sources])
     eps = _collect(inputs, opts)
     plan = plan_splits(

@@ -13,6 +13,7 @@ from typing import Any
 
 from dlo_data.errors import DloDataError
 from dlo_data.release import layout as L
+from dlo_data.release.splits import SPLITS
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
@@ -161,10 +162,11 @@ def _physics_table(recipe: dict[str, Any]) -> str:
     if a:
         rows.append(("action law", f"{a.get('p_left', '?'):.0%} left / {a.get('p_right', 0):.0%} "
                      f"right / {a.get('p_both', 0):.0%} both; grasp index uniform over the "
-                     f"segments; direction uniform in [0, 2 pi); |delta| uniform in "
+                     f"segments; direction uniform in [0, 2 pi); delta magnitude uniform in "
                      f"[{a.get('delta_min', 0) * 1e3:g}, {a.get('delta_max', 0) * 1e3:g}] mm; "
                      f"bimanual grasps >= {a.get('min_bimanual_gap', '?')} segments apart"))
-    return "| parameter | value |\n|---|---|\n" + "\n".join(f"| {k} | {v} |" for k, v in rows)
+    body = "\n".join(f"| {k} | {str(v).replace('|', '/')} |" for k, v in rows)
+    return "| parameter | value |\n|---|---|\n" + body
 
 
 def _how_made(rel: dict[str, Any], m: Manifest) -> str:
@@ -216,20 +218,22 @@ def _figures(root: Path) -> str:
 
 
 def _tree(rel: dict[str, Any], has_mcap: bool) -> str:
-    lines = ["README.md              this card", "manifest.json          dlo-data manifest: "
-             "shards, episode index, splits, provenance", "checksums.sha256       sha256 of every "
-             "file", "meta/stats.json        per-config statistics"]
+    rows = [("README.md", "this card"),
+            ("manifest.json", "dlo-data manifest: shards, episode index, splits, provenance"),
+            ("checksums.sha256", "sha256 of every file"),
+            ("meta/stats.json", "per-config statistics")]
     if has_mcap:
-        lines.append("meta/foxglove_layout.json  Foxglove layout for the MCAP files")
+        rows.append(("meta/foxglove_layout.json", "Foxglove layout for the MCAP files"))
     for config, by_split in rel["splits"].items():
         for split, d in by_split.items():
-            name = f"data/{config}/{split}-*.parquet"
-            lines.append(f"{name.ljust(23)}{len(d['files'])} file(s)")
+            rows.append((f"data/{config}/{split}-*.parquet", f"{len(d['files'])} file(s), "
+                         f"{d['episodes']:,} episodes"))
     if has_mcap:
-        lines.append("mcap/<config>/<split>-*.mcap  the same episodes for Foxglove")
-    lines += ["figures/*.png          the figures of this card",
-              "recipes/, profiles/    generation recipes and perception profiles used"]
-    return "\n".join(lines)
+        rows.append(("mcap/<config>/<split>-*.mcap", "the same episodes for Foxglove"))
+    rows += [("figures/*.png", "the figures of this card"),
+             ("recipes/, profiles/", "generation recipes and perception profiles used")]
+    width = max(len(k) for k, _ in rows) + 2
+    return "\n".join(f"{k.ljust(width)}{v}" for k, v in rows)
 
 
 def _stats_text(root: Path) -> str:
@@ -251,7 +255,7 @@ def _stats_text(root: Path) -> str:
         dstd = ", ".join(f"{x * 1e3:.2f}" for x in disp.std)
         rows.append(f"| {config} | {split} | ({mean}) m | ({std}) m | {dmag} | ({dstd}) mm |")
     head = ("| config | action split (transitions) | state mean (x, y, z) | state std | "
-            "mean abs delta | per-step displacement std |\n|---|---|---|---|---|---|\n")
+            "mean delta magnitude | per-step displacement std |\n|---|---|---|---|---|---|\n")
     return ("Computed over all splits; `meta/stats.json` holds the full per-dimension moments, "
             "quantiles and histograms (dlo-data's normaliser reads it; a zero-variance "
             "dimension gets std 1 there).\n\n" + head + "\n".join(rows))
@@ -265,7 +269,15 @@ def _splits_text(rel: dict[str, Any]) -> str:
             "`validation`, the rest to `train`. Real episodes of one run or recording (an MPC "
             "run) are kept whole in one split, so correlated transitions never straddle train "
             "and test. The episode ids of every split are listed in `manifest.json` under "
-            "`source.release.splits`; no episode is in two splits.")
+            "`source.release.splits`; no episode is in two splits." + _empty_splits(rel))
+
+
+def _empty_splits(rel: dict[str, Any]) -> str:
+    missing = [f"`{c}/{s}`" for c, by in rel["splits"].items() for s in SPLITS if s not in by]
+    if not missing:
+        return ""
+    return (f" Splits without episodes are left out of the configs: {', '.join(missing)} (a "
+            "stratum too small for its share, or runs larger than the share, stay in train).")
 
 
 def render_card(root: Path) -> str:
