@@ -53,6 +53,22 @@ def test_rig_frames_jsonl_targets_become_deltas(ep, tmp_path):
     np.testing.assert_allclose(got.timestamps, [1.0, 3.0, 5.0, 7.0])
 
 
+def test_rig_indices_set_the_end_order(ep, tmp_path):
+    """The rig counted segments from the other end than perception picks: states follow the rig."""
+    from _ingest_helpers import RenderedEpisode
+
+    mirrored = RenderedEpisode(ep.camera, [s[::-1].copy() for s in ep.states], ep.colors,
+                               ep.depths, ep.actions)
+    folder = write_rgbd_episode(tmp_path / "ep", mirrored, actions="rig")
+    _ingest_one(folder, tmp_path / "ds")
+    ds = open_dataset(tmp_path / "ds")
+    got = ds.episode(0)
+    for k in range(4):  # point i is the rig's segment i, not merely the same curve
+        assert np.median(np.linalg.norm(got.states[k] - mirrored.states[k], axis=1)) < 0.005
+    np.testing.assert_allclose(got.delta[1], [[0.01, -0.005], [0.0, 0.012]], atol=2e-3)
+    assert ds.manifest.episode_meta["0"]["end_order"] == "targets (reversed)"
+
+
 def test_rig_frames_taken_while_moving_are_skipped(ep, tmp_path):
     folder = write_rgbd_episode(tmp_path / "ep", ep, actions="rig")
     rows = [json.loads(x) for x in (folder / "frames.jsonl").read_text().splitlines()]

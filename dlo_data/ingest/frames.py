@@ -5,6 +5,11 @@ Frames stream through one at a time (only the 70 points of each are kept). A fra
 rejects, or an action that is flagged, is reported and splits the episode there; problems that
 make the whole recording untrustworthy (image sizes, depth unit, time going backwards, counts
 that disagree) raise IngestError naming the file and frame.
+
+End order: perception numbers the points from one end it picks (and keeps along the recording);
+the rig's grasp indices count from the end the rig picked. When actions are commanded targets,
+the first target that tells the ends apart decides: if it lies at the mirrored index, every
+perceived state of the recording is reversed so that indices mean what the rig meant.
 """
 
 from __future__ import annotations
@@ -75,12 +80,14 @@ def episodes_from_frames(
     local_id = 0
     last_time: float | None = None
     checked_scale = False
-    previous: np.ndarray | None = None
+    previous: np.ndarray | None = None  # last perceived state, in perception's own end order
+    flip: bool | None = None  # reverse perceived states to the rig's end order; None: unknown
 
     def close() -> Iterator[EpisodeRecord]:
         nonlocal ep, local_id
         if ep.active:
-            yield _record(local_id, ep, recording, ctx, rope, meta)
+            order = {None: "perception", False: "targets", True: "targets (reversed)"}[flip]
+            yield _record(local_id, ep, recording, ctx, rope, {**(meta or {}), "end_order": order})
             local_id += 1
         ep = _Episode()
 
@@ -128,9 +135,18 @@ def episodes_from_frames(
             ctx.reject("nan_state", "state has non-finite values", file=fr.file, frame=fr.index)
             yield from close()
             continue
-        previous = state
+        perceived = fr.state is None
+        if perceived:
+            previous = state
+            if flip:
+                state = state[::-1]
         if ep.frames and ep.frames[-1] == fr.index - 1:
             k = fr.index - 1
+            if perceived and flip is None:
+                flip = end_order_from_targets(actions[k], ep.states[-1])
+                if flip:
+                    ep.states = [s[::-1] for s in ep.states]
+                    state = state[::-1]
             try:
                 active, index, delta = resolve(actions[k], ep.states[-1], limits)
             except RejectedAction as e:
@@ -149,6 +165,22 @@ def episodes_from_frames(
         ep.quality.append(quality)
         ep.status.append(status)
     yield from close()
+
+
+def end_order_from_targets(step: StepAction, state: np.ndarray) -> bool | None:
+    """True if the step's targets sit at mirrored indices of `state`, False if at the indices
+    themselves, None if no target tells (idle hands, deltas, or a grasp near the middle)."""
+    n = state.shape[0]
+    for cmd in (step.left, step.right):
+        if not (cmd.active and cmd.target is not None and 0 <= cmd.index < n):
+            continue
+        t = np.asarray(cmd.target[:2], dtype=np.float64)
+        direct = float(np.hypot(*(t - state[cmd.index, :2])))
+        mirrored = float(np.hypot(*(t - state[n - 1 - cmd.index, :2])))
+        lo, hi = sorted((direct, mirrored))
+        if hi > 2.0 * lo + 0.02:
+            return mirrored < direct
+    return None
 
 
 def _check_images(fr: Frame, camera: Any) -> None:
