@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 from pathlib import Path
 
 import typer
@@ -66,12 +67,16 @@ def serve(
     if public and not token:
         typer.secho(f"warning: serving on {host} without a token: anyone who can reach port "
                     f"{port} can read these datasets", fg="yellow", err=True)
+    shown_host = socket.gethostname() if host in ("0.0.0.0", "::") else host
+    base = f"http://{shown_host}:{port}"
     typer.echo(f"dlo-data serve: {len(found)} dataset(s) under "
                f"{', '.join(str(p) for p in paths)}")
     for ds in found[:20]:
-        typer.echo(f"  http://{host}:{port}/d/{ds.id}")
+        typer.echo(f"  {base}/d/{ds.id}")
+    if len(found) > 20:
+        typer.echo(f"  ... and {len(found) - 20} more ({base}/api/datasets)")
     shown = "?token=..." if token else ""
-    typer.echo(f"viewer: http://{host}:{port}/{shown}   API: http://{host}:{port}/openapi.json")
+    typer.echo(f"viewer: {base}/{shown}   API: {base}/openapi.json")
     run(list(paths), host=host, port=port, token=token or os.environ.get("DLO_DATA_SERVE_TOKEN"),
         log_level=log_level, workers=workers)
 
