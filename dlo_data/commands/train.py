@@ -1,0 +1,102 @@
+"""`dlo-data train` and `dlo-data eval`: the reference ForwardDLO consumer of a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def _threads(n: int | None) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def train(
+    dataset: Path = typer.Argument(..., help="Dataset folder to train on."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, metrics.jsonl."),
+    epochs: int = typer.Option(200, "--epochs", help="Epoch budget (paper: 200)."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Windows per batch (paper: 32)."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    window: int = typer.Option(
+        0, "--window", help="K transitions per training window; 0 = whole episodes (paper)."
+    ),
+    lr: float = typer.Option(5e-4, "--lr", help="Adam learning rate (paper: 5e-4)."),
+    beta_epochs: float = typer.Option(5.0, "--beta-epochs", help="KL weight 0 -> 1 over these."),
+    seed: int = typer.Option(0, "--seed", help="Seed of split, init, batches and sampling."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many steps."),
+    max_minutes: float = typer.Option(None, "--max-minutes", help="Stop after this long."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
+    layout: str = typer.Option(
+        "table2", "--layout", help="Action inputs: table2 (paper counts) or loaders."
+    ),
+    threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Train ForwardDLO (paper Sec. IV-B) on K-step windows; resumable, logs metrics.jsonl."""
+    from dlo_data.models.forwarddlo import ForwardDLOConfig
+    from dlo_data.models.train import TrainConfig
+    from dlo_data.models.train import train as run_training
+
+    _threads(threads)
+    cfg = TrainConfig(
+        epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
+        seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
+        model=ForwardDLOConfig(layout=layout).to_dict(),  # type: ignore[arg-type]
+    )
+    r = run_training(dataset, out, cfg, resume=resume, progress=not quiet)
+    typer.echo(f"stopped ({r['stop']}) at epoch {r['epoch']}, step {r['step']}, "
+               f"{r['elapsed_s']:.0f} s: one-step validation RMSE {r['val_rmse_mm']:.3f} mm "
+               f"(zero-order hold {r['val_zoh_mm']:.3f} mm, {r['val_transitions']} transitions)")
+    typer.echo(f"run: {Path(out).resolve()}")
+    typer.echo(f"evaluate: dlo-data eval {out} {dataset} --horizon 50")
+
+
+def evaluate(
+    run: Path = typer.Argument(..., help="Run folder written by dlo-data train."),
+    dataset: Path = typer.Argument(..., help="Dataset folder to roll out on."),
+    horizon: int = typer.Option(50, "--horizon", help="Open-loop steps (paper: 50)."),
+    episodes: str = typer.Option(
+        "auto", "--episodes",
+        help="auto (the run's held-out episodes if DATASET is its training set, else all), "
+        "val, or all.",
+    ),
+    checkpoint: str = typer.Option("best", "--checkpoint", help="best or last."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    out: Path = typer.Option(None, "--out", help="Report folder; default RUN/eval/<dataset>."),
+    threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
+) -> None:
+    """Open-loop rollouts (paper Sec. V-A): RMSE per step vs zero-order hold, table and plot."""
+    from dlo_data.errors import DloDataError
+    from dlo_data.models.evaluate import open_loop, write_report
+    from dlo_data.models.train import load_checkpoint, model_from_run
+
+    _threads(threads)
+    if checkpoint not in ("best", "last"):
+        raise DloDataError(f"--checkpoint must be best or last, not {checkpoint!r}")
+    which = f"{checkpoint}.pt"
+    ckpt = load_checkpoint(run, which)
+    same = Path(ckpt["dataset"]).resolve() == dataset.resolve()
+    if episodes not in ("auto", "val", "all"):
+        raise DloDataError(f"--episodes must be auto, val or all, not {episodes!r}")
+    if episodes == "val" and not same:
+        raise DloDataError("--episodes val needs the run's own training dataset",
+                           file=str(dataset))
+    ids = ckpt["split"]["val"] if episodes == "val" or (episodes == "auto" and same) else None
+    model = model_from_run(run, which, device)
+    res = open_loop(model, dataset, episodes=ids, horizon=horizon, device=device)
+    scope = "held-out episodes" if ids is not None else "all episodes"
+    dest = out or Path(run) / "eval" / dataset.resolve().name
+    title = f"{dataset.resolve().name}: {res.episodes} {scope}, horizon {horizon}"
+    paths = write_report(res, dest, title, meta={"run": str(run), "dataset": str(dataset),
+                                                 "scope": scope, "checkpoint": which})
+    typer.echo(f"open-loop RMSE, {res.episodes} {scope} of {dataset}:")
+    typer.echo(res.table())
+    typer.echo(f"report: {paths['csv']}  plot: {paths['png']}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("eval")(evaluate)

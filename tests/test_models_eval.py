@@ -1,0 +1,100 @@
+"""Open-loop evaluation and planning throughput, and the `dlo-data train` / `eval` commands as a
+user runs them."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_fixtures import write_fixture_dataset  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from dlo_data import open_dataset  # noqa: E402
+from dlo_data.cli import app  # noqa: E402
+from dlo_data.models.evaluate import open_loop, write_report  # noqa: E402
+from dlo_data.models.forwarddlo import ForwardDLO  # noqa: E402
+from dlo_data.models.planning import planning_throughput, straight_rope  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread_and_private_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    threads, cache = torch.get_num_threads(), os.environ.get("DLO_DATA_CACHE")
+    torch.set_num_threads(1)
+    os.environ["DLO_DATA_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    torch.set_num_threads(threads)
+    if cache is None:
+        os.environ.pop("DLO_DATA_CACHE", None)
+    else:
+        os.environ["DLO_DATA_CACHE"] = cache
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_fixture_dataset(tmp_path_factory.mktemp("fx") / "ds", episodes=8, t=6, seed=3)
+
+
+class _Oracle(ForwardDLO):
+    """Replays the truth: open-loop RMSE must then be 0 while the hold's is not."""
+
+    def __init__(self, states: torch.Tensor) -> None:
+        super().__init__()
+        self.truth = states
+
+    def rollout(self, s0, active, index, delta):  # type: ignore[no-untyped-def]
+        return self.truth[: s0.shape[0], : active.shape[1] + 1]
+
+
+def test_open_loop_scores_each_step_against_the_truth_and_the_hold(small_data: Path,
+                                                                   tmp_path: Path) -> None:
+    ds = open_dataset(small_data)
+    eps = [ds.episode(int(e)) for e in ds.episode_ids]
+    truth = torch.from_numpy(np.stack([e.states for e in eps]))
+    res = open_loop(_Oracle(truth), small_data, horizon=50, batch_size=64)
+    assert res.steps == list(range(1, 7)) and res.n == [8] * 6  # horizon capped at T = 6
+    assert np.allclose(res.model_mm, 0.0, atol=1e-6)
+    zoh_3 = np.mean([np.sqrt(((e.states[3] - e.states[0]) ** 2).mean()) * 1000 for e in eps])
+    assert res.zoh_mm[2] == pytest.approx(zoh_3, rel=1e-5)
+    assert all(z > 0 for z in res.zoh_mm)
+    paths = write_report(res, tmp_path / "rep", "oracle")
+    assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(paths["csv"].read_text().splitlines()) == 1 + 6
+    assert json.loads(paths["json"].read_text())["episodes"] == 8
+
+
+def test_open_loop_of_a_real_model_has_one_value_per_step(small_data: Path) -> None:
+    res = open_loop(ForwardDLO(), small_data, horizon=4, episodes=[0, 1, 2])
+    assert res.episodes == 3 and res.steps == [1, 2, 3, 4] and len(res.model_mm) == 4
+    assert all(np.isfinite(res.model_mm)) and "model/zoh" in res.table()
+
+
+def test_planning_throughput_counts_candidates_per_control_period() -> None:
+    r = planning_throughput(ForwardDLO(), straight_rope(), batch=64, repetitions=3, warmup=1)
+    assert r.batch == 64 and r.repetitions == 3 and r.mean_ms > 0
+    assert r.candidates_per_period == pytest.approx(64 / 30 / (r.mean_ms / 1000), rel=1e-6)
+
+
+def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", str(small_data), "--out", str(run), "--epochs", "2",
+                            "--batch-size", "4", "--window", "3", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "one-step validation RMSE" in r.output and "zero-order hold" in r.output
+    assert {"last.pt", "best.pt", "metrics.jsonl", "config.json"} <= {p.name for p in
+                                                                      run.iterdir()}
+    epochs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [e["epoch"] for e in epochs if e["kind"] == "epoch"] == [1, 2]
+    r = runner.invoke(app, ["eval", str(run), str(small_data), "--horizon", "5"])
+    assert r.exit_code == 0, r.output
+    assert "held-out episodes" in r.output and "model/zoh" in r.output
+    assert (run / "eval" / "ds" / "rmse.png").exists()
+    again = runner.invoke(app, ["train", str(small_data), "--out", str(run)])
+    assert again.exit_code != 0 and "--resume" in str(again.exception)  # DloDataError: exit 2
