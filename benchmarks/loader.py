@@ -15,6 +15,7 @@ Success criteria (issue 5): ours >= 1,000,000 transitions/s at batch 4096 with 0
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import tempfile
@@ -156,9 +157,13 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="+", default=[32, 256, 4096])
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--device", default=None, help="also time the device-resident path (cuda)")
+    ap.add_argument("--loaders", nargs="+", default=["dlo-data", "hf datasets", "pyarrow rows"],
+                    help="subset of loaders to time (the ratio needs dlo-data and hf datasets)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     t_start = time.perf_counter()
+    print(f"load average (1, 5, 15 min) at the start: {os.getloadavg()}; "
+          f"{os.cpu_count()} CPUs; torch threads 1")
     tmp = Path(tempfile.mkdtemp(prefix="dlo-bench-"))
     try:
         root = args.root
@@ -173,9 +178,11 @@ def main() -> None:
         ours_w = WindowDataset(root, K, cache_dir=cache)
         print(f"dlo-data column cache: {time.perf_counter() - t0:.2f} s, "
               f"{len(ours_t):,} transitions, {len(ours_w):,} windows (k={K})")
-        t0 = time.perf_counter()
-        hf = load_hf_dataset(root, cache_dir=tmp / "hf").with_format("torch")
-        print(f"HF load_dataset('parquet'): {time.perf_counter() - t0:.2f} s")
+        hf = None
+        if "hf datasets" in args.loaders:
+            t0 = time.perf_counter()
+            hf = load_hf_dataset(root, cache_dir=tmp / "hf").with_format("torch")
+            print(f"HF load_dataset('parquet'): {time.perf_counter() - t0:.2f} s")
         table = pa.concat_tables([pq.read_table(f) for f in parquet_files(root)])
         trows = hf_transition_rows(root)
         ep = table.column("episode_id").to_numpy()[trows]
@@ -208,6 +215,8 @@ def main() -> None:
         results: dict[tuple[str, str, int, int], float] = {}
         for what, group in loaders.items():
             for name, make in group.items():
+                if name not in args.loaders:
+                    continue
                 for w in args.workers:
                     for b in args.batches:
                         r = throughput(lambda make=make, b=b, w=w: make(b, w), args.seconds)
@@ -238,15 +247,18 @@ def main() -> None:
                 print(f"{what:16s}{name:14s}" + "".join(
                     f"{c:13,.0f}" if c is not None else f"{'-':>13s}" for c in cells))
         b = max(args.batches)
-        ours0 = results[("transitions", "dlo-data", b, 0)]
-        hf0 = results[("transitions", "hf datasets", b, 0)]
-        print(f"\nbatch {b}, 0 workers (one core): dlo-data {ours0:,.0f} transitions/s "
-              f"(goal 1,000,000: {'met' if ours0 >= 1e6 else 'NOT met'}); "
-              f"{ours0 / hf0:.0f}x HF datasets "
-              f"(goal 20x: {'met' if ours0 >= 20 * hf0 else 'NOT met'})")
-        ow, hw = results[(f"windows k={K}", "dlo-data", b, 0)], results[
-            (f"windows k={K}", "hf datasets", b, 0)]
-        print(f"windows k={K}: dlo-data {ow:,.0f}/s, {ow / hw:.0f}x HF datasets")
+        ours0 = results.get(("transitions", "dlo-data", b, 0))
+        hf0 = results.get(("transitions", "hf datasets", b, 0))
+        if ours0:
+            print(f"\nbatch {b}, 0 workers (one core): dlo-data {ours0:,.0f} transitions/s "
+                  f"(goal 1,000,000: {'met' if ours0 >= 1e6 else 'NOT met'})")
+        if ours0 and hf0:
+            print(f"  {ours0 / hf0:.0f}x HF datasets "
+                  f"(goal 20x: {'met' if ours0 >= 20 * hf0 else 'NOT met'})")
+            ow = results[(f"windows k={K}", "dlo-data", b, 0)]
+            hw = results[(f"windows k={K}", "hf datasets", b, 0)]
+            print(f"windows k={K}: dlo-data {ow:,.0f}/s, {ow / hw:.0f}x HF datasets")
+        print(f"load average (1, 5, 15 min) at the end: {os.getloadavg()}")
         print(f"total benchmark time {time.perf_counter() - t_start:.0f} s")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

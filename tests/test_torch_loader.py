@@ -143,3 +143,20 @@ def test_device_resident_path_matches_loader(root: Path, cache: Path) -> None:
     wd = DeviceDataset(w, device)
     everything = np.arange(len(w))
     torch.testing.assert_close(wd[everything]["states"].cpu(), w[everything]["states"])
+
+
+def test_buffer_reuse_never_touches_a_live_batch(root: Path, cache: Path) -> None:
+    ds = TransitionDataset(root, cache_dir=cache)
+    first = ds[np.arange(8)]
+    keep = {k: v.clone() for k, v in first.items()}
+    held_numpy = ds[np.arange(8, 16)]["state"].numpy()  # only a numpy view survives
+    copy_np = held_numpy.copy()
+    for _ in range(10):  # same shape, again and again
+        ds[np.arange(16, 24)]
+    for k in keep:
+        assert torch.equal(first[k], keep[k]), k
+    np.testing.assert_array_equal(held_numpy, copy_np)
+    ptr = first["state"].untyped_storage().data_ptr()
+    del first, held_numpy
+    ptrs = {ds[np.arange(16, 24)]["state"].untyped_storage().data_ptr() for _ in range(3)}
+    assert ptr in ptrs  # a released buffer is reused

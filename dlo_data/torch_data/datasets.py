@@ -68,14 +68,78 @@ class TorchColumns:
         return s, a
 
 
+class _BufferPool:
+    """Reuses CPU batch buffers that nothing outside the pool references any more.
+
+    A fresh multi-megabyte buffer per batch page-faults on first write (and malloc maps those
+    above its threshold anew every time), which costs as much as the gather. A buffer is handed
+    out again only when its storage has no other user (no tensor, view or numpy array of an
+    earlier batch is alive), so reuse is never visible to the caller.
+    """
+
+    def __init__(self, per_shape: int = 4, shapes: int = 16) -> None:
+        self.per_shape, self.shapes = per_shape, shapes
+        self._bufs: dict[tuple[tuple[int, ...], torch.dtype], list[torch.Tensor]] = {}
+
+    @staticmethod
+    def _free(t: torch.Tensor) -> bool:
+        # 2 = the pool's own tensor + the temporary storage object of this call
+        return torch._C._storage_Use_Count(t.untyped_storage()._cdata) <= 2
+
+    def get(self, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+        key = (tuple(shape), dtype)
+        bufs = self._bufs.get(key)
+        if bufs is None:
+            if len(self._bufs) >= self.shapes:
+                self._bufs.clear()
+            bufs = self._bufs[key] = []
+        for b in bufs:
+            if self._free(b):
+                return b.view(b.shape)  # a new tensor object, so the caller's use is counted
+        b = torch.empty(shape, dtype=dtype)
+        if len(bufs) < self.per_shape:
+            bufs.append(b)
+        return b.view(b.shape)
+
+
+_POOL = _BufferPool()
+
+
 def _empty(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Output buffer; inside a DataLoader worker it lives in shared memory (saves one copy)."""
-    if device.type == "cpu" and get_worker_info() is not None:
-        numel = int(np.prod(shape))
-        storage = torch.empty(0, dtype=dtype).untyped_storage()._new_shared(
-            numel * torch.empty(0, dtype=dtype).element_size())
-        return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
+    if device.type == "cpu":
+        return _POOL.get(shape, dtype)
     return torch.empty(shape, dtype=dtype, device=device)
+
+
+def _pack_shared(batch: Batch) -> Batch:
+    """Copy a batch into ONE shared-memory block (inside a DataLoader worker).
+
+    Torch sends every storage of a batch to the main process as its own shared-memory segment
+    and file descriptor; a dozen small ones per batch cost more than the gather itself. One
+    block per batch keeps the worker path close to one memcpy per batch. Views stay views.
+    """
+    places: dict[int, int] = {}
+    total = 0
+    for t in batch.values():
+        st = t.untyped_storage()
+        if st.data_ptr() not in places:
+            total = -(-total // 64) * 64
+            places[st.data_ptr()] = total
+            total += st.nbytes()
+    arena = torch.UntypedStorage._new_shared(max(total, 1))
+    raw = torch.empty(0, dtype=torch.uint8).set_(arena, 0, (max(total, 1),), (1,))
+    copied: set[int] = set()
+    out: Batch = {}
+    for k, t in batch.items():
+        st = t.untyped_storage()
+        off = places[st.data_ptr()]
+        if st.data_ptr() not in copied:
+            src = torch.empty(0, dtype=torch.uint8).set_(st, 0, (st.nbytes(),), (1,))
+            raw[off : off + st.nbytes()].copy_(src)
+            copied.add(st.data_ptr())
+        out[k] = torch.empty(0, dtype=t.dtype).set_(
+            arena, off // t.element_size() + t.storage_offset(), t.shape, t.stride())
+    return out
 
 
 def _take(src: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -169,8 +233,9 @@ class _ColumnDataset(Dataset[Batch]):
             n = len(self)
             if not -n <= i < n:
                 raise IndexError(f"index {i} out of range for {type(self).__name__} of {n}")
-            batch = self.batch(torch.tensor([i % n]))
-            return {k: v[0] for k, v in batch.items()}
+            batch = self.gather(torch.tensor([i % n]), self.columns(), self.tables())
+            item = {k: v[0] for k, v in batch.items()}
+            return _pack_shared(item) if get_worker_info() is not None else item
         return self.batch(key)
 
     def batch(self, positions: Any) -> Batch:
@@ -183,7 +248,8 @@ class _ColumnDataset(Dataset[Batch]):
             raise IndexError("batch positions must be 1-D")
         if pos.numel() and (int(pos.min()) < 0 or int(pos.max()) >= len(self)):
             raise IndexError(f"positions outside 0..{len(self) - 1}")
-        return self.gather(pos, self.columns(), self.tables())
+        batch = self.gather(pos, self.columns(), self.tables())
+        return _pack_shared(batch) if get_worker_info() is not None else batch
 
     # -- shared post-processing -------------------------------------------------------------
     def _finish(self, states: torch.Tensor, action: torch.Tensor, first: torch.Tensor,
