@@ -33,8 +33,11 @@ class GeneratorWorker:
     """Body of the Ray actor: a warm Newton model that turns units into episode records."""
 
     def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str) -> None:
+        import warp as wp
+
         from dlo_data.sim.recipe import load_recipe
 
+        wp.config.quiet = True
         self.recipe = load_recipe(recipe_ref)
         self.seed = seed
         self.worlds = worlds
@@ -107,9 +110,11 @@ def generate_on_ray(
     on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
 ) -> RaySummary:
     """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL)."""
+    from dlo_data.sim.generate import source_info
     from dlo_data.sim.recipe import load_recipe
     from dlo_data.store.writer import DatasetWriter
 
+    os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
     recipe = load_recipe(recipe_ref)
     seed = recipe.seed if seed is None else int(seed)
     n_episodes = recipe.episodes if episodes is None else int(episodes)
@@ -128,8 +133,7 @@ def generate_on_ray(
         local,
         producer={"command": "generate", "mode": "ray", "device": device, "worlds": worlds,
                   "actors": n_actors},
-        source={"kind": "sim", "recipe_name": recipe.name, "recipe": recipe.to_dict(),
-                "seed": seed},
+        source=source_info(recipe, seed, n_episodes),
         rules=recipe.rules(),
         resume=resume and (local / "manifest.json").exists(),
         commit_interval_s=float("inf"),
