@@ -343,3 +343,17 @@ def test_overwrite_never_deletes_a_folder_that_is_not_a_release(
     with pytest.raises(DloDataError, match="already a release"):
         build_release([built["rel"]], tmp_path / "nested")
     assert (precious / "notes.txt").read_text() == "keep me"
+
+
+def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> None:
+    from dlo_data.records import ActionRules
+    from dlo_data.release.verify import VerifyReport, _config_rules
+
+    rel = load_manifest(built["rel"]).source["release"]
+    assert ActionRules.from_dict(rel["rules"]["sim"]).delta_max == 0.030  # the recipe's law
+    report = VerifyReport(str(built["rel"]))
+    _config_rules(built["rel"], rel, report)
+    assert report.ok
+    strict = dict(rel, rules={"real": ActionRules().to_dict()})  # real deltas reach ~40 mm
+    _config_rules(built["rel"], strict, report)
+    assert any("data/real/" in e and "real rules" in e for e in report.errors)

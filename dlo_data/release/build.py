@@ -143,7 +143,11 @@ def _collect(inputs: list[_Input], opts: ReleaseOptions) -> list[_Ep]:
 
 
 def _merged_rules(inputs: list[_Input]) -> ActionRules:
-    """The loosest bounds of all inputs: every released episode passes `dlo-data validate`."""
+    """The loosest bounds of all inputs: every released episode passes `dlo-data validate`.
+
+    The bounds of each config alone (e.g. the recipe's action law for `sim`) are kept in the
+    release block and checked per config by `dlo-data verify`.
+    """
     rules = [ActionRules.from_dict(i.ds.manifest.rules) for i in inputs]
     r0 = rules[0]
     return ActionRules(
@@ -348,7 +352,8 @@ def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, li
         name = src.get("recipe_name") or (src.get("recipe") or {}).get("name")
         if name:
             dest = root / L.RECIPES_DIR / f"{name}.toml"
-            candidates = [Path(p) for p in [(src.get("recipe") or {}).get("source_path")] if p]
+            named = [src.get("recipe_file"), (src.get("recipe") or {}).get("source_path")]
+            candidates = [Path(p) for p in named if p]
             candidates.append(resource_dir("generators") / f"{name}.toml")
             found = next((p for p in candidates if p.is_file()), None)
             if found is not None:
@@ -444,6 +449,9 @@ def build_release(
             "name": opts.name, "version": opts.version,
             "pretty_name": opts.pretty_name or opts.name, "license": opts.license,
             "configs": configs, "splits": summary, "split_rule": plan.rule(),
+            "rules": {c: _merged_rules([inputs[k] for k in sorted({e.input for e in eps
+                                                                   if e.source == c})]).to_dict()
+                      for c in configs},
             "origin": {"input": [inputs[by_new[i].input].name for i in index.id],
                        "episode_id": [by_new[i].orig_id for i in index.id]},
             "provenance": _provenance(inputs, plan, copied),

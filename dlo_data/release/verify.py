@@ -88,6 +88,37 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
     report.checked["episodes_in_splits"] = len(seen)
 
 
+def _config_rules(root: Path, rel: dict[str, Any], report: VerifyReport) -> None:
+    """Each config's episodes against that config's own bounds (the manifest holds the union)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from dlo_data.checks import check_actions
+    from dlo_data.records import ActionRules
+    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+
+    cols = ["episode_id", *(f"{h}_{k}" for h in ("left", "right")
+                            for k in ("active", "index", "delta"))]
+    for config, rules_dict in (rel.get("rules") or {}).items():
+        rules = ActionRules.from_dict(rules_dict)
+        for d in rel["splits"].get(config, {}).values():
+            for f in d["files"]:
+                try:
+                    t = pq.read_table(root / f, columns=cols)
+                except Exception:
+                    continue  # reported by the file rules
+                eid = scalar_view(t.column("episode_id"))
+                act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
+                idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
+                dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,))
+                               for h in ("left", "right")], 1)
+                starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
+                for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
+                    for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
+                        report.errors.append(f"{f}, episode {int(eid[a])}, step {p.step}: "
+                                             f"[{p.rule}] {p.message} ({config} rules)")
+
+
 def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     from dlo_data.release.card import card_metadata, parse_card, render_card
 
@@ -145,6 +176,7 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
     report.errors += [str(x) for x in v.errors]
     report.warnings += [str(x) for x in v.warnings]
     _split_files(root, rel, m, report)
+    _config_rules(root, rel, report)
     _card(root, m, report)
     report.checked.update({"episodes": m.n_episodes,
                            "transitions": m.n_transitions, "configs": list(rel["splits"])})
