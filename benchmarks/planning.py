@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import torch
@@ -29,6 +30,8 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=BATCH)
     p.add_argument("--reps", type=int, default=REPETITIONS)
     p.add_argument("--threads", type=int, help="CPU threads for torch")
+    p.add_argument("--tf32", action="store_true",
+                   help="also time CUDA with TF32 matrix products (PyTorch's default is off)")
     p.add_argument("--json", type=Path, help="also write the results here")
     a = p.parse_args()
     if a.threads:
@@ -49,10 +52,17 @@ def main() -> None:
     print(f"ForwardDLO: {counts['active']:,} active parameters ({counts['total']:,} with the "
           f"training-only reconstruction head)")
     results = []
+    if any(d.startswith("cpu") for d in a.device or ["cpu"]):
+        print(f"CPU load average before timing: {os.getloadavg()[0]:.2f} on "
+              f"{os.cpu_count()} cores (other work on the box slows the CPU numbers)")
     for dev in a.device or ["cpu"]:
-        r = planning_throughput(model, state, device=dev, batch=a.batch, repetitions=a.reps)
-        results.append(r.to_dict())
-        print(r.line())
+        modes = [False, True] if a.tf32 and dev.startswith("cuda") else [False]
+        for tf32 in modes:
+            torch.backends.cuda.matmul.allow_tf32 = tf32
+            r = planning_throughput(model, state, device=dev, batch=a.batch, repetitions=a.reps)
+            results.append({**r.to_dict(), "tf32": tf32})
+            print(r.line() + (" [TF32]" if tf32 else ""))
+        torch.backends.cuda.matmul.allow_tf32 = False
     if a.json:
         a.json.write_text(json.dumps(results, indent=2))
 

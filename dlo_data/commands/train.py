@@ -27,7 +27,9 @@ def train(
     beta_epochs: float = typer.Option(5.0, "--beta-epochs", help="KL weight 0 -> 1 over these."),
     seed: int = typer.Option(0, "--seed", help="Seed of split, init, batches and sampling."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many steps."),
-    max_minutes: float = typer.Option(None, "--max-minutes", help="Stop after this long."),
+    max_minutes: float = typer.Option(
+        None, "--max-minutes", help="Stop after this many minutes of this call."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
     layout: str = typer.Option(
         "table2", "--layout", help="Action inputs: table2 (paper counts) or loaders."
@@ -46,7 +48,11 @@ def train(
         seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
         model=ForwardDLOConfig(layout=layout).to_dict(),  # type: ignore[arg-type]
     )
-    r = run_training(dataset, out, cfg, resume=resume, progress=not quiet)
+    def report(m: dict) -> None:
+        typer.echo(f"epoch {m['epoch']}: step {m['step']}, {m['elapsed_s']:.0f} s, one-step "
+                   f"validation RMSE {m['val_rmse_mm']:.3f} mm (hold {m['val_zoh_mm']:.3f} mm)")
+
+    r = run_training(dataset, out, cfg, resume=resume, progress=not quiet, on_epoch=report)
     typer.echo(f"stopped ({r['stop']}) at epoch {r['epoch']}, step {r['step']}, "
                f"{r['elapsed_s']:.0f} s: one-step validation RMSE {r['val_rmse_mm']:.3f} mm "
                f"(zero-order hold {r['val_zoh_mm']:.3f} mm, {r['val_transitions']} transitions)")

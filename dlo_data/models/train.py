@@ -39,7 +39,8 @@ class TrainConfig:
     """Defaults are the paper's (Sec. V): Adam, lr 5e-4, batch 32, 200 epochs, beta 0->1 in 5.
 
     `window` = 0 trains on whole episodes (filtered step by step, as the paper does); K > 0 on
-    every run of K consecutive transitions.
+    every run of K consecutive transitions. `max_steps` counts over the whole run (resumes
+    included), `max_minutes` this call only.
     """
 
     epochs: int = 200
@@ -95,20 +96,33 @@ def window_dataset(path: Path, episodes: list[int], window: int) -> Any:
     return WindowDataset(path, longest, episodes=episodes, pad=True)
 
 
-def normalization_of(ds: Any) -> Normalization:
-    """Position mean/scale and displacement scale over the states of the selected episodes."""
+def normalization_of(ds: Any, max_episodes: int = 4096, seed: int = 0) -> Normalization:
+    """Position mean/scale and displacement scale over (a seeded sample of) the episodes.
+
+    Accumulated per episode in float64, so memory stays one episode whatever the dataset size.
+    """
     t = ds.store.episodes
-    sel = ds.episode_positions
+    sel = np.asarray(ds.episode_positions)
+    if len(sel) > max_episodes:
+        sel = np.sort(np.random.default_rng(seed).choice(sel, max_episodes, replace=False))
     states = ds.columns().states
-    rows = np.concatenate([np.arange(s, s + n) for s, n in zip(t.start[sel], t.rows[sel])])
-    s = states[torch.from_numpy(rows)].double()
-    mean = s.mean(dim=(0, 1))
-    scale = float((s - mean).pow(2).mean().sqrt())
-    disp = [states[int(a) + 1 : int(a) + int(n)] - states[int(a) : int(a) + int(n) - 1]
-            for a, n in zip(t.start[sel], t.rows[sel])]
-    d = torch.cat(disp).double()
+    n = 0
+    total = np.zeros(3)
+    sq = np.zeros(3)
+    d_sq, d_n = 0.0, 0
+    for a, rows in zip(t.start[sel], t.rows[sel]):
+        s = states[int(a) : int(a) + int(rows)].double().numpy()
+        total += s.sum((0, 1))
+        sq += (s**2).sum((0, 1))
+        n += s.shape[0] * s.shape[1]
+        d = np.diff(s, axis=0)
+        d_sq += float((d**2).sum())
+        d_n += d.size
+    mean = total / max(n, 1)
+    var = sq / max(n, 1) - mean**2
+    scale = float(np.sqrt(max(var.mean(), 0.0)))
     return Normalization([float(v) for v in mean], max(scale, 1e-3),
-                         max(float(d.pow(2).mean().sqrt()), 1e-4))
+                         max(float(np.sqrt(d_sq / max(d_n, 1))), 1e-4))
 
 
 class Batches:
@@ -300,7 +314,7 @@ def train(
                            **vals, "elapsed_s": round(st.elapsed_s, 2)})
             if cfg.max_steps is not None and st.step >= cfg.max_steps:
                 stop = "max_steps"
-            elif cfg.max_minutes is not None and st.elapsed_s >= 60 * cfg.max_minutes:
+            elif cfg.max_minutes is not None and time.monotonic() - t0 >= 60 * cfg.max_minutes:
                 stop = "max_minutes"
             if stop != "epochs":
                 break
