@@ -167,7 +167,8 @@ class ClassicalSegmenter:
             c1 = (st[:, 0] + st[:, 2]).max()
             r1 = (st[:, 1] + st[:, 3]).max()
             sub = np.isin(labels[r0:r1, c0:c1], np.asarray(keep) + 1)
-            mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(4 * _width_px(sub) ** 2 + 4))
+            # glints only: a small loop of rope leaves a hole of a few widths squared
+            mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(0.3 * _width_px(sub) ** 2 + 2))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))

@@ -1,0 +1,82 @@
+"""Centreline: skeleton graph, spur pruning, crossing resolution, end order across frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dlo_data.perception import CameraModel, Perceiver, trace_centreline
+from dlo_data.perception.render import Scene, render
+from dlo_data.perception.resample import orient, resample
+
+pytest.importorskip("cv2")
+pytest.importorskip("skimage")
+
+
+def _draw(points_uv: np.ndarray, shape=(300, 400), width: int = 9) -> np.ndarray:
+    import cv2
+
+    m = np.zeros(shape, np.uint8)
+    cv2.polylines(m, [np.round(points_uv).astype(np.int32)], False, 1, width)
+    return m.astype(bool)
+
+
+def test_straight_rope_is_one_chain_end_to_end():
+    pts = np.column_stack([np.linspace(50, 350, 100), np.full(100, 150.0)])
+    line = trace_centreline(_draw(pts))
+    assert line.ok and line.n_endpoints == 2 and line.n_junctions == 0
+    assert abs(line.length_px - 300) < 4  # ends extended to the cap centres
+    assert np.abs(line.points[:, 1] - 150).max() < 0.8
+
+
+def test_ragged_edge_spurs_are_pruned():
+    pts = np.column_stack([np.linspace(50, 350, 100), np.full(100, 150.0)])
+    m = _draw(pts)
+    m[155:160, 200:203] = True  # a bump on the silhouette makes a skeleton spur
+    m[140:146, 120:122] = True
+    line = trace_centreline(m)
+    assert line.ok and line.n_junctions == 0 and line.n_endpoints == 2
+
+
+def test_self_crossing_is_traversed_through_the_crossing():
+    th = np.linspace(0, 2 * np.pi, 400)
+    # a prolate trochoid: a line with one loop, crossing itself once
+    pts = np.column_stack([110 + 30 * th + 70 * np.sin(th), 150 + 70 * np.cos(th)])
+    from dlo_data.perception.synthetic import _segment_crossings
+
+    assert _segment_crossings(pts), "test shape must self-cross"
+    line = trace_centreline(_draw(pts))
+    assert line.ok and line.n_crossings >= 1 and line.coverage > 0.99
+    # order-invariant: the chain follows the drawn path, not a shortcut at the crossing
+    est = resample(line.points, 50)
+    ref = resample(pts, 50)
+    err = min(np.abs(est - ref).max(), np.abs(est[::-1] - ref).max())
+    assert err < 4.0
+
+
+def test_end_order_follows_previous_frame():
+    a = np.column_stack([np.linspace(0, 0.69, 70), np.zeros(70), np.full(70, 0.005)])
+    flipped, did = orient(a[::-1].copy(), previous=a)
+    assert did and np.allclose(flipped, a)
+    same, did = orient(a + 0.002, previous=a)
+    assert not did
+
+
+def test_consistent_end_order_over_an_episode():
+    """A rope sliding along x between frames keeps its first point at the same end."""
+    cam = CameraModel.preset("d435")
+    perceiver = Perceiver("default")
+    base = np.column_stack([np.linspace(-0.2, 0.2, 70), 0.1 * np.sin(np.linspace(0, 3, 70)),
+                            np.full(70, 0.005)])
+    base = resample(base, 70)
+    prev = None
+    firsts = []
+    for k in range(4):
+        state = base.copy()
+        state[:, 0] -= 0.01 * k
+        f = render(state[::-1] if k % 2 else state, cam, Scene(), seed=k)  # truth order flips
+        res = perceiver.perceive(f.color, f.depth, cam, previous=prev, frame=k)
+        prev = res.points
+        firsts.append(res.points[0].copy())
+    steps = np.linalg.norm(np.diff(np.asarray(firsts), axis=0), axis=1)
+    assert steps.max() < 0.03  # never jumps to the other end (0.4 m away)
