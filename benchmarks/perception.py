@@ -14,6 +14,7 @@ Also prints a second run where half the lifted states carry a gripper occluding 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import time
@@ -33,7 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grippers", type=float, default=0.5,
                     help="share of lifted states with a gripper, second run (0 = skip)")
     args = ap.parse_args(argv)
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
+    cpu = platform.processor() or platform.machine()
+    print(f"machine: {cpu}, {os.cpu_count()} cores, python {platform.python_version()}")
     t = time.time()
     r = evaluate(args.frames, seed=args.seed, profile=args.profile)
     print(f"[no occlusion] {r.summary()}  ({time.time() - t:.0f} s wall incl. rendering)")

@@ -33,9 +33,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 def mbest_results():
     if not MBEST.is_dir():
         pytest.skip(f"real photos not found at {MBEST}")
+    from PIL import Image
+
     from dlo_data.perception import PerceptionProfile, load_color, make_segmenter, trace_centreline
     from dlo_data.perception.frames import load_depth  # noqa: F401  (same loaders ingest uses)
-    from PIL import Image
 
     prof = PerceptionProfile.load("mbest_pink")
     seg = make_segmenter(prof)

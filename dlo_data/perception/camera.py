@@ -49,7 +49,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up_hint: np.ndarray | None = No
 
 @dataclass(frozen=True)
 class CameraModel:
-    """Intrinsics, depth unit and pose of one camera; pixel (u, v) has its centre at integer coords."""
+    """Intrinsics, depth unit and pose of one camera; pixel (u, v) is centred at integer coords."""
 
     fx: float
     fy: float
@@ -154,7 +154,8 @@ class CameraModel:
         """
         key = name.lower().replace("realsense", "").replace("_", "").replace("-", "").strip()
         if key not in PRESETS:
-            raise PerceptionError(f"unknown camera preset {name!r}; expected one of {sorted(PRESETS)}")
+            raise PerceptionError(
+                f"unknown camera preset {name!r}; expected one of {sorted(PRESETS)}")
         p = dict(PRESETS[key])
         h = float(height_m if height_m is not None else p.pop("height_m"))
         p.pop("height_m", None)

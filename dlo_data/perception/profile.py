@@ -133,7 +133,8 @@ class PerceptionProfile:
         seg = kwargs["segmentation"]
         if seg.backend not in BACKENDS:
             raise RecipeError(
-                f"segmentation backend {seg.backend!r} unknown; expected one of {BACKENDS}", file=file
+                f"segmentation backend {seg.backend!r} unknown; expected one of {BACKENDS}",
+                file=file,
             )
         if seg.method not in METHODS:
             raise RecipeError(

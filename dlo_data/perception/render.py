@@ -70,7 +70,7 @@ class RenderedFrame:
 
 
 def _capsule_hits(ro, rd, a, b, r):
-    """Ray parameter of the first hit of unit rays rd (M, 3) from ro with capsule a-b (inf = miss)."""
+    """Ray parameter of the first hit of unit rays rd (M, 3) from ro on capsule a-b (inf: miss)."""
     ba = b - a
     oa = ro - a
     baba = float(ba @ ba)
@@ -311,7 +311,8 @@ def render(
     ramp = 1.0 - 0.3 * ((uu - W / 2) ** 2 + (vv - H / 2) ** 2) / (W * W)
     img *= ramp[..., None]
     img = img + rng.normal(0, scene.color_noise, img.shape)
-    srgb = np.where(img <= 0.0031308, 12.92 * img, 1.055 * np.clip(img, 0, None) ** (1 / 2.4) - 0.055)
+    lin = np.clip(img, 0, None)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
     color = np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
 
     # --- depth: camera z of the nearest hit (camera-frame rays have z = 1) ---

@@ -156,7 +156,8 @@ class ClassicalSegmenter:
         for i in order:
             if lengths[i] < min_piece and keep:
                 break
-            if target is not None and keep and abs(total + lengths[i] - target) >= abs(total - target):
+            worse = target is not None and abs(total + lengths[i] - target) >= abs(total - target)
+            if keep and worse:
                 continue
             keep.append(int(i))
             total += float(lengths[i])

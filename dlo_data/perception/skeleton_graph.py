@@ -122,7 +122,8 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
         for k, sl in enumerate(idx, start=1):
             rr, cc = np.nonzero(node_lab[sl] == k)
             rr, cc = rr + sl[0].start, cc + sl[1].start
-            nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, list(zip(rr.tolist(), cc.tolist())))
+            pix = list(zip(rr.tolist(), cc.tolist()))
+            nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, pix)
     next_id = n_nodes + 1
     branches: dict[int, Branch] = {}
     H, W = mask.shape

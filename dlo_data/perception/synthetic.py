@@ -75,7 +75,8 @@ def random_rope(
     for _ in range(max_tries):
         kappa = np.zeros(n)
         for j in range(1, 5):
-            kappa += rng.normal(0, 5.0 / j) * np.sin(2 * np.pi * j * s / length + rng.uniform(0, 6.3))
+            amp = rng.normal(0, 5.0 / j)
+            kappa += amp * np.sin(2 * np.pi * j * s / length + rng.uniform(0, 6.3))
         if want_loop:
             w = rng.uniform(0.05, 0.09)
             s0 = rng.uniform(0.2, 0.5) * length + 0.15 * length
