@@ -357,3 +357,14 @@ def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> No
     strict = dict(rel, rules={"real": ActionRules().to_dict()})  # real deltas reach ~40 mm
     _config_rules(built["rel"], strict, report)
     assert any("data/real/" in e and "real rules" in e for e in report.errors)
+
+
+def test_verify_tolerates_the_resumable_upload_state(built: dict[str, Path], tmp_path: Path
+                                                      ) -> None:
+    rel = tmp_path / "rel"
+    shutil.copytree(built["rel"], rel)
+    state = rel / ".cache" / "huggingface" / "upload" / "README.md.metadata"
+    state.parent.mkdir(parents=True)
+    state.write_text("partial upload")  # what an interrupted upload_large_folder leaves
+    report = verify_release(rel, check_mcap=False)
+    assert report.ok, report.errors

@@ -15,7 +15,7 @@ from typing import Any
 
 from dlo_data.errors import DloDataError
 from dlo_data.release import layout as L
-from dlo_data.release.checksums import checksum_problems, read_checksums
+from dlo_data.release.checksums import UPLOAD_CACHE, checksum_problems, read_checksums
 from dlo_data.store.manifest import Manifest, load_manifest
 
 
@@ -173,8 +173,11 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
         report.errors.append(str(exc))
         return report
     v = validate_dataset(root, check_mcap=check_mcap)
-    report.errors += [str(x) for x in v.errors]
-    report.warnings += [str(x) for x in v.warnings]
+    for x in v.violations:
+        # upload_large_folder's resume state (REL/.cache/huggingface/) is not release content
+        upload_state = (x.file or "").startswith(UPLOAD_CACHE) and x.rule == "file_extra"
+        (report.errors if x.severity == "error" and not upload_state else report.warnings
+         ).append(str(x))
     _split_files(root, rel, m, report)
     _config_rules(root, rel, report)
     _card(root, m, report)
