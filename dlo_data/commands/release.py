@@ -45,7 +45,7 @@ def release(
     opts = ReleaseOptions(
         name=name, version=version, pretty_name=pretty_name, license=license,
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
-        mcap=not no_mcap, figures=not no_figures, overwrite=overwrite)
+        mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push)
     m = build_release(sources, out, opts)
     splits = m.source["release"]["splits"]
     typer.echo(f"release {name} {version}: {m.n_episodes:,} episodes, {m.n_transitions:,} "

@@ -59,6 +59,7 @@ class ReleaseOptions:
     figures: bool = True
     target_shard_bytes: int = DEFAULT_SHARD_BYTES
     overwrite: bool = False
+    repo_id: str | None = None  # the Hub repo the card's snippets name (set by --push)
 
 
 @dataclass
@@ -448,6 +449,7 @@ def build_release(
         release = {
             "name": opts.name, "version": opts.version,
             "pretty_name": opts.pretty_name or opts.name, "license": opts.license,
+            "repo_id": opts.repo_id,
             "configs": configs, "splits": summary, "split_rule": plan.rule(),
             "rules": {c: _merged_rules([inputs[k] for k in sorted({e.input for e in eps
                                                                    if e.source == c})]).to_dict()
