@@ -12,6 +12,8 @@ Fields: `state` (x, y, z pooled over segments), `delta` (dx, dy of active hands)
 
 from __future__ import annotations
 
+import base64
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,20 @@ QUANTILES = (0.01, 0.05, 0.5, 0.95, 0.99)
 
 def _qname(q: float) -> str:
     return f"q{round(q * 100):02d}"
+
+
+def _encode_hist(hist: np.ndarray) -> dict[str, Any]:
+    """Histograms as zlib + base64 text: ~9,000 counts would be ~9,000 manifest lines as a list."""
+    raw = np.ascontiguousarray(hist, dtype="<i8")
+    return {"shape": list(raw.shape), "zlib_b64": base64.b64encode(zlib.compress(raw.tobytes(), 6))
+            .decode("ascii")}
+
+
+def _decode_hist(h: Any) -> np.ndarray:
+    if isinstance(h, Mapping):
+        raw = zlib.decompress(base64.b64decode(h["zlib_b64"]))
+        return np.frombuffer(raw, dtype="<i8").reshape(h["shape"]).astype(np.int64)
+    return np.asarray(h, dtype=np.int64)  # plain list (first-cut format)
 
 
 @dataclass
@@ -140,14 +156,14 @@ class Moments:
             "quantiles": self.quantiles(),
             "_m2": self.m2.tolist(),
             "_sum": (self.mean_ * self.count).tolist(),
-            "_hist": self.hist.tolist(),
+            "_hist": _encode_hist(self.hist),
             "_range": [self.lo, self.hi],
         }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Moments:
         dims = len(d["mean"]) if d.get("mean") else len(d["_sum"])
-        hist = np.asarray(d["_hist"], dtype=np.int64)
+        hist = _decode_hist(d["_hist"])
         if hist.ndim == 1:  # first-cut format: one pooled histogram; spread it to every dim
             hist = np.tile(hist, (dims, 1))
         m = cls.empty(dims, *d["_range"], bins=hist.shape[1])

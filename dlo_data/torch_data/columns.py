@@ -223,8 +223,14 @@ class ColumnStore:
 
     def _build_cache(self) -> None:
         """Decode into a temporary folder, then rename it into place (safe against races)."""
-        self.cache_root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.key}-", dir=self.cache_root))
+        try:
+            self.cache_root.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{self.key}-", dir=self.cache_root))
+        except OSError as exc:
+            raise DloDataError(
+                f"cannot write the column cache ({exc.strerror}); pass cache_dir=... or set "
+                "DLO_DATA_CACHE to a writable folder, or use storage='memory'",
+                file=str(self.cache_root)) from exc
         try:
             out = {
                 k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt,

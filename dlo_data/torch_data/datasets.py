@@ -221,6 +221,12 @@ class _ColumnDataset(Dataset[Batch]):
     def __len__(self) -> int:
         return len(self._tables["start"])
 
+    def __repr__(self) -> str:
+        roots = ", ".join(str(r) for r in self.store.roots)
+        extra = f", k={self.k}" if hasattr(self, "k") else ""
+        return (f"{type(self).__name__}([{roots}]{extra}, items={len(self):,}, "
+                f"episodes={self.n_episodes:,}, features={self.features})")
+
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_cols"] = None  # reopened lazily in the worker: nothing big is pickled
