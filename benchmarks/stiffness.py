@@ -1,0 +1,83 @@
+"""Evidence for reading Table I's "stiffness 0.005": both Newton 1.8 readings side by side.
+
+Runs the same episodes (same shapes, same actions) under
+  rigidity_EI: bend_stiffness = 0.005 N m^2 / 0.01 m = 0.5 N m/rad per joint (bend_damping 1e-2)
+  per_joint  : bend_stiffness = 0.005 N m/rad per joint                      (bend_damping 1e-4)
+and prints grasp accuracy (settled segment vs commanded target), release-to-rest drift, settle
+time, time-outs, and how kinked the resting rope is (largest joint bend angle).
+
+    python benchmarks/stiffness.py --episodes 4 --transitions 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
+
+VARIANTS = {
+    "rigidity_EI": {"bend_stiffness_convention": "rigidity_EI", "bend_damping": 1.0e-2},
+    "per_joint": {"bend_stiffness_convention": "per_joint", "bend_damping": 1.0e-4},
+}
+
+
+def bend_angles(states):
+    import numpy as np
+
+    t = np.diff(states.astype(np.float64), axis=1)
+    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    cos = np.clip((t[:, 1:] * t[:, :-1]).sum(-1), -1, 1)
+    return np.degrees(np.arccos(cos))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--transitions", type=int, default=4)
+    ap.add_argument("--device", default="cpu")
+    a = ap.parse_args()
+    import numpy as np
+    import warp as wp
+
+    wp.config.quiet = True
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.recipe import load_recipe
+
+    base = load_recipe("forwarddlo")
+    rows = []
+    for name, rope_kw in VARIANTS.items():
+        recipe = dataclasses.replace(
+            base, transitions=a.transitions, rope=dataclasses.replace(base.rope, **rope_kw)
+        )
+        runner = BatchRunner(recipe, a.episodes, a.device)
+        recs = list(run_episodes(recipe, 0, range(a.episodes), runner))
+        err = np.concatenate([np.concatenate([r.diagnostics[f"{h}_target_error"] for h in
+                                              ("left", "right")]) for r in recs])
+        drift = np.concatenate([
+            np.linalg.norm(r.diagnostics[f"{h}_settled_pos"] - r.diagnostics[f"{h}_release_pos"],
+                           axis=-1) for r in recs for h in ("left", "right")])
+        err, drift = err[np.isfinite(err)], drift[np.isfinite(drift)]
+        settle = np.concatenate([r.diagnostics["settle_time"] for r in recs])
+        timed = np.concatenate([r.diagnostics["settle_timed_out"] for r in recs])
+        kink = np.array([bend_angles(r.states[1:]).max() for r in recs])
+        rows.append((name, recipe.rope.bend_stiffness_per_joint, len(err), np.median(err) * 1e3,
+                     err.max() * 1e3, np.median(drift) * 1e3, drift.max() * 1e3,
+                     np.median(settle), settle.max(), timed.mean(), np.median(kink), kink.max()))
+        print(name, rows[-1], flush=True)
+    print(f"\n{'reading':<12} {'k N m/rad':>9} {'grasps':>6} {'err med':>8} {'err max':>8} "
+          f"{'drift med':>9} {'drift max':>9} {'settle med':>10} {'settle max':>10} "
+          f"{'timeouts':>8} {'kink med':>8} {'kink max':>8}")
+    for r in rows:
+        print(f"{r[0]:<12} {r[1]:>9.3g} {r[2]:>6d} {r[3]:>6.2f}mm {r[4]:>6.2f}mm {r[5]:>7.2f}mm "
+              f"{r[6]:>7.2f}mm {r[7]:>9.2f}s {r[8]:>9.2f}s {r[9]:>8.0%} {r[10]:>6.1f}deg "
+              f"{r[11]:>6.1f}deg")
+
+
+if __name__ == "__main__":
+    main()
