@@ -296,12 +296,19 @@ class Dataset:
         return out
 
 
-def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
-    """Open a dataset folder written by dlo-data.
+def open_dataset(
+    path: str | Path, *, verify: str = "fast", cache_dir: str | Path | None = None
+) -> Dataset:
+    """Open a dataset folder written by dlo-data, or a dataset URL (any fsspec URL).
 
     `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
     unknown file is present and that every footer has a readable schema version; "full" adds
     sha256 checksums; "none" trusts the manifest. Faults raise `DloDataError` subclasses with
-    the same message `dlo-data validate` prints.
+    the same message `dlo-data validate` prints. A URL (http(s)://, s3://, gs://, file://) is
+    mirrored into `cache_dir` first, each shard verified against the manifest's sha256.
     """
+    if "://" in str(path):
+        from dlo_data.remote import resolve_dataset_path
+
+        path = resolve_dataset_path(str(path), cache_dir)
     return Dataset(path, verify=verify)
