@@ -177,7 +177,7 @@ def test_card_has_the_sections_and_numbers(built: dict[str, Path]) -> None:
         assert section in text
     for f in current_schema().fields:
         assert f"| `{f.name}` |" in text
-    assert "| `state` | list<float32, 210> | 70x3 | m |" in text
+    assert "| `state` | `list<float32, 210>` | 70x3 | m |" in text
     assert "| stiffness | 0.005" in text and "| friction | 0.8 |" in text
     assert "S, U and J" in text and "ForwardDLO" in text
     m = load_manifest(rel)

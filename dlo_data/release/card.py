@@ -114,8 +114,9 @@ def _field_table() -> str:
     rows = []
     for f in current_schema().fields:
         shape = "x".join(map(str, f.shape)) if f.shape else "scalar"
-        stored = f"list<{f.type}, {f.size}>" if f.shape else f.type
-        desc = f.description.replace("|", "\\|")
+        stored = f"`list<{f.type}, {f.size}>`" if f.shape else f"`{f.type}`"
+        # Markdown would read <...> as an HTML tag and | as a cell border
+        desc = f.description.replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
         if f.enum:
             desc += f" One of: {', '.join(f.enum)}."
         rows.append(f"| `{f.name}` | {stored} | {shape} | {f.unit or '-'} | {scope[f.scope]} | "
