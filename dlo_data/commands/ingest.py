@@ -25,6 +25,9 @@ def ingest(
     rope: str | None = typer.Option(
         None, "--rope", help="Rope name stored as rope_id (overrides what the recording says)."
     ),
+    ray: str | None = typer.Option(
+        None, "--ray", help="Read recordings as Ray tasks: 'local', 'auto' or a cluster address.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bar."),
 ) -> None:
@@ -52,7 +55,7 @@ def ingest(
     try:
         summary = run_ingest(
             src, out, fmt=fmt, perception=perception, rope=rope, strict=strict,
-            workers=workers, progress=progress, on_start=on_start,
+            workers=workers, progress=progress, on_start=on_start, ray_address=ray,
         )
     finally:
         if bar:

@@ -124,9 +124,15 @@ def read_recording(
 
 
 def _outcomes(
-    recordings: list[Recording], options: IngestOptions, workers: int
+    recordings: list[Recording], options: IngestOptions, workers: int,
+    ray_address: str | None = None,
 ) -> Iterator[RecordingOutcome]:
     """Outcomes in recording order; at most 2 x workers recordings in flight (bounded memory)."""
+    if ray_address is not None:
+        from dlo_data.distributed.ray_ingest import ray_outcomes
+
+        yield from ray_outcomes(recordings, options, ray_address)
+        return
     if workers <= 1 or len(recordings) <= 1:
         for r in recordings:
             yield read_recording(r, options)
@@ -156,9 +162,11 @@ def ingest(
     workers: int = 1,
     progress: Callable[[RecordingOutcome], None] | None = None,
     on_start: Callable[[int], None] | None = None,
+    ray_address: str | None = None,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
+    `ray_address` ("local", "auto" or a cluster address) reads one recording per Ray task.
     Raises IngestError before anything is written for an unknown layout or an empty folder,
     and at the first bad recording or frame under `strict` (episodes of earlier recordings that
     were already committed stay valid). A new dataset that ends with no episode is removed.
@@ -189,7 +197,7 @@ def ingest(
     writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules)
     try:
         with writer:
-            for outcome in _outcomes(recordings, options, workers):
+            for outcome in _outcomes(recordings, options, workers, ray_address):
                 _account(summary, outcome)
                 for rej in outcome.rejections:
                     writer.record_event(f"rejected:{rej.reason}", detail={

@@ -1,0 +1,35 @@
+"""`dlo-data ingest --ray`: one Ray task per recording, outcomes consumed in recording order.
+
+`read_recording` is a pure function of (recording, options): a task retried after a worker died
+gives the same outcome, and ordering by recording index keeps episode ids independent of which
+worker finished first. The driver alone writes, as in a single-process ingest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from dlo_data.distributed.ray_generate import init_ray
+
+
+def ray_outcomes(
+    recordings: list[Any], options: Any, address: str | None = "local", max_inflight: int = 0
+) -> Iterator[Any]:
+    """Yield `RecordingOutcome`s in recording order; bounded number of tasks in flight."""
+    from dlo_data.ingest.pipeline import read_recording
+
+    ray = init_ray(address)
+    task = ray.remote(max_retries=3, num_cpus=1)(read_recording)
+    limit = max_inflight or max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
+    refs: list[Any] = []
+    todo = iter(recordings)
+    for rec in todo:
+        refs.append(task.remote(rec, options))
+        if len(refs) >= limit:
+            break
+    while refs:
+        yield ray.get(refs.pop(0))
+        nxt = next(todo, None)
+        if nxt is not None:
+            refs.append(task.remote(nxt, options))
