@@ -11,7 +11,9 @@ def generate(
     recipe: str = typer.Option(
         "quick", "--recipe", help="Shipped recipe name (quick, forwarddlo) or path to a .toml."
     ),
-    out: Path = typer.Option(..., "--out", help="Dataset folder to create (or to resume)."),
+    out: str = typer.Option(
+        ..., "--out", help="Dataset folder to create (or to resume); with --ray also a URL."
+    ),
     episodes: int = typer.Option(
         None, "--episodes", help="Episodes to generate (ids 0..N-1); default: the recipe's."
     ),
@@ -26,15 +28,27 @@ def generate(
     commit_every: float = typer.Option(
         60.0, "--commit-every", help="Seconds between shard commits (what a SIGKILL may lose)."
     ),
+    ray: str | None = typer.Option(
+        None, "--ray",
+        help="Run on Ray: 'local' (start one here), 'auto' (join the running cluster) or a "
+        "cluster address. One actor per GPU (cuda) or per CPU, each with --worlds worlds; the "
+        "driver alone writes. --out may then be any fsspec URL (s3://, gs://, file://).",
+    ),
+    actors: int = typer.Option(
+        None, "--actors", help="With --ray: number of generator actors (default: GPUs or CPUs)."
+    ),
 ) -> None:
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
     lowered and released, then the rope settles and the state is recorded."""
+    if ray is not None:
+        _generate_on_ray(recipe, out, episodes, seed, device, worlds, resume, ray, actors)
+        return
     from dlo_data.sim.generate import generate_dataset
     from dlo_data.sim.recipe import load_recipe
 
     r = load_recipe(recipe)
     s = generate_dataset(
-        r, out, episodes=episodes, seed=seed, device=device, worlds=worlds, resume=resume,
+        r, Path(out), episodes=episodes, seed=seed, device=device, worlds=worlds, resume=resume,
         commit_interval_s=commit_every,
     )
     verb = "interrupted after" if s.interrupted else "wrote"
@@ -51,6 +65,25 @@ def generate(
     typer.echo(f"check it:      dlo-data validate {out}")
     if s.interrupted:
         raise typer.Exit(130)
+
+
+def _generate_on_ray(
+    recipe: str, out: str, episodes: int | None, seed: int | None, device: str,
+    worlds: int | None, resume: bool, address: str, actors: int | None,
+) -> None:
+    from dlo_data.distributed.ray_generate import generate_on_ray
+
+    s = generate_on_ray(
+        recipe, out, episodes=episodes, seed=seed, worlds=worlds or 8, device=device,
+        address=address, actors=actors, resume=resume,
+    )
+    typer.echo(
+        f"wrote {s.episodes_written} episodes ({s.transitions_written} transitions) in "
+        f"{s.seconds:.0f} s on {s.workers} Ray worker(s): {s.transitions_per_s:.2f} tr/s"
+        + (f"; {s.duplicates_dropped} duplicate episodes dropped" if s.duplicates_dropped else "")
+    )
+    typer.echo(f"data: {out}")
+    typer.echo(f"look at it:    dlo-data info {out}")
 
 
 def register(app: typer.Typer) -> None:
