@@ -163,7 +163,13 @@ def test_release_is_a_valid_dataset_with_provenance(built: dict[str, Path]) -> N
     name, orig = release["origin"]["input"][pos], release["origin"]["episode_id"][pos]
     src = open_dataset(built["sim"] if name == "sim" else built["real"])
     np.testing.assert_array_equal(ds.episode(m.episodes.id[-1]).states, src.episode(orig).states)
-    assert json.loads((rel / "meta" / "stats.json").read_text()).keys() == {"sim", "real"}
+    from dlo_data.stats import StatsAccumulator
+
+    stats = json.loads((rel / "meta" / "stats.json").read_text())
+    assert stats["all"].keys() == stats["train"].keys() == {"sim", "real"}
+    train_sim = StatsAccumulator.from_dict(stats["train"]["sim"])
+    assert train_sim.transitions == release["splits"]["sim"]["train"]["transitions"]
+    assert StatsAccumulator.from_dict(stats["all"]["sim"]).transitions == N_SIM * T_SIM
 
 
 def test_card_has_the_sections_and_numbers(built: dict[str, Path]) -> None:

@@ -274,7 +274,8 @@ def _row_group_bounds(eps: list[_Ep]) -> list[int]:
 
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
-    index: EpisodeIndex, stats: dict[str, StatsAccumulator], meta: dict[str, Any],
+    index: EpisodeIndex, stats: dict[str, StatsAccumulator],
+    train_stats: dict[str, StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
     from dlo_data.store.mcap_shard import write_mcap_shard
     from dlo_data.store.parquet_shard import write_parquet_shard
@@ -305,6 +306,8 @@ def _write_shards(
                 rec = _record(raw, e.new_id, n_seg)
                 records.append(rec)
                 stats[b.config].add_arrays(rec.states, rec.active, rec.index, rec.delta)
+                if b.split == "train":
+                    train_stats[b.config].add_arrays(rec.states, rec.active, rec.index, rec.delta)
                 ep_meta = m.episode_meta.get(str(e.orig_id))
                 if ep_meta:
                     meta[str(e.new_id)] = ep_meta
@@ -438,9 +441,10 @@ def build_release(
         index = EpisodeIndex()
         configs = sorted({e.source for e in eps}, key=L.CONFIGS.index)
         stats = {c: StatsAccumulator() for c in configs}
+        train_stats = {c: StatsAccumulator() for c in configs}
         episode_meta: dict[str, Any] = {}
         shards, summary = _write_shards(work, inputs, _buckets(eps, opts.target_shard_bytes),
-                                        opts, index, stats, episode_meta)
+                                        opts, index, stats, train_stats, episode_meta)
         copied = _copy_recipes_and_profiles(work, inputs)
         total = StatsAccumulator()
         for acc in stats.values():
@@ -468,8 +472,9 @@ def build_release(
         )
         manifest.save(work)
         (work / "meta").mkdir(exist_ok=True)
-        write_bytes_atomic(work / L.STATS, json.dumps(
-            {c: acc.to_dict() for c, acc in stats.items()}).encode())
+        write_bytes_atomic(work / L.STATS, json.dumps({  # train-only: what normalisers should use
+            "all": {c: acc.to_dict() for c, acc in stats.items()},
+            "train": {c: acc.to_dict() for c, acc in train_stats.items()}}).encode())
         if opts.mcap:
             from dlo_data.views import FOXGLOVE_LAYOUT
 

@@ -7,6 +7,7 @@ the schema, the files on disk), so `dlo-data verify` can re-derive the metadata 
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from string import Template
 from typing import Any
@@ -241,7 +242,7 @@ def _stats_text(root: Path) -> str:
     path = root / L.STATS
     if not path.exists():
         return "No statistics file."
-    doc = json.loads(path.read_text())
+    doc = json.loads(path.read_text())["all"]
     rows = []
     for config, d in doc.items():
         acc = StatsAccumulator.from_dict(d)
@@ -257,9 +258,11 @@ def _stats_text(root: Path) -> str:
         rows.append(f"| {config} | {split} | ({mean}) m | ({std}) m | {dmag} | ({dstd}) mm |")
     head = ("| config | action split (transitions) | state mean (x, y, z) | state std | "
             "mean delta magnitude | per-step displacement std |\n|---|---|---|---|---|---|\n")
-    return ("Computed over all splits; `meta/stats.json` holds the full per-dimension moments, "
-            "quantiles and histograms (dlo-data's normaliser reads it; a zero-variance "
-            "dimension gets std 1 there).\n\n" + head + "\n".join(rows))
+    return ("Computed over all splits. `meta/stats.json` holds the full per-dimension moments, "
+            "quantiles and histograms per config, under `all` (every split, as in this table) "
+            "and `train` (the train split only: normalise with these, so nothing of validation "
+            "or test leaks into training; `dlo_data.stats.StatsAccumulator.from_dict` reads "
+            "either, and a zero-variance dimension gets std 1).\n\n" + head + "\n".join(rows))
 
 
 def _splits_text(rel: dict[str, Any]) -> str:
@@ -290,6 +293,7 @@ def render_card(root: Path) -> str:
     for src, rope in zip(m.episodes.source, m.episodes.rope_id):
         ropes.setdefault(src, set()).add(rope)
     summary_rows, split_rows = [], []
+    rope_of = dict(zip(m.episodes.id, m.episodes.rope_id))
     for config, by_split in rel["splits"].items():
         tot = {k: sum(d[k] for d in by_split.values())
                for k in ("episodes", "transitions", "rows", "parquet_bytes")}
@@ -297,8 +301,11 @@ def render_card(root: Path) -> str:
                             f"{_n(tot['rows'])} | {', '.join(sorted(ropes.get(config, [])))} | "
                             f"{_mb(tot['parquet_bytes'])} |")
         for split, d in by_split.items():
+            per_rope = Counter(rope_of[e] for e in d["episode_ids"])
+            ropes_txt = ", ".join(f"{r} {n:,}" for r, n in sorted(per_rope.items()))
             split_rows.append(f"| `{config}` | `{split}` | {_n(d['episodes'])} | "
-                              f"{_n(d['transitions'])} | {_n(d['rows'])} | {len(d['files'])} |")
+                              f"{_n(d['transitions'])} | {_n(d['rows'])} | {ropes_txt} | "
+                              f"{len(d['files'])} |")
     configs = " and ".join(f"`{c}`" for c in rel["splits"])
     summary = (f"Rope (deformable linear object) dynamics: {_n(m.n_transitions)} transitions "
                f"(s_t, u_t, s_t+1) in {_n(m.n_episodes)} episodes, configs {configs}. A rope of 70 "

@@ -25,8 +25,9 @@ _EXAMPLES_PER_CONFIG = 4
 
 def config_stats(root: Path) -> dict[str, StatsAccumulator]:
     path = root / L.STATS
-    if path.exists():
-        return {c: StatsAccumulator.from_dict(d) for c, d in json.loads(path.read_text()).items()}
+    if path.exists():  # a release: per-config statistics over all splits
+        doc = json.loads(path.read_text())["all"]
+        return {c: StatsAccumulator.from_dict(d) for c, d in doc.items()}
     m = load_manifest(root)
     label = "+".join(sorted(set(m.episodes.source))) or "dataset"
     return {label: StatsAccumulator.from_dict(m.stats)}
