@@ -181,6 +181,7 @@ def main() -> None:
         ours_t = TransitionDataset(root, cache_dir=cache)
         ours_t.columns()
         ours_w = WindowDataset(root, K, cache_dir=cache)
+        ours_phi = TransitionDataset(root, cache_dir=cache, features=("phi",), normalizer=True)
         print(f"dlo-data column cache: {time.perf_counter() - t0:.2f} s, "
               f"{len(ours_t):,} transitions, {len(ours_w):,} windows (k={K})")
         hf = None
@@ -214,6 +215,7 @@ def main() -> None:
         loaders = {
             "transitions": {"dlo-data": ours(ours_t), "hf datasets": hf_loader(trows, None),
                             "pyarrow rows": arrow_loader(trows, None)},
+            "trans.+phi,norm": {"dlo-data": ours(ours_phi)},
             f"windows k={K}": {"dlo-data": ours(ours_w), "hf datasets": hf_loader(wrows, K),
                                "pyarrow rows": arrow_loader(wrows, K)},
         }

@@ -160,3 +160,14 @@ def test_buffer_reuse_never_touches_a_live_batch(root: Path, cache: Path) -> Non
     del first, held_numpy
     ptrs = {ds[np.arange(16, 24)]["state"].untyped_storage().data_ptr() for _ in range(3)}
     assert ptr in ptrs  # a released buffer is reused
+
+
+def test_spawned_worker_reopens_the_memory_map(root: Path, cache: Path) -> None:
+    """With spawn the dataset is pickled: arrays are dropped and the worker maps the cache."""
+    ds = TransitionDataset(root, cache_dir=cache)
+    ds.columns()  # opened in the parent; must not travel
+    ref = _epoch(make_loader(ds, 32, seed=2), epoch=0)
+    par = _epoch(make_loader(ds, 32, seed=2, num_workers=1, multiprocessing_context="spawn"),
+                 epoch=0)
+    for k in ref:
+        torch.testing.assert_close(ref[k], par[k])

@@ -51,23 +51,22 @@ def phi(
     n_segments: int = 70,
     tau: float = TAU,
 ) -> torch.Tensor:
-    """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised."""
+    """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised.
+
+    Filled in place into one output buffer (no concatenation of broadcast copies).
+    """
     dtype = target.dtype
+    lead = index.shape[:-1]
     seg = torch.arange(n_segments, device=target.device, dtype=dtype)
-    d = seg[:, None] - index.to(dtype)[..., None, :]  # (..., N, 2)
-    a = active.to(dtype)[..., None, :]  # (..., 1, 2)
-    lead = d.shape
-    block = torch.cat(
-        [
-            target[..., None, :, :].expand(*lead, 3),
-            (d / n_segments)[..., None],
-            torch.exp(-d.abs() / tau)[..., None],
-            a.expand(lead)[..., None],
-        ],
-        dim=-1,
-    )  # (..., N, 2, 6)
-    block = block * a[..., None]
-    return block.reshape(*lead[:-1], PHI_DIM)
+    a = active.to(dtype)  # (..., 2)
+    a_n = a[..., None, :]  # (..., 1, 2)
+    d = seg[:, None] - index.to(dtype)[..., None, :]  # (..., N, 2): i - i^A
+    out = torch.empty(*lead, n_segments, 2, 6, dtype=dtype, device=target.device)
+    out[..., :3] = (target * a[..., None])[..., None, :, :]
+    torch.mul(d, a_n / n_segments, out=out[..., 3])
+    torch.mul(torch.exp(d.abs_().mul_(-1.0 / tau)), a_n, out=out[..., 4])
+    out[..., 5] = a_n
+    return out.view(*lead, n_segments, PHI_DIM)
 
 
 def phi_from_state(
