@@ -374,3 +374,40 @@ def test_verify_tolerates_the_resumable_upload_state(built: dict[str, Path], tmp
     state.write_text("partial upload")  # what an interrupted upload_large_folder leaves
     report = verify_release(rel, check_mcap=False)
     assert report.ok, report.errors
+
+
+def _export_many_files(src: Path, out: Path, monkeypatch: pytest.MonkeyPatch) -> dict:
+    from dlo_data.export import lerobot
+
+    monkeypatch.setattr(lerobot, "DATA_FILE_MB", 0.05)  # ~50 kB files: several of each kind
+    return lerobot.export_lerobot(src, out)
+
+
+def test_lerobot_export_rolls_files(built: dict[str, Path], tmp_path: Path,
+                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "lerobot"
+    info = _export_many_files(built["rel"], out, monkeypatch)
+    data_files = sorted(out.glob("data/chunk-*/file-*.parquet"))
+    ep_files = sorted(out.glob("meta/episodes/chunk-*/file-*.parquet"))
+    assert len(data_files) > 2 and len(ep_files) > 2
+    eps = pq.ParquetDataset([str(p) for p in ep_files]).read()
+    assert eps.column("episode_index").to_pylist() == list(range(info["total_episodes"]))
+    for row in eps.select(["data/chunk_index", "data/file_index", "dataset_from_index",
+                           "dataset_to_index", "episode_index"]).to_pylist():
+        c, f = row["data/chunk_index"], row["data/file_index"]
+        t = pq.read_table(out / f"data/chunk-{c:03d}/file-{f:03d}.parquet").to_pydict()
+        idx = [i for i, e in zip(t["index"], t["episode_index"]) if e == row["episode_index"]]
+        assert idx == list(range(row["dataset_from_index"], row["dataset_to_index"]))
+
+
+def test_lerobot_dataset_opens_a_many_file_export(built: dict[str, Path], tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("lerobot")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "lerobot"
+    info = _export_many_files(built["rel"], out, monkeypatch)
+    ds = LeRobotDataset("local/dlo-rope", root=out)
+    assert len(ds) == info["total_frames"]
+    last = ds[len(ds) - 1]
+    assert int(last["episode_index"]) == info["total_episodes"] - 1 and bool(last["next.done"])

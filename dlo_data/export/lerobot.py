@@ -131,6 +131,36 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
+def _list_column(rows: list[np.ndarray]) -> pa.Array:
+    """Equal-length vectors as a `list<double>` (or `list<int64>`) column, built in one go."""
+    values = np.stack(rows)
+    offsets = np.arange(0, values.size + 1, values.shape[1], dtype=np.int32)
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values.reshape(-1)))
+
+
+def _write_episodes(work: Path, rows: list[dict[str, Any]],
+                    stats: dict[str, list[dict[str, np.ndarray]]]) -> None:
+    """meta/episodes/chunk-CCC/file-FFF.parquet: one row per episode with its stats, files of
+    about DATA_FILE_MB each (per-episode stats of 218 numbers x 10 add up at 43,200 episodes)."""
+    per_episode = sum(8 * 10 * f["shape"][0] for f in FEATURES.values()) + 200
+    per_file = max(1, int(DATA_FILE_MB * 1_000_000 // per_episode))
+    for f_index, start in enumerate(range(0, len(rows), per_file)):
+        part = rows[start : start + per_file]
+        cols: dict[str, Any] = {k: [r[k] for r in part] for k in part[0]}
+        for k in FEATURES:
+            for name in stats[k][0]:
+                vecs = [stats[k][i][name] for i in range(start, start + len(part))]
+                col = _list_column(vecs)
+                if name == "count":
+                    col = col.cast(pa.list_(pa.int64()))
+                cols[f"stats/{k}/{name}"] = col
+        cols["meta/episodes/chunk_index"] = [f_index // CHUNKS_SIZE] * len(part)
+        cols["meta/episodes/file_index"] = [f_index % CHUNKS_SIZE] * len(part)
+        table = pa.table(cols)
+        _write_parquet(table, work / EPISODES_PATH.format(chunk_index=f_index // CHUNKS_SIZE,
+                                                          file_index=f_index % CHUNKS_SIZE))
+
+
 def _write_parquet(table: pa.Table, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
@@ -211,24 +241,17 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
                 flush()
             for k, v in cols.items():
                 ep_stats[k].append(_stats(np.asarray(v, dtype=np.float64)))
-            row = {"episode_index": ep_index, "tasks": [task], "length": n,
-                   "data/chunk_index": file_index // CHUNKS_SIZE,
-                   "data/file_index": file_index % CHUNKS_SIZE,
-                   "dataset_from_index": index, "dataset_to_index": index + n}
-            for k in FEATURES:
-                for s, v in ep_stats[k][-1].items():
-                    row[f"stats/{k}/{s}"] = v.tolist()
-            row["meta/episodes/chunk_index"] = 0
-            row["meta/episodes/file_index"] = 0
-            ep_rows.append(row)
+            ep_rows.append({"episode_index": ep_index, "tasks": [task], "length": n,
+                            "data/chunk_index": file_index // CHUNKS_SIZE,
+                            "data/file_index": file_index % CHUNKS_SIZE,
+                            "dataset_from_index": index, "dataset_to_index": index + n})
             pending.append(table)
             pending_bytes += table.nbytes
             index += n
         flush()
         if not ep_rows:
             raise DloDataError("dataset has no episodes to export", file=str(src))
-        _write_parquet(pa.Table.from_pylist(ep_rows),
-                       work / EPISODES_PATH.format(chunk_index=0, file_index=0))
+        _write_episodes(work, ep_rows, ep_stats)
         _write_parquet(_tasks_table(list(tasks)), work / TASKS_PATH)
         stats = {k: _aggregate(v) for k, v in ep_stats.items()}
         write_bytes_atomic(work / STATS_PATH, json.dumps(stats, indent=1).encode())
