@@ -256,9 +256,105 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     return p[0] + t * np.linspace(ext, ext / n, n)[:, None]
 
 
+BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (occluded)
+
+
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None) -> Centreline:
-    """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring."""
+    """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
+
+    A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
+    are then joined end to end in the order and orientation of least gap + bending, bridged by
+    a curve that leaves and enters along the ends' tangents (points tagged BRIDGED).
+    """
     spec = spec or CentrelineSpec()
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return _trace_piece(mask, spec)
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
+    parts = [_trace_piece(labels == i, spec) for i in order]
+    parts = [p for p in parts if len(p.points) >= 2]
+    if len(parts) <= 1:
+        return parts[0] if parts else _trace_piece(mask, spec)
+    return _join(parts, spec)
+
+
+def _tangent(p: np.ndarray, reach: float) -> np.ndarray:
+    """Unit direction leaving the path at p[-1] (its last `reach` pixels)."""
+    seg = np.linalg.norm(np.diff(p[::-1], axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    k = min(int(np.searchsorted(cum, reach)), len(p) - 1)
+    d = p[-1] - p[-1 - k] if k > 0 else np.array([1.0, 0.0])
+    return d / max(float(np.linalg.norm(d)), 1e-9)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.arccos(np.clip(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-9),
+                                   -1, 1)))
+
+
+def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
+    width = float(np.median([p.width_px for p in parts]))
+    reach = max(2.0 * width, 6.0)
+    max_gap = spec.max_gap_factor * width
+    best: tuple[float, list] | None = None
+    for perm in itertools.permutations(range(len(parts))):
+        if perm[0] > perm[-1]:
+            continue  # the reversed order is the same chain
+        for flips in itertools.product((False, True), repeat=len(parts)):
+            paths = [parts[i].points[::-1] if f else parts[i].points for i, f in zip(perm, flips)]
+            cost = 0.0
+            for a, b in zip(paths, paths[1:]):
+                gap = b[0] - a[-1]
+                g = float(np.linalg.norm(gap))
+                if g > max_gap:
+                    cost = np.inf
+                    break
+                t_out, t_in = _tangent(a, reach), -_tangent(b[::-1], reach)
+                bend = _angle(t_out, gap) + _angle(gap, t_in) if g > 1 else _angle(t_out, t_in)
+                cost += g / width + 3.0 * bend
+            if best is None or cost < best[0]:
+                best = (cost, [(perm, flips, paths)])
+    if best is None or not np.isfinite(best[0]):
+        longest = max(parts, key=lambda p: p.length_px)
+        total = sum(p.length_px for p in parts)
+        longest.coverage *= longest.length_px / total
+        longest.ok = False
+        longest.reason = f"{len(parts)} mask pieces too far apart to join"
+        return longest
+    perm, flips, paths = best[1][0]
+    pts, tags = [], []
+    for k, (i, f) in enumerate(zip(perm, flips)):
+        part = parts[i]
+        pts.append(paths[k])
+        tags.append(part.node_of_point[::-1] if f else part.node_of_point)
+        if k + 1 < len(paths):
+            a, b = paths[k], paths[k + 1]
+            g = float(np.linalg.norm(b[0] - a[-1]))
+            m = max(int(np.ceil(g)), 2)
+            s = np.linspace(0, 1, m + 1)[1:-1, None]
+            t0, t1 = _tangent(a, reach) * g, -_tangent(b[::-1], reach) * g
+            h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+            h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+            pts.append(h00 * a[-1] + h10 * t0 + h01 * b[0] + h11 * t1)
+            tags.append(np.full(len(s), BRIDGED))
+    lengths = np.array([p.length_px for p in parts])
+    return Centreline(
+        points=np.concatenate(pts), ok=all(p.ok for p in parts),
+        n_endpoints=sum(p.n_endpoints for p in parts),
+        n_junctions=sum(p.n_junctions for p in parts),
+        n_crossings=sum(p.n_crossings for p in parts),
+        crossings_resolved=sum(p.crossings_resolved for p in parts),
+        coverage=float(np.average([p.coverage for p in parts], weights=lengths)),
+        width_px=width, node_of_point=np.concatenate(tags),
+        reason="; ".join(p.reason for p in parts if p.reason)
+        or f"{len(parts)} pieces joined across {len(parts) - 1} gap(s)",
+    )
+
+
+def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     empty = np.zeros((0, 2))
     if not mask.any():
         return Centreline(empty, False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int), "empty mask")

@@ -121,7 +121,7 @@ def lift_chain(
     centre = C + z[:, None] * rays + r * unit
     height = centre[:, 2]
     tags = node_of_point if node_of_point is not None else np.full(len(uv), -1)
-    occ = occluded_at_crossings(uv, height, tags, width_px)
+    occ = occluded_at_crossings(uv, height, tags, width_px) | (tags == -2)  # bridged gaps
     z = np.where(occ, np.nan, z)
     valid = np.isfinite(z)
     if not valid.any():

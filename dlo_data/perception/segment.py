@@ -117,6 +117,46 @@ class ClassicalSegmenter:
         return fg, float(np.clip(eta, 0, 1)), {"method": "lab_otsu", "threshold": float(thr),
                                                "table_lab": table.tolist()}
 
+    def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict) -> np.ndarray:
+        """Remove wide blobs of foreground whose colour is not the rope's (a gripper, a tool).
+
+        The rope's colour is learnt from the thin parts of the foreground (a rope is thin, a
+        gripper is not); pixels of the wide parts far from that colour are dropped, so crossings
+        (wide but rope-coloured), glints and shading along the rope stay.
+        """
+        cv2 = _cv2()
+        v, u = np.nonzero(fg)
+        if len(v) < 50:
+            return fg
+        r0, c0 = v.min(), u.min()
+        sub = fg[r0:v.max() + 1, c0:u.max() + 1].astype(np.uint8)
+        width = _width_px(sub.astype(bool))
+        r = max(2, int(round(0.9 * width)))
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+        wide = cv2.morphologyEx(sub, cv2.MORPH_OPEN, k).astype(bool)
+        if not wide.any():
+            return fg
+        lab = cv2.cvtColor(color[r0:v.max() + 1, c0:u.max() + 1], cv2.COLOR_RGB2LAB)
+        # lightness varies with shading across the tube, chroma much less: weigh L down
+        lab = lab.astype(np.float32) * np.array([0.3, 1.0, 1.0], np.float32)
+        thin = sub.astype(bool) & ~wide
+        if thin.sum() < 50:
+            return fg
+        rope_lab = np.median(lab[thin], axis=0)
+        d = np.linalg.norm(lab - rope_lab, axis=2)
+        dt = d[thin]
+        thr = max(12.0, float(np.median(dt)) + 4.0 * 1.4826 * float(
+            np.median(np.abs(dt - np.median(dt)))))
+        drop = wide & (d > thr)
+        if not drop.any():
+            return fg
+        drop = cv2.dilate(drop.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & (
+            d > 0.75 * thr) & sub.astype(bool)
+        info["rejected_by_colour"] = int(drop.sum())
+        out = fg.copy()
+        out[r0:v.max() + 1, c0:u.max() + 1] &= ~drop
+        return out
+
     # -- the whole backend ------------------------------------------------------------------
     def segment(
         self, color: np.ndarray, depth: np.ndarray | None = None,
@@ -132,6 +172,8 @@ class ClassicalSegmenter:
                 off = (h < spec.min_height_m) | (h > spec.max_height_m)
                 fg[v[off], u[off]] = False
                 info["rejected_by_height"] = int(off.sum())
+        if spec.rope_color_filter and spec.method == "lab_otsu":
+            fg = self._drop_other_colours(color, fg, info)
         m = fg.astype(np.uint8)
         if spec.open_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
