@@ -40,21 +40,27 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--transitions", type=int, default=4)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--compare", action="append", default=[], metavar="SEC.KEY=V[,SEC.KEY=V]",
+                    help="instead of the two stiffness readings, compare forwarddlo with these "
+                         "overrides (e.g. solver.substeps=6,solver.iterations=5); repeatable")
     a = ap.parse_args()
     import numpy as np
     import warp as wp
 
     wp.config.quiet = True
+    from benchmarks.generate import override
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.driver import run_episodes
     from dlo_data.sim.recipe import load_recipe
 
-    base = load_recipe("forwarddlo")
+    base = dataclasses.replace(load_recipe("forwarddlo"), transitions=a.transitions)
+    if a.compare:
+        variants = {"forwarddlo": base} | {c: override(base, c.split(",")) for c in a.compare}
+    else:
+        variants = {n: dataclasses.replace(base, rope=dataclasses.replace(base.rope, **kw))
+                    for n, kw in VARIANTS.items()}
     rows = []
-    for name, rope_kw in VARIANTS.items():
-        recipe = dataclasses.replace(
-            base, transitions=a.transitions, rope=dataclasses.replace(base.rope, **rope_kw)
-        )
+    for name, recipe in variants.items():
         runner = BatchRunner(recipe, a.episodes, a.device)
         recs = list(run_episodes(recipe, 0, range(a.episodes), runner))
         err = np.concatenate([np.concatenate([r.diagnostics[f"{h}_target_error"] for h in
@@ -70,13 +76,13 @@ def main() -> None:
                      err.max() * 1e3, np.median(drift) * 1e3, drift.max() * 1e3,
                      np.median(settle), settle.max(), timed.mean(), np.median(kink), kink.max()))
         print(name, rows[-1], flush=True)
-    print(f"\n{'reading':<12} {'k N m/rad':>9} {'grasps':>6} {'err med':>8} {'err max':>8} "
+    print(f"\n{'variant':<12} {'k N m/rad':>9} {'grasps':>6} {'err med':>8} {'err max':>8} "
           f"{'drift med':>9} {'drift max':>9} {'settle med':>10} {'settle max':>10} "
           f"{'timeouts':>8} {'kink med':>8} {'kink max':>8}")
     for r in rows:
-        print(f"{r[0]:<12} {r[1]:>9.3g} {r[2]:>6d} {r[3]:>6.2f}mm {r[4]:>6.2f}mm {r[5]:>7.2f}mm "
-              f"{r[6]:>7.2f}mm {r[7]:>9.2f}s {r[8]:>9.2f}s {r[9]:>8.0%} {r[10]:>6.1f}deg "
-              f"{r[11]:>6.1f}deg")
+        print(f"{r[0][:40]:<12} {r[1]:>9.3g} {r[2]:>6d} {r[3]:>6.2f}mm {r[4]:>6.2f}mm "
+              f"{r[5]:>7.2f}mm {r[6]:>7.2f}mm {r[7]:>9.2f}s {r[8]:>9.2f}s {r[9]:>8.0%} "
+              f"{r[10]:>6.1f}deg {r[11]:>6.1f}deg")
 
 
 if __name__ == "__main__":

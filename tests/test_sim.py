@@ -214,3 +214,25 @@ def test_sigkill_then_resume_equals_uninterrupted_run(dataset, tmp_path):
         worst = max(worst, float(np.abs(ea.states - eb.states).max()))
     print(f"\nresumed vs uninterrupted: largest state difference {worst * 1e3:.4f} mm")
     assert worst < 1e-3  # same device: same physics up to float round-off
+
+
+@pytest.mark.slow
+def test_a_failing_world_is_regenerated_from_recorded_sub_seeds():
+    """Health limits that every attempt breaks: each failure is reported with its sub-seed, the
+    episode is retried with the next attempt, and past the limit the run stops with an error."""
+    pytest.importorskip("newton")
+    import dataclasses
+
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import RegenerationLimitError, run_episodes
+
+    r = load_recipe("quick")
+    r = dataclasses.replace(r, transitions=1,
+                            health=dataclasses.replace(r.health, min_z=1.0, max_regenerations=2))
+    events = []
+    runner = BatchRunner(r, 1, "cpu")
+    with pytest.raises(RegenerationLimitError, match="episode 5.*failed 3 times"):
+        list(run_episodes(r, 0, [5], runner, on_event=lambda n, d: events.append((n, d))))
+    assert [d["attempt"] for _, d in events] == [1, 2]
+    assert [d["sub_seed"] for _, d in events] == [[0, 5, 1], [0, 5, 2]]
+    assert all(n == "regenerated" and "below the table" in d["reason"] for n, d in events)
