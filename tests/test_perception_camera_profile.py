@@ -98,3 +98,25 @@ def test_unknown_backend_and_missing_profile(tmp_path):
         PerceptionProfile.load(p)
     with pytest.raises(RecipeError, match="shipped profiles: .*default"):
         PerceptionProfile.load("no_such_profile")
+
+
+def test_camera_without_pose_gets_the_table_from_depth():
+    """camera.json without T_table_from_camera: the table plane is fitted from the depth."""
+    pytest.importorskip("cv2")
+    from dlo_data.perception import Perceiver
+    from dlo_data.perception.render import render
+    from dlo_data.perception.synthetic import random_rope
+
+    cam = CameraModel.preset("d435", tilt_deg=20)
+    rope = random_rope(np.random.default_rng(4), loop=False, lift=False).state.astype(float)
+    f = render(rope, cam, seed=2)
+    no_pose = CameraModel.from_dict({k: v for k, v in cam.to_dict().items()
+                                     if k != "T_table_from_camera"})
+    assert not no_pose.pose_known and "T_table_from_camera" not in no_pose.to_dict()
+    res = Perceiver("default").perceive(f.color, f.depth, no_pose)
+    got = res.points.astype(float)
+    assert res.quality.status == "ok"
+    assert np.abs(got[:, 2] - rope[:, 2]).max() < 0.004  # flat on the fitted table
+    pair = np.linalg.norm(got[:, None] - got[None], axis=2)
+    true = np.linalg.norm(rope[:, None] - rope[None], axis=2)
+    assert np.abs(pair - true).max() < 0.006  # same shape, in a frame of its own

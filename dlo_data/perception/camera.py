@@ -62,6 +62,7 @@ class CameraModel:
     distortion: tuple[float, ...] = ()  # OpenCV plumb_bob (k1, k2, p1, p2[, k3]); () = none
     depth_noise_k: float = 0.0036  # renderer only: RMS depth noise = k z^2
     name: str = ""
+    pose_known: bool = True  # False: camera.json had no T_table_from_camera (fit from depth)
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_table_from_camera, dtype=np.float64)
@@ -174,12 +175,14 @@ class CameraModel:
         return replace(self, T_table_from_camera=np.asarray(T_table_from_camera, dtype=np.float64))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
             "width": int(self.width), "height": int(self.height),
             "depth_scale": self.depth_scale, "distortion": list(self.distortion),
-            "T_table_from_camera": self.T_table_from_camera.tolist(),
         }
+        if self.pose_known:
+            d["T_table_from_camera"] = self.T_table_from_camera.tolist()
+        return d
 
     def to_json(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -187,7 +190,8 @@ class CameraModel:
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, file: str | None = None) -> CameraModel:
         """Build from a camera.json dict: fx/fy/cx/cy or K (3x3), width, height, depth_scale,
-        optional distortion and T_table_from_camera (4x4, default identity)."""
+        optional distortion and T_table_from_camera (4x4; without it `pose_known` is False and
+        perception fits the table plane from depth)."""
         def err(msg: str) -> PerceptionError:
             return PerceptionError(msg, file=file)
 
@@ -211,6 +215,7 @@ class CameraModel:
                 T_table_from_camera=np.asarray(d.get("T_table_from_camera", np.eye(4)),
                                                dtype=np.float64),
                 distortion=tuple(d.get("distortion") or ()), name=str(file or ""),
+                pose_known=d.get("T_table_from_camera") is not None,
             )
         except PerceptionError as e:
             raise err(e.reason) from None

@@ -60,6 +60,11 @@ class Perceiver:
         """See `perceive`."""
         t0 = time.perf_counter()
         camera = camera or self.camera
+        if camera is not None and not camera.pose_known and depth is not None \
+                and getattr(depth, "shape", None) == color.shape[:2]:
+            from dlo_data.perception.table import fit_table_pose
+
+            camera = fit_table_pose(depth, camera, file=file, frame=frame)
         check_frame(color, depth, camera, file=file, episode=episode, frame=frame)
         assert depth is not None and camera is not None
         prof = self.profile
