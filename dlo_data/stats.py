@@ -263,22 +263,57 @@ def compute_stats(path: str | Path) -> StatsAccumulator:
     return acc
 
 
-def dataset_stats(path: str | Path, *, recompute: bool = False) -> StatsAccumulator:
-    """The manifest's stats of a dataset folder, or recomputed when absent or asked for."""
+RELEASE_STATS = "meta/stats.json"  # a release's per-config stats: {"all": {...}, "train": {...}}
+
+
+def dataset_stats(path: str | Path, *, recompute: bool = False,
+                  split: str | None = None) -> StatsAccumulator:
+    """Statistics of a dataset folder: the manifest's, or recomputed when absent or asked for.
+
+    `split="train"` on a release reads its train-only statistics (meta/stats.json, merged over
+    configs), which is what a normaliser should use so no test data leaks into training.
+    """
+    import json
+
+    from dlo_data.errors import DatasetCorruptError
     from dlo_data.store.manifest import load_manifest
 
+    root = Path(path)
+    if split is not None and not recompute:
+        f = root / RELEASE_STATS
+        if not f.exists():
+            raise DatasetCorruptError(f"no {RELEASE_STATS}: per-split statistics exist only "
+                                      "for releases", file=str(root))
+        try:
+            block = json.loads(f.read_text())[split]
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise DatasetCorruptError(f"no {split!r} statistics ({exc})", file=str(f)) from exc
+        acc = StatsAccumulator()
+        for d in block.values():
+            acc.merge(StatsAccumulator.from_dict(d))
+        return acc
     if not recompute:
-        m = load_manifest(Path(path))
+        m = load_manifest(root)
         if m.stats and "fields" in m.stats:
             return StatsAccumulator.from_dict(m.stats)
-    return compute_stats(path)
+    return compute_stats(root)
 
 
-def merged_stats(paths: Iterable[str | Path], *, recompute: bool = False) -> StatsAccumulator:
+def merged_stats(paths: Iterable[str | Path], *, recompute: bool = False,
+                 split: str | None = None) -> StatsAccumulator:
     """Statistics of several dataset folders taken together."""
     acc = StatsAccumulator()
     for p in paths:
-        acc.merge(dataset_stats(p, recompute=recompute))
+        acc.merge(dataset_stats(p, recompute=recompute, split=split))
+    return acc
+
+
+def training_stats(paths: Iterable[str | Path]) -> StatsAccumulator:
+    """What a normaliser should use: a release's train-only stats, else each folder's own."""
+    acc = StatsAccumulator()
+    for p in paths:
+        train = (Path(p) / RELEASE_STATS).exists()
+        acc.merge(dataset_stats(p, split="train" if train else None))
     return acc
 
 
@@ -315,8 +350,10 @@ class Normalizer:
                    {k: acc.fields[k].guarded_std() for k in fields})
 
     @classmethod
-    def from_dataset(cls, *paths: str | Path, recompute: bool = False) -> Normalizer:
-        return cls.from_stats(merged_stats(paths, recompute=recompute))
+    def from_dataset(cls, *paths: str | Path, recompute: bool = False,
+                     split: str | None = None) -> Normalizer:
+        """From the folders' stats; `split="train"` uses a release's train-only stats."""
+        return cls.from_stats(merged_stats(paths, recompute=recompute, split=split))
 
     def to_dict(self) -> dict[str, Any]:
         return {"mean": {k: v.tolist() for k, v in self.mean.items()},

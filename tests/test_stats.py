@@ -143,6 +143,34 @@ def test_normalizer_round_trip_on_batches(root: Path, tmp_path: Path) -> None:
                                n["state"][:3].numpy(), rtol=1e-5, atol=1e-6)
 
 
+def test_release_train_stats_feed_the_normaliser(tmp_path: Path) -> None:
+    """A release's meta/stats.json train block (merged over configs) is what normalisers use."""
+    from dlo_data.torch_data import TransitionDataset
+
+    root = write_dataset(tmp_path / "rel", make_records(4, 3, seed=9))
+    train = StatsAccumulator()
+    for r in make_records(2, 3, seed=10):
+        train.add_record(r)
+    other = StatsAccumulator()
+    for r in make_records(2, 3, seed=11):
+        other.add_record(r)
+    (root / "meta").mkdir()
+    (root / "meta" / "stats.json").write_text(json.dumps(
+        {"all": {"sim": compute_stats(root).to_dict()},
+         "train": {"sim": train.to_dict(), "real": other.to_dict()}}))
+    both = StatsAccumulator()
+    both.merge(train)
+    both.merge(other)
+    got = dataset_stats(root, split="train")
+    assert got.transitions == 12
+    np.testing.assert_allclose(got.fields["state"].mean, both.fields["state"].mean)
+    ds = TransitionDataset(root, cache_dir=tmp_path / "c", normalizer=True)
+    np.testing.assert_allclose(ds.normalizer.mean["state"], both.fields["state"].mean, rtol=1e-6)
+    assert not np.allclose(ds.normalizer.mean["state"], compute_stats(root).fields["state"].mean)
+    with pytest.raises(Exception, match="stats.json"):
+        dataset_stats(tmp_path / "rel", split="validation")
+
+
 def test_stats_command(root: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(app, ["stats", str(root), "--json"])

@@ -198,6 +198,20 @@ def test_splits_from_mapping_and_manifest(tmp_path: Path, cache: Path) -> None:
         TransitionDataset(root, split="val", cache_dir=cache)
 
 
+def test_splits_from_a_release_manifest(tmp_path: Path, cache: Path) -> None:
+    """Releases record splits per config: source.release.splits[config][split].episode_ids."""
+    root = write_dataset(tmp_path / "rel", make_records(6, 3, seed=4))
+    m = json.loads((root / "manifest.json").read_text())
+    m["source"]["release"] = {"splits": {
+        "sim": {"train": {"episodes": 3, "episode_ids": [0, 1, 2]},
+                "test": {"episodes": 1, "episode_ids": [5]}},
+        "real": {"train": {"episodes": 1, "episode_ids": [3]}}}}
+    (root / "manifest.json").write_text(json.dumps(m))
+    assert len(TransitionDataset(root, split="train", cache_dir=cache)) == 12
+    test = TransitionDataset(root, split="test", cache_dir=cache)
+    assert set(test[np.arange(len(test))]["episode_id"].tolist()) == {5}
+
+
 def test_pickle_drops_arrays_and_reopens(ds_root: Path, cache: Path) -> None:
     ds = TransitionDataset(ds_root, cache_dir=cache)
     before = ds[np.arange(10)]
@@ -243,3 +257,17 @@ def test_bad_arguments(ds_root: Path, cache: Path) -> None:
         WindowDataset(ds_root, 0, cache_dir=cache)
     with pytest.raises(DloDataError):
         TransitionDataset(ds_root / "nope", cache_dir=cache)
+
+
+def test_splits_of_a_built_release(tmp_path: Path, cache: Path) -> None:
+    """End to end with the release builder: its split names select disjoint episodes."""
+    build = pytest.importorskip("dlo_data.release.build")
+    src = write_dataset(tmp_path / "src", make_records(30, 3, seed=6))
+    out = tmp_path / "release"
+    build.build_release([src], out, build.ReleaseOptions(mcap=False, figures=False))
+    parts = {s: TransitionDataset(out, split=s, cache_dir=cache, normalizer=True)
+             for s in ("train", "validation", "test")}
+    assert sum(len(p) for p in parts.values()) == 90
+    ids = {s: set(p[np.arange(len(p))]["episode_id"].tolist()) for s, p in parts.items()}
+    assert not (ids["train"] & ids["test"]) and not (ids["train"] & ids["validation"])
+    assert all(ids.values())

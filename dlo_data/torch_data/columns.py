@@ -305,13 +305,28 @@ def _raw_manifest(root: Path) -> dict[str, Any]:
         return {}
 
 
-def _split_ids(block: Any, split: str) -> list[int] | None:
-    if not isinstance(block, Mapping) or split not in block:
-        return None
-    v = block[split]
-    if isinstance(v, Mapping):
-        v = v.get("episodes", v.get("episode_ids"))
-    return [int(x) for x in v] if v is not None else None
+def _ids_of(v: Any) -> list[int] | None:
+    if isinstance(v, Mapping):  # {"episode_ids": [...]} (release) or {"episodes": [...]}
+        v = v.get("episode_ids", v.get("episodes"))
+    if isinstance(v, (list, tuple)):
+        return [int(x) for x in v]
+    return None
+
+
+def _split_ids(manifest: Mapping[str, Any], split: str) -> list[int] | None:
+    """Episode ids of `split` from a manifest: a top-level `splits` block {split: ids}, or a
+    release's `source.release.splits` {config: {split: {episode_ids: [...]}}} (all configs)."""
+    top = manifest.get("splits")
+    if isinstance(top, Mapping) and split in top:
+        return _ids_of(top[split])
+    release = (manifest.get("source") or {}).get("release") or {}
+    by_config = release.get("splits")
+    if isinstance(by_config, Mapping):
+        found = [_ids_of(c[split]) for c in by_config.values()
+                 if isinstance(c, Mapping) and split in c]
+        if found and all(f is not None for f in found):
+            return [i for f in found for i in f]  # type: ignore[union-attr]
+    return None
 
 
 def _split_mask(
@@ -328,10 +343,11 @@ def _split_mask(
         return np.isin(t.episode_id, np.asarray(list(splits[split]), np.int64))
     keep = np.zeros(len(t), dtype=bool)
     for d, (root, m) in enumerate(zip(roots, manifests)):
-        ids = _split_ids(m.get("splits"), split)
+        ids = _split_ids(m, split)
         if ids is None:
             raise DloDataError(
-                f"no split {split!r} in the manifest's 'splits' block; pass splits={{...}}",
+                f"no split {split!r} in the manifest (neither 'splits' nor "
+                "'source.release.splits'); pass splits={...}",
                 file=str(root / MANIFEST))
         keep |= (t.dataset == d) & np.isin(t.episode_id, np.asarray(ids, np.int64))
     return keep

@@ -17,6 +17,7 @@ Item keys (batched: a leading B), N = 70, dtypes float32 unless said:
     episode; padded states repeat the last state, padded actions are 0) plus length () int64.
   Optional `features`: "target" (.., 2, 3), "phi" (.., N, 12), "displacement" (.., N, 3) =
     s_t+1 - s_t; per transition, see features.py.
+`normalizer=True` uses a release's train-only stats (meta/stats.json), else the manifests'.
 With a `normalizer`, states, target (re-zeroed for idle hands), delta and displacement are
 normalised; `action` stays raw; phi is built from the normalised target.
 """
@@ -33,7 +34,7 @@ import torch
 from torch.utils.data import Dataset, get_worker_info
 
 from dlo_data.errors import DloDataError
-from dlo_data.stats import Normalizer, merged_stats
+from dlo_data.stats import Normalizer, training_stats
 from dlo_data.torch_data import features as F
 from dlo_data.torch_data.columns import ColumnStore, PathsLike, Storage
 
@@ -152,8 +153,8 @@ def _resolve_normalizer(
 ) -> Normalizer | None:
     if normalizer is None or normalizer is False:
         return None
-    if normalizer is True:
-        return Normalizer.from_stats(merged_stats(store.roots))
+    if normalizer is True:  # train-only stats of a release, else the manifests' stats
+        return Normalizer.from_stats(training_stats(store.roots))
     if isinstance(normalizer, Normalizer):
         return normalizer
     raise DloDataError(f"normalizer must be a Normalizer or a bool, not {type(normalizer)!r}")
