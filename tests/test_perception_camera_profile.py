@@ -117,6 +117,7 @@ def test_camera_without_pose_gets_the_table_from_depth():
     got = res.points.astype(float)
     assert res.quality.status == "ok"
     assert np.abs(got[:, 2] - rope[:, 2]).max() < 0.004  # flat on the fitted table
-    pair = np.linalg.norm(got[:, None] - got[None], axis=2)
     true = np.linalg.norm(rope[:, None] - rope[None], axis=2)
-    assert np.abs(pair - true).max() < 0.006  # same shape, in a frame of its own
+    err = min(np.abs(np.linalg.norm(g[:, None] - g[None], axis=2) - true).max()
+              for g in (got, got[::-1]))
+    assert err < 0.006  # same shape (either end first), in a table frame of its own
