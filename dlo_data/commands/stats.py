@@ -13,24 +13,27 @@ _UNIT_SCALE = {"state": (1.0, "m"), "delta": (1000.0, "mm"), "delta_magnitude": 
                "displacement": (1000.0, "mm")}
 
 
-def stats_report(path: Path, recompute: bool = False) -> dict[str, Any]:
+def stats_report(path: Path, recompute: bool = False, split: str | None = None
+                 ) -> dict[str, Any]:
     """The JSON the command prints: counts, action split and per-field summaries (no histograms)."""
     from dlo_data.stats import dataset_stats
 
-    acc = dataset_stats(path, recompute=recompute)
+    acc = dataset_stats(path, recompute=recompute, split=split)
     fields = {}
     for name, m in acc.fields.items():
         d = m.to_dict()
         fields[name] = {k: d[k] for k in ("count", "mean", "std", "std_raw", "zero_variance",
                                           "min", "max", "quantiles")}
-    return {"path": str(path), "recomputed": recompute, "episodes": acc.episodes,
+    return {"path": str(path), "recomputed": recompute, "split": split,
+            "episodes": acc.episodes,
             "transitions": acc.transitions, "action_split": acc.split,
             "grasp_index_hist": acc.grasp_index_hist.tolist(), "fields": fields}
 
 
 def format_report(rep: dict[str, Any]) -> str:
     lines = [f"dataset {rep['path']}: {rep['episodes']:,} episodes, {rep['transitions']:,} "
-             f"transitions" + (" (recomputed from shards)" if rep["recomputed"] else ""),
+             f"transitions" + (" (recomputed from shards)" if rep["recomputed"] else "")
+             + (f" (split {rep['split']}, release statistics)" if rep.get("split") else ""),
              "action split  " + "  ".join(f"{k} {v:,}" for k, v in rep["action_split"].items()),
              ""]
     qs = ("q01", "q50", "q99")
@@ -55,9 +58,14 @@ def stats(
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
     recompute: bool = typer.Option(False, "--recompute",
                                    help="Compute from the shards instead of the manifest."),
+    split: str = typer.Option(None, "--split",
+                              help="A release's per-split stats (meta/stats.json), e.g. train."),
 ) -> None:
-    """Mean, std, min, max and quantiles of states, deltas and displacements."""
-    rep = stats_report(path, recompute=recompute)
+    """Mean, std, min, max and quantiles of states, deltas and displacements.
+
+    Zero-variance dimensions are flagged: normalisers divide them by 1, never by ~0.
+    """
+    rep = stats_report(path, recompute=recompute, split=split)
     typer.echo(json.dumps(rep, indent=2) if as_json else format_report(rep))
 
 
