@@ -411,3 +411,19 @@ def test_lerobot_dataset_opens_a_many_file_export(built: dict[str, Path], tmp_pa
     assert len(ds) == info["total_frames"]
     last = ds[len(ds) - 1]
     assert int(last["episode_index"]) == info["total_episodes"] - 1 and bool(last["next.done"])
+
+
+def test_lerobot_export_round_trips_through_ingest(built: dict[str, Path], tmp_path: Path
+                                                   ) -> None:
+    out = tmp_path / "lerobot"
+    assert _cli("export", "--format", "lerobot", built["real"], "--out", out).exit_code == 0
+    back = tmp_path / "back"
+    r = _cli("ingest", out, "--format", "lerobot", "--out", back, "--no-progress")
+    assert r.exit_code == 0, r.output
+    src, got = open_dataset(built["real"]), open_dataset(back)
+    assert got.n_episodes == src.n_episodes and got.n_transitions == src.n_transitions
+    for a, b in zip(src.episodes(), got.episodes()):
+        np.testing.assert_allclose(b.states, a.states, atol=1e-6)
+        np.testing.assert_array_equal(b.active, a.active)
+        np.testing.assert_array_equal(b.index, a.index)
+        np.testing.assert_allclose(b.delta, a.delta, atol=1e-7)
