@@ -171,3 +171,23 @@ def test_spawned_worker_reopens_the_memory_map(root: Path, cache: Path) -> None:
                  epoch=0)
     for k in ref:
         torch.testing.assert_close(ref[k], par[k])
+
+
+def test_plain_dataloader_with_default_collate_agrees(root: Path, cache: Path) -> None:
+    """The slow, familiar path (per-item __getitem__ + default_collate) gives the same batches."""
+    ds = WindowDataset(root, 2, cache_dir=cache, features=("target",))
+    plain = list(torch.utils.data.DataLoader(ds, batch_size=7))
+    fast = list(make_loader(ds, 7, shuffle=False))
+    assert len(plain) == len(fast)
+    for p, f in zip(plain, fast):
+        for k in f:
+            torch.testing.assert_close(p[k], f[k])
+
+
+def test_import_dlo_data_stays_light() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, dlo_data, dlo_data.stats, dlo_data.store.reader; "
+            "assert 'torch' not in sys.modules and 'datasets' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
