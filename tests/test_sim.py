@@ -76,7 +76,7 @@ def test_bad_recipe_names_the_file(tmp_path):
 def test_closed_form_rod_frames_match_newton():
     newton = pytest.importorskip("newton")
     from dlo_data.actions import ShapeLaw, sample_initial_shape
-    from dlo_data.sim.batch import rope_poses
+    from dlo_data.sim.frames import rope_poses
 
     rng = np.random.default_rng(5)
     for _ in range(5):

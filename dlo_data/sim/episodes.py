@@ -15,7 +15,8 @@ from dlo_data.actions import (
     sample_initial_shape,
 )
 from dlo_data.records import EpisodeRecord
-from dlo_data.sim.batch import EpisodeLoad, Harvest, rope_poses
+from dlo_data.sim.batch import EpisodeLoad, Harvest
+from dlo_data.sim.frames import rope_poses
 from dlo_data.sim.recipe import Recipe
 
 
