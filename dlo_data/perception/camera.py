@@ -168,7 +168,7 @@ class CameraModel:
             fx=p["fx"] * sx, fy=p["fy"] * sy, cx=(p["cx"] + 0.5) * sx - 0.5,
             cy=(p["cy"] + 0.5) * sy - 0.5, width=width, height=height,
             depth_scale=p["depth_scale"], depth_noise_k=p["depth_noise_k"], T_table_from_camera=T,
-            name=f"{key}@{h:.2f}m",
+            name=f"{key}@{h:.2f}m" + (f"/tilt{tilt_deg:g}" if tilt_deg else ""),
         )
 
     def with_pose(self, T_table_from_camera: np.ndarray) -> CameraModel:
