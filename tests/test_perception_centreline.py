@@ -80,3 +80,34 @@ def test_consistent_end_order_over_an_episode():
         firsts.append(res.points[0].copy())
     steps = np.linalg.norm(np.diff(np.asarray(firsts), axis=0), axis=1)
     assert steps.max() < 0.03  # never jumps to the other end (0.4 m away)
+
+
+def test_pieces_cut_by_an_occluder_are_joined_in_order():
+    pts = np.column_stack([np.linspace(40, 360, 120), 150 + 40 * np.sin(np.linspace(0, 3, 120))])
+    m = _draw(pts)
+    m[:, 190:215] = False  # something lies across the rope
+    line = trace_centreline(m)
+    assert line.ok and "joined" in line.reason
+    assert (line.node_of_point == -2).sum() >= 20  # the bridged stretch is marked
+    est, ref = resample(line.points, 60), resample(pts, 60)
+    err = min(np.abs(est - ref).max(), np.abs(est[::-1] - ref).max())
+    assert err < 6.0
+
+
+def test_gripper_occluding_a_lifted_rope():
+    """A gripper holding the rope up: its blob is cut out, the pieces are bridged, the held
+    stretch takes its height from the measured depth on either side."""
+    from dlo_data.perception.render import Gripper
+    from dlo_data.perception.resample import point_errors
+
+    cam = CameraModel.preset("d435")
+    s = np.linspace(0, 0.69, 70)
+    state = np.column_stack([s - 0.345, 0.05 * np.sin(6 * s), np.full(70, 0.005)])
+    state[:, 2] += 0.04 * np.clip(1 - np.abs(s - 0.3) / 0.15, 0, 1) ** 2
+    state = resample(state, 70)
+    held = (Gripper(tuple(state[30]), yaw=0.3),)
+    f = render(state, cam, Scene(), grippers=held, seed=4)
+    res = Perceiver("default").perceive(f.color, f.depth, cam)
+    err = point_errors(res.points.astype(float), state)
+    assert res.quality.traversed and res.quality.status != "fail", res.quality.reason
+    assert np.median(err) < 0.003 and err.max() < 0.02
