@@ -22,10 +22,14 @@ transformers; those load on first use, and a missing one raises MissingDependenc
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)
     render(state, camera, scene=None, grippers=(), seed=0) -> RenderedFrame  (ground truth)
     random_rope(rng, loop=None, lift=None) -> SyntheticRope
+    evaluate(n=200, seed=0, profile="default", gripper_share=0.0) -> EvaluationReport
+    fit_table_pose(depth, camera) -> CameraModel   # used when camera.json has no pose
     PerceptionError(DloDataError): names the file, episode and frame of a bad input.
 
 Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skeleton_graph.py +
-centreline.py -> lift3d.py -> resample.py -> quality.py, glued by pipeline.py. The state
+centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
+quality.py, glued by pipeline.py; frames.py checks inputs, table.py fits a missing table pose,
+render.py + synthetic.py + evaluation.py give ground truth. The state
 convention: point 0 and point N-1 are the centres of the rope's end caps, neighbours equally
 spaced along the rope; with `previous` the end order follows the previous frame, without it
 the end with the smaller table x comes first.
@@ -40,8 +44,8 @@ __all__ = [
     "CameraModel", "Centreline", "FrameQuality", "Gripper", "PerceptionError",
     "PerceptionProfile", "PerceptionResult", "Perceiver", "RenderedFrame", "Scene", "SCENES",
     "Segmentation", "Segmenter", "SyntheticRope", "check_frame", "load_color", "load_depth",
-    "make_segmenter", "perceive", "point_errors", "random_rope", "render", "resample",
-    "trace_centreline",
+    "evaluate", "fit_table_pose", "make_segmenter", "perceive", "point_errors", "random_rope",
+    "render", "resample", "trace_centreline",
 ]
 
 _LAZY = {
@@ -52,13 +56,15 @@ _LAZY = {
     "render": "render", "Segmentation": "segment", "Segmenter": "segment",
     "make_segmenter": "segment", "SyntheticRope": "synthetic", "random_rope": "synthetic",
     "check_frame": "frames", "load_color": "frames", "load_depth": "frames",
-    "point_errors": "resample", "resample": "resample",
+    "point_errors": "resample", "resample": "resample", "evaluate": "evaluation",
+    "fit_table_pose": "table",
 }
 
 if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.perception.camera import CameraModel
     from dlo_data.perception.centreline import Centreline, trace_centreline
     from dlo_data.perception.errors import PerceptionError
+    from dlo_data.perception.evaluation import evaluate
     from dlo_data.perception.frames import check_frame, load_color, load_depth
     from dlo_data.perception.pipeline import Perceiver, PerceptionResult, perceive
     from dlo_data.perception.profile import PerceptionProfile
@@ -67,6 +73,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.perception.resample import point_errors, resample
     from dlo_data.perception.segment import Segmentation, Segmenter, make_segmenter
     from dlo_data.perception.synthetic import SyntheticRope, random_rope
+    from dlo_data.perception.table import fit_table_pose
 
 
 def __getattr__(name: str) -> Any:
