@@ -1,7 +1,7 @@
 """Episode records <-> Arrow tables in the schema's one-row-per-step layout.
 
 Row t of an episode holds state s_t and, for t < T, the action u_t and the diagnostics of the
-transition t -> t+1; those columns are null on the last row. Fixed shapes are flat
+transition t -> t+1; on the last row those scalar columns are null and vectors are zeros. Fixed shapes are flat
 fixed_size_list columns, so the reader gets zero-copy numpy views of the state buffer.
 """
 
@@ -25,18 +25,20 @@ _NP_DTYPES = {
 }
 
 
-def _fixed_list(values: np.ndarray, spec: FieldSpec, mask: np.ndarray | None) -> pa.Array:
+def _fixed_list(values: np.ndarray, spec: FieldSpec) -> pa.Array:
+    """Flat fixed_size_list column without a validity bitmap.
+
+    Rows that carry no value (an episode's last row) hold zeros; whether a row has an action is
+    told by the nullable scalar columns. Nulls inside fixed_size_list columns written by pyarrow
+    26 are unreadable by older pyarrow ("Expected all lists to be of size=2"), so none are written.
+    """
     flat = np.ascontiguousarray(values, dtype=_NP_DTYPES[spec.type]).reshape(-1)
-    arr = pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size)
-    if mask is not None and mask.any():
-        # Rebuild with a validity bitmap: null rows keep zeroed child values.
-        arr = pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size, mask=pa.array(mask))
-    return arr
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size)
 
 
 def _column(values: np.ndarray, spec: FieldSpec, null_mask: np.ndarray | None) -> pa.Array:
     if spec.shape:
-        return _fixed_list(values, spec, null_mask)
+        return _fixed_list(values, spec)
     if spec.type == "string":
         return pa.array(list(values), type=pa.string(), mask=null_mask)
     return pa.array(np.asarray(values, dtype=_NP_DTYPES[spec.type]), mask=null_mask)

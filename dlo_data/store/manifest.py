@@ -100,6 +100,12 @@ class EpisodeIndex:
         return cls(**{k: list(d.get(k, [])) for k in keys})
 
 
+_KNOWN_KEYS = {
+    "format", "schema_version", "producer", "source", "rules", "created", "updated", "totals",
+    "shards", "episodes", "episode_meta", "events", "stats",
+}
+
+
 @dataclass
 class Manifest:
     schema_version: str
@@ -113,6 +119,7 @@ class Manifest:
     episode_meta: dict[str, Any] = field(default_factory=dict)
     created: str = field(default_factory=_now)
     updated: str = field(default_factory=_now)
+    extra: dict[str, Any] = field(default_factory=dict)  # unknown top-level keys, kept verbatim
 
     @property
     def n_episodes(self) -> int:
@@ -146,6 +153,7 @@ class Manifest:
             "episode_meta": self.episode_meta,
             "events": self.events,
             "stats": self.stats,
+            **self.extra,
         }
 
     @classmethod
@@ -166,6 +174,7 @@ class Manifest:
                 episode_meta=d.get("episode_meta", {}),
                 created=d.get("created", ""),
                 updated=d.get("updated", ""),
+                extra={k: v for k, v in d.items() if k not in _KNOWN_KEYS},
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetCorruptError(f"malformed manifest: {exc!r}", file=file) from exc
