@@ -316,3 +316,21 @@ def test_any_fsspec_filesystem_works_like_an_object_store(lab, tmp_path):
     if importlib.util.find_spec("s3fs") is None:  # the error says what to install
         with pytest.raises(RemoteError, match="s3fs"):
             resolve_dataset_path("s3://bucket/quick", tmp_path / "c")
+
+
+def test_open_dataset_and_torch_datasets_take_urls(lab, tmp_path, monkeypatch):
+    """The user's story: pass the URL itself to open_dataset and to the torch datasets."""
+    torch_data = pytest.importorskip("dlo_data.torch_data")
+    monkeypatch.setenv("DLO_DATA_CACHE", str(tmp_path / "cache"))
+    srv, _ = serve(lab)
+    with srv:
+        url = f"{srv.url}/d/lab/quick"
+        remote = open_dataset(url, cache_dir=tmp_path / "cache")
+        local = open_dataset(lab / "quick")
+        np.testing.assert_array_equal(remote.episode(2).states, local.episode(2).states)
+        a = torch_data.TransitionDataset(url, cache_dir=tmp_path / "cols")
+        b = torch_data.TransitionDataset(lab / "quick", cache_dir=tmp_path / "cols2")
+        assert len(a) == len(b)
+        batch_a, batch_b = a[list(range(8))], b[list(range(8))]
+        for k in ("state", "next_state", "action"):
+            np.testing.assert_array_equal(batch_a[k].numpy(), batch_b[k].numpy(), err_msg=k)

@@ -46,10 +46,19 @@ def default_cache_dir() -> Path:
     return Path(base) / "dlo-data"
 
 
+def _one_path(p: str | os.PathLike) -> Path:
+    """A local folder as is; a dataset URL mirrored (sha256-verified) into the local cache."""
+    if "://" in str(p):
+        from dlo_data.remote import resolve_dataset_path
+
+        return resolve_dataset_path(str(p))
+    return Path(p)
+
+
 def as_paths(paths: PathsLike) -> list[Path]:
     if isinstance(paths, (str, os.PathLike)):
-        return [Path(paths)]
-    out = [Path(p) for p in paths]
+        return [_one_path(paths)]
+    out = [_one_path(p) for p in paths]
     if not out:
         raise DloDataError("no dataset folder given")
     return out
