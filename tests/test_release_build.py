@@ -312,7 +312,8 @@ def test_profiles_copied_and_run_ids_grouped(tmp_path: Path) -> None:
             rec.meta = {"run_id": f"mpc-{e // 4}"}
             w.add(rec)
     rel = tmp_path / "REL"
-    env = {k: v for k, v in os.environ.items() if k not in ("HF_TOKEN", "HUGGING_FACE_HUB_TOKEN")}
+    drop = ("HF_TOKEN", "HUGGING_FACE_HUB_TOKEN", "HF_HUB_OFFLINE")  # other tests may set it
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     env["HF_HOME"] = str(tmp_path / "hf-home")  # no stored token either
     r = subprocess.run([sys.executable, "-m", "dlo_data.cli", "release", str(real), "--out",
                         str(rel), "--no-figures", "--no-mcap", "--push", "me/rope"],
