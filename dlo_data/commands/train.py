@@ -95,7 +95,7 @@ def evaluate(
     res = open_loop(model, dataset, episodes=ids, horizon=horizon, device=device)
     scope = "held-out episodes" if ids is not None else "all episodes"
     dest = out or Path(run) / "eval" / dataset.resolve().name
-    title = f"{dataset.resolve().name}: {res.episodes} {scope}, horizon {horizon}"
+    title = f"{dataset.resolve().name}: {res.episodes} {scope}, horizon {len(res.steps)}"
     paths = write_report(res, dest, title, meta={"run": str(run), "dataset": str(dataset),
                                                  "scope": scope, "checkpoint": which})
     typer.echo(f"open-loop RMSE, {res.episodes} {scope} of {dataset}:")
