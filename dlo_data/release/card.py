@@ -201,8 +201,18 @@ def _how_made(rel: dict[str, Any], m: Manifest) -> str:
             "displacement of its target; a hand that did not execute is idle. Steps the rig "
             "flagged (non-zero return code, a hand not executed, non-finite states, duplicates) "
             "were dropped and split their episode, so no episode holds a transition that did not"
-            " happen.")
+            " happen." + _ingest_events(inp.get("events") or {}))
     return "\n\n".join(parts) if parts else "No inputs recorded."
+
+
+def _ingest_events(events: dict[str, int]) -> str:
+    """What the ingest left out, from the input manifest's event counts."""
+    rejected = {k.split(":", 1)[1]: v for k, v in events.items() if k.startswith("rejected:")}
+    parts = [f"{v:,} {k.replace('_', ' ')}" for k, v in sorted(rejected.items())]
+    if events.get("skipped_recording"):
+        parts.append(f"{events['skipped_recording']:,} whole recording(s) skipped")
+    return f" Left out while ingesting: {', '.join(parts)}." if parts else (
+        " Nothing was left out while ingesting.")
 
 
 def _figures(root: Path) -> str:
