@@ -16,7 +16,8 @@ from dlo_data.store.manifest import Manifest
 
 # Files a dataset folder may hold beside its shards (a release adds a card and checksums).
 ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes"}
-ALLOWED_EXTRA_DIRS = ("meta/", "figures/", "recipes/", "profiles/")
+# .cache/ holds huggingface_hub's resume state of an interrupted `release --push`.
+ALLOWED_EXTRA_DIRS = ("meta/", "figures/", "recipes/", "profiles/", ".cache/")
 _SHARD_NAME = re.compile(r"^(data/shard-\d{5}\.parquet|mcap/shard-\d{5}\.mcap)$")
 
 
