@@ -54,11 +54,17 @@ class EvaluationReport:
 
     def summary(self) -> str:
         st = {s: self.status.count(s) for s in ("ok", "warn", "fail")}
+        kept = np.array([s != "fail" for s in self.status])
+        flagged = ""
+        if st["fail"] and kept.any():
+            e = self.errors_m[kept] * 1000
+            flagged = (f"; frames not marked fail: median {np.median(e):.2f} mm, p95 "
+                       f"{np.percentile(e, 95):.2f} mm")
         return (f"frames {self.n} (with self-crossings {int((self.crossings > 0).sum())}, lifted "
                 f"{int(self.lifted.sum())}): median {self.median_mm():.2f} mm, p95 "
                 f"{self.p95_mm():.2f} mm, max {self.errors_m.max() * 1000:.1f} mm, traversal "
                 f"{self.traversal_rate():.1%}, status {st}, "
-                f"{self.frames_per_cpu_second():.1f} frames/s per core")
+                f"{self.frames_per_cpu_second():.1f} frames/s per core{flagged}")
 
 
 def evaluate(
