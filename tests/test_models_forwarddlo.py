@@ -79,6 +79,21 @@ def test_rollout_regrounds_on_its_own_prediction_and_reapplies_the_drag() -> Non
     assert not torch.allclose(phi_a, phi_b) and not torch.allclose(u_a, u_b)
 
 
+def test_teacher_forced_filter_equals_stepping_on_the_true_states() -> None:
+    """Training scores exactly what inference computes when it grounds on observations."""
+    torch.manual_seed(0)
+    model = ForwardDLO().eval()
+    states = torch.randn(2, 5, 70, 3) * 0.1
+    active, index, delta = _actions(2, 4, seed=1)
+    with torch.no_grad():
+        out = model.filter(states, active, index, delta, sample=False)
+        h, ref = model.initial(2), []
+        for t in range(4):
+            h, nxt = model.step(h, states[:, t], active[:, t], index[:, t], delta[:, t])
+            ref.append(nxt)
+    torch.testing.assert_close(out.next_state, torch.stack(ref, 1), rtol=0, atol=1e-6)
+
+
 def test_idle_hand_contributes_nothing() -> None:
     model = ForwardDLO()
     s = torch.randn(1, 70, 3) * 0.1
@@ -137,14 +152,12 @@ def test_masked_padding_does_not_change_the_loss() -> None:
     states = torch.randn(2, 4, 70, 3) * 0.1
     active, index, delta = _actions(2, 3)
     mask = torch.ones(2, 3, dtype=torch.bool)
-    torch.manual_seed(2)
-    _, full, _ = model.loss(states, active, index, delta, 0.5, mask=mask)
+    _, full, _ = model.loss(states, active, index, delta, 0.5, mask=mask, sample=False)
     pad = torch.cat([states, states[:, -1:]], 1)
     pa = torch.cat([active, torch.zeros(2, 1, 2, dtype=torch.bool)], 1)
     pi = torch.cat([index, torch.zeros(2, 1, 2, dtype=index.dtype)], 1)
     pd = torch.cat([delta, torch.zeros(2, 1, 2, 2)], 1)
-    torch.manual_seed(2)
-    _, padded, _ = model.loss(pad, pa, pi, pd, 0.5, mask=torch.cat(
+    _, padded, _ = model.loss(pad, pa, pi, pd, 0.5, sample=False, mask=torch.cat(
         [mask, torch.zeros(2, 1, dtype=torch.bool)], 1))
     for k in full:
         assert float(padded[k]) == pytest.approx(float(full[k]), rel=1e-5), k

@@ -229,27 +229,32 @@ class ForwardDLO(nn.Module):
         `sample=False` latents are the means (validation); predictions are one step each.
         """
         bsz, k = active.shape[:2]
+        s_t = states[:, :k]
+        sn = self._norm(s_t)
+        # teacher forcing: the action inputs and the readouts depend on the true s_t only, so
+        # only the belief recursion runs step by step; the rest is one batched call each
+        u, ph = self.action_inputs(s_t, active, index, delta)
         h = self.initial(bsz, states.device)
-        pm, ps = self.prior(h)
-        recs, preds, kls, nxt = [], [], [], []
+        hs, qms, qss, zs = [h], [], [], []
         for t in range(k):
-            s = states[:, t]
-            sn = self._norm(s)
-            qm, qs = self.posterior(h, sn)
+            qm, qs = self.posterior(h, sn[:, t])
             z = qm + qs * torch.randn_like(qs) if sample else qm
-            kls.append(kl_diag_normal(qm, qs, pm, ps))
-            recs.append((self.reconstruction(torch.cat([h, z], -1)) - sn.flatten(-2)).pow(2)
-                        .sum(-1))
-            u, ph = self.action_inputs(s, active[:, t], index[:, t], delta[:, t])
-            h = self.gru(torch.cat([z, u], -1), h)
-            pm, ps = self.prior(h)
-            zt = pm + ps * torch.randn_like(ps) if sample else pm
-            d_hat = self.readout(h, zt, sn, ph)
-            d_true = (states[:, t + 1] - s) / self.disp_scale
-            preds.append((d_hat - d_true).pow(2).sum((-1, -2)))
-            nxt.append(s + d_hat * self.disp_scale)
-        return StepOutput(torch.stack(recs, 1), torch.stack(preds, 1), torch.stack(kls, 1),
-                          torch.stack(nxt, 1))
+            h = self.gru(torch.cat([z, u[:, t]], -1), h)
+            hs.append(h)
+            qms.append(qm)
+            qss.append(qs)
+            zs.append(z)
+        hh = torch.stack(hs, 1)  # (B, K+1, deter): h_0 .. h_K
+        qm, qs, z = torch.stack(qms, 1), torch.stack(qss, 1), torch.stack(zs, 1)
+        pm, ps = self.prior(hh)
+        kl = kl_diag_normal(qm, qs, pm[:, :k], ps[:, :k])  # KL(q(z_t|h_t,s_t) || p(z_t|h_t))
+        rec = (self.reconstruction(torch.cat([hh[:, :k], z], -1)) - sn.flatten(-2)).pow(2).sum(-1)
+        zt = pm[:, 1:] + ps[:, 1:] * torch.randn_like(ps[:, 1:]) if sample else pm[:, 1:]
+        d_hat = self.readout(hh[:, 1:].flatten(0, 1), zt.flatten(0, 1), sn.flatten(0, 1),
+                             ph.flatten(0, 1)).view_as(s_t)
+        d_true = (states[:, 1:] - s_t) / self.disp_scale
+        pred = (d_hat - d_true).pow(2).sum((-1, -2))
+        return StepOutput(rec, pred, kl, s_t + d_hat * self.disp_scale)
 
     def loss(
         self,
@@ -259,13 +264,15 @@ class ForwardDLO(nn.Module):
         delta: torch.Tensor,
         beta: float,
         mask: torch.Tensor | None = None,
+        *,
+        sample: bool = True,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], StepOutput]:
         """Eq. 7 averaged over batch and valid steps (`mask` (B, K)); normalised units.
 
         Reconstruction in units of `pos_scale`, prediction in units of `disp_scale`, both summed
         over the 3N coordinates as the squared norms of Eq. 7; KL summed over the latent.
         """
-        out = self.filter(states, active, index, delta, sample=True)
+        out = self.filter(states, active, index, delta, sample=sample)
         if mask is None:
             rec, pred, kl = out.rec.mean(), out.pred.mean(), out.kl.mean()
         else:
