@@ -4,7 +4,9 @@ Runs the same episodes (same shapes, same actions) under
   rigidity_EI: bend_stiffness = 0.005 N m^2 / 0.01 m = 0.5 N m/rad per joint (bend_damping 1e-2)
   per_joint  : bend_stiffness = 0.005 N m/rad per joint                      (bend_damping 1e-4)
 and prints grasp accuracy (settled segment vs commanded target), release-to-rest drift, settle
-time, time-outs, and how kinked the resting rope is (largest joint bend angle).
+time, time-outs, how kinked the resting rope is (largest joint bend angle per episode) and the
+share of neighbour spacings off by more than the dataset's 2 % (centre spacing is L cos(bend / 2),
+so 2 % caps a joint's bend at 23 degrees). Episodes are kept even when they break the rules.
 
     python benchmarks/stiffness.py --episodes 4 --transitions 4
 """
@@ -62,7 +64,12 @@ def main() -> None:
     rows = []
     for name, recipe in variants.items():
         runner = BatchRunner(recipe, a.episodes, a.device)
-        recs = list(run_episodes(recipe, 0, range(a.episodes), runner))
+        recs = list(run_episodes(recipe, 0, range(a.episodes), runner, check=False))
+        rules = recipe.rules()
+        spacing = np.concatenate([np.linalg.norm(np.diff(r.states, axis=1), axis=-1).ravel()
+                                  for r in recs])
+        bad = np.mean(np.abs(spacing - rules.segment_length) > rules.spacing_tolerance
+                      * rules.segment_length)
         err = np.concatenate([np.concatenate([r.diagnostics[f"{h}_target_error"] for h in
                                               ("left", "right")]) for r in recs])
         drift = np.concatenate([
@@ -74,15 +81,16 @@ def main() -> None:
         kink = np.array([bend_angles(r.states[1:]).max() for r in recs])
         rows.append((name, recipe.rope.bend_stiffness_per_joint, len(err), np.median(err) * 1e3,
                      err.max() * 1e3, np.median(drift) * 1e3, drift.max() * 1e3,
-                     np.median(settle), settle.max(), timed.mean(), np.median(kink), kink.max()))
+                     np.median(settle), settle.max(), timed.mean(), np.median(kink), kink.max(),
+                     bad))
         print(name, rows[-1], flush=True)
     print(f"\n{'variant':<12} {'k N m/rad':>9} {'grasps':>6} {'err med':>8} {'err max':>8} "
           f"{'drift med':>9} {'drift max':>9} {'settle med':>10} {'settle max':>10} "
-          f"{'timeouts':>8} {'kink med':>8} {'kink max':>8}")
+          f"{'timeouts':>8} {'kink med':>8} {'kink max':>8} {'>2% spacing':>11}")
     for r in rows:
         print(f"{r[0][:40]:<12} {r[1]:>9.3g} {r[2]:>6d} {r[3]:>6.2f}mm {r[4]:>6.2f}mm "
               f"{r[5]:>7.2f}mm {r[6]:>7.2f}mm {r[7]:>9.2f}s {r[8]:>9.2f}s {r[9]:>8.0%} "
-              f"{r[10]:>6.1f}deg {r[11]:>6.1f}deg")
+              f"{r[10]:>6.1f}deg {r[11]:>6.1f}deg {r[12]:>11.2%}")
 
 
 if __name__ == "__main__":

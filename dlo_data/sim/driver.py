@@ -48,11 +48,13 @@ def run_episodes(
     on_event: EventSink | None = None,
     on_frames: Callable[[int], None] | None = None,
     stop: Callable[[], bool] | None = None,
+    check: bool = True,
 ) -> Iterator[EpisodeRecord]:
     """Yield finished, rule-abiding episode records while keeping all worlds busy.
 
     `stop()` is asked after every poll; when it says True the loop ends, leaving unfinished
-    episodes unrecorded (a resumed run redoes them from their seeds).
+    episodes unrecorded (a resumed run redoes them from their seeds). `check=False` yields
+    finished episodes even when they break the dataset rules (for diagnostics, never for data).
     """
     fresh = iter(episodes)
     retries: deque[tuple[int, int]] = deque()
@@ -115,7 +117,7 @@ def run_episodes(
                 continue
             s = slots[w]
             rec = to_record(recipe, s.episode, seed, s.attempt, s.actions, runner.harvest(w))
-            problems = check_record(rec, rules)
+            problems = check_record(rec, rules) if check else []
             if problems:
                 p = problems[0]
                 retry(w, f"{p.rule} at step {p.step}: {p.message}")
