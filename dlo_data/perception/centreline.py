@@ -270,11 +270,19 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None) -> Ce
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    m8 = mask.astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(m8)
+    if w == 0 or h == 0:
+        return _trace_piece(mask, spec)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8[y:y + h, x:x + w], connectivity=8)
     if n <= 2:
         return _trace_piece(mask, spec)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
-    parts = [_trace_piece(labels == i, spec) for i in order]
+    parts = []
+    for i in order:
+        piece = np.zeros(mask.shape, bool)
+        piece[y:y + h, x:x + w] = labels == i
+        parts.append(_trace_piece(piece, spec))
     parts = [p for p in parts if len(p.points) >= 2]
     if len(parts) <= 1:
         return parts[0] if parts else _trace_piece(mask, spec)
@@ -356,11 +364,13 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
 
 def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     empty = np.zeros((0, 2))
-    if not mask.any():
+    from dlo_data.perception._deps import require
+
+    bx, by, bw, bh = require("cv2", "opencv-python-headless").boundingRect(mask.astype(np.uint8))
+    if bw == 0 or bh == 0:
         return Centreline(empty, False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int), "empty mask")
-    rows, cols = np.nonzero(mask)
-    r0, r1 = max(rows.min() - 2, 0), min(rows.max() + 3, mask.shape[0])
-    c0, c1 = max(cols.min() - 2, 0), min(cols.max() + 3, mask.shape[1])
+    r0, r1 = max(by - 2, 0), min(by + bh + 2, mask.shape[0])
+    c0, c1 = max(bx - 2, 0), min(bx + bw + 2, mask.shape[1])
     crop = mask[r0:r1, c0:c1]
     g = build_graph(crop, spec.spur_factor, spec.merge_factor)
     n_end = sum(1 for nd in g.nodes.values() if not nd.junction)

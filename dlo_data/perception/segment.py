@@ -93,7 +93,7 @@ class ClassicalSegmenter:
             table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
         else:  # the dominant colour: the rope covers a few percent of the frame
             table = np.median(lab[::4, ::4].reshape(-1, 3), axis=0)
-        diff = lab - table.astype(np.float32)
+        diff = cv2.subtract(lab, (*map(float, table), 0.0))
         dist = cv2.sqrt(cv2.transform(cv2.multiply(diff, diff), np.ones((1, 3), np.float32)))
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
