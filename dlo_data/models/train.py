@@ -189,18 +189,19 @@ def _atomic_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(run: Path, which: str = BEST, device: str = "cpu") -> dict[str, Any]:
+def load_checkpoint(run: Path, which: str = BEST, device: str | None = None) -> dict[str, Any]:
     """A run's checkpoint payload; `which` falls back from best to last."""
     path = run / which
     if not path.exists() and which == BEST:
         path = run / LAST
     if not path.exists():
         raise DloDataError("no checkpoint in this run folder (train first)", file=str(run))
-    return torch.load(path, map_location=device, weights_only=False)
+    return torch.load(path, map_location="cpu" if device is None else device,
+                      weights_only=False)
 
 
 def model_from_run(run: Path, which: str = BEST, device: str = "cpu") -> ForwardDLO:
-    return load_model(load_checkpoint(run, which, device)["model"], device).eval()
+    return load_model(load_checkpoint(run, which)["model"], device).eval()
 
 
 # -- the loop -----------------------------------------------------------------------------------
@@ -236,7 +237,8 @@ def train(
         if not resume:
             raise DloDataError("run folder already holds a checkpoint; pass --resume to continue "
                                "it or choose another --out", file=str(run))
-        ckpt = torch.load(run / LAST, map_location=device, weights_only=False)
+        # on the CPU: RNG states must stay CPU tensors; the model and optimiser move below
+        ckpt = torch.load(run / LAST, map_location="cpu", weights_only=False)
         saved = TrainConfig.from_dict(ckpt["train_config"])
         # what may change on resume: how long to train, where, and how often to log
         cfg = TrainConfig(**{**asdict(saved), "epochs": cfg.epochs, "device": cfg.device,
