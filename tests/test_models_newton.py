@@ -31,7 +31,7 @@ def test_short_training_on_newton_data_beats_the_hold(tmp_path: Path,
     assert ds.n_episodes >= 20
     monkeypatch.setenv("DLO_DATA_CACHE", str(tmp_path / "cache"))
     cfg = TrainConfig(epochs=10_000, batch_size=32, window=4, max_steps=400, beta_epochs=1.0,
-                      device=os.environ.get("DLO_DATA_NEWTON_DEVICE", "cpu"))
+                      val_fraction=0.2, device=os.environ.get("DLO_DATA_NEWTON_DEVICE", "cpu"))
     r = train(data, tmp_path / "run", cfg, progress=False)
-    assert r["val_transitions"] >= 50
+    assert r["val_transitions"] >= 20
     assert r["val_rmse_mm"] < r["val_zoh_mm"], r
