@@ -8,10 +8,13 @@
 # (generation and training resume), so on a warm machine run: generate, train, eval. State lives
 # under $WORK (default out/gpu, ignored by git, hence kept between calls on the same machine).
 #
-# Knobs (environment): DATA (an existing dataset: skip generation), EPISODES (4096), WORLDS (1024:
-# episodes simulated at once; a batch must finish inside GEN_MINUTES to be committed),
-# GEN_MINUTES (8), TRAIN_MINUTES (8), EPOCHS (200), BATCH (32), WINDOW (0 = whole episodes),
-# DEVICE (cuda), PLAN_ARGS (extra benchmarks/planning.py flags), RESULTS (a folder to copy the reports into, e.g. $OUT on the device machine).
+# Knobs (environment): DATA (an existing dataset: skip generation), RECIPE (forwarddlo),
+# EPISODES (4096), WORLDS (1024 episodes simulated at once; a batch must finish inside
+# GEN_MINUTES to be committed), GEN_MINUTES (8, includes Warp's kernel compile on a bare machine),
+# TRAIN_MINUTES (8), EPOCHS (200), BATCH (32), WINDOW (0 = whole episodes), DEVICE (cuda),
+# PLAN_ARGS (extra benchmarks/planning.py flags), RESULTS (copy the reports there, e.g. $OUT).
+# Needs torch, numpy, pyarrow, typer, tqdm, matplotlib; generation also warp-lang 1.19, newton
+# 1.8, mcap and zstandard.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
@@ -28,11 +31,12 @@ generate() {
   if [[ -n "$DATA_GIVEN" ]]; then echo "using the given dataset $DATA"; return 0; fi
   local resume=()
   [[ -f "$DATA/manifest.json" ]] && resume=(--resume)
-  local rc=0
+  local rc=0 gen_dev=$DEVICE
+  [[ $gen_dev == cuda ]] && gen_dev=cuda:0
   # SIGINT at the deadline: generate commits every finished episode and exits 130
-  timeout -s INT -k 60 "${GEN_MINUTES:-8}m" "${CLI[@]}" generate --recipe forwarddlo \
+  timeout -s INT -k 60 "${GEN_MINUTES:-8}m" "${CLI[@]}" generate --recipe "${RECIPE:-forwarddlo}" \
     --out "$DATA" --episodes "${EPISODES:-4096}" --worlds "${WORLDS:-1024}" \
-    --device "${DEVICE/#cuda/cuda:0}" --commit-every 30 "${resume[@]}" || rc=$?
+    --device "$gen_dev" --commit-every 30 "${resume[@]}" || rc=$?
   [[ $rc -eq 0 || $rc -eq 124 || $rc -eq 130 ]] || exit $rc
   "${CLI[@]}" info "$DATA"
 }
