@@ -256,6 +256,9 @@ def train(
     if len(train_ds) == 0:
         raise DloDataError(f"no training window of {cfg.window} transitions; use a smaller "
                            "--window", file=str(dataset))
+    if len(val_ds) == 0:
+        raise DloDataError(f"the {len(val_ids)} held-out episodes hold no window of "
+                           f"{cfg.window} transitions; use a smaller --window", file=str(dataset))
     batches = Batches(train_ds, cfg.batch_size, device, shuffle=True, seed=cfg.seed)
     val_batches = Batches(val_ds, max(cfg.batch_size, 64), device, shuffle=False, seed=0)
 
