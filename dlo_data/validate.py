@@ -22,6 +22,7 @@ from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
 
+
 @dataclass
 class Report:
     path: str

@@ -31,7 +31,8 @@ def test_info_prints_summary(small):
     out = _run("info", str(small))
     assert out.returncode == 0, out.stderr
     assert "episodes       5" in out.stdout and "transitions 40" in out.stdout
-    assert "action split" in out.stdout and "mm" in out.stdout and "schema         1.0" in out.stdout
+    assert "action split" in out.stdout and "mm" in out.stdout
+    assert "schema         1.0" in out.stdout
     data = json.loads(_run("info", str(small), "--json").stdout)
     assert data["episodes"] == 5 and data["transitions"] == 40
     assert sum(v["count"] for v in data["action_split"].values()) == 40

@@ -1,8 +1,9 @@
 """Episode records <-> Arrow tables in the schema's one-row-per-step layout.
 
 Row t of an episode holds state s_t and, for t < T, the action u_t and the diagnostics of the
-transition t -> t+1; on the last row those scalar columns are null and vectors are zeros. Fixed shapes are flat
-fixed_size_list columns, so the reader gets zero-copy numpy views of the state buffer.
+transition t -> t+1; on the last row those scalar columns are null and vectors are zeros.
+Fixed shapes are flat fixed_size_list columns, so the reader gets zero-copy numpy views of the
+state buffer.
 """
 
 from __future__ import annotations

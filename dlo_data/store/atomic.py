@@ -13,15 +13,8 @@ def tmp_path_for(final: Path) -> Path:
     return final.with_name(f"{TMP_PREFIX}{os.getpid()}-{final.name}")
 
 
-def fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def fsync_dir(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file's data or a folder's entries (a rename is durable once its folder is)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -31,9 +24,9 @@ def fsync_dir(path: Path) -> None:
 
 def commit_file(tmp: Path, final: Path) -> None:
     """Make a finished temporary file visible under its final name, durably."""
-    fsync_file(tmp)
+    fsync_path(tmp)
     os.replace(tmp, final)
-    fsync_dir(final.parent)
+    fsync_path(final.parent)
 
 
 def write_bytes_atomic(final: Path, data: bytes) -> None:
@@ -43,7 +36,7 @@ def write_bytes_atomic(final: Path, data: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, final)
-    fsync_dir(final.parent)
+    fsync_path(final.parent)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

@@ -53,7 +53,7 @@ class Block:
             active=np.stack([scalar_view(col("left_active")), scalar_view(col("right_active"))], 1),
             index=np.stack([scalar_view(col("left_index")), scalar_view(col("right_index"))], 1),
             delta=np.stack(
-                [fixed_list_view(col("left_delta"), (2,)), fixed_list_view(col("right_delta"), (2,))],
+                [fixed_list_view(col(f"{hand}_delta"), (2,)) for hand in ("left", "right")],
                 axis=1,
             ),
         )
@@ -145,7 +145,8 @@ class Dataset:
         problems += footer_violations(self.root, self.manifest)
         if problems:
             p = problems[0]
-            more = f" (+{len(problems) - 1} more; run dlo-data validate)" if len(problems) > 1 else ""
+            more = (f" (+{len(problems) - 1} more; run dlo-data validate)"
+                    if len(problems) > 1 else "")
             cls = SchemaVersionError if p.rule == "schema_version" else DatasetCorruptError
             raise cls(f"{p.message}{more}", file=str(self.root / p.file) if p.file else None)
 
