@@ -53,7 +53,7 @@ evaluate() {
   "${CLI[@]}" eval "$RUN" "$DATA" --horizon 50 --device "$DEVICE" --out "$WORK/eval"
   # the repo's own acceptance check on this generated set: 400 steps beat the hold
   DLO_DATA_NEWTON_DATASET="$DATA" DLO_DATA_NEWTON_DEVICE="$DEVICE" \
-    python -m pytest -q -p no:cacheprovider tests/test_models_newton.py || echo "newton test FAILED"
+    python -m pytest -q -s -p no:cacheprovider tests/test_models_newton.py || echo "newton test FAILED"
   python benchmarks/planning.py --run "$RUN" --dataset "$DATA" --device "$DEVICE" \
     --device cpu --tf32 --json "$WORK/planning.json" ${PLAN_ARGS:-}
   python - "$WORK" "$RUN" "$DATA" <<'PY'

@@ -34,4 +34,5 @@ def test_short_training_on_newton_data_beats_the_hold(tmp_path: Path,
                       val_fraction=0.2, device=os.environ.get("DLO_DATA_NEWTON_DEVICE", "cpu"))
     r = train(data, tmp_path / "run", cfg, progress=False)
     assert r["val_transitions"] >= 20
+    print(f"\nNewton one-step val RMSE {r['val_rmse_mm']:.3f} mm vs hold {r['val_zoh_mm']:.3f} mm")
     assert r["val_rmse_mm"] < r["val_zoh_mm"], r
