@@ -42,6 +42,10 @@ def train(
     from dlo_data.models.train import TrainConfig
     from dlo_data.models.train import train as run_training
 
+    from dlo_data.errors import DloDataError
+
+    if layout not in ("table2", "loaders"):
+        raise DloDataError(f"--layout must be table2 or loaders, not {layout!r}")
     _threads(threads)
     cfg = TrainConfig(
         epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
