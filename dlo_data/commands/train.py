@@ -38,11 +38,10 @@ def train(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Train ForwardDLO (paper Sec. IV-B) on K-step windows; resumable, logs metrics.jsonl."""
+    from dlo_data.errors import DloDataError
     from dlo_data.models.forwarddlo import ForwardDLOConfig
     from dlo_data.models.train import TrainConfig
     from dlo_data.models.train import train as run_training
-
-    from dlo_data.errors import DloDataError
 
     if layout not in ("table2", "loaders"):
         raise DloDataError(f"--layout must be table2 or loaders, not {layout!r}")
