@@ -120,7 +120,7 @@ def main() -> None:
     a = ap.parse_args()
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from dlo_data.sim.recipe import load_recipe
 
     cuda = a.device.startswith("cuda")

@@ -23,7 +23,7 @@ def main() -> None:
     a = ap.parse_args()
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.episodes import episode_load, plan_episode
     from dlo_data.sim.recipe import load_recipe

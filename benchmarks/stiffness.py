@@ -49,7 +49,7 @@ def main() -> None:
     import numpy as np
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from benchmarks.generate import override
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.driver import run_episodes

@@ -86,8 +86,10 @@ def generate_dataset(
     """Simulate the missing episodes of `out` and commit them; returns what was done."""
     _require_sim()
     os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
-    import newton
     import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
+    import newton
     from tqdm import tqdm
 
     from dlo_data.sim.batch import BatchRunner
@@ -95,7 +97,6 @@ def generate_dataset(
     from dlo_data.store.manifest import load_manifest
     from dlo_data.store.writer import DatasetWriter
 
-    wp.config.quiet = True
     out = Path(out)
     if resume and (out / "manifest.json").exists():
         old = load_manifest(out).source

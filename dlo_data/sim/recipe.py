@@ -67,9 +67,9 @@ class GraspSpec:
     """The kinematic pick-lift-move-lower-release of one gripper (paper Sec. III)."""
 
     lift_height: float = 0.02
-    lift_time: float = 0.4
-    move_time: float = 0.6
-    lower_time: float = 0.4
+    lift_time: float = 0.25
+    move_time: float = 0.4
+    lower_time: float = 0.25
     hold_time: float = 0.1
 
 
