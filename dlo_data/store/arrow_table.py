@@ -92,8 +92,12 @@ def records_to_table(
             if name in rec.diagnostics:
                 v = np.asarray(rec.diagnostics[name], dtype=_NP_DTYPES[spec.type])
                 v = v.reshape(t, *shape)
+                # NaN marks "not applicable" (an idle hand): null scalars, zero vectors.
+                nan = np.isnan(v).reshape(t, -1).any(axis=1) if v.dtype.kind == "f" else (
+                    np.zeros(t, dtype=bool))
+                v = np.where(np.isnan(v), 0, v) if v.dtype.kind == "f" else v
                 cols[name].append(_pad_transition(v, rows))
-                masks[name].append(last_null)
+                masks[name].append(last_null | np.r_[nan, False])
             else:
                 cols[name].append(np.zeros((rows, *shape), dtype=_NP_DTYPES[spec.type]))
                 masks[name].append(all_null)

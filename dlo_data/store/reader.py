@@ -227,6 +227,8 @@ class Dataset:
                     continue
                 if pa.types.is_fixed_size_list(c.type):
                     v = fixed_list_view(c, (c.type.list_size,))
+                elif pa.types.is_floating(c.type):  # null (not applicable) reads as NaN
+                    v = c.to_numpy(zero_copy_only=False).astype(np.float32)
                 else:
                     v = scalar_view(c)
                 diag[name] = v if name.startswith("perception") else v[:-1]
