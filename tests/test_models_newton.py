@@ -30,9 +30,16 @@ def test_short_training_on_newton_data_beats_the_hold(tmp_path: Path,
     assert ds.manifest.source.get("kind") == "sim", "expects `dlo-data generate` output"
     assert ds.n_episodes >= 20
     monkeypatch.setenv("DLO_DATA_CACHE", str(tmp_path / "cache"))
+    device = os.environ.get("DLO_DATA_NEWTON_DEVICE", "cpu")
+    threads = torch.get_num_threads()
+    if device == "cpu":
+        torch.set_num_threads(1)  # small batches: more threads only thrash a shared CPU
     cfg = TrainConfig(epochs=10_000, batch_size=32, window=4, max_steps=400, beta_epochs=1.0,
-                      val_fraction=0.2, device=os.environ.get("DLO_DATA_NEWTON_DEVICE", "cpu"))
-    r = train(data, tmp_path / "run", cfg, progress=False)
+                      val_fraction=0.2, device=device)
+    try:
+        r = train(data, tmp_path / "run", cfg, progress=False)
+    finally:
+        torch.set_num_threads(threads)
     assert r["val_transitions"] >= 20
     print(f"\nNewton one-step val RMSE {r['val_rmse_mm']:.3f} mm vs hold {r['val_zoh_mm']:.3f} mm")
     assert r["val_rmse_mm"] < r["val_zoh_mm"], r
