@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dlo_data.errors import DloDataError
-from dlo_data.store.atomic import write_bytes_atomic
+from dlo_data.store.atomic import publish_dir, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
 
 CODEBASE_VERSION = "v3.0"
@@ -263,9 +263,7 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
             "data_path": DATA_PATH, "video_path": None, "features": FEATURES,
         }
         write_bytes_atomic(work / INFO_PATH, json.dumps(info, indent=4).encode())
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(work, out)
+        publish_dir(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise

@@ -33,7 +33,13 @@ from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.arrow_table import fixed_list_view, scalar_view
-from dlo_data.store.atomic import commit_file, sha256_file, tmp_path_for, write_bytes_atomic
+from dlo_data.store.atomic import (
+    commit_file,
+    publish_dir,
+    sha256_file,
+    tmp_path_for,
+    write_bytes_atomic,
+)
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
 from dlo_data.store.reader import Dataset, open_dataset
@@ -485,9 +491,7 @@ def build_release(
             write_card_figures(work)
         write_card(work)
         write_checksums(work)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(work, out)
+        publish_dir(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise

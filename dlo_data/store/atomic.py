@@ -39,6 +39,15 @@ def write_bytes_atomic(final: Path, data: bytes) -> None:
     fsync_path(final.parent)
 
 
+def publish_dir(work: Path, out: Path) -> None:
+    """Swap a finished folder built under a temporary name into place (an old one is removed)."""
+    import shutil
+
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(work, out)
+
+
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
