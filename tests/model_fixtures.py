@@ -14,6 +14,8 @@ episodes means the model learned it rather than copying an input.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -72,3 +74,21 @@ def write_fixture_dataset(root: Path, episodes: int, t: int, seed: int = 0) -> P
         for e in range(episodes):
             w.add(fixture_episode(e, t, seed))
     return root
+
+
+def one_thread_and_private_cache(tmp_path_factory) -> Iterator[None]:
+    """One torch thread (2-core CI boxes thrash with more) and a column cache of our own.
+
+    Used as a module-scoped autouse fixture by the model tests.
+    """
+    import torch
+
+    threads, cache = torch.get_num_threads(), os.environ.get("DLO_DATA_CACHE")
+    torch.set_num_threads(1)
+    os.environ["DLO_DATA_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    torch.set_num_threads(threads)
+    if cache is None:
+        os.environ.pop("DLO_DATA_CACHE", None)
+    else:
+        os.environ["DLO_DATA_CACHE"] = cache

@@ -4,8 +4,6 @@ user runs them."""
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_fixtures import write_fixture_dataset  # noqa: E402
+from model_fixtures import one_thread_and_private_cache, write_fixture_dataset  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from dlo_data import open_dataset  # noqa: E402
@@ -22,18 +20,9 @@ from dlo_data.models.evaluate import open_loop, write_report  # noqa: E402
 from dlo_data.models.forwarddlo import ForwardDLO  # noqa: E402
 from dlo_data.models.planning import planning_throughput, straight_rope  # noqa: E402
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread_and_private_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    threads, cache = torch.get_num_threads(), os.environ.get("DLO_DATA_CACHE")
-    torch.set_num_threads(1)
-    os.environ["DLO_DATA_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    yield
-    torch.set_num_threads(threads)
-    if cache is None:
-        os.environ.pop("DLO_DATA_CACHE", None)
-    else:
-        os.environ["DLO_DATA_CACHE"] = cache
+_one_thread_and_private_cache = pytest.fixture(autouse=True, scope="module")(
+    one_thread_and_private_cache
+)
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,6 @@ a few hundred training steps on learnable data beat the zero-order hold on held-
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from model_fixtures import write_fixture_dataset  # noqa: E402
+from model_fixtures import one_thread_and_private_cache, write_fixture_dataset  # noqa: E402
 
 from dlo_data.models.forwarddlo import ForwardDLO, ForwardDLOConfig  # noqa: E402
 from dlo_data.models.train import (  # noqa: E402
@@ -23,19 +21,9 @@ from dlo_data.models.train import (  # noqa: E402
     window_dataset,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread_and_private_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """One torch thread (2-core CI boxes thrash with more) and a column cache of our own."""
-    threads, cache = torch.get_num_threads(), os.environ.get("DLO_DATA_CACHE")
-    torch.set_num_threads(1)
-    os.environ["DLO_DATA_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    yield
-    torch.set_num_threads(threads)
-    if cache is None:
-        os.environ.pop("DLO_DATA_CACHE", None)
-    else:
-        os.environ["DLO_DATA_CACHE"] = cache
+_one_thread_and_private_cache = pytest.fixture(autouse=True, scope="module")(
+    one_thread_and_private_cache
+)
 
 
 @pytest.fixture(scope="module")
