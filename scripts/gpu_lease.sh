@@ -1,35 +1,55 @@
 #!/usr/bin/env bash
-# One GPU lease, time-boxed (about 5 minutes): the Ray GPU-actor generation path, then the
-# ForwardDLO reference trainer, open-loop evaluation and planning throughput on CUDA.
-# Expects the wheels reassembled under /tmp/wh (see the note in the closing report) and
-# CPU_DATA, a dataset generated on CPU, carried in. Prints a short table at the end.
+# One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (issue 8) makes a
+# Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
+# throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Prints a short table last.
+#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (240)
+#   BUDGET (540 s: training gets what generation leaves, less ~110 s for eval and planning)
+#   CPU_DATA (a CPU-made dataset to fall back on)
 set -uo pipefail
 cd "$(dirname "$0")/.."
+. scripts/gpu_install.sh
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warpcache
-export DLO_DATA_CACHE=/tmp/dlo-cache RAY_DISABLE_USAGE_STATS=1
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
-GEN_S=${GEN_S:-160}; TRAIN_MIN=${TRAIN_MIN:-1.2}
+GEN_S=${GEN_S:-240}; BUDGET=${BUDGET:-540}
+EPISODES=${EPISODES:-512}; WORLDS=${WORLDS:-512}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 t0=$(date +%s)
+episodes() { python -c "import json; print(json.load(open('$1/manifest.json'))['totals']['episodes'])" 2>/dev/null || echo 0; }
 # 1. Ray, one GPU actor, forwarddlo physics (SIGINT at the deadline commits finished units).
 timeout -s INT -k 20 "$GEN_S" python -m dlo_data.cli generate --recipe forwarddlo \
-  --episodes 64 --worlds 32 --device cuda --ray local --actors 1 --out /tmp/gpu_data \
-  > "$OUT/gen.log" 2>&1; echo "generate rc=$?" | tee -a "$OUT/gen.log"
-tail -c 600 "$OUT/gen.log"
-DATA=$CPU_DATA
-if python -c "import json,sys; m=json.load(open('/tmp/gpu_data/manifest.json')); sys.exit(0 if m['totals']['episodes']>=32 else 1)" 2>/dev/null; then
-  DATA=/tmp/gpu_data
-  python -m dlo_data.cli info /tmp/gpu_data | tee "$OUT/gpu_data_info.txt"
-  python -m dlo_data.cli validate /tmp/gpu_data | tail -1 | tee -a "$OUT/gpu_data_info.txt"
+  --episodes "$EPISODES" --worlds "$WORLDS" --device cuda --ray local --actors 1 \
+  --out /tmp/gpu_data > "$OUT/gen.log" 2>&1; echo "generate (ray) rc=$?" | tee -a "$OUT/gen.log"
+tail -c 800 "$OUT/gen.log"
+gen_s=$(( $(date +%s) - t0 ))
+DATA=/tmp/gpu_data
+if (( $(episodes /tmp/gpu_data) < 64 )); then
+  # Ray failed: still make a GPU dataset, without Ray, in what is left of the generation budget
+  left=$(( GEN_S + 60 - gen_s ))
+  if (( left > 120 )); then
+    timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe forwarddlo \
+      --episodes "$WORLDS" --worlds "$WORLDS" --device cuda:0 --out /tmp/gpu_data1 \
+      > "$OUT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$OUT/gen1.log"
+    tail -c 400 "$OUT/gen1.log"
+  fi
+  DATA=/tmp/gpu_data1
+  (( $(episodes /tmp/gpu_data1) >= 64 )) || DATA=$CPU_DATA
+fi
+if [[ $DATA != "$CPU_DATA" ]]; then
+  python -m dlo_data.cli info "$DATA" > "$OUT/gpu_data_info.txt" 2>&1
+  python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$OUT/gpu_data_info.txt"
+  python scripts/dataset_summary.py "$DATA" >> "$OUT/gpu_data_info.txt" 2>&1
+  cat "$OUT/gpu_data_info.txt"
 fi
 echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
-# 2. Train on CUDA, time-boxed.
+# 2. Train on CUDA, time-boxed by what is left of the call.
+train_s=$(( BUDGET - 110 - $(date +%s) + t0 )); (( train_s < 60 )) && train_s=60
+TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
 python -m dlo_data.cli train "$DATA" --out /tmp/run --device cuda --max-minutes "$TRAIN_MIN" \
   --quiet 2>&1 | tail -3 | tee "$OUT/train.txt"
+python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$OUT/train.txt"
 # 3. Open loop, horizon 50, and planning throughput (Fig. 5A) on CUDA and CPU.
 python -m dlo_data.cli eval /tmp/run "$DATA" --horizon 50 --device cuda --out "$OUT/eval" \
-  2>&1 | tail -12 | tee "$OUT/eval.txt"
+  2>&1 | tail -14 | tee "$OUT/eval.txt"
 python benchmarks/planning.py --run /tmp/run --dataset "$DATA" --device cuda --device cpu \
   --tf32 --reps 30 --json "$OUT/planning.json" 2>&1 | tail -8 | tee "$OUT/planning.txt"
-echo "total $(( $(date +%s) - t0 )) s"
+echo "total $(( $(date +%s) - t0 )) s (generation stage $gen_s s)"

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Install the carried packages on a bare GPU machine (no registry there): warp-lang 1.19, newton
+# 1.8, ray 2.61, mcap, zstandard, jsonschema (cp312, unpacked, tar.xz in parts gathered under
+# /tmp/parts by earlier calls), plus the small Ray dependencies in .gpu2/deps the image lacks.
+# Source it:  . scripts/gpu_install.sh
+mkdir -p /tmp/site
+if [[ ! -f /tmp/site/.done ]]; then
+  # the unpacked site-packages of the wheels (tests, examples, Ray's Java jars and dashboard JS
+  # removed), tar.xz, split in parts small enough for one call's carry each
+  if command -v xz >/dev/null; then
+    cat /tmp/parts/site.part.* | xz -d | tar x -C /tmp/site
+  else
+    cat /tmp/parts/site.part.* | python -c "import lzma,sys,tarfile; tarfile.open(fileobj=lzma.open(sys.stdin.buffer), mode='r|').extractall('/tmp/site')"
+  fi
+  extra=()
+  declare -A mod=([msgpack]=msgpack [protobuf]=google.protobuf [click]=click [filelock]=filelock
+    [pyyaml]=yaml [requests]=requests [urllib3]=urllib3 [idna]=idna
+    [charset_normalizer]=charset_normalizer [certifi]=certifi [packaging]=packaging)
+  for w in .gpu2/deps/*.whl; do
+    n=$(basename "$w"); n=${n%%-*}
+    python -c "import ${mod[$n]:-$n}" 2>/dev/null || extra+=("$w")
+  done
+  echo "extra deps: ${extra[*]:-none}"
+  if (( ${#extra[@]} )); then
+    python -m pip install -q --no-index --no-deps --no-compile --target /tmp/site "${extra[@]}"
+  fi
+  touch /tmp/site/.done
+fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warpcache
+export DLO_DATA_CACHE=/tmp/dlo-cache RAY_DISABLE_USAGE_STATS=1
+python -c "import warp, newton, ray, mcap, zstandard; print('warp', warp.__version__, 'newton', newton.__version__, 'ray', ray.__version__)"
