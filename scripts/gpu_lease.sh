@@ -2,15 +2,15 @@
 # One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (issue 8) makes a
 # Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
 # throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Prints a short table last.
-#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (240)
-#   BUDGET (540 s: training gets what generation leaves, less ~110 s for eval and planning)
+#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (300)
+#   BUDGET (570 s: training gets what generation leaves, less ~110 s for eval and planning)
 #   CPU_DATA (a CPU-made dataset to fall back on)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
-GEN_S=${GEN_S:-240}; BUDGET=${BUDGET:-540}
+GEN_S=${GEN_S:-300}; BUDGET=${BUDGET:-570}
 EPISODES=${EPISODES:-512}; WORLDS=${WORLDS:-512}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 t0=$(date +%s)
