@@ -40,6 +40,9 @@ if [[ $DATA != "$CPU_DATA" ]]; then
   python scripts/dataset_summary.py "$DATA" >> "$OUT/gpu_data_info.txt" 2>&1
   cat "$OUT/gpu_data_info.txt"
 fi
+# Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
+[[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device cuda:0 \
+  --worlds 2048 --frames 5 2>&1 | grep -v "Warning\|pipeline = " | tee "$OUT/profile.txt"
 echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
 # 2. Train on CUDA, time-boxed by what is left of the call.
 train_s=$(( BUDGET - 110 - $(date +%s) + t0 )); (( train_s < 60 )) && train_s=60
