@@ -1,17 +1,45 @@
-"""Where a generation frame spends its GPU time: per-kernel totals over a few frames.
+"""Where a generation frame spends its time: per-kernel totals over a few frames.
+
+On CUDA the kernel times come from Warp's CUDA timing; on CPU, where launches are synchronous,
+from timing each launch (ours and Newton's) on the host.
 
     python benchmarks/profile_generate.py --device cuda:0 --worlds 2048 --frames 5
+    python benchmarks/profile_generate.py --device cpu --worlds 64 --frames 2
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+@contextlib.contextmanager
+def host_timed_launches(tot: dict[str, float], cnt: dict[str, int]):
+    """Time every wp.launch on the host (ms), in our kernels and in Newton's VBD solver."""
+    import warp as wp
+
+    original = wp.launch
+
+    def timed(kernel, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = original(kernel, *args, **kwargs)
+        name = getattr(kernel, "key", str(kernel))
+        tot[name] += 1e3 * (time.perf_counter() - t0)
+        cnt[name] += 1
+        return out
+
+    wp.launch = timed  # Newton calls wp.launch through the module too
+    try:
+        yield
+    finally:
+        wp.launch = original
 
 
 def main() -> None:
@@ -34,15 +62,18 @@ def main() -> None:
     runner.load(list(range(a.worlds)), loads)
     runner.run_frames(60)  # past the initial settle, into manipulation
     wp.synchronize()
-    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-    runner.run_frames(a.frames)
-    wp.synchronize()
-    results = wp.timing_end()
     tot: dict[str, float] = defaultdict(float)
     cnt: dict[str, int] = defaultdict(int)
-    for r in results:
-        tot[r.name] += r.elapsed
-        cnt[r.name] += 1
+    if wp.get_device(a.device).is_cuda:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        runner.run_frames(a.frames)
+        wp.synchronize()
+        for r in wp.timing_end():
+            tot[r.name] += r.elapsed
+            cnt[r.name] += 1
+    else:
+        with host_timed_launches(tot, cnt):
+            runner.run_frames(a.frames)
     total = sum(tot.values())
     subs = a.frames * recipe.solver.substeps
     print(f"{a.worlds} worlds, {a.frames} frames: {total / subs:.3f} ms kernel time per substep, "
