@@ -1,18 +1,22 @@
 #!/usr/bin/env bash
 # One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (issue 8) makes a
 # Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
-# throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Prints a short table last.
-#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (300)
-#   BUDGET (570 s: training gets what generation leaves, less ~110 s for eval and planning)
+# throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Run it as
+#   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
+#   EPISODES (384) WORLDS (384: one Ray unit of 384 episodes on one actor) GEN_S (280)
+#   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, 15 s each; empty to skip)
+#   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
 #   CPU_DATA (a CPU-made dataset to fall back on)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
+TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 files)
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
-GEN_S=${GEN_S:-300}; BUDGET=${BUDGET:-570}
-EPISODES=${EPISODES:-512}; WORLDS=${WORLDS:-512}
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+GEN_S=${GEN_S:-280}; BUDGET=${BUDGET:-575}
+EPISODES=${EPISODES:-384}; WORLDS=${WORLDS:-384}
+BENCH_WORLDS=${BENCH_WORLDS:-64 512 2048 8192}
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$TXT/gpu.txt"
 t0=$(date +%s)
 episodes() { python -c "import json; print(json.load(open('$1/manifest.json'))['totals']['episodes'])" 2>/dev/null || echo 0; }
 # 1. Ray, one GPU actor, forwarddlo physics (SIGINT at the deadline commits finished units).
@@ -28,31 +32,36 @@ if (( $(episodes /tmp/gpu_data) < 64 )); then
   if (( left > 120 )); then
     timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe forwarddlo \
       --episodes "$WORLDS" --worlds "$WORLDS" --device cuda:0 --out /tmp/gpu_data1 \
-      > "$OUT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$OUT/gen1.log"
-    tail -c 400 "$OUT/gen1.log"
+      > "$TXT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$TXT/gen1.log"
+    tail -c 400 "$TXT/gen1.log"
   fi
   DATA=/tmp/gpu_data1
   (( $(episodes /tmp/gpu_data1) >= 64 )) || DATA=$CPU_DATA
 fi
 if [[ $DATA != "$CPU_DATA" ]]; then
-  python -m dlo_data.cli info "$DATA" > "$OUT/gpu_data_info.txt" 2>&1
-  python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$OUT/gpu_data_info.txt"
-  python scripts/dataset_summary.py "$DATA" >> "$OUT/gpu_data_info.txt" 2>&1
-  cat "$OUT/gpu_data_info.txt"
+  python -m dlo_data.cli info "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
+  python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$TXT/gpu_data_info.txt"
+  python scripts/dataset_summary.py "$DATA" >> "$TXT/gpu_data_info.txt" 2>&1
+  cat "$TXT/gpu_data_info.txt"
 fi
 # Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
 [[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device cuda:0 \
-  --worlds 2048 --frames 5 2>&1 | grep -v "Warning\|pipeline = " | tee "$OUT/profile.txt"
+  --worlds 2048 --frames 5 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
+if [[ -n $BENCH_WORLDS ]]; then
+  timeout 150 python benchmarks/generate.py --device cuda:0 --worlds $BENCH_WORLDS --seconds 15 \
+    2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/bench.txt"
+fi
 echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
 # 2. Train on CUDA, time-boxed by what is left of the call.
-train_s=$(( BUDGET - 110 - $(date +%s) + t0 )); (( train_s < 60 )) && train_s=60
+train_s=$(( BUDGET - 70 - $(date +%s) + t0 )); (( train_s < 90 )) && train_s=90
 TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
 python -m dlo_data.cli train "$DATA" --out /tmp/run --device cuda --max-minutes "$TRAIN_MIN" \
-  --quiet 2>&1 | tail -3 | tee "$OUT/train.txt"
-python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$OUT/train.txt"
+  --quiet 2>&1 | tail -3 | tee "$TXT/train.txt"
+python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$TXT/train.txt"
 # 3. Open loop, horizon 50, and planning throughput (Fig. 5A) on CUDA and CPU.
 python -m dlo_data.cli eval /tmp/run "$DATA" --horizon 50 --device cuda --out "$OUT/eval" \
-  2>&1 | tail -14 | tee "$OUT/eval.txt"
+  2>&1 | tail -14 | tee "$TXT/eval.txt"
 python benchmarks/planning.py --run /tmp/run --dataset "$DATA" --device cuda --device cpu \
-  --tf32 --reps 30 --json "$OUT/planning.json" 2>&1 | tail -8 | tee "$OUT/planning.txt"
+  --tf32 --reps 30 --json "$OUT/planning.json" 2>&1 | tail -8 | tee "$TXT/planning.txt"
+cp /tmp/run/metrics.jsonl "$OUT/" 2>/dev/null
 echo "total $(( $(date +%s) - t0 )) s (generation stage $gen_s s)"
