@@ -4,7 +4,7 @@
 # throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 #   EPISODES (384) WORLDS (384: one Ray unit of 384 episodes on one actor) GEN_S (280)
-#   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, 15 s each; empty to skip)
+#   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, BENCH_S=15 s each; empty to skip)
 #   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
 #   CPU_DATA (a CPU-made dataset to fall back on)
 set -uo pipefail
@@ -15,7 +15,7 @@ TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 f
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
 GEN_S=${GEN_S:-280}; BUDGET=${BUDGET:-575}
 EPISODES=${EPISODES:-384}; WORLDS=${WORLDS:-384}
-BENCH_WORLDS=${BENCH_WORLDS:-64 512 2048 8192}
+BENCH_WORLDS=${BENCH_WORLDS:-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$TXT/gpu.txt"
 t0=$(date +%s)
 episodes() { python -c "import json; print(json.load(open('$1/manifest.json'))['totals']['episodes'])" 2>/dev/null || echo 0; }
@@ -48,7 +48,7 @@ fi
 [[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device cuda:0 \
   --worlds 2048 --frames 5 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
 if [[ -n $BENCH_WORLDS ]]; then
-  timeout 150 python benchmarks/generate.py --device cuda:0 --worlds $BENCH_WORLDS --seconds 15 \
+  timeout 150 python benchmarks/generate.py --device cuda:0 --worlds $BENCH_WORLDS --seconds "$BENCH_S" \
     2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/bench.txt"
 fi
 echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
