@@ -4,7 +4,7 @@
 # /tmp/parts by earlier calls), plus the small Ray dependencies in .gpu2/deps the image lacks.
 # Source it:  . scripts/gpu_install.sh
 mkdir -p /tmp/site
-if [[ ! -f /tmp/site/.done ]]; then
+if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already installed here
   # the unpacked site-packages of the wheels (tests, examples, Ray's Java jars and dashboard JS
   # removed), tar.xz, split in parts small enough for one call's carry each
   if command -v xz >/dev/null; then

@@ -7,6 +7,8 @@
 #   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, BENCH_S=15 s each; empty to skip)
 #   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
 #   CPU_DATA (a CPU-made dataset to fall back on)
+#   DEVICE (cuda; cpu for a dry run of this script on a machine without a GPU), RECIPE
+#   (forwarddlo), HORIZON (50), MIN_EPISODES (64: fewer made on the GPU means fall back)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
@@ -15,28 +17,31 @@ TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 f
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
 GEN_S=${GEN_S:-280}; BUDGET=${BUDGET:-575}
 EPISODES=${EPISODES:-384}; WORLDS=${WORLDS:-384}
-BENCH_WORLDS=${BENCH_WORLDS:-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$TXT/gpu.txt"
+BENCH_WORLDS=${BENCH_WORLDS-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
+RECIPE=${RECIPE:-forwarddlo}; HORIZON=${HORIZON:-50}; MIN_EPISODES=${MIN_EPISODES:-64}
+rm -rf /tmp/gpu_data /tmp/gpu_data1 /tmp/run "$OUT/eval"
+DEVICE=${DEVICE:-cuda}; DEV0=$DEVICE; [[ $DEVICE == cuda ]] && DEV0=cuda:0
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$TXT/gpu.txt"
 t0=$(date +%s)
 episodes() { python -c "import json; print(json.load(open('$1/manifest.json'))['totals']['episodes'])" 2>/dev/null || echo 0; }
 # 1. Ray, one GPU actor, forwarddlo physics (SIGINT at the deadline commits finished units).
-timeout -s INT -k 20 "$GEN_S" python -m dlo_data.cli generate --recipe forwarddlo \
-  --episodes "$EPISODES" --worlds "$WORLDS" --device cuda --ray local --actors 1 \
+timeout -s INT -k 20 "$GEN_S" python -m dlo_data.cli generate --recipe "$RECIPE" \
+  --episodes "$EPISODES" --worlds "$WORLDS" --device "$DEVICE" --ray local --actors 1 \
   --out /tmp/gpu_data > "$OUT/gen.log" 2>&1; echo "generate (ray) rc=$?" | tee -a "$OUT/gen.log"
 tail -c 800 "$OUT/gen.log"
 gen_s=$(( $(date +%s) - t0 ))
 DATA=/tmp/gpu_data
-if (( $(episodes /tmp/gpu_data) < 64 )); then
+if (( $(episodes /tmp/gpu_data) < MIN_EPISODES )); then
   # Ray failed: still make a GPU dataset, without Ray, in what is left of the generation budget
   left=$(( GEN_S + 60 - gen_s ))
   if (( left > 120 )); then
-    timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe forwarddlo \
-      --episodes "$WORLDS" --worlds "$WORLDS" --device cuda:0 --out /tmp/gpu_data1 \
+    timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe "$RECIPE" \
+      --episodes "$WORLDS" --worlds "$WORLDS" --device "$DEV0" --out /tmp/gpu_data1 \
       > "$TXT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$TXT/gen1.log"
     tail -c 400 "$TXT/gen1.log"
   fi
   DATA=/tmp/gpu_data1
-  (( $(episodes /tmp/gpu_data1) >= 64 )) || DATA=$CPU_DATA
+  (( $(episodes /tmp/gpu_data1) >= MIN_EPISODES )) || DATA=$CPU_DATA
 fi
 if [[ $DATA != "$CPU_DATA" ]]; then
   python -m dlo_data.cli info "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
@@ -45,23 +50,24 @@ if [[ $DATA != "$CPU_DATA" ]]; then
   cat "$TXT/gpu_data_info.txt"
 fi
 # Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
-[[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device cuda:0 \
-  --worlds 2048 --frames 5 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
+[[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device "$DEV0" \
+  --worlds 2048 --frames 5 --recipe "$RECIPE" 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
 if [[ -n $BENCH_WORLDS ]]; then
-  timeout 150 python benchmarks/generate.py --device cuda:0 --worlds $BENCH_WORLDS --seconds "$BENCH_S" \
+  timeout 150 python benchmarks/generate.py --device "$DEV0" --worlds $BENCH_WORLDS --seconds "$BENCH_S" \
+    --recipe "$RECIPE" \
     2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/bench.txt"
 fi
 echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
 # 2. Train on CUDA, time-boxed by what is left of the call.
 train_s=$(( BUDGET - 70 - $(date +%s) + t0 )); (( train_s < 90 )) && train_s=90
 TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
-python -m dlo_data.cli train "$DATA" --out /tmp/run --device cuda --max-minutes "$TRAIN_MIN" \
+python -m dlo_data.cli train "$DATA" --out /tmp/run --device "$DEVICE" --max-minutes "$TRAIN_MIN" \
   --quiet 2>&1 | tail -3 | tee "$TXT/train.txt"
 python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$TXT/train.txt"
 # 3. Open loop, horizon 50, and planning throughput (Fig. 5A) on CUDA and CPU.
-python -m dlo_data.cli eval /tmp/run "$DATA" --horizon 50 --device cuda --out "$OUT/eval" \
+python -m dlo_data.cli eval /tmp/run "$DATA" --horizon "$HORIZON" --device "$DEVICE" --out "$OUT/eval" \
   2>&1 | tail -14 | tee "$TXT/eval.txt"
-python benchmarks/planning.py --run /tmp/run --dataset "$DATA" --device cuda --device cpu \
+python benchmarks/planning.py --run /tmp/run --dataset "$DATA" --device "$DEVICE" --device cpu \
   --tf32 --reps 30 --json "$OUT/planning.json" 2>&1 | tail -8 | tee "$TXT/planning.txt"
 cp /tmp/run/metrics.jsonl "$OUT/" 2>/dev/null
 echo "total $(( $(date +%s) - t0 )) s (generation stage $gen_s s)"
