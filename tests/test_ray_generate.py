@@ -77,6 +77,20 @@ def test_ray_generation_equals_single_process(ray_local, single_process, tmp_pat
     _assert_same(single_process, out, exact_states=True)
 
 
+def test_gpu_request_on_a_cluster_without_gpus_fails_at_once(ray_local, tmp_path):
+    from dlo_data.distributed.ray_generate import generate_on_ray
+    from dlo_data.errors import DloDataError
+
+    if ray_local.cluster_resources().get("GPU", 0) > 0:
+        pytest.skip("this machine's Ray sees a GPU")
+    t0 = time.perf_counter()
+    with pytest.raises(DloDataError, match="has no GPU"):
+        generate_on_ray(RECIPE, str(tmp_path / "ds"), episodes=2, worlds=2, device="cuda",
+                        address="local", progress=False)
+    assert time.perf_counter() - t0 < 30  # refused, not left waiting for a GPU
+    assert not (tmp_path / "ds" / "manifest.json").exists()
+
+
 def test_killed_worker_is_retried(ray_local, single_process, tmp_path):
     from dlo_data.distributed.ray_generate import generate_on_ray
 

@@ -79,6 +79,11 @@ class RaySummary:
         return self.transitions_written / max(self.seconds, 1e-9)
 
 
+def _resource_text(resources: dict[str, float]) -> str:
+    keys = ("CPU", "GPU")
+    return ", ".join(f"{k} {resources.get(k, 0):g}" for k in keys)
+
+
 def init_ray(address: str | None, num_cpus: int | None = None) -> Any:
     """Connect to a cluster (`auto` or an address) or start a local one (`local` / None)."""
     ray = _ray()
@@ -128,6 +133,11 @@ def generate_on_ray(
     ray = init_ray(address)
     gpu = device.startswith("cuda")
     resources = ray.cluster_resources()
+    if gpu and resources.get("GPU", 0) < 1:
+        # a GPU actor would wait forever for a GPU the cluster does not have
+        raise DloDataError(f"--device {device} with --ray: the Ray cluster has no GPU "
+                           f"(resources: {_resource_text(resources)}); start the workers on GPU "
+                           "machines, or generate with --device cpu")
     n_actors = actors or max(1, int(resources.get("GPU" if gpu else "CPU", 1)))
     writer = DatasetWriter(
         local,
