@@ -9,6 +9,8 @@
 #   CPU_DATA (a CPU-made dataset to fall back on)
 #   DEVICE (cuda; cpu for a dry run of this script on a machine without a GPU), RECIPE
 #   (forwarddlo), HORIZON (50), MIN_EPISODES (64: fewer made on the GPU means fall back)
+#   STAGES ("gen train"): "gen" and "train" in two calls of one lease (/tmp survives between
+#   them) keep the first call's results even if the machine is taken back during the second
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
@@ -19,45 +21,53 @@ GEN_S=${GEN_S:-280}; BUDGET=${BUDGET:-575}
 EPISODES=${EPISODES:-384}; WORLDS=${WORLDS:-384}
 BENCH_WORLDS=${BENCH_WORLDS-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
 RECIPE=${RECIPE:-forwarddlo}; HORIZON=${HORIZON:-50}; MIN_EPISODES=${MIN_EPISODES:-64}
-rm -rf /tmp/gpu_data /tmp/gpu_data1 /tmp/run "$OUT/eval"
+STAGES=${STAGES:-gen train}
+[[ $STAGES == *gen* ]] && rm -rf /tmp/gpu_data /tmp/gpu_data1
+rm -rf /tmp/run "$OUT/eval"
 DEVICE=${DEVICE:-cuda}; DEV0=$DEVICE; [[ $DEVICE == cuda ]] && DEV0=cuda:0
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$TXT/gpu.txt"
 t0=$(date +%s)
 episodes() { python -c "import json; print(json.load(open('$1/manifest.json'))['totals']['episodes'])" 2>/dev/null || echo 0; }
-# 1. Ray, one GPU actor, forwarddlo physics (SIGINT at the deadline commits finished units).
-timeout -s INT -k 20 "$GEN_S" python -m dlo_data.cli generate --recipe "$RECIPE" \
-  --episodes "$EPISODES" --worlds "$WORLDS" --device "$DEVICE" --ray local --actors 1 \
-  --out /tmp/gpu_data > "$OUT/gen.log" 2>&1; echo "generate (ray) rc=$?" | tee -a "$OUT/gen.log"
-tail -c 800 "$OUT/gen.log"
-gen_s=$(( $(date +%s) - t0 ))
-DATA=/tmp/gpu_data
-if (( $(episodes /tmp/gpu_data) < MIN_EPISODES )); then
-  # Ray failed: still make a GPU dataset, without Ray, in what is left of the generation budget
-  left=$(( GEN_S + 60 - gen_s ))
-  if (( left > 120 )); then
-    timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe "$RECIPE" \
-      --episodes "$WORLDS" --worlds "$WORLDS" --device "$DEV0" --out /tmp/gpu_data1 \
-      > "$TXT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$TXT/gen1.log"
-    tail -c 400 "$TXT/gen1.log"
+DATA=/tmp/gpu_data; gen_s=0
+(( $(episodes /tmp/gpu_data) >= MIN_EPISODES )) || DATA=/tmp/gpu_data1
+(( $(episodes "$DATA") >= MIN_EPISODES )) || DATA=$CPU_DATA
+if [[ $STAGES == *gen* ]]; then
+  # 1. Ray, one GPU actor, forwarddlo physics (SIGINT at the deadline commits finished units).
+  timeout -s INT -k 20 "$GEN_S" python -m dlo_data.cli generate --recipe "$RECIPE" \
+    --episodes "$EPISODES" --worlds "$WORLDS" --device "$DEVICE" --ray local --actors 1 \
+    --out /tmp/gpu_data > "$OUT/gen.log" 2>&1; echo "generate (ray) rc=$?" | tee -a "$OUT/gen.log"
+  tail -c 800 "$OUT/gen.log"
+  gen_s=$(( $(date +%s) - t0 ))
+  DATA=/tmp/gpu_data
+  if (( $(episodes /tmp/gpu_data) < MIN_EPISODES )); then
+    # Ray failed: still make a GPU dataset, without Ray, in what is left of the generation budget
+    left=$(( GEN_S + 60 - gen_s ))
+    if (( left > 120 )); then
+      timeout -s INT -k 20 "$left" python -m dlo_data.cli generate --recipe "$RECIPE" \
+        --episodes "$WORLDS" --worlds "$WORLDS" --device "$DEV0" --out /tmp/gpu_data1 \
+        > "$TXT/gen1.log" 2>&1; echo "generate (plain) rc=$?" | tee -a "$TXT/gen1.log"
+      tail -c 400 "$TXT/gen1.log"
+    fi
+    DATA=/tmp/gpu_data1
+    (( $(episodes /tmp/gpu_data1) >= MIN_EPISODES )) || DATA=$CPU_DATA
   fi
-  DATA=/tmp/gpu_data1
-  (( $(episodes /tmp/gpu_data1) >= MIN_EPISODES )) || DATA=$CPU_DATA
+  if [[ $DATA != "$CPU_DATA" ]]; then
+    python -m dlo_data.cli info "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
+    python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$TXT/gpu_data_info.txt"
+    python scripts/dataset_summary.py "$DATA" >> "$TXT/gpu_data_info.txt" 2>&1
+    cat "$TXT/gpu_data_info.txt"
+  fi
+  # Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
+  [[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device "$DEV0" \
+    --worlds 2048 --frames 5 --recipe "$RECIPE" 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
+  if [[ -n $BENCH_WORLDS ]]; then
+    timeout 150 python benchmarks/generate.py --device "$DEV0" --worlds $BENCH_WORLDS --seconds "$BENCH_S" \
+      --recipe "$RECIPE" \
+      2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/bench.txt"
+  fi
 fi
-if [[ $DATA != "$CPU_DATA" ]]; then
-  python -m dlo_data.cli info "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
-  python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$TXT/gpu_data_info.txt"
-  python scripts/dataset_summary.py "$DATA" >> "$TXT/gpu_data_info.txt" 2>&1
-  cat "$TXT/gpu_data_info.txt"
-fi
-# Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
-[[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device "$DEV0" \
-  --worlds 2048 --frames 5 --recipe "$RECIPE" 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
-if [[ -n $BENCH_WORLDS ]]; then
-  timeout 150 python benchmarks/generate.py --device "$DEV0" --worlds $BENCH_WORLDS --seconds "$BENCH_S" \
-    --recipe "$RECIPE" \
-    2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/bench.txt"
-fi
-echo "gen stage $(( $(date +%s) - t0 )) s; training on $DATA"
+echo "gen stage $(( $(date +%s) - t0 )) s; data $DATA"
+[[ $STAGES == *train* ]] || exit 0
 # 2. Train on CUDA, time-boxed by what is left of the call.
 train_s=$(( BUDGET - 70 - $(date +%s) + t0 )); (( train_s < 90 )) && train_s=90
 TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
