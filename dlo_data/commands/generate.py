@@ -74,7 +74,7 @@ def _generate_on_ray(
     from dlo_data.distributed.ray_generate import generate_on_ray
 
     s = generate_on_ray(
-        recipe, out, episodes=episodes, seed=seed, worlds=worlds or 8, device=device,
+        recipe, out, episodes=episodes, seed=seed, worlds=worlds, device=device,
         address=address, actors=actors, resume=resume,
     )
     typer.echo(

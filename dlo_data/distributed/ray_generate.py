@@ -33,11 +33,10 @@ class GeneratorWorker:
     """Body of the Ray actor: a warm Newton model that turns units into episode records."""
 
     def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str) -> None:
-        import warp as wp
-
+        from dlo_data.sim.generate import warp_setup
         from dlo_data.sim.recipe import load_recipe
 
-        wp.config.quiet = True
+        warp_setup()
         self.recipe = load_recipe(recipe_ref)
         self.seed = seed
         self.worlds = worlds
@@ -104,7 +103,7 @@ def generate_on_ray(
     *,
     episodes: int | None = None,
     seed: int | None = None,
-    worlds: int = 8,
+    worlds: int | None = None,
     device: str = "cpu",
     address: str | None = "local",
     actors: int | None = None,
@@ -115,14 +114,12 @@ def generate_on_ray(
     on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
 ) -> RaySummary:
     """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL)."""
-    from dlo_data.sim.generate import source_info
+    from dlo_data.sim.generate import default_worlds, resume_defaults, source_info, warp_setup
     from dlo_data.sim.recipe import load_recipe
     from dlo_data.store.writer import DatasetWriter
 
-    os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
+    warp_setup()  # also sets the kernel-cache default that local Ray workers inherit
     recipe = load_recipe(recipe_ref)
-    seed = recipe.seed if seed is None else int(seed)
-    n_episodes = recipe.episodes if episodes is None else int(episodes)
     mirror = None
     local = Path(out)
     if is_url(out):
@@ -130,6 +127,9 @@ def generate_on_ray(
         mirror = FsspecMirror(local, out)
         if resume:
             mirror.pull_manifest()
+    seed, n_episodes = resume_defaults(local, recipe, seed, episodes) if resume else (
+        recipe.seed if seed is None else int(seed),
+        recipe.episodes if episodes is None else int(episodes))
     ray = init_ray(address)
     gpu = device.startswith("cuda")
     resources = ray.cluster_resources()
@@ -150,6 +150,7 @@ def generate_on_ray(
     )
     done = writer.committed_episode_ids
     todo = [e for e in range(n_episodes) if e not in done]
+    worlds = worlds or default_worlds(device, len(todo))
     size = unit_size or max(1, min(worlds, -(-len(todo) // max(n_actors, 1)) or 1))
     units = make_units(todo, size)
     summary = RaySummary(out=str(out), units=len(units), workers=n_actors)

@@ -44,6 +44,30 @@ def default_worlds(device: str, remaining: int) -> int:
     return max(1, min(cap, remaining))
 
 
+def warp_setup() -> Any:
+    """Import Warp with our kernel cache default and without its banner and per-module lines."""
+    os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    return wp
+
+
+def resume_defaults(out: Path, recipe: Recipe, seed: int | None,
+                    episodes: int | None) -> tuple[int, int]:
+    """Seed and episode count of a run: as given, else (when resuming) the dataset's, else the
+    recipe's."""
+    from dlo_data.store.manifest import load_manifest
+
+    if (Path(out) / "manifest.json").exists():
+        old = load_manifest(out).source
+        seed = int(old.get("seed", recipe.seed)) if seed is None else seed
+        episodes = int(old.get("episodes", recipe.episodes)) if episodes is None else episodes
+    seed = recipe.seed if seed is None else int(seed)
+    episodes = recipe.episodes if episodes is None else int(episodes)
+    return seed, episodes
+
+
 def _require_sim() -> None:
     try:
         import newton  # noqa: F401
@@ -85,25 +109,18 @@ def generate_dataset(
 ) -> GenerateSummary:
     """Simulate the missing episodes of `out` and commit them; returns what was done."""
     _require_sim()
-    os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
-    import warp as wp
-
-    wp.config.log_level = wp.LOG_WARNING  # no banner, no per-module load lines
+    wp = warp_setup()
     import newton
     from tqdm import tqdm
 
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.driver import run_episodes
-    from dlo_data.store.manifest import load_manifest
     from dlo_data.store.writer import DatasetWriter
 
     out = Path(out)
-    if resume and (out / "manifest.json").exists():
-        old = load_manifest(out).source
-        seed = int(old.get("seed", recipe.seed)) if seed is None else seed
-        episodes = int(old.get("episodes", recipe.episodes)) if episodes is None else episodes
-    seed = recipe.seed if seed is None else int(seed)
-    episodes = recipe.episodes if episodes is None else int(episodes)
+    seed, episodes = resume_defaults(out, recipe, seed, episodes) if resume else (
+        recipe.seed if seed is None else int(seed),
+        recipe.episodes if episodes is None else int(episodes))
     if episodes < 1:
         raise DloDataError("--episodes must be >= 1")
     if device.startswith("cuda") and not wp.is_cuda_available():

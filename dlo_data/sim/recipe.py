@@ -210,6 +210,8 @@ def _check(recipe: Recipe, path: str) -> None:
         fail("[solver] substeps must be even (the state ping-pong returns to state 0 each frame)")
     if s.broad_phase not in ("explicit", "nxn", "sap"):
         fail("[solver] broad_phase must be explicit, nxn or sap")
+    if s.contact_matching not in ("disabled", "latest", "sticky"):
+        fail("[solver] contact_matching must be disabled, latest or sticky")
     if s.collide_every < 1 or s.substeps % s.collide_every:
         fail("[solver] collide_every must divide substeps")
     if recipe.transitions < 1 or recipe.episodes < 1:
