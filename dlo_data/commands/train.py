@@ -80,7 +80,8 @@ def evaluate(
     """Open-loop rollouts (paper Sec. V-A): RMSE per step vs zero-order hold, table and plot."""
     from dlo_data.errors import DloDataError
     from dlo_data.models.evaluate import open_loop, write_report
-    from dlo_data.models.train import load_checkpoint, model_from_run
+    from dlo_data.models.forwarddlo import load_model
+    from dlo_data.models.train import load_checkpoint
 
     _threads(threads)
     if checkpoint not in ("best", "last"):
@@ -94,7 +95,7 @@ def evaluate(
         raise DloDataError("--episodes val needs the run's own training dataset",
                            file=str(dataset))
     ids = ckpt["split"]["val"] if episodes == "val" or (episodes == "auto" and same) else None
-    model = model_from_run(run, which, device)
+    model = load_model(ckpt["model"], device).eval()  # the checkpoint read above, not again
     res = open_loop(model, dataset, episodes=ids, horizon=horizon, device=device)
     scope = "held-out episodes" if ids is not None else "all episodes"
     dest = out or Path(run) / "eval" / dataset.resolve().name

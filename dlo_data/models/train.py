@@ -189,15 +189,14 @@ def _atomic_save(obj: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(run: Path, which: str = BEST, device: str | None = None) -> dict[str, Any]:
+def load_checkpoint(run: Path, which: str = BEST) -> dict[str, Any]:
     """A run's checkpoint payload; `which` falls back from best to last."""
     path = run / which
     if not path.exists() and which == BEST:
         path = run / LAST
     if not path.exists():
         raise DloDataError("no checkpoint in this run folder (train first)", file=str(run))
-    return torch.load(path, map_location="cpu" if device is None else device,
-                      weights_only=False)
+    return torch.load(path, map_location="cpu", weights_only=False)
 
 
 def model_from_run(run: Path, which: str = BEST, device: str = "cpu") -> ForwardDLO:

@@ -15,7 +15,7 @@ from typing import Any
 
 from dlo_data.errors import DloDataError
 from dlo_data.release import layout as L
-from dlo_data.release.checksums import UPLOAD_CACHE, checksum_problems, read_checksums
+from dlo_data.release.checksums import checksum_problems, read_checksums
 from dlo_data.store.manifest import Manifest, load_manifest
 
 
@@ -173,11 +173,8 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
         report.errors.append(str(exc))
         return report
     v = validate_dataset(root, check_mcap=check_mcap)
-    for x in v.violations:
-        # upload_large_folder's resume state (REL/.cache/huggingface/) is not release content
-        upload_state = (x.file or "").startswith(UPLOAD_CACHE) and x.rule == "file_extra"
-        (report.errors if x.severity == "error" and not upload_state else report.warnings
-         ).append(str(x))
+    for x in v.violations:  # .cache/ (an interrupted push's state) is allowed by integrity
+        (report.errors if x.severity == "error" else report.warnings).append(str(x))
     _split_files(root, rel, m, report)
     _config_rules(root, rel, report)
     _card(root, m, report)

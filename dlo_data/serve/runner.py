@@ -19,12 +19,15 @@ import uvicorn
 
 from dlo_data.serve.app import build_app
 
+# the same server settings for one process and for `workers` processes
+_SERVER_OPTIONS: dict[str, Any] = {"access_log": False, "lifespan": "off",
+                                   "timeout_keep_alive": 30, "limit_concurrency": 256}
+
 
 def _config(roots: Sequence[str | Path], token: str | None, log_level: str,
             wrap: Callable[[Any], Any] | None = None) -> uvicorn.Config:
     app = build_app(roots, token=token)
-    return uvicorn.Config(wrap(app) if wrap else app, log_level=log_level, access_log=False,
-                          lifespan="off", timeout_keep_alive=30, limit_concurrency=256)
+    return uvicorn.Config(wrap(app) if wrap else app, log_level=log_level, **_SERVER_OPTIONS)
 
 
 ROOTS_ENV = "DLO_DATA_SERVE_ROOTS"
@@ -48,8 +51,7 @@ def run(roots: Sequence[str | Path], *, host: str = "127.0.0.1", port: int = 864
         if token:
             os.environ[TOKEN_ENV] = token
         uvicorn.run("dlo_data.serve.runner:app_from_env", factory=True, host=host, port=port,
-                    workers=workers, log_level=log_level, access_log=False, lifespan="off",
-                    timeout_keep_alive=30, limit_concurrency=256)
+                    workers=workers, log_level=log_level, **_SERVER_OPTIONS)
         return
     cfg = _config(roots, token, log_level)
     cfg.host, cfg.port = host, port
