@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from dlo_data.records import EpisodeRecord
+from dlo_data.release import layout as release_layout
 
 STD_FLOOR = 1e-6  # below this std a dimension is treated as constant (units of the field)
 _HIST_BINS = 1024
@@ -263,7 +264,7 @@ def compute_stats(path: str | Path) -> StatsAccumulator:
     return acc
 
 
-RELEASE_STATS = "meta/stats.json"  # a release's per-config stats: {"all": {...}, "train": {...}}
+RELEASE_STATS = release_layout.STATS  # a release's per-config stats: {"all": {...}, "train": {...}}
 
 
 def dataset_stats(path: str | Path, *, recompute: bool = False,
