@@ -64,14 +64,16 @@ class TrainConfig:
 
 # -- data ---------------------------------------------------------------------------------------
 def split_episodes(path: Path, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """(train ids, validation ids): the manifest's train/test split if present, else seeded."""
+    """(train ids, validation ids): the manifest's or release's train/test split if present, else
+    seeded."""
     from dlo_data.torch_data import ColumnStore
+    from dlo_data.torch_data.columns import split_ids
 
     store = ColumnStore(path)
     ids = [int(e) for e in store.episodes.episode_id]
-    splits = store.manifests_raw[0].get("splits") or {}
-    if isinstance(splits, dict) and "train" in splits and ("test" in splits or "val" in splits):
-        held = "val" if "val" in splits else "test"
+    raw = store.manifests_raw[0]  # a `splits` block, or a release's `source.release.splits`
+    held = next((h for h in ("val", "test") if split_ids(raw, h) is not None), None)
+    if held is not None and split_ids(raw, "train") is not None:
         return ([ids[p] for p in store.select(split="train")],
                 [ids[p] for p in store.select(split=held)])
     if len(ids) < 2:

@@ -322,7 +322,7 @@ def _ids_of(v: Any) -> list[int] | None:
     return None
 
 
-def _split_ids(manifest: Mapping[str, Any], split: str) -> list[int] | None:
+def split_ids(manifest: Mapping[str, Any], split: str) -> list[int] | None:
     """Episode ids of `split` from a manifest: a top-level `splits` block {split: ids}, or a
     release's `source.release.splits` {config: {split: {episode_ids: [...]}}} (all configs)."""
     top = manifest.get("splits")
@@ -352,7 +352,7 @@ def _split_mask(
         return np.isin(t.episode_id, np.asarray(list(splits[split]), np.int64))
     keep = np.zeros(len(t), dtype=bool)
     for d, (root, m) in enumerate(zip(roots, manifests)):
-        ids = _split_ids(m, split)
+        ids = split_ids(m, split)
         if ids is None:
             raise DloDataError(
                 f"no split {split!r} in the manifest (neither 'splits' nor "
