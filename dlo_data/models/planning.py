@@ -47,14 +47,12 @@ class Throughput:
 def candidate_actions(
     batch: int, n_segments: int = 70, seed: int = 0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Random candidates under the paper's action law (40/40/20, |delta| 5-30 mm, gap >= 10)."""
-    from dlo_data.synthetic import random_actions
+    """Random candidates drawn by the generator's own action law (40/40/20, 5-30 mm, gap >= 10)."""
+    from dlo_data.actions import ActionLaw, sample_actions
 
-    active, index, delta = random_actions(np.random.default_rng(seed), batch, n_segments)
-    index = np.where(active, index, 0)
-    delta = np.where(active[..., None], delta, 0.0)
-    return (torch.from_numpy(active), torch.from_numpy(index.astype(np.int64)),
-            torch.from_numpy(delta.astype(np.float32)))
+    a = sample_actions(np.random.default_rng(seed), batch, ActionLaw(n_segments=n_segments))
+    return (torch.from_numpy(a.active), torch.from_numpy(a.index.astype(np.int64)),
+            torch.from_numpy(a.delta))
 
 
 def device_name(device: torch.device) -> str:
