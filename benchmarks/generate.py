@@ -89,25 +89,6 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
     }
 
 
-def override(recipe, settings: list[str]):
-    """Apply SECTION.KEY=VALUE overrides (values parsed as TOML scalars) to a recipe."""
-    import dataclasses
-
-    import tomllib
-
-    for item in settings:
-        key, value = item.split("=", 1)
-        section, name = key.split(".")
-        field = {"initial_shape": "shape"}.get(section, section)
-        try:
-            v = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            v = value  # a bare string such as sap
-        sub = dataclasses.replace(getattr(recipe, field), **{name: v})
-        recipe = dataclasses.replace(recipe, **{field: sub})
-    return recipe
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
@@ -121,13 +102,13 @@ def main() -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, with_overrides
 
     cuda = a.device.startswith("cuda")
     worlds = a.worlds or ([64, 512, 2048, 8192] if cuda else [1, 8, 64])
     seconds = a.seconds or (60.0 if cuda else 45.0)
     poll = a.poll or (20 if cuda else 1)
-    recipe = override(load_recipe(a.recipe), a.set)
+    recipe = with_overrides(load_recipe(a.recipe), a.set)
     print(f"overrides: {a.set or 'none'}; solver {recipe.solver}")
     print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
           f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "

@@ -50,14 +50,13 @@ def main() -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    from benchmarks.generate import override
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.driver import run_episodes
-    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, with_overrides
 
     base = dataclasses.replace(load_recipe("forwarddlo"), transitions=a.transitions)
     if a.compare:
-        variants = {"forwarddlo": base} | {c: override(base, c.split(",")) for c in a.compare}
+        variants = {"forwarddlo": base} | {c: with_overrides(base, c.split(",")) for c in a.compare}
     else:
         variants = {n: dataclasses.replace(base, rope=dataclasses.replace(base.rope, **kw))
                     for n, kw in VARIANTS.items()}

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from dlo_data.errors import RecipeError
-from dlo_data.sim.recipe import load_recipe
+from dlo_data.sim.recipe import load_recipe, with_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 N_EPISODES = 3
@@ -71,6 +71,22 @@ def test_bad_recipe_names_the_file(tmp_path):
         load_recipe(str(bad))
     with pytest.raises(RecipeError, match="shipped recipes"):
         load_recipe("no-such-recipe")
+
+
+def test_overrides_are_checked_like_a_recipe_file():
+    base = load_recipe("forwarddlo")
+    r = with_overrides(base, ["solver.broad_phase=nxn", "solver.iterations=6",
+                              "initial_shape.center_jitter=0.02"])
+    assert (r.solver.broad_phase, r.solver.iterations, r.shape.center_jitter) == ("nxn", 6, 0.02)
+    assert r.rope == base.rope and base.solver.broad_phase != "nxn"
+    with pytest.raises(RecipeError, match="substeps must be even"):
+        with_overrides(base, ["solver.substeps=7"])
+    with pytest.raises(RecipeError, match="must be an integer"):
+        with_overrides(base, ["solver.iterations=2.5"])
+    with pytest.raises(RecipeError, match="unknown keys"):
+        with_overrides(base, ["solver.itterations=5"])
+    with pytest.raises(RecipeError, match="SECTION.KEY=VALUE"):
+        with_overrides(base, ["iterations=5"])
 
 
 def test_closed_form_rod_frames_match_newton():

@@ -6,7 +6,7 @@ seed it determines every initial shape and action of a dataset (DESIGN.md, "Dete
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -264,4 +264,32 @@ def load_recipe(name_or_path: str) -> Recipe:
     except (TypeError, ValueError) as exc:
         raise RecipeError(f"malformed recipe: {exc}", file=spath) from exc
     _check(recipe, spath)
+    return recipe
+
+
+_FIELD_OF_SECTION = {"initial_shape": "shape"}
+
+
+def with_overrides(recipe: Recipe, settings: list[str]) -> Recipe:
+    """`recipe` with SECTION.KEY=VALUE overrides (TOML scalars), checked like a recipe file.
+
+    Benchmarks and sweeps vary one setting without writing a TOML file; the same checks as
+    `load_recipe` apply, so an override can never produce a recipe a file could not.
+    """
+    where = f"{recipe.source_path or recipe.name} with overrides {settings}"
+    for item in settings:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or section not in _SECTIONS:
+            raise RecipeError(
+                f"override {item!r} must read SECTION.KEY=VALUE with SECTION one of "
+                f"{sorted(_SECTIONS)}", file=where)
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value.strip()  # a bare word such as sap
+        attr = _FIELD_OF_SECTION.get(section, section)
+        doc = {section: {**asdict(getattr(recipe, attr)), name.strip(): parsed}}
+        recipe = replace(recipe, **{attr: _section(doc, section, _SECTIONS[section], where)})
+    _check(recipe, where)
     return recipe
