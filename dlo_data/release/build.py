@@ -280,8 +280,7 @@ def _row_group_bounds(eps: list[_Ep]) -> list[int]:
 
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
-    index: EpisodeIndex, stats: dict[str, StatsAccumulator],
-    train_stats: dict[str, StatsAccumulator], meta: dict[str, Any],
+    index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
     from dlo_data.store.mcap_shard import write_mcap_shard
     from dlo_data.store.parquet_shard import write_parquet_shard
@@ -311,9 +310,8 @@ def _write_shards(
                 tables.append(_episode_table(raw, e.new_id))
                 rec = _record(raw, e.new_id, n_seg)
                 records.append(rec)
-                stats[b.config].add_arrays(rec.states, rec.active, rec.index, rec.delta)
-                if b.split == "train":
-                    train_stats[b.config].add_arrays(rec.states, rec.active, rec.index, rec.delta)
+                stats.setdefault((b.config, b.split), StatsAccumulator()).add_arrays(
+                    rec.states, rec.active, rec.index, rec.delta)
                 ep_meta = m.episode_meta.get(str(e.orig_id))
                 if ep_meta:
                     meta[str(e.new_id)] = ep_meta
@@ -446,11 +444,14 @@ def build_release(
     try:
         index = EpisodeIndex()
         configs = sorted({e.source for e in eps}, key=L.CONFIGS.index)
-        stats = {c: StatsAccumulator() for c in configs}
-        train_stats = {c: StatsAccumulator() for c in configs}
+        split_stats: dict[tuple[str, str], StatsAccumulator] = {}  # (config, split): each once
         episode_meta: dict[str, Any] = {}
         shards, summary = _write_shards(work, inputs, _buckets(eps, opts.target_shard_bytes),
-                                        opts, index, stats, train_stats, episode_meta)
+                                        opts, index, split_stats, episode_meta)
+        stats = {c: StatsAccumulator() for c in configs}
+        for (c, _split), acc in split_stats.items():
+            stats[c].merge(acc)
+        train_stats = {c: split_stats.get((c, "train"), StatsAccumulator()) for c in configs}
         copied = _copy_recipes_and_profiles(work, inputs)
         total = StatsAccumulator()
         for acc in stats.values():
