@@ -354,15 +354,16 @@ def test_overwrite_never_deletes_a_folder_that_is_not_a_release(
 
 def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> None:
     from dlo_data.records import ActionRules
-    from dlo_data.release.verify import VerifyReport, _config_rules
+    from dlo_data.release.verify import VerifyReport, _split_files
 
-    rel = load_manifest(built["rel"]).source["release"]
+    m = load_manifest(built["rel"])
+    rel = m.source["release"]
     assert ActionRules.from_dict(rel["rules"]["sim"]).delta_max == 0.030  # the recipe's law
     report = VerifyReport(str(built["rel"]))
-    _config_rules(built["rel"], rel, report)
+    _split_files(built["rel"], rel, m, report)
     assert report.ok
     strict = dict(rel, rules={"real": ActionRules().to_dict()})  # real deltas reach ~40 mm
-    _config_rules(built["rel"], strict, report)
+    _split_files(built["rel"], strict, m, report)
     assert any("data/real/" in e and "real rules" in e for e in report.errors)
 
 

@@ -35,14 +35,23 @@ class VerifyReport:
                 "warnings": self.warnings, "checked": self.checked}
 
 
+_ACTION_COLUMNS = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "delta")]
+
+
 def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport) -> None:
+    """Each split's files against its manifest entry, and each config's episodes against that
+    config's own action bounds (the manifest holds the union), reading every file once."""
     import pyarrow.parquet as pq
+
+    from dlo_data.records import ActionRules
 
     err = report.errors.append
     seen: dict[int, str] = {}
     on_disk = {p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet")}
     listed: set[str] = set()
     for config, by_split in rel["splits"].items():
+        rules_dict = (rel.get("rules") or {}).get(config)
+        rules = ActionRules.from_dict(rules_dict) if rules_dict else None
         for split, d in by_split.items():
             where = f"{config}/{split}"
             pattern = L.data_files_glob(config, split)
@@ -58,7 +67,7 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                     continue  # reported by the checksum and file rules
                 try:
                     pf = pq.ParquetFile(p)
-                    t = pf.read(columns=["episode_id", "source"])
+                    t = pf.read(columns=["episode_id", "source", *_ACTION_COLUMNS])
                 except Exception as exc:
                     err(f"{f}: unreadable Parquet ({exc})")
                     continue
@@ -68,6 +77,8 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                 sources = set(t.column("source").to_pylist())
                 if sources != {config}:
                     err(f"{f}: holds source {sorted(sources)}, expected only {config!r}")
+                if rules is not None:
+                    _config_rules(f, t, config, rules, report)
             if rows != d["rows"]:
                 err(f"{where}: {rows} rows in its files, the manifest says {d['rows']}")
             if nbytes != d["parquet_bytes"]:
@@ -88,35 +99,22 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
     report.checked["episodes_in_splits"] = len(seen)
 
 
-def _config_rules(root: Path, rel: dict[str, Any], report: VerifyReport) -> None:
-    """Each config's episodes against that config's own bounds (the manifest holds the union)."""
+def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport) -> None:
+    """One file's episodes against its config's action rules."""
     import numpy as np
-    import pyarrow.parquet as pq
 
     from dlo_data.checks import check_actions
-    from dlo_data.records import ActionRules
     from dlo_data.store.arrow_table import fixed_list_view, scalar_view
 
-    cols = ["episode_id", *(f"{h}_{k}" for h in ("left", "right")
-                            for k in ("active", "index", "delta"))]
-    for config, rules_dict in (rel.get("rules") or {}).items():
-        rules = ActionRules.from_dict(rules_dict)
-        for d in rel["splits"].get(config, {}).values():
-            for f in d["files"]:
-                try:
-                    t = pq.read_table(root / f, columns=cols)
-                except Exception:
-                    continue  # reported by the file rules
-                eid = scalar_view(t.column("episode_id"))
-                act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
-                idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
-                dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,))
-                               for h in ("left", "right")], 1)
-                starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-                for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
-                    for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
-                        report.errors.append(f"{f}, episode {int(eid[a])}, step {p.step}: "
-                                             f"[{p.rule}] {p.message} ({config} rules)")
+    eid = scalar_view(t.column("episode_id"))
+    act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
+    idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
+    dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
+    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
+        for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
+            report.errors.append(f"{f}, episode {int(eid[a])}, step {p.step}: "
+                                 f"[{p.rule}] {p.message} ({config} rules)")
 
 
 def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
@@ -176,7 +174,6 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
     for x in v.violations:  # .cache/ (an interrupted push's state) is allowed by integrity
         (report.errors if x.severity == "error" else report.warnings).append(str(x))
     _split_files(root, rel, m, report)
-    _config_rules(root, rel, report)
     _card(root, m, report)
     report.checked.update({"episodes": m.n_episodes,
                            "transitions": m.n_transitions, "configs": list(rel["splits"])})
