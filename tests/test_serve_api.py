@@ -269,5 +269,5 @@ def test_server_reader_keeps_few_row_groups_decoded(tmp_path):
     local, bounded = open_dataset(root), RowGroupDataset(root, max_groups=2)
     for e in [*range(30), *range(29, -1, -3)]:
         np.testing.assert_array_equal(bounded.episode(e).states, local.episode(e).states)
-        assert len(bounded._lru) <= 2
+        assert len(bounded._groups) <= 2
     assert not bounded._blocks  # whole shards were never decoded

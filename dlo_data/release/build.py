@@ -8,12 +8,10 @@ as per-config, per-split shards; the manifest, stats, figures, card and checksum
 
 from __future__ import annotations
 
-import bisect
 import datetime as _dt
 import json
 import os
 import shutil
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +41,7 @@ from dlo_data.store.atomic import (
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
 from dlo_data.store.reader import Dataset, open_dataset
+from dlo_data.store.row_groups import RowGroupCache
 
 _BYTES_PER_ROW = 900  # as the store writer estimates: ~0.8 KB per state plus the rest
 DEFAULT_SHARD_BYTES = 128 << 20
@@ -189,49 +188,6 @@ def _buckets(eps: list[_Ep], target_bytes: int) -> list[_Bucket]:
     return out
 
 
-class _RowReader:
-    """Reads the rows of one episode straight from its input shard, a few row groups cached.
-
-    Episodes of a bucket come in input order, so a small LRU of decoded row groups suffices and
-    memory stays bounded however large the inputs are (the reader's whole-shard cache is not).
-    """
-
-    def __init__(self, keep: int = 4) -> None:
-        self.keep = keep
-        self._files: dict[Path, tuple[Any, list[int]]] = {}
-        self._groups: OrderedDict[tuple[Path, int], pa.Table] = OrderedDict()
-
-    def _file(self, path: Path) -> tuple[Any, list[int]]:
-        if path not in self._files:
-            from dlo_data.store.parquet_shard import open_parquet_shard
-
-            pf = open_parquet_shard(path)
-            starts = [0]
-            for i in range(pf.num_row_groups):
-                starts.append(starts[-1] + pf.metadata.row_group(i).num_rows)
-            self._files[path] = (pf, starts)
-        return self._files[path]
-
-    def _group(self, path: Path, i: int) -> pa.Table:
-        key = (path, i)
-        if key not in self._groups:
-            self._groups[key] = self._file(path)[0].read_row_group(i)
-            while len(self._groups) > self.keep:
-                self._groups.popitem(last=False)
-        self._groups.move_to_end(key)
-        return self._groups[key]
-
-    def rows(self, path: Path, row: int, rows: int) -> pa.Table:
-        _, starts = self._file(path)
-        first = bisect.bisect_right(starts, row) - 1
-        last = bisect.bisect_right(starts, row + rows - 1) - 1
-        if first < 0 or last >= len(starts) - 1:
-            raise DloDataError(f"rows {row}..{row + rows} are beyond the shard", file=str(path))
-        parts = [self._group(path, i) for i in range(first, last + 1)]
-        t = parts[0] if len(parts) == 1 else pa.concat_tables(parts)
-        return t.slice(row - starts[first], rows)
-
-
 def _episode_table(t: pa.Table, new_id: int) -> pa.Table:
     """The stored rows of one episode (every column, quality included), renumbered."""
     schema = current_schema().arrow()
@@ -287,7 +243,7 @@ def _write_shards(
 
     shards: list[ShardEntry] = []
     summary: dict[str, dict[str, dict[str, Any]]] = {}
-    reader = _RowReader()
+    reader: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
     n_seg = current_schema().n_segments
     shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
     for b in buckets:

@@ -1,0 +1,81 @@
+"""Parquet row groups decoded on demand, the most recently used few kept: bounded memory.
+
+Used wherever episodes are read one at a time from shards far larger than memory (the release
+builder copying episodes, the data service answering episode requests), instead of each place
+keeping its own file handles, row-group offsets and LRU.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Generic, TypeVar
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dlo_data.errors import DatasetCorruptError
+
+T = TypeVar("T")
+
+
+class RowGroupCache(Generic[T]):
+    """Row group g of a file, as `convert(table, first_row)`; the last `keep` groups kept."""
+
+    def __init__(self, convert: Callable[[pa.Table, int], T], keep: int = 4) -> None:
+        self.convert = convert
+        self.keep = keep
+        self._files: dict[Path, tuple[pq.ParquetFile, list[int]]] = {}
+        self._groups: OrderedDict[tuple[Path, int], T] = OrderedDict()
+
+    def __len__(self) -> int:
+        """How many decoded row groups are held now (at most `keep`)."""
+        return len(self._groups)
+
+    def starts(self, path: Path) -> list[int]:
+        """First row of each row group of `path` (opened once), then its row count."""
+        if path not in self._files:
+            from dlo_data.store.parquet_shard import open_parquet_shard
+
+            pf = open_parquet_shard(path)
+            starts = [0]
+            for i in range(pf.metadata.num_row_groups):
+                starts.append(starts[-1] + pf.metadata.row_group(i).num_rows)
+            self._files[path] = (pf, starts)
+        return self._files[path][1]
+
+    def group_of(self, path: Path, row: int) -> int:
+        """Index of the row group holding `row`; a clear error when the file has no such row."""
+        starts = self.starts(path)
+        g = bisect.bisect_right(starts, row) - 1
+        if not 0 <= g < len(starts) - 1:
+            raise DatasetCorruptError(f"row {row} is beyond the shard's {starts[-1]} rows",
+                                      file=str(path))
+        return g
+
+    def group(self, path: Path, g: int) -> T:
+        """Row group `g`, decoded and converted once while it stays among the last `keep`."""
+        item = self._groups.get((path, g))
+        if item is not None:
+            self._groups.move_to_end((path, g))
+            return item
+        starts = self.starts(path)
+        try:
+            table = self._files[path][0].read_row_group(g)
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise DatasetCorruptError(f"cannot decode row group {g} ({exc})",
+                                      file=str(path)) from exc
+        item = self.convert(table, starts[g])
+        self._groups[(path, g)] = item
+        while len(self._groups) > self.keep:
+            self._groups.popitem(last=False)
+        return item
+
+    def rows(self, path: Path, row: int, rows: int) -> pa.Table:
+        """Rows [row, row + rows) as one Arrow table, across row groups (needs convert = table)."""
+        first, last = self.group_of(path, row), self.group_of(path, row + rows - 1)
+        parts = [self.group(path, g) for g in range(first, last + 1)]
+        t = parts[0] if len(parts) == 1 else pa.concat_tables(parts)  # type: ignore[arg-type]
+        return t.slice(row - self.starts(path)[first], rows)  # type: ignore[attr-defined]
