@@ -113,6 +113,9 @@ def test_camera_without_pose_gets_the_table_from_depth():
     no_pose = CameraModel.from_dict({k: v for k, v in cam.to_dict().items()
                                      if k != "T_table_from_camera"})
     assert not no_pose.pose_known and "T_table_from_camera" not in no_pose.to_dict()
+    posed = no_pose.with_pose(cam.T_table_from_camera)
+    assert posed.pose_known and posed.to_dict()["T_table_from_camera"] == cam.to_dict()[
+        "T_table_from_camera"]
     res = Perceiver("default").perceive(f.color, f.depth, no_pose)
     got = res.points.astype(float)
     assert res.quality.status == "ok"

@@ -172,7 +172,9 @@ class CameraModel:
         )
 
     def with_pose(self, T_table_from_camera: np.ndarray) -> CameraModel:
-        return replace(self, T_table_from_camera=np.asarray(T_table_from_camera, dtype=np.float64))
+        """This camera at a known pose (given, or fitted from depth): `pose_known` is then True."""
+        return replace(self, T_table_from_camera=np.asarray(T_table_from_camera, dtype=np.float64),
+                       pose_known=True)
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {

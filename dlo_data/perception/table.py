@@ -57,4 +57,4 @@ def fit_table_pose(depth: np.ndarray, camera: CameraModel, *, step: int = 8, see
     T_cam_from_table = np.eye(4)
     T_cam_from_table[:3, :3] = R_cam_from_table
     T_cam_from_table[:3, 3] = origin
-    return replace(camera, T_table_from_camera=np.linalg.inv(T_cam_from_table), pose_known=True)
+    return camera.with_pose(np.linalg.inv(T_cam_from_table))
