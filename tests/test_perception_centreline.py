@@ -111,3 +111,23 @@ def test_gripper_occluding_a_lifted_rope():
     err = point_errors(res.points.astype(float), state)
     assert res.quality.traversed and res.quality.status != "fail", res.quality.reason
     assert np.median(err) < 0.003 and err.max() < 0.02
+
+
+def test_joined_pieces_keep_their_crossing_nodes_apart():
+    """Each piece numbers its graph nodes from 0; after the join no two pieces share a node id,
+    so a crossing in one piece is never paired with a crossing in another."""
+    from dlo_data.perception.centreline import BRIDGED, Centreline, CentrelineSpec, _join
+
+    def piece(x0: float) -> Centreline:
+        pts = np.column_stack([np.arange(x0, x0 + 40.0), np.full(40, 100.0)])
+        tags = np.full(40, -1)
+        tags[10:13] = 0  # passes its own node 0 twice (a crossing)
+        tags[25:28] = 0
+        return Centreline(pts, True, 2, 1, 1, 1, 1.0, 8.0, tags, "")
+
+    line = _join([piece(0.0), piece(45.0)], CentrelineSpec())
+    tags = line.node_of_point
+    assert (tags == BRIDGED).sum() > 0
+    nodes = [set(tags[(tags >= 0) & (np.arange(len(tags)) < k)]) for k in (40, len(tags))]
+    assert nodes[0] == {0} and nodes[1] == {0, 1}  # the second piece's node 0 became 1
+    assert (tags == 0).sum() == 6 and (tags == 1).sum() == 6

@@ -334,10 +334,13 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
         return longest
     perm, flips, paths = best[1][0]
     pts, tags = [], []
+    offset = 0  # node ids are per piece: shift them so two pieces' nodes never share an id
     for k, (i, f) in enumerate(zip(perm, flips)):
         part = parts[i]
         pts.append(paths[k])
-        tags.append(part.node_of_point[::-1] if f else part.node_of_point)
+        tag = part.node_of_point[::-1] if f else part.node_of_point
+        tags.append(np.where(tag >= 0, tag + offset, tag))
+        offset += int(part.node_of_point.max(initial=-1)) + 1
         if k + 1 < len(paths):
             a, b = paths[k], paths[k + 1]
             g = float(np.linalg.norm(b[0] - a[-1]))
