@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from dlo_data.distributed.ray_generate import init_ray
+from dlo_data.inflight import in_order
 
 
 def ray_outcomes(
@@ -22,14 +23,4 @@ def ray_outcomes(
     ray = init_ray(address)
     task = ray.remote(max_retries=3, num_cpus=1)(read_recording)
     limit = max_inflight or max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
-    refs: list[Any] = []
-    todo = iter(recordings)
-    for rec in todo:
-        refs.append(task.remote(rec, options))
-        if len(refs) >= limit:
-            break
-    while refs:
-        yield ray.get(refs.pop(0))
-        nxt = next(todo, None)
-        if nxt is not None:
-            refs.append(task.remote(nxt, options))
+    yield from in_order(recordings, lambda rec: task.remote(rec, options), ray.get, limit)

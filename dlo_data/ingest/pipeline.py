@@ -9,7 +9,7 @@ episodes are numbered in recording order so the result does not depend on the wo
 from __future__ import annotations
 
 import shutil
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -19,6 +19,7 @@ from typing import Any
 
 from dlo_data.checks import check_record
 from dlo_data.errors import DloDataError
+from dlo_data.inflight import in_order
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
@@ -138,17 +139,8 @@ def _outcomes(
             yield read_recording(r, options)
         return
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending: deque[Future[RecordingOutcome]] = deque()
-        todo = iter(recordings)
-        for r in todo:
-            pending.append(pool.submit(read_recording, r, options))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            yield pending.popleft().result()
-            nxt = next(todo, None)
-            if nxt is not None:
-                pending.append(pool.submit(read_recording, nxt, options))
+        yield from in_order(recordings, lambda r: pool.submit(read_recording, r, options),
+                            Future.result, 2 * workers)
 
 
 def ingest(
