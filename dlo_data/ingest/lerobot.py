@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.export.lerobot import ACTION_NAMES, INFO_PATH, STATE_NAMES
 from dlo_data.ingest import perceive_frames as pf
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
@@ -40,14 +41,13 @@ from dlo_data.records import EpisodeRecord
 
 FORMAT = "lerobot"
 DESCRIPTION = "a LeRobot v3 folder (meta/info.json, data/*.parquet) with rope_action"
-INFO_PATH = "meta/info.json"
 CAMERA_PATH = "meta/camera.json"
 DATA_GLOB = "data/chunk-*/file-*.parquet"
 ROPE_ACTION = "rope_action"
 ROPE_REST = "rope_rest"
 ROPE_STATE = "observation.rope_state"
-ROPE_ACTION_NAMES = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "dx", "dy")]
-ROPE_STATE_NAMES = [f"s{i:02d}_{c}" for i in range(70) for c in "xyz"]
+ROPE_ACTION_NAMES = ACTION_NAMES  # the names our LeRobot export writes, recognised on the way in
+ROPE_STATE_NAMES = STATE_NAMES
 BATCH_ROWS = 16
 EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
