@@ -11,6 +11,7 @@
 #   (forwarddlo), HORIZON (50), MIN_EPISODES (64: fewer made on the GPU means fall back)
 #   STAGES ("gen train"): "gen" and "train" in two calls of one lease (/tmp survives between
 #   them) keep the first call's results even if the machine is taken back during the second
+#   RESUME (0): 1 continues the training run of an earlier call of this lease (/tmp/run)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
@@ -23,7 +24,9 @@ BENCH_WORLDS=${BENCH_WORLDS-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
 RECIPE=${RECIPE:-forwarddlo}; HORIZON=${HORIZON:-50}; MIN_EPISODES=${MIN_EPISODES:-64}
 STAGES=${STAGES:-gen train}
 [[ $STAGES == *gen* ]] && rm -rf /tmp/gpu_data /tmp/gpu_data1
-rm -rf /tmp/run "$OUT/eval"
+RESUME=${RESUME:-0}
+[[ $RESUME == 1 ]] || rm -rf /tmp/run
+rm -rf "$OUT/eval"
 DEVICE=${DEVICE:-cuda}; DEV0=$DEVICE; [[ $DEVICE == cuda ]] && DEV0=cuda:0
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$TXT/gpu.txt"
 t0=$(date +%s)
@@ -72,7 +75,7 @@ echo "gen stage $(( $(date +%s) - t0 )) s; data $DATA"
 train_s=$(( BUDGET - 70 - $(date +%s) + t0 )); (( train_s < 90 )) && train_s=90
 TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
 python -m dlo_data.cli train "$DATA" --out /tmp/run --device "$DEVICE" --max-minutes "$TRAIN_MIN" \
-  --quiet 2>&1 | tail -3 | tee "$TXT/train.txt"
+  $([[ $RESUME == 1 ]] && echo --resume) --quiet 2>&1 | tail -3 | tee "$TXT/train.txt"
 python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$TXT/train.txt"
 # 3. Open loop, horizon 50, and planning throughput (Fig. 5A) on CUDA and CPU.
 python -m dlo_data.cli eval /tmp/run "$DATA" --horizon "$HORIZON" --device "$DEVICE" --out "$OUT/eval" \
