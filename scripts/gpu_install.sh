@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Install the carried packages on a bare GPU machine (no registry there): warp-lang 1.19, newton
 # 1.8, ray 2.61, mcap, zstandard, jsonschema (cp312, unpacked, tar.xz in parts gathered under
-# /tmp/parts by earlier calls), plus the small Ray dependencies in .gpu2/deps the image lacks.
+# /tmp/parts by earlier calls), plus the small Ray dependencies the image lacks (wheels in
+# /tmp/parts/deps, else .gpu2/deps). The .gpu3 packing drops warp-clang (Warp's CPU compiler,
+# unused on a GPU run) and Ray's libraries (rllib, tune, train, serve, llm): two parts, not three.
 # Source it:  . scripts/gpu_install.sh
 mkdir -p /tmp/site
 if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already installed here
@@ -16,7 +18,8 @@ if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already instal
   declare -A mod=([msgpack]=msgpack [protobuf]=google.protobuf [click]=click [filelock]=filelock
     [pyyaml]=yaml [requests]=requests [urllib3]=urllib3 [idna]=idna
     [charset_normalizer]=charset_normalizer [certifi]=certifi [packaging]=packaging)
-  for w in .gpu2/deps/*.whl; do
+  deps=/tmp/parts/deps; [[ -d $deps ]] || deps=.gpu2/deps
+  for w in "$deps"/*.whl; do
     n=$(basename "$w"); n=${n%%-*}
     python -c "import ${mod[$n]:-$n}" 2>/dev/null || extra+=("$w")
   done
