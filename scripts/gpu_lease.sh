@@ -3,7 +3,11 @@
 # Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
 # throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
-#   EPISODES (384) WORLDS (384: one Ray unit of 384 episodes on one actor) GEN_S (280)
+#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A unit
+#   of W episodes takes about as long at W = 128 as at 512 (the GPU is latency-bound below a
+#   few thousand worlds: 56 transitions x ~2.8 s), plus ~70 s of cold kernel compile, so GEN_S
+#   below ~250 s finishes no unit (2026-12-13, H100: 0 of 384 episodes in 210 s with W = 128)
+#   EPOCHS (100000: the time box ends training; 200, the paper's, ends it at once on a small set)
 #   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, BENCH_S=15 s each; empty to skip)
 #   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
 #   CPU_DATA (a CPU-made dataset to fall back on)
@@ -18,8 +22,8 @@ cd "$(dirname "$0")/.."
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
 TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 files)
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
-GEN_S=${GEN_S:-280}; BUDGET=${BUDGET:-575}
-EPISODES=${EPISODES:-384}; WORLDS=${WORLDS:-384}
+GEN_S=${GEN_S:-330}; BUDGET=${BUDGET:-575}
+EPISODES=${EPISODES:-512}; WORLDS=${WORLDS:-512}; EPOCHS=${EPOCHS:-100000}
 BENCH_WORLDS=${BENCH_WORLDS-64 512 2048 8192}; BENCH_S=${BENCH_S:-15}
 RECIPE=${RECIPE:-forwarddlo}; HORIZON=${HORIZON:-50}; MIN_EPISODES=${MIN_EPISODES:-64}
 STAGES=${STAGES:-gen train}
@@ -74,7 +78,7 @@ echo "gen stage $(( $(date +%s) - t0 )) s; data $DATA"
 # 2. Train on CUDA, time-boxed by what is left of the call.
 train_s=$(( BUDGET - 70 - $(date +%s) + t0 )); (( train_s < 90 )) && train_s=90
 TRAIN_MIN=$(python -c "print($train_s / 60)"); echo "training for $train_s s"
-python -m dlo_data.cli train "$DATA" --out /tmp/run --device "$DEVICE" --max-minutes "$TRAIN_MIN" \
+python -m dlo_data.cli train "$DATA" --out /tmp/run --device "$DEVICE" --max-minutes "$TRAIN_MIN" --epochs "$EPOCHS" \
   $([[ $RESUME == 1 ]] && echo --resume) --quiet 2>&1 | tail -3 | tee "$TXT/train.txt"
 python -c "import json; L=[json.loads(l) for l in open('/tmp/run/metrics.jsonl')]; print(len(L), 'log lines; last:', L[-1])" 2>&1 | tee -a "$TXT/train.txt"
 # 3. Open loop, horizon 50, and planning throughput (Fig. 5A) on CUDA and CPU.

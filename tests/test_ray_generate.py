@@ -92,20 +92,28 @@ def test_gpu_request_on_a_cluster_without_gpus_fails_at_once(ray_local, tmp_path
 
 
 def test_killed_worker_is_retried(ray_local, single_process, tmp_path):
-    from dlo_data.distributed.ray_generate import generate_on_ray
+    from dlo_data.distributed.ray_generate import _actors_alive, generate_on_ray
 
     killed: list[int] = []
+    alive_after_kill: list[int | None] = []
 
     def kill_one(result, pool):
         if not killed:
+            assert _actors_alive(ray, pool) == len(pool)  # what the progress bar shows
             pid = ray.get(pool[-1].pid.remote())
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
+            end = time.monotonic() + 5.0  # death is seen in ms; the restart takes seconds
+            while time.monotonic() < end and not alive_after_kill:
+                n = _actors_alive(ray, pool)
+                if n is not None and n < len(pool):
+                    alive_after_kill.append(n)
+                time.sleep(0.01)
 
     out = tmp_path / "ray-kill"
     s = generate_on_ray(RECIPE, str(out), episodes=N_EPISODES, seed=0, worlds=1, unit_size=1,
                         progress=False, on_unit_done=kill_one)
-    assert killed
+    assert killed and alive_after_kill  # the bar saw the killed worker missing
     assert s.episodes_written == N_EPISODES
     report = validate_dataset(out)
     assert report.ok, [str(v) for v in report.errors]

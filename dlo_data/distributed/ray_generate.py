@@ -97,6 +97,21 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> Any:
     return ray
 
 
+def _actors_alive(ray: Any, pool: list[Any]) -> int | None:
+    """How many of `pool` the cluster's control store lists as ALIVE (None if it can't say).
+
+    Reads the GCS actor table directly: the public state API needs the dashboard, which we do
+    not start. A restarting actor (Ray replacing a killed worker) does not count as alive.
+    """
+    try:
+        from ray._private import state
+
+        return sum(state.actors(actor_id=a._actor_id.hex()).get("State") == "ALIVE"
+                   for a in pool)
+    except Exception:  # private API: a Ray upgrade may move it; the bar then shows "?"
+        return None
+
+
 def generate_on_ray(
     recipe_ref: str,
     out: str,
@@ -186,9 +201,23 @@ def generate_on_ray(
                    dynamic_ncols=True)
     t0 = time.perf_counter()
     written: set[int] = set(done)
+    units_done = 0
+
+    def show() -> None:
+        """Cluster-wide postfix, refreshed every wait: before the first unit lands (worlds being
+        built, kernels compiled: minutes on a cold GPU) the bar would otherwise look hung."""
+        if bar is None:
+            return
+        alive = _actors_alive(ray, pool)
+        el = time.perf_counter() - t0
+        bar.set_postfix(tr_s=f"{summary.transitions_written / max(el, 1e-9):.1f}",
+                        workers=f"{'?' if alive is None else alive}/{len(pool)} alive",
+                        units=f"{units_done}/{len(units)}", refresh=True)
+
     try:
         while inflight:
             ready, _ = ray.wait(list(inflight), num_returns=1, timeout=5.0)
+            show()
             for ref in ready:
                 unit, actor_idx = inflight.pop(ref)
                 try:
@@ -213,11 +242,10 @@ def generate_on_ray(
                 pid = int(result["pid"])
                 summary.per_worker_seconds[pid] = (
                     summary.per_worker_seconds.get(pid, 0.0) + result["seconds"])
+                units_done += 1
                 if bar is not None:
                     bar.update(len(fresh))
-                    el = time.perf_counter() - t0
-                    bar.set_postfix(tr_s=f"{summary.transitions_written / max(el, 1e-9):.1f}",
-                                    workers=len(pool))
+                    show()
                 if on_unit_done is not None:
                     on_unit_done(result, pool)
                 submit(actor_idx)
