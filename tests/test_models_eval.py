@@ -77,6 +77,7 @@ def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path)
                             "--batch-size", "4", "--window", "3", "--quiet"])
     assert r.exit_code == 0, r.output
     assert "one-step validation RMSE" in r.output and "zero-order hold" in r.output
+    assert "budget ran out" not in r.output  # no time limit given: nothing to say
     assert {"last.pt", "best.pt", "metrics.jsonl", "config.json"} <= {p.name for p in
                                                                       run.iterdir()}
     epochs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
@@ -87,3 +88,7 @@ def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path)
     assert (run / "eval" / "ds" / "rmse.png").exists()
     again = runner.invoke(app, ["train", str(small_data), "--out", str(run)])
     assert again.exit_code != 0 and "--resume" in str(again.exception)  # DloDataError: exit 2
+    more = runner.invoke(app, ["train", str(small_data), "--out", str(run), "--resume",
+                               "--epochs", "3", "--max-minutes", "10", "--quiet"])
+    assert more.exit_code == 0, more.output
+    assert "note: the 3-epoch budget ran out" in more.output and "--resume" in more.output

@@ -59,6 +59,11 @@ def train(
     typer.echo(f"stopped ({r['stop']}) at epoch {r['epoch']}, step {r['step']}, "
                f"{r['elapsed_s']:.0f} s: one-step validation RMSE {r['val_rmse_mm']:.3f} mm "
                f"(zero-order hold {r['val_zoh_mm']:.3f} mm, {r['val_transitions']} transitions)")
+    if r["stop"] == "epochs" and max_minutes and r["elapsed_s"] < 30 * max_minutes:
+        # the paper's 200 epochs assume 2.42 M transitions; a small set runs out of them early
+        typer.echo(f"note: the {epochs}-epoch budget ran out after {r['step']} steps, in under "
+                   f"half of --max-minutes {max_minutes:g}; pass a larger --epochs (with "
+                   "--resume to continue this run) to let the time limit decide")
     typer.echo(f"run: {Path(out).resolve()}")
     typer.echo(f"evaluate: dlo-data eval {out} {dataset} --horizon 50")
 
