@@ -4,7 +4,7 @@
 # /tmp/parts by earlier calls), plus the small Ray dependencies the image lacks (wheels in
 # /tmp/parts/deps, else .gpu2/deps). The .gpu3 packing drops warp-clang (Warp's CPU compiler,
 # unused on a GPU run) and Ray's libraries (rllib, tune, train, serve, llm): two parts, not three.
-# Source it:  . scripts/gpu_install.sh
+# Build the parts with scripts/gpu_pack.sh. Source this:  . scripts/gpu_install.sh
 mkdir -p /tmp/site
 if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already installed here
   # the unpacked site-packages of the wheels (tests, examples, Ray's Java jars and dashboard JS
