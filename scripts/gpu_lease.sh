@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
 # One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (issue 8) makes a
 # Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
-# throughput run on CUDA (issue 9). Wheels: see scripts/gpu_install.sh. Run it as
+# throughput run on CUDA (issue 9). Packages: scripts/gpu_pack.sh here, then two device calls
+# back to back (the machine stays warm ~30 s between calls; /tmp survives them):
+#   call 1, carry [.gpu3/site.part.00, .gpu3/deps]:
+#     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
+#   call 2, carry [.gpu3/site.part.01, a CPU dataset to fall back on]:
+#     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash scripts/gpu_lease.sh ...
+# Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 #   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A unit
 #   of W episodes takes about as long at W = 128 as at 512 (the GPU is latency-bound below a
