@@ -269,6 +269,16 @@ def test_row_group_mode_reads_only_the_episode(tmp_path):
         reader = ds._readers[0]
         assert faults.requests["shard-00000.parquet"] == reader.file.requests == 4  # footer + 3
         assert sum(len(d) for _, d in reader.file._spans) < size / 2
+        # bounded: decoded groups are an LRU, and a decoded group's bytes are not kept
+        ds.max_groups = 2
+        for e in (5, 25, 39):
+            ds.episode(e)
+        assert len(ds._groups) <= 2
+        held = sum(len(d) for _, d in reader.file._spans)
+        n = reader.file.requests
+        ds.episode(0)  # evicted long ago: fetched again, then its bytes dropped again
+        assert reader.file.requests == n + 1
+        assert sum(len(d) for _, d in reader.file._spans) <= held
         assert not list((tmp_path / "c").rglob("*.parquet"))  # nothing cached half-way
         a, b = ds.arrays(), local.arrays()  # whole-dataset reads fetch whole, verified shards
         np.testing.assert_array_equal(a["states"], b["states"])

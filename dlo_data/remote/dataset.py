@@ -3,12 +3,14 @@
 Opening costs one manifest download. With `fetch="shard"` (default) `episode(i)` downloads and
 sha256-verifies the whole shard holding episode i, once; with `fetch="row_group"` it reads only
 that episode's Parquet row group by byte range (checked structurally, see `rowgroups.py`), for
-browsing big datasets; a shard already in the cache is always read from there. `arrays()` and
+browsing big datasets (the last `max_groups` decoded groups are kept, their bytes are not); a
+shard already in the cache is always read from there. `arrays()` and
 anything else that wants whole shards fetches them whole. The rest is the local reader.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,7 @@ class RemoteDataset(Dataset):
         storage_options: dict[str, Any] | None = None,
         policy: RetryPolicy = RetryPolicy(),
         fetch: str = "shard",
+        max_groups: int = 32,
     ) -> None:
         if fetch not in ("shard", "row_group"):
             raise ValueError("fetch must be 'shard' or 'row_group'")
@@ -47,7 +50,8 @@ class RemoteDataset(Dataset):
         self._where = {int(e): (int(s), int(r), int(n))
                        for e, s, r, n in zip(idx.id, idx.shard, idx.row, idx.rows)}
         self._readers: dict[int, RowGroupReader] = {}
-        self._groups: dict[tuple[int, int], Block] = {}
+        self._groups: OrderedDict[tuple[int, int], Block] = OrderedDict()  # LRU, bounded
+        self.max_groups = max_groups
 
     def shard_path(self, shard_id: int) -> Path:
         return self.mirror.fetch(self._shards[shard_id].parquet)
@@ -75,6 +79,10 @@ class RemoteDataset(Dataset):
         if block is None:
             block = self._groups[(shard, g)] = Block.from_table(reader.read(g),
                                                                 reader.first_rows[g])
+            while len(self._groups) > self.max_groups:
+                self._groups.popitem(last=False)
+        else:
+            self._groups.move_to_end((shard, g))
         local = row - block.first_row
         ids, steps = block.episode_id[local: local + rows], block.step[local: local + rows]
         if len(ids) != rows or not (np.all(ids == episode_id)

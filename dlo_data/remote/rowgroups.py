@@ -67,6 +67,10 @@ class RangeFile(io.RawIOBase):
             pos += len(piece)
         return b"".join(out)
 
+    def forget(self, start: int, end: int) -> None:
+        """Drop held bytes overlapping [start, end): a decoded row group needs them no more."""
+        self._spans = [(s, d) for s, d in self._spans if s + len(d) <= start or s >= end]
+
     def readinto(self, b: Any) -> int:
         end = min(self.size, self.pos + len(b))
         if end <= self.pos:
@@ -114,4 +118,7 @@ class RowGroupReader:
             starts.append(s)
             ends.append(s + c.total_compressed_size)
         self.file.prefetch(min(starts), max(ends))
-        return self.pf.read_row_group(i)
+        try:
+            return self.pf.read_row_group(i)
+        finally:  # the caller keeps the decoded table; holding its bytes too would only grow
+            self.file.forget(min(starts), max(ends))
