@@ -129,7 +129,7 @@ def generate_on_ray(
     on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
 ) -> RaySummary:
     """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL)."""
-    from dlo_data.sim.generate import default_worlds, resume_defaults, source_info, warp_setup
+    from dlo_data.sim.generate import default_worlds, run_defaults, source_info, warp_setup
     from dlo_data.sim.recipe import load_recipe
     from dlo_data.store.writer import DatasetWriter
 
@@ -142,9 +142,7 @@ def generate_on_ray(
         mirror = FsspecMirror(local, out)
         if resume:
             mirror.pull_manifest()
-    seed, n_episodes = resume_defaults(local, recipe, seed, episodes) if resume else (
-        recipe.seed if seed is None else int(seed),
-        recipe.episodes if episodes is None else int(episodes))
+    seed, n_episodes = run_defaults(local, recipe, seed, episodes, resume)
     ray = init_ray(address)
     gpu = device.startswith("cuda")
     resources = ray.cluster_resources()

@@ -53,13 +53,13 @@ def warp_setup() -> Any:
     return wp
 
 
-def resume_defaults(out: Path, recipe: Recipe, seed: int | None,
-                    episodes: int | None) -> tuple[int, int]:
+def run_defaults(out: Path, recipe: Recipe, seed: int | None, episodes: int | None,
+                 resume: bool) -> tuple[int, int]:
     """Seed and episode count of a run: as given, else (when resuming) the dataset's, else the
     recipe's."""
     from dlo_data.store.manifest import load_manifest
 
-    if (Path(out) / "manifest.json").exists():
+    if resume and (Path(out) / "manifest.json").exists():
         old = load_manifest(out).source
         seed = int(old.get("seed", recipe.seed)) if seed is None else seed
         episodes = int(old.get("episodes", recipe.episodes)) if episodes is None else episodes
@@ -118,9 +118,7 @@ def generate_dataset(
     from dlo_data.store.writer import DatasetWriter
 
     out = Path(out)
-    seed, episodes = resume_defaults(out, recipe, seed, episodes) if resume else (
-        recipe.seed if seed is None else int(seed),
-        recipe.episodes if episodes is None else int(episodes))
+    seed, episodes = run_defaults(out, recipe, seed, episodes, resume)
     if episodes < 1:
         raise DloDataError("--episodes must be >= 1")
     if device.startswith("cuda") and not wp.is_cuda_available():
