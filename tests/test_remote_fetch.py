@@ -270,7 +270,7 @@ def test_row_group_mode_reads_only_the_episode(tmp_path):
         assert faults.requests["shard-00000.parquet"] == reader.file.requests == 4  # footer + 3
         assert sum(len(d) for _, d in reader.file._spans) < size / 2
         # bounded: decoded groups are an LRU, and a decoded group's bytes are not kept
-        ds.max_groups = 2
+        ds._groups.keep = 2
         for e in (5, 25, 39):
             ds.episode(e)
         assert len(ds._groups) <= 2

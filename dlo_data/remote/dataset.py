@@ -4,13 +4,12 @@ Opening costs one manifest download. With `fetch="shard"` (default) `episode(i)`
 sha256-verifies the whole shard holding episode i, once; with `fetch="row_group"` it reads only
 that episode's Parquet row group by byte range (checked structurally, see `rowgroups.py`), for
 browsing big datasets (the last `max_groups` decoded groups are kept, their bytes are not); a
-shard already in the cache is always read from there. `arrays()` and
-anything else that wants whole shards fetches them whole. The rest is the local reader.
+shard already in the cache is always read from there. `arrays()` and anything else that wants
+whole shards fetches them whole. The rest is the local reader.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ from dlo_data.remote.fetch import RetryPolicy
 from dlo_data.remote.mirror import Mirror
 from dlo_data.remote.rowgroups import RowGroupReader
 from dlo_data.store.reader import Block, Dataset
+from dlo_data.store.row_groups import Lru
 
 
 class RemoteDataset(Dataset):
@@ -50,8 +50,7 @@ class RemoteDataset(Dataset):
         self._where = {int(e): (int(s), int(r), int(n))
                        for e, s, r, n in zip(idx.id, idx.shard, idx.row, idx.rows)}
         self._readers: dict[int, RowGroupReader] = {}
-        self._groups: OrderedDict[tuple[int, int], Block] = OrderedDict()  # LRU, bounded
-        self.max_groups = max_groups
+        self._groups: Lru[tuple[int, int], Block] = Lru(max_groups)
 
     def shard_path(self, shard_id: int) -> Path:
         return self.mirror.fetch(self._shards[shard_id].parquet)
@@ -75,14 +74,8 @@ class RemoteDataset(Dataset):
                 self.mirror.fs, path, entry.parquet.bytes, entry.rows, url=url,
                 policy=self.mirror.policy)
         g = reader.group_of(row)
-        block = self._groups.get((shard, g))
-        if block is None:
-            block = self._groups[(shard, g)] = Block.from_table(reader.read(g),
-                                                                reader.first_rows[g])
-            while len(self._groups) > self.max_groups:
-                self._groups.popitem(last=False)
-        else:
-            self._groups.move_to_end((shard, g))
+        block = self._groups.get(
+            (shard, g), lambda: Block.from_table(reader.read(g), reader.first_rows[g]))
         local = row - block.first_row
         ids, steps = block.episode_id[local: local + rows], block.step[local: local + rows]
         if len(ids) != rows or not (np.all(ids == episode_id)

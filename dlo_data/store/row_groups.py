@@ -1,15 +1,15 @@
 """Parquet row groups decoded on demand, the most recently used few kept: bounded memory.
 
 Used wherever episodes are read one at a time from shards far larger than memory (the release
-builder copying episodes, the data service answering episode requests), instead of each place
-keeping its own file handles, row-group offsets and LRU.
+builder copying episodes, the data service answering episode requests; the remote byte-range
+reader uses the `Lru` alone), instead of each place keeping its own offsets and LRU.
 """
 
 from __future__ import annotations
 
 import bisect
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from pathlib import Path
 from typing import Generic, TypeVar
 
@@ -19,6 +19,27 @@ import pyarrow.parquet as pq
 from dlo_data.errors import DatasetCorruptError
 
 T = TypeVar("T")
+K = TypeVar("K", bound=Hashable)
+
+
+class Lru(Generic[K, T]):
+    """The last `keep` values made by `get(key, make)`; older ones are dropped."""
+
+    def __init__(self, keep: int) -> None:
+        self.keep = keep
+        self._items: OrderedDict[K, T] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: K, make: Callable[[], T]) -> T:
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        item = self._items[key] = make()
+        while len(self._items) > self.keep:
+            self._items.popitem(last=False)
+        return item
 
 
 class RowGroupCache(Generic[T]):
@@ -26,9 +47,8 @@ class RowGroupCache(Generic[T]):
 
     def __init__(self, convert: Callable[[pa.Table, int], T], keep: int = 4) -> None:
         self.convert = convert
-        self.keep = keep
         self._files: dict[Path, tuple[pq.ParquetFile, list[int]]] = {}
-        self._groups: OrderedDict[tuple[Path, int], T] = OrderedDict()
+        self._groups: Lru[tuple[Path, int], T] = Lru(keep)
 
     def __len__(self) -> int:
         """How many decoded row groups are held now (at most `keep`)."""
@@ -57,21 +77,16 @@ class RowGroupCache(Generic[T]):
 
     def group(self, path: Path, g: int) -> T:
         """Row group `g`, decoded and converted once while it stays among the last `keep`."""
-        item = self._groups.get((path, g))
-        if item is not None:
-            self._groups.move_to_end((path, g))
-            return item
+        return self._groups.get((path, g), lambda: self._decode(path, g))
+
+    def _decode(self, path: Path, g: int) -> T:
         starts = self.starts(path)
         try:
             table = self._files[path][0].read_row_group(g)
         except (pa.ArrowInvalid, OSError) as exc:
             raise DatasetCorruptError(f"cannot decode row group {g} ({exc})",
                                       file=str(path)) from exc
-        item = self.convert(table, starts[g])
-        self._groups[(path, g)] = item
-        while len(self._groups) > self.keep:
-            self._groups.popitem(last=False)
-        return item
+        return self.convert(table, starts[g])
 
     def rows(self, path: Path, row: int, rows: int) -> pa.Table:
         """Rows [row, row + rows) as one Arrow table, across row groups (needs convert = table)."""
