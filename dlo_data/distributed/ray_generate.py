@@ -200,16 +200,22 @@ def generate_on_ray(
     t0 = time.perf_counter()
     written: set[int] = set(done)
     units_done = 0
+    n_alive: int | None = None  # last count of live actors, and when it was taken
+    alive_at = -1e9
 
     def show() -> None:
         """Cluster-wide postfix, refreshed every wait: before the first unit lands (worlds being
-        built, kernels compiled: minutes on a cold GPU) the bar would otherwise look hung."""
+        built, kernels compiled: minutes on a cold GPU) the bar would otherwise look hung.
+        Liveness is asked of the GCS at most every 5 s, not once per finished unit."""
+        nonlocal n_alive, alive_at
         if bar is None:
             return
-        alive = _actors_alive(ray, pool)
-        el = time.perf_counter() - t0
+        now = time.perf_counter()
+        if now - alive_at >= 5.0:
+            n_alive, alive_at = _actors_alive(ray, pool), now
+        el = now - t0
         bar.set_postfix(tr_s=f"{summary.transitions_written / max(el, 1e-9):.1f}",
-                        workers=f"{'?' if alive is None else alive}/{len(pool)} alive",
+                        workers=f"{'?' if n_alive is None else n_alive}/{len(pool)} alive",
                         units=f"{units_done}/{len(units)}", refresh=True)
 
     try:
