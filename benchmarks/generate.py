@@ -99,16 +99,20 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a recipe value, e.g. --set solver.broad_phase=sap")
     a = ap.parse_args()
-    import warp as wp
+    from dlo_data.sim.generate import warp_setup
 
-    wp.config.log_level = wp.LOG_WARNING
+    warp_setup()  # our kernel cache, no banner
+    from dlo_data.errors import RecipeError
     from dlo_data.sim.recipe import load_recipe, with_overrides
 
     cuda = a.device.startswith("cuda")
     worlds = a.worlds or ([64, 512, 2048, 8192] if cuda else [1, 8, 64])
     seconds = a.seconds or (60.0 if cuda else 45.0)
     poll = a.poll or (20 if cuda else 1)
-    recipe = with_overrides(load_recipe(a.recipe), a.set)
+    try:
+        recipe = with_overrides(load_recipe(a.recipe), a.set)
+    except RecipeError as exc:
+        sys.exit(f"error: {exc}")
     print(f"overrides: {a.set or 'none'}; solver {recipe.solver}")
     print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
           f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "

@@ -49,9 +49,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--recipe", default="forwarddlo")
     a = ap.parse_args()
-    import warp as wp
+    from dlo_data.sim.generate import warp_setup
 
-    wp.config.log_level = wp.LOG_WARNING
+    wp = warp_setup()  # our kernel cache, no banner
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.episodes import episode_load, plan_episode
     from dlo_data.sim.recipe import load_recipe

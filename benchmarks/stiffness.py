@@ -47,16 +47,22 @@ def main() -> None:
                          "overrides (e.g. solver.substeps=6,solver.iterations=5); repeatable")
     a = ap.parse_args()
     import numpy as np
-    import warp as wp
 
-    wp.config.log_level = wp.LOG_WARNING
+    from dlo_data.sim.generate import warp_setup
+
+    warp_setup()  # our kernel cache, no banner
+    from dlo_data.errors import RecipeError
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.driver import run_episodes
     from dlo_data.sim.recipe import load_recipe, with_overrides
 
     base = dataclasses.replace(load_recipe("forwarddlo"), transitions=a.transitions)
     if a.compare:
-        variants = {"forwarddlo": base} | {c: with_overrides(base, c.split(",")) for c in a.compare}
+        try:
+            variants = {"forwarddlo": base} | {c: with_overrides(base, c.split(","))
+                                               for c in a.compare}
+        except RecipeError as exc:
+            sys.exit(f"error: {exc}")
     else:
         variants = {n: dataclasses.replace(base, rope=dataclasses.replace(base.rope, **kw))
                     for n, kw in VARIANTS.items()}
