@@ -2,8 +2,10 @@
 # Install the carried packages on a bare GPU machine (no registry there): warp-lang 1.19, newton
 # 1.8, ray 2.61, mcap, zstandard, jsonschema (cp312, unpacked, tar.xz in parts gathered under
 # /tmp/parts by earlier calls), plus the small Ray dependencies the image lacks (wheels in
-# /tmp/parts/deps, else .gpu2/deps). The .gpu3 packing drops warp-clang (Warp's CPU compiler,
-# unused on a GPU run) and Ray's libraries (rllib, tune, train, serve, llm): two parts, not three.
+# /tmp/parts/deps, else .gpu2/deps). The .gpu3 packing drops warp-clang (Warp's CPU compiler;
+# CUDA kernels compile through NVRTC in warp.so) and Ray's libraries (rllib, tune, train, serve,
+# llm): two parts, not three. Not yet confirmed: a GPU generation finishing without warp-clang
+# (the one run with it, 2026-12-13, returned no unit in its time box); .gpu2 still has it.
 # Build the parts with scripts/gpu_pack.sh. Source this:  . scripts/gpu_install.sh
 mkdir -p /tmp/site
 if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already installed here
