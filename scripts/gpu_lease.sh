@@ -9,10 +9,10 @@
 #     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash scripts/gpu_lease.sh ...
 # Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
-#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A unit
-#   of W episodes takes about as long at W = 128 as at 512 (the GPU is latency-bound below a
-#   few thousand worlds: 56 transitions x ~2.8 s), plus ~70 s of cold kernel compile, so GEN_S
-#   below ~250 s finishes no unit (2026-12-13, H100: 0 of 384 episodes in 210 s with W = 128)
+#   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A batch
+#   of 512 took ~160 s on an H200 (181 tr/s), plus ~70 s of cold kernel compile and up to 30 s
+#   of world building. Smaller units are not known to be faster: 2026-12-13, H100, W = 128
+#   returned 0 of 384 episodes in GEN_S = 210 s, cause not established
 #   EPOCHS (100000: the time box ends training; 200, the paper's, ends it at once on a small set)
 #   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, BENCH_S=15 s each; empty to skip)
 #   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
