@@ -50,6 +50,11 @@ if [[ $STAGES == *gen* ]]; then
     --episodes "$EPISODES" --worlds "$WORLDS" --device "$DEVICE" --ray local --actors 1 \
     --out /tmp/gpu_data > "$OUT/gen.log" 2>&1; echo "generate (ray) rc=$?" | tee -a "$OUT/gen.log"
   tail -c 800 "$OUT/gen.log"
+  # what the actors said (log_to_driver is off): their own lines, errors, Ray's raylet view
+  { for f in /tmp/ray/session_latest/logs/worker-*.err /tmp/ray/session_latest/logs/worker-*.out \
+      /tmp/ray/session_latest/logs/raylet.out; do
+      [[ -s $f ]] && { echo "== $f"; tail -c 4000 "$f"; }; done; } > "$OUT/raylogs.txt" 2>&1
+  grep -h "dlo-data worker\|Error\|error" "$OUT/raylogs.txt" | tail -25
   gen_s=$(( $(date +%s) - t0 ))
   DATA=/tmp/gpu_data
   if (( $(episodes /tmp/gpu_data) < MIN_EPISODES )); then

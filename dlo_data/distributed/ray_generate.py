@@ -9,6 +9,7 @@ manifest, so `--resume` after a driver crash works exactly as on one machine.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -29,6 +30,26 @@ def _ray() -> Any:
     return ray
 
 
+def _log(message: str) -> None:
+    """A line in the actor's own log file (`log_to_driver` is off): where a cold GPU's minutes
+    of kernel compile go, and whether a unit is moving, when the driver's bar cannot say."""
+    print(f"[dlo-data worker {os.getpid()} {time.strftime('%H:%M:%S')}] {message}",
+          file=sys.stderr, flush=True)
+
+
+class _FrameLog:
+    """`on_frames` sink that logs a unit's simulated frames at most every 30 s."""
+
+    def __init__(self, unit_id: int) -> None:
+        self.unit_id, self.frames, self.last = unit_id, 0, time.perf_counter()
+
+    def __call__(self, n: int) -> None:
+        self.frames += n
+        if time.perf_counter() - self.last >= 30.0:
+            self.last = time.perf_counter()
+            _log(f"unit {self.unit_id}: {self.frames} frames simulated")
+
+
 class GeneratorWorker:
     """Body of the Ray actor: a warm Newton model that turns units into episode records."""
 
@@ -37,6 +58,8 @@ class GeneratorWorker:
         from dlo_data.sim.recipe import load_recipe
 
         warp_setup()
+        _log(f"up: device {device}, {worlds} worlds, "
+             f"CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES', '')!r}")
         self.recipe = load_recipe(recipe_ref)
         self.seed = seed
         self.worlds = worlds
@@ -53,11 +76,15 @@ class GeneratorWorker:
         t0 = time.perf_counter()
         if self.runner is None:
             self.runner = BatchRunner(self.recipe, self.worlds, self.device)
+            _log(f"{self.worlds} worlds built on {self.device} in {time.perf_counter() - t0:.1f} s")
         events: list[tuple[str, dict[str, Any]]] = []
+        frames = _FrameLog(unit.unit_id)
         records = list(run_episodes(
             self.recipe, self.seed, unit.episodes, self.runner,
             on_event=lambda name, detail: events.append((name, detail)),
+            on_frames=frames,
         ))
+        _log(f"unit {unit.unit_id}: {len(records)} episodes in {time.perf_counter() - t0:.1f} s")
         return {"unit": unit.unit_id, "records": records, "events": events, "pid": os.getpid(),
                 "seconds": time.perf_counter() - t0}
 
