@@ -9,6 +9,12 @@
 #     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash scripts/gpu_lease.sh ...
 # Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
+# Shortest check of the Ray GPU-actor path (issue 8; about 150 s after install): the forwarddlo
+# physics in 3-transition episodes, two units of 256 worlds on one actor (the second one warm),
+# with the actors' own log lines (start-up, world build, frames every 30 s, unit time) returned
+# in $OUT/raylogs.txt:
+#   STAGES=gen PROFILE=0 BENCH_WORLDS= RECIPE=quick EPISODES=512 WORLDS=256 GEN_S=150 \
+#     MIN_EPISODES=1 bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 #   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A batch
 #   of 512 took ~160 s on an H200 (181 tr/s), plus ~70 s of cold kernel compile and up to 30 s
 #   of world building. Smaller units are not known to be faster: 2026-12-13, H100, W = 128
