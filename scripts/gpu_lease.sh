@@ -60,7 +60,7 @@ if [[ $STAGES == *gen* ]]; then
   { for f in /tmp/ray/session_latest/logs/worker-*.err /tmp/ray/session_latest/logs/worker-*.out \
       /tmp/ray/session_latest/logs/raylet.out; do
       [[ -s $f ]] && { echo "== $f"; tail -c 4000 "$f"; }; done; } > "$OUT/raylogs.txt" 2>&1
-  grep -h "dlo-data worker\|Error\|error" "$OUT/raylogs.txt" | tail -25
+  grep -h "dlo-data worker\|Error\|error" "$OUT/raylogs.txt" | grep -v "store.cc" | tail -25
   gen_s=$(( $(date +%s) - t0 ))
   DATA=/tmp/gpu_data
   if (( $(episodes /tmp/gpu_data) < MIN_EPISODES )); then
