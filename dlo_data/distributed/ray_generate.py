@@ -32,7 +32,8 @@ def _ray() -> Any:
 
 def _log(message: str) -> None:
     """A line in the actor's own log file (`log_to_driver` is off): where a cold GPU's minutes
-    of kernel compile go, and whether a unit is moving, when the driver's bar cannot say."""
+    of kernel compile go, and whether a unit is moving, when the driver's bar cannot say.
+    A print, not `logging`: a Ray worker's unconfigured root logger drops INFO lines."""
     print(f"[dlo-data worker {os.getpid()} {time.strftime('%H:%M:%S')}] {message}",
           file=sys.stderr, flush=True)
 
@@ -45,8 +46,9 @@ class _FrameLog:
 
     def __call__(self, n: int) -> None:
         self.frames += n
-        if time.perf_counter() - self.last >= 30.0:
-            self.last = time.perf_counter()
+        now = time.perf_counter()
+        if now - self.last >= 30.0:
+            self.last = now
             _log(f"unit {self.unit_id}: {self.frames} frames simulated")
 
 
@@ -84,9 +86,10 @@ class GeneratorWorker:
             on_event=lambda name, detail: events.append((name, detail)),
             on_frames=frames,
         ))
-        _log(f"unit {unit.unit_id}: {len(records)} episodes in {time.perf_counter() - t0:.1f} s")
+        seconds = time.perf_counter() - t0
+        _log(f"unit {unit.unit_id}: {len(records)} episodes in {seconds:.1f} s")
         return {"unit": unit.unit_id, "records": records, "events": events, "pid": os.getpid(),
-                "seconds": time.perf_counter() - t0}
+                "seconds": seconds}
 
 
 @dataclass
