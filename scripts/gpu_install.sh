@@ -4,8 +4,8 @@
 # /tmp/parts by earlier calls), plus the small Ray dependencies the image lacks (wheels in
 # /tmp/parts/deps, else .gpu2/deps). The .gpu3 packing drops warp-clang (Warp's CPU compiler;
 # CUDA kernels compile through NVRTC in warp.so) and Ray's libraries (rllib, tune, train, serve,
-# llm): two parts, not three. Not yet confirmed: a GPU generation finishing without warp-clang
-# (the one run with it, 2026-12-13, returned no unit in its time box); .gpu2 still has it.
+# llm): two parts, not three. A GPU generation (Ray actor, H100, 2026-12-13) ran to the end
+# without warp-clang; only CPU-device kernels need it. .gpu2 still has it.
 # Build the parts with scripts/gpu_pack.sh. Source this:  . scripts/gpu_install.sh
 mkdir -p /tmp/site
 if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already installed here

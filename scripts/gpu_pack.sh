@@ -4,8 +4,8 @@
 #   bash scripts/gpu_pack.sh            # -> .gpu3/site.part.00, .01 and .gpu3/deps/ (git-ignored)
 # The wheels (cp312, manylinux) are unpacked and pruned before compression: tests, examples,
 # Ray's Java jars, dashboard client and libraries (rllib, tune, train, serve, llm), Warp's CPU
-# compiler warp-clang (CUDA builds go through NVRTC in warp.so; a GPU generation that finishes
-# without it is not yet confirmed) and zstandard's cffi backend.
+# compiler warp-clang (CUDA builds go through NVRTC in warp.so; a GPU generation ran to the end
+# without it, H100, 2026-12-13) and zstandard's cffi backend.
 # Then one tar.xz, split in PARTS (2) pieces so each piece plus the tree fits one carry.
 set -euo pipefail
 cd "$(dirname "$0")/.."

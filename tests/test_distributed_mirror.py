@@ -6,7 +6,7 @@ import numpy as np
 
 from dlo_data import DatasetWriter, open_dataset
 from dlo_data.distributed.mirror import FsspecMirror, is_url
-from dlo_data.distributed.units import make_units
+from dlo_data.distributed.units import ROUNDS_PER_UNIT, default_unit_size, make_units
 from dlo_data.synthetic import random_episode
 from dlo_data.validate import validate_dataset
 
@@ -15,6 +15,16 @@ def test_units_are_contiguous_and_cover_everything():
     units = make_units([5, 1, 2, 9, 3], 2)
     assert [u.episodes for u in units] == [(1, 2), (3, 5), (9,)]
     assert [u.unit_id for u in units] == [0, 1, 2]
+
+
+def test_default_unit_is_several_rounds_of_worlds_but_at_most_an_actors_share():
+    # plenty of work: several rounds of W, so worlds refill and a unit has one tail, not many
+    assert default_unit_size(100_000, 256, 4) == ROUNDS_PER_UNIT * 256
+    # little work: no actor gets more than its share, so all of them are busy
+    assert default_unit_size(512, 256, 1) == 512
+    assert default_unit_size(512, 256, 2) == 256
+    assert default_unit_size(10, 256, 4) == 3
+    assert default_unit_size(1, 8, 16) == 1
 
 
 def test_mirror_to_file_url_commit_by_commit(tmp_path):

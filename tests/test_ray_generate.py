@@ -70,8 +70,9 @@ def test_ray_generation_equals_single_process(ray_local, single_process, tmp_pat
     from dlo_data.distributed.ray_generate import generate_on_ray
 
     out = tmp_path / "ray"
-    s = generate_on_ray(RECIPE, str(out), episodes=N_EPISODES, seed=0, worlds=1, unit_size=1,
-                        progress=False)
+    s = generate_on_ray(RECIPE, str(out), episodes=N_EPISODES, seed=0, worlds=1, progress=False)
+    # the default unit: 4 rounds of 1 world, capped at each of the 2 actors' share of 4 episodes
+    assert s.units == 2 and s.workers == 2
     assert s.episodes_written == N_EPISODES and s.duplicates_dropped == 0
     assert validate_dataset(out).ok
     _assert_same(single_process, out, exact_states=True)

@@ -37,11 +37,17 @@ def generate(
     actors: int = typer.Option(
         None, "--actors", help="With --ray: number of generator actors (default: GPUs or CPUs)."
     ),
+    unit_episodes: int = typer.Option(
+        None, "--unit-episodes", min=1,
+        help="With --ray: episodes per unit of work (what a killed worker redoes); default 4 x "
+        "--worlds, at most each actor's share.",
+    ),
 ) -> None:
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
     lowered and released, then the rope settles and the state is recorded."""
     if ray is not None:
-        _generate_on_ray(recipe, out, episodes, seed, device, worlds, resume, ray, actors)
+        _generate_on_ray(recipe, out, episodes, seed, device, worlds, resume, ray, actors,
+                         unit_episodes)
         return
     from dlo_data.sim.generate import generate_dataset
     from dlo_data.sim.recipe import load_recipe
@@ -70,16 +76,18 @@ def generate(
 def _generate_on_ray(
     recipe: str, out: str, episodes: int | None, seed: int | None, device: str,
     worlds: int | None, resume: bool, address: str, actors: int | None,
+    unit_episodes: int | None,
 ) -> None:
     from dlo_data.distributed.ray_generate import generate_on_ray
 
     s = generate_on_ray(
         recipe, out, episodes=episodes, seed=seed, worlds=worlds, device=device,
-        address=address, actors=actors, resume=resume,
+        address=address, actors=actors, resume=resume, unit_size=unit_episodes,
     )
     typer.echo(
         f"wrote {s.episodes_written} episodes ({s.transitions_written} transitions) in "
-        f"{s.seconds:.0f} s on {s.workers} Ray worker(s): {s.transitions_per_s:.2f} tr/s"
+        f"{s.seconds:.0f} s on {s.workers} Ray worker(s), {s.units} unit(s): "
+        f"{s.transitions_per_s:.2f} tr/s"
         + (f"; {s.duplicates_dropped} duplicate episodes dropped" if s.duplicates_dropped else "")
     )
     typer.echo(f"data: {out}")

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from dlo_data.distributed.mirror import FsspecMirror, is_url
-from dlo_data.distributed.units import Unit, make_units
+from dlo_data.distributed.units import Unit, default_unit_size, make_units
 from dlo_data.errors import DloDataError, MissingDependencyError
 
 
@@ -194,7 +194,7 @@ def generate_on_ray(
     done = writer.committed_episode_ids
     todo = [e for e in range(n_episodes) if e not in done]
     worlds = worlds or default_worlds(device, len(todo))
-    size = unit_size or max(1, min(worlds, -(-len(todo) // max(n_actors, 1)) or 1))
+    size = unit_size or default_unit_size(len(todo), worlds, n_actors)
     units = make_units(todo, size)
     summary = RaySummary(out=str(out), units=len(units), workers=n_actors)
     if not units:
