@@ -18,7 +18,8 @@
 #   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A batch
 #   of 512 took ~160 s on an H200 (181 tr/s); a cold actor needs ~100 s more for kernel compile
 #   and world building (H100, 2026-12-13). On that H100, W = 256, forwarddlo: 256-episode units
-#   took 195-206 s warm; the short check above finished its first unit in 128 s, cold
+#   took 195-206 s warm; the short check above finished its first unit in 128 s, cold (103 s of
+#   them world build and kernel compile)
 #   EPOCHS (100000: the time box ends training; 200, the paper's, ends it at once on a small set)
 #   BENCH_WORLDS (64 512 2048 8192: benchmarks/generate.py, BENCH_S=15 s each; empty to skip)
 #   BUDGET (575 s: training gets what the rest leaves, less ~70 s for eval and planning)
