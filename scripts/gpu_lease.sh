@@ -10,8 +10,9 @@
 # Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 # Shortest check of the Ray GPU-actor path (issue 8; about 150 s after install): the forwarddlo
-# physics in 3-transition episodes, two units of 256 worlds on one actor (the second one warm),
-# with the actors' own log lines (start-up, world build, frames every 30 s, unit time) returned
+# physics in 3-transition episodes, 512 of them on 256 worlds of one actor (one unit since units
+# became 4 rounds of worlds; 2026-12-13 it ran as two, the first done in 128 s cold), with the
+# actors' own log lines (start-up, world build, frames every 30 s, unit time) returned
 # in $OUT/raylogs.txt:
 #   STAGES=gen PROFILE=0 BENCH_WORLDS= RECIPE=quick EPISODES=512 WORLDS=256 GEN_S=150 \
 #     MIN_EPISODES=1 bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
