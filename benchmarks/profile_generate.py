@@ -5,6 +5,7 @@ from timing each launch (ours and Newton's) on the host.
 
     python benchmarks/profile_generate.py --device cuda:0 --worlds 2048 --frames 5
     python benchmarks/profile_generate.py --device cpu --worlds 64 --frames 2
+    python benchmarks/profile_generate.py --device cuda:0 --set solver.path=fused
 """
 
 from __future__ import annotations
@@ -25,21 +26,26 @@ def host_timed_launches(tot: dict[str, float], cnt: dict[str, int]):
     """Time every wp.launch on the host (ms), in our kernels and in Newton's VBD solver."""
     import warp as wp
 
-    original = wp.launch
+    originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
 
-    def timed(kernel, *args, **kwargs):
-        t0 = time.perf_counter()
-        out = original(kernel, *args, **kwargs)
-        name = getattr(kernel, "key", str(kernel))
-        tot[name] += 1e3 * (time.perf_counter() - t0)
-        cnt[name] += 1
-        return out
+    def timed(original):
+        def run(kernel, *args, **kwargs):
+            t0 = time.perf_counter()
+            out = original(kernel, *args, **kwargs)
+            name = getattr(kernel, "key", str(kernel))
+            tot[name] += 1e3 * (time.perf_counter() - t0)
+            cnt[name] += 1
+            return out
 
-    wp.launch = timed  # Newton calls wp.launch through the module too
+        return run
+
+    for name, original in originals.items():  # Newton calls them through the module too
+        setattr(wp, name, timed(original))
     try:
         yield
     finally:
-        wp.launch = original
+        for name, original in originals.items():
+            setattr(wp, name, original)
 
 
 def main() -> None:
@@ -48,15 +54,17 @@ def main() -> None:
     ap.add_argument("--worlds", type=int, default=2048)
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--recipe", default="forwarddlo")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a recipe value, e.g. --set solver.path=fused")
     a = ap.parse_args()
     from dlo_data.sim.generate import warp_setup
 
     wp = warp_setup()  # our kernel cache, no banner
     from dlo_data.sim.batch import BatchRunner
     from dlo_data.sim.episodes import episode_load, plan_episode
-    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, with_overrides
 
-    recipe = load_recipe(a.recipe)
+    recipe = with_overrides(load_recipe(a.recipe), a.set)
     runner = BatchRunner(recipe, a.worlds, a.device, use_graph=False)
     loads = [episode_load(recipe, *plan_episode(recipe, 0, e)) for e in range(a.worlds)]
     runner.load(list(range(a.worlds)), loads)
@@ -76,7 +84,8 @@ def main() -> None:
             runner.run_frames(a.frames)
     total = sum(tot.values())
     subs = a.frames * recipe.solver.substeps
-    print(f"{a.worlds} worlds, {a.frames} frames: {total / subs:.3f} ms kernel time per substep, "
+    print(f"{a.worlds} worlds, {a.frames} frames, solver path {recipe.solver.path}: "
+          f"{total / subs:.3f} ms kernel time per substep, "
           f"{sum(cnt.values()) / subs:.0f} launches per substep")
     for name, t in itertools.islice(sorted(tot.items(), key=lambda kv: -kv[1]), 18):
         print(f"  {100 * t / total:5.1f} %  {t / subs:7.3f} ms/substep  x{cnt[name] / subs:4.0f}  "

@@ -45,6 +45,9 @@ class RopeSpec:
         return self.stiffness
 
 
+SOLVER_PATHS = ("newton", "fused")
+
+
 @dataclass(frozen=True)
 class SolverSpec:
     """Time stepping of Newton's VBD solver."""
@@ -56,6 +59,10 @@ class SolverSpec:
     collide_every: int = 1  # substeps between collision detections
     contact_matching: str = "sticky"  # CollisionPipeline: sticky | latest | disabled
     contacts_per_world: int = 512  # rigid contact slots per rope (Newton's estimate: ~3,850)
+    # How the VBD iterations are scheduled: "newton" (SolverVBD's per-colour launches) or "fused"
+    # (dlo_data/sim/fused.py: one block per world, the same Newton functions, one launch per
+    # substep). Rounding-level differences only; the manifest records which one made a dataset.
+    path: str = "newton"
 
     @property
     def frame_dt(self) -> float:
@@ -214,6 +221,8 @@ def _check(recipe: Recipe, path: str) -> None:
         fail("[solver] contact_matching must be disabled, latest or sticky")
     if s.collide_every < 1 or s.substeps % s.collide_every:
         fail("[solver] collide_every must divide substeps")
+    if s.path not in SOLVER_PATHS:
+        fail(f"[solver] path must be one of {', '.join(SOLVER_PATHS)}")
     if recipe.transitions < 1 or recipe.episodes < 1:
         fail("[recipe] episodes and transitions must be >= 1")
     if recipe.settle.window_frames < 1 or recipe.settle.quiet_windows < 1:

@@ -8,6 +8,7 @@ builder's graph colouring over W x 70 bodies.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +32,15 @@ class World:
     n_worlds: int
     n_segments: int
     build_seconds: float
+
+
+def fused_lanes(device: str) -> int:
+    """Threads per world on the fused path: a warp on CUDA, one on CPU (a block's threads are
+    fibers there). `DLO_DATA_FUSED_LANES` overrides it (benchmarks; tests of the barriers)."""
+    env = os.environ.get("DLO_DATA_FUSED_LANES")
+    if env:
+        return int(env)
+    return 32 if device.startswith("cuda") else 1
 
 
 def straight_nodes(recipe: Recipe) -> np.ndarray:
@@ -91,12 +101,18 @@ def build_world(recipe: Recipe, n_worlds: int, device: str) -> World:
         contact_matching=s.contact_matching,
         rigid_contact_max=s.contacts_per_world * n_worlds,
     )
-    solver = newton.solvers.SolverVBD(
-        model,
+    options = dict(
         iterations=recipe.solver.iterations,
         rigid_contact_history=s.contact_matching != "disabled",
         rigid_body_contact_buffer_size=64,
     )
+    if s.path == "fused":
+        from dlo_data.sim.fused import FusedCableVBD
+
+        lanes = fused_lanes(str(device))
+        solver = FusedCableVBD(model, bodies_per_world=r.segments, lanes=lanes, **options)
+    else:
+        solver = newton.solvers.SolverVBD(model, **options)
     world = World(
         model=model,
         solver=solver,
