@@ -6,9 +6,12 @@ Runs the same episodes (same shapes, same actions) under
 and prints grasp accuracy (settled segment vs commanded target), release-to-rest drift, settle
 time, time-outs, how kinked the resting rope is (largest joint bend angle per episode) and the
 share of neighbour spacings off by more than the dataset's 2 % (centre spacing is L cos(bend / 2),
-so 2 % caps a joint's bend at 23 degrees). Episodes are kept even when they break the rules.
+so 2 % caps a joint's bend at 23 degrees), and the per-step displacement (mean over segments of
+|s_t+1 - s_t|, mean and p90 over transitions). Episodes are kept even when they break the rules.
 
     python benchmarks/stiffness.py --episodes 4 --transitions 4
+    python benchmarks/stiffness.py --device cuda:0 --episodes 64 --transitions 6 \
+        --compare solver.path=fused          # the fused solver path on the same grasps
 """
 
 from __future__ import annotations
@@ -84,18 +87,22 @@ def main() -> None:
         settle = np.concatenate([r.diagnostics["settle_time"] for r in recs])
         timed = np.concatenate([r.diagnostics["settle_timed_out"] for r in recs])
         kink = np.array([bend_angles(r.states[1:]).max() for r in recs])
+        # per-step displacement: mean |s_t+1 - s_t| over the segments, one value per transition
+        disp = np.concatenate([np.linalg.norm(np.diff(r.states, axis=0), axis=-1).mean(-1)
+                               for r in recs])
         rows.append((name, recipe.rope.bend_stiffness_per_joint, len(err), np.median(err) * 1e3,
                      err.max() * 1e3, np.median(drift) * 1e3, drift.max() * 1e3,
                      np.median(settle), settle.max(), timed.mean(), np.median(kink), kink.max(),
-                     bad))
+                     bad, disp.mean() * 1e3, np.percentile(disp, 90) * 1e3))
         print(name, rows[-1], flush=True)
     print(f"\n{'variant':<12} {'k N m/rad':>9} {'grasps':>6} {'err med':>8} {'err max':>8} "
           f"{'drift med':>9} {'drift max':>9} {'settle med':>10} {'settle max':>10} "
-          f"{'timeouts':>8} {'kink med':>8} {'kink max':>8} {'>2% spacing':>11}")
+          f"{'timeouts':>8} {'kink med':>8} {'kink max':>8} {'>2% spacing':>11} "
+          f"{'disp mean':>9} {'disp p90':>8}")
     for r in rows:
         print(f"{r[0][:40]:<12} {r[1]:>9.3g} {r[2]:>6d} {r[3]:>6.2f}mm {r[4]:>6.2f}mm "
               f"{r[5]:>7.2f}mm {r[6]:>7.2f}mm {r[7]:>9.2f}s {r[8]:>9.2f}s {r[9]:>8.0%} "
-              f"{r[10]:>6.1f}deg {r[11]:>6.1f}deg {r[12]:>11.2%}")
+              f"{r[10]:>6.1f}deg {r[11]:>6.1f}deg {r[12]:>11.2%} {r[13]:>7.2f}mm {r[14]:>6.2f}mm")
 
 
 if __name__ == "__main__":

@@ -33,4 +33,6 @@ if [[ -d /tmp/parts && ! -f /tmp/site/.done ]]; then  # no parts: already instal
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warpcache
 export DLO_DATA_CACHE=/tmp/dlo-cache RAY_DISABLE_USAGE_STATS=1
-python -c "import warp, newton, ray, mcap, zstandard; print('warp', warp.__version__, 'newton', newton.__version__, 'ray', ray.__version__)"
+# Ray is optional: the .gpu4 packing (scripts/gpu_pack.sh with RAY=0) leaves it out for speed runs
+python -c "import warp, newton, mcap, zstandard; print('warp', warp.__version__, 'newton', newton.__version__)"
+python -c "import ray; print('ray', ray.__version__)" 2>/dev/null || echo "ray not installed"

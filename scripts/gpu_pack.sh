@@ -7,9 +7,10 @@
 # compiler warp-clang (CUDA builds go through NVRTC in warp.so; a GPU generation ran to the end
 # without it, H100, 2026-12-13) and zstandard's cffi backend.
 # Then one tar.xz, split in PARTS (2) pieces so each piece plus the tree fits one carry.
+# RAY=0 DEST=.gpu4 leaves Ray out (generation benchmarks need no Ray): 2 parts of ~42 MB.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-DEST=${DEST:-.gpu3}; PARTS=${PARTS:-2}; WHEELS=${WHEELS:-/tmp/gpu-wheels}
+DEST=${DEST:-.gpu3}; PARTS=${PARTS:-2}; WHEELS=${WHEELS:-/tmp/gpu-wheels}; RAY=${RAY:-1}
 grep -qx "/$DEST/" .git/info/exclude 2>/dev/null || echo "/$DEST/" >> .git/info/exclude
 mkdir -p "$WHEELS" "$DEST/deps"
 get() { python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
@@ -20,7 +21,10 @@ get "$WHEELS" warp-lang==1.19.0 newton==1.8.0 ray==2.61.0 mcap zstandard jsonsch
 get "$DEST/deps" msgpack protobuf click filelock pyyaml requests urllib3 idna charset-normalizer \
   certifi packaging
 site=$(mktemp -d)
-for w in "$WHEELS"/*.whl; do python3 -m zipfile -e "$w" "$site"; done
+for w in "$WHEELS"/*.whl; do
+  [[ $RAY == 0 && $(basename "$w") == ray-* ]] && continue
+  python3 -m zipfile -e "$w" "$site"
+done
 ( cd "$site"
   rm -rf warp/bin/warp-clang.so zstandard/_cffi.*.so ray/jars ray/dashboard/client \
     ray/rllib ray/tune ray/train ray/serve ray/llm warp/examples newton/examples

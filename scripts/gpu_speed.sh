@@ -12,6 +12,7 @@
 #     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
 #   call 2, carry [.gpu3/site.part.01]:
 #     cp .gpu3/site.part.01 /tmp/parts/ && STAGES=bench bash scripts/gpu_speed.sh
+# (.gpu4, from RAY=0 DEST=.gpu4 scripts/gpu_pack.sh, is the same without Ray: 2 x 42 MB)
 #   later calls of the lease: STAGES="profile slots" bash scripts/gpu_speed.sh, ...
 # The first Newton run on a bare machine compiles its kernels (~100 s); the cache is in /tmp.
 set -uo pipefail
@@ -21,7 +22,7 @@ OUT=${OUT:-out/gpu-speed}; mkdir -p "$OUT"
 STAGES=${STAGES:-bench profile slots}; PATHS=${PATHS:-newton fused}
 KERNEL_W=${KERNEL_W-2048}; SLOT_W=${SLOT_W-2048}
 BENCH_W=${BENCH_W-512 2048 8192}; BENCH_S=${BENCH_S:-30}
-FID_EPISODES=${FID_EPISODES:-64}; FID_T=${FID_T:-6}
+FID_EPISODES=${FID_EPISODES:-256}; FID_T=${FID_T:-8}
 RECIPE=${RECIPE:-forwarddlo}
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
