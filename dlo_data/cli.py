@@ -37,6 +37,26 @@ def _register_all() -> None:
 _register_all()
 
 
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"dlo-data {version('dlo-data')}")
+        except PackageNotFoundError:
+            typer.echo("dlo-data (not installed as a package)")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(
+    show_version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Generate, ingest, validate, load and publish rope (DLO) dynamics datasets."""
+
+
 def main() -> None:
     try:
         rc = app(standalone_mode=False)
@@ -53,14 +73,30 @@ def main() -> None:
     except SystemExit:
         raise
     except Exception as exc:  # click usage errors and the like
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+        usage, abort = _click_exception_types()
+        if isinstance(exc, usage):
             exc.show()
             sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Abort):
+        if isinstance(exc, abort):
             sys.exit(130)
         raise
+
+
+def _click_exception_types() -> tuple[tuple[type, ...], tuple[type, ...]]:
+    """Usage-error and abort classes of click and of the click copy typer >= 0.22 bundles
+    (`typer._click`), whose exceptions do not subclass click's own."""
+    usage: list[type] = []
+    abort: list[type] = []
+    for name in ("click.exceptions", "typer._click.exceptions"):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        usage += [c for c in (getattr(mod, "ClickException", None),) if c is not None]
+        abort += [c for c in (getattr(mod, "Abort", None),) if c is not None]
+    if getattr(typer, "Abort", None) is not None:
+        abort.append(typer.Abort)
+    return tuple(usage), tuple(abort)
 
 
 if __name__ == "__main__":

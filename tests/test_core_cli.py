@@ -74,3 +74,26 @@ def test_resources_found():
     from dlo_data.resources import resource_dir
 
     assert (resource_dir("schemas") / "transition-v1.json").exists()
+
+
+@pytest.mark.parametrize("args", [
+    ["nosuch"],
+    ["info"],
+    ["generate", "--out", "x", "--episodes", "abc"],
+    ["generate", "--out", "x", "--solver-path", "banana"],
+    ["view", "somewhere"],
+])
+def test_usage_errors_are_short_and_exit_2(args, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", *args], capture_output=True,
+                         text=True, cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "Usage: " in out.stderr and "Error: " in out.stderr
+    assert len(out.stderr.splitlines()) <= 6
+    assert not (tmp_path / "x").exists()
+
+
+def test_version_prints_the_package_version():
+    out = _run("--version")
+    assert out.returncode == 0
+    assert out.stdout.startswith("dlo-data ")

@@ -37,6 +37,11 @@ def generate(
     actors: int = typer.Option(
         None, "--actors", help="With --ray: number of generator actors (default: GPUs or CPUs)."
     ),
+    solver_path: str | None = typer.Option(
+        None, "--solver-path",
+        help="How the VBD iterations run: 'newton' (SolverVBD's launches) or 'fused' (one block "
+        "per world, the same equations; docs/generate.md). Default: the recipe's [solver] path.",
+    ),
     unit_episodes: int = typer.Option(
         None, "--unit-episodes", min=1,
         help="With --ray: episodes per unit of work (what a killed worker redoes); default 4 x "
@@ -45,14 +50,22 @@ def generate(
 ) -> None:
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
     lowered and released, then the rope settles and the state is recorded."""
+    if solver_path is not None and solver_path not in ("newton", "fused"):
+        raise typer.BadParameter("must be newton or fused", param_hint="--solver-path")
     if ray is not None:
+        if solver_path is not None:
+            raise typer.BadParameter(
+                "not with --ray yet; set path in the recipe's [solver] section instead",
+                param_hint="--solver-path")
         _generate_on_ray(recipe, out, episodes, seed, device, worlds, resume, ray, actors,
                          unit_episodes)
         return
     from dlo_data.sim.generate import generate_dataset
-    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, with_overrides
 
     r = load_recipe(recipe)
+    if solver_path is not None:
+        r = with_overrides(r, [f"solver.path={solver_path}"])
     s = generate_dataset(
         r, Path(out), episodes=episodes, seed=seed, device=device, worlds=worlds, resume=resume,
         commit_interval_s=commit_every,

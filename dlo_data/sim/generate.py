@@ -79,6 +79,12 @@ def _require_sim() -> None:
         ) from exc
 
 
+ENGINES = {
+    "newton": "newton SolverVBD (rod capsules)",
+    "fused": "newton SolverVBD (rod capsules), iterations fused per world (dlo_data/sim/fused.py)",
+}
+
+
 def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
     return {
         "kind": "sim",
@@ -87,7 +93,7 @@ def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
         "recipe": recipe.to_dict(),
         "seed": int(seed),
         "episodes": int(episodes),
-        "engine": "newton SolverVBD (rod capsules)",
+        "engine": ENGINES[recipe.solver.path],
         "bend_stiffness_convention": recipe.rope.bend_stiffness_convention,
         "bend_stiffness_per_joint": recipe.rope.bend_stiffness_per_joint,
         "stiffness_decision": STIFFNESS_DECISION,
