@@ -19,7 +19,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 . scripts/gpu_install.sh
 OUT=${OUT:-out/gpu-speed}; mkdir -p "$OUT"
-STAGES=${STAGES:-bench profile slots}; PATHS=${PATHS:-newton fused}
+STAGES=${STAGES:-bench profile slots}; PATHS=${PATHS:-newton fused}; PROFILE_PATHS=${PROFILE_PATHS:-$PATHS}
 KERNEL_W=${KERNEL_W-2048}; SLOT_W=${SLOT_W-2048}
 BENCH_W=${BENCH_W-512 2048 8192}; BENCH_S=${BENCH_S:-30}
 FID_EPISODES=${FID_EPISODES:-256}; FID_T=${FID_T:-8}
@@ -33,14 +33,14 @@ for stage in $STAGES; do
   bench)
     for p in $PATHS; do
       stamp "bench path=$p W=$BENCH_W" | tee -a "$OUT/bench.txt"
-      timeout 400 python benchmarks/generate.py --device cuda:0 --worlds $BENCH_W \
+      timeout "${BENCH_TO:-400}" python benchmarks/generate.py --device cuda:0 --worlds $BENCH_W \
         --seconds "$BENCH_S" --recipe "$RECIPE" --set solver.path="$p" 2>&1 | quiet \
         | tee -a "$OUT/bench.txt"
     done ;;
   profile)
-    for p in $PATHS; do for w in $KERNEL_W; do
+    for p in $PROFILE_PATHS; do for w in $KERNEL_W; do
       stamp "profile path=$p W=$w" | tee -a "$OUT/profile.txt"
-      timeout 150 python benchmarks/profile_generate.py --device cuda:0 --worlds "$w" \
+      timeout "${PROFILE_TO:-150}" python benchmarks/profile_generate.py --device cuda:0 --worlds "$w" \
         --frames 5 --recipe "$RECIPE" --set solver.path="$p" 2>&1 | quiet \
         | tee -a "$OUT/profile.txt"
     done; done ;;
@@ -52,7 +52,7 @@ for stage in $STAGES; do
     done ;;
   fidelity)
     stamp "fidelity $FID_EPISODES episodes x $FID_T transitions" | tee -a "$OUT/fidelity.txt"
-    timeout 400 python benchmarks/stiffness.py --device cuda:0 --episodes "$FID_EPISODES" \
+    timeout "${FID_TO:-400}" python benchmarks/stiffness.py --device cuda:0 --episodes "$FID_EPISODES" \
       --transitions "$FID_T" --compare solver.path=newton --compare solver.path=fused 2>&1 \
       | quiet | tee -a "$OUT/fidelity.txt" ;;
   ncu)
