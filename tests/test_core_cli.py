@@ -97,3 +97,29 @@ def test_version_prints_the_package_version():
     out = _run("--version")
     assert out.returncode == 0
     assert out.stdout.startswith("dlo-data ")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--worlds", "-1"], "--worlds must be >= 1"),
+    (["--worlds", "0"], "--worlds must be >= 1"),
+    (["--device", "banana"], "--device must be cpu, cuda or cuda:N"),
+    (["--episodes", "0"], "--episodes must be >= 1"),
+])
+def test_bad_generate_arguments_are_refused_before_anything_is_written(args, message, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "generate", "--out",
+                          str(tmp_path / "d"), *args], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert message in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("sub", ["", "sub"])
+def test_generate_out_under_a_file_is_refused(sub, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    target = f / sub if sub else f
+    out = _run("generate", "--out", str(target))
+    assert out.returncode == 2
+    assert "is a file, not a folder" in out.stderr
+    assert f.read_text() == "x"

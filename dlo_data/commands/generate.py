@@ -52,6 +52,10 @@ def generate(
     lowered and released, then the rope settles and the state is recorded."""
     if solver_path is not None and solver_path not in ("newton", "fused"):
         raise typer.BadParameter("must be newton or fused", param_hint="--solver-path")
+    from dlo_data.sim.generate import check_run_arguments
+
+    local_out = Path(out) if ray is None or "://" not in out else Path(".")
+    check_run_arguments(local_out, episodes, device, worlds)  # before Newton loads
     if ray is not None:
         if solver_path is not None:
             raise typer.BadParameter(

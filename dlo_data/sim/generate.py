@@ -9,6 +9,7 @@ the episodes since the last commit (`commit_interval_s`), never a committed one.
 from __future__ import annotations
 
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +69,25 @@ def run_defaults(out: Path, recipe: Recipe, seed: int | None, episodes: int | No
     return seed, episodes
 
 
+DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
+
+
+def check_run_arguments(out: Path, episodes: int | None, device: str, worlds: int | None) -> None:
+    """Refuse bad arguments before Newton and Warp load and before anything is written."""
+    if episodes is not None and episodes < 1:
+        raise DloDataError(f"--episodes must be >= 1 (got {episodes})")
+    if worlds is not None and worlds < 1:
+        raise DloDataError(f"--worlds must be >= 1 (got {worlds})")
+    if not DEVICE_PATTERN.fullmatch(device):
+        raise DloDataError(f"--device must be cpu, cuda or cuda:N (got {device!r})")
+    out = Path(out)
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise DloDataError(f"--out {out}: {p} is a file, not a folder")
+            break
+
+
 def _require_sim() -> None:
     try:
         import newton  # noqa: F401
@@ -114,6 +134,7 @@ def generate_dataset(
     poll_frames: int | None = None,
 ) -> GenerateSummary:
     """Simulate the missing episodes of `out` and commit them; returns what was done."""
+    check_run_arguments(Path(out), episodes, device, worlds)
     _require_sim()
     wp = warp_setup()
     import newton
