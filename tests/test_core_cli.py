@@ -48,8 +48,9 @@ def test_validate_ok_and_json(small):
     assert rep["ok"] is False and rep["violations"][0]["file"] == "stray.bin"
 
 
-def test_bad_path_is_a_clear_error_not_a_traceback(tmp_path):
-    out = _run("info", str(tmp_path / "nowhere"))
+@pytest.mark.parametrize("command", ["info", "validate", "stats"])
+def test_bad_path_is_a_clear_error_not_a_traceback(command, tmp_path):
+    out = _run(command, str(tmp_path / "nowhere"))
     assert out.returncode == 2
     assert "Traceback" not in out.stderr and "nowhere" in out.stderr
 

@@ -29,8 +29,11 @@ def validate(
     Manifest vs files (missing, extra, size, sha256), footers, schema version, column types,
     finite values, step contiguity, action rules, physics sanity, Parquet/MCAP agreement.
     """
+    from dlo_data.errors import DloDataError
     from dlo_data.validate import validate_dataset
 
+    if not Path(path).is_dir():  # a usage error (exit 2, as info and stats), not a bad dataset
+        raise DloDataError(f"{path}: dataset folder does not exist")
     report = validate_dataset(path, check_mcap=not no_mcap)
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=2))
