@@ -98,3 +98,22 @@ def test_serve_with_two_worker_processes(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_serve_on_a_port_in_use_fails_before_printing_a_url(tmp_path):
+    lab = served_folder(tmp_path)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(lab),
+                              "--port", str(port)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "cannot bind" in out.stderr and "http://" not in out.stdout
+
+
+def test_serve_of_a_folder_without_datasets_says_so(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "no datasets" in out.stderr

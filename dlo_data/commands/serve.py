@@ -42,7 +42,7 @@ def serve(
                                        help="Folders to serve (datasets are found below)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Address to bind; 0.0.0.0 for a lab "
                              "network (set a token)."),
-    port: int = typer.Option(8642, "--port", help="TCP port."),
+    port: int = typer.Option(8642, "--port", min=1, max=65535, help="TCP port."),
     token: str = typer.Option(None, "--token", envvar="DLO_DATA_SERVE_TOKEN",
                               help="Access token required on every request (Bearer header, "
                                    "?token= or the viewer's cookie)."),
@@ -58,8 +58,17 @@ def serve(
 
         raise MissingDependencyError(f"dlo-data serve needs {exc.name}; install starlette and "
                                      "uvicorn (pip install -e '.[serve]')") from exc
+    from dlo_data.errors import DloDataError
+
+    for p in paths:
+        if not p.is_dir():
+            raise DloDataError(f"{p}: not a folder")
     cat = Catalog(list(paths))
     found = cat.datasets()
+    if not found:
+        raise DloDataError(f"no datasets (folders with a manifest.json) under "
+                           f"{', '.join(str(p) for p in paths)}")
+    _check_port_free(host, port)
     try:
         public = not ipaddress.ip_address(host).is_loopback
     except ValueError:
@@ -79,6 +88,20 @@ def serve(
     typer.echo(f"viewer: {base}/{shown}   API: {base}/openapi.json")
     run(list(paths), host=host, port=port, token=token or os.environ.get("DLO_DATA_SERVE_TOKEN"),
         log_level=log_level, workers=workers)
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Fail before printing any URL when the address is taken (uvicorn would fail after)."""
+    from dlo_data.errors import DloDataError
+
+    try:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+            probe.bind((host, port))
+    except OSError as exc:
+        raise DloDataError(f"--host {host} --port {port}: cannot bind ({exc.strerror}); "
+                           "choose another --port") from exc
 
 
 def register(app: typer.Typer) -> None:
