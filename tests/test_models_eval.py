@@ -92,3 +92,15 @@ def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path)
                                "--epochs", "3", "--max-minutes", "10", "--quiet"])
     assert more.exit_code == 0, more.output
     assert "note: the 3-epoch budget ran out" in more.output and "--resume" in more.output
+
+
+def test_train_on_a_bad_dataset_leaves_no_run_folder(tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "manifest.json").write_text("{")
+    from dlo_data.errors import DloDataError
+
+    res = CliRunner().invoke(app, ["train", str(bad), "--out", str(tmp_path / "run")])
+    assert isinstance(res.exception, DloDataError) and res.exception.exit_code == 2
+    assert "manifest is not valid JSON" in str(res.exception)
+    assert not (tmp_path / "run").exists()

@@ -232,7 +232,8 @@ def train(
     device = torch.device(cfg.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise DloDataError("--device cuda asked for, but torch sees no CUDA device")
-    run.mkdir(parents=True, exist_ok=True)
+    if run.exists() and not run.is_dir():
+        raise DloDataError(f"--out {run} is a file, not a run folder")
     ckpt = None
     if (run / LAST).exists():
         if not resume:
@@ -249,9 +250,6 @@ def train(
     else:
         torch.manual_seed(cfg.seed)
         train_ids, val_ids = split_episodes(dataset, cfg.val_fraction, cfg.seed)
-    (run / CONFIG).write_text(json.dumps({"dataset": str(dataset.resolve()),
-                                          "train": asdict(cfg)}, indent=2))
-
     train_ds = window_dataset(dataset, train_ids, cfg.window)
     val_ds = window_dataset(dataset, val_ids, cfg.window)
     if len(train_ds) == 0:
@@ -260,6 +258,9 @@ def train(
     if len(val_ds) == 0:
         raise DloDataError(f"the {len(val_ids)} held-out episodes hold no window of "
                            f"{cfg.window} transitions; use a smaller --window", file=str(dataset))
+    run.mkdir(parents=True, exist_ok=True)  # only once the dataset has opened and has windows
+    (run / CONFIG).write_text(json.dumps({"dataset": str(dataset.resolve()),
+                                          "train": asdict(cfg)}, indent=2))
     batches = Batches(train_ds, cfg.batch_size, device, shuffle=True, seed=cfg.seed)
     val_batches = Batches(val_ds, max(cfg.batch_size, 64), device, shuffle=False, seed=0)
 
