@@ -124,3 +124,11 @@ def test_generate_out_under_a_file_is_refused(sub, tmp_path):
     assert out.returncode == 2
     assert "is a file, not a folder" in out.stderr
     assert f.read_text() == "x"
+
+
+def test_release_out_under_a_file_is_refused(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    out = _run("release", str(tmp_path), "--out", str(f / "rel"))
+    assert out.returncode == 2 and "is a file, not a folder" in out.stderr
+    assert "Traceback" not in out.stderr

@@ -46,6 +46,9 @@ def release(
         name=name, version=version, pretty_name=pretty_name, license=license,
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
         mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push)
+    from dlo_data.outputs import check_output_folder
+
+    check_output_folder(out)  # before any source is read
     m = build_release(sources, out, opts)
     splits = m.source["release"]["splits"]
     typer.echo(f"release {name} {version}: {m.n_episodes:,} episodes, {m.n_transitions:,} "

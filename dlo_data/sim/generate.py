@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from dlo_data.errors import DloDataError, MissingDependencyError
+from dlo_data.outputs import check_output_folder
 from dlo_data.sim.recipe import Recipe
 
 STIFFNESS_DECISION = (
@@ -80,12 +81,7 @@ def check_run_arguments(out: Path, episodes: int | None, device: str, worlds: in
         raise DloDataError(f"--worlds must be >= 1 (got {worlds})")
     if not DEVICE_PATTERN.fullmatch(device):
         raise DloDataError(f"--device must be cpu, cuda or cuda:N (got {device!r})")
-    out = Path(out)
-    for p in (out, *out.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise DloDataError(f"--out {out}: {p} is a file, not a folder")
-            break
+    check_output_folder(out)
 
 
 def _require_sim() -> None:
