@@ -1,4 +1,9 @@
-"""What `dlo-data info` reports: a dataset summary computed from the manifest (no shard reads)."""
+"""What `dlo-data info` reports: a dataset summary from the manifest, plus a cheap file check.
+
+The summary reads no shard content; the file check compares each shard's size with the manifest
+and reads its last bytes (the Parquet footer magic, the MCAP end magic), so a truncated or
+missing shard is reported in milliseconds. Content (sha256, every rule) is `dlo-data validate`.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,33 @@ from dlo_data.store.manifest import load_manifest
 
 def _disk_bytes(root: Path) -> int:
     return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+MAGIC = {"parquet": b"PAR1", "mcap": b"\x89MCAP0\r\n"}
+
+
+def file_problems(root: Path, m: Any) -> list[str]:
+    """Missing shards, sizes that differ from the manifest, and missing end magic."""
+    problems = []
+    for shard in m.shards:
+        for kind, entry in (("parquet", shard.parquet), ("mcap", shard.mcap)):
+            if entry is None:
+                continue
+            f = root / entry.path
+            if not f.is_file():
+                problems.append(f"{entry.path}: missing")
+                continue
+            size = f.stat().st_size
+            if size != entry.bytes:
+                problems.append(f"{entry.path}: {size:,} bytes, the manifest says {entry.bytes:,}")
+                continue
+            tail = MAGIC[kind]
+            with f.open("rb") as fh:
+                fh.seek(max(size - len(tail), 0))
+                if fh.read() != tail:
+                    problems.append(f"{entry.path}: no {kind} end marker (truncated or not "
+                                    f"{kind})")
+    return problems
 
 
 def dataset_info(path: str | Path) -> dict[str, Any]:
@@ -42,6 +74,7 @@ def dataset_info(path: str | Path) -> dict[str, Any]:
         "bytes": {"parquet": parquet, "mcap": mcap, "on_disk": _disk_bytes(root)},
         "bytes_per_transition": parquet / max(m.n_transitions, 1),
         "events": {k: v.get("count", 0) for k, v in m.events.items()},
+        "file_problems": file_problems(root, m),
     }
 
 
@@ -73,4 +106,12 @@ def format_info(info: dict[str, Any]) -> str:
     )
     if info["events"]:
         lines.append("events         " + ", ".join(f"{k}: {v}" for k, v in info["events"].items()))
+    problems = info["file_problems"]
+    if problems:
+        lines += [f"FILES          {len(problems)} problem(s); the figures above are the "
+                  "manifest's, not the files' (dlo-data validate checks everything)"]
+        lines += [f"  {p}" for p in problems]
+    else:
+        lines.append("files          sizes and end markers match the manifest (content: "
+                     "dlo-data validate)")
     return "\n".join(lines)

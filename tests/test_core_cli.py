@@ -132,3 +132,23 @@ def test_release_out_under_a_file_is_refused(tmp_path):
     out = _run("release", str(tmp_path), "--out", str(f / "rel"))
     assert out.returncode == 2 and "is a file, not a folder" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_info_checks_the_files_cheaply_and_names_a_truncated_shard(small):
+    assert "end markers match the manifest" in _run("info", str(small)).stdout
+    shard = next((small / "data").glob("*.parquet"))
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])
+    out = _run("info", str(small))
+    assert out.returncode == 1
+    assert f"data/{shard.name}" in out.stdout and "the manifest says" in out.stdout
+    rep = json.loads(_run("info", str(small), "--json").stdout)
+    assert len(rep["file_problems"]) == 1
+
+
+def test_stats_warns_when_a_shard_no_longer_matches_the_manifest(small):
+    assert _run("stats", str(small)).returncode == 0
+    shard = next((small / "data").glob("*.parquet"))
+    shard.write_bytes(shard.read_bytes()[:-10])
+    out = _run("stats", str(small))
+    assert out.returncode == 1 and "shard file problem" in out.stderr

@@ -17,6 +17,8 @@ def info(
 
     data = dataset_info(path)
     typer.echo(json.dumps(data, indent=2) if as_json else format_info(data))
+    if data["file_problems"]:
+        raise typer.Exit(1)
 
 
 def validate(

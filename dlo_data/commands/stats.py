@@ -67,6 +67,16 @@ def stats(
     """
     rep = stats_report(path, recompute=recompute, split=split)
     typer.echo(json.dumps(rep, indent=2) if as_json else format_report(rep))
+    if not recompute and not split and (Path(path) / "manifest.json").is_file():
+        from dlo_data.info import file_problems
+        from dlo_data.store.manifest import load_manifest
+
+        problems = file_problems(Path(path), load_manifest(path))
+        if problems:  # these figures come from the manifest; say when the files disagree
+            typer.secho(f"warning: {len(problems)} shard file problem(s), e.g. {problems[0]}; "
+                        "these are the manifest's statistics (dlo-data validate checks the "
+                        "files)", fg="yellow", err=True)
+            raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
