@@ -86,6 +86,10 @@ def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path)
     assert r.exit_code == 0, r.output
     assert "held-out episodes" in r.output and "model/zoh" in r.output
     assert (run / "eval" / "ds" / "rmse.png").exists()
+    long = runner.invoke(app, ["eval", str(run), str(small_data), "--horizon", "500"])
+    assert long.exit_code == 0 and "--horizon 500 cut to" in long.output
+    last = long.output.split("cut to ")[1].split(":")[0]
+    assert any(line.split()[:1] == [last] for line in long.output.splitlines())  # its own row
     again = runner.invoke(app, ["train", str(small_data), "--out", str(run)])
     assert again.exit_code != 0 and "--resume" in str(again.exception)  # DloDataError: exit 2
     more = runner.invoke(app, ["train", str(small_data), "--out", str(run), "--resume",

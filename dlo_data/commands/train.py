@@ -107,6 +107,9 @@ def evaluate(
     title = f"{dataset.resolve().name}: {res.episodes} {scope}, horizon {len(res.steps)}"
     paths = write_report(res, dest, title, meta={"run": str(run), "dataset": str(dataset),
                                                  "scope": scope, "checkpoint": which})
+    if len(res.steps) < horizon:
+        typer.secho(f"note: --horizon {horizon} cut to {len(res.steps)}: the episodes have at "
+                    f"most {len(res.steps)} transitions", fg="yellow", err=True)
     typer.echo(f"open-loop RMSE, {res.episodes} {scope} of {dataset}:")
     typer.echo(res.table())
     typer.echo(f"report: {paths['csv']}  plot: {paths['png']}")

@@ -42,6 +42,9 @@ class OpenLoopResult:
 
     def table(self, steps: tuple[int, ...] = REPORT_STEPS) -> str:
         rows = [f"{'t':>4} {'episodes':>8} {'model mm':>10} {'zoh mm':>10} {'model/zoh':>9}"]
+        last = self.steps[-1] if self.steps else 0
+        if last and last not in steps:  # the horizon reached: always its own row
+            steps = tuple(t for t in steps if t < last) + (last,)
         for t in steps:
             if t not in self.steps:
                 continue
