@@ -276,7 +276,7 @@ def dataset_stats(path: str | Path, *, recompute: bool = False,
     """
     import json
 
-    from dlo_data.errors import DatasetCorruptError
+    from dlo_data.errors import DatasetCorruptError, DloDataError
     from dlo_data.store.manifest import load_manifest
 
     root = Path(path)
@@ -286,9 +286,13 @@ def dataset_stats(path: str | Path, *, recompute: bool = False,
             raise DatasetCorruptError(f"no {RELEASE_STATS}: per-split statistics exist only "
                                       "for releases", file=str(root))
         try:
-            block = json.loads(f.read_text())[split]
-        except (KeyError, json.JSONDecodeError) as exc:
-            raise DatasetCorruptError(f"no {split!r} statistics ({exc})", file=str(f)) from exc
+            blocks = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise DatasetCorruptError(f"not valid JSON ({exc})", file=str(f)) from exc
+        if split not in blocks:
+            raise DloDataError(f"--split {split}: this release has no such split; it has "
+                               f"{', '.join(sorted(blocks)) or 'none'}", file=str(f))
+        block = blocks[split]
         acc = StatsAccumulator()
         for d in block.values():
             acc.merge(StatsAccumulator.from_dict(d))

@@ -167,8 +167,9 @@ def test_release_train_stats_feed_the_normaliser(tmp_path: Path) -> None:
     ds = TransitionDataset(root, cache_dir=tmp_path / "c", normalizer=True)
     np.testing.assert_allclose(ds.normalizer.mean["state"], both.fields["state"].mean, rtol=1e-6)
     assert not np.allclose(ds.normalizer.mean["state"], compute_stats(root).fields["state"].mean)
-    with pytest.raises(Exception, match="stats.json"):
+    with pytest.raises(Exception, match="no such split; it has all, train") as err:
         dataset_stats(tmp_path / "rel", split="validation")
+    assert "stats.json" in str(err.value)
 
 
 def test_stats_command(root: Path) -> None:
