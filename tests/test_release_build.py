@@ -219,7 +219,8 @@ def test_verify_passes_then_catches_tampering(built: dict[str, Path], tmp_path: 
                                                  f"num_examples: {want + 1}\n", 1))
     report = verify_release(card, check_mcap=False)
     assert not report.ok
-    assert any("dataset_info" in e for e in report.errors)
+    assert any(f"num_examples` is {want + 1} in the card but {want} in the files" in e
+               for e in report.errors), report.errors  # the field itself, not two dicts
     assert any("README.md" in e and "sha256" in e for e in report.errors)
 
     extra = tmp_path / "extra"

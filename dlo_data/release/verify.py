@@ -133,8 +133,9 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     want = card_metadata(root, m)
     for key, value in want.items():
         if got.get(key) != value:
-            report.errors.append(f"{L.CARD}: YAML `{key}` does not match the files "
-                                 f"(card: {_short(got.get(key))}; files: {_short(value)})")
+            where, card_v, files_v = _first_difference(got.get(key), value, key)
+            report.errors.append(f"{L.CARD}: YAML `{where}` is {_short(card_v)} in the card but "
+                                 f"{_short(files_v)} in the files")
     if "robotics" not in (got.get("task_categories") or []):
         report.errors.append(f"{L.CARD}: task_categories lacks 'robotics'")
     for fig in L.FIGURES.values():
@@ -143,6 +144,19 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     if text != render_card(root):
         report.warnings.append(f"{L.CARD}: prose differs from what dlo-data renders for these "
                                "files (edited by hand?)")
+
+
+def _first_difference(got: Any, want: Any, where: str) -> tuple[str, Any, Any]:
+    """The first field (dotted path, list indices) where two YAML values differ."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        for k in list(want) + [k for k in got if k not in want]:
+            if got.get(k) != want.get(k):
+                return _first_difference(got.get(k), want.get(k), f"{where}.{k}")
+    if isinstance(got, list) and isinstance(want, list) and len(got) == len(want):
+        for i, (a, b) in enumerate(zip(got, want)):
+            if a != b:
+                return _first_difference(a, b, f"{where}[{i}]")
+    return where, got, want
 
 
 def _short(v: Any, n: int = 160) -> str:
