@@ -189,6 +189,17 @@ def test_generated_dataset_validates_and_records_its_recipe(dataset):
     assert src["recipe_name"] == "quick" and src["seed"] == 0
     assert src["bend_stiffness_convention"] == "rigidity_EI"
     assert src["recipe"]["rope"]["bend_stiffness_per_joint"] == pytest.approx(0.5)
+    # path-free: the producer's folders stay on the producer's machine
+    assert "/" not in src["recipe_file"] and "/" not in src["recipe"]["source_path"]
+    assert src["recipe_sha256"] == load_recipe("quick").sha256()
+    assert src["recipe"]["solver"]["path"] == "newton"
+
+
+def test_recipe_hash_follows_the_physics_not_the_file():
+    q = load_recipe("quick")
+    assert q.sha256() == load_recipe(str(q.source_path)).sha256()
+    assert q.sha256() != with_overrides(q, ["solver.path=fused"]).sha256()
+    assert q.sha256() != with_overrides(q, ["rope.friction=0.5"]).sha256()
 
 
 @pytest.mark.slow

@@ -308,6 +308,27 @@ def _write_shards(
     return shards, summary
 
 
+def _shipped_recipe_if_same(name: str, source: dict[str, Any]) -> Path | None:
+    """The shipped recipe file of that name when it is the recipe the manifest recorded.
+
+    Only the shipped file is read, never a path a manifest names: a manifest made elsewhere
+    carries no paths of its producer's machine, and a copied file must be the one used.
+    """
+    path = resource_dir("generators") / f"{name}.toml"
+    if not path.is_file():
+        return None
+    recorded = dict(source.get("recipe") or {})
+    try:
+        from dlo_data.sim.recipe import load_recipe
+
+        shipped = load_recipe(str(path)).to_dict()
+    except DloDataError:
+        return None
+    for d in (recorded, shipped):
+        d.pop("source_path", None)
+    return path if recorded == shipped else None
+
+
 def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, list[str]]:
     """The generation recipes and perception profiles the inputs name, copied in as used."""
     copied: dict[str, list[str]] = {"recipes": [], "profiles": []}
@@ -316,13 +337,10 @@ def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, li
         name = src.get("recipe_name") or (src.get("recipe") or {}).get("name")
         if name:
             dest = root / L.RECIPES_DIR / f"{name}.toml"
-            named = [src.get("recipe_file"), (src.get("recipe") or {}).get("source_path")]
-            candidates = [Path(p) for p in named if p]
-            candidates.append(resource_dir("generators") / f"{name}.toml")
-            found = next((p for p in candidates if p.is_file()), None)
+            found = _shipped_recipe_if_same(name, src)
             if found is not None:
                 data = found.read_bytes()
-            else:  # the recipe file is gone: keep what the manifest recorded of it
+            else:  # not a shipped recipe, or not as shipped: keep what the manifest recorded
                 dest = dest.with_suffix(".json")
                 data = json.dumps(src.get("recipe", {}), indent=2).encode()
             if dest.relative_to(root).as_posix() not in copied["recipes"]:

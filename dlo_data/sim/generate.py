@@ -105,7 +105,8 @@ def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
     return {
         "kind": "sim",
         "recipe_name": recipe.name,
-        "recipe_file": recipe.source_path,
+        "recipe_file": Path(recipe.source_path).name if recipe.source_path else "",
+        "recipe_sha256": recipe.sha256(),
         "recipe": recipe.to_dict(),
         "seed": int(seed),
         "episodes": int(episodes),

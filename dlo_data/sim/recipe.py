@@ -160,9 +160,21 @@ class Recipe:
         )
 
     def to_dict(self) -> dict[str, Any]:
+        """Every value of the recipe, path-free (a manifest must not carry the producer's
+        folders): the file it was read from is named by its base name only."""
         d = asdict(self)
+        d["source_path"] = Path(self.source_path).name if self.source_path else ""
         d["rope"]["bend_stiffness_per_joint"] = self.rope.bend_stiffness_per_joint
         return d
+
+    def sha256(self) -> str:
+        """A content hash of `to_dict()` (canonical JSON): same physics, same hash."""
+        import hashlib
+        import json
+
+        d = self.to_dict()
+        d.pop("source_path")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 _SECTIONS = {

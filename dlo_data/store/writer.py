@@ -219,7 +219,7 @@ class DatasetWriter:
         if not source:
             return
         old = self.manifest.source
-        for key in ("recipe_name", "seed", "kind"):
+        for key in ("recipe_name", "recipe_sha256", "seed", "kind"):
             if key in source and key in old and source[key] != old[key]:
                 raise DloDataError(
                     f"cannot resume: this dataset was made with {key}={old[key]!r}, "
