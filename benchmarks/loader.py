@@ -5,8 +5,9 @@ On the same shards, in one run: transitions/s and windows/s (k = 10) for batch s
 clock starts after the first batch (worker start-up excluded) and runs for `--seconds` per cell.
 Torch runs with one intra-op thread, so the 0-worker figures are one core.
 
-Success criteria (issue 5): ours >= 1,000,000 transitions/s at batch 4096 with 0 workers, and
->= 20x HF `datasets` at the same batch size. The script prints both checks.
+Success criteria (the loader goals; measured results in docs/loaders.md): ours >= 1,000,000
+transitions/s at batch 4096 with 0 workers, and >= 20x HF `datasets` at the same batch size. The
+script prints both checks.
 
     python benchmarks/loader.py                      # builds 2,000 x 56 synthetic episodes
     python benchmarks/loader.py --root /data/sim     # an existing dataset

@@ -1,6 +1,6 @@
-"""Perception accuracy and speed on rendered frames of random rope states (issue 4 goals).
+"""Perception accuracy and speed on rendered frames of random rope states, against set goals.
 
-Success criteria (the issue's "done when"), checked at the end:
+Success criteria (the project's accuracy and speed goals for perception), checked at the end:
   median per-point error <= 2 mm, 95th percentile <= 5 mm (order-invariant), traversal >= 97 %
   of frames, on >= 200 states including self-crossings; speed goal >= 30 frames/s per core at
   640x480 (process CPU time of perceive(), OpenCV limited to one thread).

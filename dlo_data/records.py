@@ -36,8 +36,8 @@ QUALITY_FIELDS = ("perception_quality", "perception_status")
 class ActionRules:
     """Bounds an episode's actions and states must respect; recorded in the manifest.
 
-    Defaults are the paper's action law (FACTS.md): 70 segments of 0.01 m, |delta| in [5, 30] mm,
-    bimanual grasps at least 10 segments apart.
+    Defaults are the paper's action law (docs/findings.md, 'The action law'): 70 segments of
+    0.01 m, |delta| in [5, 30] mm, bimanual grasps at least 10 segments apart.
     """
 
     n_segments: int = N_SEGMENTS

@@ -53,7 +53,8 @@ class FieldSpec:
     @property
     def arrow_type(self) -> pa.DataType:
         scalar = _SCALAR_TYPES[self.type]
-        # Fixed shapes are stored flat: zero-copy in pyarrow and fast in HF datasets (DESIGN.md).
+        # Fixed shapes are stored flat: zero-copy in pyarrow and fast in HF datasets
+        # (docs/findings.md, 'State column layout').
         return pa.list_(scalar, self.size) if self.shape else scalar
 
     @property

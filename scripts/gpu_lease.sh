@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
-# One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (issue 8) makes a
-# Newton dataset, then the ForwardDLO reference trainer, open-loop evaluation and planning
-# throughput run on CUDA (issue 9). Packages: scripts/gpu_pack.sh here, then two device calls
-# back to back (the machine stays warm ~30 s between calls; /tmp survives them):
+# One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (`generate --ray`
+# with one actor per GPU) makes a Newton dataset, then the ForwardDLO reference trainer, open-loop
+# evaluation and planning throughput run on CUDA (figures in docs/models.md). Packages:
+# scripts/gpu_pack.sh here, then two device calls back to back (the machine stays warm ~30 s
+# between calls; /tmp survives them):
 #   call 1, carry [.gpu3/site.part.00, .gpu3/deps]:
 #     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
 #   call 2, carry [.gpu3/site.part.01, a CPU dataset to fall back on]:
 #     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash scripts/gpu_lease.sh ...
 # Run it as
 #   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
-# Shortest check of the Ray GPU-actor path (issue 8; about 150 s after install): the forwarddlo
+# Shortest check of the Ray GPU-actor path (about 150 s after install): the forwarddlo
 # physics in 3-transition episodes, 512 of them on 256 worlds of one actor (one unit since units
 # became 4 rounds of worlds; 2026-12-13 it ran as two, the first done in 128 s cold), with the
 # actors' own log lines (start-up, world build, frames every 30 s, unit time) returned
@@ -83,7 +84,9 @@ if [[ $STAGES == *gen* ]]; then
     python scripts/dataset_summary.py "$DATA" >> "$TXT/gpu_data_info.txt" 2>&1
     cat "$TXT/gpu_data_info.txt"
   fi
-  # Where a generation frame's GPU time goes (issue 3), with the kernels the actor just compiled.
+  # Where a generation frame's GPU time goes (the per-kernel split of docs/generate.md; the goal is
+  # 1,350 transitions/s, the full forwarddlo recipe in 30 min on one H100), with the kernels the
+  # actor just compiled.
   [[ ${PROFILE:-1} == 1 ]] && timeout 90 python benchmarks/profile_generate.py --device "$DEV0" \
     --worlds 2048 --frames 5 --recipe "$RECIPE" 2>&1 | grep -v "Warning\|pipeline = " | tee "$TXT/profile.txt"
   if [[ -n $BENCH_WORLDS ]]; then

@@ -4,7 +4,8 @@ Recordings give a hand's action either as the schema's in-plane delta (dx, dy) o
 commanded target position of the grasped segment (`tgtA/tgtB`, `linkA/linkB`); a target becomes
 delta = target[:2] - state[index][:2] once the state is known. Hand A is left (hand 0) and hand B
 right (hand 1). An idle hand is NaN target / link -1 and is stored as index 0, delta (0, 0); a
-target off the table is flagged, never stored (FACTS.md: a 40 m "idle" target once cost 19 m).
+target off the table is flagged, never stored (a 40 m "idle" target once cost 19 m:
+docs/findings.md, 'Idle hands').
 """
 
 from __future__ import annotations

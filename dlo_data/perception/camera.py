@@ -1,9 +1,10 @@
 """Pinhole camera model of an RGB-D camera with depth aligned to colour, placed over the table.
 
 Holds what back-projection needs and nothing else: intrinsics, distortion, the depth unit
-(`depth_scale`, metres per depth count: never assume 1/1000, FACTS.md "Depth cameras") and the
-rigid transform from the camera frame (OpenCV: x right, y down, z forward) to the table frame
-(z = 0 is the table surface, z up). It round-trips the `camera.json` of raw recordings.
+(`depth_scale`, metres per depth count; never assume 1/1000, see docs/findings.md, 'Depth
+cameras') and the rigid transform from the camera frame (OpenCV: x right, y down, z forward) to
+the table frame (z = 0 is the table surface, z up). It round-trips the `camera.json` of raw
+recordings.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ import numpy as np
 from dlo_data.perception.errors import PerceptionError
 
 # Typical 640x480 intrinsics (approximate; a real recording must carry its own camera.json).
-# depth_scale: D400 series 0.001 m per count, D405 0.0001 m (FACTS.md). depth_noise_k: RMS depth
-# noise = k * z^2 (z in m), from ~0.9 mm at 0.5 m for a D435 and ~2.6 mm at 0.5 m for a D405.
+# depth_scale: D400 series 0.001 m per count, D405 0.0001 m (docs/findings.md, 'Depth cameras').
+# depth_noise_k: RMS depth noise = k * z^2 (z in m), from ~0.9 mm at 0.5 m for a D435 and ~2.6 mm
+# at 0.5 m for a D405.
 PRESETS: dict[str, dict[str, Any]] = {
     "d435": dict(fx=615.0, fy=615.0, cx=319.5, cy=239.5, depth_scale=0.001, depth_noise_k=0.0036,
                  height_m=0.70),

@@ -1,9 +1,10 @@
 """Ordered centreline of a rope mask: skeleton graph -> crossing resolution -> one chain.
 
-At every junction the branches are paired by direction continuity (least bending). The global
-rule of PERCEPTION.md comes first: among the pairings of all junctions, only those that make one
-open chain covering every branch are acceptable, and of those the least total bending wins (the
-per-junction optimum is tried first: when it is already one chain it is the global optimum).
+At every junction the branches are paired by direction continuity (least bending). A global rule
+comes first (docs/findings.md, 'Crossing resolution'): among the pairings of all junctions, only
+those that make one open chain covering every branch are acceptable, and of those the least total
+bending wins (the per-junction optimum is tried first: when it is already one chain it is the
+global optimum).
 The chain's ends are then extended along their tangents to the mask's end caps, and the pixel
 path is smoothed for sub-pixel accuracy.
 """

@@ -1,7 +1,7 @@
 """Equal-arc-length resampling and consistent end order.
 
-The state convention (FACTS.md, render.py): N points, the first and last at the rope's end-cap
-centres, neighbours equally spaced along the rope.
+The state convention (docs/findings.md, 'The rope state'; render.py): N points, the first and
+last at the rope's end-cap centres, neighbours equally spaced along the rope.
 """
 
 from __future__ import annotations

@@ -45,7 +45,10 @@ def data_files_glob(config: str, split: str) -> str:
 
 
 def _feature_yaml(f: FieldSpec) -> dict[str, Any]:
-    """One column as `datasets` writes it in a card (flat fixed-size lists, see DESIGN.md)."""
+    """One column as `datasets` writes it in a card.
+
+    Fixed shapes are flat fixed-size lists (docs/findings.md, 'State column layout').
+    """
     if f.shape:
         return {"name": f.name, "list": f.type, "length": f.size}
     return {"name": f.name, "dtype": f.type}

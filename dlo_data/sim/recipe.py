@@ -1,7 +1,7 @@
 """Generation recipes: the TOML files under `generators/` parsed into typed, frozen settings.
 
 A recipe fixes one physics configuration, the action law and the episode shape; together with a
-seed it determines every initial shape and action of a dataset (DESIGN.md, "Determinism").
+seed it determines every initial shape and action of a dataset (docs/findings.md, 'Determinism').
 """
 
 from __future__ import annotations

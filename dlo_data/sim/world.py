@@ -1,9 +1,9 @@
 """Build one Newton model holding W independent ropes (one world each) on a shared ground plane.
 
-Findings behind the choices are in NEWTON.md: `replicate` is ~30x faster than an `add_world` loop,
-capsules i and i+2 touch when straight (2 r = segment length) and must not collide, and a chain
-needs only two colours (even / odd segments), which we set directly instead of running the
-builder's graph colouring over W x 70 bodies.
+Findings behind the choices (docs/findings.md, 'Many worlds' and 'Rod collisions'): `replicate`
+is ~30x faster than an `add_world` loop, capsules i and i+2 touch when straight (2 r = segment
+length) and must not collide, and a chain needs only two colours (even / odd segments), which we
+set directly instead of running the builder's graph colouring over W x 70 bodies.
 """
 
 from __future__ import annotations

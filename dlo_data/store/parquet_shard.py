@@ -14,7 +14,8 @@ import pyarrow.parquet as pq
 
 from dlo_data.errors import DatasetCorruptError
 
-# Float columns compress better with byte_stream_split (DESIGN.md: 156 MB -> 138 MB per 168 MB).
+# Float columns compress better with byte_stream_split (156 MB -> 138 MB per 168 MB:
+# docs/findings.md, 'Float compression').
 _BSS_COLUMNS = ("state", "timestamp")
 
 

@@ -1,9 +1,9 @@
 """Hugging Face `datasets` view of the shards: one row per step, same columns as the schema.
 
-States keep the stored flat layout, `List(float32, length=210)`: DESIGN.md measured it 20x faster
-through `with_format("torch")` than HF's `Array2D` (0.048 s vs 0.97 s per 4,096 rows); reshape
-to (70, 3) after loading (`hf_transition_batch` shows how). `datasets` is an optional extra and
-is imported only here.
+States keep the stored flat layout, `List(float32, length=210)`: it reads 20x faster through
+`with_format("torch")` than HF's `Array2D` (0.048 s vs 0.97 s per 4,096 rows; docs/findings.md,
+'State column layout'); reshape to (70, 3) after loading (`hf_transition_batch` shows how).
+`datasets` is an optional extra and is imported only here.
 """
 
 from __future__ import annotations
