@@ -3,7 +3,7 @@
 Prints, per W: model build time, kernel compile + graph capture time, substeps per transition,
 frame rate, transitions/s (measured over the steady part of the run, and estimated from the frame
 rate when too few transitions finish in the time budget, as on CPU), and GPU memory in use.
-The goal (issue 3) is the full forwarddlo recipe (2,419,200 transitions) in <= 30 min on one
+The goal is the full forwarddlo recipe (2,419,200 transitions) in <= 30 min on one
 H100, i.e. >= 1,350 transitions/s.
 
     python benchmarks/generate.py --device cpu                # W = 1, 8, 64, ~1 min each

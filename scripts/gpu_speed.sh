@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU calls (each under 10 minutes) that measure where generation time goes and what the fused
-# solver path gains (issue 23). Every figure is written under $OUT as it comes (tee), so a call cut
+# solver path gains (docs/generate.md, 'The fused solver path'). Every figure is written under $OUT as it comes (tee), so a call cut
 # off still returns what it measured. Stages (STAGES, in this order; one call can run several):
 #   bench    benchmarks/generate.py, the W table for each solver path (PATHS, BENCH_W, BENCH_S)
 #   profile  benchmarks/profile_generate.py: per-kernel time, launches per substep (KERNEL_W)

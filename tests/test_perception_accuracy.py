@@ -1,4 +1,5 @@
-"""The issue's accuracy goal on a CI-sized sample of rendered frames with known truth.
+"""The perception accuracy goal (as in benchmarks/perception.py) on a CI-sized sample of
+rendered frames with known truth.
 
 `benchmarks/perception.py` runs the same evaluation on >= 200 states; here 40 frames (cameras
 D435 / D405 straight down and D435 tilted 20 degrees, four rope/table colour pairs, forced loops

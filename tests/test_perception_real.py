@@ -1,14 +1,13 @@
 """Real photos (read in place from ../shared/data, never copied): mask IoU and 2D traversal.
 
 mBEST S1: 50 photos of a pink cable with self-crossings on black, with the authors' masks.
-Floors: PERCEPTION.md reports Lab distance + Otsu at IoU median 0.975 (min 0.952) on these
-images; we assert median >= 0.96 and min >= 0.93, a margin for JPEG/OpenCV differences but far
-above what a broken threshold gives (Otsu on saturation alone: 0.25). Traversal end to end: the
-prototype's global pairing rule reached 99/100 on S1; we assert >= 47/50 (94 %), on our own masks
-(end to end, no ground truth help). TrackDLO rope.png: blue rope on a white table, no mask; the
-authors' HSV range is the reference, so IoU of the profile (same range) must be ~1 and the
-parameter-free default must still reach 0.9 and traverse.
-"""
+Floors: an earlier prototype measured Lab distance + Otsu at IoU median 0.975 (min 0.952) on these
+images (docs/findings.md, 'Classical segmentation'); we assert median >= 0.96 and min >= 0.93, a
+margin for JPEG/OpenCV differences but far above what a broken threshold gives (Otsu on saturation
+alone: 0.25). Traversal end to end: the prototype's global pairing rule reached 99/100 on S1; we
+assert >= 47/50 (94 %), on our own masks (end to end, no ground truth help). TrackDLO rope.png:
+blue rope on a white table, no mask; the authors' HSV range is the reference, so IoU of the profile
+(same range) must be ~1 and the parameter-free default must still reach 0.9 and traverse."""
 
 from __future__ import annotations
 

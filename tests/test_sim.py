@@ -26,7 +26,7 @@ from dlo_data.sim.recipe import load_recipe, with_overrides
 REPO = Path(__file__).resolve().parents[1]
 N_EPISODES = 3
 GRASP_MEDIAN_TOL = 0.003  # m
-GRASP_MAX_TOL = 0.015  # m: the rope relaxes after release (NEWTON.md: tail 10-24 mm)
+GRASP_MAX_TOL = 0.015  # m: post-release drift, tail 10-24 mm (docs/findings.md, 'Release drift')
 
 
 def _env() -> dict[str, str]:
