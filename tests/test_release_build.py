@@ -178,6 +178,9 @@ def test_card_has_the_sections_and_numbers(built: dict[str, Path]) -> None:
     meta = _card_meta(rel)
     assert meta["task_categories"] == ["robotics"] and meta["size_categories"] == ["n<1K"]
     assert meta["pretty_name"] and meta["license"]
+    configs = set(load_manifest(rel).source["release"]["splits"])
+    assert ("real-robot" in meta["tags"]) == ("real" in configs)  # tags follow the configs
+    assert ("simulation" in meta["tags"]) == ("sim" in configs)
     for section in ("## Structure", "## How it was made", "## Splits", "## Intended use and limits",
                     "## Citation", "## Provenance", "## Statistics"):
         assert section in text

@@ -23,7 +23,8 @@ from dlo_data.store.manifest import Manifest, load_manifest
 
 TEMPLATE = "dataset_card.md"
 TAGS = ["robotics", "deformable-linear-object", "rope", "dynamics-model", "bimanual",
-        "manipulation", "simulation", "newton-physics", "real-robot", "dlo-data"]
+        "manipulation", "dlo-data"]
+CONFIG_TAGS = {"sim": ["simulation", "newton-physics"], "real": ["real-robot"]}
 _SIZE_BOUNDS = [(1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"),
                 (1_000_000, "100K<n<1M"), (10_000_000, "1M<n<10M"), (100_000_000, "10M<n<100M")]
 
@@ -62,7 +63,7 @@ def card_metadata(root: Path, manifest: Manifest | None = None) -> dict[str, Any
         "pretty_name": rel.get("pretty_name") or rel["name"],
         "license": rel.get("license", "cc-by-4.0"),
         "task_categories": ["robotics"],
-        "tags": TAGS,
+        "tags": TAGS + [t for c in L.CONFIGS if c in splits for t in CONFIG_TAGS.get(c, [])],
         "size_categories": [size_category(m.n_rows)],
         "configs": L.configs_yaml({c: list(s) for c, s in splits.items()}, default),
         "dataset_info": info,
