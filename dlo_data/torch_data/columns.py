@@ -356,7 +356,8 @@ def _split_mask(
         if ids is None:
             raise DloDataError(
                 f"no split {split!r} in the manifest (neither 'splits' nor "
-                "'source.release.splits'); pass splits={...}",
+                "'source.release.splits'): splits exist in releases (dlo-data release); for a "
+                "plain dataset leave split out or pass splits={...}",
                 file=str(root / MANIFEST))
         keep |= (t.dataset == d) & np.isin(t.episode_id, np.asarray(ids, np.int64))
     return keep
