@@ -119,6 +119,9 @@ def plot(result: OpenLoopResult, path: Path, title: str = "") -> Path:
         ax.plot(t, m_, label=name)
         ax.fill_between(t, m_ - se_, m_ + se_, alpha=0.25)
     ax.set_xlabel("horizon step t")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # steps are whole transitions
     ax.set_ylabel("RMSE (mm)")
     ax.set_title(title or f"open-loop rollouts, {result.episodes} episodes")
     ax.grid(alpha=0.3)
