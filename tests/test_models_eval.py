@@ -78,6 +78,8 @@ def test_train_then_eval_from_the_command_line(small_data: Path, tmp_path: Path)
     assert r.exit_code == 0, r.output
     assert "one-step validation RMSE" in r.output and "zero-order hold" in r.output
     assert "budget ran out" not in r.output  # no time limit given: nothing to say
+    assert r.output.count("training ForwardDLO on") == 1  # one opening line ...
+    assert "epoch 1:" not in r.output  # ... and no line per epoch (they are in metrics.jsonl)
     assert {"last.pt", "best.pt", "metrics.jsonl", "config.json"} <= {p.name for p in
                                                                       run.iterdir()}
     epochs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

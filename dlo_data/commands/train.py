@@ -51,11 +51,14 @@ def train(
         seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
         model=ForwardDLOConfig(layout=layout).to_dict(),  # type: ignore[arg-type]
     )
-    def report(m: dict) -> None:
-        typer.echo(f"epoch {m['epoch']}: step {m['step']}, {m['elapsed_s']:.0f} s, one-step "
-                   f"validation RMSE {m['val_rmse_mm']:.3f} mm (hold {m['val_zoh_mm']:.3f} mm)")
+    def opening(info: dict) -> None:  # one line; per-epoch figures go to the bar and the log
+        again = f", resuming at step {info['resumed_at_step']}" if info["resumed_at_step"] else ""
+        typer.echo(f"training ForwardDLO on {dataset}: {info['train_windows']:,} train / "
+                   f"{info['val_windows']:,} validation windows of {window}, "
+                   f"{info['params']:,} parameters, batch {batch_size}, up to {epochs} epochs, "
+                   f"on {info['device']}{again}; metrics: {Path(out) / 'metrics.jsonl'}")
 
-    r = run_training(dataset, out, cfg, resume=resume, progress=not quiet, on_epoch=report)
+    r = run_training(dataset, out, cfg, resume=resume, progress=not quiet, on_start=opening)
     typer.echo(f"stopped ({r['stop']}) at epoch {r['epoch']}, step {r['step']}, "
                f"{r['elapsed_s']:.0f} s: one-step validation RMSE {r['val_rmse_mm']:.3f} mm "
                f"(zero-order hold {r['val_zoh_mm']:.3f} mm, {r['val_transitions']} transitions)")

@@ -223,6 +223,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    on_start: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) a run; returns the last epoch's metrics plus the stop reason."""
     from tqdm import tqdm
@@ -295,11 +296,19 @@ def train(
         log.write({"kind": "start", "dataset": str(dataset), "train_windows": len(train_ds),
                    "val_windows": len(val_ds), "params": model.param_counts(),
                    "config": asdict(cfg)})
+    if on_start is not None:
+        on_start({"train_windows": len(train_ds), "val_windows": len(val_ds),
+                  "params": model.param_counts()["total"], "device": str(device),
+                  "resumed_at_step": st.step})
     model.train()
+    # one bar for the whole run (epochs x batches); the epoch and validation RMSE ride on it
+    bar = tqdm(total=cfg.epochs * steps_per_epoch,
+               initial=min(st.epoch * steps_per_epoch + st.batch_in_epoch,
+                           cfg.epochs * steps_per_epoch),
+               disable=not progress, unit="step", dynamic_ncols=True, desc="train")
     while st.epoch < cfg.epochs and stop == "epochs":
         fresh = False
-        bar = tqdm(total=steps_per_epoch, initial=st.batch_in_epoch, disable=not progress,
-                   desc=f"epoch {st.epoch + 1}/{cfg.epochs}", leave=False, dynamic_ncols=True)
+        bar.set_description(f"epoch {st.epoch + 1}/{cfg.epochs}")
         for b in batches.epoch(st.epoch, skip=st.batch_in_epoch):
             frac = st.epoch + st.batch_in_epoch / steps_per_epoch
             beta = min(1.0, frac / cfg.beta_epochs) if cfg.beta_epochs > 0 else 1.0
@@ -325,7 +334,6 @@ def train(
                 stop = "max_minutes"
             if stop != "epochs":
                 break
-        bar.close()
         if st.batch_in_epoch >= steps_per_epoch:
             st.epoch += 1
             st.batch_in_epoch = 0
@@ -334,12 +342,15 @@ def train(
                     **one_step_rmse(model, val_batches), "elapsed_s": round(st.elapsed_s, 2)}
             log.write(last)
             fresh = True
+            bar.set_postfix(val_mm=f"{last['val_rmse_mm']:.3f}",
+                            hold_mm=f"{last['val_zoh_mm']:.3f}")
             if on_epoch is not None:
                 on_epoch(last)
             if last["val_rmse_mm"] < st.best_val_mm:
                 st.best_val_mm = last["val_rmse_mm"]
                 save(run / BEST)
         save(run / LAST)
+    bar.close()
     if not fresh:  # stopped mid-epoch (or nothing left to do): report where validation stands
         last = {"kind": "stop", "epoch": st.epoch, "step": st.step,
                 **one_step_rmse(model, val_batches), "elapsed_s": round(st.elapsed_s, 2)}
