@@ -54,13 +54,17 @@ def test_viewer_plays_an_episode_and_draws_the_rope(tmp_path: Path) -> None:
             page.goto(f"{srv.url}/?token=s3cret")
             rows = page.locator("#episodes tbody tr")
             expect(rows).to_have_count(12, timeout=15_000)
+            status = page.locator("#status")  # nothing asked for: the first episode, paused
+            first = rows.first.get_attribute("data-episode")
+            expect(status).to_have_attribute("data-episode", first, timeout=15_000)
+            expect(status).to_have_attribute("data-playing", "false")
+            assert page.locator("link[rel=icon]").count() == 1
             options = page.locator("#dataset option").all_inner_texts()
             assert any("lab/quick" in o for o in options)
             assert any("lab/real/part1" in o for o in options)
             page.select_option("#f-source", "sim")  # only the 6 'sim' episodes of lab/quick
             expect(rows).to_have_count(6)
             rows.nth(1).click()
-            status = page.locator("#status")
             expect(status).to_have_attribute("data-episode", "3", timeout=15_000)
             expect(status).to_have_attribute("data-playing", "true")
             deadline = time.monotonic() + 15

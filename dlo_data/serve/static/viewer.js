@@ -94,6 +94,10 @@ async function selectDataset(id) {
   const wanted = Number(new URLSearchParams(location.hash.slice(1)).get("episode"));
   if (Number.isFinite(wanted) && new URLSearchParams(location.hash.slice(1)).has("episode")) {
     await loadEpisode(wanted, true);
+  } else {
+    // nothing asked for: show the first listed episode (paused), not an empty canvas
+    const first = document.querySelector("#episodes tbody tr");
+    if (first) await loadEpisode(Number(first.dataset.episode), false);
   }
 }
 
@@ -128,7 +132,9 @@ async function loadEpisodes() {
 // ---------------------------------------------------------------- one episode
 async function loadEpisode(id, autoplay) {
   const url = `/api/datasets/${dsPath(state.dataset.id)}/episodes/${id}?encoding=base64`;
+  const ticket = (state.loadTicket = (state.loadTicket || 0) + 1);
   const e = await getJSON(url);
+  if (ticket !== state.loadTicket) return; // a later choice (a click) wins over this load
   const states = decode(e.states).data;
   const active = decode(e.active).data;
   const index = decode(e.index).data;
