@@ -76,3 +76,19 @@ def test_foxglove_layout_names_the_mcap_topics() -> None:
     layout = json.loads(FOXGLOVE_LAYOUT.read_text())
     topics = layout["configById"]["3D!rope"]["topics"]
     assert {"/rope/points", "/rope/scene"} <= set(topics)
+
+
+def test_hand_colours_are_the_same_in_viewer_pictures_and_mcap():
+    import re
+
+    from dlo_data.store import mcap_shard
+    from dlo_data.views.draw import HAND_COLORS
+
+    js = (Path(__file__).resolve().parents[1] / "dlo_data" / "serve" / "static"
+          / "viewer.js").read_text()
+    viewer = re.search(r'left: "(#[0-9a-f]{6})", right: "(#[0-9a-f]{6})"', js).groups()
+    assert tuple(HAND_COLORS) == viewer
+    for hand, hexa in zip(("left", "right"), viewer):
+        c = mcap_shard._HAND_COLORS[hand]
+        rgb = tuple(round(255 * c[k]) for k in "rgb")
+        assert rgb == tuple(int(hexa[i : i + 2], 16) for i in (1, 3, 5))

@@ -20,8 +20,9 @@ from dlo_data.records import EpisodeRecord
 from dlo_data.store.mcap_schemas import TOPICS
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
-_HAND_COLORS = {"left": {"r": 0.1, "g": 0.45, "b": 1.0, "a": 1.0},
-                "right": {"r": 1.0, "g": 0.35, "b": 0.1, "a": 1.0}}
+# the viewer's (viewer.js) and the PNG/GIF views' hand colours, #1d4ed8 and #c026d3
+_HAND_COLORS = {"left": {"r": 0x1D / 255, "g": 0x4E / 255, "b": 0xD8 / 255, "a": 1.0},
+                "right": {"r": 0xC0 / 255, "g": 0x26 / 255, "b": 0xD3 / 255, "a": 1.0}}
 _EPISODE_GAP_S = 1.0
 
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-HAND_COLORS = ("#1a73ff", "#ff5a1a")  # left, right
+HAND_COLORS = ("#1d4ed8", "#c026d3")  # left, right: as the viewer (viewer.js) and MCAP markers
 HAND_NAMES = ("left", "right")
 
 

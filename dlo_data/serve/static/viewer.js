@@ -5,7 +5,7 @@
 
 const COLORS = {
   rope: "#e07b00", ghost: "#cbd5e1", point: "#9a4f00",
-  left: "#1d4ed8", right: "#c026d3", grid: "#eef2f7", axis: "#94a3b8", text: "#334155",
+  left: "#1d4ed8", right: "#c026d3", // also the PNG/GIF views (views/draw.py) and MCAP markers grid: "#eef2f7", axis: "#94a3b8", text: "#334155",
 };
 const PAGE = 500;
 
