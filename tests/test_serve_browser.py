@@ -43,7 +43,8 @@ def test_viewer_plays_an_episode_and_draws_the_rope(tmp_path: Path) -> None:
     lab = served_folder(tmp_path)
     shot = tmp_path / "viewer.png"
     with BackgroundServer([lab], token="s3cret") as srv, playwright_api.sync_playwright() as p:
-        # A fresh profile folder; the page's strict CSP stays on (the test evaluates no JS).
+        # A fresh profile folder; the page's strict CSP stays on (the one evaluate() below, a
+        # layout read through the devtools protocol, is not page script).
         ctx = p.chromium.launch_persistent_context(
             str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True,
             args=FLAGS, viewport={"width": 1460, "height": 900})
@@ -79,6 +80,8 @@ def test_viewer_plays_an_episode_and_draws_the_rope(tmp_path: Path) -> None:
             expect(status).to_have_attribute(
                 "data-step", str(paused_at - 1 if paused_at else 1))
             page.locator("#rope").screenshot(path=str(shot))
+            page.set_viewport_size({"width": 1366, "height": 768})  # a laptop: nothing spills
+            assert page.evaluate("document.documentElement.scrollWidth") <= 1366
             page.screenshot(path=str(tmp_path / "page.png"))
             assert not errors, errors
         finally:
