@@ -433,3 +433,14 @@ def test_lerobot_export_round_trips_through_ingest(built: dict[str, Path], tmp_p
         np.testing.assert_array_equal(b.active, a.active)
         np.testing.assert_array_equal(b.index, a.index)
         np.testing.assert_allclose(b.delta, a.delta, atol=1e-7)
+
+
+def test_a_sim_only_release_speaks_of_simulation_only(built: dict[str, Path],
+                                                      tmp_path: Path) -> None:
+    rel = tmp_path / "SIMREL"
+    r = _cli("release", built["sim"], "--out", rel, "--name", "sim-only", "--no-mcap")
+    assert r.exit_code == 0, r.output
+    text = (rel / "README.md").read_text()
+    assert "No real data" in text and "MPC share" not in text and "**Real data**" not in text
+    assert "real-robot" not in _card_meta(rel)["tags"]
+    assert verify_release(rel, check_mcap=False).ok

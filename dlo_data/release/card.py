@@ -22,6 +22,9 @@ from dlo_data.store.atomic import write_bytes_atomic
 from dlo_data.store.manifest import Manifest, load_manifest
 
 TEMPLATE = "dataset_card.md"
+REAL_LIMITS = "real_limits.md"  # the card's limits of real data, when a `real` config exists
+NO_REAL = ("- **No real data** in this release: every state is simulated (see How it was made), "
+           "so nothing here measures perception noise or real-rope stiffness.")
 TAGS = ["robotics", "deformable-linear-object", "rope", "dynamics-model", "bimanual",
         "manipulation", "dlo-data"]
 CONFIG_TAGS = {"sim": ["simulation", "newton-physics"], "real": ["real-robot"]}
@@ -338,6 +341,8 @@ def render_card(root: Path) -> str:
         splits_text=_splits_text(rel), splits_table="\n".join(split_rows),
         stats_text=_stats_text(root), recipes_text=recipes_text,
         provenance=json.dumps(_public_provenance(prov), indent=2), license=meta["license"],
+        real_limits=((resource_dir("cards") / REAL_LIMITS).read_text().rstrip("\n")
+                     if "real" in rel["splits"] else NO_REAL),
     )
 
 
