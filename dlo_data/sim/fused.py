@@ -19,11 +19,13 @@ module writes itself is only the schedule, in the order Newton's launches give:
                     barrier
 
 Newton's per-substep prologue and epilogue (inertial prediction, contact lists, warm start,
-velocity update) still run as Newton launches. Differences from Newton: floating-point rounding
-only (contact partial sums are added in Newton's CPU thread order; Newton compiles its solve with
-fast-math); no atomics, so a seed gives the same episode on every run of one device. The path
-covers exactly what a rope world uses (ROD and FREE joints, rigid contacts, compliant ALM) and
-refuses any other model at build time rather than simulating it differently.
+velocity update) still run as Newton launches. On CPU the result is Newton's bit for bit
+(contact partial sums are added in Newton's CPU thread order; tests/test_sim_fused.py). On CUDA
+it may differ by rounding: Newton sums contact terms with atomics in no guaranteed order and
+compiles its solve with fast-math; this path has no atomics, so a seed gives the same episode on
+every run of one device. The path covers exactly what a rope world uses (ROD and FREE joints,
+rigid contacts, compliant ALM) and refuses any other model at build time rather than simulating
+it differently.
 """
 
 from __future__ import annotations
