@@ -219,3 +219,20 @@ def test_cli_ingests_then_validates_and_strict_fails_cleanly(ep, tmp_path):
     assert res.returncode == 2 and "time stamps are not increasing" in res.stderr
     assert "Traceback" not in res.stderr
     assert good.is_dir()
+
+
+@pytest.mark.parametrize("field, value", [
+    ("right_active", "false"), ("right_active", "true"), ("left_active", 2),
+    ("left_index", 3.7), ("left_index", "3"),
+])
+def test_action_fields_are_parsed_strictly(field, value):
+    from dlo_data.ingest.errors import IngestError
+    from dlo_data.ingest.rgbd import parse_schema_rows
+
+    row = {"left_active": True, "left_index": 3, "left_delta": [0.01, 0.0],
+           "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
+    ok = parse_schema_rows([dict(row)], "actions.jsonl")[0]
+    assert ok.left.active and not ok.right.active
+    with pytest.raises(IngestError, match=field) as err:
+        parse_schema_rows([row, {**row, field: value}], "actions.jsonl")
+    assert err.value.frame == 1 and "actions.jsonl" in str(err.value)

@@ -186,6 +186,22 @@ def rig_step(fields: Mapping[str, Any], *, timestamp: float | None = None) -> St
 SCHEMA_KEYS = tuple(f"{h}_{k}" for h in HANDS for k in ("active", "index", "delta"))
 
 
+def _strict_bool(value: Any, name: str) -> bool:
+    """true/false (or 0/1); never Python truthiness, under which the string "false" is true."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    raise TypeError(f"{name} must be true or false, got {value!r}")
+
+
+def _strict_int(value: Any, name: str) -> int:
+    """A whole number (3 or 3.0), never a silently truncated 3.7 or a string."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+        raise TypeError(f"{name} must be a whole number, got {value!r}")
+    return int(value)
+
+
 def schema_step(row: Mapping[str, Any]) -> StepAction:
     """A step in the schema's form: left_active/left_index/left_delta and right_* (metres).
 
@@ -194,13 +210,14 @@ def schema_step(row: Mapping[str, Any]) -> StepAction:
     """
     hands = []
     for h in HANDS:
-        if not bool(row[f"{h}_active"]):
+        if not _strict_bool(row[f"{h}_active"], f"{h}_active"):
             hands.append(IDLE)
             continue
         d = [float(x) for x in row[f"{h}_delta"]]
         if len(d) != 2:
             raise ValueError(f"{h}_delta must be [dx, dy], got {row[f'{h}_delta']!r}")
-        hands.append(HandCommand(active=True, index=int(row[f"{h}_index"]), delta=(d[0], d[1])))
+        hands.append(HandCommand(active=True, index=_strict_int(row[f"{h}_index"], f"{h}_index"),
+                                 delta=(d[0], d[1])))
     ts = row.get("timestamp")
     return StepAction(hands[0], hands[1], timestamp=None if ts is None else float(ts))
 
