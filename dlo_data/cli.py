@@ -86,16 +86,15 @@ def _click_exception_types() -> tuple[tuple[type, ...], tuple[type, ...]]:
     """Usage-error and abort classes of click and of the click copy typer >= 0.22 bundles
     (`typer._click`), whose exceptions do not subclass click's own."""
     usage: list[type] = []
-    abort: list[type] = []
+    abort: list[type] = [typer.Abort]
     for name in ("click.exceptions", "typer._click.exceptions"):
         try:
             mod = importlib.import_module(name)
         except ImportError:
             continue
-        usage += [c for c in (getattr(mod, "ClickException", None),) if c is not None]
-        abort += [c for c in (getattr(mod, "Abort", None),) if c is not None]
-    if getattr(typer, "Abort", None) is not None:
-        abort.append(typer.Abort)
+        usage.append(mod.ClickException)
+        if hasattr(mod, "Abort"):
+            abort.append(mod.Abort)
     return tuple(usage), tuple(abort)
 
 

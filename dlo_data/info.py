@@ -1,8 +1,8 @@
 """What `dlo-data info` reports: a dataset summary from the manifest, plus a cheap file check.
 
 The summary reads no shard content; the file check compares each shard's size with the manifest
-and reads its last bytes (the Parquet footer magic, the MCAP end magic), so a truncated or
-missing shard is reported in milliseconds. Content (sha256, every rule) is `dlo-data validate`.
+and reads each Parquet footer (the store's own fast checks), so a truncated or missing shard is
+reported in milliseconds. Content (sha256, every rule) is `dlo-data validate`.
 """
 
 from __future__ import annotations
@@ -19,31 +19,19 @@ def _disk_bytes(root: Path) -> int:
     return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
 
 
-MAGIC = {"parquet": b"PAR1", "mcap": b"\x89MCAP0\r\n"}
-
-
 def file_problems(root: Path, m: Any) -> list[str]:
-    """Missing shards, sizes that differ from the manifest, and missing end magic."""
-    problems = []
-    for shard in m.shards:
-        for kind, entry in (("parquet", shard.parquet), ("mcap", shard.mcap)):
-            if entry is None:
-                continue
-            f = root / entry.path
-            if not f.is_file():
-                problems.append(f"{entry.path}: missing")
-                continue
-            size = f.stat().st_size
-            if size != entry.bytes:
-                problems.append(f"{entry.path}: {size:,} bytes, the manifest says {entry.bytes:,}")
-                continue
-            tail = MAGIC[kind]
-            with f.open("rb") as fh:
-                fh.seek(max(size - len(tail), 0))
-                if fh.read() != tail:
-                    problems.append(f"{entry.path}: no {kind} end marker (truncated or not "
-                                    f"{kind})")
-    return problems
+    """Missing shards, sizes that differ from the manifest, unreadable Parquet footers.
+
+    The store's own checks (those `open_dataset` runs by default), without hashing and without
+    the stray-file rule, which is `validate`'s business.
+    """
+    from dlo_data.store.integrity import file_violations, footer_violations
+
+    found = [v for v in file_violations(root, m, hash_files=False)
+             if v.rule in ("file_missing", "file_size")]
+    named = {v.file for v in found}  # one problem per file: its footer only if its size held
+    found += [v for v in footer_violations(root, m) if v.file not in named]
+    return [str(v) for v in found]
 
 
 def dataset_info(path: str | Path) -> dict[str, Any]:
@@ -112,6 +100,6 @@ def format_info(info: dict[str, Any]) -> str:
                   "manifest's, not the files' (dlo-data validate checks everything)"]
         lines += [f"  {p}" for p in problems]
     else:
-        lines.append("files          sizes and end markers match the manifest (content: "
-                     "dlo-data validate)")
+        lines.append("files          sizes and end markers match the manifest (Parquet footers "
+                     "read; content: dlo-data validate)")
     return "\n".join(lines)

@@ -50,9 +50,11 @@ def generate(
 ) -> None:
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
     lowered and released, then the rope settles and the state is recorded."""
-    if solver_path is not None and solver_path not in ("newton", "fused"):
-        raise typer.BadParameter("must be newton or fused", param_hint="--solver-path")
     from dlo_data.sim.generate import check_run_arguments
+    from dlo_data.sim.recipe import SOLVER_PATHS
+
+    if solver_path is not None and solver_path not in SOLVER_PATHS:
+        raise typer.BadParameter(f"must be {' or '.join(SOLVER_PATHS)}", param_hint="--solver-path")
 
     local_out = Path(out) if ray is None or "://" not in out else Path(".")
     check_run_arguments(local_out, episodes, device, worlds)  # before Newton loads

@@ -60,10 +60,7 @@ def serve(
                                      "uvicorn (pip install -e '.[serve]')") from exc
     from dlo_data.errors import DloDataError
 
-    for p in paths:
-        if not p.is_dir():
-            raise DloDataError(f"{p}: not a folder")
-    cat = Catalog(list(paths))
+    cat = Catalog(list(paths))  # refuses a path that is not a folder
     found = cat.datasets()
     if not found:
         raise DloDataError(f"no datasets (folders with a manifest.json) under "

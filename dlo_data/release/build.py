@@ -317,16 +317,13 @@ def _shipped_recipe_if_same(name: str, source: dict[str, Any]) -> Path | None:
     path = resource_dir("generators") / f"{name}.toml"
     if not path.is_file():
         return None
-    recorded = dict(source.get("recipe") or {})
-    try:
-        from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, recipe_sha256
 
-        shipped = load_recipe(str(path)).to_dict()
+    try:
+        shipped = load_recipe(str(path)).sha256()
     except DloDataError:
         return None
-    for d in (recorded, shipped):
-        d.pop("source_path", None)
-    return path if recorded == shipped else None
+    return path if recipe_sha256(source.get("recipe") or {}) == shipped else None
 
 
 def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, list[str]]:

@@ -48,6 +48,16 @@ class RopeSpec:
 SOLVER_PATHS = ("newton", "fused")
 
 
+def recipe_sha256(recipe: dict[str, Any]) -> str:
+    """Hash of a recipe's values as `Recipe.to_dict()` gives them (canonical JSON), leaving out
+    the file it was read from: a manifest's recorded recipe and a recipe file compare by it."""
+    import hashlib
+    import json
+
+    d = {k: v for k, v in recipe.items() if k != "source_path"}
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
 @dataclass(frozen=True)
 class SolverSpec:
     """Time stepping of Newton's VBD solver."""
@@ -168,13 +178,8 @@ class Recipe:
         return d
 
     def sha256(self) -> str:
-        """A content hash of `to_dict()` (canonical JSON): same physics, same hash."""
-        import hashlib
-        import json
-
-        d = self.to_dict()
-        d.pop("source_path")
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+        """A content hash of `to_dict()`: same physics, same hash (see `recipe_sha256`)."""
+        return recipe_sha256(self.to_dict())
 
 
 _SECTIONS = {
