@@ -7,7 +7,7 @@
 # compiler warp-clang (CUDA builds go through NVRTC in warp.so; a GPU generation ran to the end
 # without it, H100, 2026-12-13) and zstandard's cffi backend.
 # Then one tar.xz, split in PARTS (2) pieces so each piece plus the tree fits one carry.
-# RAY=0 DEST=.gpu4 leaves Ray out (generation benchmarks need no Ray): 2 parts of ~42 MB.
+# RAY=0 DEST=.gpu4 leaves Ray out (generation benchmarks need no Ray): 2 parts of 43.8 MB (built here 2026-12-18).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEST=${DEST:-.gpu3}; PARTS=${PARTS:-2}; WHEELS=${WHEELS:-/tmp/gpu-wheels}; RAY=${RAY:-1}

@@ -12,7 +12,7 @@
 #     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
 #   call 2, carry [.gpu3/site.part.01]:
 #     cp .gpu3/site.part.01 /tmp/parts/ && STAGES=bench bash scripts/gpu_speed.sh
-# (.gpu4, from RAY=0 DEST=.gpu4 scripts/gpu_pack.sh, is the same without Ray: 2 x 42 MB)
+# (.gpu4, from RAY=0 DEST=.gpu4 scripts/gpu_pack.sh, is the same without Ray: 2 x 44 MB)
 #   later calls of the lease: STAGES="profile slots" bash scripts/gpu_speed.sh, ...
 # The first Newton run on a bare machine compiles its kernels (~100 s); the cache is in /tmp.
 set -uo pipefail
