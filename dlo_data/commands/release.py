@@ -71,26 +71,97 @@ def release(
 
 
 def verify(
-    path: Path = typer.Argument(..., help="Release folder."),
+    path: Path = typer.Argument(..., help="Release folder (or, with --resimulate, a dataset)."),
     as_json: bool = typer.Option(False, "--json", help="Print a machine-readable report."),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="Skip the MCAP agreement check."),
+    resimulate: int = typer.Option(
+        0, "--resimulate", min=0,
+        help="Also re-run K random generated episodes from the manifest's recipe and seeds and "
+             "compare them with the stored states (needs the sim extra)."),
+    device: str = typer.Option("cpu", "--device", help="Device for --resimulate: cpu, cuda:N."),
+    worlds: int | None = typer.Option(None, "--worlds", help="Worlds per batch (--resimulate)."),
+    tolerance_mm: float = typer.Option(
+        1.0, "--tolerance-mm", min=0.0,
+        help="Largest state difference that passes --resimulate, in mm (bit-identical is "
+             "reported separately)."),
+    pick_seed: int = typer.Option(0, "--pick-seed", help="Seed of the episode draw."),
 ) -> None:
-    """Check a release: checksums, manifest, every dataset rule, card metadata vs the files."""
+    """Check a release: checksums, manifest, every dataset rule, card metadata vs the files.
+
+    With --resimulate K, K random generated episodes are simulated again from the recipe and
+    seeds recorded in the manifest and compared with what is stored: anyone can check that a
+    published dataset is what its recipe makes. A plain generated dataset (not a release) gets
+    `validate`'s checks instead of the release checks.
+    """
     from dlo_data.release.verify import verify_release
 
-    report = verify_release(path, check_mcap=not no_mcap)
-    if as_json:
-        typer.echo(json.dumps(report.to_dict(), indent=2))
+    if resimulate:  # argument errors before anything slow
+        from dlo_data.sim.generate import check_device_arguments
+
+        check_device_arguments(device, worlds)
+    if resimulate and not _is_release_folder(path):
+        from dlo_data.validate import validate_dataset
+
+        vr = validate_dataset(path, check_mcap=not no_mcap)
+        errors, warnings = [str(v) for v in vr.errors], [str(v) for v in vr.warnings]
+        checked = vr.checked
+        payload: dict = {"validate": vr.to_dict()}
     else:
-        for e in report.errors[:200]:
+        report = verify_release(path, check_mcap=not no_mcap)
+        errors, warnings, checked = report.errors, report.warnings, report.checked
+        payload = report.to_dict()
+    resim = None
+    if resimulate:
+        from dlo_data.sim.resimulate import resimulate as run_resimulation
+
+        if not as_json:
+            typer.echo(f"re-simulating {resimulate} episode(s) on {device} ...")
+        resim = run_resimulation(path, resimulate, device=device, worlds=worlds,
+                                 pick_seed=pick_seed, tolerance_m=tolerance_mm / 1000.0,
+                                 progress=not as_json)
+        payload["resimulate"] = resim.to_dict()
+    ok = not errors and (resim is None or resim.ok)
+    if as_json:
+        typer.echo(json.dumps(payload, indent=2))
+    else:
+        for e in errors[:200]:
             typer.echo(f"error: {e}")
-        for w in report.warnings[:50]:
+        for w in warnings[:50]:
             typer.echo(f"warning: {w}")
-        c = report.checked
-        verdict = "OK" if report.ok else f"FAILED: {len(report.errors)} error(s)"
-        typer.echo(f"{path}: {verdict} ({c.get('files', 0)} files, {c.get('episodes', 0)} "
-                   f"episodes, {c.get('transitions', 0)} transitions)")
-    raise typer.Exit(0 if report.ok else 1)
+        if resim is not None:
+            _echo_resimulation(resim)
+        verdict = "OK" if ok else f"FAILED: {len(errors)} error(s)" + (
+            "" if resim is None or resim.ok else ", re-simulation differs")
+        files = (f"{checked['files']} files" if "files" in checked
+                 else f"{checked.get('shards', 0)} shards")
+        typer.echo(f"{path}: {verdict} ({files}, {checked.get('episodes', 0)} episodes, "
+                   f"{checked.get('transitions', 0)} transitions)")
+    raise typer.Exit(0 if ok else 1)
+
+
+def _is_release_folder(path: Path) -> bool:
+    try:
+        doc = json.loads((path / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
+
+
+def _echo_resimulation(resim) -> None:  # noqa: ANN001 - ResimulationReport, imported lazily
+    same = "same device as recorded" if resim.same_device else (
+        f"recorded on {resim.recorded_device or 'an unknown device'}")
+    identical = sum(e.identical for e in resim.episodes)
+    worst = max((e.max_abs_diff_m for e in resim.episodes), default=0.0)
+    typer.echo(f"re-simulated {len(resim.episodes)} episode(s) on {resim.device} ({same}, "
+               f"{resim.solver_path} path) in {resim.seconds:.0f} s: {identical} bit-identical, "
+               f"largest state difference {worst * 1e3:.4f} mm (tolerance "
+               f"{resim.tolerance_m * 1e3:g} mm)")
+    for e in resim.episodes:
+        if not e.ok(resim.tolerance_m):
+            why = e.problem or ("actions differ" if not e.actions_equal else
+                                f"states differ by {e.max_abs_diff_m * 1e3:.4f} mm")
+            typer.echo(f"error: episode {e.episode} (generated as {e.original_episode}, "
+                       f"attempt {e.attempt}): {why}")
 
 
 def export(

@@ -26,6 +26,10 @@ def train(
     lr: float = typer.Option(5e-4, "--lr", help="Adam learning rate (paper: 5e-4)."),
     beta_epochs: float = typer.Option(5.0, "--beta-epochs", help="KL weight 0 -> 1 over these."),
     seed: int = typer.Option(0, "--seed", help="Seed of split, init, batches and sampling."),
+    train_fraction: float = typer.Option(
+        1.0, "--train-fraction",
+        help="Train on this seeded share of the training episodes (nested, same held-out set); "
+             "for data-scaling curves."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many steps."),
     max_minutes: float = typer.Option(
         None, "--max-minutes", help="Stop after this many minutes of this call."
@@ -45,10 +49,13 @@ def train(
 
     if layout not in ("table2", "loaders"):
         raise DloDataError(f"--layout must be table2 or loaders, not {layout!r}")
+    if not 0.0 < train_fraction <= 1.0:
+        raise DloDataError(f"--train-fraction must be in (0, 1], not {train_fraction}")
     _threads(threads)
     cfg = TrainConfig(
         epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
         seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
+        train_fraction=train_fraction,
         model=ForwardDLOConfig(layout=layout).to_dict(),  # type: ignore[arg-type]
     )
     def opening(info: dict) -> None:  # one line; per-epoch figures go to the bar and the log
@@ -78,7 +85,7 @@ def evaluate(
     episodes: str = typer.Option(
         "auto", "--episodes",
         help="auto (the run's held-out episodes if DATASET is its training set, else all), "
-        "val, or all.",
+        "val, test (a release's test split) or all.",
     ),
     checkpoint: str = typer.Option("best", "--checkpoint", help="best or last."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
@@ -97,15 +104,21 @@ def evaluate(
     which = f"{checkpoint}.pt"
     ckpt = load_checkpoint(run, which)
     same = Path(ckpt["dataset"]).resolve() == dataset.resolve()
-    if episodes not in ("auto", "val", "all"):
-        raise DloDataError(f"--episodes must be auto, val or all, not {episodes!r}")
+    if episodes not in ("auto", "val", "test", "all"):
+        raise DloDataError(f"--episodes must be auto, val, test or all, not {episodes!r}")
     if episodes == "val" and not same:
         raise DloDataError("--episodes val needs the run's own training dataset",
                            file=str(dataset))
     ids = ckpt["split"]["val"] if episodes == "val" or (episodes == "auto" and same) else None
+    if episodes == "test":
+        ids = _test_split(dataset)
+        if set(ids) & set(ckpt["split"]["train"]):
+            raise DloDataError("the run trained on episodes of this test split",
+                               file=str(dataset))
     model = load_model(ckpt["model"], device).eval()  # the checkpoint read above, not again
     res = open_loop(model, dataset, episodes=ids, horizon=horizon, device=device)
-    scope = "held-out episodes" if ids is not None else "all episodes"
+    scope = ("test-split episodes" if episodes == "test" else
+             "held-out episodes" if ids is not None else "all episodes")
     dest = out or Path(run) / "eval" / dataset.resolve().name
     title = f"{dataset.resolve().name}: {res.episodes} {scope}, horizon {len(res.steps)}"
     paths = write_report(res, dest, title, meta={"run": str(run), "dataset": str(dataset),
@@ -116,6 +129,23 @@ def evaluate(
     typer.echo(f"open-loop RMSE, {res.episodes} {scope} of {dataset}:")
     typer.echo(res.table())
     typer.echo(f"report: {paths['csv']}  plot: {paths['png']}")
+
+
+def _test_split(dataset: Path) -> list[int]:
+    """The episode ids of a release's test split (a plain dataset has none)."""
+    from dlo_data.errors import DloDataError
+    from dlo_data.torch_data import ColumnStore
+
+    store = ColumnStore(dataset)
+    try:
+        pos = store.select(split="test")
+    except DloDataError as exc:
+        raise DloDataError(f"--episodes test needs a release with a test split ({exc.reason})",
+                           file=str(dataset)) from exc
+    ids = [int(store.episodes.episode_id[p]) for p in pos]
+    if not ids:
+        raise DloDataError("the test split is empty", file=str(dataset))
+    return ids
 
 
 def register(app: typer.Typer) -> None:

@@ -40,7 +40,9 @@ class TrainConfig:
 
     `window` = 0 trains on whole episodes (filtered step by step, as the paper does); K > 0 on
     every run of K consecutive transitions. `max_steps` counts over the whole run (resumes
-    included), `max_minutes` this call only.
+    included), `max_minutes` this call only. `train_fraction` < 1 trains on a seeded share of
+    the training episodes (nested: 1 % is inside 10 %), with the same held-out episodes, for
+    data-scaling curves.
     """
 
     epochs: int = 200
@@ -50,6 +52,7 @@ class TrainConfig:
     beta_epochs: float = 5.0
     grad_clip: float = 100.0
     val_fraction: float = 0.1
+    train_fraction: float = 1.0
     seed: int = 0
     device: str = "cpu"
     max_steps: int | None = None
@@ -84,6 +87,18 @@ def split_episodes(path: Path, val_fraction: float, seed: int) -> tuple[list[int
     val = sorted(int(x) for x in rng.choice(ids, n_val, replace=False))
     vs = set(val)
     return [e for e in ids if e not in vs], val
+
+
+def training_share(train_ids: list[int], fraction: float, seed: int) -> list[int]:
+    """A seeded share of the training episodes, nested across fractions (one permutation, its
+    first n), at least one episode; 1.0 keeps them all."""
+    if not 0.0 < fraction <= 1.0:
+        raise DloDataError(f"--train-fraction must be in (0, 1], not {fraction}")
+    if fraction == 1.0:
+        return list(train_ids)
+    order = np.random.default_rng([seed, 7919]).permutation(len(train_ids))
+    n = max(1, int(round(fraction * len(train_ids))))
+    return sorted(int(train_ids[i]) for i in order[:n])
 
 
 def window_dataset(path: Path, episodes: list[int], window: int) -> Any:
@@ -251,6 +266,7 @@ def train(
     else:
         torch.manual_seed(cfg.seed)
         train_ids, val_ids = split_episodes(dataset, cfg.val_fraction, cfg.seed)
+        train_ids = training_share(train_ids, cfg.train_fraction, cfg.seed)
     train_ds = window_dataset(dataset, train_ids, cfg.window)
     val_ds = window_dataset(dataset, val_ids, cfg.window)
     if len(train_ds) == 0:

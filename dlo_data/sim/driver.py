@@ -8,7 +8,7 @@ attempt number, i.e. a fresh, recorded sub-seed. Output order follows completion
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,12 +49,15 @@ def run_episodes(
     on_frames: Callable[[int], None] | None = None,
     stop: Callable[[], bool] | None = None,
     check: bool = True,
+    first_attempt: Mapping[int, int] | None = None,
 ) -> Iterator[EpisodeRecord]:
     """Yield finished, rule-abiding episode records while keeping all worlds busy.
 
     `stop()` is asked after every poll; when it says True the loop ends, leaving unfinished
     episodes unrecorded (a resumed run redoes them from their seeds). `check=False` yields
     finished episodes even when they break the dataset rules (for diagnostics, never for data).
+    `first_attempt` starts an episode at a recorded attempt instead of 0: re-simulating a stored
+    episode (`dlo-data verify --resimulate`) must replay the sub-seed that produced it.
     """
     fresh = iter(episodes)
     retries: deque[tuple[int, int]] = deque()
@@ -71,7 +74,8 @@ def run_episodes(
                 nxt = next(fresh, None)
                 if nxt is None:
                     break
-                e, attempt = int(nxt), 0
+                e = int(nxt)
+                attempt = int(first_attempt.get(e, 0)) if first_attempt else 0
             nodes, actions = plan_episode(recipe, seed, e, attempt)
             w = free.pop(0)
             slots[w] = _Slot(e, attempt, actions)

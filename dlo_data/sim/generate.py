@@ -77,11 +77,16 @@ def check_run_arguments(out: Path, episodes: int | None, device: str, worlds: in
     """Refuse bad arguments before Newton and Warp load and before anything is written."""
     if episodes is not None and episodes < 1:
         raise DloDataError(f"--episodes must be >= 1 (got {episodes})")
+    check_device_arguments(device, worlds)
+    check_output_folder(out)
+
+
+def check_device_arguments(device: str, worlds: int | None) -> None:
+    """`--device` and `--worlds`, checked before Newton and Warp load."""
     if worlds is not None and worlds < 1:
         raise DloDataError(f"--worlds must be >= 1 (got {worlds})")
     if not DEVICE_PATTERN.fullmatch(device):
         raise DloDataError(f"--device must be cpu, cuda or cuda:N (got {device!r})")
-    check_output_folder(out)
 
 
 def _require_sim() -> None:

@@ -296,6 +296,44 @@ def load_recipe(name_or_path: str) -> Recipe:
 _FIELD_OF_SECTION = {"initial_shape": "shape"}
 
 
+def recipe_from_dict(doc: dict[str, Any], where: str) -> Recipe:
+    """The recipe a manifest recorded (`Recipe.to_dict()`), checked like a recipe file.
+
+    `dlo-data verify --resimulate` rebuilds the physics from this alone, so an unknown key is
+    refused rather than dropped: a setting this version cannot honour would make a different rope.
+    A section missing from an older manifest takes the defaults those versions used.
+    """
+    if not isinstance(doc, dict) or not doc:
+        raise RecipeError("the manifest records no recipe", file=where)
+    sections = {}
+    for section in _SECTIONS:
+        raw = dict(doc.get(_FIELD_OF_SECTION.get(section, section)) or {})
+        raw.pop("bend_stiffness_per_joint", None)  # derived (RopeSpec property), not a setting
+        sections[section] = raw
+    head = {"name", "episodes", "transitions", "seed", "source_path", "description"}
+    unknown = sorted(set(doc) - head - {_FIELD_OF_SECTION.get(s, s) for s in _SECTIONS})
+    if unknown:
+        raise RecipeError(f"recorded recipe has unknown parts {unknown}", file=where)
+    try:
+        recipe = Recipe(
+            name=str(doc.get("name", "")), episodes=int(doc.get("episodes", 1)),
+            transitions=int(doc.get("transitions", 56)), seed=int(doc.get("seed", 0)),
+            description=str(doc.get("description", "")),
+            rope=_section(sections, "rope", RopeSpec, where),
+            solver=_section(sections, "solver", SolverSpec, where),
+            grasp=_section(sections, "grasp", GraspSpec, where),
+            settle=_section(sections, "settle", SettleSpec, where),
+            shape=_section(sections, "initial_shape", ShapeSpec, where),
+            actions=_section(sections, "actions", ActionLawSpec, where),
+            health=_section(sections, "health", HealthSpec, where),
+            source_path=str(doc.get("source_path", "")),
+        )
+    except (TypeError, ValueError) as exc:
+        raise RecipeError(f"malformed recorded recipe: {exc}", file=where) from exc
+    _check(recipe, where)
+    return recipe
+
+
 def with_overrides(recipe: Recipe, settings: list[str]) -> Recipe:
     """`recipe` with SECTION.KEY=VALUE overrides (TOML scalars), checked like a recipe file.
 
