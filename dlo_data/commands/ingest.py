@@ -28,6 +28,15 @@ def ingest(
     ray: str | None = typer.Option(
         None, "--ray", help="Read recordings as Ray tasks: 'local', 'auto' or a cluster address.",
     ),
+    resume: bool = typer.Option(
+        False, "--resume",
+        help="Finish an interrupted ingest into OUT: recordings already committed are skipped.",
+    ),
+    commit_every: float = typer.Option(
+        10.0, "--commit-every", min=0.0,
+        help="Commit between recordings once this many seconds passed since the last commit "
+             "(0: after every recording); a kill loses at most the recordings since then.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bar."),
 ) -> None:
@@ -56,6 +65,7 @@ def ingest(
         summary = run_ingest(
             src, out, fmt=fmt, perception=perception, rope=rope, strict=strict,
             workers=workers, progress=progress, on_start=on_start, ray_address=ray,
+            resume=resume, commit_every_s=commit_every,
         )
     finally:
         if bar:

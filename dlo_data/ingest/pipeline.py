@@ -4,11 +4,16 @@ A recording is all or nothing: its episodes are read and checked against the wri
 before the first one is handed to the writer, so a bad recording is reported and skipped
 (`strict` stops at the first) and never half-written. Recordings may be read in worker processes;
 episodes are numbered in recording order so the result does not depend on the worker count.
+
+Commits happen only between recordings (after the first recording `commit_every_s` after the last
+commit, or when a shard's worth is buffered), so a kill loses at most the recordings read since the
+last commit and `resume` (`dlo_data.ingest.resume`) skips exactly the recordings committed.
 """
 
 from __future__ import annotations
 
 import shutil
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -23,7 +28,11 @@ from dlo_data.inflight import in_order
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
+from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
 from dlo_data.records import ActionRules, EpisodeRecord
+
+DEFAULT_COMMIT_EVERY_S = 10.0
+_BYTES_PER_ROW = 900  # the writer's estimate of one stored row (state, action, diagnostics)
 
 
 @dataclass(frozen=True)
@@ -60,12 +69,14 @@ class IngestSummary:
     warned: Counter[str] = field(default_factory=Counter)
     rejections: list[Rejection] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
+    resumed: int = 0  # recordings found already committed (resume) and not read again
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": self.format, "src": self.src, "out": self.out,
             "recordings": self.recordings, "recordings_ok": self.recordings_ok,
-            "recordings_skipped": len(self.skipped), "episodes": self.episodes,
+            "recordings_skipped": len(self.skipped),
+            "recordings_already_committed": self.resumed, "episodes": self.episodes,
             "transitions": self.transitions, "frames": self.frames,
             "rejected": dict(self.rejected), "perception_warn": dict(self.warned),
             "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
@@ -75,7 +86,8 @@ class IngestSummary:
         """The closing table of `dlo-data ingest`."""
         rows = [
             ("recordings", f"{self.recordings_ok} ingested, {len(self.skipped)} skipped "
-                           f"of {self.recordings}"),
+                           f"of {self.recordings}"
+                           + (f" ({self.resumed} already committed)" if self.resumed else "")),
             ("episodes", str(self.episodes)),
             ("transitions", str(self.transitions)),
             ("frames read", str(self.frames)),
@@ -155,15 +167,20 @@ def ingest(
     progress: Callable[[RecordingOutcome], None] | None = None,
     on_start: Callable[[int], None] | None = None,
     ray_address: str | None = None,
+    resume: bool = False,
+    commit_every_s: float = DEFAULT_COMMIT_EVERY_S,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
     `ray_address` ("local", "auto" or a cluster address) reads one recording per Ray task.
-    Raises IngestError before anything is written for an unknown layout or an empty folder,
-    and at the first bad recording or frame under `strict` (episodes of earlier recordings that
-    were already committed stay valid). A new dataset that ends with no episode is removed.
+    `resume` continues a dataset an earlier (killed) ingest of the same `src` left at `out`:
+    recordings it committed are not read again. Raises IngestError before anything is written
+    for an unknown layout, an empty folder, or an existing dataset without `resume`, and at the
+    first bad recording or frame under `strict` (episodes of earlier recordings that were already
+    committed stay valid). A new dataset that ends with no episode is removed.
     """
-    from dlo_data.store.writer import DatasetWriter
+    from dlo_data.store.layout import MANIFEST
+    from dlo_data.store.writer import DEFAULT_SHARD_BYTES, DatasetWriter
 
     src, out = Path(src), Path(out)
     if not src.exists():
@@ -177,20 +194,45 @@ def ingest(
     if not recordings:
         raise IngestError(f"no {fmt} recordings found (expected {module.DESCRIPTION})",
                           file=str(src), reason="unknown_layout")
-    if on_start is not None:
-        on_start(len(recordings))
+    existing = (out / MANIFEST).is_file()
+    if existing and not resume:
+        raise IngestError(
+            "a dataset already exists here: pass --resume to finish an interrupted ingest of "
+            "the same recordings, or choose another --out", file=str(out), reason="exists")
     options = IngestOptions(perception=perception, rope=rope, strict=strict)
     rules = ActionRules.permissive()
     summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
     created = not out.exists()
-    next_id = 0
     source = {"kind": "real", "format": fmt, "src": str(src.resolve()),
               "perception": perception if fmt != "tuples" else None}
-    writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules)
+    # The writer never commits on its own: the loop below commits between recordings only.
+    writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules,
+                           resume=existing, target_shard_bytes=1 << 62,
+                           commit_interval_s=float("inf"))
+    if existing:
+        _check_resume(writer.manifest, source, rules, out)
+    done = CommittedRecordings.from_manifest(writer.manifest)
+    keys = _RecordingKeys(getattr(module, "PATTERN", None))
+    todo: list[Recording] = []
+    for r in recordings:
+        state = done.status(r.recording_id, keys(r))
+        if state == "done":
+            summary.resumed += 1
+        elif state == "changed":
+            summary.skipped.append((r.recording_id, (
+                f"{r.path}: changed since it was ingested into {out} (file sizes or times "
+                "differ); its old episodes stay, ingest the new version into another --out")))
+        else:
+            todo.append(r)
+    if on_start is not None:
+        on_start(len(todo))
+    next_id = max(writer.manifest.episodes.id, default=-1) + 1
+    buffered_rows, last_commit = 0, time.monotonic()
     try:
         with writer:
-            for outcome in _outcomes(recordings, options, workers, ray_address):
+            for outcome in _outcomes(todo, options, workers, ray_address):
                 _account(summary, outcome)
+                rid, key = outcome.recording.recording_id, keys(outcome.recording)
                 for rej in outcome.rejections:
                     writer.record_event(f"rejected:{rej.reason}", detail={
                         "file": rej.file, "frame": rej.frame, "message": rej.message})
@@ -198,13 +240,21 @@ def ingest(
                     if strict:
                         raise IngestError(outcome.error, reason=outcome.error_reason or "bad")
                     writer.record_event("skipped_recording", detail={
-                        "recording": outcome.recording.recording_id, "error": outcome.error})
-                else:
-                    for ep in outcome.episodes:
-                        ep.meta = {**ep.meta, "local_episode": ep.episode_id}
-                        ep.episode_id = next_id
-                        next_id += 1
-                        writer.add(ep)
+                        "recording": rid, "recording_key": key, "error": outcome.error})
+                elif not outcome.episodes:
+                    writer.record_event("empty_recording", detail={
+                        "recording": rid, "recording_key": key})
+                for ep in outcome.episodes if outcome.error is None else []:
+                    ep.meta = {**ep.meta, "recording": rid, "recording_key": key,
+                               "local_episode": ep.episode_id}
+                    ep.episode_id = next_id
+                    next_id += 1
+                    writer.add(ep)
+                    buffered_rows += ep.states.shape[0]
+                if (time.monotonic() - last_commit >= commit_every_s
+                        or buffered_rows * _BYTES_PER_ROW >= DEFAULT_SHARD_BYTES):
+                    writer.commit()
+                    buffered_rows, last_commit = 0, time.monotonic()
                 if progress is not None:
                     progress(outcome)
     except BaseException:
@@ -214,6 +264,35 @@ def ingest(
     if created and summary.episodes == 0:
         shutil.rmtree(out, ignore_errors=True)  # every recording skipped: no empty dataset
     return summary
+
+
+class _RecordingKeys:
+    """recording -> fingerprint of its files, computed once per path (LeRobot episodes share)."""
+
+    def __init__(self, pattern: str | None) -> None:
+        self.pattern = pattern
+        self._cache: dict[Path, str] = {}
+
+    def __call__(self, r: Recording) -> str:
+        if r.path not in self._cache:
+            self._cache[r.path] = fingerprint(r.path, recording_files(r, self.pattern))
+        return self._cache[r.path]
+
+
+def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:
+    """A resume must read the same recordings the same way, under the same rules."""
+    old = manifest.source
+    for key in ("format", "src", "perception", "kind"):
+        if key in old and old.get(key) != source.get(key):
+            raise IngestError(
+                f"cannot resume: this dataset was ingested with {key}={old.get(key)!r}, not "
+                f"{source.get(key)!r}; pass the same SRC and options, or choose another --out",
+                file=str(out), reason="resume_mismatch")
+    if ActionRules.from_dict(manifest.rules) != rules:
+        raise IngestError(
+            f"cannot resume: this dataset's rules {manifest.rules} differ from this run's "
+            f"{rules.to_dict()}; pass the same rope options, or choose another --out",
+            file=str(out), reason="resume_mismatch")
 
 
 def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
