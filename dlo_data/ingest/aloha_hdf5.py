@@ -34,6 +34,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
+from dlo_data.ingest.limits import check_dataset
 from dlo_data.ingest.rgbd import parse_schema_rows
 from dlo_data.ingest.rope_action import HandCommand, StepAction, rig_hand
 from dlo_data.records import EpisodeRecord
@@ -110,6 +111,16 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
     if "rope_action" in f:
         g = f["rope_action"]
         where = f"{path}:/rope_action"
+        missing = [k for k in ("active", "index") if k not in g]
+        if "delta" not in g and "target" not in g:
+            missing.append("delta (or target)")
+        if missing:
+            raise IngestError(f"missing keys {', '.join(missing)} in /rope_action (it has "
+                              f"{', '.join(sorted(g)) or 'nothing'})", file=str(path),
+                              reason="missing_keys")
+        for k in ("frame", "active", "index", "delta", "target"):
+            if k in g:
+                check_dataset(g[k], f"/rope_action/{k}", file=str(path))
         frames = np.asarray(g["frame"][()]) if "frame" in g else np.arange(n_frames)
         cam = _attr_str(g.attrs["camera"]) if "camera" in g.attrs else None
         active = np.asarray(g["active"][()], dtype=bool)
@@ -173,6 +184,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                           reason="unreadable") from None
     with f:
         states = f["rope_state"] if "rope_state" in f else None
+        if states is not None:
+            check_dataset(states, "/rope_state", file=str(path), per_row=True)
         if "observations/images" in f:
             first = next(iter(f["observations/images"].values()))
             n_total = int(first.shape[0])
@@ -210,6 +223,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                 "/rope_state: depth aligned to colour, or the states, are needed",
                 file=str(path), frame=0, reason="missing_depth",
             )
+        for ds in (color_ds, depth_ds):
+            check_dataset(ds, ds.name, file=str(path), per_row=True)
         camera = _camera(f, path, cam, ctx)
         cname, dname = f"{path}:{color_ds.name}", f"{path}:{depth_ds.name}"
 

@@ -2,17 +2,20 @@
 
 Colour becomes (H, W, 3) uint8 RGB; depth must be a single-channel 16-bit image of depth counts
 (an 8-bit or colour image is not depth). Pillow does the decoding; a truncated or corrupt file is
-an IngestError with reason `corrupt_image`, never a library traceback.
+an IngestError with reason `corrupt_image`, never a library traceback. The declared size is read
+from the header and checked (`dlo_data.ingest.limits`) before a single pixel is decoded.
 """
 
 from __future__ import annotations
 
 import io
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.limits import check_image_size
 
 
 def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image
@@ -22,10 +25,16 @@ def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Imag
         raise IngestError("reading images needs Pillow: pip install pillow", file=file,
                           frame=frame, reason="missing_dependency") from None
     try:
-        img = Image.open(io.BytesIO(src) if isinstance(src, (bytes, bytearray, memoryview))
-                         else src)
+        with warnings.catch_warnings():  # the size is checked below, against our own limit
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(src) if isinstance(src, (bytes, bytearray, memoryview))
+                             else src)  # reads the header only
+        check_image_size(*img.size, file=file, frame=frame)
         img.load()  # decode now: a truncated file fails here, not later
         return img
+    except Image.DecompressionBombError as e:
+        raise IngestError(f"image refused before decoding: {e}", file=file, frame=frame,
+                          reason="too_large") from None
     except FileNotFoundError:
         raise IngestError("image file is missing", file=file, frame=frame,
                           reason="missing_image") from None

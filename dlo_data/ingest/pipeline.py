@@ -125,8 +125,13 @@ def read_recording(
         out.episodes = episodes
     except DloDataError as e:
         out.error, out.error_reason = str(e), getattr(e, "kind", type(e).__name__)
-    except MemoryError:
-        raise
+    except MemoryError:  # a backstop: declared sizes are checked before loading
+        out.error = (f"{recording.path}: ran out of memory reading it (an array or image far "
+                     "larger than a rope recording?)")
+        out.error_reason = "too_large"
+    except KeyError as e:  # a library lookup of a field the file does not have
+        out.error = f"{recording.path}: missing keys {e}"
+        out.error_reason = "missing_keys"
     except Exception as e:  # a library failing on a malformed file: report it, don't trace
         out.error = f"{recording.path}: cannot read ({type(e).__name__}: {e})"
         out.error_reason = "unreadable"

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.limits import load_npz, load_npz_names
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import N_SEGMENTS
@@ -31,6 +31,7 @@ DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
 PATTERN = "tuple_*.npz"
 REQUIRED = ("s_obs", "s_next", "tgtA", "tgtB", "linkA", "linkB")
 IDENTITY = (*REQUIRED, "step")  # a repeated command on a resting rope differs in `step`
+OPTIONAL = ("execA", "execB", "rc", "mode", "rope", "step")
 CHAIN_ATOL_M = 1e-6  # s_next and the next s_obs are the same array saved twice
 
 
@@ -64,15 +65,15 @@ class _Chain:
 
 
 def _load(path: Path) -> dict[str, Any]:
-    """The tuple's arrays; raises IngestError (reason unreadable/missing_keys/bad_shape)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise IngestError(f"cannot read tuple: {e}", file=str(path), reason="unreadable") from None
+    """The tuple's arrays; raises IngestError (reason unreadable/too_large/missing_keys/bad_shape).
+
+    Only the members this layout reads are decompressed, each after its declared size is checked.
+    """
+    data = load_npz(path, (*REQUIRED, *OPTIONAL))
     missing = [k for k in REQUIRED if k not in data]
     if missing:
-        raise IngestError(f"tuple lacks {', '.join(missing)} (has {sorted(data)})",
+        have = sorted(load_npz_names(path))
+        raise IngestError(f"missing keys {', '.join(missing)} (the file has {', '.join(have)})",
                           file=str(path), reason="missing_keys")
     for k in ("s_obs", "s_next"):
         if data[k].shape != (N_SEGMENTS, 3):
