@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
+if TYPE_CHECKING:
+    from dlo_data.ingest.pipeline import RecordingOutcome
+
+SHOW_REJECTIONS = 3  # rejection reasons printed per recording (all are counted in the table)
 
 def ingest(
     src: Path = typer.Argument(..., help="Recording folder or file (layout given by --format)."),
@@ -37,6 +43,33 @@ def ingest(
         help="Commit between recordings once this many seconds passed since the last commit "
              "(0: after every recording); a kill loses at most the recordings since then.",
     ),
+    rope_profile: Path | None = typer.Option(
+        None, "--rope-profile",
+        help="TOML/JSON rope profile (units, resample, z_offset, source, rules, action_hook; "
+             "see docs/ingest.md); the options below override its keys.",
+    ),
+    units: str | None = typer.Option(
+        None, "--units", help="Unit of lengths in the recording: m (default), cm or mm."),
+    resample: bool | None = typer.Option(
+        None, "--resample/--no-resample",
+        help="Resample any recorded point count to 70 points by arc length."),
+    z_offset: float | None = typer.Option(
+        None, "--z-offset", help="Metres added to every recorded height (table height fix)."),
+    source_kind: str | None = typer.Option(
+        None, "--source", help="Mark the episodes as real (default) or sim."),
+    segment_length: float | None = typer.Option(
+        None, "--segment-length", help="Rule: this rope's point spacing in metres (0.01)."),
+    spacing_tolerance: float | None = typer.Option(
+        None, "--spacing-tolerance", help="Rule: relative spacing tolerance (0.5 for ingest)."),
+    workspace: float | None = typer.Option(
+        None, "--workspace", help="Rule: workspace radius in metres (5)."),
+    table_z_min: float | None = typer.Option(
+        None, "--table-z-min", help="Rule: lowest allowed point height in metres (-0.001)."),
+    action_hook: str | None = typer.Option(
+        None, "--action-hook",
+        help="module:function (or file.py:function) mapping a recording's own action fields "
+             "to the rope action (tuples, rgbd); see dlo_data/ingest/action_hook.py.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bar."),
 ) -> None:
@@ -47,25 +80,36 @@ def ingest(
     """
     from tqdm import tqdm
 
-    from dlo_data.ingest.pipeline import RecordingOutcome
     from dlo_data.ingest.pipeline import ingest as run_ingest
+    from dlo_data.ingest.rope_profile import RopeProfile
 
+    profile = RopeProfile.load(rope_profile) if rope_profile is not None else RopeProfile()
+    profile = profile.with_options(
+        units=units, resample=resample, z_offset=z_offset, source=source_kind,
+        segment_length=segment_length, spacing_tolerance=spacing_tolerance,
+        workspace_radius=workspace, table_z_min=table_z_min, action_hook=action_hook)
     bar: list[tqdm] = []
 
     def on_start(n: int) -> None:
         bar.append(tqdm(total=n, unit="rec", desc="ingest", disable=no_progress or None))
 
+    def say(line: str) -> None:
+        if bar and not bar[0].disable:
+            bar[0].write(line, file=sys.stderr)
+        else:
+            typer.echo(line, err=True)
+
     def progress(outcome: RecordingOutcome) -> None:
         if bar:
             bar[0].update(1)
-            if outcome.error is not None and not bar[0].disable:
-                bar[0].write(f"skipped: {outcome.error}")
+        for line in recording_report(outcome):
+            say(line)
 
     try:
         summary = run_ingest(
             src, out, fmt=fmt, perception=perception, rope=rope, strict=strict,
             workers=workers, progress=progress, on_start=on_start, ray_address=ray,
-            resume=resume, commit_every_s=commit_every,
+            resume=resume, commit_every_s=commit_every, profile=profile,
         )
     finally:
         if bar:
@@ -74,8 +118,26 @@ def ingest(
         typer.echo(json.dumps(summary.to_dict(), indent=2))
     else:
         typer.echo(summary.table())
-    if summary.recordings_ok == 0:
+    if summary.episodes == 0 and summary.resumed == 0:
+        typer.echo(f"{out}: nothing ingested: no recording gave an episode (reasons above)",
+                   err=True)
         raise typer.Exit(2)
+
+
+def recording_report(outcome: RecordingOutcome, first: int = SHOW_REJECTIONS) -> list[str]:
+    """The lines printed for one recording: why it was skipped, or its first few rejections."""
+    rid = outcome.recording.recording_id
+    if outcome.error is not None:
+        return [f"skipped {rid}: {outcome.error}"]
+    rej = outcome.rejections
+    if not rej:
+        return []
+    lines = [f"{rid}: {len(rej)} rejected" + (f", {len(outcome.episodes)} episodes kept"
+                                              if outcome.episodes else ", nothing kept")]
+    lines += [f"  rejected ({r.reason}) {r}" for r in rej[:first]]
+    if len(rej) > first:
+        lines.append(f"  ... and {len(rej) - first} more")
+    return lines
 
 
 def register(app: typer.Typer) -> None:

@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.rope_geometry import RopeGeometry
+from dlo_data.ingest.rope_profile import RopeProfile
 
 if TYPE_CHECKING:
     from dlo_data.ingest.perceive_frames import FramePerceiver
@@ -53,10 +55,20 @@ class IngestContext:
     perception: str = "default"  # perception profile name or path
     rope: str | None = None  # --rope: overrides whatever the recording says
     strict: bool = False
+    profile: RopeProfile = field(default_factory=RopeProfile)  # units, resampling, hook, rules
     frames_read: int = 0
     warned: Counter[str] = field(default_factory=Counter)  # kept frames perception marked warn
     rejections: list[Rejection] = field(default_factory=list)
     _perceiver: Any = None
+
+    @property
+    def geometry(self) -> RopeGeometry:
+        """Recorded states and actions -> metres, 70 points, the table at z = 0."""
+        return RopeGeometry(self.profile)
+
+    @property
+    def action_hook(self) -> str | None:
+        return self.profile.action_hook
 
     @property
     def perceiver(self) -> FramePerceiver:
@@ -74,7 +86,7 @@ class IngestContext:
         self.rejections.append(Rejection(reason, str(file), frame, message))
 
     def rope_id(self, recorded: str | None = None) -> str:
-        return self.rope or (recorded or "unknown")
+        return self.rope or self.profile.name or (recorded or "unknown")
 
     def rejected_by_reason(self) -> Counter[str]:
         return Counter(r.reason for r in self.rejections)

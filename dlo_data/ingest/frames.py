@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from dlo_data.ingest import perceive_frames as pf
+from dlo_data.ingest.action_hook import hook_step
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, StepAction, resolve
@@ -82,6 +83,7 @@ def episodes_from_frames(
     checked_scale = False
     previous: np.ndarray | None = None  # last perceived state, in perception's own end order
     flip: bool | None = None  # reverse perceived states to the rig's end order; None: unknown
+    last_raw: np.ndarray | None = None  # recorded state of the last frame (None if perceived)
 
     def close() -> Iterator[EpisodeRecord]:
         nonlocal ep, local_id
@@ -104,12 +106,11 @@ def episodes_from_frames(
             ctx.reject(fr.problem[0], fr.problem[1], file=fr.file, frame=fr.index)
             yield from close()
             continue
+        raw: np.ndarray | None = None  # the recording's own state, before --units/--resample
         if fr.state is not None:
-            state = np.asarray(fr.state, dtype=np.float64)
+            raw = np.asarray(fr.state, dtype=np.float64)
+            state = ctx.geometry.state(raw, file=fr.file, frame=fr.index)
             quality, status = 1.0, "ok"
-            if state.shape != (N_SEGMENTS, 3):
-                raise IngestError(f"state has shape {state.shape}, expected ({N_SEGMENTS}, 3)",
-                                  file=fr.file, frame=fr.index, reason="bad_shape")
         else:
             _check_images(fr, camera)
             if not checked_scale:
@@ -142,13 +143,18 @@ def episodes_from_frames(
                 state = state[::-1]
         if ep.frames and ep.frames[-1] == fr.index - 1:
             k = fr.index - 1
-            if perceived and flip is None:
-                flip = end_order_from_targets(actions[k], ep.states[-1])
-                if flip:
-                    ep.states = [s[::-1] for s in ep.states]
-                    state = state[::-1]
             try:
-                active, index, delta = resolve(actions[k], ep.states[-1], limits)
+                step = actions[k]
+                if step.raw is not None and ctx.action_hook is not None:
+                    step = hook_step(ctx.action_hook, step.raw, ep.states[-1], step.timestamp)
+                else:
+                    step = ctx.geometry.step(step, last_raw)
+                if perceived and flip is None:
+                    flip = end_order_from_targets(step, ep.states[-1])
+                    if flip:
+                        ep.states = [s[::-1] for s in ep.states]
+                        state = state[::-1]
+                active, index, delta = resolve(step, ep.states[-1], limits)
             except RejectedAction as e:
                 ctx.reject(e.reason, f"action {k}: {e.message}; episode split here",
                            file=actions_file, frame=k)
@@ -159,6 +165,7 @@ def episodes_from_frames(
                 ep.delta.append(delta)
         else:
             yield from close()
+        last_raw = raw
         ep.frames.append(fr.index)
         ep.states.append(state)
         ep.times.append(fr.timestamp)

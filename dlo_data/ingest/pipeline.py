@@ -22,17 +22,25 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from dlo_data.checks import check_record
+import numpy as np
+
+from dlo_data.checks import Problem, check_record
 from dlo_data.errors import DloDataError
 from dlo_data.inflight import in_order
+from dlo_data.ingest.action_hook import HOOK_LAYOUTS, load_hook
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
 from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
+from dlo_data.ingest.rope_geometry import mm_hint
+from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.records import ActionRules, EpisodeRecord
 
 DEFAULT_COMMIT_EVERY_S = 10.0
 _BYTES_PER_ROW = 900  # the writer's estimate of one stored row (state, action, diagnostics)
+
+
+MAX_REJECTION_DETAILS = 20  # per reason in the manifest's events (counts are always kept)
 
 
 @dataclass(frozen=True)
@@ -40,6 +48,7 @@ class IngestOptions:
     perception: str = "default"
     rope: str | None = None
     strict: bool = False
+    profile: RopeProfile = field(default_factory=RopeProfile)
 
 
 @dataclass
@@ -109,18 +118,21 @@ def read_recording(
     recording: Recording, options: IngestOptions, rules: ActionRules | None = None
 ) -> RecordingOutcome:
     """Read and check one recording; never raises for bad input (the outcome says why)."""
-    rules = rules or ActionRules.permissive()
-    ctx = IngestContext(perception=options.perception, rope=options.rope, strict=options.strict)
+    rules = rules or options.profile.rules()
+    ctx = IngestContext(perception=options.perception, rope=options.rope, strict=options.strict,
+                        profile=options.profile)
     out = RecordingOutcome(recording)
     try:
         episodes = list(reader(recording.format).read(recording, ctx))
         for ep in episodes:
+            ep.source = options.profile.source
             problems = check_record(ep, rules)
             if problems:
                 p = problems[0]
                 first = ep.meta.get("frames", [None])[0] if ep.meta.get("frames") else None
                 at = f" (episode from frame {first})" if first is not None else ""
-                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}",
+                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}"
+                                  f"{rule_hint(p, ep, rules)}",
                                   file=str(recording.path), reason="invalid_record")
         out.episodes = episodes
     except DloDataError as e:
@@ -139,6 +151,24 @@ def read_recording(
     out.warned = dict(ctx.warned)
     out.rejections = ctx.rejections
     return out
+
+
+def rule_hint(problem: Problem, ep: EpisodeRecord, rules: ActionRules) -> str:
+    """What bound a failed rule used and which option fits this rope, for the error message."""
+    states = np.asarray(ep.states, dtype=np.float64)
+    step = problem.step if problem.step is not None and problem.step < len(states) else 0
+    mm = mm_hint(states[step])
+    if problem.rule == "below_table":
+        return (f"; the bound is table_z_min = {rules.table_z_min:g} m (--z-offset M lifts the "
+                f"recording, --table-z-min sets the bound){mm}")
+    if problem.rule == "workspace":
+        return f"; the bound is workspace_radius = {rules.workspace_radius:g} m (--workspace){mm}"
+    if problem.rule == "spacing":
+        spacing = np.linalg.norm(np.diff(states[step], axis=0), axis=1)
+        med = float(np.median(spacing))
+        return (f"; this rope's median spacing is {med * 1000:.2f} mm: if that is its segment "
+                f"length pass --segment-length {med:.5g} (or a rope profile){mm}")
+    return mm
 
 
 def _outcomes(
@@ -174,15 +204,18 @@ def ingest(
     ray_address: str | None = None,
     resume: bool = False,
     commit_every_s: float = DEFAULT_COMMIT_EVERY_S,
+    profile: RopeProfile | None = None,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
     `ray_address` ("local", "auto" or a cluster address) reads one recording per Ray task.
     `resume` continues a dataset an earlier (killed) ingest of the same `src` left at `out`:
-    recordings it committed are not read again. Raises IngestError before anything is written
-    for an unknown layout, an empty folder, or an existing dataset without `resume`, and at the
-    first bad recording or frame under `strict` (episodes of earlier recordings that were already
-    committed stay valid). A new dataset that ends with no episode is removed.
+    recordings it committed are not read again. `profile` maps another rope's recordings
+    (units, point count, table height, sim/real, action hook) and gives the dataset's rules.
+    Raises IngestError before anything is written for an unknown layout, an empty folder, or an
+    existing dataset without `resume`, and at the first bad recording or frame under `strict`
+    (episodes of earlier recordings that were already committed stay valid). A new dataset that
+    ends with no episode is removed.
     """
     from dlo_data.store.layout import MANIFEST
     from dlo_data.store.writer import DEFAULT_SHARD_BYTES, DatasetWriter
@@ -192,6 +225,12 @@ def ingest(
         raise IngestError("no such file or folder", file=str(src), reason="missing")
     fmt = detect_format(src) if fmt in (None, "", "auto") else fmt
     module = reader(fmt)
+    profile = profile or RopeProfile()
+    if profile.action_hook is not None:
+        if fmt not in HOOK_LAYOUTS:
+            raise IngestError(f"--action-hook applies to the {' and '.join(HOOK_LAYOUTS)} "
+                              f"layouts, not {fmt}", reason="bad_option")
+        load_hook(profile.action_hook)  # a hook that cannot load stops the run before reading
     if src.is_dir() and next(src.iterdir(), None) is None:
         raise IngestError("the folder is empty: no recordings to ingest", file=str(src),
                           reason="empty")
@@ -204,12 +243,13 @@ def ingest(
         raise IngestError(
             "a dataset already exists here: pass --resume to finish an interrupted ingest of "
             "the same recordings, or choose another --out", file=str(out), reason="exists")
-    options = IngestOptions(perception=perception, rope=rope, strict=strict)
-    rules = ActionRules.permissive()
+    options = IngestOptions(perception=perception, rope=rope, strict=strict, profile=profile)
+    rules = profile.rules()
     summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
     created = not out.exists()
-    source = {"kind": "real", "format": fmt, "src": str(src.resolve()),
-              "perception": perception if fmt != "tuples" else None}
+    source = {"kind": profile.source, "format": fmt, "src": str(src.resolve()),
+              "perception": perception if fmt != "tuples" else None,
+              "rope": profile.geometry()}
     # The writer never commits on its own: the loop below commits between recordings only.
     writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules,
                            resume=existing, target_shard_bytes=1 << 62,
@@ -239,8 +279,7 @@ def ingest(
                 _account(summary, outcome)
                 rid, key = outcome.recording.recording_id, keys(outcome.recording)
                 for rej in outcome.rejections:
-                    writer.record_event(f"rejected:{rej.reason}", detail={
-                        "file": rej.file, "frame": rej.frame, "message": rej.message})
+                    _record_rejection(writer, rej)
                 if outcome.error is not None:
                     if strict:
                         raise IngestError(outcome.error, reason=outcome.error_reason or "bad")
@@ -284,10 +323,19 @@ class _RecordingKeys:
         return self._cache[r.path]
 
 
+def _record_rejection(writer: Any, rej: Rejection) -> None:
+    """Count every rejection in the manifest; keep the details of the first few per reason."""
+    name = f"rejected:{rej.reason}"
+    kept = len((writer.manifest.events.get(name) or {}).get("details", []))
+    detail = ({"file": rej.file, "frame": rej.frame, "message": rej.message}
+              if kept < MAX_REJECTION_DETAILS else None)
+    writer.record_event(name, detail=detail)
+
+
 def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:
     """A resume must read the same recordings the same way, under the same rules."""
     old = manifest.source
-    for key in ("format", "src", "perception", "kind"):
+    for key in ("format", "src", "perception", "kind", "rope"):
         if key in old and old.get(key) != source.get(key):
             raise IngestError(
                 f"cannot resume: this dataset was ingested with {key}={old.get(key)!r}, not "

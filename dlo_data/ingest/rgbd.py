@@ -29,6 +29,7 @@ from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
 from dlo_data.ingest.rope_action import (
+    IDLE,
     StepAction,
     is_rig_row,
     is_schema_row,
@@ -88,7 +89,14 @@ def parse_schema_rows(rows: list[dict[str, Any]], file: str) -> list[StepAction]
     for k, row in enumerate(rows):
         try:
             out.append(schema_step(row))
-        except (KeyError, ValueError, TypeError) as e:
+        except KeyError as e:
+            raise IngestError(
+                f"action row {k}: missing keys {e} (the row has {', '.join(sorted(row))}); "
+                "expected left_active, left_index, left_delta [dx, dy] in metres and the same "
+                "for right (or map your own fields with --action-hook)",
+                file=file, frame=k, reason="missing_keys",
+            ) from None
+        except (ValueError, TypeError) as e:
             raise IngestError(
                 f"action row {k} is malformed ({type(e).__name__}: {e}); expected left_active, "
                 "left_index, left_delta [dx, dy] in metres and the same for right",
@@ -146,10 +154,13 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     if (d / "actions.jsonl").is_file():
         actions_file = d / "actions.jsonl"
         rows = _read_jsonl(actions_file)
-        if rows and not is_schema_row(rows[0]) and is_rig_row(rows[0]):
+        if ctx.action_hook is not None:
+            actions = [StepAction(IDLE, IDLE, timestamp=_time(r), raw=r) for r in rows]
+        elif rows and not is_schema_row(rows[0]) and is_rig_row(rows[0]):
             raise IngestError("actions.jsonl holds rig rows (tgtA/linkA): name it frames.jsonl",
                               file=str(actions_file), reason="bad_actions")
-        actions = parse_schema_rows(rows, str(actions_file))
+        else:
+            actions = parse_schema_rows(rows, str(actions_file))
         check_counts(len(colors), len(actions), file=str(color_dir),
                      actions_file=str(actions_file))
         times = [a.timestamp for a in actions] + [None]
@@ -160,7 +171,12 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
             raise IngestError(
                 f"{len(rows)} rows but {len(colors)} colour images in {color_dir}: frames.jsonl "
                 "needs one row per frame", file=str(actions_file), reason="count_mismatch")
-        keep, actions, times = _rig_rows(rows, str(actions_file))
+        if ctx.action_hook is not None:
+            keep = [k for k, r in enumerate(rows) if r.get("rest", True)]
+            actions = [StepAction(IDLE, IDLE, raw=rows[k]) for k in keep[:-1]]
+            times = [_time(rows[k]) for k in keep]
+        else:
+            keep, actions, times = _rig_rows(rows, str(actions_file))
     else:
         raise IngestError("no actions.jsonl or frames.jsonl: the per-step rope actions are needed",
                           file=str(d), reason="no_rope_action")

@@ -54,6 +54,7 @@ class StepAction:
     rc: int = 0
     timestamp: float | None = None
     problem: tuple[str, str] | None = None  # (reason, message)
+    raw: Mapping[str, Any] | None = None  # the recording's own fields, for --action-hook
 
 
 class RejectedAction(Exception):
@@ -116,16 +117,21 @@ def resolve(
 def _check_target(name: str, t: np.ndarray, limits: ActionLimits) -> None:
     if t.shape != (3,) or not np.all(np.isfinite(t)):
         raise RejectedAction("bad_target", f"{name} target {t.tolist()} is not a finite 3-vector")
-    if (
-        abs(t[0]) > limits.workspace_m
-        or abs(t[1]) > limits.workspace_m
-        or not limits.z_min_m <= t[2] <= limits.z_max_m
-    ):
+    mm = (" (the values look like millimetres: pass --units mm)"
+          if float(np.abs(t).max()) > 20.0 else "")
+    if abs(t[0]) > limits.workspace_m or abs(t[1]) > limits.workspace_m:
         raise RejectedAction(
             "far_target",
             f"{name} target ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m is outside the workspace "
             f"(|x|, |y| <= {limits.workspace_m} m): an idle hand encoded as a far target? "
-            "Idle hands must have a NaN target and link -1",
+            f"Idle hands must have a NaN target and link -1{mm}",
+        )
+    if not limits.z_min_m <= t[2] <= limits.z_max_m:
+        raise RejectedAction(
+            "far_target",
+            f"{name} target z = {t[2]:.3f} m is outside the target height bounds "
+            f"[{limits.z_min_m}, {limits.z_max_m}] m above the table (--z-offset shifts the "
+            f"recording's heights){mm}",
         )
 
 

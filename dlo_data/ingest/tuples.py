@@ -2,8 +2,9 @@
 
 Each tuple holds s_obs and s_next (70, 3) in metres, the commanded targets tgtA/tgtB (NaN if idle)
 and links linkA/linkB (-1 if idle), mode, rc, execA/execB and the rope name (docs/findings.md,
-'The authors' rig tuples'). Episodes are the chains where s_next of one tuple equals s_obs of the
-next. A flagged tuple (rc != 0, a hand not executed, a target off the table, a NaN state, a
+'The authors' rig tuples'); other point counts and units are mapped by
+`dlo_data/ingest/rope_geometry.py`, another rig's action fields by an --action-hook. Episodes
+are the chains where s_next of one tuple equals s_obs of the next. A flagged tuple (rc != 0, a hand not executed, a target off the table, a NaN state, a
 duplicate, an unreadable file) is dropped and reported; dropping it splits its chain, so no episode
 ever holds a transition that did not happen.
 """
@@ -19,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.ingest.action_hook import hook_step
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.limits import load_npz, load_npz_names
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
 from dlo_data.records import EpisodeRecord
-from dlo_data.schema import N_SEGMENTS
 
 FORMAT = "tuples"
 DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
@@ -64,21 +65,19 @@ class _Chain:
     rope: str | None = None
 
 
-def _load(path: Path) -> dict[str, Any]:
-    """The tuple's arrays; raises IngestError (reason unreadable/too_large/missing_keys/bad_shape).
+def _load(path: Path, hook: bool = False) -> dict[str, Any]:
+    """The tuple's arrays; raises IngestError (reason unreadable/too_large/missing_keys).
 
-    Only the members this layout reads are decompressed, each after its declared size is checked.
+    Only the members this layout reads are decompressed (all of them for an --action-hook,
+    which may read any), each after its declared size is checked.
     """
-    data = load_npz(path, (*REQUIRED, *OPTIONAL))
-    missing = [k for k in REQUIRED if k not in data]
+    required = ("s_obs", "s_next") if hook else REQUIRED
+    data = load_npz(path, None if hook else (*REQUIRED, *OPTIONAL))
+    missing = [k for k in required if k not in data]
     if missing:
         have = sorted(load_npz_names(path))
         raise IngestError(f"missing keys {', '.join(missing)} (the file has {', '.join(have)})",
                           file=str(path), reason="missing_keys")
-    for k in ("s_obs", "s_next"):
-        if data[k].shape != (N_SEGMENTS, 3):
-            raise IngestError(f"{k} has shape {data[k].shape}, expected ({N_SEGMENTS}, 3)",
-                              file=str(path), reason="bad_shape")
     return data
 
 
@@ -116,17 +115,17 @@ def read(
     for path in files:
         ctx.frames_read += 1
         try:
-            data = _load(path)
+            data = _load(path, hook=ctx.action_hook is not None)
+            raw_obs = np.asarray(data["s_obs"], dtype=np.float64)
+            raw_next = np.asarray(data["s_next"], dtype=np.float64)
+            if not (np.all(np.isfinite(raw_obs)) and np.all(np.isfinite(raw_next))):
+                which = "s_obs" if not np.all(np.isfinite(raw_obs)) else "s_next"
+                raise IngestError(f"{which} has non-finite values; tuple dropped",
+                                  file=str(path), reason="nan_state")
+            s_obs = ctx.geometry.state(raw_obs, file=str(path))
+            s_next = ctx.geometry.state(raw_next, file=str(path))
         except IngestError as e:
             ctx.reject(e.kind, e.reason, file=path, frame=None)
-            yield from close()
-            continue
-        s_obs = np.asarray(data["s_obs"], dtype=np.float64)
-        s_next = np.asarray(data["s_next"], dtype=np.float64)
-        if not (np.all(np.isfinite(s_obs)) and np.all(np.isfinite(s_next))):
-            which = "s_obs" if not np.all(np.isfinite(s_obs)) else "s_next"
-            ctx.reject("nan_state", f"{which} has non-finite values; tuple dropped",
-                       file=path, frame=None)
             yield from close()
             continue
         fp = _fingerprint(data)
@@ -136,10 +135,14 @@ def read(
         seen[fp] = path.name
         rope = _scalar(data, "rope")
         rope = None if rope is None else str(rope)
-        step = rig_step({k: _scalar(data, k) for k in
-                         ("tgtA", "tgtB", "linkA", "linkB", "execA", "execB", "rc", "mode")
-                         if k in data})
         try:
+            if ctx.action_hook is not None:
+                step = hook_step(ctx.action_hook, data, s_obs)
+            else:
+                step = ctx.geometry.step(rig_step(
+                    {k: _scalar(data, k) for k in
+                     ("tgtA", "tgtB", "linkA", "linkB", "execA", "execB", "rc", "mode")
+                     if k in data}), raw_obs)
             active, index, delta = resolve(step, s_obs, limits)
         except RejectedAction as e:
             ctx.reject(e.reason, f"{e.message}; tuple dropped, episode split here",

@@ -1,0 +1,118 @@
+"""A rope profile: how one rope's recordings map onto the schema, and the rules its data obeys.
+
+Real ropes and other labs' data differ from the paper's 70 x 10 mm rope: other point counts,
+millimetres, a table at another height, simulated data. A profile (a TOML or JSON file given
+with `--rope-profile`, each key also a `dlo-data ingest` option that overrides it) says:
+
+    name = "mocap-1m"          # stored as rope_id (--rope overrides)
+    units = "mm"               # unit of lengths in the recording: m, cm or mm (states, targets,
+                               # deltas); perceived states are always metres
+    resample = true            # any point count -> 70 points equally spaced by arc length
+    z_offset = 0.004           # metres added to every recorded height (after units)
+    source = "real"            # or "sim": what the episodes are marked as
+    segment_length = 0.01493   # rules the dataset records and `dlo-data validate` checks
+    spacing_tolerance = 0.05
+    workspace_radius = 5.0
+    table_z_min = -0.001
+    action_hook = "my_rig:to_rope_action"   # see dlo_data/ingest/action_hook.py
+
+The rules (segment length, tolerance, workspace, table bound) become the dataset's rules, the
+way the writer records them for every dataset; the other keys are kept in the manifest's source.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from dlo_data.ingest.errors import IngestError
+from dlo_data.records import ActionRules
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+SOURCES = ("real", "sim")
+RULE_KEYS = ("segment_length", "spacing_tolerance", "workspace_radius", "table_z_min")
+
+
+@dataclass(frozen=True)
+class RopeProfile:
+    name: str | None = None
+    units: str = "m"
+    resample: bool = False
+    z_offset: float = 0.0
+    source: str = "real"
+    segment_length: float | None = None
+    spacing_tolerance: float | None = None
+    workspace_radius: float | None = None
+    table_z_min: float | None = None
+    action_hook: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.units not in UNITS:
+            raise IngestError(f"units {self.units!r}: expected one of {', '.join(UNITS)}",
+                              reason="bad_option")
+        if self.source not in SOURCES:
+            raise IngestError(f"source {self.source!r}: expected real or sim", reason="bad_option")
+        for k in ("z_offset", *RULE_KEYS):
+            v = getattr(self, k)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise IngestError(f"{k} must be a number, got {v!r}", reason="bad_option")
+        for k in ("segment_length", "spacing_tolerance", "workspace_radius"):
+            v = getattr(self, k)
+            if v is not None and not v > 0:
+                raise IngestError(f"{k} must be > 0, got {v!r}", reason="bad_option")
+
+    @property
+    def scale(self) -> float:
+        """Metres per recorded length unit."""
+        return UNITS[self.units]
+
+    def rules(self) -> ActionRules:
+        """The dataset's rules: ingest's permissive action rules with this rope's geometry."""
+        base = ActionRules.permissive()
+        return replace(base, **{k: float(getattr(self, k)) for k in RULE_KEYS
+                                if getattr(self, k) is not None})
+
+    def geometry(self) -> dict[str, Any]:
+        """What the manifest's source records of how recordings were mapped (not the rules)."""
+        return {k: v for k, v in asdict(self).items() if k not in RULE_KEYS}
+
+    def with_options(self, **options: Any) -> RopeProfile:
+        """This profile with the command-line options that were given (None: not given)."""
+        return replace(self, **{k: v for k, v in options.items() if v is not None})
+
+    @classmethod
+    def load(cls, path: str | Path) -> RopeProfile:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise IngestError(f"cannot read rope profile: {e.strerror or e}", file=str(p),
+                              reason="bad_option") from None
+        try:
+            if p.suffix.lower() == ".json":
+                doc = json.loads(text)
+            else:
+                try:
+                    import tomllib
+                except ImportError:  # pragma: no cover - Python 3.10
+                    import tomli as tomllib  # type: ignore[no-redef]
+                doc = tomllib.loads(text)
+        except ValueError as e:  # JSONDecodeError and TOMLDecodeError are ValueErrors
+            raise IngestError(f"rope profile is not valid {p.suffix.lstrip('.') or 'TOML'}: {e}",
+                              file=str(p), reason="bad_option") from None
+        if not isinstance(doc, dict):
+            raise IngestError("rope profile must be a table of keys", file=str(p),
+                              reason="bad_option")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(doc) - known)
+        if unknown:
+            raise IngestError(f"unknown keys {', '.join(unknown)} in rope profile (known: "
+                              f"{', '.join(sorted(known))})", file=str(p), reason="bad_option")
+        try:
+            return cls(**doc)
+        except IngestError as e:
+            raise IngestError(e.reason, file=str(p), reason="bad_option") from None
+        except TypeError as e:
+            raise IngestError(f"rope profile: {e}", file=str(p), reason="bad_option") from None
