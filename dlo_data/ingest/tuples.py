@@ -4,9 +4,10 @@ Each tuple holds s_obs and s_next (70, 3) in metres, the commanded targets tgtA/
 and links linkA/linkB (-1 if idle), mode, rc, execA/execB and the rope name (docs/findings.md,
 'The authors' rig tuples'); other point counts and units are mapped by
 `dlo_data/ingest/rope_geometry.py`, another rig's action fields by an --action-hook. Episodes
-are the chains where s_next of one tuple equals s_obs of the next. A flagged tuple (rc != 0, a hand not executed, a target off the table, a NaN state, a
-duplicate, an unreadable file) is dropped and reported; dropping it splits its chain, so no episode
-ever holds a transition that did not happen.
+are the chains where s_next of one tuple equals s_obs of the next. A flagged tuple (rc != 0, a
+hand not executed, a target off the table, a NaN state, a duplicate, an unreadable file) is
+dropped and reported; dropping it splits its chain, so no episode ever holds a transition that
+did not happen.
 """
 
 from __future__ import annotations
