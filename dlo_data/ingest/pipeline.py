@@ -4,11 +4,16 @@ A recording is all or nothing: its episodes are read and checked against the wri
 before the first one is handed to the writer, so a bad recording is reported and skipped
 (`strict` stops at the first) and never half-written. Recordings may be read in worker processes;
 episodes are numbered in recording order so the result does not depend on the worker count.
+
+Commits happen only between recordings (after the first recording `commit_every_s` after the last
+commit, or when a shard's worth is buffered), so a kill loses at most the recordings read since the
+last commit and `resume` (`dlo_data.ingest.resume`) skips exactly the recordings committed.
 """
 
 from __future__ import annotations
 
 import shutil
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -17,13 +22,25 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from dlo_data.checks import check_record
+import numpy as np
+
+from dlo_data.checks import Problem, check_record
 from dlo_data.errors import DloDataError
 from dlo_data.inflight import in_order
+from dlo_data.ingest.action_hook import HOOK_LAYOUTS, load_hook
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
+from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
+from dlo_data.ingest.rope_geometry import mm_hint
+from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.records import ActionRules, EpisodeRecord
+
+DEFAULT_COMMIT_EVERY_S = 10.0
+_BYTES_PER_ROW = 900  # the writer's estimate of one stored row (state, action, diagnostics)
+
+
+MAX_REJECTION_DETAILS = 20  # per reason in the manifest's events (counts are always kept)
 
 
 @dataclass(frozen=True)
@@ -31,6 +48,7 @@ class IngestOptions:
     perception: str = "default"
     rope: str | None = None
     strict: bool = False
+    profile: RopeProfile = field(default_factory=RopeProfile)
 
 
 @dataclass
@@ -60,12 +78,14 @@ class IngestSummary:
     warned: Counter[str] = field(default_factory=Counter)
     rejections: list[Rejection] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
+    resumed: int = 0  # recordings found already committed (resume) and not read again
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": self.format, "src": self.src, "out": self.out,
             "recordings": self.recordings, "recordings_ok": self.recordings_ok,
-            "recordings_skipped": len(self.skipped), "episodes": self.episodes,
+            "recordings_skipped": len(self.skipped),
+            "recordings_already_committed": self.resumed, "episodes": self.episodes,
             "transitions": self.transitions, "frames": self.frames,
             "rejected": dict(self.rejected), "perception_warn": dict(self.warned),
             "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
@@ -75,7 +95,8 @@ class IngestSummary:
         """The closing table of `dlo-data ingest`."""
         rows = [
             ("recordings", f"{self.recordings_ok} ingested, {len(self.skipped)} skipped "
-                           f"of {self.recordings}"),
+                           f"of {self.recordings}"
+                           + (f" ({self.resumed} already committed)" if self.resumed else "")),
             ("episodes", str(self.episodes)),
             ("transitions", str(self.transitions)),
             ("frames read", str(self.frames)),
@@ -97,24 +118,32 @@ def read_recording(
     recording: Recording, options: IngestOptions, rules: ActionRules | None = None
 ) -> RecordingOutcome:
     """Read and check one recording; never raises for bad input (the outcome says why)."""
-    rules = rules or ActionRules.permissive()
-    ctx = IngestContext(perception=options.perception, rope=options.rope, strict=options.strict)
+    rules = rules or options.profile.rules()
+    ctx = IngestContext(perception=options.perception, rope=options.rope, strict=options.strict,
+                        profile=options.profile)
     out = RecordingOutcome(recording)
     try:
         episodes = list(reader(recording.format).read(recording, ctx))
         for ep in episodes:
+            ep.source = options.profile.source
             problems = check_record(ep, rules)
             if problems:
                 p = problems[0]
                 first = ep.meta.get("frames", [None])[0] if ep.meta.get("frames") else None
                 at = f" (episode from frame {first})" if first is not None else ""
-                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}",
+                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}"
+                                  f"{rule_hint(p, ep, rules)}",
                                   file=str(recording.path), reason="invalid_record")
         out.episodes = episodes
     except DloDataError as e:
         out.error, out.error_reason = str(e), getattr(e, "kind", type(e).__name__)
-    except MemoryError:
-        raise
+    except MemoryError:  # a backstop: declared sizes are checked before loading
+        out.error = (f"{recording.path}: ran out of memory reading it (an array or image far "
+                     "larger than a rope recording?)")
+        out.error_reason = "too_large"
+    except KeyError as e:  # a library lookup of a field the file does not have
+        out.error = f"{recording.path}: missing keys {e}"
+        out.error_reason = "missing_keys"
     except Exception as e:  # a library failing on a malformed file: report it, don't trace
         out.error = f"{recording.path}: cannot read ({type(e).__name__}: {e})"
         out.error_reason = "unreadable"
@@ -122,6 +151,24 @@ def read_recording(
     out.warned = dict(ctx.warned)
     out.rejections = ctx.rejections
     return out
+
+
+def rule_hint(problem: Problem, ep: EpisodeRecord, rules: ActionRules) -> str:
+    """What bound a failed rule used and which option fits this rope, for the error message."""
+    states = np.asarray(ep.states, dtype=np.float64)
+    step = problem.step if problem.step is not None and problem.step < len(states) else 0
+    mm = mm_hint(states[step])
+    if problem.rule == "below_table":
+        return (f"; the bound is table_z_min = {rules.table_z_min:g} m (--z-offset M lifts the "
+                f"recording, --table-z-min sets the bound){mm}")
+    if problem.rule == "workspace":
+        return f"; the bound is workspace_radius = {rules.workspace_radius:g} m (--workspace){mm}"
+    if problem.rule == "spacing":
+        spacing = np.linalg.norm(np.diff(states[step], axis=0), axis=1)
+        med = float(np.median(spacing))
+        return (f"; this rope's median spacing is {med * 1000:.2f} mm: if that is its segment "
+                f"length pass --segment-length {med:.5g} (or a rope profile){mm}")
+    return mm
 
 
 def _outcomes(
@@ -155,21 +202,35 @@ def ingest(
     progress: Callable[[RecordingOutcome], None] | None = None,
     on_start: Callable[[int], None] | None = None,
     ray_address: str | None = None,
+    resume: bool = False,
+    commit_every_s: float = DEFAULT_COMMIT_EVERY_S,
+    profile: RopeProfile | None = None,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
     `ray_address` ("local", "auto" or a cluster address) reads one recording per Ray task.
-    Raises IngestError before anything is written for an unknown layout or an empty folder,
-    and at the first bad recording or frame under `strict` (episodes of earlier recordings that
-    were already committed stay valid). A new dataset that ends with no episode is removed.
+    `resume` continues a dataset an earlier (killed) ingest of the same `src` left at `out`:
+    recordings it committed are not read again. `profile` maps another rope's recordings
+    (units, point count, table height, sim/real, action hook) and gives the dataset's rules.
+    Raises IngestError before anything is written for an unknown layout, an empty folder, or an
+    existing dataset without `resume`, and at the first bad recording or frame under `strict`
+    (episodes of earlier recordings that were already committed stay valid). A new dataset that
+    ends with no episode is removed.
     """
-    from dlo_data.store.writer import DatasetWriter
+    from dlo_data.store.layout import MANIFEST
+    from dlo_data.store.writer import DEFAULT_SHARD_BYTES, DatasetWriter
 
     src, out = Path(src), Path(out)
     if not src.exists():
         raise IngestError("no such file or folder", file=str(src), reason="missing")
     fmt = detect_format(src) if fmt in (None, "", "auto") else fmt
     module = reader(fmt)
+    profile = profile or RopeProfile()
+    if profile.action_hook is not None:
+        if fmt not in HOOK_LAYOUTS:
+            raise IngestError(f"--action-hook applies to the {' and '.join(HOOK_LAYOUTS)} "
+                              f"layouts, not {fmt}", reason="bad_option")
+        load_hook(profile.action_hook)  # a hook that cannot load stops the run before reading
     if src.is_dir() and next(src.iterdir(), None) is None:
         raise IngestError("the folder is empty: no recordings to ingest", file=str(src),
                           reason="empty")
@@ -177,34 +238,67 @@ def ingest(
     if not recordings:
         raise IngestError(f"no {fmt} recordings found (expected {module.DESCRIPTION})",
                           file=str(src), reason="unknown_layout")
-    if on_start is not None:
-        on_start(len(recordings))
-    options = IngestOptions(perception=perception, rope=rope, strict=strict)
-    rules = ActionRules.permissive()
+    existing = (out / MANIFEST).is_file()
+    if existing and not resume:
+        raise IngestError(
+            "a dataset already exists here: pass --resume to finish an interrupted ingest of "
+            "the same recordings, or choose another --out", file=str(out), reason="exists")
+    options = IngestOptions(perception=perception, rope=rope, strict=strict, profile=profile)
+    rules = profile.rules()
     summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
     created = not out.exists()
-    next_id = 0
-    source = {"kind": "real", "format": fmt, "src": str(src.resolve()),
-              "perception": perception if fmt != "tuples" else None}
-    writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules)
+    source = {"kind": profile.source, "format": fmt, "src": str(src.resolve()),
+              "perception": perception if fmt != "tuples" else None,
+              "rope": profile.geometry()}
+    # The writer never commits on its own: the loop below commits between recordings only.
+    writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules,
+                           resume=existing, target_shard_bytes=1 << 62,
+                           commit_interval_s=float("inf"))
+    if existing:
+        _check_resume(writer.manifest, source, rules, out)
+    done = CommittedRecordings.from_manifest(writer.manifest)
+    keys = _RecordingKeys(getattr(module, "PATTERN", None))
+    todo: list[Recording] = []
+    for r in recordings:
+        state = done.status(r.recording_id, keys(r))
+        if state == "done":
+            summary.resumed += 1
+        elif state == "changed":
+            summary.skipped.append((r.recording_id, (
+                f"{r.path}: changed since it was ingested into {out} (file sizes or times "
+                "differ); its old episodes stay, ingest the new version into another --out")))
+        else:
+            todo.append(r)
+    if on_start is not None:
+        on_start(len(todo))
+    next_id = max(writer.manifest.episodes.id, default=-1) + 1
+    buffered_rows, last_commit = 0, time.monotonic()
     try:
         with writer:
-            for outcome in _outcomes(recordings, options, workers, ray_address):
+            for outcome in _outcomes(todo, options, workers, ray_address):
                 _account(summary, outcome)
+                rid, key = outcome.recording.recording_id, keys(outcome.recording)
                 for rej in outcome.rejections:
-                    writer.record_event(f"rejected:{rej.reason}", detail={
-                        "file": rej.file, "frame": rej.frame, "message": rej.message})
+                    _record_rejection(writer, rej)
                 if outcome.error is not None:
                     if strict:
                         raise IngestError(outcome.error, reason=outcome.error_reason or "bad")
                     writer.record_event("skipped_recording", detail={
-                        "recording": outcome.recording.recording_id, "error": outcome.error})
-                else:
-                    for ep in outcome.episodes:
-                        ep.meta = {**ep.meta, "local_episode": ep.episode_id}
-                        ep.episode_id = next_id
-                        next_id += 1
-                        writer.add(ep)
+                        "recording": rid, "recording_key": key, "error": outcome.error})
+                elif not outcome.episodes:
+                    writer.record_event("empty_recording", detail={
+                        "recording": rid, "recording_key": key})
+                for ep in outcome.episodes if outcome.error is None else []:
+                    ep.meta = {**ep.meta, "recording": rid, "recording_key": key,
+                               "local_episode": ep.episode_id}
+                    ep.episode_id = next_id
+                    next_id += 1
+                    writer.add(ep)
+                    buffered_rows += ep.states.shape[0]
+                if (time.monotonic() - last_commit >= commit_every_s
+                        or buffered_rows * _BYTES_PER_ROW >= DEFAULT_SHARD_BYTES):
+                    writer.commit()
+                    buffered_rows, last_commit = 0, time.monotonic()
                 if progress is not None:
                     progress(outcome)
     except BaseException:
@@ -214,6 +308,44 @@ def ingest(
     if created and summary.episodes == 0:
         shutil.rmtree(out, ignore_errors=True)  # every recording skipped: no empty dataset
     return summary
+
+
+class _RecordingKeys:
+    """recording -> fingerprint of its files, computed once per path (LeRobot episodes share)."""
+
+    def __init__(self, pattern: str | None) -> None:
+        self.pattern = pattern
+        self._cache: dict[Path, str] = {}
+
+    def __call__(self, r: Recording) -> str:
+        if r.path not in self._cache:
+            self._cache[r.path] = fingerprint(r.path, recording_files(r, self.pattern))
+        return self._cache[r.path]
+
+
+def _record_rejection(writer: Any, rej: Rejection) -> None:
+    """Count every rejection in the manifest; keep the details of the first few per reason."""
+    name = f"rejected:{rej.reason}"
+    kept = len((writer.manifest.events.get(name) or {}).get("details", []))
+    detail = ({"file": rej.file, "frame": rej.frame, "message": rej.message}
+              if kept < MAX_REJECTION_DETAILS else None)
+    writer.record_event(name, detail=detail)
+
+
+def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:
+    """A resume must read the same recordings the same way, under the same rules."""
+    old = manifest.source
+    for key in ("format", "src", "perception", "kind", "rope"):
+        if key in old and old.get(key) != source.get(key):
+            raise IngestError(
+                f"cannot resume: this dataset was ingested with {key}={old.get(key)!r}, not "
+                f"{source.get(key)!r}; pass the same SRC and options, or choose another --out",
+                file=str(out), reason="resume_mismatch")
+    if ActionRules.from_dict(manifest.rules) != rules:
+        raise IngestError(
+            f"cannot resume: this dataset's rules {manifest.rules} differ from this run's "
+            f"{rules.to_dict()}; pass the same rope options, or choose another --out",
+            file=str(out), reason="resume_mismatch")
 
 
 def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
