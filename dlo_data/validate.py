@@ -97,7 +97,9 @@ def _check_rows(table: pa.Table, rel: str, rules: ActionRules) -> Iterator[Viola
     act = np.stack([scalar_view(table.column(f"{h}_active")) for h in ("left", "right")], 1)
     idx = np.stack([scalar_view(table.column(f"{h}_index")) for h in ("left", "right")], 1)
     dl = np.stack([fixed_list_view(table.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
-    valid = np.asarray(table.column("left_active").is_valid())
+    valid = (scalar_view(table.column("has_action")).astype(bool)  # a release's rows have
+             if "has_action" in table.column_names  # no nulls (dlo_data/release/rows.py)
+             else np.asarray(table.column("left_active").is_valid()))
     starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
     ends = np.r_[starts[1:], len(eid)]
     seen: set[int] = set()

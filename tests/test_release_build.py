@@ -102,9 +102,40 @@ def test_load_dataset_every_config_and_split_matches_card(built: dict[str, Path]
 
 def test_card_features_equal_datasets_own_rendering(built: dict[str, Path]) -> None:
     datasets = pytest.importorskip("datasets")
-    want = datasets.Features.from_arrow_schema(current_schema().arrow())._to_yaml_list()
-    for info in _card_meta(built["rel"])["dataset_info"]:
+    rel = built["rel"]
+    files = sorted((rel / "data").rglob("*.parquet"))
+    want = datasets.Features.from_arrow_schema(pq.read_schema(files[0]))._to_yaml_list()
+    assert [f["name"] for f in want] == current_schema().names + ["has_action"]
+    for info in _card_meta(rel)["dataset_info"]:
         assert info["features"] == want
+
+
+def test_hf_torch_format_trains_through_a_dataloader(built: dict[str, Path]) -> None:
+    """Every config and split of the release collates in a real torch DataLoader as is."""
+    datasets = pytest.importorskip("datasets")
+    torch = pytest.importorskip("torch")
+    rel = built["rel"]
+    release = load_manifest(rel).source["release"]
+    for config, by_split in release["splits"].items():
+        loaded = datasets.load_dataset(str(rel), config,
+                                       cache_dir=str(built["base"] / "hf-cache"))
+        for split, ds in loaded.items():
+            d = by_split[split]
+            loader = torch.utils.data.DataLoader(ds.with_format("torch"), batch_size=7,
+                                                 shuffle=True)
+            rows = transitions = 0
+            for batch in loader:
+                assert batch["state"].shape[1:] == (210,)
+                assert batch["left_active"].dtype == torch.bool
+                has = batch["has_action"]
+                transitions += int(has.sum())
+                rows += len(has)
+                # last rows: idle filler actions, and nothing else carries an action flag
+                assert not batch["left_active"][~has].any()
+                assert not batch["right_active"][~has].any()
+                assert (batch["left_index"][~has] == 0).all()
+                assert torch.isnan(batch["settle_time"][~has]).all()
+            assert (rows, transitions) == (d["rows"], d["transitions"])
 
 
 def test_splits_disjoint_cover_and_keep_runs_whole(built: dict[str, Path]) -> None:

@@ -26,6 +26,7 @@ from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
+from dlo_data.release.rows import release_rows
 from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
@@ -263,7 +264,7 @@ def _write_shards(
                 if scalar_view(raw.column("episode_id")[:1])[0] != e.orig_id:
                     raise DloDataError("rows named by the episode index hold another episode",
                                        file=str(path), episode=e.orig_id)
-                tables.append(_episode_table(raw, e.new_id))
+                tables.append(release_rows(_episode_table(raw, e.new_id)))
                 rec = _record(raw, e.new_id, n_seg)
                 records.append(rec)
                 stats.setdefault((b.config, b.split), StatsAccumulator()).add_arrays(

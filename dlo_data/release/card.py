@@ -126,6 +126,10 @@ def _field_table() -> str:
             desc += f" One of: {', '.join(f.enum)}."
         rows.append(f"| `{f.name}` | {stored} | {shape} | {f.unit or '-'} | {scope[f.scope]} | "
                     f"{desc} |")
+    from dlo_data.release.rows import HAS_ACTION, HAS_ACTION_DESCRIPTION
+
+    rows.append(f"| `{HAS_ACTION}` | `bool` | scalar | - | every row (release only) | "
+                f"{HAS_ACTION_DESCRIPTION} |")
     return "\n".join(rows)
 
 

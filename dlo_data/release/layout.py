@@ -55,8 +55,14 @@ def _feature_yaml(f: FieldSpec) -> dict[str, Any]:
 
 
 def features_yaml(schema: TransitionSchema | None = None) -> list[dict[str, Any]]:
-    """`dataset_info.features` for the card, in column order; equals datasets' own rendering."""
-    return [_feature_yaml(f) for f in (schema or current_schema()).fields]
+    """`dataset_info.features` for the card, in column order; equals datasets' own rendering.
+
+    The schema's columns, then the release's own `has_action` (`dlo_data.release.rows`).
+    """
+    from dlo_data.release.rows import HAS_ACTION
+
+    return [_feature_yaml(f) for f in (schema or current_schema()).fields] + [
+        {"name": HAS_ACTION, "dtype": "bool"}]
 
 
 def configs_yaml(splits_present: dict[str, list[str]], default: str | None) -> list[dict]:
