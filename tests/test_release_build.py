@@ -397,8 +397,18 @@ def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> No
     report = VerifyReport(str(built["rel"]))
     _split_files(built["rel"], rel, m, report)
     assert report.ok
-    strict = dict(rel, rules={"real": ActionRules().to_dict()})  # real deltas reach ~40 mm
+    # each episode is held to the rules of the input it came from ...
+    strict = json.loads(json.dumps(rel))
+    for inp in strict["provenance"]["inputs"]:
+        if inp["name"] == "real":
+            inp["rules"] = ActionRules().to_dict()  # real deltas reach ~40 mm
     _split_files(built["rel"], strict, m, report)
+    assert any("data/real/" in e and "rules of input 'real'" in e for e in report.errors)
+    assert "delta_bounds" in report.counts()
+    # ... and a release without that record (older) to its config's rules
+    older = dict(rel, rules={"real": ActionRules().to_dict()}, origin={})
+    report = VerifyReport(str(built["rel"]))
+    _split_files(built["rel"], older, m, report)
     assert any("data/real/" in e and "real rules" in e for e in report.errors)
 
 

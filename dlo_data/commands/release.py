@@ -35,10 +35,10 @@ def release(
 ) -> None:
     """Combine dataset folders into a release: splits, HF layout, card, figures, checksums.
 
-    The release is verified after it is built; with --push it is then uploaded (resumable).
+    The release is built beside --out and verified before it takes that name (a release that
+    fails its check leaves nothing); with --push it is then uploaded (resumable).
     """
     from dlo_data.release.build import ReleaseOptions, build_release
-    from dlo_data.release.verify import verify_release
 
     if group_real_by not in ("run", "episode"):
         raise DloDataError(f"--group-real-by must be 'run' or 'episode', not {group_real_by!r}")
@@ -57,12 +57,9 @@ def release(
         parts = ", ".join(f"{s} {d['episodes']:,} ep / {d['transitions']:,} tr"
                           for s, d in by_split.items())
         typer.echo(f"  {config:5s} {parts}")
-    report = verify_release(out)
-    if not report.ok:
-        for e in report.errors[:50]:
-            typer.echo(f"  {e}", err=True)
-        raise typer.Exit(1)
-    typer.echo(f"  verified: {report.checked.get('files')} files")
+    from dlo_data.release.checksums import read_checksums
+
+    typer.echo(f"  verified: {len(read_checksums(out))} files")
     if push:
         from dlo_data.release.push import push_release
 
@@ -82,12 +79,14 @@ def verify(
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=2))
     else:
-        for e in report.errors[:200]:
+        for e in report.errors[:20]:
             typer.echo(f"error: {e}")
+        if len(report.errors) > 20:
+            typer.echo(f"... {len(report.errors) - 20} more error(s) (--json lists all)")
         for w in report.warnings[:50]:
             typer.echo(f"warning: {w}")
         c = report.checked
-        verdict = "OK" if report.ok else f"FAILED: {len(report.errors)} error(s)"
+        verdict = "OK" if report.ok else f"FAILED: {report.summary()}"
         typer.echo(f"{path}: {verdict} ({c.get('files', 0)} files, {c.get('episodes', 0)} "
                    f"episodes, {c.get('transitions', 0)} transitions)")
     raise typer.Exit(0 if report.ok else 1)

@@ -65,6 +65,7 @@ class ReleaseOptions:
     figures: bool = True
     target_shard_bytes: int = DEFAULT_SHARD_BYTES
     overwrite: bool = False
+    verify: bool = True  # run `verify` on the built folder before it gets its final name
     repo_id: str | None = None  # the Hub repo the card's snippets name (set by --push)
 
 
@@ -152,18 +153,25 @@ def _collect(inputs: list[_Input], opts: ReleaseOptions) -> list[_Ep]:
 def _merged_rules(inputs: list[_Input]) -> ActionRules:
     """The loosest bounds of all inputs: every released episode passes `dlo-data validate`.
 
-    The bounds of each config alone (e.g. the recipe's action law for `sim`) are kept in the
-    release block and checked per config by `dlo-data verify`.
+    Rules belong to each input (its rope, its source): the manifest's one `rules` block is their
+    hull, so a release of a 10 mm sim rope and a 15 mm real rope gets the spacing band that
+    holds both (segment length at the band's centre, tolerance its half-width). Each input's
+    own rules stay in `source.release.provenance.inputs[].rules` and `dlo-data verify` checks
+    every episode against the rules of the input it came from (`origin.input`).
     """
     rules = [ActionRules.from_dict(i.ds.manifest.rules) for i in inputs]
     r0 = rules[0]
+    lo = min(r.segment_length * (1 - r.spacing_tolerance) for r in rules)
+    hi = max(r.segment_length * (1 + r.spacing_tolerance) for r in rules)
+    same = all(r.segment_length == r0.segment_length for r in rules)
     return ActionRules(
         n_segments=r0.n_segments,
         delta_min=min(r.delta_min for r in rules),
         delta_max=max(r.delta_max for r in rules),
         min_bimanual_gap=min(r.min_bimanual_gap for r in rules),
-        segment_length=r0.segment_length,
-        spacing_tolerance=max(r.spacing_tolerance for r in rules),
+        segment_length=r0.segment_length if same else (lo + hi) / 2,
+        spacing_tolerance=(max(r.spacing_tolerance for r in rules) if same
+                           else (hi - lo) / (hi + lo)),
         table_z_min=min(r.table_z_min for r in rules),
         workspace_radius=max(r.workspace_radius for r in rules),
         delta_slack=max(r.delta_slack for r in rules),
@@ -392,7 +400,11 @@ def _is_release(path: Path) -> bool:
 def build_release(
     sources: Sequence[str | Path], out: str | Path, options: ReleaseOptions | None = None
 ) -> Manifest:
-    """Build a release folder at `out` from dataset folders; returns its manifest."""
+    """Build a release folder at `out` from dataset folders; returns its manifest.
+
+    The folder is built under a temporary name beside `out` and verified there; only a release
+    that passes `verify` is renamed to `out`, so a failed one leaves nothing behind.
+    """
     opts = options or ReleaseOptions()
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -464,6 +476,12 @@ def build_release(
             write_card_figures(work)
         write_card(work)
         write_checksums(work)
+        if opts.verify:
+            from dlo_data.release.verify import ReleaseCheckError, verify_release
+
+            report = verify_release(work, check_mcap=opts.mcap)
+            if not report.ok:
+                raise ReleaseCheckError(report, file=str(out))
         publish_dir(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)

@@ -9,6 +9,7 @@ re-derived from the files. Any error makes the command exit non-zero.
 from __future__ import annotations
 
 import fnmatch
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,14 +26,44 @@ class VerifyReport:
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     checked: dict[str, Any] = field(default_factory=dict)
+    error_rules: list[str] = field(default_factory=list)  # the rule of each error, in order
 
     @property
     def ok(self) -> bool:
         return not self.errors
 
+    def error(self, rule: str, message: str) -> None:
+        self.errors.append(message)
+        self.error_rules.append(rule)
+
+    def counts(self) -> dict[str, int]:
+        """Errors per rule, most frequent first (errors added without a rule count as 'other')."""
+        rules = self.error_rules + ["other"] * (len(self.errors) - len(self.error_rules))
+        return dict(Counter(rules).most_common())
+
+    def summary(self) -> str:
+        """One line: how many errors, by rule."""
+        parts = ", ".join(f"{r} {n}" for r, n in self.counts().items())
+        return f"{len(self.errors)} error(s) ({parts})" if self.errors else "no errors"
+
     def to_dict(self) -> dict[str, Any]:
         return {"path": self.path, "ok": self.ok, "errors": self.errors,
-                "warnings": self.warnings, "checked": self.checked}
+                "error_counts": self.counts(), "warnings": self.warnings,
+                "checked": self.checked}
+
+
+class ReleaseCheckError(DloDataError):
+    """A release just built failed `verify`; nothing was published under the output name."""
+
+    def __init__(self, report: VerifyReport, *, file: str | None = None, examples: int = 3
+                 ) -> None:
+        self.report = report
+        lines = [f"the release failed its own check, nothing was written: {report.summary()}"]
+        lines += [f"  e.g. {e}" for e in report.errors[:examples]]
+        if len(report.errors) > examples:
+            lines.append(f"  ... and {len(report.errors) - examples} more "
+                         "(`dlo-data validate` on each input shows all of its own)")
+        super().__init__("\n".join(lines), file=file)
 
 
 _ACTION_COLUMNS = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "delta")]
@@ -45,8 +76,10 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
 
     from dlo_data.records import ActionRules
 
-    err = report.errors.append
+    def err(message: str) -> None:
+        report.error("release_files", message)
     seen: dict[int, str] = {}
+    by_episode = _rules_by_episode(rel, m)
     on_disk = {p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet")}
     listed: set[str] = set()
     for config, by_split in rel["splits"].items():
@@ -77,8 +110,9 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                 sources = set(t.column("source").to_pylist())
                 if sources != {config}:
                     err(f"{f}: holds source {sorted(sources)}, expected only {config!r}")
-                if rules is not None:
-                    _config_rules(f, t, config, rules, report)
+                if rules is not None:  # episodes without input rules (older releases)
+                    _config_rules(f, t, config, rules, report, skip=by_episode)
+                _input_rules(f, p, t, by_episode, report)
             if rows != d["rows"]:
                 err(f"{where}: {rows} rows in its files, the manifest says {d['rows']}")
             if nbytes != d["parquet_bytes"]:
@@ -99,7 +133,49 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
     report.checked["episodes_in_splits"] = len(seen)
 
 
-def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport) -> None:
+def _rules_by_episode(rel: dict[str, Any], m: Manifest) -> dict[int, tuple[str, Any]]:
+    """Release episode id -> (input name, that input's own rules), from the release block."""
+    from dlo_data.records import ActionRules
+
+    rules = {i["name"]: ActionRules.from_dict(i["rules"])
+             for i in rel.get("provenance", {}).get("inputs", []) if i.get("rules")}
+    names = (rel.get("origin") or {}).get("input") or []
+    return {e: (n, rules[n]) for e, n in zip(m.episodes.id, names) if n in rules}
+
+
+def _input_rules(f: str, path: Path, t: Any, by_episode: dict[int, tuple[str, Any]],
+                 report: VerifyReport) -> None:
+    """Every episode of one file against the rules of the input it came from (rope geometry
+    and action law), since the manifest's `rules` are only the hull of all inputs."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from dlo_data.checks import check_actions, check_physics
+    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+
+    eid = scalar_view(t.column("episode_id"))
+    if not any(int(e) in by_episode for e in np.unique(eid)):
+        return
+    n_seg = next(iter(by_episode.values()))[1].n_segments
+    states = fixed_list_view(pq.read_table(path, columns=["state"]).column("state"), (n_seg, 3))
+    act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
+    idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
+    dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
+    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
+        found = by_episode.get(int(eid[a]))
+        if found is None:
+            continue
+        name, rules = found
+        problems = [*check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules),
+                    *check_physics(states[a:b], rules)]
+        for p in problems:
+            report.error(p.rule, f"{f}, episode {int(eid[a])}, step {p.step}: [{p.rule}] "
+                                 f"{p.message} (rules of input {name!r})")
+
+
+def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport,
+                  skip: dict[int, Any] | None = None) -> None:
     """One file's episodes against its config's action rules."""
     import numpy as np
 
@@ -112,8 +188,10 @@ def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport)
     dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
     starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
     for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
+        if skip and int(eid[a]) in skip:
+            continue
         for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
-            report.errors.append(f"{f}, episode {int(eid[a])}, step {p.step}: "
+            report.error(p.rule, f"{f}, episode {int(eid[a])}, step {p.step}: "
                                  f"[{p.rule}] {p.message} ({config} rules)")
 
 
@@ -122,25 +200,25 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
 
     path = root / L.CARD
     if not path.exists():
-        report.errors.append(f"{L.CARD}: missing (the dataset card)")
+        report.error("card", f"{L.CARD}: missing (the dataset card)")
         return
     text = path.read_text()
     try:
         got = parse_card(text, file=str(path))
     except DloDataError as exc:
-        report.errors.append(str(exc))
+        report.error("card", str(exc))
         return
     want = card_metadata(root, m)
     for key, value in want.items():
         if got.get(key) != value:
             where, card_v, files_v = _first_difference(got.get(key), value, key)
-            report.errors.append(f"{L.CARD}: YAML `{where}` is {_short(card_v)} in the card but "
+            report.error("card", f"{L.CARD}: YAML `{where}` is {_short(card_v)} in the card but "
                                  f"{_short(files_v)} in the files")
     if "robotics" not in (got.get("task_categories") or []):
-        report.errors.append(f"{L.CARD}: task_categories lacks 'robotics'")
+        report.error("card", f"{L.CARD}: task_categories lacks 'robotics'")
     for fig in L.FIGURES.values():
         if f"]({fig})" in text and not (root / fig).exists():
-            report.errors.append(f"{L.CARD}: embeds {fig}, which is missing")
+            report.error("card", f"{L.CARD}: embeds {fig}, which is missing")
     if text != render_card(root):
         report.warnings.append(f"{L.CARD}: prose differs from what dlo-data renders for these "
                                "files (edited by hand?)")
@@ -171,22 +249,26 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
     root = Path(path)
     report = VerifyReport(str(root))
     if not root.is_dir():
-        report.errors.append(f"{root}: no such release folder")
+        report.error("release_folder", f"{root}: no such release folder")
         return report
     try:
-        report.errors += checksum_problems(root)
+        for problem in checksum_problems(root):
+            report.error("checksums", problem)
         report.checked["files"] = len(read_checksums(root))
     except DloDataError as exc:
-        report.errors.append(str(exc))
+        report.error("checksums", str(exc))
     try:
         m = load_manifest(root)
         rel = release_block(m, file=str(root / "manifest.json"))
     except DloDataError as exc:
-        report.errors.append(str(exc))
+        report.error("manifest", str(exc))
         return report
     v = validate_dataset(root, check_mcap=check_mcap)
     for x in v.violations:  # .cache/ (an interrupted push's state) is allowed by integrity
-        (report.errors if x.severity == "error" else report.warnings).append(str(x))
+        if x.severity == "error":
+            report.error(x.rule, str(x))
+        else:
+            report.warnings.append(str(x))
     _split_files(root, rel, m, report)
     _card(root, m, report)
     report.checked.update({"episodes": m.n_episodes,
