@@ -68,3 +68,21 @@ def test_one_huge_run_does_not_fill_test() -> None:
 def test_bad_shares_refused() -> None:
     with pytest.raises(DloDataError, match="shares"):
         plan_splits(_items(), test_share=0.6, val_share=0.5)
+
+
+def test_warnings_name_one_run_all_in_train_and_the_episode_option() -> None:
+    from dlo_data.release.splits import split_warnings
+
+    one_run = [SplitItem(e, ("real", "blue"), "real:run0") for e in range(12)]
+    sim = [SplitItem(100 + e, ("sim", "sim"), f"sim:{e}") for e in range(40)]
+    plan = plan_splits(one_run + sim)
+    assert {plan.assignment[it.episode_id] for it in one_run} == {"train"}
+    (w,) = split_warnings(one_run + sim, plan)  # nothing to say about sim
+    assert w.startswith("real: no test or validation split") and "1 run(s)" in w
+    assert "--group-real-by episode" in w and "correlated" in w
+    by_episode = [SplitItem(e, ("real", "blue"), f"real:episode:{e}") for e in range(12)]
+    plan = plan_splits(by_episode + sim, real_unit="episode")
+    assert "test" in {plan.assignment[it.episode_id] for it in by_episode}
+    assert plan.rule()["real_unit"] == "episode"
+    (w,) = split_warnings(by_episode + sim, plan)
+    assert "split by episode" in w and "optimistic" in w

@@ -26,7 +26,9 @@ def release(
     seed: int = typer.Option(0, "--seed", help="Seed of the split assignment."),
     group_real_by: str = typer.Option(
         "run", "--group-real-by",
-        help="run: episodes of one real run/recording stay in one split; episode: no grouping."),
+        help="run: episodes of one real run/recording stay in one split (one run: all in "
+             "train); episode: split real data by episode (correlated episodes, optimistic "
+             "held-out scores)."),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="Leave the MCAP twins out."),
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the card figures."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing release."),
@@ -53,6 +55,8 @@ def release(
     splits = m.source["release"]["splits"]
     typer.echo(f"release {name} {version}: {m.n_episodes:,} episodes, {m.n_transitions:,} "
                f"transitions -> {out}")
+    for w in m.source["release"].get("split_warnings", []):
+        typer.secho(f"  warning: {w}", fg="yellow", err=True)
     for config, by_split in splits.items():
         parts = ", ".join(f"{s} {d['episodes']:,} ep / {d['transitions']:,} tr"
                           for s, d in by_split.items())

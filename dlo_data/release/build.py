@@ -27,7 +27,7 @@ from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
 from dlo_data.release.rows import release_rows
-from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits
+from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits, split_warnings
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
@@ -416,9 +416,11 @@ def build_release(
                                "is not one; choose another output folder", file=str(out))
     inputs = _open_inputs([Path(s) for s in sources])
     eps = _collect(inputs, opts)
+    items = [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps]
     plan = plan_splits(
-        [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps],
-        test_share=opts.test_share, val_share=opts.val_share, seed=opts.seed)
+        items,
+        test_share=opts.test_share, val_share=opts.val_share, seed=opts.seed,
+        real_unit=opts.group_real_by)
     for e in eps:
         e.split = plan.assignment[e.new_id]
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -446,6 +448,7 @@ def build_release(
             "pretty_name": opts.pretty_name or opts.name, "license": opts.license,
             "repo_id": opts.repo_id,
             "configs": configs, "splits": summary, "split_rule": plan.rule(),
+            "split_warnings": split_warnings(items, plan),
             "rules": {c: _merged_rules([inputs[k] for k in sorted({e.input for e in eps
                                                                    if e.source == c})]).to_dict()
                       for c in configs},

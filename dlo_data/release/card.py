@@ -288,9 +288,13 @@ def _splits_text(rel: dict[str, Any]) -> str:
     return (f"Splits are by **episode**, deterministic (seed {r['seed']}), stratified by source "
             f"and rope: in every (source, rope) stratum about {r['test_share']:.0%} of the "
             f"episodes go to `test` (the paper holds out 10 %) and {r['val_share']:.0%} to "
-            "`validation`, the rest to `train`. Real episodes of one run or recording (an MPC "
-            "run) are kept whole in one split, so correlated transitions never straddle train "
-            "and test. The episode ids of every split are listed in `manifest.json` under "
+            "`validation`, the rest to `train`. " + (
+                "Real episodes of one run or recording (an MPC run) are kept whole in one "
+                "split, so correlated transitions never straddle train and test. "
+                if r.get("real_unit", "run") == "run" else
+                "Real episodes were split **one by one** (`--group-real-by episode`): episodes "
+                "of one run are correlated, so real validation and test scores are optimistic. "
+            ) + "The episode ids of every split are listed in `manifest.json` under "
             "`source.release.splits`; no episode is in two splits." + _empty_splits(rel))
 
 
@@ -300,6 +304,12 @@ def _empty_splits(rel: dict[str, Any]) -> str:
         return ""
     return (f" Splits without episodes are left out of the configs: {', '.join(missing)} (a "
             "stratum too small for its share, or runs larger than the share, stay in train).")
+
+
+def _split_notes(rel: dict[str, Any]) -> str:
+    """The split warnings, up front under the summary table (empty when there are none)."""
+    notes = rel.get("split_warnings") or []
+    return "".join(f"\n> **Splits:** {n}\n" for n in notes)
 
 
 def render_card(root: Path) -> str:
@@ -337,7 +347,8 @@ def render_card(root: Path) -> str:
     template = Template((resource_dir("cards") / TEMPLATE).read_text())
     return template.substitute(
         yaml=_yaml(meta), pretty_name=meta["pretty_name"], summary=summary,
-        summary_table="\n".join(summary_rows), name=rel["name"], version=rel["version"],
+        summary_table="\n".join(summary_rows), split_notes=_split_notes(rel),
+        name=rel["name"], version=rel["version"],
         tool_version=prov["tool_version"], schema_version=prov["schema_version"],
         repo_hint=rel.get("repo_id") or f"<user>/{rel['name']}",
         tree=_tree(rel, any(s.mcap for s in m.shards)),

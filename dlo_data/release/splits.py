@@ -39,6 +39,7 @@ class SplitPlan:
     test_share: float = DEFAULT_TEST_SHARE
     val_share: float = DEFAULT_VAL_SHARE
     strata: dict[str, dict[str, int]] = field(default_factory=dict)
+    real_unit: str = "run"  # "run": a real run / recording stays whole; "episode": no grouping
 
     def ids(self, split: str) -> list[int]:
         return sorted(e for e, s in self.assignment.items() if s == split)
@@ -47,8 +48,12 @@ class SplitPlan:
         return {
             "seed": self.seed, "test_share": self.test_share, "val_share": self.val_share,
             "unit": "episode", "stratified_by": ["source", "rope_id"],
-            "groups": "real: episodes of one run (episode meta run_id/run) or else one recording "
-                      "(recipe_id) stay in one split; sim: each episode is its own group",
+            "groups": ("real: episodes of one run (episode meta run_id/run) or else one "
+                       "recording (recipe_id) stay in one split; sim: each episode is its own "
+                       "group" if self.real_unit == "run" else
+                       "every episode is its own group (real runs split by episode: episodes "
+                       "of one run are correlated)"),
+            "real_unit": self.real_unit,
             "order": "groups by sha256(seed:stratum:group); a group joins test (then validation) "
                      "while that brings the split closer to its share, else train",
             "episodes_per_stratum": self.strata,
@@ -65,6 +70,7 @@ def plan_splits(
     test_share: float = DEFAULT_TEST_SHARE,
     val_share: float = DEFAULT_VAL_SHARE,
     seed: int = 0,
+    real_unit: str = "run",
 ) -> SplitPlan:
     """Assign each item to train/validation/test; the same input always gives the same plan."""
     if not (0 <= test_share < 1 and 0 <= val_share < 1 and test_share + val_share < 1):
@@ -73,7 +79,7 @@ def plan_splits(
     ids = [it.episode_id for it in items]
     if len(set(ids)) != len(ids):
         raise DloDataError("an episode id appears twice in the split input")
-    plan = SplitPlan(seed=seed, test_share=test_share, val_share=val_share)
+    plan = SplitPlan(seed=seed, test_share=test_share, val_share=val_share, real_unit=real_unit)
     by_stratum: dict[tuple[str, ...], dict[str, list[SplitItem]]] = {}
     for it in items:
         by_stratum.setdefault(it.stratum, {}).setdefault(it.group, []).append(it)
@@ -97,3 +103,40 @@ def plan_splits(
                 plan.assignment[it.episode_id] = split
         plan.strata["/".join(stratum)] = counts
     return plan
+
+
+def split_warnings(items: Sequence[SplitItem], plan: SplitPlan) -> list[str]:
+    """What a user must know before trusting the splits, one line each (release and card).
+
+    A real run stays whole, so with one run (or runs larger than the shares) a config has no
+    test or validation episodes at all; and a split by episode puts correlated episodes of one
+    run on both sides.
+    """
+    out = []
+    by_source: dict[str, list[SplitItem]] = {}
+    for it in items:
+        by_source.setdefault(it.stratum[0], []).append(it)
+    for source, its in by_source.items():
+        want = [s for s, share in (("test", plan.test_share), ("validation", plan.val_share))
+                if share > 0]
+        got = {plan.assignment[it.episode_id] for it in its}
+        missing = [s for s in want if s not in got]
+        groups = len({it.group for it in its})
+        if missing and source == "real" and plan.real_unit == "run":
+            out.append(
+                f"{source}: no {' or '.join(missing)} split: its {len(its):,} episodes come from "
+                f"{groups:,} run(s) and a run stays whole in one split, so "
+                f"{'all go' if got == {'train'} else 'they went'} to "
+                f"{' and '.join(s for s in SPLITS if s in got)}. For an episode-level split use "
+                "--group-real-by episode (episodes of one run are correlated; held-out scores "
+                "then read optimistic).")
+        elif missing:
+            out.append(f"{source}: no {' or '.join(missing)} split ({len(its):,} episodes are "
+                       "too few for the shares).")
+        if source == "real" and plan.real_unit == "episode" and got - {"train"}:
+            out.append(
+                f"{source}: split by episode (--group-real-by episode): episodes of one run "
+                "share the rope, the session and consecutive states, so validation and test are "
+                "correlated with train; treat scores on them as optimistic, not as "
+                "generalisation to new runs.")
+    return out
