@@ -247,7 +247,7 @@ def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
-    from dlo_data.store.mcap_shard import write_mcap_shard
+    from dlo_data.store.mcap_shard import packed_starts, write_mcap_shard
     from dlo_data.store.parquet_shard import write_parquet_shard
 
     shards: list[ShardEntry] = []
@@ -255,6 +255,7 @@ def _write_shards(
     reader: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
     n_seg = current_schema().n_segments
     shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
+    clock_s = 0.0  # one MCAP timeline over the whole release, in file order
     for b in buckets:
         n = len(b.shards)
         info = summary.setdefault(b.config, {}).setdefault(b.split, {
@@ -295,7 +296,8 @@ def _write_shards(
                 mfinal = root / mrel
                 mfinal.parent.mkdir(parents=True, exist_ok=True)
                 mtmp = tmp_path_for(mfinal)
-                write_mcap_shard(records, mtmp)
+                starts, clock_s = packed_starts(records, clock_s)
+                write_mcap_shard(records, mtmp, starts)
                 commit_file(mtmp, mfinal)
                 mcap_entry = FileEntry(mrel, mfinal.stat().st_size, sha256_file(mfinal))
             entry = ShardEntry(

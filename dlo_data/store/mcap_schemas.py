@@ -67,6 +67,24 @@ SCENE_UPDATE = {
     },
 }
 
+FRAME_TRANSFORM = {
+    "title": "foxglove.FrameTransform",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _VEC3,
+        "rotation": _QUAT,
+    },
+}
+
+# Every rope message names its episode and step (extra properties Foxglove ignores in drawing
+# and shows in the raw message view): the shared timeline stays readable without a lookup.
+_WHERE = {"episode_id": {"type": "integer"}, "step": {"type": "integer"}}
+POINT_CLOUD["properties"].update(_WHERE)
+SCENE_UPDATE["properties"].update(_WHERE)
+
 ROPE_STATE = {
     "title": "dlo_data.RopeState",
     "type": "object",
@@ -104,6 +122,7 @@ BIMANUAL_ACTION = {
 TOPICS = {
     "/rope/points": ("foxglove.PointCloud", POINT_CLOUD),
     "/rope/scene": ("foxglove.SceneUpdate", SCENE_UPDATE),
+    "/tf": ("foxglove.FrameTransform", FRAME_TRANSFORM),
     "/rope/state": ("dlo_data.RopeState", ROPE_STATE),
     "/rope/action": ("dlo_data.BimanualAction", BIMANUAL_ACTION),
 }
