@@ -317,6 +317,17 @@ def test_lerobot_export_layout(built: dict[str, Path], tmp_path: Path) -> None:
     states = np.stack(first.column("observation.state").to_numpy(zero_copy_only=False))
     np.testing.assert_array_equal(states.reshape(-1, 70, 3),
                                   open_dataset(built["rel"]).episode(eid).states)
+    # sim and real told apart by a feature; the real step time kept beside the frame clock
+    assert info["features"]["dlo.is_real"]["dtype"] == "bool"
+    ds = open_dataset(built["rel"])
+    for eid, is_real, t, ts in zip(data.column("dlo.episode_id").to_pylist(),
+                                   data.column("dlo.is_real").to_pylist(),
+                                   data.column("dlo.timestamp").to_pylist(),
+                                   data.column("frame_index").to_pylist()):
+        assert is_real == (ds.manifest.episodes.source[ds.manifest.episodes.id.index(eid)]
+                           == "real")
+        assert t == ds.episode(eid).timestamps[ts]
+    assert set(data.column("dlo.is_real").to_pylist()) == {True, False}
     pd = pytest.importorskip("pandas")
     tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
     assert list(tasks["task_index"]) == list(range(info["total_tasks"]))

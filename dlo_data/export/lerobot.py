@@ -5,10 +5,17 @@ Layout (LeRobot's `datasets/utils.py` constants): `meta/info.json`, `meta/stats.
 `data/chunk-CCC/file-FFF.parquet`. One LeRobot frame per dlo-data row: `observation.state` is
 the 70 x 3 state flattened (names `s00_x` ... `s69_z`), `action` the 8 numbers of u_t
 (per hand: active, index, dx, dy). The last frame of an episode has no action in dlo-data; it is
-written as both hands idle (the schema's idle encoding) with `next.done` true. Timestamps are
-frame_index / fps (LeRobot requires a fixed rate); the recorded time is kept in
-`dlo.timestamp`, the dlo-data episode id in `dlo.episode_id`. Episodes of a release are ordered
-train, validation, test so `info.json` `splits` are episode ranges.
+written as both hands idle (the schema's idle encoding) with `next.done` true.
+
+Timing: LeRobot's `timestamp` must be frame_index / fps with one integer `fps` per dataset
+(its loader and `delta_timestamps` assume a fixed rate). dlo-data steps are not at a fixed rate:
+a state is recorded when the rope is at rest after an action, so a step lasts a variable settle
+time (seconds in sim; robot and perception time for real data), and longer than one frame at the
+smallest integer rate (1 fps). So `timestamp` stays frame_index / fps (one frame per step), and
+the real step time is written as `dlo.timestamp` (seconds, the dlo-data timestamp), which
+`dlo-data ingest` reads back. `dlo.is_real` (bool) tells real episodes from simulated ones,
+beside the task string; `dlo.episode_id` keeps the dlo-data episode id. Episodes of a release
+are ordered train, validation, test so `info.json` `splits` are episode ranges.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ FEATURES: dict[str, dict[str, Any]] = {
     "next.done": {"dtype": "bool", "shape": [1], "names": None},
     "dlo.episode_id": {"dtype": "int64", "shape": [1], "names": None},
     "dlo.timestamp": {"dtype": "float64", "shape": [1], "names": None},
+    "dlo.is_real": {"dtype": "bool", "shape": [1], "names": None},
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
     "frame_index": {"dtype": "int64", "shape": [1], "names": None},
     "episode_index": {"dtype": "int64", "shape": [1], "names": None},
@@ -222,6 +230,7 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
                 "next.done": frame == n - 1,
                 "dlo.episode_id": np.full(n, eid, dtype=np.int64),
                 "dlo.timestamp": np.asarray(ep.timestamps, dtype=np.float64),
+                "dlo.is_real": np.full(n, ep.source == "real", dtype=bool),
                 "timestamp": (frame / fps).astype(np.float32),
                 "frame_index": frame,
                 "episode_index": np.full(n, ep_index, dtype=np.int64),
