@@ -102,9 +102,40 @@ def test_load_dataset_every_config_and_split_matches_card(built: dict[str, Path]
 
 def test_card_features_equal_datasets_own_rendering(built: dict[str, Path]) -> None:
     datasets = pytest.importorskip("datasets")
-    want = datasets.Features.from_arrow_schema(current_schema().arrow())._to_yaml_list()
-    for info in _card_meta(built["rel"])["dataset_info"]:
+    rel = built["rel"]
+    files = sorted((rel / "data").rglob("*.parquet"))
+    want = datasets.Features.from_arrow_schema(pq.read_schema(files[0]))._to_yaml_list()
+    assert [f["name"] for f in want] == current_schema().names + ["has_action"]
+    for info in _card_meta(rel)["dataset_info"]:
         assert info["features"] == want
+
+
+def test_hf_torch_format_trains_through_a_dataloader(built: dict[str, Path]) -> None:
+    """Every config and split of the release collates in a real torch DataLoader as is."""
+    datasets = pytest.importorskip("datasets")
+    torch = pytest.importorskip("torch")
+    rel = built["rel"]
+    release = load_manifest(rel).source["release"]
+    for config, by_split in release["splits"].items():
+        loaded = datasets.load_dataset(str(rel), config,
+                                       cache_dir=str(built["base"] / "hf-cache"))
+        for split, ds in loaded.items():
+            d = by_split[split]
+            loader = torch.utils.data.DataLoader(ds.with_format("torch"), batch_size=7,
+                                                 shuffle=True)
+            rows = transitions = 0
+            for batch in loader:
+                assert batch["state"].shape[1:] == (210,)
+                assert batch["left_active"].dtype == torch.bool
+                has = batch["has_action"]
+                transitions += int(has.sum())
+                rows += len(has)
+                # last rows: idle filler actions, and nothing else carries an action flag
+                assert not batch["left_active"][~has].any()
+                assert not batch["right_active"][~has].any()
+                assert (batch["left_index"][~has] == 0).all()
+                assert torch.isnan(batch["settle_time"][~has]).all()
+            assert (rows, transitions) == (d["rows"], d["transitions"])
 
 
 def test_splits_disjoint_cover_and_keep_runs_whole(built: dict[str, Path]) -> None:
@@ -286,6 +317,17 @@ def test_lerobot_export_layout(built: dict[str, Path], tmp_path: Path) -> None:
     states = np.stack(first.column("observation.state").to_numpy(zero_copy_only=False))
     np.testing.assert_array_equal(states.reshape(-1, 70, 3),
                                   open_dataset(built["rel"]).episode(eid).states)
+    # sim and real told apart by a feature; the real step time kept beside the frame clock
+    assert info["features"]["dlo.is_real"]["dtype"] == "bool"
+    ds = open_dataset(built["rel"])
+    for eid, is_real, t, ts in zip(data.column("dlo.episode_id").to_pylist(),
+                                   data.column("dlo.is_real").to_pylist(),
+                                   data.column("dlo.timestamp").to_pylist(),
+                                   data.column("frame_index").to_pylist()):
+        assert is_real == (ds.manifest.episodes.source[ds.manifest.episodes.id.index(eid)]
+                           == "real")
+        assert t == ds.episode(eid).timestamps[ts]
+    assert set(data.column("dlo.is_real").to_pylist()) == {True, False}
     pd = pytest.importorskip("pandas")
     tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
     assert list(tasks["task_index"]) == list(range(info["total_tasks"]))
@@ -366,8 +408,18 @@ def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> No
     report = VerifyReport(str(built["rel"]))
     _split_files(built["rel"], rel, m, report)
     assert report.ok
-    strict = dict(rel, rules={"real": ActionRules().to_dict()})  # real deltas reach ~40 mm
+    # each episode is held to the rules of the input it came from ...
+    strict = json.loads(json.dumps(rel))
+    for inp in strict["provenance"]["inputs"]:
+        if inp["name"] == "real":
+            inp["rules"] = ActionRules().to_dict()  # real deltas reach ~40 mm
     _split_files(built["rel"], strict, m, report)
+    assert any("data/real/" in e and "rules of input 'real'" in e for e in report.errors)
+    assert "delta_bounds" in report.counts()
+    # ... and a release without that record (older) to its config's rules
+    older = dict(rel, rules={"real": ActionRules().to_dict()}, origin={})
+    report = VerifyReport(str(built["rel"]))
+    _split_files(built["rel"], older, m, report)
     assert any("data/real/" in e and "real rules" in e for e in report.errors)
 
 

@@ -26,7 +26,9 @@ def release(
     seed: int = typer.Option(0, "--seed", help="Seed of the split assignment."),
     group_real_by: str = typer.Option(
         "run", "--group-real-by",
-        help="run: episodes of one real run/recording stay in one split; episode: no grouping."),
+        help="run: episodes of one real run/recording stay in one split (one run: all in "
+             "train); episode: split real data by episode (correlated episodes, optimistic "
+             "held-out scores)."),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="Leave the MCAP twins out."),
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the card figures."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing release."),
@@ -35,10 +37,10 @@ def release(
 ) -> None:
     """Combine dataset folders into a release: splits, HF layout, card, figures, checksums.
 
-    The release is verified after it is built; with --push it is then uploaded (resumable).
+    The release is built beside --out and verified before it takes that name (a release that
+    fails its check leaves nothing); with --push it is then uploaded (resumable).
     """
     from dlo_data.release.build import ReleaseOptions, build_release
-    from dlo_data.release.verify import verify_release
 
     if group_real_by not in ("run", "episode"):
         raise DloDataError(f"--group-real-by must be 'run' or 'episode', not {group_real_by!r}")
@@ -53,16 +55,15 @@ def release(
     splits = m.source["release"]["splits"]
     typer.echo(f"release {name} {version}: {m.n_episodes:,} episodes, {m.n_transitions:,} "
                f"transitions -> {out}")
+    for w in m.source["release"].get("split_warnings", []):
+        typer.secho(f"  warning: {w}", fg="yellow", err=True)
     for config, by_split in splits.items():
         parts = ", ".join(f"{s} {d['episodes']:,} ep / {d['transitions']:,} tr"
                           for s, d in by_split.items())
         typer.echo(f"  {config:5s} {parts}")
-    report = verify_release(out)
-    if not report.ok:
-        for e in report.errors[:50]:
-            typer.echo(f"  {e}", err=True)
-        raise typer.Exit(1)
-    typer.echo(f"  verified: {report.checked.get('files')} files")
+    from dlo_data.release.checksums import read_checksums
+
+    typer.echo(f"  verified: {len(read_checksums(out))} files")
     if push:
         from dlo_data.release.push import push_release
 
@@ -106,10 +107,12 @@ def verify(
         errors, warnings = [str(v) for v in vr.errors], [str(v) for v in vr.warnings]
         checked = vr.checked
         payload: dict = {"validate": vr.to_dict()}
+        summary = f"{len(errors)} error(s)" if errors else ""
     else:
         report = verify_release(path, check_mcap=not no_mcap)
         errors, warnings, checked = report.errors, report.warnings, report.checked
         payload = report.to_dict()
+        summary = report.summary()
     resim = None
     if resimulate:
         from dlo_data.sim.resimulate import resimulate as run_resimulation
@@ -124,14 +127,17 @@ def verify(
     if as_json:
         typer.echo(json.dumps(payload, indent=2))
     else:
-        for e in errors[:200]:
+        for e in errors[:20]:
             typer.echo(f"error: {e}")
+        if len(errors) > 20:
+            typer.echo(f"... {len(errors) - 20} more error(s) (--json lists all)")
         for w in warnings[:50]:
             typer.echo(f"warning: {w}")
         if resim is not None:
             _echo_resimulation(resim)
-        verdict = "OK" if ok else f"FAILED: {len(errors)} error(s)" + (
-            "" if resim is None or resim.ok else ", re-simulation differs")
+        problems = ([summary] if errors else []) + (
+            ["re-simulation differs"] if resim is not None and not resim.ok else [])
+        verdict = "OK" if ok else "FAILED: " + ", ".join(problems)
         files = (f"{checked['files']} files" if "files" in checked
                  else f"{checked.get('shards', 0)} shards")
         typer.echo(f"{path}: {verdict} ({files}, {checked.get('episodes', 0)} episodes, "

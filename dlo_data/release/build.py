@@ -26,7 +26,8 @@ from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
-from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits
+from dlo_data.release.rows import release_rows
+from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits, split_warnings
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
@@ -64,6 +65,7 @@ class ReleaseOptions:
     figures: bool = True
     target_shard_bytes: int = DEFAULT_SHARD_BYTES
     overwrite: bool = False
+    verify: bool = True  # run `verify` on the built folder before it gets its final name
     repo_id: str | None = None  # the Hub repo the card's snippets name (set by --push)
 
 
@@ -151,18 +153,25 @@ def _collect(inputs: list[_Input], opts: ReleaseOptions) -> list[_Ep]:
 def _merged_rules(inputs: list[_Input]) -> ActionRules:
     """The loosest bounds of all inputs: every released episode passes `dlo-data validate`.
 
-    The bounds of each config alone (e.g. the recipe's action law for `sim`) are kept in the
-    release block and checked per config by `dlo-data verify`.
+    Rules belong to each input (its rope, its source): the manifest's one `rules` block is their
+    hull, so a release of a 10 mm sim rope and a 15 mm real rope gets the spacing band that
+    holds both (segment length at the band's centre, tolerance its half-width). Each input's
+    own rules stay in `source.release.provenance.inputs[].rules` and `dlo-data verify` checks
+    every episode against the rules of the input it came from (`origin.input`).
     """
     rules = [ActionRules.from_dict(i.ds.manifest.rules) for i in inputs]
     r0 = rules[0]
+    lo = min(r.segment_length * (1 - r.spacing_tolerance) for r in rules)
+    hi = max(r.segment_length * (1 + r.spacing_tolerance) for r in rules)
+    same = all(r.segment_length == r0.segment_length for r in rules)
     return ActionRules(
         n_segments=r0.n_segments,
         delta_min=min(r.delta_min for r in rules),
         delta_max=max(r.delta_max for r in rules),
         min_bimanual_gap=min(r.min_bimanual_gap for r in rules),
-        segment_length=r0.segment_length,
-        spacing_tolerance=max(r.spacing_tolerance for r in rules),
+        segment_length=r0.segment_length if same else (lo + hi) / 2,
+        spacing_tolerance=(max(r.spacing_tolerance for r in rules) if same
+                           else (hi - lo) / (hi + lo)),
         table_z_min=min(r.table_z_min for r in rules),
         workspace_radius=max(r.workspace_radius for r in rules),
         delta_slack=max(r.delta_slack for r in rules),
@@ -238,7 +247,7 @@ def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
-    from dlo_data.store.mcap_shard import write_mcap_shard
+    from dlo_data.store.mcap_shard import packed_starts, write_mcap_shard
     from dlo_data.store.parquet_shard import write_parquet_shard
 
     shards: list[ShardEntry] = []
@@ -246,6 +255,7 @@ def _write_shards(
     reader: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
     n_seg = current_schema().n_segments
     shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
+    clock_s = 0.0  # one MCAP timeline over the whole release, in file order
     for b in buckets:
         n = len(b.shards)
         info = summary.setdefault(b.config, {}).setdefault(b.split, {
@@ -263,7 +273,7 @@ def _write_shards(
                 if scalar_view(raw.column("episode_id")[:1])[0] != e.orig_id:
                     raise DloDataError("rows named by the episode index hold another episode",
                                        file=str(path), episode=e.orig_id)
-                tables.append(_episode_table(raw, e.new_id))
+                tables.append(release_rows(_episode_table(raw, e.new_id)))
                 rec = _record(raw, e.new_id, n_seg)
                 records.append(rec)
                 stats.setdefault((b.config, b.split), StatsAccumulator()).add_arrays(
@@ -286,7 +296,8 @@ def _write_shards(
                 mfinal = root / mrel
                 mfinal.parent.mkdir(parents=True, exist_ok=True)
                 mtmp = tmp_path_for(mfinal)
-                write_mcap_shard(records, mtmp)
+                starts, clock_s = packed_starts(records, clock_s)
+                write_mcap_shard(records, mtmp, starts)
                 commit_file(mtmp, mfinal)
                 mcap_entry = FileEntry(mrel, mfinal.stat().st_size, sha256_file(mfinal))
             entry = ShardEntry(
@@ -391,7 +402,11 @@ def _is_release(path: Path) -> bool:
 def build_release(
     sources: Sequence[str | Path], out: str | Path, options: ReleaseOptions | None = None
 ) -> Manifest:
-    """Build a release folder at `out` from dataset folders; returns its manifest."""
+    """Build a release folder at `out` from dataset folders; returns its manifest.
+
+    The folder is built under a temporary name beside `out` and verified there; only a release
+    that passes `verify` is renamed to `out`, so a failed one leaves nothing behind.
+    """
     opts = options or ReleaseOptions()
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -403,9 +418,11 @@ def build_release(
                                "is not one; choose another output folder", file=str(out))
     inputs = _open_inputs([Path(s) for s in sources])
     eps = _collect(inputs, opts)
+    items = [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps]
     plan = plan_splits(
-        [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps],
-        test_share=opts.test_share, val_share=opts.val_share, seed=opts.seed)
+        items,
+        test_share=opts.test_share, val_share=opts.val_share, seed=opts.seed,
+        real_unit=opts.group_real_by)
     for e in eps:
         e.split = plan.assignment[e.new_id]
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -433,6 +450,7 @@ def build_release(
             "pretty_name": opts.pretty_name or opts.name, "license": opts.license,
             "repo_id": opts.repo_id,
             "configs": configs, "splits": summary, "split_rule": plan.rule(),
+            "split_warnings": split_warnings(items, plan),
             "rules": {c: _merged_rules([inputs[k] for k in sorted({e.input for e in eps
                                                                    if e.source == c})]).to_dict()
                       for c in configs},
@@ -463,6 +481,12 @@ def build_release(
             write_card_figures(work)
         write_card(work)
         write_checksums(work)
+        if opts.verify:
+            from dlo_data.release.verify import ReleaseCheckError, verify_release
+
+            report = verify_release(work, check_mcap=opts.mcap)
+            if not report.ok:
+                raise ReleaseCheckError(report, file=str(out))
         publish_dir(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
