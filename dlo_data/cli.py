@@ -24,14 +24,10 @@ app = typer.Typer(
 
 
 def _register_all() -> None:
+    """Every command module registers itself; a missing one is an installation error, never a
+    silently absent command."""
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"dlo_data.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"dlo_data.commands.{name}":
-                continue  # that command is not part of this build yet
-            raise
-        module.register(app)
+        importlib.import_module(f"dlo_data.commands.{name}").register(app)
 
 
 _register_all()

@@ -54,3 +54,10 @@ class MissingDependencyError(DloDataError):
     """An optional extra (sim, vision, torch, ...) is needed but not installed."""
 
     exit_code = 1
+
+
+class RegenerationLimitError(DloDataError):
+    """An episode failed in simulation more often than the recipe allows (the physics settings
+    are unstable, not the input): exit 1."""
+
+    exit_code = 1

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The test command (README, and exactly what CI's .ci/run runs): install every extra, then run
-# the whole suite, slow tests included, printing the 15 slowest tests at the end.
+# the whole suite, slow tests included, printing the 15 slowest tests at the end; then the LeRobot
+# 0.7.1 check (scripts/test_lerobot.sh), which needs Python 3.12 and so its own venv.
 # Caches stay inside the checkout (Warp kernels, HF datasets, our loader caches) so a run never
 # depends on, or fills, the home folder; HF stays offline (the tests build their own data).
 # The viewer's browser test drives Debian's Chromium: installed here when missing and we are
@@ -16,3 +17,5 @@ if ! command -v chromium >/dev/null 2>&1 && [[ $(id -u) == 0 ]] && command -v ap
 fi
 python3 -m pip install -q -e ".[all]"
 python3 -m pytest -q --durations=15 "$@"
+# LeRobot 0.7.1 needs Python 3.12: its check runs in its own venv (built once, then reused)
+bash scripts/test_lerobot.sh

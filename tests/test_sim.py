@@ -250,8 +250,9 @@ def test_a_failing_world_is_regenerated_from_recorded_sub_seeds():
     pytest.importorskip("newton")
     import dataclasses
 
+    from dlo_data.errors import RegenerationLimitError
     from dlo_data.sim.batch import BatchRunner
-    from dlo_data.sim.driver import RegenerationLimitError, run_episodes
+    from dlo_data.sim.driver import run_episodes
 
     r = load_recipe("quick")
     r = dataclasses.replace(r, transitions=1,

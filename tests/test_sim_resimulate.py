@@ -82,11 +82,17 @@ def test_data_that_was_not_generated_cannot_be_resimulated(tmp_path):
 
 # -- slow: real Newton physics on CPU --------------------------------------------------------
 @pytest.mark.slow
-def test_resimulated_episodes_are_bit_identical_on_the_same_device():
+def test_a_release_resimulates_bit_identical_on_the_same_device(tmp_path):
+    """Through a release: episodes renumbered, rows re-encoded, the sub-seeds carried along."""
     pytest.importorskip("newton")
-    res = runner.invoke(app, ["verify", str(DATA), "--resimulate", "2", "--worlds", "2"])
+    rel = tmp_path / "rel"
+    made = runner.invoke(app, ["release", str(DATA), "--out", str(rel), "--no-mcap",
+                               "--no-figures"])
+    assert made.exit_code == 0, made.output
+    res = runner.invoke(app, ["verify", str(rel), "--resimulate", "2", "--worlds", "2"])
     assert res.exit_code == 0, res.output
     assert "2 bit-identical" in res.output and "largest state difference 0.0000 mm" in res.output
+    assert "same device as recorded" in res.output and ": OK (" in res.output
 
 
 @pytest.mark.slow

@@ -15,17 +15,11 @@ from typing import Any
 import numpy as np
 
 from dlo_data.checks import check_record
-from dlo_data.errors import DloDataError
+from dlo_data.errors import RegenerationLimitError
 from dlo_data.records import EpisodeRecord
 from dlo_data.sim.batch import DONE, FAILED, BatchRunner, fault_text
 from dlo_data.sim.episodes import episode_load, plan_episode, sub_seed, to_record
 from dlo_data.sim.recipe import Recipe
-
-
-class RegenerationLimitError(DloDataError):
-    """An episode failed in simulation more often than the recipe allows."""
-
-    exit_code = 1
 
 
 @dataclass

@@ -10,7 +10,10 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-import tomllib
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10, which requires-python allows
+    import tomli as tomllib  # type: ignore[no-redef]
 
 from dlo_data.errors import RecipeError
 from dlo_data.records import ActionRules
