@@ -31,6 +31,7 @@ from typing import Any
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.errors import DownloadError, RemoteError
 from dlo_data.remote.fetch import RetryPolicy, fetch_verified, read_small
+from dlo_data.remote.paths import check_dataset_path
 from dlo_data.store.atomic import remove_stale_tmp, write_bytes_atomic
 from dlo_data.store.layout import MANIFEST, MCAP_DIR, PARQUET_DIR
 from dlo_data.store.manifest import FileEntry, Manifest
@@ -41,7 +42,6 @@ CACHE_ENV = "DLO_DATA_CACHE"
 TOKEN_ENV = "DLO_DATA_TOKEN"
 REMOTE_META = "meta/remote.json"
 REMOTE_MANIFEST = "meta/remote-manifest.json"
-_SAFE_REL = re.compile(r"^(data|mcap)/[A-Za-z0-9._-]+$")
 _thread_lock = threading.Lock()
 
 
@@ -159,9 +159,8 @@ class Mirror:
         manifest = Manifest.from_dict(doc, file=url)
         for s in manifest.shards:
             for e in (s.parquet, s.mcap):
-                if e is not None and not _SAFE_REL.match(e.path):
-                    raise DatasetCorruptError(f"manifest names an unsafe shard path {e.path!r}",
-                                              file=url)
+                if e is not None:
+                    check_dataset_path(e.path, file=url)
         if not self.with_mcap:
             for s in doc.get("shards", []):
                 s["mcap"] = None
@@ -190,8 +189,8 @@ class Mirror:
             d = self.root / sub
             if not d.is_dir():
                 continue
-            for p in d.iterdir():
-                if p.is_file() and f"{sub}/{p.name}" not in keep:
+            for p in d.rglob("*"):
+                if p.is_file() and p.relative_to(self.root).as_posix() not in keep:
                     p.unlink()
 
     # -- shards -----------------------------------------------------------------------------
