@@ -202,7 +202,7 @@ TRAVERSALS = [
 def test_traversal_and_symlinks_refused(site, path):
     srv, _, _ = site
     status, _, body = raw_get(srv, path)
-    assert status in (400, 404), (path, status)
+    assert status in (400, 403, 404), (path, status)
     assert SECRET.encode() not in body and b"PAR1" not in body and b"import" not in body
 
 

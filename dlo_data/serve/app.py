@@ -15,11 +15,16 @@ Routes (all GET/HEAD; see `openapi.py` for the full description):
     /openapi.json                       OpenAPI 3.1 description
 
 Endpoints are plain functions: Starlette runs them in its thread pool, so a slow shard decode
-never blocks the event loop.
+never blocks the event loop; requests beyond the pool's threads wait their turn (queued, never
+refused). Errors are JSON `{"error": ...}` naming the dataset, file and episode: 404 nothing
+there, 403 a file the server will not hand out (unsafe manifest path, symlink out of the
+dataset), 421 a foreign Host, 422 damaged data (e.g. NaN in an episode). Anything unexpected is
+a 500 with one log line (the traceback only at debug level), never a page of traceback.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
@@ -35,13 +40,15 @@ from starlette.routing import Route
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
 from dlo_data.serve.auth import GuardMiddleware
-from dlo_data.serve.catalog import Catalog, NotFound
+from dlo_data.serve.catalog import Catalog, NotFound, Refused
+from dlo_data.serve.hosts import HostPolicy
 from dlo_data.serve.openapi import openapi_document
 from dlo_data.serve.payloads import dataset_summary, episode_list, episode_payload, stats_payload
 
 STATIC_FILES = {"index.html": "text/html", "viewer.js": "text/javascript",
                 "viewer.css": "text/css"}
 MAX_PAGE = 100_000
+log = logging.getLogger(__name__)
 
 
 def _static_dir() -> Path:
@@ -65,9 +72,38 @@ def _int(request: Request, name: str, default: int, lo: int, hi: int) -> int:
     return v
 
 
+class _JsonErrors:
+    """Unexpected exceptions become a JSON 500 and one log line, not a traceback per request."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        started = False
+
+        async def tracking_send(message: dict[str, Any]) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception as exc:
+            if scope["type"] != "http" or started:
+                raise
+            log.error("%s %s: internal error %s: %s", scope.get("method"), scope.get("path"),
+                      type(exc).__name__, exc)
+            log.debug("traceback", exc_info=True)
+            await _error(500, f"internal error ({type(exc).__name__}); see the server log")(
+                scope, receive, send)
+
+
 def build_app(roots: Sequence[str | Path], *, token: str | None = None,
-              catalog: Catalog | None = None) -> Starlette:
-    """The service over the served folders `roots`; `token` protects every route."""
+              catalog: Catalog | None = None, hosts: HostPolicy | None = None) -> Starlette:
+    """The service over the served folders `roots`; `token` protects every route.
+
+    `hosts` says which Host headers are answered (default: those of a loopback bind).
+    """
     cat = catalog or Catalog([Path(r) for r in roots])
 
     def index(request: Request) -> Response:
@@ -98,7 +134,11 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
         ds, rest = cat.split(request.path_params["rest"])
         m = cat.manifest(ds)
         if rest == "":
-            return JSONResponse(dataset_summary(ds.id, m))
+            summary = dataset_summary(ds.id, m)
+            warnings = cat.check(ds)
+            if warnings:
+                summary["warnings"] = warnings
+            return JSONResponse(summary)
         if rest == "manifest":
             return FileResponse(cat.file(ds, "manifest.json"), media_type="application/json")
         if rest == "stats":
@@ -135,11 +175,27 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
         media = "application/json" if rel.endswith(".json") else "application/octet-stream"
         return FileResponse(path, media_type=media, headers={"cache-control": "no-cache"})
 
+    def public(exc: Exception) -> str:
+        """The error as the client should read it: dataset-relative file, episode, step."""
+        if not isinstance(exc, DloDataError):
+            return str(exc)
+        where = [w for w in (cat.public(exc.file),) if w]
+        if exc.episode is not None:
+            where.append(f"episode {exc.episode}")
+        if exc.step is not None:
+            where.append(f"step {exc.step}")
+        return f"{', '.join(where)}: {exc.reason}" if where else exc.reason
+
     async def not_found(request: Request, exc: Exception) -> Response:
-        return _error(404, str(exc.reason if isinstance(exc, DloDataError) else exc))
+        return _error(404, exc.reason if isinstance(exc, DloDataError) else str(exc))
+
+    async def refused(request: Request, exc: Exception) -> Response:
+        log.warning("refused %s: %s", request.url.path, public(exc))
+        return _error(403, public(exc))
 
     async def bad_data(request: Request, exc: Exception) -> Response:
-        msg = exc.reason if isinstance(exc, DloDataError) else str(exc)
+        msg = public(exc)
+        log.warning("%s: %s", request.url.path, msg)
         return _error(422, msg)
 
     async def http_error(request: Request, exc: Exception) -> Response:
@@ -156,7 +212,8 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
         Route("/api/datasets/{rest:path}", dataset_route),
         Route("/d/{rest:path}", files),
     ]
-    handlers: dict[Any, Any] = {NotFound: not_found, DloDataError: bad_data,
+    handlers: dict[Any, Any] = {NotFound: not_found, Refused: refused, DloDataError: bad_data,
                                 HTTPException: http_error}
     return Starlette(routes=routes, exception_handlers=handlers,
-                     middleware=[Middleware(GuardMiddleware, token=token)])
+                     middleware=[Middleware(_JsonErrors),
+                                 Middleware(GuardMiddleware, token=token, hosts=hosts)])

@@ -4,11 +4,18 @@ Served folders are scanned (symlinks not followed) for dataset folders (those ho
 `manifest.json`). A dataset id is the served folder's name plus the relative path, e.g.
 `lab/sim/quick`. A file request is answered only when its path is exactly `manifest.json` or a
 shard path named in that dataset's manifest *and* the real path (symlinks resolved) lies inside
-the served folder: `..`, encoded traversal and symlinks out of the folder match nothing.
+that dataset's folder: `..`, encoded traversal and symlinks out of the folder match nothing.
+
+Manifest paths follow the client's rule (`dlo_data.remote.paths`, one function for both sides):
+a manifest naming `../secret.txt` or any path outside `data/` and `mcap/` gets the whole
+dataset refused (403, the path named), and so does a shard that is a symlink leading out of the
+dataset folder. A stray file in a dataset folder is reported as a warning (in the dataset's
+summary and once in the log, by name), never a reason to refuse its episodes.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -16,17 +23,24 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
-from dlo_data.errors import DloDataError
+from dlo_data.errors import DatasetCorruptError, DloDataError
+from dlo_data.remote.paths import path_problem
 from dlo_data.serve.episodes import RowGroupDataset
+from dlo_data.store.integrity import file_violations, footer_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, load_manifest
 from dlo_data.store.reader import Dataset
 
 _SKIP_DIRS = {"data", "mcap", "meta", "figures", "__pycache__", "node_modules"}
+log = logging.getLogger(__name__)
 
 
 class NotFound(DloDataError):
     """Nothing servable at this dataset id or path (also the answer to every traversal)."""
+
+
+class Refused(DloDataError):
+    """The manifest names a file the server will not hand out (unsafe path, symlink out)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +85,7 @@ class Catalog:
         self._manifests: dict[str, tuple[tuple[int, int], Manifest, frozenset[int]]] = {}
         self._open: OrderedDict[str, tuple[tuple[int, int], Dataset, threading.Lock]] = (
             OrderedDict())
+        self._warned: set[tuple[str, str]] = set()
 
     # -- discovery --------------------------------------------------------------------------
     def _scan(self) -> dict[str, ServedDataset]:
@@ -132,6 +147,13 @@ class Catalog:
         if hit is not None and hit[0] == stamp:
             return hit
         m = load_manifest(ds.path)
+        for shard in m.shards:
+            for e in (shard.parquet, shard.mcap):
+                problem = None if e is None else path_problem(e.path)
+                if problem is not None:
+                    assert e is not None
+                    raise Refused(f"manifest names an unsafe shard path {e.path!r} ({problem}); "
+                                  "nothing of this dataset is served", file=f"{ds.id}/{MANIFEST}")
         entry = (stamp, m, frozenset(int(e) for e in m.episodes.id))
         with self._lock:
             self._manifests[ds.id] = entry
@@ -146,7 +168,8 @@ class Catalog:
             if hit is not None and hit[0] == stamp:
                 self._open.move_to_end(ds.id)
                 return hit[1], hit[2]
-        opened = RowGroupDataset(ds.path, verify="fast")
+        self.check(ds)
+        opened = RowGroupDataset(ds.path, verify="none")  # check() did the "fast" checks
         with self._lock:
             entry = (stamp, opened, threading.Lock())
             self._open[ds.id] = entry
@@ -155,17 +178,61 @@ class Catalog:
                 self._open.popitem(last=False)
             return entry[1], entry[2]
 
+    def check(self, ds: ServedDataset) -> list[str]:
+        """The "fast" checks of `open_dataset`, server style: warnings returned, errors raised.
+
+        Every shard must be a file inside the dataset folder with its recorded size and a
+        readable footer; a file the manifest does not name is only a warning (named), so one
+        stray `notes.txt` does not take the dataset's episodes offline.
+        """
+        m = self.manifest(ds)
+        for shard in m.shards:
+            for e in (shard.parquet, shard.mcap):
+                if e is not None:
+                    self._inside_dataset(ds, e.path)
+        warnings: list[str] = []
+        for v in [*file_violations(ds.path, m, hash_files=False),
+                  *footer_violations(ds.path, m)]:
+            if v.severity == "error" and v.rule != "file_extra":
+                raise DatasetCorruptError(v.message, file=f"{ds.id}/{v.file}" if v.file else ds.id)
+            warnings.append(f"{v.file}: {v.message} (ignored)" if v.file else v.message)
+        with self._lock:
+            new = [w for w in warnings if (ds.id, w) not in self._warned]
+            self._warned.update((ds.id, w) for w in new)
+        for w in new:
+            log.warning("%s: %s", ds.id, w)
+        return warnings
+
+    def public(self, file: str | None) -> str | None:
+        """A served file as the client knows it (`<root name>/...`), never the server's path."""
+        if file is None or not Path(file).is_absolute():
+            return file
+        for name, root in self.roots:
+            try:
+                return f"{name}/{Path(file).resolve().relative_to(root).as_posix()}"
+            except (ValueError, OSError):
+                continue
+        return file
+
+    def _inside_dataset(self, ds: ServedDataset, rel: str) -> Path:
+        real = (ds.path / rel).resolve()
+        if not _inside(real, ds.path):
+            raise Refused(f"{rel} leads out of the dataset folder (a symlink?); refused",
+                          file=ds.id)
+        return real
+
     def file(self, ds: ServedDataset, rel: str) -> Path:
-        """The real path of an allowed file of `ds`; `NotFound` for anything else."""
+        """The real path of an allowed file of `ds`; `NotFound` / `Refused` for anything else."""
         allowed = {MANIFEST}
+        m = self.manifest(ds)  # refuses a dataset whose manifest names an unsafe path
         if rel != MANIFEST:
-            for s in self.manifest(ds).shards:
+            for s in m.shards:
                 allowed.add(s.parquet.path)
                 if s.mcap is not None:
                     allowed.add(s.mcap.path)
         if rel not in allowed:
             raise NotFound(f"{ds.id}/{rel} is not a file of this dataset")
-        real = (ds.path / rel).resolve()
-        if not (_inside(real, ds.root) and real.is_file()):
+        real = self._inside_dataset(ds, rel)
+        if not real.is_file():
             raise NotFound(f"{ds.id}/{rel} is not a file of this dataset")
         return real

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.errors import DatasetCorruptError
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.manifest import Manifest
 from dlo_data.store.reader import Episode
@@ -66,8 +67,23 @@ def _array(a: np.ndarray, encoding: str) -> Any:
     return a.tolist()
 
 
+def check_finite(ds_id: str, ep: Episode) -> None:
+    """Refuse an episode holding NaN or inf (a damaged shard): JSON has no such numbers, and
+    a client must never receive them as data. The error names the episode, array and step."""
+    for name in ("states", "delta", "timestamps"):
+        a = np.asarray(getattr(ep, name))
+        if a.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1) if a.ndim > 1 else ~np.isfinite(a)
+        if bad.any():
+            raise DatasetCorruptError(
+                f"{name} holds NaN or inf (the shard is damaged; run dlo-data validate)",
+                file=ds_id, episode=ep.episode_id, step=int(np.flatnonzero(bad)[0]))
+
+
 def episode_payload(ds_id: str, ep: Episode, encoding: str) -> dict[str, Any]:
     """One episode; `encoding="base64"` sends arrays as little-endian bytes (exact, compact)."""
+    check_finite(ds_id, ep)
     return {
         "dataset": ds_id,
         "id": ep.episode_id,
