@@ -10,6 +10,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import pytest
 
@@ -117,3 +118,69 @@ def test_serve_of_a_folder_without_datasets_says_so(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "no datasets" in out.stderr
+
+
+def _wait_up(proc: subprocess.Popen, url: str, headers: dict[str, str]) -> dict:
+    deadline = time.monotonic() + 40
+    while True:
+        try:
+            req = urllib.request.Request(url, headers=headers)
+            return json.loads(urllib.request.urlopen(req, timeout=5).read())
+        except urllib.error.HTTPError:
+            raise
+        except OSError:
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, "dlo-data serve did not come up"
+            time.sleep(0.2)
+
+
+def test_serve_reads_the_token_from_a_file_and_keeps_it_out_of_ps(tmp_path):
+    lab = served_folder(tmp_path)
+    tok = tmp_path / "token"
+    tok.write_text("file-t0ken+/=\n")
+    tok.chmod(0o600)
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "dlo_data.cli", "serve", str(lab),
+                             "--port", str(port), "--token-file", str(tok),
+                             "--log-level", "warning"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = f"http://127.0.0.1:{port}/api/datasets"
+        body = _wait_up(proc, url, {"Authorization": "Bearer file-t0ken+/="})
+        assert {d["id"] for d in body["datasets"]} == {"lab/quick", "lab/real/part1"}
+        cmdline = (Path("/proc") / str(proc.pid) / "cmdline").read_bytes()
+        assert b"file-t0ken" not in cmdline
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(url, timeout=5)
+        assert exc.value.code == 401
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=15)
+    assert "file-t0ken" not in err and "warning" not in err.lower()
+
+
+@pytest.mark.parametrize("args,env,words", [
+    (["--token", "tökén"], {}, "non-ASCII at character 2"),
+    ([], {"DLO_DATA_SERVE_TOKEN": "two words"}, "a space at character 4"),
+    (["--token-file", "TOKFILE"], {}, "non-ASCII at character 1"),
+    (["--token-file", "MISSING"], {}, "cannot read the token file"),
+    (["--token-file", "TOKFILE", "--token", "x"], {}, "not both"),
+])
+def test_serve_refuses_tokens_that_cannot_travel_in_one_line(tmp_path, args, env, words):
+    lab = served_folder(tmp_path)
+    (tmp_path / "tok").write_text("ü-token")
+    args = [str(tmp_path / "tok") if a == "TOKFILE" else str(tmp_path / "nope")
+            if a == "MISSING" else a for a in args]
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(lab),
+                          "--port", str(_free_port()), *args], capture_output=True, text=True,
+                         timeout=60, env={**os.environ, **env})
+    assert out.returncode == 2, out.stderr
+    assert words in out.stderr and "Traceback" not in out.stderr
+    assert "tökén" not in out.stderr and "ü-token" not in out.stderr and "http://" not in out.stdout
+
+
+def test_serve_warns_that_a_token_flag_is_visible_in_ps(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", "serve", str(tmp_path),
+                          "--token", "abc"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "no datasets" in out.stderr  # nothing served ...
+    assert "visible to every user" in out.stderr  # ... and the warning came first

@@ -39,7 +39,7 @@ from starlette.routing import Route
 
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
-from dlo_data.serve.auth import GuardMiddleware
+from dlo_data.serve.auth import GuardMiddleware, check_token
 from dlo_data.serve.catalog import Catalog, NotFound, Refused
 from dlo_data.serve.hosts import HostPolicy
 from dlo_data.serve.openapi import openapi_document
@@ -104,6 +104,7 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
 
     `hosts` says which Host headers are answered (default: those of a loopback bind).
     """
+    token = check_token(token)  # refused now, not on the first request
     cat = catalog or Catalog([Path(r) for r in roots])
 
     def index(request: Request) -> Response:
