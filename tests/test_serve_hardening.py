@@ -199,7 +199,7 @@ def _closed_by_server(s: socket.socket, within_s: float) -> bool:
     s.settimeout(within_s)
     try:
         return s.recv(1) == b""
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         return False
     except OSError:
         return True

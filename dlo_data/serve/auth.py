@@ -87,7 +87,7 @@ def _presented(scope: Scope) -> tuple[str | None, bool]:
 
 
 class GuardMiddleware:
-    """Refuse foreign Host names (421), writes (405) and, with a token, anything without it (401)."""
+    """Refuse foreign Host names (421), writes (405) and, with a token, requests without (401)."""
 
     def __init__(self, app: Any, token: str | None = None,
                  hosts: HostPolicy | None = None) -> None:
