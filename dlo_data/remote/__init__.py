@@ -14,7 +14,12 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dlo_data.remote.errors import ChecksumMismatchError, DownloadError, RemoteError
+from dlo_data.remote.errors import (
+    ChecksumMismatchError,
+    DownloadError,
+    RemoteError,
+    RemoteNotFoundError,
+)
 from dlo_data.remote.fetch import RetryPolicy
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -24,6 +29,7 @@ __all__ = [
     "ChecksumMismatchError",
     "DownloadError",
     "RemoteError",
+    "RemoteNotFoundError",
     "RetryPolicy",
     "is_url",
     "open_remote_dataset",

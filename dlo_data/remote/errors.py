@@ -15,3 +15,11 @@ class DownloadError(RemoteError):
 
 class ChecksumMismatchError(DownloadError):
     """Downloaded bytes differ from the manifest's sha256 or size (never used)."""
+
+
+class RemoteNotFoundError(DownloadError):
+    """The server has no such file (HTTP 404 or a missing object): retrying cannot help."""
+
+    def __init__(self, url: str, hint: str = "") -> None:
+        super().__init__(f"not found: {url}{f' ({hint})' if hint else ''}")
+        self.file = url

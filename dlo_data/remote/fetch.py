@@ -1,9 +1,12 @@
 """Fetch one file from any fsspec filesystem into a local path, verified and crash-safe.
 
-Bytes arrive in ranged chunks (`cat_file(start, end)`), are hashed as they land in a temporary
-file beside the destination, and the file is renamed into place only when its size and sha256
-match the manifest: a reader never sees a half-written or wrong shard. A transport error
-resumes from the bytes already received; a checksum mismatch starts over from zero.
+Bytes arrive in ranged chunks (`cat_file(start, end)`), are hashed as they land in a partial
+file, and the file is renamed into place only when its size and sha256 match the manifest: a
+reader never sees a half-written or wrong shard. A transport error resumes from the bytes
+already received, also in a later process when the caller names a lasting `partial` path (the
+mirror keeps one per file version, named by its sha256); the resumed file is verified against
+the manifest's sha256 at the end like any other, and a mismatch starts over from zero. A file
+the server does not have (404) fails at once as "not found: URL", without retries.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dlo_data.remote.errors import ChecksumMismatchError, DownloadError
+from dlo_data.remote.errors import ChecksumMismatchError, DownloadError, RemoteNotFoundError
 from dlo_data.store.atomic import commit_file, tmp_path_for
 
 log = logging.getLogger(__name__)
@@ -53,14 +56,20 @@ def fetch_verified(
     url: str,
     policy: RetryPolicy = RetryPolicy(),
     on_chunk: Callable[[int], None] | None = None,
+    partial: Path | None = None,
 ) -> Path:
     """Download `remote_path` to `dest`; `dest` appears only holding exactly (size, sha256).
 
-    Raises `ChecksumMismatchError` when every attempt delivered wrong bytes and
-    `DownloadError` when the transport kept failing; `dest` is untouched in both cases.
+    Raises `ChecksumMismatchError` when every attempt delivered wrong bytes,
+    `RemoteNotFoundError` when there is no such file and `DownloadError` when the transport
+    kept failing; `dest` is untouched in all cases. With `partial` (same filesystem as `dest`)
+    the bytes received so far are kept there after a transport failure, for the next call.
     """
     dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(dest)
+    tmp = partial if partial is not None else tmp_path_for(dest)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    if tmp.exists() and tmp.stat().st_size:
+        log.info("%s: resuming from %d B already received", url, tmp.stat().st_size)
     last_exc: BaseException | None = None
     mismatch = False
     delay = policy.backoff_s
@@ -96,8 +105,13 @@ def fetch_verified(
                 commit_file(tmp, dest)
                 return dest
         except Exception as exc:
-            if _is_auth_error(exc):
+            final = isinstance(exc, FileNotFoundError) or _is_auth_error(exc)
+            if final and partial is None:  # a lasting partial stays a valid prefix
                 tmp.unlink(missing_ok=True)
+            if isinstance(exc, FileNotFoundError):
+                raise RemoteNotFoundError(url, "the manifest names a file the server does not "
+                                          "have") from exc
+            if _is_auth_error(exc):
                 raise DownloadError(f"access refused ({exc}); pass token= or set "
                                     "DLO_DATA_TOKEN", file=url) from exc
             transport = isinstance(exc, (OSError, ValueError, RuntimeError, TimeoutError)) or (
@@ -111,10 +125,11 @@ def fetch_verified(
         if attempt < policy.attempts:
             time.sleep(delay)
             delay *= 2
-    try:
-        tmp.unlink(missing_ok=True)
-    except OSError:
-        pass
+    if partial is None or isinstance(last_exc, ChecksumMismatchError):
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
     if isinstance(last_exc, ChecksumMismatchError):
         raise ChecksumMismatchError(
             f"every one of {policy.attempts} downloads delivered bytes whose sha256 differs "
@@ -134,7 +149,7 @@ def read_small(
         try:
             return bytes(fs.cat_file(remote_path))
         except FileNotFoundError as exc:
-            raise DownloadError("not found (is this a dlo-data dataset URL?)", file=url) from exc
+            raise RemoteNotFoundError(url, "is this a dlo-data dataset URL?") from exc
         except Exception as exc:
             if _is_auth_error(exc):
                 raise DownloadError(f"access refused ({exc}); pass token= or set "
@@ -160,7 +175,9 @@ def fetch_range(fs: Any, remote_path: str, start: int, end: int, *, url: str,
                 return data
             last_exc = OSError(f"short read: {len(data)} B of {end - start} B at {start}")
         except Exception as exc:
-            if isinstance(exc, FileNotFoundError) or _is_auth_error(exc):
+            if isinstance(exc, FileNotFoundError):
+                raise RemoteNotFoundError(url) from exc
+            if _is_auth_error(exc):
                 raise DownloadError(f"cannot read bytes {start}-{end} ({exc})", file=url) from exc
             last_exc = exc
         log.warning("%s: range attempt %d of %d failed: %s", url, attempt, policy.attempts,

@@ -6,11 +6,17 @@ Layout of a mirror (itself a valid dataset folder that `open_dataset` and `valid
                                  data/shard-*.parquet   fetched shards, each sha256-verified
                                  meta/remote.json       source URL and the verified checksums
                                  meta/remote-manifest.json   the remote manifest, verbatim
+                                 meta/partial/*.part    downloads cut short, kept to resume
 
 MCAP shards are for inspection, not training, so by default they are not fetched and the local
 manifest names none (a Parquet-only dataset, as `DatasetWriter(write_mcap=False)` makes); the
 remote manifest is kept verbatim beside it. A lock file next to the mirror keeps DataLoader
 workers of one machine from downloading the same shard twice.
+
+A download cut short (network down, process killed) leaves its bytes in `meta/partial/`, named
+by the file's sha256 in the manifest, so the next run, in this process or another, asks only
+for the rest; the whole file is checked against that sha256 before it is used. Partials of
+files the current manifest no longer names are deleted with the stale shards.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ CACHE_ENV = "DLO_DATA_CACHE"
 TOKEN_ENV = "DLO_DATA_TOKEN"
 REMOTE_META = "meta/remote.json"
 REMOTE_MANIFEST = "meta/remote-manifest.json"
+PARTIAL_DIR = "meta/partial"
 _thread_lock = threading.Lock()
 
 
@@ -134,6 +141,11 @@ class Mirror:
         """(filesystem path, URL) of a file of the remote dataset."""
         return self._remote(rel)
 
+    def partial_path(self, entry: FileEntry) -> Path:
+        """Where the bytes of an unfinished download of this file version are kept."""
+        tag = hashlib.sha256(entry.path.encode()).hexdigest()[:8]
+        return self.root / PARTIAL_DIR / f"{entry.sha256[:32]}-{tag}.part"
+
     def _is_current(self, entry: FileEntry, verified: dict[str, str]) -> bool:
         p = self.root / entry.path
         return (verified.get(entry.path) == entry.sha256 and p.is_file()
@@ -184,7 +196,14 @@ class Mirror:
 
     def _prune(self, manifest: Manifest) -> None:
         """Drop cached shards the (new) manifest no longer names, so the mirror stays valid."""
-        keep = {e.path for e in self._wanted(manifest)}
+        wanted = self._wanted(manifest)
+        keep = {e.path for e in wanted}
+        keep_partial = {self.partial_path(e).name for e in wanted}
+        partials = self.root / PARTIAL_DIR
+        if partials.is_dir():
+            for p in partials.iterdir():
+                if p.is_file() and p.name not in keep_partial:
+                    p.unlink()
         for sub in (PARQUET_DIR, MCAP_DIR):
             d = self.root / sub
             if not d.is_dir():
@@ -203,7 +222,8 @@ class Mirror:
             if not self._is_current(entry, verified):
                 remote_path, url = self._remote(entry.path)
                 fetch_verified(self.fs, remote_path, self.root / entry.path, size=entry.bytes,
-                               sha256=entry.sha256, url=url, policy=self.policy)
+                               sha256=entry.sha256, url=url, policy=self.policy,
+                               partial=self.partial_path(entry))
                 verified = self._verified()
                 verified[entry.path] = entry.sha256
                 self._save_verified(verified)
@@ -246,4 +266,5 @@ class Mirror:
     def _fetch_unlocked(self, entry: FileEntry) -> Path:
         remote_path, url = self._remote(entry.path)
         return fetch_verified(self.fs, remote_path, self.root / entry.path, size=entry.bytes,
-                              sha256=entry.sha256, url=url, policy=self.policy)
+                              sha256=entry.sha256, url=url, policy=self.policy,
+                              partial=self.partial_path(entry))
