@@ -9,7 +9,7 @@ Routes (all GET/HEAD; see `openapi.py` for the full description):
     /api/datasets/{id}/episodes         episode index, ?source=&rope=&recipe=&offset=&limit=
     /api/datasets/{id}/episodes/{e}     one episode's states and actions, ?encoding=json|base64
     /api/datasets/{id}/stats            action split, grasp-index and delta histograms
-    /d/{id}/manifest.json, /d/{id}/data/shard-*.parquet, /d/{id}/mcap/shard-*.mcap
+    /d/{id}/manifest.json, /d/{id}/data/**.parquet, /d/{id}/mcap/**.mcap
                                         the files themselves (Range requests), the URL that
                                         `open_dataset("http://.../d/{id}")` reads
     /openapi.json                       OpenAPI 3.1 description

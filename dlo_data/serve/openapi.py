@@ -17,7 +17,8 @@ def _get(summary: str, params: list[dict[str, Any]] | None = None,
     return {"get": {
         "summary": summary, "tags": [tag], "parameters": params or [],
         "responses": {"200": {"description": "ok", "content": content or _JSON},
-                      "401": _ERR, "404": _ERR},
+                      "401": _ERR, "403": _ERR, "404": _ERR, "421": _ERR, "422": _ERR,
+                      "500": _ERR},
     }}
 
 
@@ -59,7 +60,8 @@ def openapi_document(version: str) -> dict[str, Any]:
                 "Action split, grasp-index histogram, delta and |delta| histograms (mm)", [_DS]),
             "/d/{dataset}/manifest.json": _get("The manifest file", [_DS], tag="files"),
             "/d/{dataset}/data/{shard}": _get(
-                "A Parquet shard named in the manifest; supports Range requests",
+                "A Parquet shard named in the manifest (may be in sub-folders, e.g. "
+                "data/sim/train-00000-of-00001.parquet); supports Range requests",
                 [_DS, {"name": "shard", "in": "path", "required": True,
                        "schema": {"type": "string"}}], binary, tag="files"),
             "/d/{dataset}/mcap/{shard}": _get(
