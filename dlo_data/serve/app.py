@@ -136,7 +136,7 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
         m = cat.manifest(ds)
         if rest == "":
             summary = dataset_summary(ds.id, m)
-            warnings = cat.check(ds)
+            warnings = cat.warnings(ds)
             if warnings:
                 summary["warnings"] = warnings
             return JSONResponse(summary)

@@ -26,7 +26,7 @@ from pathlib import Path
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.remote.paths import path_problem
 from dlo_data.serve.episodes import RowGroupDataset
-from dlo_data.store.integrity import file_violations, footer_violations
+from dlo_data.store.integrity import Violation, file_violations, footer_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, load_manifest
 from dlo_data.store.reader import Dataset
@@ -190,18 +190,30 @@ class Catalog:
             for e in (shard.parquet, shard.mcap):
                 if e is not None:
                     self._inside_dataset(ds, e.path)
-        warnings: list[str] = []
-        for v in [*file_violations(ds.path, m, hash_files=False),
-                  *footer_violations(ds.path, m)]:
-            if v.severity == "error" and v.rule != "file_extra":
-                raise DatasetCorruptError(v.message, file=f"{ds.id}/{v.file}" if v.file else ds.id)
-            warnings.append(f"{v.file}: {v.message} (ignored)" if v.file else v.message)
+        errors, warnings = self._violations(ds, m, footers=True)
+        if errors:
+            v = errors[0]
+            raise DatasetCorruptError(v.message, file=f"{ds.id}/{v.file}" if v.file else ds.id)
+        return warnings
+
+    def warnings(self, ds: ServedDataset) -> list[str]:
+        """Stray and leftover files of `ds`, named (cheap: a listing, no footers read)."""
+        return self._violations(ds, self.manifest(ds), footers=False)[1]
+
+    def _violations(self, ds: ServedDataset, m: Manifest, *,
+                    footers: bool) -> tuple[list[Violation], list[str]]:
+        found = list(file_violations(ds.path, m, hash_files=False))
+        if footers:
+            found += footer_violations(ds.path, m)
+        errors = [v for v in found if v.severity == "error" and v.rule != "file_extra"]
+        warnings = [f"{v.file}: {v.message} (ignored)" if v.file else v.message
+                    for v in found if v not in errors]
         with self._lock:
             new = [w for w in warnings if (ds.id, w) not in self._warned]
             self._warned.update((ds.id, w) for w in new)
         for w in new:
             log.warning("%s: %s", ds.id, w)
-        return warnings
+        return errors, warnings
 
     def public(self, file: str | None) -> str | None:
         """A served file as the client knows it (`<root name>/...`), never the server's path."""
