@@ -19,8 +19,11 @@ mode=${1:-poll}
 if [[ $mode == start ]]; then
   . scripts/gpu_install.sh
   nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$W/gpu.txt"
+  mkdir -p "$W/results"
   cat > "$W/job.sh" <<EOF
 cd "$PWD"
+echo "== trainer throughput, paper settings"
+timeout 120 python benchmarks/train_throughput.py --device cuda --seconds 6 --json "$W/results/train_throughput.json"
 for path in ${PATHS_TO_TRY:-fused newton}; do
   echo "== science proof, solver path \$path, \$(date -u +%H:%M:%S)"
   if python scripts/science_proof.py --work "$W/\$path" --solver-path "\$path" --device cuda:0 \
@@ -43,5 +46,5 @@ tr '\r' '\n' < "$W/log" | grep -v "Warning\|warnings.warn" | awk 'length < 400' 
   > "$OUT/science-log.txt"
 cp "$W"/results/* "$OUT/" 2>/dev/null
 cp "$W/gpu.txt" "$OUT/" 2>/dev/null
-grep -h "tr/s\|wrote\|interrupted\|stopped\|RMSE\|error\|==" "$OUT/science-log.txt" | tail -n 40
+grep -h "tr/s\|wrote\|interrupted\|stopped\|RMSE\|error\|==\|steps/s\|graph" "$OUT/science-log.txt" | tail -n 40
 [[ -f $W/finished ]] && echo "JOB FINISHED" || echo "JOB STILL RUNNING"
