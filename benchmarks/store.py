@@ -1,7 +1,8 @@
 """Store throughput: write/read transitions/s and MB/s, bytes per transition, vs raw .npy.
 
 The anchor is the same data saved as raw float32 `.npy` (np.save / np.load with mmap) in the
-same run. Usage: python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
+same run. Also the cost of read checksums: the same data written with and without them, read
+the same way. Usage: python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("/tmp/dlo-store-bench"))
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     shutil.rmtree(args.out, ignore_errors=True)
     args.out.mkdir(parents=True)
@@ -49,31 +51,82 @@ def main() -> None:
     t_npy_r = time.perf_counter() - t0
     rows.append(("raw .npy (anchor)", t_npy_w, t_npy_r, _du(npy)))
 
-    for label, mcap in (("dlo-data parquet", False), ("dlo-data parquet+mcap", True)):
-        root = args.out / label.replace(" ", "_").replace("+", "_")
+    def read(root: Path) -> float:
+        """open_dataset + every transition touched."""
         t0 = time.perf_counter()
-        with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap) as w:
-            for r in eps:
-                w.add(r)
-        t_w = time.perf_counter() - t0
+        total = 0.0
+        for tr in open_dataset(root).transitions():
+            total += float(tr.next_state.sum(dtype=np.float64))
+        assert abs(total - checksum_npy) > -1  # touch the data; values checked in tests
+        return time.perf_counter() - t0
+
+    def decode(root: Path) -> float:
+        """open_dataset + every row group decoded (no Python per episode): the checked part."""
         t0 = time.perf_counter()
         ds = open_dataset(root)
-        total = 0.0
-        for tr in ds.transitions():
-            total += float(tr.next_state.sum(dtype=np.float64))
-        t_r = time.perf_counter() - t0
-        assert abs(total - checksum_npy) > -1  # touch the data; values checked in tests
-        rows.append((label, t_w, t_r, _du(root)))
+        for s in ds.manifest.shards:
+            ds.blocks(s.id)
+        return time.perf_counter() - t0
+
+    variants = (("dlo-data parquet", False, True), ("parquet, no read checksums", False, False),
+                ("dlo-data parquet+mcap", True, True))
+    written = []
+    for label, mcap, checksums in variants:
+        root = args.out / label.replace(" ", "_").replace("+", "_").replace(",", "")
+        t0 = time.perf_counter()
+        with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap,
+                           checksums=checksums) as w:
+            for r in eps:
+                w.add(r)
+        written.append((label, root, time.perf_counter() - t0))
+    # reads interleaved across variants, best of --repeats: the CPUs are shared
+    reads = {label: float("inf") for label, _, _ in written}
+    decodes = dict(reads)
+    for _ in range(args.repeats):
+        for label, root, _ in written:
+            reads[label] = min(reads[label], read(root))
+            decodes[label] = min(decodes[label], decode(root))
+    for label, root, t_w in written:
+        rows.append((label, t_w, reads[label], _du(root)))
 
     print(f"\n{args.episodes} episodes, {n_tr:,} transitions, raw arrays {raw_bytes / 1e6:.1f} MB")
-    print(f"{'format':<24}{'write tr/s':>12}{'write MB/s':>12}{'read tr/s':>12}{'read MB/s':>11}"
+    print(f"{'format':<28}{'write tr/s':>12}{'write MB/s':>12}{'read tr/s':>12}{'read MB/s':>11}"
           f"{'B/transition':>14}{'size vs npy':>13}")
     anchor = rows[0][3]
     for label, tw, tr, size in rows:
-        print(f"{label:<24}{n_tr / tw:>12,.0f}{raw_bytes / 1e6 / tw:>12.1f}{n_tr / tr:>12,.0f}"
+        print(f"{label:<28}{n_tr / tw:>12,.0f}{raw_bytes / 1e6 / tw:>12.1f}{n_tr / tr:>12,.0f}"
               f"{raw_bytes / 1e6 / tr:>11.1f}{size / n_tr:>14.0f}{size / anchor:>13.2f}")
     print("MB/s are of raw array bytes; read = open_dataset + every (s_t, s_t+1) touched.")
+    # Checksum cost alone: the CRC-32 pass over every row group and footer, without decoding,
+    # against decoding the same shards (interleaved, best of N: the CPUs are shared).
+    from dlo_data.store.checksums import check_footer_of
+    from dlo_data.store.parquet_shard import GroupChecker, open_parquet_shard
 
+    root = args.out / "dlo-data_parquet"
+    ds = open_dataset(root)
+    shards = [(ds.shard_path(s.id), s.footer_crc32) for s in ds.manifest.shards]
+    t_crc = t_dec = float("inf")
+    for _ in range(args.repeats * 3):
+        t0 = time.perf_counter()
+        for path, footer in shards:
+            check_footer_of(path, footer)
+            checker = GroupChecker(open_parquet_shard(path), path, footer_crc32=footer)
+            for g in range(len(checker.spans or [])):
+                checker.check(g)
+            checker.close()
+        t_crc = min(t_crc, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for path, _ in shards:
+            pf = open_parquet_shard(path)
+            for g in range(pf.num_row_groups):
+                pf.read_row_group(g)
+        t_dec = min(t_dec, time.perf_counter() - t0)
+    for what, times in (("read", reads), ("decode", decodes)):
+        with_, without = times["dlo-data parquet"], times["parquet, no read checksums"]
+        print(f"read checksums, {what}: {with_:.3f} s vs {without:.3f} s without, ratio "
+              f"{with_ / without:.3f} (best of {args.repeats})")
+    print(f"read checksums alone: CRC-32 pass {t_crc * 1e3:.1f} ms vs decode {t_dec * 1e3:.1f} ms "
+          f"of the same shards: +{t_crc / t_dec * 100:.1f}% (best of {args.repeats * 3})")
 
 if __name__ == "__main__":
     main()

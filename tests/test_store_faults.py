@@ -109,6 +109,7 @@ def test_shard_of_newer_major_schema(tmp_path):
     pq.write_table(table.replace_schema_metadata(meta), path)
     m = json.loads((root / "manifest.json").read_text())
     m["shards"][1]["parquet"].update(bytes=path.stat().st_size, sha256=sha256_file(path))
+    del m["shards"][1]["footer_crc32"]  # rewritten by plain pyarrow: no read checksums
     (root / "manifest.json").write_text(json.dumps(m))
     report = validate_dataset(root)
     assert _rules(report) == {"schema_version"}

@@ -72,7 +72,7 @@ class RemoteDataset(Dataset):
         if reader is None:
             reader = self._readers[shard] = RowGroupReader(
                 self.mirror.fs, path, entry.parquet.bytes, entry.rows, url=url,
-                policy=self.mirror.policy)
+                policy=self.mirror.policy, footer_crc32=entry.footer_crc32)
         g = reader.group_of(row)
         block = self._groups.get(
             (shard, g), lambda: Block.from_table(reader.read(g), reader.first_rows[g]))

@@ -2,9 +2,11 @@
 
 For looking at a few episodes of a large remote dataset without downloading whole shards: the
 footer and the byte span of one row group are fetched (two ranged reads), nothing else. A file's
-sha256 cannot vouch for part of it, so these reads are checked structurally instead (footer
-readable, schema version, row count equal to the manifest's, the episode's id and steps at the
-rows the manifest's index names). Training reads whole, sha256-verified shards.
+sha256 cannot vouch for part of it, so shards written with read checksums are checked by the
+row group's own CRC-32 (recorded in the footer) and the footer's (recorded in the manifest, when
+the caller passes it); older shards are checked structurally (footer readable, schema version,
+row count equal to the manifest's, the episode's id and steps at the rows the manifest's index
+names). Training reads whole, sha256-verified shards.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import pyarrow.parquet as pq
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.fetch import RetryPolicy, fetch_range
 from dlo_data.schema import check_readable
+from dlo_data.store.checksums import Span, check_span, chunk_bounds, recorded_spans
 
 FOOTER_GUESS = 64 << 10
 
@@ -86,10 +89,12 @@ class RowGroupReader:
     """Row groups of one remote shard, fetched one at a time by byte range."""
 
     def __init__(self, fs: Any, path: str, size: int, rows: int, *, url: str,
-                 policy: RetryPolicy) -> None:
+                 policy: RetryPolicy, footer_crc32: int | None = None) -> None:
         self.url = url
         self.file = RangeFile(fs, path, size, url=url, policy=policy)
         self.file.prefetch(size - FOOTER_GUESS, size)
+        if footer_crc32 is not None:
+            self._check_footer(size, footer_crc32)
         try:
             self.pf = pq.ParquetFile(self.file)
         except Exception as exc:
@@ -100,25 +105,35 @@ class RowGroupReader:
         if md.num_rows != rows:
             raise DatasetCorruptError(f"{md.num_rows} rows in the footer, the manifest says "
                                       f"{rows}", file=url)
+        self.spans = recorded_spans(self.pf, url)
+        if self.spans is None and footer_crc32 is not None:
+            raise DatasetCorruptError("the manifest says this shard carries row-group "
+                                      "checksums but its footer has none", file=url)
         self.first_rows = [0]
         for i in range(md.num_row_groups):
             self.first_rows.append(self.first_rows[-1] + md.row_group(i).num_rows)
+
+    def _check_footer(self, size: int, crc32: int) -> None:
+        tail = self.file._read(max(0, size - 8), size)
+        n = int.from_bytes(tail[:4], "little") if len(tail) == 8 else size
+        start = size - 8 - n
+        if start < 4:
+            raise DatasetCorruptError(f"footer length {n} B does not fit the file", file=self.url)
+        check_span(self.file._read(start, size), Span(start, size, crc32), "footer", self.url)
 
     def group_of(self, row: int) -> int:
         return bisect_right(self.first_rows, row) - 1
 
     def read(self, i: int) -> Any:
         """Row group i as an Arrow table (one ranged read for all its column chunks)."""
-        rg = self.pf.metadata.row_group(i)
-        starts, ends = [], []
-        for j in range(rg.num_columns):
-            c = rg.column(j)
-            s = c.dictionary_page_offset if c.has_dictionary_page and c.dictionary_page_offset \
-                else c.data_page_offset
-            starts.append(s)
-            ends.append(s + c.total_compressed_size)
-        self.file.prefetch(min(starts), max(ends))
+        lo, hi = chunk_bounds(self.pf.metadata.row_group(i))
+        span = self.spans[i] if self.spans is not None else None
+        if span is not None:  # the span covers the chunks (checked by recorded_spans)
+            lo, hi = span.start, span.end
+        self.file.prefetch(lo, hi)
         try:
+            if span is not None:  # a partial read can be vouched for by its own CRC-32
+                check_span(self.file._read(lo, hi), span, f"row group {i}", self.url)
             return self.pf.read_row_group(i)
         finally:  # the caller keeps the decoded table; holding its bytes too would only grow
-            self.file.forget(min(starts), max(ends))
+            self.file.forget(lo, hi)

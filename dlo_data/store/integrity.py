@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dlo_data.store.atomic import sha256_file
+from dlo_data.store.checksums import check_footer_of
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import Manifest
 
@@ -79,7 +80,8 @@ def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iter
 
 
 def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
-    """Every Parquet footer readable and of a schema version this reader accepts."""
+    """Every Parquet footer readable, of a schema version this reader accepts and, where the
+    manifest records one, matching its CRC-32 (a few KB read per shard)."""
     import pyarrow.parquet as pq
 
     from dlo_data.errors import DloDataError
@@ -89,6 +91,12 @@ def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
         p = root / s.parquet.path
         if not p.exists():
             continue
+        if s.footer_crc32 is not None:
+            try:
+                check_footer_of(p, s.footer_crc32)
+            except DloDataError as exc:
+                yield Violation("parquet_footer_crc32", exc.reason, s.parquet.path)
+                continue
         try:
             meta = pq.read_schema(p).metadata or {}
         except Exception as exc:

@@ -42,9 +42,12 @@ class ShardEntry:
     transitions: int
     parquet: FileEntry
     mcap: FileEntry | None
+    # CRC-32 of the Parquet footer, whose row-group CRC-32s readers check on every decode
+    # (dlo_data/store/checksums.py); None for shards written before read checksums existed.
+    footer_crc32: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "id": self.id,
             "rows": self.rows,
             "episodes": self.episodes,
@@ -52,6 +55,9 @@ class ShardEntry:
             "parquet": self.parquet.to_dict(),
             "mcap": self.mcap.to_dict() if self.mcap else None,
         }
+        if self.footer_crc32 is not None:
+            d["footer_crc32"] = self.footer_crc32
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ShardEntry:
@@ -62,6 +68,8 @@ class ShardEntry:
             transitions=int(d["transitions"]),
             parquet=FileEntry(**d["parquet"]),
             mcap=FileEntry(**d["mcap"]) if d.get("mcap") else None,
+            footer_crc32=(int(d["footer_crc32"]) if d.get("footer_crc32") is not None
+                          else None),
         )
 
 

@@ -174,10 +174,11 @@ class Dataset:
         """Decoded row groups of one shard (cached)."""
         if shard_id not in self._blocks:
             path = self.shard_path(shard_id)
-            pf = open_parquet_shard(path)
+            footer = self._shards[shard_id].footer_crc32
+            pf = open_parquet_shard(path, footer_crc32=footer)
             version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"?")
             check_readable(version.decode(), file=str(path))
-            tables = read_row_groups(path)
+            tables = read_row_groups(path, footer_crc32=footer)  # each group's CRC-32 checked
             blocks, first = [], 0
             for t in tables:
                 try:
@@ -305,10 +306,14 @@ def open_dataset(
     """Open a dataset folder written by dlo-data, or a dataset URL (any fsspec URL).
 
     `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
-    unknown file is present and that every footer has a readable schema version; "full" adds
-    sha256 checksums; "none" trusts the manifest. Faults raise `DloDataError` subclasses with
-    the same message `dlo-data validate` prints. A URL (http(s)://, s3://, gs://, file://) is
-    mirrored into `cache_dir` first, each shard verified against the manifest's sha256.
+    unknown file is present and that every footer has a readable schema version and (for shards
+    written with read checksums) its recorded CRC-32; "full" adds whole-file sha256 checksums;
+    "none" trusts the manifest. Whatever `verify` says, every row group of a shard with read
+    checksums is checked against its CRC-32 when it is decoded (`dlo_data.store.checksums`), so
+    a corrupted byte raises `DatasetCorruptError` naming the shard instead of reading wrong.
+    Faults raise `DloDataError` subclasses with the same message `dlo-data validate` prints.
+    A URL (http(s)://, s3://, gs://, file://) is mirrored into `cache_dir` first, each shard
+    verified against the manifest's sha256.
     """
     if "://" in str(path):
         from dlo_data.remote import resolve_dataset_path

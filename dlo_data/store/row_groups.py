@@ -2,7 +2,9 @@
 
 Used wherever episodes are read one at a time from shards far larger than memory (the release
 builder copying episodes, the data service answering episode requests; the remote byte-range
-reader uses the `Lru` alone), instead of each place keeping its own offsets and LRU.
+reader uses the `Lru` alone), instead of each place keeping its own offsets and LRU. Each group's
+bytes are checked against the CRC-32 its shard's footer records before decoding; the footer
+itself is checked when the dataset is opened (`open_dataset`, verify="fast").
 """
 
 from __future__ import annotations
@@ -11,12 +13,15 @@ import bisect
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from pathlib import Path
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dlo_data.errors import DatasetCorruptError
+
+if TYPE_CHECKING:
+    from dlo_data.store.parquet_shard import GroupChecker
 
 T = TypeVar("T")
 K = TypeVar("K", bound=Hashable)
@@ -47,7 +52,7 @@ class RowGroupCache(Generic[T]):
 
     def __init__(self, convert: Callable[[pa.Table, int], T], keep: int = 4) -> None:
         self.convert = convert
-        self._files: dict[Path, tuple[pq.ParquetFile, list[int]]] = {}
+        self._files: dict[Path, tuple[pq.ParquetFile, list[int], GroupChecker]] = {}
         self._groups: Lru[tuple[Path, int], T] = Lru(keep)
 
     def __len__(self) -> int:
@@ -57,13 +62,13 @@ class RowGroupCache(Generic[T]):
     def starts(self, path: Path) -> list[int]:
         """First row of each row group of `path` (opened once), then its row count."""
         if path not in self._files:
-            from dlo_data.store.parquet_shard import open_parquet_shard
+            from dlo_data.store.parquet_shard import GroupChecker, open_parquet_shard
 
             pf = open_parquet_shard(path)
             starts = [0]
             for i in range(pf.metadata.num_row_groups):
                 starts.append(starts[-1] + pf.metadata.row_group(i).num_rows)
-            self._files[path] = (pf, starts)
+            self._files[path] = (pf, starts, GroupChecker(pf, path, footer_crc32=None))
         return self._files[path][1]
 
     def group_of(self, path: Path, row: int) -> int:
@@ -81,8 +86,10 @@ class RowGroupCache(Generic[T]):
 
     def _decode(self, path: Path, g: int) -> T:
         starts = self.starts(path)
+        pf, _, checker = self._files[path]
+        checker.check(g)  # the group's bytes against the footer's CRC-32, before decoding
         try:
-            table = self._files[path][0].read_row_group(g)
+            table = pf.read_row_group(g)
         except (pa.ArrowInvalid, OSError) as exc:
             raise DatasetCorruptError(f"cannot decode row group {g} ({exc})",
                                       file=str(path)) from exc

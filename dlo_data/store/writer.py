@@ -53,6 +53,7 @@ class DatasetWriter:
         row_group_bytes: int = DEFAULT_ROW_GROUP_BYTES,
         commit_interval_s: float = 60.0,
         write_mcap: bool = True,
+        checksums: bool = True,
     ) -> None:
         self.root = Path(root)
         self.schema = current_schema()
@@ -60,6 +61,7 @@ class DatasetWriter:
         self.row_group_bytes = row_group_bytes
         self.commit_interval_s = commit_interval_s
         self.write_mcap = write_mcap
+        self.checksums = checksums  # row-group sha256s checked on every read (store/checksums)
         self._buffer: list[EpisodeRecord] = []
         self._buffer_rows = 0
         self._buffer_since: float | None = None
@@ -157,7 +159,9 @@ class DatasetWriter:
         # Both files are finished under temporary names before either gets its final name.
         pq_final = self.root / parquet_shard_path(shard_id)
         pq_tmp = tmp_path_for(pq_final)
-        write_parquet_shard(table, pq_tmp, bounds, {"dlo_data.shard_id": str(shard_id)})
+        footer_crc32 = write_parquet_shard(table, pq_tmp, bounds,
+                                            {"dlo_data.shard_id": str(shard_id)},
+                                            checksums=self.checksums)
         mc_final = self.root / mcap_shard_path(shard_id)
         mc_tmp = tmp_path_for(mc_final)
         if self.write_mcap:
@@ -178,6 +182,7 @@ class DatasetWriter:
                 parquet_shard_path(shard_id), pq_final.stat().st_size, sha256_file(pq_final)
             ),
             mcap=mcap_entry,
+            footer_crc32=footer_crc32,
         )
         row = 0
         for rec in records:

@@ -5,7 +5,7 @@ decodes them once, streaming shard by shard, into a column cache of `.npy` files
 (R, 70, 3) float32, action (R, 2, 4) float32, meta (R, 3) int64 = episode id, step, folder);
 later opens, and every DataLoader worker, memory-map that cache, so workers share the page cache
 instead of each holding a decoded copy, and nothing big is ever pickled. The cache key hashes the
-manifests' shard checksums and episode index, so it follows the data, not the folder name.
+manifests' shard checksums and episode index and the shard files' identity (see `_cache_key`).
 
 `storage="memory"` skips the cache and keeps the decoded arrays in RAM (workers decode again).
 No torch import here: columns are numpy.
@@ -104,12 +104,22 @@ def _episode_table(datasets: Sequence[Dataset]) -> tuple[EpisodeTable, int]:
 
 
 def _cache_key(datasets: Sequence[Dataset]) -> str:
+    """The manifests' content (shard sha256s, episode index) and the shard files' identity.
+
+    Content alone would let a corrupted copy of a dataset (same manifest, bad bytes) read the
+    column cache a clean copy built, and so never decode - never check - its own bytes. With
+    each file's device, inode, size and mtime in the key, a copy or a rewritten file gets its
+    own cache, built by a decode that checks every row group's sha256.
+    """
     h = hashlib.sha256(f"dlo-data columns v{CACHE_VERSION}".encode())
     for ds in datasets:
         m = ds.manifest
         h.update(m.schema_version.encode())
         h.update(json.dumps([(s.id, s.rows, s.parquet.sha256) for s in m.shards]).encode())
         h.update(json.dumps(m.episodes.to_dict(), sort_keys=True).encode())
+        for s in m.shards:
+            st = os.stat(ds.shard_path(s.id))
+            h.update(f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:32]
 
 
