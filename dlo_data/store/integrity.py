@@ -12,11 +12,12 @@ from pathlib import Path
 
 from dlo_data.store.atomic import sha256_file
 from dlo_data.store.checksums import check_footer_of
-from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
 from dlo_data.store.manifest import Manifest
 
 # Files a dataset folder may hold beside its shards (a release adds a card and checksums).
-ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes"}
+# The writer's lock file stays between writers (store/lock.py says why).
+ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes", WRITER_LOCK}
 # .cache/ holds huggingface_hub's resume state of an interrupted `release --push`.
 ALLOWED_EXTRA_DIRS = ("meta/", "figures/", "recipes/", "profiles/", ".cache/")
 _SHARD_NAME = re.compile(r"^(data/shard-\d{5}\.parquet|mcap/shard-\d{5}\.mcap)$")

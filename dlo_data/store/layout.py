@@ -6,6 +6,7 @@ MANIFEST = "manifest.json"
 PARQUET_DIR = "data"
 MCAP_DIR = "mcap"
 TMP_PREFIX = ".tmp-"
+WRITER_LOCK = ".writer.lock"  # flock of the one writer (store/lock.py)
 FORMAT_NAME = "dlo-data"
 
 

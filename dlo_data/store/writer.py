@@ -1,5 +1,8 @@
 """The dataset writer: takes whole episode records, commits them shard by shard.
 
+One writer per folder: the writer holds an OS lock on the folder from construction to close()
+(store/lock.py), so a second writer refuses instead of overwriting the first's manifest.
+
 Commit protocol per shard: Parquet and MCAP written under temporary names, fsynced, renamed into
 place, then the manifest (the commit record) replaced atomically. A crash at any point leaves the
 previous manifest and every shard it names intact; stale temporaries are removed on reopen.
@@ -28,6 +31,7 @@ from dlo_data.store.layout import (
     mcap_shard_path,
     parquet_shard_path,
 )
+from dlo_data.store.lock import FolderLock
 from dlo_data.store.manifest import FileEntry, Manifest, ShardEntry, load_manifest
 from dlo_data.store.mcap_shard import write_mcap_shard
 from dlo_data.store.parquet_shard import write_parquet_shard
@@ -61,10 +65,32 @@ class DatasetWriter:
         self.row_group_bytes = row_group_bytes
         self.commit_interval_s = commit_interval_s
         self.write_mcap = write_mcap
-        self.checksums = checksums  # row-group sha256s checked on every read (store/checksums)
+        self.checksums = checksums  # row-group CRC-32s checked on every read (store/checksums)
         self._buffer: list[EpisodeRecord] = []
         self._buffer_rows = 0
         self._buffer_since: float | None = None
+        # One writer per folder, from before the first look at the manifest to close().
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DloDataError(f"cannot create the dataset folder ({exc.strerror})",
+                               file=str(self.root)) from exc
+        self._lock = FolderLock(self.root).acquire()
+        try:
+            self._open(producer, source, rules, resume=resume, overwrite=overwrite)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _open(
+        self,
+        producer: dict[str, Any] | None,
+        source: dict[str, Any] | None,
+        rules: ActionRules | None,
+        *,
+        resume: bool,
+        overwrite: bool,
+    ) -> None:
         manifest_path = self.root / MANIFEST
         if manifest_path.exists() and not (resume or overwrite):
             raise DloDataError(
@@ -142,6 +168,9 @@ class DatasetWriter:
 
     def commit(self) -> ShardEntry | None:
         """Write the buffered episodes as one shard and record it in the manifest."""
+        if not self._lock.held:
+            raise DloDataError("this writer is closed (its folder lock is given up); open a new "
+                               "one with resume to add more", file=str(self.root))
         if not self._buffer:
             self.manifest.save(self.root)  # events may have changed
             return None
@@ -203,7 +232,12 @@ class DatasetWriter:
         return entry
 
     def close(self) -> Manifest:
-        self.commit()
+        """Commit what is buffered and give up the folder's lock."""
+        try:
+            if self._lock.held:
+                self.commit()
+        finally:
+            self._lock.release()
         return self.manifest
 
     def __enter__(self) -> DatasetWriter:
@@ -218,6 +252,8 @@ class DatasetWriter:
         # Episodes already accepted are whole and valid: commit them even when interrupted.
         if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
             self.close()
+        else:
+            self._lock.release()
 
     # -- helpers ----------------------------------------------------------------------------
     def _check_resume_source(self, source: dict[str, Any] | None) -> None:

@@ -1,0 +1,107 @@
+"""One writer per dataset folder: an OS lock held for the writer's whole life.
+
+Two writers on one folder each rewrite the manifest from their own view, so one's episodes
+vanish from the commit record (two `ingest --out SAME` lost 100 of 200 episodes, both exiting
+0). `flock` on a lock file in the folder makes the second writer refuse at once, naming the
+holder (pid, host, command, start time, written into the lock file). The kernel drops a flock
+when the holder's process ends however it ends, kill -9 included, so a lock is never stale: a
+resumed writer after a crash simply gets it. The file itself stays (removing a lock file that
+another process may have just opened would let two writers in); only its contents are cleared.
+
+flock is advisory and per host: it stops dlo-data writers, not other programs, and it is not
+reliable on some network file systems (NFS before Linux 2.6.12, some FUSE mounts).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import json
+import os
+import socket
+import sys
+from pathlib import Path
+
+from dlo_data.errors import DloDataError
+from dlo_data.store.layout import WRITER_LOCK
+
+_HELD: set[int] = set()  # lock fds of this process, closed in forked children (see below)
+
+
+def _close_in_child() -> None:
+    # A forked child (a multiprocessing worker) shares the parent's lock; closing its copy of
+    # the fd keeps the lock with the parent alone, so it ends when the parent does.
+    for fd in list(_HELD):
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _HELD.clear()
+
+
+os.register_at_fork(after_in_child=_close_in_child)
+
+
+class FolderLock:
+    """An exclusive, non-blocking flock on `<root>/.writer.lock`; `release()` or process exit
+    drops it."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = root / WRITER_LOCK
+        self._fd: int | None = None
+
+    def acquire(self) -> FolderLock:
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise DloDataError(f"cannot create the writer lock ({exc.strerror})",
+                               file=str(self.path)) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _describe(fd)
+            os.close(fd)
+            raise DloDataError(
+                f"another writer is using this dataset folder ({holder}); wait for it to finish "
+                "or write elsewhere (one writer per folder)",
+                file=str(self.path.parent)) from None
+        except OSError as exc:
+            os.close(fd)
+            raise DloDataError(f"cannot lock the dataset folder ({exc.strerror})",
+                               file=str(self.path.parent)) from exc
+        info = {"pid": os.getpid(), "host": socket.gethostname(),
+                "command": " ".join([os.path.basename(sys.argv[0] or "python"), *sys.argv[1:]]),
+                "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        self._fd = fd
+        _HELD.add(fd)
+        return self
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        _HELD.discard(fd)
+        try:
+            os.ftruncate(fd, 0)  # no holder now; the next writer writes its own line
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+
+def _describe(fd: int) -> str:
+    """The holder as its lock file tells it (it may be mid-write: then say so)."""
+    try:
+        raw = os.pread(fd, 4096, 0).decode("utf-8", "replace")
+        info = json.loads(raw)
+        cmd = " ".join(str(info.get("command", "?")).split())  # one line, whatever argv held
+        cmd = cmd if len(cmd) <= 120 else cmd[:117] + "..."
+        return (f"pid {info.get('pid', '?')} on {info.get('host', '?')}, started "
+                f"{info.get('started', '?')}: {cmd}")
+    except (OSError, ValueError, AttributeError):
+        return "holder not yet recorded"
