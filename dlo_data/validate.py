@@ -18,6 +18,7 @@ from dlo_data.checks import check_actions, check_finite, check_physics, check_ti
 from dlo_data.errors import DloDataError
 from dlo_data.records import ActionRules
 from dlo_data.schema import check_readable, current_schema
+from dlo_data.stats import StatsAccumulator
 from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
@@ -46,7 +47,8 @@ class Report:
                 "violations": [asdict(v) for v in self.violations]}
 
 
-def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules) -> Iterator[Violation]:
+def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
+                         acc: StatsAccumulator) -> Iterator[Violation]:
     import pyarrow.parquet as pq
 
     path = root / s.parquet.path
@@ -80,10 +82,11 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules) -> Itera
     except Exception as exc:
         yield Violation("parquet_data", f"cannot decode data pages ({exc})", rel)
         return
-    yield from _check_rows(table, rel, rules)
+    yield from _check_rows(table, rel, rules, acc)
 
 
-def _check_rows(table: pa.Table, rel: str, rules: ActionRules) -> Iterator[Violation]:
+def _check_rows(table: pa.Table, rel: str, rules: ActionRules,
+                acc: StatsAccumulator | None = None) -> Iterator[Violation]:
     from dlo_data.store.arrow_table import fixed_list_view, scalar_view
 
     try:
@@ -125,36 +128,150 @@ def _check_rows(table: pa.Table, rel: str, rules: ActionRules) -> Iterator[Viola
             yield Violation(p.rule, p.message, rel, e, p.step)
         for p in check_timestamps(ts[a:b]):
             yield Violation(p.rule, p.message, rel, e, p.step)
+        if acc is not None:
+            acc.add_arrays(states[a:b], act[a : b - 1], idx[a : b - 1], dl[a : b - 1])
 
 
 def _check_index(root: Path, m: Manifest) -> Iterator[Violation]:
-    """The episode index agrees with the shards' contents and has no duplicates."""
+    """The episode index and shard entries agree with what the shards actually hold.
+
+    For every shard: the same episode ids as the index lists for it (none dropped, none added),
+    each at the first row and with the row count the index names, with the index's source, rope
+    and recipe; and the shard entry's episode and transition counts equal to the shard's.
+    """
     import pyarrow.parquet as pq
 
     ids = m.episodes.id
     if len(set(ids)) != len(ids):
         dup = sorted({e for e in ids if ids.count(e) > 1})[:5]
         yield Violation("duplicate_episode", f"episode ids listed twice: {dup}", MANIFEST)
+    idx = m.episodes
     by_shard: dict[int, list[int]] = {}
-    for i, sid in enumerate(m.episodes.shard):
+    for i, sid in enumerate(idx.shard):
         by_shard.setdefault(sid, []).append(i)
+    for sid in sorted(set(by_shard) - {s.id for s in m.shards}):
+        yield Violation("episode_index", f"index lists episodes in shard {sid}, which the "
+                        "manifest does not name", MANIFEST, idx.id[by_shard[sid][0]])
     for s in m.shards:
         p = root / s.parquet.path
         if not p.exists():
             continue
         try:
-            col = pq.read_table(p, columns=["episode_id"]).column("episode_id").to_numpy()
+            t = pq.read_table(p, columns=[*_LABELS, "episode_id"])
+            col = t.column("episode_id").to_numpy()
+            labels = {k: t.column(k) for k in _LABELS}
         except Exception:
             continue  # reported by the shard rule
+        starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]]) if len(col) else np.zeros(0,
+                                                                                         int)
+        ends = np.r_[starts[1:], len(col)]
+        held = {int(col[a]): (int(a), int(b)) for a, b in zip(starts, ends)}
         rows = by_shard.get(s.id, [])
-        if len(rows) != s.episodes:
-            yield Violation("episode_index", f"index lists {len(rows)} episodes, shard entry "
-                            f"says {s.episodes}", s.parquet.path)
+        listed = {idx.id[i] for i in rows}
+        if s.episodes != len(held):
+            yield Violation("shard_totals", f"shard entry says {s.episodes} episodes, the shard "
+                            f"holds {len(held)}", s.parquet.path)
+        if s.transitions != len(col) - len(held):
+            yield Violation("shard_totals", f"shard entry says {s.transitions} transitions, the "
+                            f"shard holds {len(col) - len(held)}", s.parquet.path)
+        for e in sorted(set(held) - listed)[:20]:
+            yield Violation("episode_index", "episode is in the shard but missing from the "
+                            "manifest's episode index (readers would skip it)", s.parquet.path, e)
         for i in rows:
-            e, r, n = m.episodes.id[i], m.episodes.row[i], m.episodes.rows[i]
-            if r + n > len(col) or not (col[r : r + n] == e).all():
-                yield Violation("episode_index", f"rows {r}..{r + n} of the shard are not "
-                                "this episode", s.parquet.path, e)
+            e, r, n = idx.id[i], idx.row[i], idx.rows[i]
+            if e not in held:
+                yield Violation("episode_index", f"index places this episode at rows {r}..{r + n} "
+                                "of the shard, which does not hold it", s.parquet.path, e)
+                continue
+            a, b = held[e]
+            if (r, n) != (a, b - a):
+                yield Violation("episode_index", f"index says rows {r}..{r + n} ({n} rows), the "
+                                f"shard holds this episode at rows {a}..{b} ({b - a} rows)",
+                                s.parquet.path, e)
+                continue
+            for k in _LABELS:
+                want = getattr(idx, k)[i] if i < len(getattr(idx, k)) else None
+                got = labels[k][a].as_py()
+                if want != got:
+                    yield Violation("episode_index", f"index says {k} {want!r}, the shard's rows "
+                                    f"say {got!r}", s.parquet.path, e)
+
+
+_LABELS = ("source", "rope_id", "recipe_id")
+
+
+def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
+    """The manifest's `totals` block equals the sums of its shard entries and index."""
+    import json
+
+    doc = json.loads((root / MANIFEST).read_bytes())
+    want = {"episodes": m.n_episodes, "transitions": m.n_transitions, "rows": m.n_rows,
+            "shards": len(m.shards)}
+    for k, v in (doc.get("totals") or {}).items():
+        if k in want and v != want[k]:
+            yield Violation("manifest_totals", f"totals.{k} is {v}, the shard entries add up "
+                            f"to {want[k]}", MANIFEST)
+
+
+def _check_stats(m: Manifest, acc: StatsAccumulator) -> Iterator[Violation]:
+    """The manifest's `stats` equal the statistics of the shards' content (recomputed here)."""
+    if not m.stats:
+        return  # older datasets may have none
+    try:
+        StatsAccumulator.from_dict(m.stats)
+    except Exception as exc:
+        yield Violation("manifest_stats", f"stats block is unreadable ({exc!r})", MANIFEST)
+        return
+    for where, a, b in _diff(m.stats, acc.to_dict(), "stats"):
+        yield Violation("manifest_stats", f"{where} is {a}, the shards give {b}", MANIFEST)
+        return  # one line is enough: the block is stale or edited
+
+
+def _diff(a: Any, b: Any, where: str) -> Iterator[tuple[str, Any, Any]]:
+    """Paths where two stats documents differ beyond float round-off (order of merging)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=lambda k: (str(k).startswith("_"), str(k))):
+            if k in ("std", "quantiles"):
+                continue  # derived from the moments and histograms compared here
+            if k == "_hist" and isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+                yield from _diff_hist(a[k], b[k], f"{where}.{k}")
+                continue
+            yield from _diff(a.get(k), b.get(k), f"{where}.{k}")
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        try:
+            x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        except (TypeError, ValueError):
+            if a != b:
+                yield where, _short(a), _short(b)
+            return
+        if not np.allclose(x, y, rtol=1e-6, atol=1e-9, equal_nan=True):
+            yield where, _short(a), _short(b)
+    elif isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        if not np.isclose(a, b, rtol=1e-6, atol=1e-9):
+            yield where, a, b
+    elif a != b:
+        yield where, _short(a), _short(b)
+
+
+def _diff_hist(a: dict, b: dict, where: str) -> Iterator[tuple[str, Any, Any]]:
+    """Histogram counts equal but for values that moved one bin (float64 at write time,
+    float32 as stored)."""
+    from dlo_data.stats import _decode_hist
+
+    x, y = _decode_hist(a), _decode_hist(b)
+    if x.shape != y.shape or np.abs(x - y).sum() > max(2, 1e-4 * max(int(y.sum()), 1)):
+        yield where, f"{int(x.sum())} counts", f"{int(y.sum())} counts that differ"
+
+
+def _short(v: Any) -> str:
+    text = json_text(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def json_text(v: Any) -> str:
+    import json
+
+    return json.dumps(v, default=str)
 
 
 def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
@@ -198,19 +315,23 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
     root = Path(path)
     report = Report(str(root))
     try:
-        m = load_manifest(root)
+        m = load_manifest(root)  # structure checked first (schemas/manifest-v1.json)
     except DloDataError as exc:
         report.violations.append(Violation("manifest", exc.reason, exc.file or str(root)))
         return report
     rules = ActionRules.from_dict(m.rules)
     v = report.violations
+    acc = StatsAccumulator()
     v += file_violations(root, m, hash_files=True)
     for s in m.shards:
         if (root / s.parquet.path).exists():
-            v += _check_parquet_shard(root, s, rules)
+            v += _check_parquet_shard(root, s, rules, acc)
         if check_mcap:
             v += _check_mcap(root, s, rules.n_segments)
     v += _check_index(root, m)
+    v += _check_totals(root, m)
+    if not report.errors:  # stats of damaged shards would only repeat what is reported
+        v += _check_stats(m, acc)
     report.checked = {"shards": len(m.shards), "episodes": m.n_episodes,
                       "transitions": m.n_transitions}
     return report

@@ -33,16 +33,17 @@ _HOLDER = textwrap.dedent("""
         w.add(random_episode(e, t=4, seed=0))
     w.commit()
     w.add(random_episode(3, t=4, seed=0))  # buffered, never committed: lost with the kill
-    child = os.fork() if sys.argv[2] == "fork" else 1
-    if child == 0:
+    child = os.fork() if sys.argv[2] == "fork" else 0
+    if child == 0 and sys.argv[2] == "fork":
         time.sleep(60)
         os._exit(0)
-    print(child, flush=True)
+    print(child, flush=True)  # the forked child's pid, or 0
     time.sleep(60)
 """)
 
 
 def _start_holder(root: Path, fork: bool = False) -> tuple[subprocess.Popen, int]:
+    """A writer process holding `root`, and the pid of its forked child (0 without)."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     p = subprocess.Popen([sys.executable, "-c", _HOLDER, str(root), "fork" if fork else "-"],
                          stdout=subprocess.PIPE, text=True, env=env)
@@ -86,7 +87,7 @@ def test_cli_refuses_a_second_writer_and_kill_9_leaves_no_stale_lock(tmp_path):
     root = tmp_path / "ds"
     src = tmp_path / "rig"
     write_chain(src / "collect_000", np.random.default_rng(1), 4)
-    holder, pid = _start_holder(root)
+    holder, _ = _start_holder(root)
     try:
         res = subprocess.run(
             [sys.executable, "-m", "dlo_data.cli", "ingest", str(src), "--format", "tuples",
@@ -95,7 +96,7 @@ def test_cli_refuses_a_second_writer_and_kill_9_leaves_no_stale_lock(tmp_path):
         assert res.returncode == 2, res.stderr
         lines = res.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
-        assert "another writer" in lines[0] and f"pid {pid}" in lines[0], lines[0]
+        assert "another writer" in lines[0] and f"pid {holder.pid} on" in lines[0], lines[0]
         assert "dlo_data" in lines[0] or "-c" in lines[0]  # the holder's command line
     finally:
         holder.send_signal(signal.SIGKILL)

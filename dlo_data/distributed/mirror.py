@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from dlo_data.errors import DloDataError
-from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
 
 
 def is_url(path: str) -> bool:
@@ -53,7 +53,7 @@ class FsspecMirror:
         files = sorted(p for p in self.local.rglob("*") if p.is_file())
         for p in files:
             rel = p.relative_to(self.local).as_posix()
-            if rel == MANIFEST or p.name.startswith(TMP_PREFIX):
+            if rel in (MANIFEST, WRITER_LOCK) or p.name.startswith(TMP_PREFIX):
                 continue
             size = p.stat().st_size
             if self._uploaded.get(rel) == size:

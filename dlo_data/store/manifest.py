@@ -199,8 +199,30 @@ def load_manifest(root: Path) -> Manifest:
         raise DatasetCorruptError("dataset folder does not exist", file=str(root))
     if not path.exists():
         raise DatasetCorruptError(f"no {MANIFEST}: not a dlo-data dataset", file=str(root))
+    return Manifest.from_dict(read_manifest_doc(root), file=str(path))
+
+
+def read_manifest_doc(root: Path) -> dict[str, Any]:
+    """The manifest as parsed JSON, structure checked (schemas/manifest-v1.json) and format and
+    schema version readable; every way it can be wrong is one `DatasetCorruptError` line."""
+    from dlo_data.store.manifest_check import structure_problems
+
+    path = root / MANIFEST
+    if path.is_dir():
+        raise DatasetCorruptError(f"{MANIFEST} is a folder, not a file", file=str(path))
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetCorruptError(f"manifest is not valid JSON ({exc})", file=str(path)) from exc
-    return Manifest.from_dict(doc, file=str(path))
+    except OSError as exc:
+        raise DatasetCorruptError(f"cannot read the manifest ({exc.strerror})",
+                                  file=str(path)) from exc
+    if isinstance(doc, dict) and doc.get("format") != FORMAT_NAME:
+        raise DatasetCorruptError(f"not a {FORMAT_NAME} manifest (format field)", file=str(path))
+    if isinstance(doc, dict) and isinstance(doc.get("schema_version"), str):
+        check_readable(doc["schema_version"], file=str(path))  # a newer major: say that first
+    problems = structure_problems(doc)
+    if problems:
+        more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise DatasetCorruptError(f"malformed manifest: {problems[0]}{more}", file=str(path))
+    return doc

@@ -213,7 +213,9 @@ class Dataset:
         b, r, n = self._locate(episode_id)
         sl = slice(r, r + n)
         t = b.table.slice(r, n)
-        if int(b.episode_id[r]) != int(episode_id) or not np.array_equal(b.step[sl], np.arange(n)):
+        runs_on = r + n < len(b.step) and int(b.episode_id[r + n]) == int(episode_id)
+        if (int(b.episode_id[r]) != int(episode_id) or runs_on
+                or not np.array_equal(b.step[sl], np.arange(n))):
             raise DatasetCorruptError(
                 f"rows of episode {episode_id} do not match the manifest's episode index",
                 file=str(self.shard_path(int(self._ep_shard[self._pos[int(episode_id)]]))),
