@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -68,16 +70,16 @@ def _same(a: dict, b: dict) -> bool:
             for x, y in zip(a[k], b[k])) for k in a)
 
 
-def _outcome(read, expected, shard: Path) -> str:
-    """'same' (exactly the original), 'detected' (clear error naming the shard) or a failure."""
+def _outcome(read: Callable[[], Any], same: Callable[[Any], bool], shard: Path) -> str:
+    """'same' (exactly the original), 'detected' (one clear line naming the shard); a silent
+    wrong read fails the test."""
     try:
         got = read()
     except DatasetCorruptError as exc:
         assert str(shard) in str(exc) or shard.name in str(exc), exc
         assert "\n" not in str(exc)
         return "detected"
-    assert _same(got, expected) if isinstance(expected, dict) else all(
-        np.array_equal(got[k], expected[k]) for k in expected), "silent wrong read"
+    assert same(got), "silent wrong read"
     return "same"
 
 
@@ -93,6 +95,8 @@ def test_the_footer_records_row_group_checksums(clean):
 
 
 def test_random_byte_flips_never_read_as_good_data(clean, tmp_path):
+    import pyarrow.parquet as pq
+
     from dlo_data.serve.episodes import RowGroupDataset
 
     expected = _episodes(open_dataset(clean))
@@ -101,15 +105,20 @@ def test_random_byte_flips_never_read_as_good_data(clean, tmp_path):
     shutil.copytree(clean, work)
     shard = work / SHARD
     original = shard.read_bytes()
+    footer_start = json.loads(pq.ParquetFile(shard).metadata.metadata[
+        ROW_GROUP_KEY.encode()])[-1][1]
+    hit = []
     for seed in SEEDS:
-        _flip(shard, seed)
+        hit.append(_flip(shard, seed))
         outcomes["open_dataset"].append(
-            _outcome(lambda: _episodes(open_dataset(work)), expected, shard))
+            _outcome(lambda: _episodes(open_dataset(work)), lambda g: _same(g, expected), shard))
         outcomes["service"].append(
-            _outcome(lambda: _episodes(RowGroupDataset(work, max_groups=2)), expected, shard))
+            _outcome(lambda: _episodes(RowGroupDataset(work, max_groups=2)),
+                     lambda g: _same(g, expected), shard))
         shard.write_bytes(original)
     for reader, got in outcomes.items():
         assert got.count("detected") == len(SEEDS), (reader, got)
+    assert any(a < footer_start for a in hit) and any(a >= footer_start for a in hit)
     assert _same(_episodes(open_dataset(work)), expected)  # restored: reads clean again
 
 
@@ -131,7 +140,9 @@ def test_random_byte_flips_through_the_torch_column_cache(clean, tmp_path):
         shutil.copytree(clean, copy)
         _flip(copy / SHARD, seed)
         # same manifest as the clean copy: it must not be served the clean copy's cache
-        detected += _outcome(lambda c=copy: batch(c), expected, copy / SHARD) == "detected"
+        same = lambda g: g.keys() == expected.keys() and all(  # noqa: E731
+            np.array_equal(g[k], expected[k]) for k in expected)
+        detected += _outcome(lambda c=copy: batch(c), same, copy / SHARD) == "detected"
         shutil.rmtree(copy)
     assert detected == 20
 
@@ -153,8 +164,8 @@ def test_random_byte_flips_through_remote_row_group_reads(clean, tmp_path):
             ds = open_remote_dataset(work.as_uri(), tmp_path / f"c{seed}", fetch="row_group")
             return {e: v for e, v in _episodes(ds).items() if e < 8}  # shard 0 only
 
-        detected += _outcome(read, {e: v for e, v in expected.items() if e < 8},
-                             shard) == "detected"
+        first = {e: v for e, v in expected.items() if e < 8}
+        detected += _outcome(read, lambda g, f=first: _same(g, f), shard) == "detected"
         shard.write_bytes(original)
     assert detected == 20
 
