@@ -11,11 +11,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dlo_data.store.atomic import sha256_file
-from dlo_data.store.layout import MANIFEST, TMP_PREFIX
+from dlo_data.store.checksums import check_footer_of
+from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
 from dlo_data.store.manifest import Manifest
 
 # Files a dataset folder may hold beside its shards (a release adds a card and checksums).
-ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes"}
+# The writer's lock file stays between writers (store/lock.py says why).
+ALLOWED_EXTRA = {"README.md", "checksums.sha256", ".gitattributes", WRITER_LOCK}
 # .cache/ holds huggingface_hub's resume state of an interrupted `release --push`.
 ALLOWED_EXTRA_DIRS = ("meta/", "figures/", "recipes/", "profiles/", ".cache/")
 _SHARD_NAME = re.compile(r"^(data/shard-\d{5}\.parquet|mcap/shard-\d{5}\.mcap)$")
@@ -79,7 +81,8 @@ def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iter
 
 
 def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
-    """Every Parquet footer readable and of a schema version this reader accepts."""
+    """Every Parquet footer readable, of a schema version this reader accepts and, where the
+    manifest records one, matching its CRC-32 (a few KB read per shard)."""
     import pyarrow.parquet as pq
 
     from dlo_data.errors import DloDataError
@@ -89,6 +92,12 @@ def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
         p = root / s.parquet.path
         if not p.exists():
             continue
+        if s.footer_crc32 is not None:
+            try:
+                check_footer_of(p, s.footer_crc32)
+            except DloDataError as exc:
+                yield Violation("parquet_footer_crc32", exc.reason, s.parquet.path)
+                continue
         try:
             meta = pq.read_schema(p).metadata or {}
         except Exception as exc:
