@@ -78,7 +78,8 @@ class Moments:
 
     def add(self, x: np.ndarray) -> None:
         x = np.asarray(x, dtype=np.float64).reshape(-1, self.dims)
-        if x.size == 0:
+        x = x[np.isfinite(x).all(axis=1)]  # non-finite values are a rule violation, reported
+        if x.size == 0:                    # by the checks; statistics describe the rest
             return
         n_b = x.shape[0]
         mean_b = x.mean(axis=0)

@@ -77,8 +77,13 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
                             rel)
     if pf.metadata.num_rows != s.rows:
         yield Violation("row_count", f"{pf.metadata.num_rows} rows, manifest says {s.rows}", rel)
-    try:
-        table = pf.read()
+    from dlo_data.store.parquet_shard import read_row_groups
+
+    try:  # each row group checked against its CRC-32 before decoding: damage is named, not read
+        table = pa.concat_tables(read_row_groups(path, footer_crc32=s.footer_crc32))
+    except DloDataError as exc:
+        yield Violation("parquet_data", exc.reason, rel)
+        return
     except Exception as exc:
         yield Violation("parquet_data", f"cannot decode data pages ({exc})", rel)
         return

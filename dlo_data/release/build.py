@@ -286,7 +286,7 @@ def _write_shards(
             final = root / rel
             final.parent.mkdir(parents=True, exist_ok=True)
             tmp = tmp_path_for(final)
-            write_parquet_shard(table, tmp, _row_group_bounds(members), {
+            footer_crc32 = write_parquet_shard(table, tmp, _row_group_bounds(members), {
                 "dlo_data.shard_id": str(sid), "dlo_data.release": f"{opts.name} {opts.version}",
                 "dlo_data.config": b.config, "dlo_data.split": b.split})
             commit_file(tmp, final)
@@ -303,7 +303,8 @@ def _write_shards(
             entry = ShardEntry(
                 id=sid, rows=table.num_rows, episodes=len(members),
                 transitions=sum(e.rows - 1 for e in members),
-                parquet=FileEntry(rel, final.stat().st_size, sha256_file(final)), mcap=mcap_entry)
+                parquet=FileEntry(rel, final.stat().st_size, sha256_file(final)), mcap=mcap_entry,
+                footer_crc32=footer_crc32)  # row groups checked on every read, as the writer's
             shards.append(entry)
             row = 0
             for e in members:
