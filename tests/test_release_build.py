@@ -496,3 +496,23 @@ def test_a_sim_only_release_speaks_of_simulation_only(built: dict[str, Path],
     assert "No real data" in text and "MPC share" not in text and "**Real data**" not in text
     assert "real-robot" not in _card_meta(rel)["tags"]
     assert verify_release(rel, check_mcap=False).ok
+
+
+def test_release_shards_are_checked_on_every_read(built: dict[str, Path], tmp_path: Path) -> None:
+    """The release manifest records each shard's footer CRC-32, so a flipped byte in a release
+    shard is refused by `open_dataset` (default verify), not read as data."""
+    from dlo_data import open_dataset
+    from dlo_data.errors import DloDataError
+
+    rel = tmp_path / "rel"
+    shutil.copytree(built["rel"], rel)
+    m = load_manifest(rel)
+    assert m.shards and all(s.footer_crc32 is not None for s in m.shards)
+    f = rel / m.shards[0].parquet.path
+    data = bytearray(f.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    f.write_bytes(bytes(data))
+    with pytest.raises(DloDataError):
+        ds = open_dataset(rel)
+        for e in ds.episode_ids:
+            ds.episode(int(e))
