@@ -93,8 +93,20 @@ def site(tmp_path_factory):
     flat[at * 210 + 5] = np.nan
     new = pa.FixedSizeListArray.from_arrays(pa.array(flat, type=pa.float32()), 210)
     t = t.set_column(t.schema.get_field_index("state"), t.schema.field("state"), new)
-    pq.write_table(t, p)
+    # written by the store's own shard writer, so its row-group checksums hold: the NaN is
+    # data a producer wrote, not corruption (that is refused earlier, tests/test_store_checksums)
+    from dlo_data.store.parquet_shard import write_parquet_shard
+
+    groups = pq.ParquetFile(p).metadata
+    bounds, at_row = [], 0
+    for g in range(groups.num_row_groups):
+        bounds.append(at_row)
+        at_row += groups.row_group(g).num_rows
+    footer = write_parquet_shard(t, p, bounds, {})
     _rehash(nan)
+    doc = json.loads((nan / "manifest.json").read_text())
+    doc["shards"][0]["footer_crc32"] = footer
+    (nan / "manifest.json").write_text(json.dumps(doc))
     with BackgroundServer([lab], header_timeout_s=1.0, stall_timeout_s=2.0) as srv:
         yield srv, lab
 

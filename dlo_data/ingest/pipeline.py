@@ -239,6 +239,10 @@ def ingest(
         raise IngestError(f"no {fmt} recordings found (expected {module.DESCRIPTION})",
                           file=str(src), reason="unknown_layout")
     existing = (out / MANIFEST).is_file()
+    if existing:  # a live writer on the folder is named before anything else is said about it
+        from dlo_data.store.lock import FolderLock
+
+        FolderLock(out).acquire().release()
     if existing and not resume:
         raise IngestError(
             "a dataset already exists here: pass --resume to finish an interrupted ingest of "
