@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The test command (README, and exactly what CI's .ci/run runs): install every extra, then run
 # the whole suite, slow tests included, printing the 15 slowest tests at the end; then the LeRobot
-# 0.7.1 check (scripts/test_lerobot.sh), which needs Python 3.12 and so its own venv.
+# 0.7.1 check (scripts/test_lerobot.sh), which needs Python 3.12 and so its own venv, and the core
+# on Python 3.10, the oldest requires-python allows (scripts/test_py310.sh).
 # Caches stay inside the checkout (Warp kernels, HF datasets, our loader caches) so a run never
 # depends on, or fills, the home folder; HF stays offline (the tests build their own data).
 # The viewer's browser test drives Debian's Chromium: installed here when missing and we are
@@ -19,3 +20,5 @@ python3 -m pip install -q -e ".[all]"
 python3 -m pytest -q --durations=15 "$@"
 # LeRobot 0.7.1 needs Python 3.12: its check runs in its own venv (built once, then reused)
 bash scripts/test_lerobot.sh
+# the oldest Python requires-python allows: the core package and its tests on 3.10
+bash scripts/test_py310.sh
