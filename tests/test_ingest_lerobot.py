@@ -65,3 +65,20 @@ def test_round_trip_through_our_own_lerobot_export(tmp_path):
     np.testing.assert_allclose(a.delta, b.delta, atol=1e-7)
     np.testing.assert_allclose(a.timestamps, b.timestamps)
     assert validate_dataset(tmp_path / "back").ok
+
+
+def test_sim_stays_sim_through_export_and_ingest(tmp_path):
+    """A dataset of sim and real episodes, exported to LeRobot and ingested again: each episode
+    keeps its source (the export's `dlo.is_real` feature), not the ingest's default `real`."""
+    from dlo_data.export.lerobot import export_lerobot
+    from dlo_data.store.writer import DatasetWriter
+    from dlo_data.synthetic import random_episode
+
+    with DatasetWriter(tmp_path / "ds", source={"kind": "mixed"}, write_mcap=False) as w:
+        for e in range(4):
+            w.add(random_episode(e, 5, seed=4, source="sim" if e % 2 == 0 else "real"))
+    export_lerobot(tmp_path / "ds", tmp_path / "lr")
+    ingest(tmp_path / "lr", tmp_path / "back")
+    a, b = open_dataset(tmp_path / "ds"), open_dataset(tmp_path / "back")
+    assert [a.episode(int(e)).source for e in a.episode_ids] == ["sim", "real", "sim", "real"]
+    assert [b.episode(int(e)).source for e in b.episode_ids] == ["sim", "real", "sim", "real"]

@@ -36,6 +36,7 @@ from dlo_data.store.layout import TMP_PREFIX
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
+IS_REAL = "dlo.is_real"  # bool feature: real episode (else simulated); ingest reads it back
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
 CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from dlo_data.export.lerobot import ACTION_NAMES, INFO_PATH, STATE_NAMES
+from dlo_data.export.lerobot import ACTION_NAMES, INFO_PATH, IS_REAL, STATE_NAMES
 from dlo_data.ingest import perceive_frames as pf
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
@@ -197,7 +197,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         if not groups:
             continue
         meta_cols = [c for c in dict.fromkeys(("episode_index", "frame_index", action_key,
-                                               time_key, "timestamp", ROPE_REST)) if c in names]
+                                               time_key, "timestamp", ROPE_REST, IS_REAL))
+                     if c in names]
         offset = 0  # row position within the selected row groups
         for batch in pqf.iter_batches(batch_size=1024, row_groups=groups, columns=meta_cols):
             sel = pc.equal(batch.column("episode_index"), ep_index).to_numpy(
@@ -274,11 +275,20 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     try:
         yield from episodes_from_frames(
             frames(), actions, camera=camera, recording=recording, ctx=ctx, actions_file=where,
-            meta={"episode_index": ep_index, "color_key": color_key, "depth_key": depth_key},
+            meta={"episode_index": ep_index, "color_key": color_key, "depth_key": depth_key,
+                  **_recorded_source(rows)},
         )
     finally:
         if video is not None:
             video.close()
+
+
+def _recorded_source(rows: list[dict[str, Any]]) -> dict[str, str]:
+    """sim or real as a dlo-data export recorded it (`dlo.is_real`), so data exported and
+    ingested again keeps its source; nothing for LeRobot data that does not say."""
+    flags = {r[IS_REAL] for r in rows if r.get(IS_REAL) is not None}
+    flags = {bool(f[0]) if isinstance(f, list) else bool(f) for f in flags}
+    return {"recorded_source": "real" if flags.pop() else "sim"} if len(flags) == 1 else {}
 
 
 def _named(feats: dict[str, Any], own: str, other: str, names: list[str]) -> str | None:

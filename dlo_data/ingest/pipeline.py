@@ -125,7 +125,8 @@ def read_recording(
     try:
         episodes = list(reader(recording.format).read(recording, ctx))
         for ep in episodes:
-            ep.source = options.profile.source
+            # a recording that says what it is (a dlo-data LeRobot export) keeps it
+            ep.source = ep.meta.get("recorded_source") or options.profile.source
             problems = check_record(ep, rules)
             if problems:
                 p = problems[0]
