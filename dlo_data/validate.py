@@ -48,7 +48,8 @@ class Report:
 
 
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
-                         acc: StatsAccumulator) -> Iterator[Violation]:
+                         acc: StatsAccumulator,
+                         rules_of: dict[int, ActionRules] | None = None) -> Iterator[Violation]:
     import pyarrow.parquet as pq
 
     path = root / s.parquet.path
@@ -87,11 +88,14 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
     except Exception as exc:
         yield Violation("parquet_data", f"cannot decode data pages ({exc})", rel)
         return
-    yield from _check_rows(table, rel, rules, acc)
+    yield from _check_rows(table, rel, rules, acc, rules_of)
 
 
 def _check_rows(table: pa.Table, rel: str, rules: ActionRules,
-                acc: StatsAccumulator | None = None) -> Iterator[Violation]:
+                acc: StatsAccumulator | None = None,
+                rules_of: dict[int, ActionRules] | None = None) -> Iterator[Violation]:
+    """Every rule on every episode of one shard; `rules_of` gives an episode its own source's
+    rules (a release of several inputs), `rules` the rest."""
     from dlo_data.store.arrow_table import fixed_list_view, scalar_view
 
     try:
@@ -129,9 +133,10 @@ def _check_rows(table: pa.Table, rel: str, rules: ActionRules,
                             rel, e)
         for p in check_finite(states[a:b], dl[a : b - 1]):
             yield Violation(p.rule, p.message, rel, e, p.step)
-        for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
+        own = rules_of.get(e, rules) if rules_of else rules
+        for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], own):
             yield Violation(p.rule, p.message, rel, e, p.step)
-        for p in check_physics(states[a:b], rules):
+        for p in check_physics(states[a:b], own):
             yield Violation(p.rule, p.message, rel, e, p.step)
         for p in check_timestamps(ts[a:b]):
             yield Violation(p.rule, p.message, rel, e, p.step)
@@ -318,6 +323,23 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
                         s.mcap.path)
 
 
+def _rules_per_episode(m: Manifest) -> dict[int, ActionRules]:
+    """A release of several inputs: each episode's own input's rules (the manifest's `rules` is
+    their hull, loose enough for all), from `source.release.origin` and its provenance."""
+    rel = m.source.get("release") if m.source.get("kind") == "release" else None
+    if not isinstance(rel, dict):
+        return {}
+    origin = rel.get("origin") or {}
+    inputs = (rel.get("provenance") or {}).get("inputs") or []
+    by_name = {i.get("name"): i.get("rules") for i in inputs if isinstance(i, dict)}
+    names = origin.get("input") or []
+    if len(names) != len(m.episodes.id) or not all(isinstance(by_name.get(n), dict)
+                                                   for n in set(names)):
+        return {}
+    parsed = {n: ActionRules.from_dict(by_name[n]) for n in set(names)}
+    return {int(e): parsed[n] for e, n in zip(m.episodes.id, names)}
+
+
 def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
     root = Path(path)
     report = Report(str(root))
@@ -330,9 +352,10 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
     v = report.violations
     acc = StatsAccumulator()
     v += file_violations(root, m, hash_files=True)
+    rules_of = _rules_per_episode(m)
     for s in m.shards:
         if (root / s.parquet.path).exists():
-            v += _check_parquet_shard(root, s, rules, acc)
+            v += _check_parquet_shard(root, s, rules, acc, rules_of)
         if check_mcap:
             v += _check_mcap(root, s, rules.n_segments)
     v += _check_index(root, m)

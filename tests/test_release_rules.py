@@ -102,3 +102,28 @@ def test_failed_release_leaves_nothing_and_summarises(inputs: tuple[Path, Path],
     assert "spacing" in lines[0] and "error(s)" in lines[0]
     assert len(lines) <= 5, r.stderr  # a summary and a few examples, not every violation
     assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+
+
+def test_validate_holds_each_episode_to_its_own_inputs_rules(
+    inputs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """`dlo-data validate REL` checks an episode against its own input's rules, not only their
+    hull: a sim rope held to the real rope's 15 mm spacing band would pass the hull."""
+    from dlo_data.validate import validate_dataset
+
+    sim, long = inputs
+    rel = tmp_path / "REL"
+    build_release([sim, long], rel, ReleaseOptions(figures=False, mcap=False))
+    assert validate_dataset(rel, check_mcap=False).ok
+    doc = json.loads((rel / "manifest.json").read_text())
+    for inp in doc["source"]["release"]["provenance"]["inputs"]:
+        if inp["kind"] == "sim":  # as if the sim input's rope had been 15 mm
+            inp["rules"]["segment_length"] = LONG
+    (rel / "manifest.json").write_text(json.dumps(doc))
+    report = validate_dataset(rel, check_mcap=False)
+    assert not report.ok
+    bad = {v.rule for v in report.errors}
+    assert "spacing" in bad, bad
+    sim_ids = {e for e, src in zip(doc["episodes"]["id"], doc["episodes"]["source"])
+               if src == "sim"}
+    assert {v.episode for v in report.errors if v.rule == "spacing"} <= sim_ids
