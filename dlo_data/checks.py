@@ -110,7 +110,8 @@ def check_physics(states: np.ndarray, rules: ActionRules) -> Iterator[Problem]:
     zmin = states[:, :, 2].min(axis=1)
     for step in np.flatnonzero(zmin < rules.table_z_min)[:5]:
         yield Problem(
-            "below_table", f"a segment is at z = {zmin[step] * 1000:.2f} mm, under the table",
+            "below_table", f"a segment is at z = {zmin[step] * 1000:.2f} mm, under the table "
+            f"(table_z_min = {rules.table_z_min * 1000:g} mm)",
             int(step),
         )
     far = np.abs(states).max(axis=(1, 2))
