@@ -131,3 +131,24 @@ def test_joined_pieces_keep_their_crossing_nodes_apart():
     nodes = [set(tags[(tags >= 0) & (np.arange(len(tags)) < k)]) for k in (40, len(tags))]
     assert nodes[0] == {0} and nodes[1] == {0, 1}  # the second piece's node 0 became 1
     assert (tags == 0).sum() == 6 and (tags == 1).sum() == 6
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_extended_chain_start_does_not_double_back(mirrored: bool):
+    """A rope end the skeleton stops short of (a bulb: an aglet, a knot) is extended to its cap.
+    The extension at the chain's first end must run cap -> skeleton, not double back (issue 22,
+    point 2: the head was reversed twice, a hairpin that failed the spacing rule downstream)."""
+    import cv2
+
+    m = np.zeros((120, 320), np.uint8)
+    cv2.line(m, (60, 60), (280, 60), 1, 10)
+    cv2.circle(m, (60, 60), 16, 1, -1)
+    if mirrored:
+        m = m[:, ::-1].copy()
+    line = trace_centreline(m.astype(bool))
+    d = np.diff(line.points, axis=0)
+    assert (np.einsum("ij,ij->i", d[1:], d[:-1]) > 0).all(), "the chain doubles back"
+    ends = sorted(line.points[[0, -1], 0])
+    bulb_cap = 60 - 16 + 5 if not mirrored else 319 - (60 - 16 + 5)
+    assert min(abs(e - bulb_cap) for e in ends) < 2.5
+    assert abs(line.length_px - (280 - 49)) < 4

@@ -400,7 +400,8 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     head = _extend_end(uni, crop, half, reach) if not g.nodes[start_node].junction else uni[:0]
     tail = (_extend_end(uni[::-1], crop, half, reach)[::-1]
             if not g.nodes[end_node].junction else uni[:0])
-    pts = np.concatenate([head[::-1], uni, tail])
+    # _extend_end returns its points far-to-near (cap centre first): the head goes in as it is
+    pts = np.concatenate([head, uni, tail])
     tags = np.concatenate([np.full(len(head), -1), utag, np.full(len(tail), -1)])
     uv = np.column_stack([pts[:, 1] + c0, pts[:, 0] + r0])  # (row, col) -> (u, v)
     reason = "" if ok else f"no pairing gives one chain through all {len(g.branches)} branches"
