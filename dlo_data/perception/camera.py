@@ -173,6 +173,12 @@ class CameraModel:
             name=f"{key}@{h:.2f}m" + (f"/tilt{tilt_deg:g}" if tilt_deg else ""),
         )
 
+    def resized(self, width: int, height: int) -> CameraModel:
+        """This camera for its images resized to width x height (perception's working size)."""
+        sx, sy = width / self.width, height / self.height
+        return replace(self, fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5,
+                       cy=(self.cy + 0.5) * sy - 0.5, width=int(width), height=int(height))
+
     def with_pose(self, T_table_from_camera: np.ndarray) -> CameraModel:
         """This camera at a known pose (given, or fitted from depth): `pose_known` is then True."""
         return replace(self, T_table_from_camera=np.asarray(T_table_from_camera, dtype=np.float64),

@@ -12,10 +12,12 @@ path is smoothed for sub-pixel accuracy.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from dlo_data.perception.budget import UNBOUNDED, Deadline
 from dlo_data.perception.profile import CentrelineSpec
 from dlo_data.perception.skeleton_graph import SkeletonGraph, build_graph
 
@@ -77,11 +79,32 @@ def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
     return out
 
 
-def _node_options(g: SkeletonGraph, n: int, reach: float) -> list[tuple[float, list, list]]:
+def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
+    """Least-bending pairs first: the one pairing offered at a junction too big to enumerate."""
+    cand = sorted((float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))), a, b)
+                  for k, a in enumerate(halves) for b in halves[k + 1:])
+    used: set = set()
+    pairs = []
+    for _, a, b in cand:
+        if a not in used and b not in used:
+            pairs.append((a, b))
+            used |= {a, b}
+    return pairs, [h for h in halves if h not in used]
+
+
+def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
+                  ) -> list[tuple[float, list, list]]:
+    """Pairings of a junction's branches, least bending first.
+
+    A rope crossing has degree 4 (6 where three strands meet); a junction above `max_degree` is
+    clutter, whose pairings (51!! at degree 52) cannot be enumerated: it gets the greedy one only.
+    """
     halves = g.incident(n)
     dirs = {h: _direction(g, h, reach) for h in halves}
     opts = []
-    for pairs, single in _matchings(halves, len(halves) % 2):
+    matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
+                 else [_greedy_matching(halves, dirs)])
+    for pairs, single in matchings:
         cost = sum(float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))) for a, b in pairs)
         opts.append((cost + _UNPAIRED_COST * len(single), pairs, single))
     opts.sort(key=lambda o: o[0])
@@ -133,19 +156,24 @@ def _chain_length(g: SkeletonGraph, walk: list[tuple[int, int]]) -> float:
     return sum(g.branches[i].length for i, _ in walk)
 
 
-def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec):
+def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED):
     junctions = [n for n, nd in g.nodes.items() if nd.junction]
     reach = max(1.5 * g.width_px, 6.0)
-    options = [_node_options(g, n, reach) for n in junctions]
+    options = []
+    for n in junctions:
+        options.append(_node_options(g, n, reach, spec.max_junction_degree))
+        deadline.check("crossing resolution")
     best = [o[0] for o in options]
     valid, chains = _evaluate(g, best)
     best_cost = sum(c[0] for c in best)
     if not valid:
         sizes = [len(o) for o in options]
-        total = int(np.prod(sizes)) if sizes else 1
+        total = math.prod(sizes)  # Python ints: np.prod wrapped past int64 and skipped the cap
         best_cost = np.inf
         if total <= spec.max_combinations:
-            for combo in itertools.product(*options):
+            for k, combo in enumerate(itertools.product(*options)):
+                if k % 64 == 0:
+                    deadline.check("crossing resolution")
                 cost = sum(c[0] for c in combo)
                 if cost >= best_cost:
                     continue
@@ -155,13 +183,14 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec):
     return valid, best, chains, best_cost, options
 
 
-def resolve(g: SkeletonGraph, spec: CentrelineSpec) -> tuple[bool, list[tuple[int, int]], int]:
+def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+            ) -> tuple[bool, list[tuple[int, int]], int]:
     """Pick junction pairings; returns (one chain?, the walk, crossings passed twice).
 
     When no pairing gives one chain, a branch joining two odd junctions may be one that two
     strands share (a shallow crossing, or strands lying side by side): it is then walked twice.
     """
-    valid, best, chains, _, options = _resolve_once(g, spec)
+    valid, best, chains, _, options = _resolve_once(g, spec, deadline)
     if not valid:
         odd = {n for n, nd in g.nodes.items() if nd.junction and g.degree(n) % 2 == 1}
         shared = sorted((b.length, i) for i, b in g.branches.items()
@@ -170,7 +199,7 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec) -> tuple[bool, list[tuple[in
             b = g.branches[i]
             dup = max(g.branches) + 1
             g.branches[dup] = type(b)(b.pixels, b.a, b.b, b.length)
-            ok, choice, ch, _, _ = _resolve_once(g, spec)
+            ok, choice, ch, _, _ = _resolve_once(g, spec, deadline)
             if ok:
                 valid, best, chains = True, choice, ch
                 break
@@ -260,34 +289,50 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
 BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (occluded)
 
 
-def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None) -> Centreline:
+def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
+                     deadline: Deadline | None = None, working_size_px: int = 0) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
     are then joined end to end in the order and orientation of least gap + bending, bridged by
     a curve that leaves and enters along the ends' tangents (points tagged BRIDGED).
+    `deadline` bounds the work (BudgetExceeded past it); a mask whose long side exceeds
+    `working_size_px` (> 0) is traced downscaled and its points scaled back.
     """
     spec = spec or CentrelineSpec()
+    deadline = deadline or UNBOUNDED
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
+    from dlo_data.perception.budget import working_scale
+
+    scale = working_scale(*mask.shape[:2], working_size_px)
+    if scale < 1.0:
+        h0, w0 = mask.shape[:2]
+        size = (max(int(round(w0 * scale)), 1), max(int(round(h0 * scale)), 1))
+        small = cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) > 127
+        line = trace_centreline(small, spec, deadline)
+        sx, sy = mask.shape[1] / size[0], mask.shape[0] / size[1]
+        line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
+        line.width_px *= 0.5 * (sx + sy)
+        return line
     m8 = mask.astype(np.uint8)
     x, y, w, h = cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m8[y:y + h, x:x + w], connectivity=8)
     if n <= 2:
-        return _trace_piece(mask, spec)
+        return _trace_piece(mask, spec, deadline)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
         piece = np.zeros(mask.shape, bool)
         piece[y:y + h, x:x + w] = labels == i
-        parts.append(_trace_piece(piece, spec))
+        parts.append(_trace_piece(piece, spec, deadline))
     parts = [p for p in parts if len(p.points) >= 2]
     if len(parts) <= 1:
-        return parts[0] if parts else _trace_piece(mask, spec)
-    return _join(parts, spec)
+        return parts[0] if parts else _trace_piece(mask, spec, deadline)
+    return _join(parts, spec, deadline)
 
 
 def _tangent(p: np.ndarray, reach: float) -> np.ndarray:
@@ -304,7 +349,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
                                    -1, 1)))
 
 
-def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
+def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+          ) -> Centreline:
     width = float(np.median([p.width_px for p in parts]))
     reach = max(2.0 * width, 6.0)
     max_gap = spec.max_gap_factor * width
@@ -312,6 +358,7 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
     for perm in itertools.permutations(range(len(parts))):
         if perm[0] > perm[-1]:
             continue  # the reversed order is the same chain
+        deadline.check("joining mask pieces")
         for flips in itertools.product((False, True), repeat=len(parts)):
             paths = [parts[i].points[::-1] if f else parts[i].points for i, f in zip(perm, flips)]
             cost = 0.0
@@ -366,7 +413,8 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
     )
 
 
-def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
+def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+                 ) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
@@ -376,13 +424,14 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     r0, r1 = max(by - 2, 0), min(by + bh + 2, mask.shape[0])
     c0, c1 = max(bx - 2, 0), min(bx + bw + 2, mask.shape[1])
     crop = mask[r0:r1, c0:c1]
-    g = build_graph(crop, spec.spur_factor, spec.merge_factor)
+    g = build_graph(crop, spec.spur_factor, spec.merge_factor, deadline)
     n_end = sum(1 for nd in g.nodes.values() if not nd.junction)
     n_junc = sum(1 for nd in g.nodes.values() if nd.junction)
     if not g.branches:
         return Centreline(empty, False, n_end, n_junc, 0, 0, 0.0, g.width_px, np.zeros(0, int),
                           "no skeleton")
-    ok, walk, crossings = resolve(g, spec)
+    deadline.check("skeleton graph")
+    ok, walk, crossings = resolve(g, spec, deadline)
     total_len = sum(b.length for b in g.branches.values())
     coverage = _chain_length(g, walk) / total_len if total_len > 0 else 0.0
     pts, tags = _walk_points(g, walk)

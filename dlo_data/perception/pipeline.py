@@ -13,6 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from dlo_data.perception.budget import BudgetExceeded, Deadline, working_scale
 from dlo_data.perception.camera import CameraModel
 from dlo_data.perception.centreline import Centreline, trace_centreline
 from dlo_data.perception.frames import check_frame
@@ -59,7 +60,12 @@ class Perceiver:
     ) -> PerceptionResult:
         """See `perceive`."""
         t0 = time.perf_counter()
+        prof = self.profile
+        deadline = Deadline(prof.budget.frame_s, t0)
         camera = camera or self.camera
+        full_shape = color.shape[:2] if isinstance(color, np.ndarray) and color.ndim >= 2 else None
+        color, depth, camera, scale = _to_working_size(color, depth, camera,
+                                                       prof.budget.working_size_px)
         if camera is not None and not camera.pose_known and depth is not None \
                 and getattr(depth, "shape", None) == color.shape[:2]:
             from dlo_data.perception.table import fit_table_pose
@@ -67,10 +73,28 @@ class Perceiver:
             camera = fit_table_pose(depth, camera, file=file, frame=frame)
         check_frame(color, depth, camera, file=file, episode=episode, frame=frame)
         assert depth is not None and camera is not None
-        prof = self.profile
-        seg = self.segmenter.segment(color, depth, camera)
-        line = trace_centreline(seg.mask, prof.centreline)
-        return self._finish(seg, line, depth, camera, previous, t0)
+        try:
+            seg = self.segmenter.segment(color, depth, camera)
+            deadline.check("segmentation")
+            line = trace_centreline(seg.mask, prof.centreline, deadline)
+            result = self._finish(seg, line, depth, camera, previous, t0)
+        except BudgetExceeded as e:
+            result = self._failed(str(e), color.shape[:2], t0)
+        if scale < 1.0 and full_shape is not None:
+            result = _to_full_size(result, full_shape)
+        return result
+
+    def _failed(self, reason: str, shape: tuple[int, int], t0: float) -> PerceptionResult:
+        """A frame given up on (time budget): reported as fail with the reason, no state."""
+        q = FrameQuality(
+            status="fail", reason=reason, score=0.0, backend=self.segmenter.name,
+            backend_score=0.0, mask_area_px=0, mask_components=0, n_endpoints=0, n_junctions=0,
+            n_crossings=0, crossings_resolved=0, traversed=False, chain_coverage=0.0,
+            length_m=0.0, nominal_length_m=self.profile.rope.length_m, length_error=1.0,
+            valid_depth_share=0.0, lifted_share=0.0, seconds=time.perf_counter() - t0)
+        n = self.profile.rope.n_points
+        return PerceptionResult(np.full((n, 3), np.nan, np.float32), q, np.zeros(shape, bool),
+                                np.zeros((0, 2)), False)
 
     def _finish(self, seg: Segmentation, line: Centreline, depth: np.ndarray,
                 camera: CameraModel, previous: np.ndarray | None, t0: float) -> PerceptionResult:
@@ -105,6 +129,38 @@ class Perceiver:
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
         return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
+
+
+def _to_working_size(color, depth, camera, max_side_px: int):
+    """Colour, depth and camera downscaled together so the long side is <= max_side_px.
+
+    Only a consistent frame is scaled (check_frame names what is wrong with any other)."""
+    if not (isinstance(color, np.ndarray) and color.ndim == 3 and isinstance(depth, np.ndarray)
+            and depth.shape == color.shape[:2] and camera is not None
+            and (camera.width, camera.height) == (color.shape[1], color.shape[0])):
+        return color, depth, camera, 1.0
+    scale = working_scale(color.shape[0], color.shape[1], max_side_px)
+    if scale >= 1.0:
+        return color, depth, camera, 1.0
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    w, h = max(int(round(color.shape[1] * scale)), 1), max(int(round(color.shape[0] * scale)), 1)
+    color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+    depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)  # no mixed depths
+    return color, depth, camera.resized(w, h), scale
+
+
+def _to_full_size(result: PerceptionResult, shape: tuple[int, int]) -> PerceptionResult:
+    """Mask and pixel path of a working-size result, back in the frame's own pixels."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    h, w = result.mask.shape
+    mask = cv2.resize(result.mask.astype(np.uint8), (shape[1], shape[0]),
+                      interpolation=cv2.INTER_NEAREST).astype(bool)
+    cl = (result.centreline_px + 0.5) * np.array([shape[1] / w, shape[0] / h]) - 0.5
+    return PerceptionResult(result.points, result.quality, mask, cl, result.flipped)
 
 
 @lru_cache(maxsize=4)

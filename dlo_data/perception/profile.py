@@ -60,6 +60,7 @@ class CentrelineSpec:
     merge_factor: float = 3.0  # junctions joined by a branch shorter than this x width are one X
     smooth_px: float = 2.0  # Gaussian smoothing of the ordered pixel path
     max_combinations: int = 4096  # pairings tried by the global crossing rule
+    max_junction_degree: int = 8  # above: clutter, only the greedy pairing is tried
     max_gap_factor: float = 12.0  # bridge gaps between pieces up to this x rope width
 
 
@@ -81,6 +82,14 @@ class QualitySpec:
 
 
 @dataclass(frozen=True)
+class BudgetSpec:
+    """Bounded work per frame (issue 22): past `frame_s` a frame fails as 'time budget'."""
+
+    frame_s: float = 0.8  # wall-clock seconds per frame; 0 = unbounded
+    working_size_px: int = 1280  # larger images are downscaled to this long side first
+
+
+@dataclass(frozen=True)
 class PerceptionProfile:
     name: str = "default"
     description: str = ""
@@ -90,6 +99,7 @@ class PerceptionProfile:
     centreline: CentrelineSpec = field(default_factory=CentrelineSpec)
     lift: LiftSpec = field(default_factory=LiftSpec)
     quality: QualitySpec = field(default_factory=QualitySpec)
+    budget: BudgetSpec = field(default_factory=BudgetSpec)
     path: str = ""
 
     @classmethod
@@ -118,7 +128,8 @@ class PerceptionProfile:
     def from_dict(cls, data: dict[str, Any], *, file: str | None = None) -> PerceptionProfile:
         data = dict(data)
         sections = {"rope": RopeSpec, "segmentation": SegmentationSpec,
-                    "centreline": CentrelineSpec, "lift": LiftSpec, "quality": QualitySpec}
+                    "centreline": CentrelineSpec, "lift": LiftSpec, "quality": QualitySpec,
+                    "budget": BudgetSpec}
         kwargs: dict[str, Any] = {}
         top = data.pop("profile", {})
         for key, value in {**top, **{k: v for k, v in data.items() if k not in sections}}.items():

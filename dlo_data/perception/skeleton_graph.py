@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dlo_data.perception.budget import UNBOUNDED, Deadline
+
 # crossing number (0->1 transitions around the 8-neighbourhood) for every neighbour code
 _OFFS = [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]  # circular order
 _LUT_TRANS = np.array(
@@ -89,8 +91,8 @@ def _length(p: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 
-def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float = 2.0
-                ) -> SkeletonGraph:
+def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float = 2.0,
+                deadline: Deadline = UNBOUNDED) -> SkeletonGraph:
     """Skeletonise `mask` and return its pruned graph (pixel coords are those of `mask`)."""
     from scipy import ndimage as ndi
 
@@ -99,6 +101,7 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     morph = require("skimage.morphology", "scikit-image")
     cv2 = require("cv2", "opencv-python-headless")
     skel = morph.skeletonize(mask)
+    deadline.check("skeletonisation")
     dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
     sk_dt = dt[skel]
     width = float(2 * np.median(sk_dt)) if len(sk_dt) else 1.0
@@ -131,6 +134,8 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     for k, sl in enumerate(seg_slices, start=1):
         if sl is None:
             continue
+        if k % 32 == 0:
+            deadline.check("skeleton graph")
         rr, cc = np.nonzero(seg_lab[sl] == k)
         rr, cc = rr + sl[0].start, cc + sl[1].start
         pix = set(zip(rr.tolist(), cc.tolist()))
@@ -173,8 +178,8 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
         arr = np.concatenate(pts)
         branches[len(branches) + 1] = Branch(arr, ids[0], ids[1], _length(arr))
     g = SkeletonGraph(nodes, branches, width, n_raw_end, n_raw_junc)
-    _merge_near_junctions(g, 1.0 * width)
-    _merge_close_junctions(g, merge_factor * width)
+    _merge_near_junctions(g, 1.0 * width, deadline)
+    _merge_close_junctions(g, merge_factor * width, deadline)
     _prune_spurs(g, spur_factor * width)
     return g
 
@@ -193,10 +198,12 @@ def _merge_nodes(g: SkeletonGraph, keep: int, gone: int) -> None:
     _rebase(g, keep)
 
 
-def _merge_near_junctions(g: SkeletonGraph, max_dist: float) -> None:
+def _merge_near_junctions(g: SkeletonGraph, max_dist: float,
+                          deadline: Deadline = UNBOUNDED) -> None:
     """Junction clusters a rope width apart are one crossing, joined by a branch or not."""
     changed = True
     while changed:
+        deadline.check("merging junctions")
         changed = False
         js = [n for n, nd in g.nodes.items() if nd.junction]
         for i, a in enumerate(js):
@@ -209,10 +216,12 @@ def _merge_near_junctions(g: SkeletonGraph, max_dist: float) -> None:
                 break
 
 
-def _merge_close_junctions(g: SkeletonGraph, max_len: float) -> None:
+def _merge_close_junctions(g: SkeletonGraph, max_len: float,
+                           deadline: Deadline = UNBOUNDED) -> None:
     """Contract short branches between two junctions: the two Y's of one X become one node."""
     changed = True
     while changed:
+        deadline.check("merging junctions")
         changed = False
         for i, b in list(g.branches.items()):
             na, nb = g.nodes[b.a], g.nodes[b.b]
