@@ -152,3 +152,33 @@ def test_extended_chain_start_does_not_double_back(mirrored: bool):
     bulb_cap = 60 - 16 + 5 if not mirrored else 319 - (60 - 16 + 5)
     assert min(abs(e - bulb_cap) for e in ends) < 2.5
     assert abs(line.length_px - (280 - 49)) < 4
+
+
+def test_segment_holding_a_hidden_junction_keeps_all_its_branches():
+    """A blob of skeleton pixels where four strands meet, none of them with crossing number 3
+    (the pattern of mBEST S1 img006/img020): the walk used to follow one way through it and drop
+    the other half of the rope, which was then reported traversed with coverage 1.0 (issue 22,
+    point 5)."""
+    import cv2
+
+    from dlo_data.perception.skeleton_graph import build_graph
+
+    blob = ["......#", "#....#.", ".##.#..", "...##..", "..###..", "..#..##", ".#....."]
+    m = np.zeros((240, 240), np.uint8)
+    c = 120
+    for r, row in enumerate(blob):
+        for k, ch in enumerate(row):
+            if ch == "#":
+                m[c + r - 3, c + k - 3] = 1
+    arms = [((-3, 3), (-30, 30)), ((-2, -3), (-40, -110)), ((3, -2), (100, -100)),
+            ((2, 3), (40, 110))]
+    for (r0, c0), (r1, c1) in arms:
+        cv2.line(m, (c + c0, c + r0), (c + c1, c + r1), 1, 1)
+    loop = np.array([(-40, -110), (-110, -60), (-110, 80), (-40, 115), (40, 110)]) + c
+    cv2.polylines(m, [loop[:, ::-1].astype(np.int32)], False, 1, 1)  # one rope, one crossing
+    g = build_graph(m.astype(bool), 2.0, 3.0)
+    held = sum(b.length for b in g.branches.values())
+    assert g.lost_px == 0 and held > 0.95 * m.sum()
+    line = trace_centreline(m.astype(bool))
+    assert line.ok and line.n_crossings == 1
+    assert line.coverage > 0.95 and line.length_px > 0.9 * m.sum()

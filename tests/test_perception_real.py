@@ -44,8 +44,21 @@ def mbest_results():
         gt = np.asarray(Image.open(MBEST / img.name.replace("img", "mask").replace(".jpg", ".png")))
         s = seg.segment(load_color(img))
         line = trace_centreline(s.mask, prof.centreline)
-        rows.append((img.name, _iou(s.mask, gt > 0), line.ok, line.n_crossings))
+        rows.append((img.name, _iou(s.mask, gt > 0), line.ok, line.n_crossings,
+                     line.coverage, _true_coverage(line, gt > 0)))
     return rows
+
+
+def _true_coverage(line, gt: np.ndarray) -> float:
+    """Share of the authors' mask skeleton within a rope width of the traced chain."""
+    from scipy.spatial import cKDTree
+    from skimage.morphology import skeletonize
+
+    v, u = np.nonzero(skeletonize(gt))
+    if len(line.points) < 2:
+        return 0.0
+    d, _ = cKDTree(line.points).query(np.column_stack([u, v]))
+    return float((d < max(line.width_px, 4.0)).mean())
 
 
 def test_mbest_mask_iou(mbest_results):
@@ -61,6 +74,20 @@ def test_mbest_traversal_end_to_end(mbest_results):
     print(f"mBEST S1 traversal: {len(ok)}/{len(mbest_results)}, crossings resolved {crossings}")
     assert len(ok) >= 47
     assert crossings >= 50  # the set is all self-crossings: they must be found, not skipped
+
+
+def test_mbest_ok_chains_cover_the_rope(mbest_results):
+    """Every chain reported traversed with full coverage really covers >= 95 % of the rope
+    (issue 22, point 5: img006 and img020 lost 7 % and 30 % at a hidden junction while reporting
+    coverage 1.0; img66/76/86 of the full S1 set likewise)."""
+    claimed = [r for r in mbest_results if r[2] and r[4] >= 0.97]
+    short = [(r[0], round(r[5], 3)) for r in claimed if r[5] < 0.95]
+    print(f"mBEST S1: {len(claimed)} chains claimed complete, true coverage min "
+          f"{min(r[5] for r in claimed):.3f}")
+    assert not short, f"chains reported complete but missing rope: {short}"
+    for name in ("img006.jpg", "img020.jpg"):
+        row = next(r for r in mbest_results if r[0] == name)
+        assert row[5] >= 0.95, row
 
 
 def test_trackdlo_blue_rope():

@@ -432,7 +432,7 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
                           "no skeleton")
     deadline.check("skeleton graph")
     ok, walk, crossings = resolve(g, spec, deadline)
-    total_len = sum(b.length for b in g.branches.values())
+    total_len = sum(b.length for b in g.branches.values()) + g.lost_px  # lost: never walked
     coverage = _chain_length(g, walk) / total_len if total_len > 0 else 0.0
     pts, tags = _walk_points(g, walk)
     # smooth at ~1 px spacing, then extend both ends to the caps

@@ -43,6 +43,7 @@ class SkeletonGraph:
     width_px: float
     n_raw_endpoints: int
     n_raw_junctions: int
+    lost_px: int = 0  # skeleton pixels no branch holds (walks that could not reach them)
 
     def degree(self, n: int) -> int:
         return sum((b.a == n) + (b.b == n) for b in self.branches.values())
@@ -112,6 +113,28 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
     n_raw_end, n_raw_junc = int(endpoint.sum()), int(ndi.label(junction, np.ones((3, 3)))[1])
 
+    # A segment can hold a junction the crossing number misses (a small blob of skeleton
+    # pixels): the walk then leaves part of it behind. Such a pixel becomes a junction and the
+    # graph is rebuilt, so no stretch of rope silently drops out (issue 22, point 5).
+    for _ in range(8):
+        nodes, branches, hidden, lost = _nodes_and_branches(skel, junction, count, deadline)
+        if not hidden:
+            break
+        for p in hidden:
+            junction[p] = True
+    g = SkeletonGraph(nodes, branches, width, n_raw_end, n_raw_junc, lost)
+    _merge_near_junctions(g, 1.0 * width, deadline)
+    _merge_close_junctions(g, merge_factor * width, deadline)
+    _prune_spurs(g, spur_factor * width)
+    return g
+
+
+def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarray,
+                        deadline: Deadline):
+    """Nodes and branches of the skeleton cut at `junction`; plus the pixels where a walk had
+    to leave part of its segment behind (hidden junctions) and how many pixels it left."""
+    from scipy import ndimage as ndi
+
     # node regions: junction pixels grown by one pixel along the skeleton
     grown = ndi.binary_dilation(junction, np.ones((3, 3), bool)) & skel
     node_lab, n_nodes = ndi.label(grown, np.ones((3, 3)))
@@ -129,7 +152,9 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
             nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, pix)
     next_id = n_nodes + 1
     branches: dict[int, Branch] = {}
-    H, W = mask.shape
+    H, W = skel.shape
+    hidden: list[tuple[int, int]] = []
+    lost = 0
     seg_slices = ndi.find_objects(seg_lab)
     for k, sl in enumerate(seg_slices, start=1):
         if sl is None:
@@ -157,6 +182,13 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
         path = _walk(pix, ends[0])
         if len(path) < len(pix) * 0.5 and len(ends) > 1:
             path = _walk(pix, ends[1])
+        if len(path) < len(pix):
+            left = pix.difference(path)
+            lost += len(left)
+            if len(left) >= 3:  # a branch, not a staircase corner
+                at = [q for q in path
+                      if any((q[0] + dr, q[1] + dc) in left for dr, dc in _OFFS)]
+                hidden.append(max(at, key=lambda q: count[q]))
         arr = np.asarray(path, dtype=np.float64)
         ids = []
         for p in (path[0], path[-1]):
@@ -177,11 +209,7 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
             pts.append(nodes[ids[1]].centre[None, :])
         arr = np.concatenate(pts)
         branches[len(branches) + 1] = Branch(arr, ids[0], ids[1], _length(arr))
-    g = SkeletonGraph(nodes, branches, width, n_raw_end, n_raw_junc)
-    _merge_near_junctions(g, 1.0 * width, deadline)
-    _merge_close_junctions(g, merge_factor * width, deadline)
-    _prune_spurs(g, spur_factor * width)
-    return g
+    return nodes, branches, hidden, lost
 
 
 def _merge_nodes(g: SkeletonGraph, keep: int, gone: int) -> None:
