@@ -124,3 +124,52 @@ def test_camera_without_pose_gets_the_table_from_depth():
     err = min(np.abs(np.linalg.norm(g[:, None] - g[None], axis=2) - true).max()
               for g in (got, got[::-1]))
     assert err < 0.006  # same shape (either end first), in a table frame of its own
+
+
+def test_exif_orientation_is_applied_on_load(tmp_path):
+    """A phone photo stored sideways with EXIF orientation 6 loads upright (issue 22, point 8)."""
+    from PIL import Image
+
+    from dlo_data.perception import load_color
+
+    upright = np.zeros((40, 60, 3), np.uint8)
+    upright[:5, :, 0] = 255  # a red band along the top of the upright picture
+    stored = np.rot90(upright, k=1).copy()  # the sensor's pixels: rotated 90 deg CCW, 60 x 40
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 CW to display"
+    path = tmp_path / "phone.jpg"
+    Image.fromarray(stored).save(path, exif=exif.tobytes(), quality=95)
+    img = load_color(path)
+    assert img.shape == (40, 60, 3)
+    assert img[:5, :, 0].mean() > 200 and img[-5:, :, 0].mean() < 50
+
+
+def test_rope_color_is_read_and_checked(tmp_path):
+    """`rope.color` steers segmentation: a bigger red stick of about the rope's length is taken
+    for the rope when the colour is learnt, and left out when the profile names the blue rope."""
+    import dataclasses
+
+    import cv2
+
+    from dlo_data.perception import Perceiver
+    from dlo_data.perception.render import render
+    from dlo_data.perception.resample import point_errors, resample
+
+    cam = CameraModel.preset("d435")
+    s = np.linspace(0, 0.69, 70)
+    state = resample(np.column_stack([s - 0.345, 0.08 + 0.03 * np.sin(5 * s),
+                                      np.full(70, 0.005)]), 70)
+    f = render(state, cam, seed=1)
+    img = f.color.copy()
+    cv2.line(img, (40, 380), (600, 330), (200, 30, 25), 16)  # red, thicker, ~0.75 m, on the table
+    base = PerceptionProfile.load("default")
+    learnt = Perceiver(base).perceive(img, f.depth, cam)
+    blue = tuple(int(round(255 * c ** (1 / 2.2))) for c in (0.05, 0.12, 0.45))
+    named = dataclasses.replace(base, rope=dataclasses.replace(base.rope, color=blue))
+    told = Perceiver(named).perceive(img, f.depth, cam)
+    assert point_errors(told.points.astype(float), state).max() < 0.01
+    assert point_errors(learnt.points.astype(float), state).max() > 0.05
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rope]\ncolor = [300, 0, 0]\n')
+    with pytest.raises(RecipeError, match="rope.color"):
+        PerceptionProfile.load(bad)

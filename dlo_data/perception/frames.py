@@ -17,14 +17,17 @@ from dlo_data.perception.errors import PerceptionError
 
 def load_color(path: str | Path, *, episode: int | None = None, frame: int | None = None
                ) -> np.ndarray:
-    """(H, W, 3) uint8 RGB from a PNG/JPEG; corrupt files raise PerceptionError naming them."""
-    from PIL import Image, UnidentifiedImageError
+    """(H, W, 3) uint8 RGB from a PNG/JPEG; corrupt files raise PerceptionError naming them.
+
+    The EXIF orientation is applied (a phone stores pixels sideways and says so in EXIF; labels
+    drawn on the upright photo would otherwise disagree with the pixels)."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
 
     path = Path(path)
     try:
         with Image.open(path) as im:
             im.load()
-            arr = np.asarray(im.convert("RGB"))
+            arr = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
     except FileNotFoundError:
         raise PerceptionError("colour image not found", file=str(path), episode=episode,
                               frame=frame) from None

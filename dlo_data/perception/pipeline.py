@@ -46,6 +46,7 @@ class Perceiver:
             PerceptionProfile.load(profile)
         self.camera = camera
         self.segmenter: Segmenter = make_segmenter(self.profile)
+        _load_libraries()  # their import time must not count against the first frame's budget
 
     def perceive(
         self,
@@ -129,6 +130,15 @@ class Perceiver:
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
         return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
+
+
+def _load_libraries() -> None:
+    """Import what the classical stages use (seconds on a cold start, once per process)."""
+    from dlo_data.perception._deps import require
+
+    require("cv2", "opencv-python-headless")
+    require("skimage.morphology", "scikit-image")
+    import scipy.ndimage  # noqa: F401
 
 
 def _to_working_size(color, depth, camera, max_side_px: int):

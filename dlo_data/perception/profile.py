@@ -31,7 +31,9 @@ class RopeSpec:
     length_m: float = 0.70
     radius_m: float = 0.005
     n_points: int = 70
-    color: tuple[int, int, int] | None = None  # RGB if known; None = learn it from the frame
+    # RGB if known: segmentation keeps only pixels nearer it than the table, and the colour filter
+    # uses it instead of learning the colour from the frame; None ("auto") = learn it
+    color: tuple[int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,11 @@ class PerceptionProfile:
             raise RecipeError(
                 f"segmentation method {seg.method!r} unknown; expected one of {METHODS}", file=file
             )
+        colour = kwargs["rope"].color
+        if colour is not None and not (isinstance(colour, tuple) and len(colour) == 3 and all(
+                isinstance(c, int) and 0 <= c <= 255 for c in colour)):
+            raise RecipeError(f"rope.color must be \"auto\" or [R, G, B] in 0-255, got "
+                              f"{colour!r}", file=file)
         if kwargs["rope"].n_points < 2 or kwargs["rope"].length_m < 0:
             raise RecipeError("rope needs n_points >= 2 and length_m >= 0", file=file)
         return cls(**kwargs, path=str(file or ""))

@@ -100,6 +100,17 @@ class ClassicalSegmenter:
         d8 = cv2.convertScaleAbs(dist)  # saturates at 255
         thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         fg = binary > 0
+        rope_lab = self._rope_lab()
+        if rope_lab is not None:
+            # the profile's rope.color: keep pixels within half the rope-table colour separation
+            # of it (lightness weighed down: shading across the tube changes L, hardly chroma)
+            w = np.array([0.09, 1.0, 1.0], np.float32)  # squared weights (0.3 on L)
+            dr = cv2.subtract(lab, (*map(float, rope_lab), 0.0))
+            d_rope = cv2.sqrt(cv2.transform(cv2.multiply(dr, dr), w[None, :]))
+            if spec.blur_px > 0:
+                d_rope = cv2.GaussianBlur(d_rope, (0, 0), spec.blur_px)
+            sep = float(np.sqrt((((table - rope_lab) ** 2) * w).sum()))
+            fg &= d_rope < max(0.5 * sep, 12.0)
         # Otsu's separability from the histogram: between-class over total variance
         hist = cv2.calcHist([d8], [0], None, [256], [0, 256]).ravel().astype(np.float64)
         levels = np.arange(256.0)
@@ -116,6 +127,14 @@ class ClassicalSegmenter:
             eta = 0.0
         return fg, float(np.clip(eta, 0, 1)), {"method": "lab_otsu", "threshold": float(thr),
                                                "table_lab": table.tolist()}
+
+    def _rope_lab(self) -> np.ndarray | None:
+        """CIE Lab of the profile's `rope.color` (RGB), None when it is to be learnt."""
+        rgb = self.profile.rope.color
+        if rgb is None:
+            return None
+        px = np.uint8([[list(rgb)]])
+        return _cv2().cvtColor(px, _cv2().COLOR_RGB2LAB).astype(np.float32)[0, 0]
 
     def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict) -> np.ndarray:
         """Remove wide blobs of foreground whose colour is not the rope's (a gripper, a tool).
@@ -140,9 +159,15 @@ class ClassicalSegmenter:
         # lightness varies with shading across the tube, chroma much less: weigh L down
         lab = lab.astype(np.float32) * np.array([0.3, 1.0, 1.0], np.float32)
         thin = sub.astype(bool) & ~wide
-        if thin.sum() < 50:
+        known = self._rope_lab()
+        if known is not None:  # the profile says the rope's colour: nothing to learn
+            rope_lab = known * np.array([0.3, 1.0, 1.0], np.float32)
+        elif thin.sum() < 50:
             return fg
-        rope_lab = np.median(lab[thin], axis=0)
+        else:
+            rope_lab = np.median(lab[thin], axis=0)
+        if not thin.any():
+            thin = sub.astype(bool)
         d = np.linalg.norm(lab - rope_lab, axis=2)
         dt = d[thin]
         thr = max(12.0, float(np.median(dt)) + 4.0 * 1.4826 * float(

@@ -45,7 +45,7 @@ def fit_table_pose(depth: np.ndarray, camera: CameraModel, *, step: int = 8, see
                               "T_table_from_camera in camera.json)", file=file, frame=frame)
     q = pts[best]
     centre = q.mean(axis=0)
-    n = np.linalg.svd(q - centre)[2][2]
+    n = np.linalg.svd(q - centre, full_matrices=False)[2][2]  # not the (N, N) U: 0.6 s
     if n @ -centre < 0:  # the table's normal points towards the camera
         n = -n
     # the optical axis meets the plane at the table frame's origin
