@@ -16,7 +16,7 @@ transformers; those load on first use, and a missing one raises MissingDependenc
     FrameQuality(status ok/warn/fail, reason, score, backend, backend_score, mask_area_px,
                  mask_components, n_endpoints, n_junctions, n_crossings, crossings_resolved,
                  traversed, chain_coverage, length_m, nominal_length_m, length_error,
-                 valid_depth_share, lifted_share, seconds)
+                 valid_depth_share, lifted_share, seconds, n_ropes)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
     trace_centreline(mask, spec=None) -> Centreline   # 2D ordered path, for photos without depth
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)

@@ -38,6 +38,8 @@ class Centreline:
     width_px: float
     node_of_point: np.ndarray  # (M,) int: junction node a point bridges, -1 elsewhere
     reason: str = ""
+    n_ropes: int = 1  # open strands of rope length found; 2+ means several ropes, not one
+
 
     @property
     def length_px(self) -> float:
@@ -213,6 +215,26 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUND
     return True, chains[0][1], crossings
 
 
+MIN_ROPE_WIDTHS = 15.0  # an open strand shorter than this many widths is a spur, not a rope
+
+
+def _count_ropes(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED) -> int:
+    """Open chains of the least-bending pairing that are long enough to be ropes.
+
+    With every junction's branches paired, an open chain ends at two free ends: one rope gives
+    one chain, two cables crossing each other give two (their four ends), however they cross.
+    """
+    reach = max(1.5 * g.width_px, 6.0)
+    choice = []
+    for n, nd in g.nodes.items():
+        if nd.junction:
+            choice.append(_node_options(g, n, reach, spec.max_junction_degree)[0])
+            deadline.check("counting ropes")
+    _, chains = _evaluate(g, choice)
+    long = [c for c in chains if c[0] and _chain_length(g, c[1]) >= MIN_ROPE_WIDTHS * g.width_px]
+    return max(len(long), 1)
+
+
 def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
     """Concatenate the oriented branches; points inside junctions are tagged with the node."""
     pts, tags = [], []
@@ -286,6 +308,7 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     return p[0] + t * np.linspace(ext, ext / n, n)[:, None]
 
 
+MAX_BRIDGE_ANGLE = np.radians(60)  # an occluded stretch leaves and enters about straight
 BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (occluded)
 
 
@@ -370,6 +393,9 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
                     break
                 t_out, t_in = _tangent(a, reach), -_tangent(b[::-1], reach)
                 bend = _angle(t_out, gap) + _angle(gap, t_in) if g > 1 else _angle(t_out, t_in)
+                if g > 2 * width and max(_angle(t_out, gap), _angle(gap, t_in)) > MAX_BRIDGE_ANGLE:
+                    cost = np.inf  # the ends do not point at each other: two ropes, not one cut
+                    break
                 cost += g / width + 3.0 * bend
             if best is None or cost < best[0]:
                 best = (cost, [(perm, flips, paths)])
@@ -378,7 +404,10 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
         total = sum(p.length_px for p in parts)
         longest.coverage *= longest.length_px / total
         longest.ok = False
-        longest.reason = f"{len(parts)} mask pieces too far apart to join"
+        n_ropes = sum(p.n_ropes for p in parts if p.length_px >= MIN_ROPE_WIDTHS * width)
+        longest.n_ropes = max(n_ropes, 1)
+        longest.reason = (f"{n_ropes} ropes, not one" if n_ropes > 1
+                          else f"{len(parts)} mask pieces too far apart to join")
         return longest
     perm, flips, paths = best[1][0]
     pts, tags = [], []
@@ -410,6 +439,7 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
         width_px=width, node_of_point=np.concatenate(tags),
         reason="; ".join(p.reason for p in parts if p.reason)
         or f"{len(parts)} pieces joined across {len(parts) - 1} gap(s)",
+        n_ropes=max(p.n_ropes for p in parts),
     )
 
 
@@ -454,8 +484,11 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
     tags = np.concatenate([np.full(len(head), -1), utag, np.full(len(tail), -1)])
     uv = np.column_stack([pts[:, 1] + c0, pts[:, 0] + r0])  # (row, col) -> (u, v)
     reason = "" if ok else f"no pairing gives one chain through all {len(g.branches)} branches"
+    n_ropes = 1 if ok else _count_ropes(g, spec, deadline)
+    if n_ropes > 1:
+        reason = f"{n_ropes} ropes ({n_end} free ends), not one"
     return Centreline(
         points=uv, ok=ok, n_endpoints=n_end, n_junctions=n_junc, n_crossings=crossings,
         crossings_resolved=crossings if ok else 0, coverage=float(coverage),
-        width_px=g.width_px, node_of_point=tags, reason=reason,
+        width_px=g.width_px, node_of_point=tags, reason=reason, n_ropes=n_ropes,
     )

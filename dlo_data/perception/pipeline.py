@@ -127,6 +127,9 @@ class Perceiver:
             length_error=float(abs(length / nominal - 1)) if nominal > 0 else 0.0,
             valid_depth_share=valid_share, lifted_share=lifted_share,
         )
+        q.n_ropes = max(line.n_ropes, int(seg.info.get("whole_rope_pieces", 0)))
+        if q.n_ropes == 1 and nominal > 0 and length >= 1.6 * nominal:
+            q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
         return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)

@@ -36,6 +36,7 @@ class FrameQuality:
     valid_depth_share: float  # chain points with measured depth (not missing, not occluded)
     lifted_share: float  # chain points placed by measured depth rather than the table plane
     seconds: float = 0.0
+    n_ropes: int = 1  # ropes seen (free-end pairs, unjoinable pieces, length); 2+ is a fail
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -46,6 +47,8 @@ def assess(q: FrameQuality, spec: QualitySpec) -> FrameQuality:
     fails, warns = [], []
     if q.mask_area_px == 0:
         fails.append("no rope found in the mask")
+    if q.n_ropes > 1:
+        fails.append(f"{q.n_ropes} ropes in view, not one")
     if not q.traversed:
         (fails if q.chain_coverage < spec.coverage_fail else warns).append(
             f"no single chain through the skeleton (coverage {q.chain_coverage:.2f})")

@@ -240,7 +240,9 @@ class ClassicalSegmenter:
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
-        info.update(pieces=len(keep), est_length=total)
+        # pieces each about a whole rope long: several ropes in view (the length match keeps one)
+        whole = int(((lengths > 0.65 * target) & (lengths < 1.5 * target)).sum()) if target else 0
+        info.update(pieces=len(keep), est_length=total, whole_rope_pieces=whole)
         return Segmentation(
             mask=mask, score=float(separability * length_match), backend=self.name,
             n_components=int(n - 1), area_px=int(mask.sum()), info=info,
