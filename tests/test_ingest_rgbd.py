@@ -105,9 +105,9 @@ def test_missing_depth(ep, tmp_path):
     folder = write_rgbd_episode(tmp_path / "ep", ep)
     (folder / "depth" / "000002.png").unlink()
     summary = _ingest_one(folder, tmp_path / "ds")
-    assert summary.rejected == {"missing_depth": 1}
+    assert summary.rejected == {"missing_depth": 1, "isolated_frame": 1}  # frame 3 alone
     assert "000002.png" in str(summary.rejections[0]) and "frame 2" in str(summary.rejections[0])
-    assert (summary.episodes, summary.transitions) == (1, 1)  # frames 0-1; frame 3 alone
+    assert (summary.episodes, summary.transitions) == (1, 1)  # frames 0-1; frame 3 counted
     for p in (folder / "depth").iterdir():
         p.unlink()
     (folder / "depth").rmdir()
@@ -185,7 +185,7 @@ def test_nan_state_from_perception_is_rejected(ep, tmp_path, monkeypatch):
 
     monkeypatch.setattr(pf.FramePerceiver, "perceive", nan_on_frame_1)
     summary = _ingest_one(folder, tmp_path / "ds")
-    assert summary.rejected == {"nan_state": 1}
+    assert summary.rejected == {"nan_state": 1, "isolated_frame": 1}  # frame 0 left alone
     assert "000001.png, frame 1: state has non-finite values" in str(summary.rejections[0])
 
 

@@ -89,6 +89,10 @@ def episodes_from_frames(
             order = {None: "perception", False: "targets", True: "targets (reversed)"}[flip]
             yield _record(local_id, ep, recording, ctx, rope, {**(meta or {}), "end_order": order})
             local_id += 1
+        elif ep.frames:  # a good frame between rejected ones: no transition, but counted
+            ctx.reject("isolated_frame", "frame left without a neighbour to form a transition "
+                       "(the frames around it were rejected)", file=str(recording.path),
+                       frame=ep.frames[0])
         ep = _Episode()
 
     for fr in frames:

@@ -140,12 +140,29 @@ class FramePerceiver:
         result = self._impl.perceive(color, depth, camera, previous, file=file or None,
                                      frame=frame)
         q = result.quality
-        return Perceived(
-            points=np.asarray(result.points, dtype=np.float64),
-            quality=float(q.score),
-            status=str(q.status),
-            reason=str(q.reason or ""),
-        )
+        points = np.asarray(result.points, dtype=np.float64)
+        status, reason = str(q.status), str(q.reason or "")
+        if status != "fail":
+            broken = store_rule_problem(points)
+            if broken:  # fails here, as one frame, not later as the whole recording
+                status, reason = "fail", broken
+        return Perceived(points=points, quality=float(q.score), status=status, reason=reason)
+
+
+def store_rule_problem(points: np.ndarray) -> str:
+    """Why the store would refuse this one state ("" if it would not), checked per frame.
+
+    The writer checks whole episodes: a single folded or off-table state used to make the
+    whole recording "invalid_record" (issue 22, point 4). Checked here, only that frame goes.
+    """
+    from dlo_data.checks import check_physics
+    from dlo_data.records import ActionRules
+
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        return ""  # shape and NaN have their own, more specific messages downstream
+    for problem in check_physics(points[None].astype(np.float32), ActionRules.permissive()):
+        return f"state breaks the store's {problem.rule} rule: {problem.message}"
+    return ""
 
 
 # --- ground truth for tests ----------------------------------------------------------------
