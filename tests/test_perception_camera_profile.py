@@ -160,13 +160,16 @@ def test_rope_color_is_read_and_checked(tmp_path):
     state = resample(np.column_stack([s - 0.345, 0.08 + 0.03 * np.sin(5 * s),
                                       np.full(70, 0.005)]), 70)
     f = render(state, cam, seed=1)
-    img = f.color.copy()
-    cv2.line(img, (40, 380), (600, 330), (200, 30, 25), 16)  # red, thicker, ~0.75 m, on the table
+    img, depth = f.color.copy(), f.depth.copy()
+    stick = np.zeros(depth.shape, np.uint8)
+    cv2.line(stick, (40, 380), (600, 330), 1, 16)  # a red cable, thicker, ~0.75 m long
+    img[stick > 0] = (200, 30, 25)
+    depth[stick > 0] -= 8  # 8 mm above the table: depth alone does not tell it from the rope
     base = PerceptionProfile.load("default")
-    learnt = Perceiver(base).perceive(img, f.depth, cam)
+    learnt = Perceiver(base).perceive(img, depth, cam)
     blue = tuple(int(round(255 * c ** (1 / 2.2))) for c in (0.05, 0.12, 0.45))
     named = dataclasses.replace(base, rope=dataclasses.replace(base.rope, color=blue))
-    told = Perceiver(named).perceive(img, f.depth, cam)
+    told = Perceiver(named).perceive(img, depth, cam)
     assert point_errors(told.points.astype(float), state).max() < 0.01
     assert point_errors(learnt.points.astype(float), state).max() > 0.05
     bad = tmp_path / "bad.toml"

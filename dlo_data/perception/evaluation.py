@@ -104,3 +104,61 @@ def evaluate(
         cams.append(cam.name)
     return EvaluationReport(np.asarray(errs), np.asarray(trav), status, np.asarray(cross),
                             np.asarray(lifted), np.asarray(cpu), cams)
+
+
+@dataclass
+class RobustnessReport:
+    """Per-frame outcome on the robustness set (robustness.py) against the issue-22 goals."""
+
+    errors_m: np.ndarray  # (frames, N) per-point errors, order-invariant
+    status: list[str]
+    reasons: list[str]
+    cpu_seconds: np.ndarray
+    tags: list[dict]
+
+    @property
+    def n(self) -> int:
+        return len(self.status)
+
+    def end_to_end(self) -> np.ndarray:
+        """Frames whose every point is within 20 mm of the truth."""
+        return self.errors_m.max(axis=1) <= 0.020
+
+    def stored_wrong(self) -> np.ndarray:
+        """Frames ingest would store (ok or warn) although a point is > 20 mm off."""
+        kept = np.array([s != "fail" for s in self.status])
+        return kept & ~self.end_to_end()
+
+    def table(self, select: np.ndarray | None = None) -> dict[str, float]:
+        sel = np.ones(self.n, bool) if select is None else select
+        e = self.errors_m[sel] * 1000
+        st = [s for s, k in zip(self.status, sel) if k]
+        return {"frames": int(sel.sum()), "median_mm": float(np.median(e)),
+                "p95_mm": float(np.percentile(e, 95)),
+                "traversed": float(self.end_to_end()[sel].mean()),
+                "stored_wrong": int(self.stored_wrong()[sel].sum()),
+                "ok": st.count("ok"), "warn": st.count("warn"), "fail": st.count("fail"),
+                "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum())}
+
+
+def evaluate_robustness(n: int = 200, seed: int = 0,
+                        profile: PerceptionProfile | str = "default") -> RobustnessReport:
+    """Perceive n frames of the robustness set with one thread; compare with the truth."""
+    from dlo_data.perception._deps import require
+    from dlo_data.perception.robustness import robustness_frames
+
+    require("cv2", "opencv-python-headless").setNumThreads(1)
+    perceiver = Perceiver(profile)
+    errs, status, reasons, cpu, tags = [], [], [], [], []
+    for k, rf in enumerate(robustness_frames(n, seed)):
+        t0 = time.process_time()
+        res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
+        cpu.append(time.process_time() - t0)
+        pts = res.points.astype(np.float64)
+        if not np.all(np.isfinite(pts)):
+            pts = np.zeros_like(pts)  # no state (time budget): as wrong as it gets
+        errs.append(point_errors(pts, rf.rope.state.astype(np.float64)))
+        status.append(res.quality.status)
+        reasons.append(res.quality.reason)
+        tags.append({**rf.tags, "crossings": rf.rope.crossings})
+    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags)

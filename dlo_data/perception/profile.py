@@ -49,6 +49,9 @@ class SegmentationSpec:
     close_px: int = 1
     min_height_m: float = -0.03  # valid depth outside [min, max] above the table is not rope
     max_height_m: float = 0.25
+    # measured height under which a pixel is table surface (grain, stains), however it looks;
+    # capped at half the rope's radius (the lowest a lying rope's visible surface gets is r)
+    table_flat_m: float = 0.0025
     min_piece_m: float = 0.03  # components shorter than this are noise
     checkpoint: str = ""  # SAM backends: local checkpoint folder or file
     config: str = ""  # `sam2` package: model config name, e.g. configs/sam2.1/sam2.1_hiera_t.yaml

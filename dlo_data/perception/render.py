@@ -37,6 +37,13 @@ class Scene:
     edge_dropout: float = 0.4  # probability a pixel at a depth edge is invalid
     supersample: int = 2
     texture_seed: int = 0
+    # the robustness set (robustness.py): strong wood grain, tinted light, a lighting gradient
+    grain: float = 0.0  # darkening of the grain's dark lines (0 = none, 0.6 = strong wood)
+    grain_period_m: float = 0.012  # spacing of the grain lines
+    grain_angle: float = 0.0  # direction the grain runs, radians about the table's z
+    light_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # colour of the light
+    light_gradient: float = 0.0  # brightness change, image centre to edge (0.1: +/-10 %)
+    gradient_angle: float = 0.0  # image-plane direction of that change, radians
 
 
 SCENES: dict[str, Scene] = {
@@ -126,6 +133,19 @@ def _value_noise(xy: np.ndarray, scale: float, seed: int) -> np.ndarray:
     g01, g11 = grid[i0, j1], grid[j0, j1]
     fx, fy = f[:, 0], f[:, 1]
     return (g00 * (1 - fx) + g10 * fx) * (1 - fy) + (g01 * (1 - fx) + g11 * fx) * fy
+
+
+def _grain_lines(xy: np.ndarray, sc: Scene) -> np.ndarray:
+    """Wood grain in [0, 1]: thin wavy dark lines (1 on a line), some a rope's width and long."""
+    c, s = np.cos(sc.grain_angle), np.sin(sc.grain_angle)
+    across = xy @ np.array([-s, c])
+    along = xy @ np.array([c, s])
+    warp = 0.6 * _value_noise(np.column_stack([along, across]), 0.08, sc.texture_seed + 2)
+    phase = across / sc.grain_period_m + warp + 0.25 * _value_noise(xy, 0.01, sc.texture_seed + 3)
+    line = np.cos(2 * np.pi * phase)
+    width = 0.5 + 0.5 * _value_noise(np.column_stack([along * 0.3, across]), 0.05,
+                                     sc.texture_seed + 4)  # lines thicken and fade
+    return np.clip((line - (1 - 0.6 * width)) / (0.6 * width + 1e-6), 0, 1) ** 0.7
 
 
 _TABLE_CACHE: dict = {}
@@ -243,6 +263,8 @@ class _Tracer:
             grain = np.sin(xy[:, 0] * 260.0 + 6.0 * _value_noise(xy, 0.05, sc.texture_seed))
             blotch = _value_noise(xy, 0.02, sc.texture_seed + 1)
             shade = 1.0 + sc.table_texture * (0.6 * grain + 0.8 * blotch)
+            if sc.grain > 0:
+                shade *= 1.0 - sc.grain * _grain_lines(xy, sc)
             albedo[tab] = np.asarray(sc.table_color)[None, :] * shade[:, None]
         rope = kind == 1
         braid = 1.0 + 0.06 * np.sin(rope_s[rope] * 2 * np.pi / 0.006)
@@ -309,7 +331,11 @@ def render(
         dist = distance_transform_edt(~occ)
         img *= (1 - 0.25 * np.exp(-dist / 4.0) * (kmap == 0))[..., None]
     ramp = 1.0 - 0.3 * ((uu - W / 2) ** 2 + (vv - H / 2) ** 2) / (W * W)
-    img *= ramp[..., None]
+    if scene.light_gradient:
+        along = ((uu - W / 2) * np.cos(scene.gradient_angle)
+                 + (vv - H / 2) * np.sin(scene.gradient_angle)) / (W / 2)
+        ramp = ramp * (1.0 + scene.light_gradient * along)
+    img *= ramp[..., None] * np.asarray(scene.light_tint)[None, None, :]
     img = img + rng.normal(0, scene.color_noise, img.shape)
     lin = np.clip(img, 0, None)
     srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)

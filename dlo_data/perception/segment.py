@@ -136,7 +136,8 @@ class ClassicalSegmenter:
         px = np.uint8([[list(rgb)]])
         return _cv2().cvtColor(px, _cv2().COLOR_RGB2LAB).astype(np.float32)[0, 0]
 
-    def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict) -> np.ndarray:
+    def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict,
+                            expected_width_px: float = 0.0) -> np.ndarray:
         """Remove wide blobs of foreground whose colour is not the rope's (a gripper, a tool).
 
         The rope's colour is learnt from the thin parts of the foreground (a rope is thin, a
@@ -149,7 +150,7 @@ class ClassicalSegmenter:
             return fg
         r0, c0 = v.min(), u.min()
         sub = fg[r0:v.max() + 1, c0:u.max() + 1].astype(np.uint8)
-        width = _width_px(sub.astype(bool))
+        width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         wide = cv2.morphologyEx(sub, cv2.MORPH_OPEN, k).astype(bool)
@@ -191,18 +192,27 @@ class ClassicalSegmenter:
         spec, rope = self.spec, self.profile.rope
         fg, separability, info = self._foreground(color)
         if depth is not None and camera is not None:
-            v, u = np.nonzero(fg & (depth > 0))
+            # height above the table is the first cue where depth exists: texture, stains and
+            # grain lie in the table's plane, a rope of radius r rises r..2r above it
+            d_med = cv2.medianBlur(depth, 3) if depth.dtype == np.uint16 else depth
+            v, u = np.nonzero(fg & (d_med > 0))
             if len(v):
-                h = height_above_table(np.column_stack([u, v]), depth[v, u], camera)
+                h = height_above_table(np.column_stack([u, v]), d_med[v, u], camera)
                 off = (h < spec.min_height_m) | (h > spec.max_height_m)
-                fg[v[off], u[off]] = False
+                flat_m = min(spec.table_flat_m, 0.5 * rope.radius_m)
+                flat = ~off & (h < flat_m) if flat_m > 0 else np.zeros_like(off)
+                fg[v[off | flat], u[off | flat]] = False
                 info["rejected_by_height"] = int(off.sum())
-        if spec.rope_color_filter and spec.method == "lab_otsu":
-            fg = self._drop_other_colours(color, fg, info)
+                info["rejected_as_flat"] = int(flat.sum())
         m = fg.astype(np.uint8)
-        if spec.open_px > 0:
+        if spec.open_px > 0:  # before the colour filter: it learns from thin parts, not specks
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        if spec.rope_color_filter and spec.method == "lab_otsu":
+            expected = 0.0
+            if camera is not None:
+                expected = 2 * rope.radius_m / camera.metres_per_pixel()
+            m = self._drop_other_colours(color, m.astype(bool), info, expected).astype(np.uint8)
         if spec.close_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)

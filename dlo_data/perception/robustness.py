@@ -1,0 +1,100 @@
+"""The robustness set: rendered RGB-D frames unlike the ones perception was tuned on.
+
+Issue 22 found perception tuned on the renderer's mild scenes failing on strong wood grain, tinted
+tables, uneven light and other camera poses. This set draws every frame's scene and camera at
+random from wider ranges (docs/ingest.md, 'Perception', lists them):
+
+- table: wood (oak, walnut, cherry), tinted (grey-blue, green) or plain, grain lines darkening
+  by 0-65 % (half of the frames >= 0.35: strong grain, dark lines a rope's width and longer);
+- light: tint +/-8 % per channel, a linear gradient of +/-10 % across the image in any direction;
+- camera: D405 at 0.45-0.60 m or D435 at 0.65-0.80 m, tilted 0-15 deg, z^2 depth noise of the
+  preset (the rope always fully in view);
+- rope: blue, white, red or black (never within 25 CIE Lab units of the table, as a rig would
+  choose), 40 % forced self-crossings resting on the rope, 30 % lifted stretches.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.render import RenderedFrame, Scene, render
+from dlo_data.perception.synthetic import SyntheticRope, random_rope
+
+ROPES = {"blue": (0.05, 0.12, 0.45), "white": (0.80, 0.80, 0.78), "red": (0.55, 0.06, 0.05),
+         "black": (0.04, 0.04, 0.04)}
+TABLES = {"oak": (0.62, 0.45, 0.28), "walnut": (0.30, 0.19, 0.11), "cherry": (0.55, 0.28, 0.18),
+          "grey_blue": (0.50, 0.55, 0.62), "green": (0.40, 0.52, 0.38),
+          "beige": (0.72, 0.70, 0.66)}
+WOOD = ("oak", "walnut", "cherry")
+
+
+@dataclass
+class RobustFrame:
+    frame: RenderedFrame
+    rope: SyntheticRope
+    camera: CameraModel
+    scene: Scene
+    tags: dict  # table, rope colour, grain, camera: what the frame was drawn with
+
+
+def _lab(rgb_linear) -> np.ndarray:
+    import cv2
+
+    lin = np.clip(np.asarray(rgb_linear, dtype=np.float64), 0, 1)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    px = np.uint8([[np.round(srgb * 255)]])
+    return cv2.cvtColor(px, cv2.COLOR_RGB2LAB)[0, 0].astype(np.float64)
+
+
+def _camera(rng: np.random.Generator, state: np.ndarray) -> CameraModel | None:
+    for _ in range(20):
+        if rng.random() < 0.5:
+            cam = CameraModel.preset("d405", height_m=float(rng.uniform(0.45, 0.60)),
+                                     tilt_deg=float(rng.uniform(0, 15)))
+        else:
+            cam = CameraModel.preset("d435", height_m=float(rng.uniform(0.65, 0.80)),
+                                     tilt_deg=float(rng.uniform(0, 15)))
+        uv, _ = cam.project(state)
+        m = 12
+        if (uv[:, 0] > m).all() and (uv[:, 0] < cam.width - m).all() and \
+                (uv[:, 1] > m).all() and (uv[:, 1] < cam.height - m).all():
+            return cam
+    return None
+
+
+def robustness_frames(n: int, seed: int = 0) -> Iterator[RobustFrame]:
+    """n frames of the robustness set (deterministic for a seed)."""
+    rng = np.random.default_rng(seed)
+    made = 0
+    while made < n:
+        rope = random_rope(rng)
+        cam = _camera(rng, rope.state.astype(np.float64))
+        if cam is None:
+            continue
+        rope_name = str(rng.choice(list(ROPES)))
+        table_name = str(rng.choice(list(TABLES)))
+        if np.linalg.norm(_lab(ROPES[rope_name]) - _lab(TABLES[table_name])) < 25:
+            continue
+        strong = rng.random() < 0.5
+        grain = float(rng.uniform(0.35, 0.65) if strong else rng.uniform(0.0, 0.35))
+        if table_name not in WOOD:
+            grain *= 0.5
+        scene = Scene(
+            rope_color=ROPES[rope_name], table_color=TABLES[table_name],
+            table_texture=float(rng.uniform(0.04, 0.12)), grain=grain,
+            grain_period_m=float(rng.uniform(0.006, 0.02)),
+            grain_angle=float(rng.uniform(0, np.pi)),
+            light_tint=tuple(float(v) for v in rng.uniform(0.92, 1.08, 3)),
+            light_gradient=float(rng.uniform(-0.1, 0.1)),
+            gradient_angle=float(rng.uniform(0, 2 * np.pi)),
+            texture_seed=int(rng.integers(1 << 16)),
+        )
+        frame = render(rope.state, cam, scene, seed=int(rng.integers(1 << 31)))
+        tags = {"rope": rope_name, "table": table_name, "grain": grain, "strong_grain": strong
+                and table_name in WOOD, "camera": cam.name}
+        yield RobustFrame(frame, rope, cam, scene, tags)
+        made += 1
