@@ -115,6 +115,7 @@ class RobustnessReport:
     reasons: list[str]
     cpu_seconds: np.ndarray
     tags: list[dict]
+    quality: list[dict] = field(default_factory=list)  # FrameQuality.to_dict() per frame
 
     @property
     def n(self) -> int:
@@ -149,7 +150,7 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
 
     require("cv2", "opencv-python-headless").setNumThreads(1)
     perceiver = Perceiver(profile)
-    errs, status, reasons, cpu, tags = [], [], [], [], []
+    errs, status, reasons, cpu, tags, quality = [], [], [], [], [], []
     for k, rf in enumerate(robustness_frames(n, seed)):
         t0 = time.process_time()
         res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
@@ -160,5 +161,6 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
         errs.append(point_errors(pts, rf.rope.state.astype(np.float64)))
         status.append(res.quality.status)
         reasons.append(res.quality.reason)
+        quality.append(res.quality.to_dict())
         tags.append({**rf.tags, "crossings": rf.rope.crossings})
-    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags)
+    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality)

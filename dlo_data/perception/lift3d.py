@@ -24,6 +24,8 @@ class LiftedChain:
     valid_depth: np.ndarray  # (M,) bool: measured depth was used (not occluded, not missing)
     lift_weight: np.ndarray  # (M,) 0 = on the table plane, 1 = measured depth
     occluded: np.ndarray  # (M,) bool: under another strand at a crossing
+    surface_m: np.ndarray | None = None  # (M,) measured surface height above the table; NaN
+    # where depth is missing or occluded (a lying rope's top is at 2 r, the table at 0)
 
 
 def sample_depth(depth: np.ndarray, uv: np.ndarray, half: int) -> np.ndarray:
@@ -124,8 +126,9 @@ def lift_chain(
     occ = occluded_at_crossings(uv, height, tags, width_px) | (tags == -2)  # bridged gaps
     z = np.where(occ, np.nan, z)
     valid = np.isfinite(z)
+    surface = np.where(valid, height + r, np.nan)
     if not valid.any():
-        return LiftedChain(flat, valid, np.zeros(len(uv)), occ)
+        return LiftedChain(flat, valid, np.zeros(len(uv)), occ, surface)
     z_s = _smooth(_fill(z), spec.smooth_px)
     measured = C + z_s[:, None] * rays + r * unit
     h_s = measured[:, 2]
@@ -133,4 +136,4 @@ def lift_chain(
     w = np.clip((h_s - r - spec.flat_below_m) / span, 0.0, 1.0)
     # occluded stretches take the lift of their neighbours (w is already filled through them)
     pts = (1 - w)[:, None] * flat + w[:, None] * measured
-    return LiftedChain(pts, valid, w, occ)
+    return LiftedChain(pts, valid, w, occ, surface)

@@ -22,6 +22,7 @@ from dlo_data.perception.profile import PerceptionProfile
 from dlo_data.perception.quality import FrameQuality, assess
 from dlo_data.perception.resample import arc_length, orient, resample
 from dlo_data.perception.segment import Segmentation, Segmenter, make_segmenter
+from dlo_data.perception.selfcheck import ChainChecks, check_chain
 
 
 @dataclass
@@ -107,9 +108,12 @@ class Perceiver:
             pts3 = lifted.points
             valid_share = float(lifted.valid_depth.mean())
             lifted_share = float((lifted.lift_weight > 0.5).mean())
+            checks = check_chain(line.points, line.node_of_point, lifted, seg.mask, camera,
+                                 rope.radius_m)
         else:
             pts3 = np.zeros((1, 3))
             valid_share = lifted_share = 0.0
+            checks = ChainChecks(0.0, 1.0)
         states = resample(pts3, n)
         length = arc_length(pts3) + 2 * rope.radius_m if len(line.points) >= 2 else 0.0
         flipped = False
@@ -127,6 +131,7 @@ class Perceiver:
             length_error=float(abs(length / nominal - 1)) if nominal > 0 else 0.0,
             valid_depth_share=valid_share, lifted_share=lifted_share,
         )
+        q.flat_share, q.width_ratio = checks.flat_share, checks.width_ratio
         q.n_ropes = max(line.n_ropes, int(seg.info.get("whole_rope_pieces", 0)))
         if q.n_ropes == 1 and nominal > 0 and length >= 1.6 * nominal:
             q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"

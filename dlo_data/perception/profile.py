@@ -84,6 +84,9 @@ class QualitySpec:
     coverage_warn: float = 0.97
     coverage_fail: float = 0.85
     valid_depth_warn: float = 0.5
+    flat_share_fail: float = 0.3  # chain points at table height (a stripe, a stain): fail above
+    width_ratio_min: float = 0.5  # mask width along the chain / expected rope width: fail outside
+    width_ratio_max: float = 1.8
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,8 @@ class FrameQuality:
     lifted_share: float  # chain points placed by measured depth rather than the table plane
     seconds: float = 0.0
     n_ropes: int = 1  # ropes seen (free-end pairs, unjoinable pieces, length); 2+ is a fail
+    flat_share: float = 0.0  # chain points whose measured surface is the table's (selfcheck.py)
+    width_ratio: float = 1.0  # mask width along the chain / the rope's width there
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -59,6 +61,10 @@ def assess(q: FrameQuality, spec: QualitySpec) -> FrameQuality:
             fails.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m")
         elif q.length_error > spec.length_warn:
             warns.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m")
+    if q.flat_share > spec.flat_share_fail:
+        fails.append(f"{q.flat_share:.0%} of the chain lies flat on the table (texture, not rope)")
+    if not spec.width_ratio_min <= q.width_ratio <= spec.width_ratio_max:
+        fails.append(f"mask is {q.width_ratio:.2f}x the rope's width along the chain")
     if q.valid_depth_share < spec.valid_depth_warn:
         warns.append(f"only {q.valid_depth_share:.0%} of the chain has valid depth")
     if q.backend_score < 0.2:
