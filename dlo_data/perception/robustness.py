@@ -58,21 +58,29 @@ def _camera(rng: np.random.Generator, state: np.ndarray) -> CameraModel | None:
         else:
             cam = CameraModel.preset("d435", height_m=float(rng.uniform(0.65, 0.80)),
                                      tilt_deg=float(rng.uniform(0, 15)))
-        uv, _ = cam.project(state)
-        m = 12
-        if (uv[:, 0] > m).all() and (uv[:, 0] < cam.width - m).all() and \
-                (uv[:, 1] > m).all() and (uv[:, 1] < cam.height - m).all():
+        if _in_view(cam, state):
             return cam
     return None
 
 
-def robustness_frames(n: int, seed: int = 0) -> Iterator[RobustFrame]:
-    """n frames of the robustness set (deterministic for a seed)."""
+def _in_view(cam: CameraModel, state: np.ndarray, margin: float = 12) -> bool:
+    uv, _ = cam.project(state)
+    return bool((uv > margin).all() and (uv[:, 0] < cam.width - margin).all()
+                and (uv[:, 1] < cam.height - margin).all())
+
+
+def robustness_frames(n: int, seed: int = 0, camera: CameraModel | None = None
+                      ) -> Iterator[RobustFrame]:
+    """n frames of the robustness set (deterministic for a seed); `camera` fixes the camera
+    (one recording's frames), otherwise each frame draws its own."""
     rng = np.random.default_rng(seed)
     made = 0
     while made < n:
         rope = random_rope(rng)
-        cam = _camera(rng, rope.state.astype(np.float64))
+        if camera is not None:
+            cam = camera if _in_view(camera, rope.state.astype(np.float64)) else None
+        else:
+            cam = _camera(rng, rope.state.astype(np.float64))
         if cam is None:
             continue
         rope_name = str(rng.choice(list(ROPES)))

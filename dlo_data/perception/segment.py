@@ -60,9 +60,14 @@ def height_above_table(
     uv: np.ndarray, depth_counts: np.ndarray, camera: CameraModel
 ) -> np.ndarray:
     """Table-frame z (m) of the surface seen at pixels uv (M, 2) with depth counts (M,)."""
-    rays = camera.rays(uv)
     z = depth_counts.astype(np.float64) * camera.depth_scale
-    return camera.origin[2] + z * rays[:, 2]
+    if any(camera.distortion):
+        return camera.origin[2] + z * camera.rays(uv)[:, 2]
+    # without distortion a ray's table z is linear in (u, v): no (M, 3) rays for 70k pixels
+    R = camera.T_table_from_camera
+    rz = (R[2, 0] / camera.fx) * (uv[:, 0] - camera.cx) + (R[2, 1] / camera.fy) * (
+        uv[:, 1] - camera.cy) + R[2, 2]
+    return camera.origin[2] + z * rz
 
 
 class ClassicalSegmenter:
