@@ -66,3 +66,16 @@ def test_rope_on_strong_wood_grain_passes_the_checks():
     assert 0.7 < res.quality.width_ratio < 1.4 and res.quality.flat_share < 0.05
     assert point_errors(res.points.astype(float), STATE).max() < 0.01
 
+
+
+def test_shallow_crossing_near_an_end_keeps_each_strand_straight():
+    """Frame 4 of the robustness set (seed 0): a white rope on strong oak grain whose end crosses
+    the rope at a shallow angle. The strands share a stretch of skeleton between two Y junctions;
+    the pairing at the second Y was a tie and went the wrong way (75 mm off, stored as ok)."""
+    from dlo_data.perception.robustness import robustness_frames
+
+    rf = list(robustness_frames(5, seed=0))[4]
+    res = Perceiver("default").perceive(rf.frame.color, rf.frame.depth, rf.camera)
+    err = point_errors(res.points.astype(float), rf.rope.state.astype(float))
+    assert res.quality.status == "ok" and res.quality.n_crossings >= 1
+    assert err.max() < 0.01, f"{err.max() * 1000:.0f} mm"

@@ -18,7 +18,8 @@ transformers; those load on first use, and a missing one raises MissingDependenc
                  traversed, chain_coverage, length_m, nominal_length_m, length_error,
                  valid_depth_share, lifted_share, seconds, n_ropes)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
-    trace_centreline(mask, spec=None) -> Centreline   # 2D ordered path, for photos without depth
+    trace_centreline(mask, spec=None, deadline=None, working_size_px=0) -> Centreline  # 2D path
+        (photos without depth); .n_ropes > 1: several ropes, never one chain
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)
     render(state, camera, scene=None, grippers=(), seed=0) -> RenderedFrame  (ground truth)
     random_rope(rng, loop=None, lift=None) -> SyntheticRope
@@ -28,8 +29,9 @@ transformers; those load on first use, and a missing one raises MissingDependenc
 
 Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skeleton_graph.py +
 centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
-quality.py, glued by pipeline.py; frames.py checks inputs, table.py fits a missing table pose,
-render.py + synthetic.py + evaluation.py give ground truth. The state
+selfcheck.py (flat share, width) -> quality.py, glued by pipeline.py; budget.py bounds the work
+per frame (working size, time budget); frames.py checks inputs, table.py fits a missing table
+pose, render.py + synthetic.py + robustness.py + evaluation.py give ground truth. The state
 convention: point 0 and point N-1 are the centres of the rope's end caps, neighbours equally
 spaced along the rope; with `previous` the end order follows the previous frame, without it
 the end with the smaller table x comes first.

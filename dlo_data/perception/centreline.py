@@ -158,7 +158,27 @@ def _chain_length(g: SkeletonGraph, walk: list[tuple[int, int]]) -> float:
     return sum(g.branches[i].length for i, _ in walk)
 
 
-def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED):
+def _through_cost(g: SkeletonGraph, walk: list[tuple[int, int]], shared: frozenset,
+                  reach: float) -> float:
+    """Bending of each strand across a shared stretch, from the branch before to the one after.
+
+    Two strands crossing at a shallow angle share a stretch of skeleton between two Y junctions;
+    at each Y alone both continuations bend alike (a tie), but a strand goes on straight across
+    the whole stretch: entering from the upper left, it leaves to the lower right.
+    """
+    cost = 0.0
+    for k in range(1, len(walk) - 1):
+        if walk[k][0] not in shared:
+            continue
+        (ip, sp), (i_next, s_next) = walk[k - 1], walk[k + 1]
+        back = _direction(g, (ip, 1 - sp), reach)  # along the branch before, away from it
+        ahead = _direction(g, (i_next, s_next), reach)  # along the branch after
+        cost += float(np.arccos(np.clip(-back @ ahead, -1, 1)))
+    return cost
+
+
+def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
+                  shared: frozenset = frozenset()):
     junctions = [n for n, nd in g.nodes.items() if nd.junction]
     reach = max(1.5 * g.width_px, 6.0)
     options = []
@@ -168,7 +188,7 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = U
     best = [o[0] for o in options]
     valid, chains = _evaluate(g, best)
     best_cost = sum(c[0] for c in best)
-    if not valid:
+    if not valid or shared:  # with a shared stretch the per-junction optimum may be a tie
         sizes = [len(o) for o in options]
         total = math.prod(sizes)  # Python ints: np.prod wrapped past int64 and skipped the cap
         best_cost = np.inf
@@ -180,7 +200,9 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = U
                 if cost >= best_cost:
                     continue
                 ok, ch = _evaluate(g, list(combo))
-                if ok:
+                if ok and shared:
+                    cost += _through_cost(g, ch[0][1], shared, 2 * reach)
+                if ok and cost < best_cost:
                     best_cost, best, valid, chains = cost, list(combo), True, ch
     return valid, best, chains, best_cost, options
 
@@ -201,7 +223,7 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUND
             b = g.branches[i]
             dup = max(g.branches) + 1
             g.branches[dup] = type(b)(b.pixels, b.a, b.b, b.length)
-            ok, choice, ch, _, _ = _resolve_once(g, spec, deadline)
+            ok, choice, ch, _, _ = _resolve_once(g, spec, deadline, frozenset((i, dup)))
             if ok:
                 valid, best, chains = True, choice, ch
                 break

@@ -2,7 +2,9 @@
 
 Segment (backend from the profile) -> ordered centreline (crossings resolved) -> 3D lift
 (table plane where flat, depth where lifted) -> equal-arc-length resampling -> end order matched
-to the previous frame -> quality report. A `Perceiver` keeps the backend loaded across frames.
+to the previous frame -> self-checks (selfcheck.py) and the quality report. A `Perceiver` keeps
+the backend loaded across frames. Work is bounded (budget.py): frames above the working size are
+downscaled, and a frame past its time budget comes back failed with the stage it was in.
 """
 
 from __future__ import annotations
