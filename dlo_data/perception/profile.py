@@ -31,7 +31,9 @@ class RopeSpec:
     length_m: float = 0.70
     radius_m: float = 0.005
     n_points: int = 70
-    color: tuple[int, int, int] | None = None  # RGB if known; None = learn it from the frame
+    # RGB if known: segmentation keeps only pixels nearer it than the table, and the colour filter
+    # uses it instead of learning the colour from the frame; None ("auto") = learn it
+    color: tuple[int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,9 @@ class SegmentationSpec:
     close_px: int = 1
     min_height_m: float = -0.03  # valid depth outside [min, max] above the table is not rope
     max_height_m: float = 0.25
+    # measured height under which a pixel is table surface (grain, stains), however it looks;
+    # capped at half the rope's radius (the lowest a lying rope's visible surface gets is r)
+    table_flat_m: float = 0.0025
     min_piece_m: float = 0.03  # components shorter than this are noise
     checkpoint: str = ""  # SAM backends: local checkpoint folder or file
     config: str = ""  # `sam2` package: model config name, e.g. configs/sam2.1/sam2.1_hiera_t.yaml
@@ -60,6 +65,7 @@ class CentrelineSpec:
     merge_factor: float = 3.0  # junctions joined by a branch shorter than this x width are one X
     smooth_px: float = 2.0  # Gaussian smoothing of the ordered pixel path
     max_combinations: int = 4096  # pairings tried by the global crossing rule
+    max_junction_degree: int = 8  # above: clutter, only the greedy pairing is tried
     max_gap_factor: float = 12.0  # bridge gaps between pieces up to this x rope width
 
 
@@ -78,6 +84,17 @@ class QualitySpec:
     coverage_warn: float = 0.97
     coverage_fail: float = 0.85
     valid_depth_warn: float = 0.5
+    flat_share_fail: float = 0.3  # chain points at table height (a stripe, a stain): fail above
+    width_ratio_min: float = 0.5  # mask width along the chain / expected rope width: fail outside
+    width_ratio_max: float = 1.8
+
+
+@dataclass(frozen=True)
+class BudgetSpec:
+    """Bounded work per frame (issue 22): past `frame_s` a frame fails as 'time budget'."""
+
+    frame_s: float = 0.8  # wall-clock seconds per frame; 0 = unbounded
+    working_size_px: int = 1280  # larger images are downscaled to this long side first
 
 
 @dataclass(frozen=True)
@@ -90,6 +107,7 @@ class PerceptionProfile:
     centreline: CentrelineSpec = field(default_factory=CentrelineSpec)
     lift: LiftSpec = field(default_factory=LiftSpec)
     quality: QualitySpec = field(default_factory=QualitySpec)
+    budget: BudgetSpec = field(default_factory=BudgetSpec)
     path: str = ""
 
     @classmethod
@@ -118,7 +136,8 @@ class PerceptionProfile:
     def from_dict(cls, data: dict[str, Any], *, file: str | None = None) -> PerceptionProfile:
         data = dict(data)
         sections = {"rope": RopeSpec, "segmentation": SegmentationSpec,
-                    "centreline": CentrelineSpec, "lift": LiftSpec, "quality": QualitySpec}
+                    "centreline": CentrelineSpec, "lift": LiftSpec, "quality": QualitySpec,
+                    "budget": BudgetSpec}
         kwargs: dict[str, Any] = {}
         top = data.pop("profile", {})
         for key, value in {**top, **{k: v for k, v in data.items() if k not in sections}}.items():
@@ -140,6 +159,11 @@ class PerceptionProfile:
             raise RecipeError(
                 f"segmentation method {seg.method!r} unknown; expected one of {METHODS}", file=file
             )
+        colour = kwargs["rope"].color
+        if colour is not None and not (isinstance(colour, tuple) and len(colour) == 3 and all(
+                isinstance(c, int) and 0 <= c <= 255 for c in colour)):
+            raise RecipeError(f"rope.color must be \"auto\" or [R, G, B] in 0-255, got "
+                              f"{colour!r}", file=file)
         if kwargs["rope"].n_points < 2 or kwargs["rope"].length_m < 0:
             raise RecipeError("rope needs n_points >= 2 and length_m >= 0", file=file)
         return cls(**kwargs, path=str(file or ""))
