@@ -282,3 +282,36 @@ def test_a_reader_that_stops_reading_is_cut_off(site):
     finally:
         s.close()
     assert request(srv, "/api/health")[0] == 200
+
+
+def test_byte_flips_in_a_served_shard_are_never_served_as_data(tmp_path, caplog):
+    """Random single-byte flips in a served Parquet shard: every episode request answers either
+    exactly the clean episode or a JSON error (no silent wrong states, no traceback)."""
+    ds = write_dataset(tmp_path / "lab" / "flip", n=4, t=6, shard_bytes=10**9)
+    shard = ds / "data" / "shard-00000.parquet"
+    original = shard.read_bytes()
+    with BackgroundServer([tmp_path / "lab"]) as srv:
+        clean = {e: json.loads(request(srv, f"/api/datasets/lab/flip/episodes/{e}?encoding="
+                                            "base64")[1])["states"] for e in range(4)}
+    outcomes = []
+    rng = np.random.default_rng(18)
+    with caplog.at_level(logging.DEBUG):
+        for _ in range(12):
+            at = int(rng.integers(4, len(original) - 8))  # past the magic, before the tail
+            data = bytearray(original)
+            data[at] ^= int(rng.integers(1, 256))
+            shard.write_bytes(bytes(data))
+            with BackgroundServer([tmp_path / "lab"]) as srv:  # a fresh server: no warm cache
+                for e in range(4):
+                    status, body = request(srv, f"/api/datasets/lab/flip/episodes/{e}"
+                                                "?encoding=base64")
+                    if status == 200:
+                        got = json.loads(body)["states"]
+                        assert got == clean[e], f"flip at byte {at}: episode {e} served wrong"
+                        outcomes.append("clean")
+                    else:
+                        assert 400 <= status < 600 and "error" in json.loads(body), body[:200]
+                        outcomes.append("refused")
+    shard.write_bytes(original)
+    assert "refused" in outcomes  # the flips were seen, not just lucky
+    assert "Traceback" not in caplog.text
