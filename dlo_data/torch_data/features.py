@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 TAU = 5.0
@@ -53,8 +55,65 @@ def phi(
 ) -> torch.Tensor:
     """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised.
 
-    Filled in place into one output buffer (no concatenation of broadcast copies).
+    The index-only part of the block (distance, proximity, activity of both hands) takes one of
+    (N + 1)^2 values (each hand: grasped index 0..N-1, or idle), so it is a precomputed table
+    row; the targets are added as weighted one-hot rows. One `embedding_bag` sums the 7 rows per
+    item straight into the output: one pass over the output memory instead of a dozen
+    broadcast passes (about 7x faster on CPU at batch 4096, docs/full-scale.md). Dtypes the
+    kernel lacks, and grasped indices outside 0..N-1, take the arithmetic path `phi_formula`.
     """
+    lead = index.shape[:-1]
+    dtype = target.dtype
+    if dtype not in (torch.float32, torch.float64) and target.device.type == "cpu":
+        return phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+    idx = index.reshape(-1, 2).long()
+    act = active.reshape(-1, 2)
+    if bool(((idx < 0) | (idx >= n_segments))[act].any()):
+        return phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+    table = _phi_table(n_segments, float(tau), dtype, target.device)
+    m = idx.shape[0]
+    code = torch.where(act, idx, n_segments)  # n_segments = idle hand
+    rows = torch.empty(m, 7, dtype=torch.long, device=idx.device)
+    torch.add(code[:, 0] * (n_segments + 1), code[:, 1], out=rows[:, 0])
+    rows[:, 1:] = torch.arange((n_segments + 1) ** 2, (n_segments + 1) ** 2 + 6,
+                               device=idx.device)
+    weights = torch.empty(m, 7, dtype=dtype, device=target.device)
+    weights[:, 0] = 1.0
+    torch.mul(target.reshape(-1, 2, 3), act[..., None].to(dtype), out=weights[:, 1:].view(m, 2, 3))
+    out = torch.nn.functional.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
+    return out.view(*lead, n_segments, PHI_DIM)
+
+
+@functools.lru_cache(maxsize=8)
+def _phi_table(n: int, tau: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """((N+1)^2 + 6, N * 12): row l * (N+1) + r = the index-only block for left code l and
+    right code r (code N = idle, all zero); the last 6 rows are one-hot target slots."""
+    seg = torch.arange(n, dtype=torch.float64)
+    d = seg[None, :] - seg[:, None]  # [grasped index, segment] = i - i^A
+    hand = torch.zeros(n + 1, n, 3, dtype=torch.float64)
+    hand[:n, :, 0] = d / n
+    hand[:n, :, 1] = torch.exp(-d.abs() / tau)
+    hand[:n, :, 2] = 1.0
+    pair = torch.zeros(n + 1, n + 1, n, 2, 6, dtype=torch.float64)
+    pair[:, :, :, 0, 3:] = hand[:, None]
+    pair[:, :, :, 1, 3:] = hand[None, :]
+    onehot = torch.zeros(2, 3, n, 2, 6, dtype=torch.float64)
+    for h in range(2):
+        for j in range(3):
+            onehot[h, j, :, h, j] = 1.0
+    table = torch.cat([pair.reshape(-1, n * PHI_DIM), onehot.reshape(6, n * PHI_DIM)])
+    return table.to(dtype=dtype, device=device)
+
+
+def phi_formula(
+    target: torch.Tensor,
+    index: torch.Tensor,
+    active: torch.Tensor,
+    *,
+    n_segments: int = 70,
+    tau: float = TAU,
+) -> torch.Tensor:
+    """Eq. 6 computed arithmetically (any index, any dtype); `phi` is the fast path."""
     dtype = target.dtype
     lead = index.shape[:-1]
     seg = torch.arange(n_segments, device=target.device, dtype=dtype)
