@@ -133,3 +133,29 @@ def test_normalised_features_keep_idle_hands_zero(root: Path, tmp_path: Path) ->
     rebuilt = phi(b["target"], b["index"], b["active"])
     torch.testing.assert_close(b["phi"], rebuilt)
     torch.testing.assert_close(b["action"], r["action"])  # the raw command stays raw
+
+
+def test_phi_table_path_matches_the_formula_for_every_index_and_dtype() -> None:
+    """The table path (embedding_bag) against the arithmetic one: all 71 x 71 hand codes."""
+    from dlo_data.torch_data.features import phi_formula
+
+    codes = torch.cartesian_prod(torch.arange(N + 1), torch.arange(N + 1))  # N = idle
+    active = codes < N
+    index = torch.where(active, codes, 7)
+    g = torch.Generator().manual_seed(0)
+    for dtype in (torch.float32, torch.float64):
+        target = torch.rand(len(codes), 2, 3, generator=g, dtype=dtype)
+        fast = phi(target, index, active, tau=3.0)
+        slow = phi_formula(target, index, active, tau=3.0)
+        assert fast.dtype == dtype and fast.shape == (len(codes), N, 12)
+        torch.testing.assert_close(fast, slow, rtol=1e-6, atol=1e-7)
+    # an active index outside 0..N-1 and a half-precision target take the formula path
+    odd = phi(target[:2].float(), torch.tensor([[80, 3], [-2, 5]]), torch.ones(2, 2, dtype=bool))
+    torch.testing.assert_close(odd, phi_formula(target[:2].float(), torch.tensor(
+        [[80, 3], [-2, 5]]), torch.ones(2, 2, dtype=bool)))
+    half = phi(target[:4].half(), index[:4], active[:4])
+    assert half.dtype == torch.float16
+    # gradients still reach the targets
+    t = target[:8].float().requires_grad_()
+    phi(t, index[:8], active[:8]).sum().backward()
+    assert t.grad is not None and float(t.grad.abs().sum()) > 0

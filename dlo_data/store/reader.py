@@ -7,6 +7,8 @@ are slices and stride tricks over them, never copies.
 
 from __future__ import annotations
 
+import os
+from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +17,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from dlo_data.errors import DatasetCorruptError, SchemaVersionError
+from dlo_data.errors import DatasetCorruptError, DloDataError, SchemaVersionError
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.schema import check_readable, current_schema
 from dlo_data.store.arrow_table import fixed_list_view, scalar_view
@@ -118,14 +120,69 @@ _DIAGNOSTIC_COLUMNS = (
 )
 
 
+READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
+DEFAULT_READER_CACHE_MB = 1024
+
+
+def reader_cache_bytes() -> int:
+    """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 1024)."""
+    raw = os.environ.get(READER_CACHE_ENV, "")
+    try:
+        mb = float(raw) if raw.strip() else DEFAULT_READER_CACHE_MB
+    except ValueError:
+        raise DloDataError(f"{READER_CACHE_ENV} must be a number of megabytes, not {raw!r}"
+                           ) from None
+    return max(int(mb * (1 << 20)), 0)
+
+
+class ShardCache:
+    """Decoded shards by id, least recently used dropped beyond a byte budget.
+
+    Without a bound, reading a whole dataset episode by episode (release, export, stats) kept
+    every decoded shard, so memory grew with the dataset. The shard in use is always kept,
+    even when it alone exceeds the budget; arrays already handed out stay valid after eviction
+    (they hold their own reference to the Arrow buffers).
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[int, tuple[list[Block], int]] = OrderedDict()
+        self.bytes = 0
+
+    def __contains__(self, shard_id: object) -> bool:
+        return shard_id in self._items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, shard_id: int) -> list[Block] | None:
+        item = self._items.get(shard_id)
+        if item is None:
+            return None
+        self._items.move_to_end(shard_id)
+        return item[0]
+
+    def put(self, shard_id: int, blocks: list[Block]) -> None:
+        size = sum(b.table.nbytes for b in blocks)
+        old = self._items.pop(shard_id, None)
+        if old is not None:
+            self.bytes -= old[1]
+        self._items[shard_id] = (blocks, size)
+        self.bytes += size
+        while self.bytes > self.max_bytes and len(self._items) > 1:
+            _, (_, freed) = self._items.popitem(last=False)
+            self.bytes -= freed
+
+
 class Dataset:
-    """A dataset folder opened for reading; shards are decoded lazily and cached."""
+    """A dataset folder opened for reading; shards are decoded lazily and cached (bounded:
+    `$DLO_DATA_READER_CACHE_MB`, see `ShardCache`)."""
 
     def __init__(self, root: str | Path, *, verify: str = "fast") -> None:
         self.root = Path(root)
         self.manifest: Manifest = load_manifest(self.root)
         self.rules = ActionRules.from_dict(self.manifest.rules)
-        self._blocks: dict[int, list[Block]] = {}
+        self._blocks = ShardCache(reader_cache_bytes())
         idx = self.manifest.episodes
         self.episode_ids = np.asarray(idx.id, dtype=np.int64)
         self._ep_shard = np.asarray(idx.shard, dtype=np.int64)
@@ -171,8 +228,9 @@ class Dataset:
         return self.root / self._shards[shard_id].parquet.path
 
     def blocks(self, shard_id: int) -> list[Block]:
-        """Decoded row groups of one shard (cached)."""
-        if shard_id not in self._blocks:
+        """Decoded row groups of one shard (cached, least recently used dropped first)."""
+        cached = self._blocks.get(shard_id)
+        if cached is None:
             path = self.shard_path(shard_id)
             pf = open_parquet_shard(path)
             version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"?")
@@ -186,8 +244,9 @@ class Dataset:
                     raise DatasetCorruptError(f"column layout differs from the schema ({exc})",
                                               file=str(path)) from exc
                 first += t.num_rows
-            self._blocks[shard_id] = blocks
-        return self._blocks[shard_id]
+            self._blocks.put(shard_id, blocks)
+            return blocks
+        return cached
 
     def _locate(self, episode_id: int) -> tuple[Block, int, int]:
         try:

@@ -7,6 +7,10 @@ later opens, and every DataLoader worker, memory-map that cache, so workers shar
 instead of each holding a decoded copy, and nothing big is ever pickled. The cache key hashes the
 manifests' shard checksums and episode index, so it follows the data, not the folder name.
 
+The cache is bounded: after every build, caches beyond `$DLO_DATA_COLUMN_CACHE_GB` (default
+20) are removed, least recently opened first, together with temporaries of crashed builds
+(`prune_column_caches`). The cache just opened is never removed.
+
 `storage="memory"` skips the cache and keeps the decoded arrays in RAM (workers decode again).
 No torch import here: columns are numpy.
 """
@@ -18,6 +22,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +49,86 @@ def default_cache_dir() -> Path:
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "dlo-data"
+
+
+COLUMN_CACHE_ENV = "DLO_DATA_COLUMN_CACHE_GB"
+DEFAULT_COLUMN_CACHE_GB = 20.0
+STALE_TMP_S = 3600.0  # a build temporary untouched this long belongs to a crashed process
+
+
+def column_cache_limit() -> int:
+    """The column cache budget in bytes: `$DLO_DATA_COLUMN_CACHE_GB` (default 20; 0 keeps only
+    the cache in use)."""
+    raw = os.environ.get(COLUMN_CACHE_ENV, "")
+    try:
+        gb = float(raw) if raw.strip() else DEFAULT_COLUMN_CACHE_GB
+    except ValueError:
+        raise DloDataError(f"{COLUMN_CACHE_ENV} must be a number of gigabytes, not {raw!r}"
+                           ) from None
+    return max(int(gb * (1 << 30)), 0)
+
+
+def _tree_bytes(path: Path) -> int:
+    total = 0
+    for p in path.rglob("*"):
+        try:
+            if p.is_file():
+                total += p.stat().st_size
+        except OSError:
+            pass
+    return total
+
+
+def prune_column_caches(
+    cache_root: str | os.PathLike[str], *, keep: str | None = None, max_bytes: int | None = None
+) -> list[Path]:
+    """Remove column caches beyond `max_bytes` (default `column_cache_limit()`), least
+    recently opened first, and build temporaries older than an hour; returns what was removed.
+
+    Only folders that are column caches (an `info.json` and a `complete` marker) are counted or
+    removed, so other things under the cache root (e.g. `remote/` mirrors) are left alone.
+    `keep` names the cache in use. A process still mapping a removed cache keeps its data (the
+    files live on until unmapped); a later open rebuilds it.
+    """
+    root = Path(cache_root)
+    limit = column_cache_limit() if max_bytes is None else max_bytes
+    removed: list[Path] = []
+    if not root.is_dir():
+        return removed
+    now = time.time()
+    caches: list[tuple[float, int, Path]] = []
+    for d in root.iterdir():
+        try:
+            if not d.is_dir():
+                continue
+            if d.name.startswith(".tmp-"):
+                if now - d.stat().st_mtime > STALE_TMP_S:
+                    shutil.rmtree(d, ignore_errors=True)
+                    removed.append(d)
+                continue
+            marker = d / "complete"
+            if marker.exists() and (d / "info.json").exists():
+                caches.append((marker.stat().st_mtime, _tree_bytes(d), d))
+        except OSError:
+            continue
+    total = sum(size for _, size, _ in caches)
+    for _, size, d in sorted(caches):  # oldest use first
+        if total <= limit:
+            break
+        if d.name == keep:
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+        total -= size
+    return removed
+
+
+def _touch(marker: Path) -> None:
+    """Record a use of a cache (its `complete` marker's mtime orders the clean-up)."""
+    try:
+        os.utime(marker)
+    except OSError:
+        pass  # a read-only cache still works; it just looks older to the clean-up
 
 
 def _one_path(p: str | os.PathLike) -> Path:
@@ -211,6 +296,9 @@ class ColumnStore:
             return out
         if not (self.cache_path / "complete").exists():
             self._build_cache()
+            prune_column_caches(self.cache_root, keep=self.key)
+        else:
+            _touch(self.cache_path / "complete")
         out = {}
         for k in _FILES:
             p = self.cache_path / f"{k}.npy"

@@ -77,9 +77,8 @@ def phi(
     torch.add(code[:, 0] * (n_segments + 1), code[:, 1], out=rows[:, 0])
     rows[:, 1:] = torch.arange((n_segments + 1) ** 2, (n_segments + 1) ** 2 + 6,
                                device=idx.device)
-    weights = torch.empty(m, 7, dtype=dtype, device=target.device)
-    weights[:, 0] = 1.0
-    torch.mul(target.reshape(-1, 2, 3), act[..., None].to(dtype), out=weights[:, 1:].view(m, 2, 3))
+    weights = torch.cat([torch.ones(m, 1, dtype=dtype, device=target.device),
+                         (target.reshape(m, 2, 3) * act[..., None].to(dtype)).view(m, 6)], 1)
     out = torch.nn.functional.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
     return out.view(*lead, n_segments, PHI_DIM)
 
