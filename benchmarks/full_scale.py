@@ -342,7 +342,7 @@ def w_serve(a: argparse.Namespace) -> dict[str, Any]:
             except OSError:
                 if srv.poll() is not None or time.perf_counter() - t_start > 60:
                     err = srv.stderr.read().decode(errors="replace").strip().splitlines()
-                    raise RuntimeError(f"server did not start: {err[-1] if err else '?'}")
+                    raise RuntimeError(f"server did not start: {err[-1] if err else '?'}") from None
                 time.sleep(0.2)
         t_up = time.perf_counter() - t_start
         os.environ["DLO_DATA_CACHE"] = env["DLO_DATA_CACHE"]

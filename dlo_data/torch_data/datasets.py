@@ -278,8 +278,9 @@ class _ColumnDataset(Dataset[Batch]):
             target = F.grasp_targets(s_t, index, delta, active, z=self.target_z)
         nz = self.normalizer
         if nz is not None:
-            mean, std = nz._params("state", states)
-            states.sub_(mean).div_(std)  # our own fresh buffer: normalise in place
+            scale, shift = _affine(nz, states)
+            # our own fresh buffer: normalise in place, one pass (x * 1/std - mean/std)
+            torch.addcmul(shift, states, scale, out=states)
             if target is not None:
                 target = nz.apply("state", target) * active[..., None]
             if "displacement" in out:
@@ -293,9 +294,22 @@ class _ColumnDataset(Dataset[Batch]):
         if "target" in self.features:
             out["target"] = target
         if "phi" in self.features:
-            out["phi"] = F.phi(target, index, active, n_segments=states.shape[-2], tau=self.tau)
+            n = states.shape[-2]
+            buf = (_empty((*index.shape[:-1], n, F.PHI_DIM), target.dtype, target.device)
+                   if target.device.type == "cpu" and not target.requires_grad else None)
+            out["phi"] = F.phi(target, index, active, n_segments=n, tau=self.tau, out=buf)
         out["episode_id"], out["step"], out["dataset"] = first[:, 0], first[:, 1], first[:, 2]
         return out
+
+
+def _affine(nz: Normalizer, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(1/std, -mean/std) of the state field for x's dtype and device, computed once."""
+    cache = nz.__dict__.setdefault("_affine_cache", {})
+    key = (str(x.device), x.dtype)
+    if key not in cache:
+        mean, std = nz._params("state", x)
+        cache[key] = (1.0 / std, -mean / std)
+    return cache[key]
 
 
 def _starts(start: np.ndarray, counts: np.ndarray, stride: int = 1) -> np.ndarray:

@@ -52,6 +52,7 @@ def phi(
     *,
     n_segments: int = 70,
     tau: float = TAU,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised.
 
@@ -61,18 +62,32 @@ def phi(
     item straight into the output: one pass over the output memory instead of a dozen
     broadcast passes (about 7x faster on CPU at batch 4096, docs/full-scale.md). Dtypes the
     kernel lacks, and grasped indices outside 0..N-1, take the arithmetic path `phi_formula`.
+
+    `out` (contiguous, (..., N, 12), no grad): write there instead, by one table gather plus
+    one broadcast add of the targets. Slower than `embedding_bag` into fresh memory in
+    isolation, but a reused buffer skips the page faults a fresh 14 MB output costs at batch
+    4096 inside a loader (where they dominated: docs/full-scale.md).
     """
     lead = index.shape[:-1]
     dtype = target.dtype
     if dtype not in (torch.float32, torch.float64) and target.device.type == "cpu":
-        return phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+        slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+        return slow if out is None else out.copy_(slow)
     idx = index.reshape(-1, 2).long()
     act = active.reshape(-1, 2)
     if bool(((idx < 0) | (idx >= n_segments))[act].any()):
-        return phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+        slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+        return slow if out is None else out.copy_(slow)
     table = _phi_table(n_segments, float(tau), dtype, target.device)
     m = idx.shape[0]
     code = torch.where(act, idx, n_segments)  # n_segments = idle hand
+    if out is not None:
+        flat = out.view(m, n_segments * PHI_DIM)
+        torch.index_select(table, 0, code[:, 0] * (n_segments + 1) + code[:, 1], out=flat)
+        row = torch.zeros(m, 2, 6, dtype=dtype, device=target.device)
+        torch.mul(target.reshape(m, 2, 3), act[..., None].to(dtype), out=row[..., :3])
+        flat.view(m, n_segments, PHI_DIM).add_(row.view(m, 1, PHI_DIM))
+        return out
     rows = torch.empty(m, 7, dtype=torch.long, device=idx.device)
     torch.add(code[:, 0] * (n_segments + 1), code[:, 1], out=rows[:, 0])
     rows[:, 1:] = torch.arange((n_segments + 1) ** 2, (n_segments + 1) ** 2 + 6,
