@@ -302,9 +302,13 @@ def w_phi(a: argparse.Namespace) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     s, i, d, act = _phi_inputs()
-    wall, cpu = _phi_rate(lambda: phi_from_state(s, i, d, act))
+    buf = torch.empty(BATCH, N_SEG, 12)
+    wall, cpu = _phi_rate(lambda: phi_from_state(s, i, d, act, out=buf))
+    fresh, fresh_cpu = _phi_rate(lambda: phi_from_state(s, i, d, act))
     return {"seconds": BATCH / wall, "transitions": BATCH, "rate": wall, "cpu_rate": cpu,
-            "note": f"phi_from_state, 1 thread; {cpu:,.0f} per CPU-s"}
+            "note": f"phi_from_state into a reused buffer (the loader's path), 1 thread: "
+                    f"{cpu:,.0f} per CPU-s; fresh output each batch: {fresh:,.0f}/s wall, "
+                    f"{fresh_cpu:,.0f} per CPU-s"}
 
 
 def w_anchor_phi(a: argparse.Namespace) -> dict[str, Any]:
@@ -508,12 +512,14 @@ class Rehearsal:
             ("stats", ["stats", str(ds)], "", None, False, "", None),
             ("stats --recompute", ["stats", str(ds), "--recompute"], "", None, True, lab,
              anc_read),
+            *([("validate --no-mcap", ["validate", str(ds), "--no-mcap"], "(diagnostic)", None,
+                True, lab_h, anc_hash)] if a.diagnostics else []),
         ):
             if not want(name.split()[0]):
                 continue
             wall, rss, err = self.cli(args_)
-            self.add(Result(name, wall, self.n_tr, rss, al, an, error=err), goal, limit,
-                     linear=linear)
+            self.add(Result(name, wall, self.n_tr if linear else None, rss, al, an, error=err),
+                     goal, limit, linear=linear)
         if want("release"):
             shutil.rmtree(rel, ignore_errors=True)
             wall, rss, err = self.cli(["release", str(ds), "--out", str(rel), "--no-figures",
@@ -521,12 +527,19 @@ class Rehearsal:
             la, an = self.anchor("anchor_copy")
             self.add(Result("release (incl. its verify)", wall, self.n_tr, rss, la, an,
                             error=err), "release+verify <= 180 s")
+            if a.diagnostics:
+                nomcap = a.out / "release-no-mcap"
+                wall, rss, err = self.cli(["release", str(ds), "--out", str(nomcap),
+                                           "--no-figures", "--overwrite", "--no-mcap"])
+                self.add(Result("release --no-mcap", wall, self.n_tr, rss, la, an, error=err),
+                         "(diagnostic)")
+                shutil.rmtree(nomcap, ignore_errors=True)
         if want("verify"):
             wall, rss, err = self.cli(["verify", str(rel)])
             la, an = self.anchor("anchor_hash_read", rel) if rel.exists() else ("", None)
             self.add(Result("verify", wall, self.n_tr, rss, la, an, error=err),
                      "release+verify <= 180 s")
-            rs = [r for r in self.results if r.step.startswith(("release", "verify"))]
+            rs = [r for r in self.results if r.step in ("release (incl. its verify)", "verify")]
             if len(rs) == 2 and all(r.seconds for r in rs):
                 tot = sum(r.est_full or r.seconds for r in rs)  # type: ignore[misc]
                 for r in rs:
@@ -555,9 +568,11 @@ class Rehearsal:
         if want("phi"):
             got, rss, err = self.worker("phi")
             la, an = self.anchor("anchor_phi")
-            self.add(Result("phi features (batch 4096)", got.get("seconds"), BATCH, rss, la, an,
-                            error=err, note=got.get("note", "")), ">= 1 M/s", min_rate=1e6,
-                     linear=False)
+            r = Result("phi features (batch 4096)", got.get("seconds"), BATCH, rss, la, an,
+                       error=err, note=got.get("note", ""))
+            self.add(r, ">= 1 M/s (per CPU-s)", linear=False)
+            if not err and got.get("cpu_rate", 0) < 1e6:
+                r.met = "NO"
         if want("serve"):
             got, rss, err = self.worker("serve")
             anc = got.get("anchor", {})
@@ -572,7 +587,9 @@ class Rehearsal:
 
 
 def fmt_s(s: float | None) -> str:
-    return "-" if s is None else (f"{s:.2f}" if s < 10 else f"{s:.0f}")
+    if s is None:
+        return "-"
+    return f"{s:.4f}" if s < 0.1 else f"{s:.2f}" if s < 10 else f"{s:.0f}"
 
 
 def fmt_rss(b: int | None) -> str:
@@ -607,6 +624,8 @@ def main() -> None:
     ap.add_argument("--steps", nargs="+", help="subset: write validate info stats release "
                     "verify load_dataset loader phi serve export")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per step")
+    ap.add_argument("--diagnostics", action="store_true",
+                    help="also time validate and release without MCAP (where the time goes)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--target", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)

@@ -159,3 +159,16 @@ def test_phi_table_path_matches_the_formula_for_every_index_and_dtype() -> None:
     t = target[:8].float().requires_grad_()
     phi(t, index[:8], active[:8]).sum().backward()
     assert t.grad is not None and float(t.grad.abs().sum()) > 0
+
+
+def test_phi_into_a_given_buffer_matches() -> None:
+    state, active, index, delta = random_batch(33, seed=5)
+    want = phi_from_state(state, index, delta, active)
+    buf = torch.full((33, N, 12), float("nan"))
+    got = phi_from_state(state, index, delta, active, out=buf)
+    assert got.data_ptr() == buf.data_ptr()
+    torch.testing.assert_close(got, want)
+    odd = index.clone()
+    odd[0, 0], active[0, 0] = 90, True  # out of range: formula path, still into the buffer
+    got = phi_from_state(state, odd, delta, active, out=buf)
+    assert got.data_ptr() == buf.data_ptr() and torch.isfinite(got).all()

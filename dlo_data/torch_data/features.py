@@ -150,7 +150,8 @@ def phi_from_state(
     *,
     tau: float = TAU,
     z: float | None = None,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """phi straight from (s_t, u_t): targets from the grasped segments, then Eq. 6."""
     target = grasp_targets(state, index, delta, active, z=z)
-    return phi(target, index, active, n_segments=state.shape[-2], tau=tau)
+    return phi(target, index, active, n_segments=state.shape[-2], tau=tau, out=out)
