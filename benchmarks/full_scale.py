@@ -200,12 +200,25 @@ def _loader(a: argparse.Namespace, kind: str) -> Any:
     return TransitionDataset(a.ds)
 
 
+def _mem_note() -> str:
+    """Resident memory split: anonymous (heap) vs file-backed (the memory-mapped column cache,
+    clean pages the kernel can drop under pressure; ru_maxrss counts both)."""
+    try:
+        status = Path("/proc/self/status").read_text().splitlines()
+    except OSError:
+        return ""
+    kb = {ln.split(":")[0]: int(ln.split()[1]) for ln in status
+          if ln.startswith(("RssAnon", "RssFile", "RssShmem"))}
+    return (f"; resident at the end: anon {kb.get('RssAnon', 0) / 2**20:.2f} GiB, "
+            f"file-backed {(kb.get('RssFile', 0) + kb.get('RssShmem', 0)) / 2**20:.2f} GiB")
+
+
 def w_columns(a: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     ds = _loader(a, "transition")
     ds.columns()
     return {"seconds": time.perf_counter() - t0, "transitions": len(ds),
-            "note": "first open: decode shards into the column cache"}
+            "note": "first open: decode shards into the column cache" + _mem_note()}
 
 
 def _epoch(a: argparse.Namespace, kind: str) -> dict[str, Any]:
@@ -229,7 +242,7 @@ def _epoch(a: argparse.Namespace, kind: str) -> dict[str, Any]:
     return {"seconds": dt, "transitions": items * (10 if kind == "window" else 1),
             "items": items, "cpu_seconds": cpu,
             "note": f"{items:,} items, batch {BATCH}, 0 workers, 1 thread; open {t_open:.1f} s; "
-                    f"{items / cpu:,.0f} items per CPU-s"}
+                    f"{items / cpu:,.0f} items per CPU-s" + _mem_note()}
 
 
 def w_epoch_transitions(a: argparse.Namespace) -> dict[str, Any]:
