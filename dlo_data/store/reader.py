@@ -121,11 +121,11 @@ _DIAGNOSTIC_COLUMNS = (
 
 
 READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
-DEFAULT_READER_CACHE_MB = 1024
+DEFAULT_READER_CACHE_MB = 512
 
 
 def reader_cache_bytes() -> int:
-    """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 1024)."""
+    """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 512)."""
     raw = os.environ.get(READER_CACHE_ENV, "")
     try:
         mb = float(raw) if raw.strip() else DEFAULT_READER_CACHE_MB
