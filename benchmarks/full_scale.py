@@ -311,17 +311,20 @@ def _phi_inputs() -> tuple[Any, ...]:
 def w_phi(a: argparse.Namespace) -> dict[str, Any]:
     import torch
 
-    from dlo_data.torch_data.features import phi_from_state
+    from dlo_data.torch_data.features import grasp_targets, phi, phi_from_state
 
     torch.set_num_threads(1)
     s, i, d, act = _phi_inputs()
     buf = torch.empty(BATCH, N_SEG, 12)
     wall, cpu = _phi_rate(lambda: phi_from_state(s, i, d, act, out=buf))
     fresh, fresh_cpu = _phi_rate(lambda: phi_from_state(s, i, d, act))
+    target = grasp_targets(s, i, d, act)
+    _, alone_cpu = _phi_rate(lambda: phi(target, i, act, out=buf))
     return {"seconds": BATCH / wall, "transitions": BATCH, "rate": wall, "cpu_rate": cpu,
             "note": f"phi_from_state into a reused buffer (the loader's path), 1 thread: "
                     f"{cpu:,.0f} per CPU-s; fresh output each batch: {fresh:,.0f}/s wall, "
-                    f"{fresh_cpu:,.0f} per CPU-s"}
+                    f"{fresh_cpu:,.0f} per CPU-s; phi alone (targets given, reused buffer): "
+                    f"{alone_cpu:,.0f} per CPU-s"}
 
 
 def w_anchor_phi(a: argparse.Namespace) -> dict[str, Any]:
