@@ -117,3 +117,14 @@ def test_shard_cache_drops_least_recently_used() -> None:
     assert 1 not in c and 0 in c and 2 in c and c.bytes == 200
     c.put(3, [_B(1000)])  # type: ignore[list-item]  # larger than the budget: kept alone
     assert 3 in c and len(c) == 1
+
+
+def test_cache_built_shard_by_shard_equals_the_decoded_arrays(tmp_path: Path) -> None:
+    """The build unmaps each shard's written pages (bounded RSS); the files keep every row."""
+    root = tmp_path / "ds"
+    write_dataset(root, make_records(12, 9, seed=4), target_shard_bytes=20_000)
+    mapped = TransitionDataset(root, cache_dir=tmp_path / "cache").store.arrays()
+    memory = TransitionDataset(root, storage="memory").store.arrays()
+    assert set(mapped) == set(memory)
+    for k in memory:
+        np.testing.assert_array_equal(mapped[k], memory[k])

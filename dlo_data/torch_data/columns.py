@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import os
 import shutil
 import tempfile
@@ -226,6 +227,24 @@ def _decode_into(
                 raise DatasetCorruptError(
                     f"shard holds {got} rows, the manifest says {s.rows}", file=str(path))
             row += got
+            _drop_resident(states, action, meta)
+
+
+def _drop_resident(*arrays: np.ndarray) -> None:
+    """Unmap the written pages of memory-mapped cache files from this process (per shard).
+
+    The cache files are shared mappings: the kernel keeps the written data in the page cache
+    and writes it back, so nothing is lost, but without this every written page stays in the
+    building process's resident set and its peak RSS grows with the dataset (2.9 GiB at 2.42 M
+    transitions, docs/full-scale.md). In-RAM arrays (`storage="memory"`) are left alone.
+    """
+    for a in arrays:
+        mm = getattr(a, "_mmap", None)
+        if isinstance(a, np.memmap) and mm is not None and hasattr(mm, "madvise"):
+            try:
+                mm.madvise(mmap.MADV_DONTNEED)
+            except (OSError, ValueError, AttributeError):
+                pass  # best effort: only the resident set is at stake
 
 
 def _check_rows(table: EpisodeTable, meta: np.ndarray, roots: Sequence[Path]) -> None:
