@@ -13,7 +13,7 @@ Sets:
               0.45-0.80 m tilted 0-15 deg, 40 % self-crossings, z^2 depth noise
 
     python benchmarks/perception.py [--frames 200] [--seed 0] [--set both|renderer|robustness]
-                                    [--ingest-frames 40]
+                                    [--ingest-frames 100] [--through-ingest]
 """
 
 from __future__ import annotations
@@ -93,40 +93,63 @@ def run_renderer(n: int, seed: int) -> dict:
     return row
 
 
-def run_ingest(n: int, seed: int) -> float:
-    """Frames/s per core of `dlo-data ingest` on one rgbd recording of robustness frames."""
-    from dlo_data.ingest import ingest
+def _write_recording(rec: Path, n: int, seed: int, cam) -> None:
+    """One rgbd recording of n robustness frames (640x480 PNG colour + 16-bit depth)."""
     from dlo_data.ingest.images import encode_png
+    from dlo_data.perception.robustness import robustness_frames
+
+    (rec / "color").mkdir(parents=True)
+    (rec / "depth").mkdir()
+    cam.to_json(rec / "camera.json")
+    for k, rf in enumerate(robustness_frames(n, seed, camera=cam)):
+        (rec / "color" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.color))
+        (rec / "depth" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.depth))
+    rows = [{"left_active": True, "left_index": 10, "left_delta": [0.01, 0.0],
+             "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
+            for _ in range(n - 1)]
+    (rec / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def run_ingest(n: int, seed: int) -> float:
+    """Frames/s per core of `dlo-data ingest` (one worker) on one rgbd recording of robustness
+    frames, against the anchor of decoding the same PNGs alone (measured in the same run).
+
+    A 3-frame ingest runs first: one-off imports (OpenCV, pyarrow's lazy pandas import on the
+    first Parquet write, ~0.7 s) are process start-up, not per-frame work.
+    """
+    from dlo_data.ingest import ingest
+    from dlo_data.ingest.images import decode_color, decode_depth
     from dlo_data.perception._deps import require
     from dlo_data.perception.camera import CameraModel
-    from dlo_data.perception.robustness import robustness_frames
 
     require("cv2", "opencv-python-headless").setNumThreads(1)
     cam = CameraModel.preset("d435", height_m=0.75, tilt_deg=10.0)
     with tempfile.TemporaryDirectory() as tmp:
+        warm = Path(tmp) / "warm" / "episode_000"
+        _write_recording(warm, 3, seed + 1, cam)
+        t0 = time.process_time()
+        ingest(warm.parent, Path(tmp) / "ds_warm", fmt="rgbd", workers=1)
+        cold_s = time.process_time() - t0
         rec = Path(tmp) / "src" / "episode_000"
-        (rec / "color").mkdir(parents=True)
-        (rec / "depth").mkdir()
-        cam.to_json(rec / "camera.json")
-        for k, rf in enumerate(robustness_frames(n, seed, camera=cam)):
-            (rec / "color" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.color))
-            (rec / "depth" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.depth))
-        rows = [{"left_active": True, "left_index": 10, "left_delta": [0.01, 0.0],
-                 "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
-                for _ in range(n - 1)]
-        (rec / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-        # one-off imports (OpenCV, scikit-image, pyarrow) are not per-frame work: load them first
-        from dlo_data.perception import Perceiver
-        from dlo_data.store import writer  # noqa: F401
-
-        Perceiver("default")
+        _write_recording(rec, n, seed, cam)
+        t0 = time.process_time()
+        for k in range(n):
+            c, d = rec / "color" / f"{k:06d}.png", rec / "depth" / f"{k:06d}.png"
+            decode_color(c, file=str(c), frame=k)
+            decode_depth(d, file=str(d), frame=k)
+        decode_fps = n / (time.process_time() - t0)
         t0 = time.process_time()
         summary = ingest(rec.parent, Path(tmp) / "ds", fmt="rgbd", workers=1)
         cpu = time.process_time() - t0
     fps = n / cpu
-    print(f"[ingest] {n} frames of one rgbd recording (640x480 PNG, robustness scenes): "
-          f"{fps:.1f} frames/s per core ({cpu:.2f} s CPU), {summary.transitions} transitions "
-          f"stored, rejected {dict(summary.rejected)}")
+    print(f"[ingest] {n} frames of one rgbd recording (640x480 PNG, robustness scenes), one "
+          f"worker: {fps:.1f} frames/s per core ({cpu:.2f} s CPU, {1000 * cpu / n:.1f} ms a "
+          f"frame), {summary.transitions} transitions stored, rejected "
+          f"{dict(summary.rejected)}")
+    print(f"  anchor, decoding colour + depth PNG only: {decode_fps:.1f} frames/s per core "
+          f"({1000 / decode_fps:.1f} ms a frame); ingest / decode-only = "
+          f"{fps / decode_fps:.2f}; first 3-frame ingest of the process {cold_s:.2f} s CPU "
+          "(one-off imports, not counted)")
     return fps
 
 
@@ -135,8 +158,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", choices=("both", "renderer", "robustness"), default="both")
-    ap.add_argument("--ingest-frames", type=int, default=40, help="0 = skip the ingest run")
+    ap.add_argument("--ingest-frames", type=int, default=100, help="0 = skip the ingest run")
+    ap.add_argument("--through-ingest", action="store_true",
+                    help="only the ingest throughput run (no accuracy sets)")
     args = ap.parse_args(argv)
+    if args.through_ingest:
+        fps = run_ingest(args.ingest_frames or 100, args.seed)
+        print(f"through ingest >= {GOALS['fps_per_core']:g} frames/s/core: "
+              f"{'MET' if fps >= GOALS['fps_per_core'] else 'NOT MET'}")
+        return 0 if fps >= GOALS["fps_per_core"] else 1
     cpu = platform.processor() or platform.machine()
     print(f"machine: {cpu}, {os.cpu_count()} cores, python {platform.python_version()}")
     rows = []

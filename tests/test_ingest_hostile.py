@@ -192,6 +192,14 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
     real_load = ImageFile.ImageFile.load
     monkeypatch.setattr(ImageFile.ImageFile, "load",
                         lambda self: decoded.append(self.size) or real_load(self))
+    try:  # PNGs are decoded by OpenCV where it is installed, else by Pillow
+        import cv2
+    except ImportError:
+        cv2 = None
+    else:
+        real_imdecode = cv2.imdecode
+        monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: decoded.append(
+            "cv2") or real_imdecode(buf, flags))
     with pytest.raises(IngestError, match=r"x\.png, frame 0: image declares 12000 x 12000"):
         decode_color(png, file="x.png", frame=0)
     assert decoded == []  # not a pixel decoded
@@ -200,7 +208,7 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
 
     Image.new("RGB", (8, 4)).save(small, format="PNG")
     assert decode_color(small.getvalue(), file="y.png").shape == (4, 8, 3)
-    assert decoded and set(decoded) == {(8, 4)}
+    assert decoded == (["cv2"] if cv2 is not None else [(8, 4)])
 
 
 def test_rgbd_recording_with_a_huge_png_is_skipped_and_named(tmp_path):

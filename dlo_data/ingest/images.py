@@ -43,9 +43,83 @@ def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Imag
                           reason="corrupt_image") from None
 
 
+def _read(src: bytes | Path, file: str, frame: int | None) -> bytes | Path:
+    """The file's bytes, read once (header check and decoding both use them)."""
+    if isinstance(src, (bytes, bytearray, memoryview)):
+        return src
+    try:
+        return Path(src).read_bytes()
+    except FileNotFoundError:
+        raise IngestError("image file is missing", file=file, frame=frame,
+                          reason="missing_image") from None
+    except OSError:
+        return src  # unreadable: Pillow names what is wrong
+
+
+def _header(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image, unloaded
+    """The image's header only (format, mode, size), its size checked against our limit."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():  # the size is checked below, against our own limit
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            img = Image.open(io.BytesIO(src) if isinstance(src, (bytes, bytearray, memoryview))
+                             else src)
+        check_image_size(*img.size, file=file, frame=frame)
+        return img
+    except Image.DecompressionBombError as e:
+        raise IngestError(f"image refused before decoding: {e}", file=file, frame=frame,
+                          reason="too_large") from None
+    except FileNotFoundError:
+        raise IngestError("image file is missing", file=file, frame=frame,
+                          reason="missing_image") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        raise IngestError(f"corrupt image: {e}", file=file, frame=frame,
+                          reason="corrupt_image") from None
+
+
+def _fast_png(data: bytes | Path, img, depth: bool) -> np.ndarray | None:
+    """Pixels of an 8-bit RGB (or 16-bit grey, `depth`) PNG decoded by OpenCV, else None.
+
+    OpenCV's PNG path takes ~25-30 % less CPU than Pillow's on 640x480 sensor frames, the
+    largest share of ingest after perception (issue 22: >= 30 frames/s/core through ingest).
+    Anything else, or any doubt (no OpenCV, a failed or mis-sized decode), returns None and
+    Pillow decodes, naming a corrupt file as before. EXIF orientation is ignored, as by Pillow.
+    """
+    if img.format != "PNG" or not isinstance(data, (bytes, bytearray, memoryview)):
+        return None
+    if img.mode != ("I;16" if depth else "RGB") and not (depth and img.mode in ("I;16B", "I")):
+        return None
+    try:
+        import cv2
+    except ImportError:
+        return None
+    buf = np.frombuffer(data, np.uint8)
+    if depth:
+        arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+        if arr is None or arr.dtype != np.uint16 or arr.ndim != 2:
+            return None
+    else:
+        rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10: no BGR swap pass
+        flags = (rgb_flag if rgb_flag is not None else cv2.IMREAD_COLOR) | \
+            cv2.IMREAD_IGNORE_ORIENTATION
+        arr = cv2.imdecode(buf, flags)
+        if arr is None or arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
+            return None
+        if rgb_flag is None:
+            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    if arr.shape[:2] != (img.size[1], img.size[0]):
+        return None
+    return arr
+
+
 def decode_color(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a colour image; palette/alpha/grey are converted to RGB."""
-    img = _open(src, file, frame)
+    data = _read(src, file, frame)
+    fast = _fast_png(data, _header(data, file, frame), depth=False)
+    if fast is not None:
+        return fast
+    img = _open(data, file, frame)
     if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
         raise IngestError(f"colour image is a {img.mode} (depth-like) image, expected RGB",
                           file=file, frame=frame, reason="bad_image")
@@ -56,7 +130,11 @@ def decode_color(src: bytes | Path, *, file: str, frame: int | None = None) -> n
 
 def decode_depth(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
     """(H, W) uint16 depth counts of a 16-bit single-channel PNG."""
-    img = _open(src, file, frame)
+    data = _read(src, file, frame)
+    fast = _fast_png(data, _header(data, file, frame), depth=True)
+    if fast is not None:
+        return fast
+    img = _open(data, file, frame)
     if img.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise IngestError(
             f"depth image has mode {img.mode}; expected a 16-bit single-channel PNG of depth "

@@ -365,7 +365,9 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     x, y, w, h = cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(m8[y:y + h, x:x + w], connectivity=8)
+    from dlo_data.perception.segment import connected_components
+
+    n, labels, stats, _ = connected_components(m8[y:y + h, x:x + w], 8)
     if n <= 2:
         return _trace_piece(mask, spec, deadline)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1

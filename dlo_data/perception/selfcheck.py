@@ -38,8 +38,10 @@ def check_chain(uv: np.ndarray, tags: np.ndarray, lifted: LiftedChain, mask: np.
     plain = tags == -1  # not at a crossing (wider there) nor bridged (no mask)
     width_ratio = 1.0
     if plain.sum() >= 10 and mask.any():
-        v0, u0 = np.nonzero(mask)
-        r0, r1, c0, c1 = v0.min(), v0.max() + 2, u0.min(), u0.max() + 2
+        m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
+            else mask.astype(np.uint8)
+        c0, r0, bw, bh = cv2.boundingRect(m8)  # the mask's box, one pass (no index arrays)
+        r1, c1 = r0 + bh + 1, c0 + bw + 1
         dt = cv2.distanceTransform(mask[r0:r1, c0:c1].astype(np.uint8), cv2.DIST_L2, 3)
         u = np.clip(np.round(uv[plain, 0]).astype(int) - c0, 0, dt.shape[1] - 1)
         v = np.clip(np.round(uv[plain, 1]).astype(int) - r0, 0, dt.shape[0] - 1)
