@@ -121,6 +121,7 @@ class FramePerceiver:
         self.profile_name = profile
         self._impl = Perceiver(profile)
         self.profile = self._impl.profile
+        self._last: tuple[np.ndarray, int | None, str] | None = None  # last state handed out
 
     @property
     def n_points(self) -> int:
@@ -135,8 +136,18 @@ class FramePerceiver:
         *,
         file: str = "",
         frame: int | None = None,
+        max_step_m: float | None = None,
     ) -> Perceived:
-        """One frame; a bad input raises PerceptionError naming file and frame."""
+        """One frame; a bad input raises PerceptionError naming file and frame.
+
+        With `previous` (the state this perceiver handed out for an earlier frame of the same
+        recording) the state is also checked against it: a typical point farther than the
+        actions since then can move a rope (`max_step_m` each, default the largest action
+        ingest accepts) fails the frame (perception/tracking.py). The gap counts the frames
+        since that state, so after rejected frames the bound widens and the track resumes.
+        """
+        from dlo_data.perception.tracking import jump_problem
+
         result = self._impl.perceive(color, depth, camera, previous, file=file or None,
                                      frame=frame)
         q = result.quality
@@ -146,7 +157,22 @@ class FramePerceiver:
             broken = store_rule_problem(points)
             if broken:  # fails here, as one frame, not later as the whole recording
                 status, reason = "fail", broken
-        return Perceived(points=points, quality=float(q.score), status=status, reason=reason)
+        if status != "fail" and previous is not None:
+            prev_frame, steps = None, 1
+            if self._last is not None and self._last[0] is previous and frame is not None \
+                    and self._last[1] is not None:
+                prev_frame, steps = self._last[1], max(frame - self._last[1], 1)
+            if max_step_m is None:
+                from dlo_data.ingest.rope_action import ActionLimits
+
+                max_step_m = ActionLimits().max_delta_m
+            jumped = jump_problem(points, previous, max_step_m, steps, prev_frame)
+            if jumped:
+                status, reason = "fail", jumped
+        out = Perceived(points=points, quality=float(q.score), status=status, reason=reason)
+        if status != "fail":
+            self._last = (points, frame, file)
+        return out
 
 
 def store_rule_problem(points: np.ndarray) -> str:
