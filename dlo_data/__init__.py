@@ -24,13 +24,13 @@ _LAZY = {
     "EpisodeRecord": ("dlo_data.records", "EpisodeRecord"),
     "DloDataError": ("dlo_data.errors", "DloDataError"),
     "DatasetWriter": ("dlo_data.store.writer", "DatasetWriter"),
-    "open_dataset": ("dlo_data.store.reader", "open_dataset"),
+    "open_dataset": ("dlo_data.opener", "open_dataset"),
 }
 
 if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.errors import DloDataError
+    from dlo_data.opener import open_dataset
     from dlo_data.records import ActionRules, EpisodeRecord
-    from dlo_data.store.reader import open_dataset
     from dlo_data.store.writer import DatasetWriter
 
 

@@ -263,7 +263,7 @@ def _diff(a: Any, b: Any, where: str) -> Iterator[tuple[str, Any, Any]]:
 def _diff_hist(a: dict, b: dict, where: str) -> Iterator[tuple[str, Any, Any]]:
     """Histogram counts equal but for values that moved one bin (float64 at write time,
     float32 as stored)."""
-    from dlo_data.stats import _decode_hist
+    from dlo_data.store.statistics import _decode_hist
 
     x, y = _decode_hist(a), _decode_hist(b)
     if x.shape != y.shape or np.abs(x - y).sum() > max(2, 1e-4 * max(int(y.sum()), 1)):

@@ -14,6 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _ingest_helpers import write_chain  # noqa: E402
 
 from dlo_data import open_dataset  # noqa: E402
+from dlo_data.distributed.ray_ingest import ray_executor  # noqa: E402
 from dlo_data.ingest.pipeline import ingest  # noqa: E402
 from dlo_data.validate import validate_dataset  # noqa: E402
 
@@ -31,7 +32,7 @@ def test_ray_ingest_of_several_recordings_equals_single_process(ray_local, tmp_p
     for i in range(4):
         write_chain(src / f"collect_{i:03d}", rng, 3 + i, rope="blue" if i % 2 else "white")
     one = ingest(src, tmp_path / "one", fmt="tuples")
-    par = ingest(src, tmp_path / "ray", fmt="tuples", ray_address="local")
+    par = ingest(src, tmp_path / "ray", fmt="tuples", executor=ray_executor("local"))
     assert par.recordings_ok == one.recordings_ok == 4
     assert par.to_dict()["episodes"] == one.to_dict()["episodes"]
     assert validate_dataset(tmp_path / "ray").ok

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from dlo_data.urls import is_url
+
 
 def generate(
     recipe: str = typer.Option(
@@ -56,7 +58,7 @@ def generate(
     if solver_path is not None and solver_path not in SOLVER_PATHS:
         raise typer.BadParameter(f"must be {' or '.join(SOLVER_PATHS)}", param_hint="--solver-path")
 
-    local_out = Path(out) if ray is None or "://" not in out else Path(".")
+    local_out = Path(out) if ray is None or not is_url(out) else Path(".")
     check_run_arguments(local_out, episodes, device, worlds)  # before Newton loads
     if ray is not None:
         if solver_path is not None:

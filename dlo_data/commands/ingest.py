@@ -105,10 +105,15 @@ def ingest(
         for line in recording_report(outcome):
             say(line)
 
+    executor = None
+    if ray is not None:
+        from dlo_data.distributed.ray_ingest import ray_executor
+
+        executor = ray_executor(ray)
     try:
         summary = run_ingest(
             src, out, fmt=fmt, perception=perception, rope=rope, strict=strict,
-            workers=workers, progress=progress, on_start=on_start, ray_address=ray,
+            workers=workers, progress=progress, on_start=on_start, executor=executor,
             resume=resume, commit_every_s=commit_every, profile=profile,
         )
     finally:

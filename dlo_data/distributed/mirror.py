@@ -11,11 +11,9 @@ from pathlib import Path
 
 from dlo_data.errors import DloDataError
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
+from dlo_data.urls import is_url
 
-
-def is_url(path: str) -> bool:
-    """True for fsspec URLs (s3://, gs://, file://, memory://, ...), False for plain paths."""
-    return "://" in str(path)
+__all__ = ["FsspecMirror", "is_url"]
 
 
 class FsspecMirror:

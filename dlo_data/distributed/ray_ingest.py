@@ -7,7 +7,7 @@ worker finished first. The driver alone writes, as in a single-process ingest.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from dlo_data.distributed.ray_generate import init_ray
@@ -24,3 +24,8 @@ def ray_outcomes(
     task = ray.remote(max_retries=3, num_cpus=1)(read_recording)
     limit = max_inflight or max(2, 2 * int(ray.cluster_resources().get("CPU", 1)))
     yield from in_order(recordings, lambda rec: task.remote(rec, options), ray.get, limit)
+
+
+def ray_executor(address: str | None = "local") -> Callable[[list[Any], Any], Iterator[Any]]:
+    """An `executor` for `dlo_data.ingest.pipeline.ingest`: recordings read as Ray tasks."""
+    return lambda recordings, options: ray_outcomes(recordings, options, address)

@@ -31,35 +31,21 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dlo_data.errors import DloDataError
+from dlo_data.lerobot_format import (
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_FILE_MB,
+    DATA_PATH,
+    EPISODES_PATH,
+    FEATURES,
+    INFO_PATH,
+    QUANTILES,
+    STATS_PATH,
+    TASKS_PATH,
+)
 from dlo_data.store.atomic import publish_dir, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
 
-CODEBASE_VERSION = "v3.0"
-INFO_PATH = "meta/info.json"
-STATS_PATH = "meta/stats.json"
-TASKS_PATH = "meta/tasks.parquet"
-CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
-DATA_PATH = "data/" + CHUNK_FILE_PATTERN + ".parquet"
-EPISODES_PATH = "meta/episodes/" + CHUNK_FILE_PATTERN + ".parquet"
-CHUNKS_SIZE = 1000
-DATA_FILE_MB = 100
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-STATE_NAMES = [f"s{i:02d}_{c}" for i in range(70) for c in "xyz"]
-ACTION_NAMES = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "dx", "dy")]
-
-FEATURES: dict[str, dict[str, Any]] = {
-    "observation.state": {"dtype": "float32", "shape": [210], "names": STATE_NAMES},
-    "action": {"dtype": "float32", "shape": [8], "names": ACTION_NAMES},
-    "next.done": {"dtype": "bool", "shape": [1], "names": None},
-    "dlo.episode_id": {"dtype": "int64", "shape": [1], "names": None},
-    "dlo.timestamp": {"dtype": "float64", "shape": [1], "names": None},
-    "dlo.is_real": {"dtype": "bool", "shape": [1], "names": None},
-    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-    "index": {"dtype": "int64", "shape": [1], "names": None},
-    "task_index": {"dtype": "int64", "shape": [1], "names": None},
-}
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(),
           "bool": pa.bool_()}
 
@@ -179,7 +165,7 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
 def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
                    overwrite: bool = False) -> dict[str, Any]:
     """Write the dataset (or release) at `src` as a LeRobot v3.0 dataset at `out`."""
-    from dlo_data.store.reader import open_dataset
+    from dlo_data.opener import open_dataset
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):

@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from dlo_data.export.lerobot import ACTION_NAMES, INFO_PATH, STATE_NAMES
 from dlo_data.ingest import perceive_frames as pf
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
 from dlo_data.ingest.rope_action import IDLE, HandCommand, StepAction
+from dlo_data.lerobot_format import ACTION_NAMES, INFO_PATH, STATE_NAMES
 from dlo_data.records import EpisodeRecord
 
 FORMAT = "lerobot"

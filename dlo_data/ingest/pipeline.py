@@ -171,15 +171,19 @@ def rule_hint(problem: Problem, ep: EpisodeRecord, rules: ActionRules) -> str:
     return mm
 
 
+Executor = Callable[[list[Recording], IngestOptions], Iterator[RecordingOutcome]]
+"""Reads recordings elsewhere (e.g. `dlo_data.distributed.ray_ingest.ray_executor`): given the
+recordings and options, yields `read_recording`'s outcomes in recording order. The pipeline is
+handed one instead of importing the cluster code, as generation is."""
+
+
 def _outcomes(
     recordings: list[Recording], options: IngestOptions, workers: int,
-    ray_address: str | None = None,
+    executor: Executor | None = None,
 ) -> Iterator[RecordingOutcome]:
     """Outcomes in recording order; at most 2 x workers recordings in flight (bounded memory)."""
-    if ray_address is not None:
-        from dlo_data.distributed.ray_ingest import ray_outcomes
-
-        yield from ray_outcomes(recordings, options, ray_address)
+    if executor is not None:
+        yield from executor(recordings, options)
         return
     if workers <= 1 or len(recordings) <= 1:
         for r in recordings:
@@ -201,14 +205,15 @@ def ingest(
     workers: int = 1,
     progress: Callable[[RecordingOutcome], None] | None = None,
     on_start: Callable[[int], None] | None = None,
-    ray_address: str | None = None,
+    executor: Executor | None = None,
     resume: bool = False,
     commit_every_s: float = DEFAULT_COMMIT_EVERY_S,
     profile: RopeProfile | None = None,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
-    `ray_address` ("local", "auto" or a cluster address) reads one recording per Ray task.
+    `executor` reads the recordings elsewhere instead of in `workers` local processes (e.g.
+    `ray_executor("local")` from `dlo_data.distributed.ray_ingest`: one recording per Ray task).
     `resume` continues a dataset an earlier (killed) ingest of the same `src` left at `out`:
     recordings it committed are not read again. `profile` maps another rope's recordings
     (units, point count, table height, sim/real, action hook) and gives the dataset's rules.
@@ -275,7 +280,7 @@ def ingest(
     buffered_rows, last_commit = 0, time.monotonic()
     try:
         with writer:
-            for outcome in _outcomes(todo, options, workers, ray_address):
+            for outcome in _outcomes(todo, options, workers, executor):
                 _account(summary, outcome)
                 rid, key = outcome.recording.recording_id, keys(outcome.recording)
                 for rej in outcome.rejections:

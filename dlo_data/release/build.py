@@ -22,6 +22,7 @@ import pyarrow as pa
 
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
+from dlo_data.opener import open_dataset
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
@@ -41,7 +42,7 @@ from dlo_data.store.atomic import (
 )
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
-from dlo_data.store.reader import Dataset, open_dataset
+from dlo_data.store.reader import Dataset
 from dlo_data.store.row_groups import RowGroupCache
 
 _BYTES_PER_ROW = 900  # as the store writer estimates: ~0.8 KB per state plus the rest
@@ -493,13 +494,4 @@ def build_release(
         shutil.rmtree(work, ignore_errors=True)
         raise
     return manifest
-
-
-def release_block(manifest: Manifest, *, file: str | None = None) -> dict[str, Any]:
-    """The `release` section of a release manifest, or a clear error for a plain dataset."""
-    rel = manifest.source.get("release") if manifest.source.get("kind") == "release" else None
-    if not rel:
-        raise DloDataError("not a dlo-data release (manifest source.kind is not 'release'); "
-                           "build one with dlo-data release", file=file)
-    return rel
 

@@ -33,7 +33,7 @@ _SIZE_BOUNDS = [(1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"),
 
 
 def _release(m: Manifest) -> dict[str, Any]:
-    from dlo_data.release.build import release_block
+    from dlo_data.release.block import release_block
 
     return release_block(m)
 

@@ -243,7 +243,7 @@ def _short(v: Any, n: int = 160) -> str:
 
 
 def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport:
-    from dlo_data.release.build import release_block
+    from dlo_data.release.block import release_block
     from dlo_data.validate import validate_dataset
 
     root = Path(path)

@@ -10,7 +10,6 @@ through untouched. Served datasets (`dlo-data serve`) are at `http://HOST:PORT/d
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +20,7 @@ from dlo_data.remote.errors import (
     RemoteNotFoundError,
 )
 from dlo_data.remote.fetch import RetryPolicy
+from dlo_data.urls import is_url
 
 if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.remote.dataset import RemoteDataset
@@ -35,14 +35,6 @@ __all__ = [
     "open_remote_dataset",
     "resolve_dataset_path",
 ]
-
-_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
-
-
-def is_url(path_or_url: object) -> bool:
-    """True for 'scheme://...' strings (file:// included); False for paths and Path objects."""
-    return isinstance(path_or_url, str) and bool(_URL.match(path_or_url))
-
 
 def resolve_dataset_path(
     path_or_url: str | Path,

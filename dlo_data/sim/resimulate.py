@@ -139,9 +139,9 @@ def resimulate(
     """Re-run K random stored episodes of a generated dataset or release and compare them."""
     import time
 
+    from dlo_data.opener import open_dataset
     from dlo_data.sim.generate import _require_sim, check_device_arguments, warp_setup
     from dlo_data.sim.recipe import recipe_from_dict, recipe_sha256
-    from dlo_data.store.reader import open_dataset
 
     path = Path(path)
     ds = open_dataset(path)

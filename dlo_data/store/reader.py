@@ -302,10 +302,8 @@ class Dataset:
         return out
 
 
-def open_dataset(
-    path: str | Path, *, verify: str = "fast", cache_dir: str | Path | None = None
-) -> Dataset:
-    """Open a dataset folder written by dlo-data, or a dataset URL (any fsspec URL).
+def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
+    """Open a local dataset folder written by dlo-data (URLs: `dlo_data.open_dataset`).
 
     `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
     unknown file is present and that every footer has a readable schema version and (for shards
@@ -314,11 +312,6 @@ def open_dataset(
     checksums is checked against its CRC-32 when it is decoded (`dlo_data.store.checksums`), so
     a corrupted byte raises `DatasetCorruptError` naming the shard instead of reading wrong.
     Faults raise `DloDataError` subclasses with the same message `dlo-data validate` prints.
-    A URL (http(s)://, s3://, gs://, file://) is mirrored into `cache_dir` first, each shard
-    verified against the manifest's sha256.
+    The store reads folders only; `dlo_data.opener` (above it) resolves URLs.
     """
-    if "://" in str(path):
-        from dlo_data.remote import resolve_dataset_path
-
-        path = resolve_dataset_path(str(path), cache_dir)
     return Dataset(path, verify=verify)

@@ -21,7 +21,6 @@ from dlo_data.checks import check_record
 from dlo_data.errors import DloDataError, InvalidRecordError
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.schema import current_schema
-from dlo_data.stats import StatsAccumulator
 from dlo_data.store.arrow_table import records_to_table
 from dlo_data.store.atomic import commit_file, remove_stale_tmp, sha256_file, tmp_path_for
 from dlo_data.store.layout import (
@@ -35,6 +34,7 @@ from dlo_data.store.lock import FolderLock
 from dlo_data.store.manifest import FileEntry, Manifest, ShardEntry, load_manifest
 from dlo_data.store.mcap_shard import write_mcap_shard
 from dlo_data.store.parquet_shard import write_parquet_shard
+from dlo_data.store.statistics import StatsAccumulator
 
 _BYTES_PER_ROW = 900  # ~0.8 KB per stored state plus action/diagnostics
 DEFAULT_SHARD_BYTES = 128 << 20

@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, get_worker_info
 
+import dlo_data.torch_data.features as F
 from dlo_data.errors import DloDataError
 from dlo_data.stats import Normalizer, training_stats
-from dlo_data.torch_data import features as F
 from dlo_data.torch_data.columns import ColumnStore, PathsLike, Storage
 
 FEATURES = ("target", "phi", "displacement")

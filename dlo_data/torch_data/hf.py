@@ -12,8 +12,8 @@ import os
 from typing import Any
 
 from dlo_data.errors import MissingDependencyError
+from dlo_data.opener import open_dataset
 from dlo_data.schema import current_schema
-from dlo_data.store.reader import open_dataset
 
 
 def _datasets() -> Any:
@@ -37,7 +37,7 @@ def _shards(path: str | os.PathLike[str], config: str | None, split: str | None)
     shards = sorted(ds.manifest.shards, key=lambda s: s.id)
     if config is None and split is None:
         return shards
-    from dlo_data.release.build import release_block
+    from dlo_data.release.block import release_block
 
     splits = release_block(ds.manifest, file=str(ds.root / "manifest.json"))["splits"]
     configs = [config] if config is not None else list(splits)

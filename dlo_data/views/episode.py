@@ -109,7 +109,7 @@ def _write_mp4(ep: Any, title: str, tmp: Path) -> None:
 
 def view_episode(path: str | Path, episode: int, out: str | Path) -> Path:
     """Draw episode `episode` of the dataset at `path` into `out` (.png, .gif or .mp4)."""
-    from dlo_data.store.reader import open_dataset
+    from dlo_data.opener import open_dataset
 
     out = Path(out)
     suffix = out.suffix.lower()

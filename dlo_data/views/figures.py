@@ -121,7 +121,7 @@ def _example_ids(root: Path) -> dict[str, list[int]]:
 
 
 def plot_examples(root: Path, path: Path) -> None:
-    from dlo_data.store.reader import open_dataset
+    from dlo_data.opener import open_dataset
 
     plt = pyplot()
     ds = open_dataset(root)

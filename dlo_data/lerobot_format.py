@@ -1,0 +1,39 @@
+"""LeRobot v3.0 names shared by `dlo-data export --format lerobot` and `dlo-data ingest`.
+
+One module so that the exporter (above the store) and the LeRobot reader of ingest (a producer)
+agree on the layout and on the feature names without either importing the other. The layout is
+LeRobot's own (`datasets/utils.py` constants); the feature names are what dlo-data writes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from dlo_data.schema import HANDS
+
+CODEBASE_VERSION = "v3.0"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
+DATA_PATH = "data/" + CHUNK_FILE_PATTERN + ".parquet"
+EPISODES_PATH = "meta/episodes/" + CHUNK_FILE_PATTERN + ".parquet"
+CHUNKS_SIZE = 1000
+DATA_FILE_MB = 100
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+STATE_NAMES = [f"s{i:02d}_{c}" for i in range(70) for c in "xyz"]
+ACTION_NAMES = [f"{h}_{k}" for h in HANDS for k in ("active", "index", "dx", "dy")]
+
+FEATURES: dict[str, dict[str, Any]] = {
+    "observation.state": {"dtype": "float32", "shape": [210], "names": STATE_NAMES},
+    "action": {"dtype": "float32", "shape": [8], "names": ACTION_NAMES},
+    "next.done": {"dtype": "bool", "shape": [1], "names": None},
+    "dlo.episode_id": {"dtype": "int64", "shape": [1], "names": None},
+    "dlo.timestamp": {"dtype": "float64", "shape": [1], "names": None},
+    "dlo.is_real": {"dtype": "bool", "shape": [1], "names": None},
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
