@@ -37,7 +37,6 @@ from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.records import ActionRules, EpisodeRecord
 
 DEFAULT_COMMIT_EVERY_S = 10.0
-_BYTES_PER_ROW = 900  # the writer's estimate of one stored row (state, action, diagnostics)
 
 
 MAX_REJECTION_DETAILS = 20  # per reason in the manifest's events (counts are always kept)
@@ -223,7 +222,8 @@ def ingest(
     ends with no episode is removed.
     """
     from dlo_data.store.layout import MANIFEST
-    from dlo_data.store.writer import DEFAULT_SHARD_BYTES, DatasetWriter
+    from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES
+    from dlo_data.store.writer import DatasetWriter
 
     src, out = Path(src), Path(out)
     if not src.exists():
@@ -301,7 +301,7 @@ def ingest(
                     writer.add(ep)
                     buffered_rows += ep.states.shape[0]
                 if (time.monotonic() - last_commit >= commit_every_s
-                        or buffered_rows * _BYTES_PER_ROW >= DEFAULT_SHARD_BYTES):
+                        or buffered_rows * BYTES_PER_ROW >= DEFAULT_SHARD_BYTES):
                     writer.commit()
                     buffered_rows, last_commit = 0, time.monotonic()
                 if progress is not None:

@@ -34,20 +34,16 @@ from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.arrow_table import fixed_list_view, scalar_view
 from dlo_data.store.atomic import (
-    commit_file,
     publish_dir,
     sha256_file,
-    tmp_path_for,
     write_bytes_atomic,
 )
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
-from dlo_data.store.manifest import EpisodeIndex, FileEntry, Manifest, ShardEntry
+from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry
+from dlo_data.store.mcap_shard import packed_starts
 from dlo_data.store.reader import Dataset
 from dlo_data.store.row_groups import RowGroupCache
-
-_BYTES_PER_ROW = 900  # as the store writer estimates: ~0.8 KB per state plus the rest
-DEFAULT_SHARD_BYTES = 128 << 20
-_ROW_GROUP_BYTES = 8 << 20
+from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES, write_shard
 
 
 @dataclass
@@ -189,7 +185,7 @@ def _buckets(eps: list[_Ep], target_bytes: int) -> list[_Bucket]:
             b = _Bucket(config, split, [[]])
             rows = 0
             for e in members:
-                if b.shards[-1] and (rows + e.rows) * _BYTES_PER_ROW > target_bytes:
+                if b.shards[-1] and (rows + e.rows) * BYTES_PER_ROW > target_bytes:
                     b.shards.append([])
                     rows = 0
                 b.shards[-1].append(e)
@@ -233,24 +229,10 @@ def _record(t: pa.Table, new_id: int, n_seg: int) -> EpisodeRecord:
     )
 
 
-def _row_group_bounds(eps: list[_Ep]) -> list[int]:
-    bounds, rows_so_far, group_rows = [], 0, 0
-    for e in eps:
-        if not bounds or group_rows * _BYTES_PER_ROW >= _ROW_GROUP_BYTES:
-            bounds.append(rows_so_far)
-            group_rows = 0
-        rows_so_far += e.rows
-        group_rows += e.rows
-    return bounds
-
-
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
-    from dlo_data.store.mcap_shard import packed_starts, write_mcap_shard
-    from dlo_data.store.parquet_shard import write_parquet_shard
-
     shards: list[ShardEntry] = []
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     reader: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
@@ -283,29 +265,17 @@ def _write_shards(
                 if ep_meta:
                     meta[str(e.new_id)] = ep_meta
             table = pa.concat_tables(tables)
-            rel = L.parquet_path(b.config, b.split, i, n)
-            final = root / rel
-            final.parent.mkdir(parents=True, exist_ok=True)
-            tmp = tmp_path_for(final)
-            footer_crc32 = write_parquet_shard(table, tmp, _row_group_bounds(members), {
-                "dlo_data.shard_id": str(sid), "dlo_data.release": f"{opts.name} {opts.version}",
-                "dlo_data.config": b.config, "dlo_data.split": b.split})
-            commit_file(tmp, final)
-            mcap_entry = None
+            starts = None
             if opts.mcap:
-                mrel = L.mcap_path(b.config, b.split, i, n)
-                mfinal = root / mrel
-                mfinal.parent.mkdir(parents=True, exist_ok=True)
-                mtmp = tmp_path_for(mfinal)
                 starts, clock_s = packed_starts(records, clock_s)
-                write_mcap_shard(records, mtmp, starts)
-                commit_file(mtmp, mfinal)
-                mcap_entry = FileEntry(mrel, mfinal.stat().st_size, sha256_file(mfinal))
-            entry = ShardEntry(
-                id=sid, rows=table.num_rows, episodes=len(members),
-                transitions=sum(e.rows - 1 for e in members),
-                parquet=FileEntry(rel, final.stat().st_size, sha256_file(final)), mcap=mcap_entry,
-                footer_crc32=footer_crc32)  # row groups checked on every read, as the writer's
+            rel = L.parquet_path(b.config, b.split, i, n)
+            entry = write_shard(  # row groups checked on every read, as the writer's
+                root, sid, table, records, parquet_path=rel,
+                mcap_path=L.mcap_path(b.config, b.split, i, n) if opts.mcap else None,
+                metadata={"dlo_data.shard_id": str(sid),
+                          "dlo_data.release": f"{opts.name} {opts.version}",
+                          "dlo_data.config": b.config, "dlo_data.split": b.split},
+                mcap_starts=starts)
             shards.append(entry)
             row = 0
             for e in members:

@@ -22,7 +22,7 @@ from dlo_data.errors import DloDataError, InvalidRecordError
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.schema import current_schema
 from dlo_data.store.arrow_table import records_to_table
-from dlo_data.store.atomic import commit_file, remove_stale_tmp, sha256_file, tmp_path_for
+from dlo_data.store.atomic import remove_stale_tmp
 from dlo_data.store.layout import (
     MANIFEST,
     MCAP_DIR,
@@ -31,14 +31,16 @@ from dlo_data.store.layout import (
     parquet_shard_path,
 )
 from dlo_data.store.lock import FolderLock
-from dlo_data.store.manifest import FileEntry, Manifest, ShardEntry, load_manifest
-from dlo_data.store.mcap_shard import write_mcap_shard
-from dlo_data.store.parquet_shard import write_parquet_shard
+from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
+from dlo_data.store.shard_sink import (
+    BYTES_PER_ROW,
+    DEFAULT_ROW_GROUP_BYTES,
+    DEFAULT_SHARD_BYTES,
+    write_shard,
+)
 from dlo_data.store.statistics import StatsAccumulator
 
-_BYTES_PER_ROW = 900  # ~0.8 KB per stored state plus action/diagnostics
-DEFAULT_SHARD_BYTES = 128 << 20
-DEFAULT_ROW_GROUP_BYTES = 8 << 20
+__all__ = ["DEFAULT_ROW_GROUP_BYTES", "DEFAULT_SHARD_BYTES", "DatasetWriter"]
 
 
 class DatasetWriter:
@@ -147,7 +149,7 @@ class DatasetWriter:
         self._buffer_rows += record.states.shape[0]
         if self._buffer_since is None:
             self._buffer_since = time.monotonic()
-        if self._buffer_rows * _BYTES_PER_ROW >= self.target_shard_bytes or (
+        if self._buffer_rows * BYTES_PER_ROW >= self.target_shard_bytes or (
             time.monotonic() - self._buffer_since >= self.commit_interval_s
         ):
             self.commit()
@@ -176,42 +178,12 @@ class DatasetWriter:
             return None
         records = sorted(self._buffer, key=lambda r: r.episode_id)
         shard_id = max((s.id for s in self.manifest.shards), default=-1) + 1
-        table = records_to_table(records, self.schema)
-        bounds, rows_so_far, group_rows = [], 0, 0
-        for rec in records:
-            n = rec.states.shape[0]
-            if not bounds or group_rows * _BYTES_PER_ROW >= self.row_group_bytes:
-                bounds.append(rows_so_far)
-                group_rows = 0
-            rows_so_far += n
-            group_rows += n
-        # Both files are finished under temporary names before either gets its final name.
-        pq_final = self.root / parquet_shard_path(shard_id)
-        pq_tmp = tmp_path_for(pq_final)
-        footer_crc32 = write_parquet_shard(table, pq_tmp, bounds,
-                                            {"dlo_data.shard_id": str(shard_id)},
-                                            checksums=self.checksums)
-        mc_final = self.root / mcap_shard_path(shard_id)
-        mc_tmp = tmp_path_for(mc_final)
-        if self.write_mcap:
-            write_mcap_shard(records, mc_tmp)
-        commit_file(pq_tmp, pq_final)
-        mcap_entry = None
-        if self.write_mcap:
-            commit_file(mc_tmp, mc_final)
-            mcap_entry = FileEntry(
-                mcap_shard_path(shard_id), mc_final.stat().st_size, sha256_file(mc_final)
-            )
-        entry = ShardEntry(
-            id=shard_id,
-            rows=table.num_rows,
-            episodes=len(records),
-            transitions=sum(r.n_transitions for r in records),
-            parquet=FileEntry(
-                parquet_shard_path(shard_id), pq_final.stat().st_size, sha256_file(pq_final)
-            ),
-            mcap=mcap_entry,
-            footer_crc32=footer_crc32,
+        entry = write_shard(
+            self.root, shard_id, records_to_table(records, self.schema), records,
+            parquet_path=parquet_shard_path(shard_id),
+            mcap_path=mcap_shard_path(shard_id) if self.write_mcap else None,
+            metadata={"dlo_data.shard_id": str(shard_id)},
+            row_group_bytes=self.row_group_bytes, checksums=self.checksums,
         )
         row = 0
         for rec in records:
