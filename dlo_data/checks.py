@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlo_data.records import ActionRules, EpisodeRecord
+from dlo_data.schema import HANDS
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ def check_actions(
     active: np.ndarray, index: np.ndarray, delta: np.ndarray, rules: ActionRules
 ) -> Iterator[Problem]:
     """Index range, idle hands clean, delta bounds, bimanual gap (paper Sec. III / IV-A)."""
-    hands = ("left", "right")
+    hands = HANDS
     mag = np.linalg.norm(delta.astype(np.float64), axis=-1)  # (T, 2)
     for h, name in enumerate(hands):
         act = active[:, h]

@@ -15,9 +15,9 @@ import numpy as np
 import pyarrow as pa
 
 from dlo_data.checks import check_actions, check_finite, check_physics, check_timestamps
-from dlo_data.errors import DloDataError
+from dlo_data.errors import DloDataError, SchemaVersionError
 from dlo_data.records import ActionRules
-from dlo_data.schema import check_readable, current_schema
+from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
@@ -49,20 +49,17 @@ class Report:
 
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
                          acc: StatsAccumulator) -> Iterator[Violation]:
-    import pyarrow.parquet as pq
+    from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard
 
     path = root / s.parquet.path
     rel = s.parquet.path
-    try:
-        pf = pq.ParquetFile(path)
-    except Exception as exc:
-        yield Violation("parquet_footer", f"unreadable Parquet footer ({exc})", rel)
-        return
-    version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"").decode()
-    try:
-        check_readable(version or "?", file=rel)
-    except DloDataError as exc:
+    try:  # footer CRC-32 is the file rules' job (store/integrity.py): not checked twice here
+        pf = open_checked_shard(path, name=rel)
+    except SchemaVersionError as exc:
         yield Violation("schema_version", exc.reason, rel)
+        return
+    except ShardOpenError as exc:
+        yield Violation(exc.rule, exc.reason, rel)
         return
     schema = current_schema()
     for f in schema.fields:
@@ -92,19 +89,17 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
 
 def _check_rows(table: pa.Table, rel: str, rules: ActionRules,
                 acc: StatsAccumulator | None = None) -> Iterator[Violation]:
-    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+    from dlo_data.store.arrow_table import actions_of, scalar_view, states_of
 
     try:
-        states = fixed_list_view(table.column("state"), (rules.n_segments, 3))
+        states = states_of(table, rules.n_segments)
     except Exception as exc:
         yield Violation("state_shape", f"state column is not (70, 3) float32 per row ({exc})", rel)
         return
     eid = scalar_view(table.column("episode_id"))
     step = scalar_view(table.column("step"))
     ts = scalar_view(table.column("timestamp"))
-    act = np.stack([scalar_view(table.column(f"{h}_active")) for h in ("left", "right")], 1)
-    idx = np.stack([scalar_view(table.column(f"{h}_index")) for h in ("left", "right")], 1)
-    dl = np.stack([fixed_list_view(table.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
+    act, idx, dl = actions_of(table)
     valid = (scalar_view(table.column("has_action")).astype(bool)  # a release's rows have
              if "has_action" in table.column_names  # no nulls (dlo_data/release/rows.py)
              else np.asarray(table.column("left_active").is_valid()))
@@ -285,14 +280,14 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     """MCAP readable (CRCs) and holding exactly the Parquet states."""
     import pyarrow.parquet as pq
 
-    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+    from dlo_data.store.arrow_table import scalar_view, states_of
     from dlo_data.store.mcap_shard import iter_mcap_states
 
     if s.mcap is None or not (root / s.mcap.path).exists():
         return
     try:
         t = pq.read_table(root / s.parquet.path, columns=["episode_id", "step", "state"])
-        states = fixed_list_view(t.column("state"), (n_seg, 3))
+        states = states_of(t, n_seg)
         keys = list(zip(scalar_view(t.column("episode_id")).tolist(),
                         scalar_view(t.column("step")).tolist()))
     except Exception:

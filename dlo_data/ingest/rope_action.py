@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from dlo_data.schema import N_SEGMENTS
+from dlo_data.schema import HANDS, N_SEGMENTS
 
-HANDS = ("left", "right")
+__all__ = ["HANDS"]  # re-exported: the hand order of u_t
 RIG_HANDS = ("A", "B")  # rig naming: A = left, B = right
 
 

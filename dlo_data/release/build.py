@@ -17,13 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
 from dlo_data.opener import open_dataset
-from dlo_data.records import ActionRules, EpisodeRecord
+from dlo_data.records import ActionRules
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
@@ -32,7 +31,7 @@ from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits, s
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
-from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+from dlo_data.store.arrow_table import scalar_view, table_to_record
 from dlo_data.store.atomic import (
     publish_dir,
     sha256_file,
@@ -209,26 +208,6 @@ def _episode_table(t: pa.Table, new_id: int) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=schema)
 
 
-def _record(t: pa.Table, new_id: int, n_seg: int) -> EpisodeRecord:
-    """The episode as a record (for the MCAP twin and the statistics)."""
-    n = t.num_rows
-
-    def col(name: str) -> np.ndarray:
-        return scalar_view(t.column(name))[: n - 1]
-
-    return EpisodeRecord(
-        episode_id=new_id,
-        states=fixed_list_view(t.column("state"), (n_seg, 3)),
-        active=np.stack([col("left_active"), col("right_active")], 1),
-        index=np.stack([col("left_index"), col("right_index")], 1),
-        delta=np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,))[: n - 1]
-                        for h in ("left", "right")], 1),
-        source=t.column("source")[0].as_py(), rope_id=t.column("rope_id")[0].as_py(),
-        recipe_id=t.column("recipe_id")[0].as_py(),
-        timestamps=scalar_view(t.column("timestamp")),
-    )
-
-
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
@@ -257,7 +236,7 @@ def _write_shards(
                     raise DloDataError("rows named by the episode index hold another episode",
                                        file=str(path), episode=e.orig_id)
                 tables.append(release_rows(_episode_table(raw, e.new_id)))
-                rec = _record(raw, e.new_id, n_seg)
+                rec = table_to_record(raw, e.new_id, n_segments=n_seg)  # MCAP twin, stats
                 records.append(rec)
                 stats.setdefault((b.config, b.split), StatsAccumulator()).add_arrays(
                     rec.states, rec.active, rec.index, rec.delta)

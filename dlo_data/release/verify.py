@@ -17,6 +17,7 @@ from typing import Any
 from dlo_data.errors import DloDataError
 from dlo_data.release import layout as L
 from dlo_data.release.checksums import checksum_problems, read_checksums
+from dlo_data.store.arrow_table import ACTION_COLUMNS
 from dlo_data.store.manifest import Manifest, load_manifest
 
 
@@ -66,9 +67,6 @@ class ReleaseCheckError(DloDataError):
         super().__init__("\n".join(lines), file=file)
 
 
-_ACTION_COLUMNS = [f"{h}_{k}" for h in ("left", "right") for k in ("active", "index", "delta")]
-
-
 def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport) -> None:
     """Each split's files against its manifest entry, and each config's episodes against that
     config's own action bounds (the manifest holds the union), reading every file once."""
@@ -100,7 +98,7 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                     continue  # reported by the checksum and file rules
                 try:
                     pf = pq.ParquetFile(p)
-                    t = pf.read(columns=["episode_id", "source", *_ACTION_COLUMNS])
+                    t = pf.read(columns=["episode_id", "source", *ACTION_COLUMNS])
                 except Exception as exc:
                     err(f"{f}: unreadable Parquet ({exc})")
                     continue
@@ -151,16 +149,14 @@ def _input_rules(f: str, path: Path, t: Any, by_episode: dict[int, tuple[str, An
     import pyarrow.parquet as pq
 
     from dlo_data.checks import check_actions, check_physics
-    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+    from dlo_data.store.arrow_table import actions_of, scalar_view, states_of
 
     eid = scalar_view(t.column("episode_id"))
     if not any(int(e) in by_episode for e in np.unique(eid)):
         return
     n_seg = next(iter(by_episode.values()))[1].n_segments
-    states = fixed_list_view(pq.read_table(path, columns=["state"]).column("state"), (n_seg, 3))
-    act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
-    idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
-    dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
+    states = states_of(pq.read_table(path, columns=["state"]), n_seg)
+    act, idx, dl = actions_of(t)
     starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
     for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
         found = by_episode.get(int(eid[a]))
@@ -180,12 +176,10 @@ def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport,
     import numpy as np
 
     from dlo_data.checks import check_actions
-    from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+    from dlo_data.store.arrow_table import actions_of, scalar_view
 
     eid = scalar_view(t.column("episode_id"))
-    act = np.stack([scalar_view(t.column(f"{h}_active")) for h in ("left", "right")], 1)
-    idx = np.stack([scalar_view(t.column(f"{h}_index")) for h in ("left", "right")], 1)
-    dl = np.stack([fixed_list_view(t.column(f"{h}_delta"), (2,)) for h in ("left", "right")], 1)
+    act, idx, dl = actions_of(t)
     starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
     for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
         if skip and int(eid[a]) in skip:

@@ -19,8 +19,8 @@ import pyarrow.parquet as pq
 
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.fetch import RetryPolicy, fetch_range
-from dlo_data.schema import check_readable
 from dlo_data.store.checksums import Span, check_span, chunk_bounds, recorded_spans
+from dlo_data.store.parquet_shard import check_footer_version
 
 FOOTER_GUESS = 64 << 10
 
@@ -99,8 +99,7 @@ class RowGroupReader:
             self.pf = pq.ParquetFile(self.file)
         except Exception as exc:
             raise DatasetCorruptError(f"unreadable Parquet footer ({exc})", file=url) from exc
-        meta = self.pf.schema_arrow.metadata or {}
-        check_readable(meta.get(b"dlo_data.schema_version", b"?").decode(), file=url)
+        check_footer_version(self.pf.schema_arrow.metadata, file=url)
         md = self.pf.metadata
         if md.num_rows != rows:
             raise DatasetCorruptError(f"{md.num_rows} rows in the footer, the manifest says "

@@ -15,6 +15,7 @@ from dlo_data.actions import (
     sample_initial_shape,
 )
 from dlo_data.records import EpisodeRecord
+from dlo_data.schema import HANDS
 from dlo_data.sim.batch import EpisodeLoad, Harvest
 from dlo_data.sim.frames import rope_poses
 from dlo_data.sim.recipe import Recipe
@@ -100,7 +101,7 @@ def to_record(
         "settle_timed_out": h.timed_out.astype(bool),
         "max_motion": h.max_motion.astype(np.float32),
     }
-    for hand, name in enumerate(("left", "right")):
+    for hand, name in enumerate(HANDS):
         rel, sett, err = hand_diagnostics(actions, h.states[:-1], h, hand)
         diags[f"{name}_release_pos"] = rel
         diags[f"{name}_settled_pos"] = sett

@@ -1,4 +1,8 @@
-"""Episode records <-> Arrow tables in the schema's one-row-per-step layout.
+"""The row codec: episode records <-> Arrow tables in the schema's one-row-per-step layout.
+
+Every writer encodes with `records_to_table` and every reader decodes with `decode_rows`,
+`actions_of`, `diagnostics_of` or `table_to_record`, so the layout (column names derived from
+`schemas/transition-v1.json` by scope, hands in `schema.HANDS` order) is written down once.
 
 Row t of an episode holds state s_t and, for t < T, the action u_t and the diagnostics of the
 transition t -> t+1; on the last row those scalar columns are null and vectors are zeros.
@@ -9,12 +13,13 @@ state buffer.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
 from dlo_data.records import DIAGNOSTIC_SHAPES, QUALITY_FIELDS, EpisodeRecord
-from dlo_data.schema import FieldSpec, TransitionSchema, current_schema
+from dlo_data.schema import HANDS, FieldSpec, TransitionSchema, current_schema
 
 _NP_DTYPES = {
     "int64": np.int64,
@@ -77,7 +82,7 @@ def records_to_table(
         for name, v in per_step.items():
             cols[name].append(v)
             masks[name].append(none)
-        for h, hand in enumerate(("left", "right")):
+        for h, hand in enumerate(HANDS):
             for name, v in (
                 (f"{hand}_active", rec.active[:, h]),
                 (f"{hand}_index", rec.index[:, h]),
@@ -150,3 +155,88 @@ def scalar_view(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
     if arr.null_count:
         arr = arr.fill_null(0)
     return arr.to_numpy(zero_copy_only=False)
+
+
+def _columns_of(*scopes: str) -> tuple[str, ...]:
+    return tuple(f.name for f in current_schema().fields if f.scope in scopes)
+
+
+ACTION_COLUMNS = _columns_of("transition")  # left_active, left_index, left_delta, right_...
+DIAGNOSTIC_COLUMNS = _columns_of("diagnostic", "quality")  # optional: may be absent or all null
+
+
+@dataclass
+class RowArrays:
+    """The columns every reader needs, as numpy: states a zero-copy view, one entry per row."""
+
+    states: np.ndarray  # (rows, N, 3) float32
+    episode_id: np.ndarray  # (rows,) int64
+    step: np.ndarray  # (rows,) int32
+    timestamp: np.ndarray  # (rows,) float64
+    active: np.ndarray  # (rows, 2) bool; False on an episode's last row
+    index: np.ndarray  # (rows, 2) int16
+    delta: np.ndarray  # (rows, 2, 2) float32
+
+
+def states_of(table: pa.Table, n_segments: int | None = None) -> np.ndarray:
+    """(rows, N, 3) zero-copy view of the state column."""
+    n = n_segments if n_segments is not None else current_schema().n_segments
+    return fixed_list_view(table.column("state"), (n, 3))
+
+
+def actions_of(table: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(active (rows, 2), index (rows, 2), delta (rows, 2, 2)), hands in `HANDS` order."""
+    active = np.stack([scalar_view(table.column(f"{h}_active")) for h in HANDS], 1)
+    index = np.stack([scalar_view(table.column(f"{h}_index")) for h in HANDS], 1)
+    delta = np.stack([fixed_list_view(table.column(f"{h}_delta"), (2,)) for h in HANDS], 1)
+    return active, index, delta
+
+
+def decode_rows(table: pa.Table, n_segments: int | None = None) -> RowArrays:
+    """Every row of `table` as arrays (raises KeyError for a missing column)."""
+    active, index, delta = actions_of(table)
+    return RowArrays(
+        states=states_of(table, n_segments),
+        episode_id=scalar_view(table.column("episode_id")),
+        step=scalar_view(table.column("step")),
+        timestamp=scalar_view(table.column("timestamp")),
+        active=active, index=index, delta=delta,
+    )
+
+
+def diagnostics_of(table: pa.Table) -> dict[str, np.ndarray]:
+    """The diagnostic and quality columns present with any value, one entry per row.
+
+    A float null (not applicable, e.g. an idle hand) reads as NaN; absent or all-null columns
+    are left out. Diagnostics belong to transitions (drop the last row), quality to states.
+    """
+    out: dict[str, np.ndarray] = {}
+    for name in DIAGNOSTIC_COLUMNS:
+        if name not in table.column_names:
+            continue
+        c = table.column(name)
+        if c.null_count == len(c):
+            continue
+        if pa.types.is_fixed_size_list(c.type):
+            out[name] = fixed_list_view(c, (c.type.list_size,))
+        elif pa.types.is_floating(c.type):
+            out[name] = c.to_numpy(zero_copy_only=False).astype(np.float32)
+        else:
+            out[name] = scalar_view(c)
+    return out
+
+
+def table_to_record(table: pa.Table, episode_id: int | None = None, *,
+                    n_segments: int | None = None) -> EpisodeRecord:
+    """The rows of one episode back as a record (actions of the last row dropped).
+
+    `episode_id` renumbers it (a release's new id); diagnostics and quality are not decoded.
+    """
+    rows = decode_rows(table, n_segments)
+    t = table.num_rows - 1
+    return EpisodeRecord(
+        episode_id=int(rows.episode_id[0]) if episode_id is None else episode_id,
+        states=rows.states, active=rows.active[:t], index=rows.index[:t], delta=rows.delta[:t],
+        source=table.column("source")[0].as_py(), rope_id=table.column("rope_id")[0].as_py(),
+        recipe_id=table.column("recipe_id")[0].as_py(), timestamps=rows.timestamp,
+    )

@@ -10,10 +10,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from dlo_data.errors import SchemaVersionError
 from dlo_data.store.atomic import sha256_file
-from dlo_data.store.checksums import check_footer_of
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
 from dlo_data.store.manifest import Manifest
+from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard
 
 # Files a dataset folder may hold beside its shards (a release adds a card and checksums).
 # The writer's lock file stays between writers (store/lock.py says why).
@@ -83,28 +84,13 @@ def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iter
 def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
     """Every Parquet footer readable, of a schema version this reader accepts and, where the
     manifest records one, matching its CRC-32 (a few KB read per shard)."""
-    import pyarrow.parquet as pq
-
-    from dlo_data.errors import DloDataError
-    from dlo_data.schema import check_readable
-
     for s in m.shards:
         p = root / s.parquet.path
         if not p.exists():
             continue
-        if s.footer_crc32 is not None:
-            try:
-                check_footer_of(p, s.footer_crc32)
-            except DloDataError as exc:
-                yield Violation("parquet_footer_crc32", exc.reason, s.parquet.path)
-                continue
         try:
-            meta = pq.read_schema(p).metadata or {}
-        except Exception as exc:
-            yield Violation("parquet_footer", f"unreadable Parquet footer ({exc})", s.parquet.path)
-            continue
-        version = meta.get(b"dlo_data.schema_version", b"?").decode()
-        try:
-            check_readable(version, file=s.parquet.path)
-        except DloDataError as exc:
+            open_checked_shard(p, footer_crc32=s.footer_crc32, name=s.parquet.path)
+        except SchemaVersionError as exc:
             yield Violation("schema_version", exc.reason, s.parquet.path)
+        except ShardOpenError as exc:
+            yield Violation(exc.rule, exc.reason, s.parquet.path)

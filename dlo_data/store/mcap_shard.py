@@ -27,6 +27,7 @@ import numpy as np
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.records import EpisodeRecord
+from dlo_data.schema import HANDS
 from dlo_data.store.mcap_schemas import TOPICS
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
@@ -125,7 +126,7 @@ def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, 
         "color": _ROPE_COLOR, "colors": [], "indices": [],
     })
     grasps = _entity(t_ns, "grasps")
-    for hand in ("left", "right"):
+    for hand in HANDS:
         a = (action or {}).get(hand)
         if not a or not a["active"]:
             continue
@@ -150,7 +151,7 @@ def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, 
 
 def _action_dict(rec: EpisodeRecord, t: int) -> dict:
     out: dict = {"episode_id": rec.episode_id, "step": t}
-    for h, hand in enumerate(("left", "right")):
+    for h, hand in enumerate(HANDS):
         out[hand] = {
             "active": bool(rec.active[t, h]),
             "index": int(rec.index[t, h]),

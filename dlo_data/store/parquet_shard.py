@@ -12,7 +12,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dlo_data.errors import DatasetCorruptError
+from dlo_data.errors import DatasetCorruptError, SchemaVersionError
+from dlo_data.schema import check_readable
 from dlo_data.store.checksums import (
     ROW_GROUP_KEY,
     HashingSink,
@@ -79,6 +80,52 @@ def open_parquet_shard(path: Path, *, footer_crc32: int | None = None) -> pq.Par
         return pq.ParquetFile(path, memory_map=True)
     except (pa.ArrowInvalid, OSError) as exc:
         raise DatasetCorruptError(f"unreadable Parquet file ({exc})", file=str(path)) from exc
+
+
+VERSION_KEY = b"dlo_data.schema_version"
+
+
+class ShardOpenError(DatasetCorruptError):
+    """A shard's footer cannot be trusted; `rule` names the check `validate` reports it under."""
+
+    def __init__(self, rule: str, message: str, *, file: str | None = None) -> None:
+        super().__init__(message, file=file)
+        self.rule = rule
+
+
+def footer_schema_version(metadata: dict[bytes, bytes] | None) -> str:
+    """The schema version a footer's key-value metadata records ("?" when there is none)."""
+    return (metadata or {}).get(VERSION_KEY, b"").decode() or "?"
+
+
+def check_footer_version(metadata: dict[bytes, bytes] | None, *, file: str | None) -> None:
+    """Raise `SchemaVersionError` unless this installation reads the footer's schema version."""
+    check_readable(footer_schema_version(metadata), file=file)
+
+
+def open_checked_shard(path: Path, *, footer_crc32: int | None = None,
+                       name: str | None = None) -> pq.ParquetFile:
+    """The one checked open every reader of a shard uses: footer CRC-32, footer, schema version.
+
+    With `footer_crc32` (from the manifest) the footer bytes are checked before anything they
+    say is believed. Raises `ShardOpenError` (rule "parquet_footer_crc32" or "parquet_footer")
+    or `SchemaVersionError`, naming `name` (default: the path).
+    """
+    file = name or str(path)
+    if footer_crc32 is not None:
+        try:
+            check_footer_of(path, footer_crc32)
+        except SchemaVersionError:
+            raise
+        except DatasetCorruptError as exc:
+            raise ShardOpenError("parquet_footer_crc32", exc.reason, file=file) from exc
+    try:
+        pf = pq.ParquetFile(path, memory_map=True)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise ShardOpenError("parquet_footer", f"unreadable Parquet footer ({exc})",
+                             file=file) from exc
+    check_footer_version(pf.schema_arrow.metadata, file=file)
+    return pf
 
 
 def read_row_groups(

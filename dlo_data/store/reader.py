@@ -17,11 +17,11 @@ import pyarrow as pa
 
 from dlo_data.errors import DatasetCorruptError, SchemaVersionError
 from dlo_data.records import ActionRules, EpisodeRecord
-from dlo_data.schema import check_readable, current_schema
-from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+from dlo_data.schema import current_schema
+from dlo_data.store.arrow_table import decode_rows, diagnostics_of, scalar_view
 from dlo_data.store.integrity import file_violations, footer_violations
 from dlo_data.store.manifest import Manifest, load_manifest
-from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
+from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
 
 N_SEG = current_schema().n_segments
 
@@ -41,22 +41,10 @@ class Block:
 
     @classmethod
     def from_table(cls, table: pa.Table, first_row: int) -> Block:
-        def col(name: str) -> Any:
-            return table.column(name)
-
-        return cls(
-            table=table,
-            first_row=first_row,
-            states=fixed_list_view(col("state"), (N_SEG, 3)),
-            episode_id=scalar_view(col("episode_id")),
-            step=scalar_view(col("step")),
-            active=np.stack([scalar_view(col("left_active")), scalar_view(col("right_active"))], 1),
-            index=np.stack([scalar_view(col("left_index")), scalar_view(col("right_index"))], 1),
-            delta=np.stack(
-                [fixed_list_view(col(f"{hand}_delta"), (2,)) for hand in ("left", "right")],
-                axis=1,
-            ),
-        )
+        rows = decode_rows(table, N_SEG)
+        return cls(table=table, first_row=first_row, states=rows.states,
+                   episode_id=rows.episode_id, step=rows.step, active=rows.active,
+                   index=rows.index, delta=rows.delta)
 
 
 @dataclass
@@ -109,13 +97,6 @@ class Windows:
     active: np.ndarray  # (W, K, 2)
     index: np.ndarray  # (W, K, 2)
     delta: np.ndarray  # (W, K, 2, 2)
-
-
-_DIAGNOSTIC_COLUMNS = (
-    "settle_time", "settle_timed_out", "max_motion", "left_release_pos", "left_settled_pos",
-    "left_target_error", "right_release_pos", "right_settled_pos", "right_target_error",
-    "perception_quality", "perception_status",
-)
 
 
 class Dataset:
@@ -175,9 +156,7 @@ class Dataset:
         if shard_id not in self._blocks:
             path = self.shard_path(shard_id)
             footer = self._shards[shard_id].footer_crc32
-            pf = open_parquet_shard(path, footer_crc32=footer)
-            version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"?")
-            check_readable(version.decode(), file=str(path))
+            open_checked_shard(path, footer_crc32=footer)  # footer CRC-32 + version
             tables = read_row_groups(path, footer_crc32=footer)  # each group's CRC-32 checked
             blocks, first = [], 0
             for t in tables:
@@ -221,20 +200,9 @@ class Dataset:
                 file=str(self.shard_path(int(self._ep_shard[self._pos[int(episode_id)]]))),
             )
         diag: dict[str, np.ndarray] = {}
-        if diagnostics:
-            for name in _DIAGNOSTIC_COLUMNS:
-                if name not in t.column_names:
-                    continue
-                c = t.column(name)
-                if c.null_count == len(c):
-                    continue
-                if pa.types.is_fixed_size_list(c.type):
-                    v = fixed_list_view(c, (c.type.list_size,))
-                elif pa.types.is_floating(c.type):  # null (not applicable) reads as NaN
-                    v = c.to_numpy(zero_copy_only=False).astype(np.float32)
-                else:
-                    v = scalar_view(c)
-                diag[name] = v if name.startswith("perception") else v[:-1]
+        if diagnostics:  # diagnostics belong to transitions (no last row), quality to states
+            diag = {name: v if name.startswith("perception") else v[:-1]
+                    for name, v in diagnostics_of(t).items()}
         return Episode(
             episode_id=int(episode_id),
             states=b.states[sl],

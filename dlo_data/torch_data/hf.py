@@ -14,6 +14,7 @@ from typing import Any
 from dlo_data.errors import MissingDependencyError
 from dlo_data.opener import open_dataset
 from dlo_data.schema import current_schema
+from dlo_data.store.arrow_table import ACTION_COLUMNS
 
 
 def _datasets() -> Any:
@@ -143,8 +144,7 @@ def hf_transition_batch(hf_torch: Any, rows: Any) -> dict[str, Any]:
     import torch
 
     rows = np.asarray(rows, dtype=np.int64)
-    cols = ["episode_id", "step", "state"] + [
-        f"{h}_{c}" for h in ("left", "right") for c in ("active", "index", "delta")]
+    cols = ["episode_id", "step", "state", *ACTION_COLUMNS]
     cur = hf_torch.select_columns(cols)[rows.tolist()]
     nxt = hf_torch.select_columns(["state"])[(rows + 1).tolist()]
     n = current_schema().n_segments

@@ -10,8 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.schema import HANDS
+
 HAND_COLORS = ("#1d4ed8", "#c026d3")  # left, right: as the viewer (viewer.js) and MCAP markers
-HAND_NAMES = ("left", "right")
+HAND_NAMES = HANDS
 
 
 def pyplot() -> Any:
