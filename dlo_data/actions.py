@@ -17,9 +17,14 @@ LEFT_ONLY, RIGHT_ONLY, BIMANUAL = 0, 1, 2
 
 @dataclass(frozen=True)
 class ActionLaw:
-    """40 % left only, 40 % right only, 20 % both; index uniform; |delta| ~ U[5, 30] mm."""
+    """The paper's action law (Sec. IV-A): 40 % left only, 40 % right only, 20 % both; index
+    uniform over the rope's segments; |delta| ~ U[5, 30] mm; bimanual grasps >= 10 apart.
 
-    n_segments: int = 70
+    The one action-law type: a recipe's [actions] section is one (`sim.recipe`), the sampler
+    draws from one, and the manifest's `ActionRules` take their delta and gap bounds from its
+    defaults. The segment count belongs to the rope, so the sampler is given it.
+    """
+
     p_left: float = 0.4
     p_right: float = 0.4
     p_both: float = 0.2
@@ -66,20 +71,23 @@ def episode_rngs(
     return np.random.default_rng(shape_ss), np.random.default_rng(action_ss)
 
 
-def sample_actions(rng: np.random.Generator, n: int, law: ActionLaw) -> EpisodeActions:
-    """Draw n transitions' actions; bimanual index pairs are redrawn until far enough apart."""
+def sample_actions(
+    rng: np.random.Generator, n: int, law: ActionLaw, n_segments: int = 70
+) -> EpisodeActions:
+    """Draw n transitions' actions on a rope of `n_segments`; bimanual index pairs are redrawn
+    until far enough apart."""
     u = rng.random(n)
     mode = np.where(
         u < law.p_left, LEFT_ONLY, np.where(u < law.p_left + law.p_right, RIGHT_ONLY, BIMANUAL)
     ).astype(np.int8)
     active = np.stack([mode != RIGHT_ONLY, mode != LEFT_ONLY], axis=1)
-    index = rng.integers(0, law.n_segments, size=(n, 2))
+    index = rng.integers(0, n_segments, size=(n, 2))
     while True:
         bad = (mode == BIMANUAL) & (np.abs(index[:, 0] - index[:, 1]) < law.min_bimanual_gap)
         k = int(bad.sum())
         if k == 0:
             break
-        index[bad] = rng.integers(0, law.n_segments, size=(k, 2))
+        index[bad] = rng.integers(0, n_segments, size=(k, 2))
     theta = rng.uniform(0.0, 2.0 * np.pi, size=(n, 2))
     mag = rng.uniform(law.delta_min, law.delta_max, size=(n, 2))
     delta = np.stack([mag * np.cos(theta), mag * np.sin(theta)], axis=-1)

@@ -12,7 +12,10 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.actions import ActionLaw
 from dlo_data.schema import N_SEGMENTS
+
+_PAPER_LAW = ActionLaw()
 
 LEFT, RIGHT = 0, 1
 
@@ -41,9 +44,9 @@ class ActionRules:
     """
 
     n_segments: int = N_SEGMENTS
-    delta_min: float = 0.005
-    delta_max: float = 0.030
-    min_bimanual_gap: int = 10
+    delta_min: float = _PAPER_LAW.delta_min  # the action law's bounds, written once there
+    delta_max: float = _PAPER_LAW.delta_max
+    min_bimanual_gap: int = _PAPER_LAW.min_bimanual_gap
     segment_length: float = 0.01
     spacing_tolerance: float = 0.02  # relative: neighbour spacing within 2 % of segment_length
     table_z_min: float = -0.001  # a segment centre below this (m) is under the table

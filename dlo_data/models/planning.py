@@ -50,7 +50,7 @@ def candidate_actions(
     """Random candidates drawn by the generator's own action law (40/40/20, 5-30 mm, gap >= 10)."""
     from dlo_data.actions import ActionLaw, sample_actions
 
-    a = sample_actions(np.random.default_rng(seed), batch, ActionLaw(n_segments=n_segments))
+    a = sample_actions(np.random.default_rng(seed), batch, ActionLaw(), n_segments)
     return (torch.from_numpy(a.active), torch.from_numpy(a.index.astype(np.int64)),
             torch.from_numpy(a.delta))
 

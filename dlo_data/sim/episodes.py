@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from dlo_data.actions import (
-    ActionLaw,
     EpisodeActions,
     ShapeLaw,
     episode_rngs,
@@ -19,19 +18,6 @@ from dlo_data.schema import HANDS
 from dlo_data.sim.batch import EpisodeLoad, Harvest
 from dlo_data.sim.frames import rope_poses
 from dlo_data.sim.recipe import Recipe
-
-
-def action_law(recipe: Recipe) -> ActionLaw:
-    a = recipe.actions
-    return ActionLaw(
-        n_segments=recipe.rope.segments,
-        p_left=a.p_left,
-        p_right=a.p_right,
-        p_both=a.p_both,
-        delta_min=a.delta_min,
-        delta_max=a.delta_max,
-        min_bimanual_gap=a.min_bimanual_gap,
-    )
 
 
 def shape_law(recipe: Recipe) -> ShapeLaw:
@@ -54,7 +40,7 @@ def plan_episode(
     """Initial node points (N+1, 3) and the T actions: a pure function of its arguments."""
     shape_rng, action_rng = episode_rngs(seed, episode, attempt)
     nodes = sample_initial_shape(shape_rng, shape_law(recipe))
-    actions = sample_actions(action_rng, recipe.transitions, action_law(recipe))
+    actions = sample_actions(action_rng, recipe.transitions, recipe.actions, recipe.rope.segments)
     return nodes, actions
 
 

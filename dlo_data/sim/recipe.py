@@ -15,6 +15,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10, which requires-python allows
     import tomli as tomllib  # type: ignore[no-redef]
 
+from dlo_data.actions import ActionLaw
 from dlo_data.errors import RecipeError
 from dlo_data.records import ActionRules
 from dlo_data.resources import resource_dir
@@ -115,16 +116,7 @@ class ShapeSpec:
     max_tries: int = 1000
 
 
-@dataclass(frozen=True)
-class ActionLawSpec:
-    """The paper's action law (Sec. IV-A)."""
-
-    p_left: float = 0.4
-    p_right: float = 0.4
-    p_both: float = 0.2
-    delta_min: float = 0.005
-    delta_max: float = 0.030
-    min_bimanual_gap: int = 10
+ActionLawSpec = ActionLaw  # the recipe's [actions] section is the one action-law type
 
 
 @dataclass(frozen=True)
@@ -151,7 +143,7 @@ class Recipe:
     grasp: GraspSpec
     settle: SettleSpec
     shape: ShapeSpec
-    actions: ActionLawSpec
+    actions: ActionLaw
     health: HealthSpec
     source_path: str = ""
     description: str = ""
@@ -191,7 +183,7 @@ _SECTIONS = {
     "grasp": GraspSpec,
     "settle": SettleSpec,
     "initial_shape": ShapeSpec,
-    "actions": ActionLawSpec,
+    "actions": ActionLaw,
     "health": HealthSpec,
 }
 
@@ -286,7 +278,7 @@ def load_recipe(name_or_path: str) -> Recipe:
             grasp=_section(doc, "grasp", GraspSpec, spath),
             settle=_section(doc, "settle", SettleSpec, spath),
             shape=_section(doc, "initial_shape", ShapeSpec, spath),
-            actions=_section(doc, "actions", ActionLawSpec, spath),
+            actions=_section(doc, "actions", ActionLaw, spath),
             health=_section(doc, "health", HealthSpec, spath),
             source_path=spath,
         )
@@ -327,7 +319,7 @@ def recipe_from_dict(doc: dict[str, Any], where: str) -> Recipe:
             grasp=_section(sections, "grasp", GraspSpec, where),
             settle=_section(sections, "settle", SettleSpec, where),
             shape=_section(sections, "initial_shape", ShapeSpec, where),
-            actions=_section(sections, "actions", ActionLawSpec, where),
+            actions=_section(sections, "actions", ActionLaw, where),
             health=_section(sections, "health", HealthSpec, where),
             source_path=str(doc.get("source_path", "")),
         )
