@@ -140,15 +140,16 @@ _KILL_SCRIPT = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
+    import dlo_data.store.shard_sink as S
     import dlo_data.store.writer as W
     from dlo_data.synthetic import random_episode
-    real = W.write_mcap_shard
-    def slow(records, path):
-        real(records, path)
+    real = S.write_mcap_shard  # the store's one shard sink writes every MCAP twin
+    def slow(records, path, starts=None):
+        real(records, path, starts)
         if records[0].episode_id >= 6:          # the third shard: stop mid-commit
             Path(sys.argv[2]).write_text("ready")
             time.sleep(60)
-    W.write_mcap_shard = slow
+    S.write_mcap_shard = slow
     w = W.DatasetWriter(sys.argv[1], source={"kind": "test"})
     for e in range(9):
         w.add(random_episode(e, t=5, seed=1))
