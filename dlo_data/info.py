@@ -47,7 +47,7 @@ def dataset_info(path: str | Path) -> dict[str, Any]:
         "path": str(root),
         "schema_version": m.schema_version,
         "producer": m.producer,
-        "recipe": m.source.get("recipe_name") or m.source.get("kind"),
+        "recipe": m.recipe_or_kind,
         "episodes": m.n_episodes,
         "transitions": m.n_transitions,
         "shards": len(m.shards),

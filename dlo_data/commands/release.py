@@ -52,10 +52,13 @@ def release(
 
     check_output_folder(out)  # before any source is read
     m = build_release(sources, out, opts)
-    splits = m.source["release"]["splits"]
+    from dlo_data.release.block import release_info
+
+    rel = release_info(m)
+    splits = rel.splits
     typer.echo(f"release {name} {version}: {m.n_episodes:,} episodes, {m.n_transitions:,} "
                f"transitions -> {out}")
-    for w in m.source["release"].get("split_warnings", []):
+    for w in rel.split_warnings:
         typer.secho(f"  warning: {w}", fg="yellow", err=True)
     for config, by_split in splits.items():
         parts = ", ".join(f"{s} {d['episodes']:,} ep / {d['transitions']:,} tr"

@@ -45,6 +45,7 @@ from dlo_data.lerobot_format import (
 )
 from dlo_data.store.atomic import publish_dir, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
+from dlo_data.store.provenance import ReleaseSource
 
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(),
           "bool": pa.bool_()}
@@ -90,7 +91,8 @@ def _aggregate(parts: list[dict[str, np.ndarray]]) -> dict[str, list]:
 
 def _order(ds: Any) -> tuple[list[int], dict[str, str]]:
     """Episode ids in export order and LeRobot `splits` ranges ("start:end" of episode index)."""
-    rel = ds.manifest.source.get("release") if ds.manifest.source.get("kind") == "release" else None
+    p = ds.manifest.provenance
+    rel = p.release.raw if isinstance(p, ReleaseSource) and p.release else None
     ids = [int(e) for e in ds.episode_ids]
     if not rel:
         return sorted(ids), {"train": f"0:{len(ids)}"}

@@ -40,6 +40,7 @@ from dlo_data.store.atomic import (
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry
 from dlo_data.store.mcap_shard import packed_starts
+from dlo_data.store.provenance import ReleaseSource
 from dlo_data.store.reader import Dataset
 from dlo_data.store.row_groups import RowGroupCache
 from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES, write_shard
@@ -107,7 +108,7 @@ def _open_inputs(sources: Sequence[Path]) -> list[_Input]:
     for src in sources:
         src = Path(src)
         ds = open_dataset(src, verify="full")  # a release seals data: hash every input shard
-        if ds.manifest.source.get("kind") == "release":
+        if isinstance(ds.manifest.provenance, ReleaseSource):
             raise DloDataError("is already a release; give the dataset folders it was made from",
                                file=str(src))
         name = src.resolve().name or "dataset"

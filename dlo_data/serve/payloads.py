@@ -20,7 +20,7 @@ def dataset_summary(ds_id: str, m: Manifest) -> dict[str, Any]:
     return {
         "id": ds_id,
         "schema_version": m.schema_version,
-        "recipe": m.source.get("recipe_name") or m.source.get("kind"),
+        "recipe": m.recipe_or_kind,
         "episodes": m.n_episodes,
         "transitions": m.n_transitions,
         "shards": len(m.shards),

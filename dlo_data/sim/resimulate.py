@@ -88,11 +88,13 @@ class _Origin:
 
 def _sim_inputs(manifest: Any) -> list[dict[str, Any]]:
     """The generation runs behind a dataset: itself, or a release's sim inputs."""
-    src = manifest.source
-    if src.get("kind") == "sim":
-        return [{**src, "device": manifest.producer.get("device", "")}]
-    if src.get("kind") == "release":
-        inputs = ((src.get("release") or {}).get("provenance") or {}).get("inputs") or []
+    from dlo_data.store.provenance import ReleaseSource
+
+    src = manifest.provenance
+    if src.kind == "sim":
+        return [{**src.raw, "device": manifest.producer.get("device", "")}]
+    if isinstance(src, ReleaseSource):
+        inputs = src.release.inputs if src.release else []
         return [{**i, "device": (i.get("producer") or {}).get("device", "")}
                 for i in inputs if i.get("kind") == "sim"]
     return []
@@ -148,7 +150,7 @@ def resimulate(
     m = ds.manifest
     if not _sim_inputs(m):
         raise DloDataError("--resimulate needs a generated dataset (or a release of one); this "
-                           f"one's source is {m.source.get('kind')!r}", file=str(path))
+                           f"one's source is {m.provenance.kind!r}", file=str(path))
     sim_ids = [int(e) for e, src in zip(m.episodes.id, m.episodes.source) if src == "sim"]
     chosen = pick_episodes(np.asarray(sim_ids), k, pick_seed)
     check_device_arguments(device, worlds)

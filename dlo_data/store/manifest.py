@@ -13,9 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from dlo_data.errors import DatasetCorruptError
+from dlo_data.records import ActionRules
 from dlo_data.schema import check_readable
 from dlo_data.store.atomic import write_bytes_atomic
 from dlo_data.store.layout import FORMAT_NAME, MANIFEST
+from dlo_data.store.provenance import Source, parse_source
 
 
 def _now() -> str:
@@ -130,6 +132,22 @@ class Manifest:
     extra: dict[str, Any] = field(default_factory=dict)  # unknown top-level keys, kept verbatim
 
     @property
+    def provenance(self) -> Source:
+        """`source` typed: `SimSource`, `RealSource`, `ReleaseSource` (or `OtherSource`)."""
+        return parse_source(self.source)
+
+    @property
+    def action_rules(self) -> ActionRules:
+        """`rules` as the one rules type (unknown keys ignored, missing ones the defaults)."""
+        return ActionRules.from_dict(self.rules)
+
+    @property
+    def recipe_or_kind(self) -> str | None:
+        """What made the dataset, in one word: the recipe's name, else the source kind."""
+        p = self.provenance
+        return getattr(p, "recipe_name", None) or p.kind
+
+    @property
     def n_episodes(self) -> int:
         return len(self.episodes)
 
@@ -169,6 +187,7 @@ class Manifest:
         if d.get("format") != FORMAT_NAME:
             raise DatasetCorruptError(f"not a {FORMAT_NAME} manifest (format field)", file=file)
         check_readable(d.get("schema_version", "?"), file=file)
+        parse_source(d.get("source", {}), file)  # provenance checked on load, kept as written
         try:
             return cls(
                 schema_version=d["schema_version"],

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from dlo_data.errors import DatasetCorruptError, SchemaVersionError
-from dlo_data.records import ActionRules, EpisodeRecord
+from dlo_data.records import EpisodeRecord
 from dlo_data.schema import current_schema
 from dlo_data.store.arrow_table import decode_rows, diagnostics_of, scalar_view
 from dlo_data.store.integrity import file_violations, footer_violations
@@ -105,7 +105,7 @@ class Dataset:
     def __init__(self, root: str | Path, *, verify: str = "fast") -> None:
         self.root = Path(root)
         self.manifest: Manifest = load_manifest(self.root)
-        self.rules = ActionRules.from_dict(self.manifest.rules)
+        self.rules = self.manifest.action_rules
         self._blocks: dict[int, list[Block]] = {}
         idx = self.manifest.episodes
         self.episode_ids = np.asarray(idx.id, dtype=np.int64)
