@@ -8,17 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from model_fixtures import one_thread_and_private_cache, write_fixture_dataset
+from typer.testing import CliRunner
 
-torch = pytest.importorskip("torch")
-
-from model_fixtures import one_thread_and_private_cache, write_fixture_dataset  # noqa: E402
-from typer.testing import CliRunner  # noqa: E402
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.cli import app  # noqa: E402
-from dlo_data.models.evaluate import open_loop, write_report  # noqa: E402
-from dlo_data.models.forwarddlo import ForwardDLO  # noqa: E402
-from dlo_data.models.planning import planning_throughput, straight_rope  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.cli import app
+from dlo_data.models.evaluate import open_loop, write_report
+from dlo_data.models.forwarddlo import ForwardDLO
+from dlo_data.models.planning import planning_throughput, straight_rope
 
 _one_thread_and_private_cache = pytest.fixture(autouse=True, scope="module")(
     one_thread_and_private_cache

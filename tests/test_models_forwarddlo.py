@@ -7,13 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from model_fixtures import one_thread_and_private_cache, write_fixture_dataset
 
-torch = pytest.importorskip("torch")
-
-from model_fixtures import one_thread_and_private_cache, write_fixture_dataset  # noqa: E402
-
-from dlo_data.models.forwarddlo import ForwardDLO, ForwardDLOConfig  # noqa: E402
-from dlo_data.models.train import (  # noqa: E402
+from dlo_data.models.forwarddlo import ForwardDLO, ForwardDLOConfig
+from dlo_data.models.train import (
     Batches,
     TrainConfig,
     one_step_rmse,

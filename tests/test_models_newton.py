@@ -13,11 +13,10 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
-torch = pytest.importorskip("torch")
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.models.train import TrainConfig, train  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.models.train import TrainConfig, train
 
 DATASET = os.environ.get("DLO_DATA_NEWTON_DATASET") or str(
     Path(__file__).parent / "data" / "newton_short"

@@ -14,12 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import ray
 
-ray = pytest.importorskip("ray")
-pytest.importorskip("newton")
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.validate import validate_dataset  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.validate import validate_dataset
 
 pytestmark = pytest.mark.slow
 RECIPE = "quick"

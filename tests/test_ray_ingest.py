@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+import ray
+from _ingest_helpers import write_chain
 
-ray = pytest.importorskip("ray")
-sys.path.insert(0, str(Path(__file__).parent))
-
-from _ingest_helpers import write_chain  # noqa: E402
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.distributed.ray_ingest import ray_executor  # noqa: E402
-from dlo_data.ingest.pipeline import ingest  # noqa: E402
-from dlo_data.validate import validate_dataset  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.distributed.ray_ingest import ray_executor
+from dlo_data.ingest.pipeline import ingest
+from dlo_data.validate import validate_dataset
 
 
 @pytest.fixture(scope="module")

@@ -14,16 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _serve_helpers import served_folder
 
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
-pytest.importorskip("aiohttp", reason="fsspec's http filesystem needs aiohttp")
-
-from _serve_helpers import served_folder  # noqa: E402
-
-from dlo_data import DatasetWriter, open_dataset  # noqa: E402
-from dlo_data.errors import DatasetCorruptError  # noqa: E402
-from dlo_data.remote import (  # noqa: E402
+from dlo_data import DatasetWriter, open_dataset
+from dlo_data.errors import DatasetCorruptError
+from dlo_data.remote import (
     ChecksumMismatchError,
     DownloadError,
     RemoteError,
@@ -31,9 +26,9 @@ from dlo_data.remote import (  # noqa: E402
     open_remote_dataset,
     resolve_dataset_path,
 )
-from dlo_data.serve import BackgroundServer  # noqa: E402
-from dlo_data.synthetic import random_episode  # noqa: E402
-from dlo_data.validate import validate_dataset  # noqa: E402
+from dlo_data.serve import BackgroundServer
+from dlo_data.synthetic import random_episode
+from dlo_data.validate import validate_dataset
 
 FAST = RetryPolicy(attempts=4, backoff_s=0.01, chunk_bytes=32 << 10)
 

@@ -11,16 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _serve_helpers import write_dataset
 
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("aiohttp", reason="fsspec's http filesystem needs aiohttp")
-
-from _serve_helpers import write_dataset  # noqa: E402
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.remote import RemoteNotFoundError, RetryPolicy, resolve_dataset_path  # noqa: E402
-from dlo_data.remote.mirror import PARTIAL_DIR  # noqa: E402
-from dlo_data.serve import BackgroundServer  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.remote import RemoteNotFoundError, RetryPolicy, resolve_dataset_path
+from dlo_data.remote.mirror import PARTIAL_DIR
+from dlo_data.serve import BackgroundServer
 
 CHUNK = 16 << 10
 FAST = RetryPolicy(attempts=2, backoff_s=0.01, chunk_bytes=CHUNK)

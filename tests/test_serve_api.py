@@ -13,14 +13,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from _serve_helpers import served_folder, write_dataset
 
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
-
-from _serve_helpers import served_folder, write_dataset  # noqa: E402
-
-from dlo_data import open_dataset  # noqa: E402
-from dlo_data.serve import BackgroundServer  # noqa: E402
+from dlo_data import open_dataset
+from dlo_data.serve import BackgroundServer
 
 TOKEN = "lab-token-123"
 SECRET = "TOP-SECRET-MARKER"

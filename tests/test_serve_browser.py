@@ -9,17 +9,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import playwright.sync_api as playwright_api
 import pytest
+from _serve_helpers import served_folder
 
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
-playwright_api = pytest.importorskip("playwright.sync_api",
-                                     reason="the browser test needs the playwright client")
+from dlo_data.serve import BackgroundServer
+
 expect = playwright_api.expect
-
-from _serve_helpers import served_folder  # noqa: E402
-
-from dlo_data.serve import BackgroundServer  # noqa: E402
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ROPE_RGB = np.array([0xE0, 0x7B, 0x00])  # COLORS.rope in viewer.js

@@ -13,11 +13,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
-
-from _serve_helpers import served_folder  # noqa: E402
+from _serve_helpers import served_folder
 
 
 def _free_port() -> int:

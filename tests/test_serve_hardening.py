@@ -13,16 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _serve_helpers import write_dataset
 
-pytest.importorskip("starlette", reason="dlo-data serve needs starlette (extra 'serve')")
-pytest.importorskip("uvicorn", reason="dlo-data serve needs uvicorn (extra 'serve')")
-
-from _serve_helpers import write_dataset  # noqa: E402
-
-from dlo_data.errors import DloDataError  # noqa: E402
-from dlo_data.serve import BackgroundServer, build_app  # noqa: E402
-from dlo_data.serve.auth import check_token  # noqa: E402
-from dlo_data.serve.hosts import HostPolicy  # noqa: E402
+from dlo_data.errors import DloDataError
+from dlo_data.serve import BackgroundServer, build_app
+from dlo_data.serve.auth import check_token
+from dlo_data.serve.hosts import HostPolicy
 
 SECRET = "TOP-SECRET-MARKER"
 

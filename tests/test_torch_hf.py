@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import datasets
 import numpy as np
 import pytest
 import torch
 from loader_fixtures import make_records, write_dataset
 
-datasets = pytest.importorskip("datasets")
-
-from dlo_data.torch_data import TransitionDataset  # noqa: E402
-from dlo_data.torch_data.hf import (  # noqa: E402
+from dlo_data.torch_data import TransitionDataset
+from dlo_data.torch_data.hf import (
     hf_features,
     hf_transition_batch,
     hf_transition_rows,
