@@ -89,13 +89,20 @@ class RenderedEpisode:
 
 
 @lru_cache(maxsize=4)
+def random_state(rng: np.random.Generator) -> np.ndarray:
+    """A random flat rope state (70, 3) inside a 640x480 D435 view: known ground truth."""
+    from dlo_data.perception.synthetic import random_rope
+
+    return np.asarray(random_rope(rng, loop=False, lift=False).state, dtype=np.float64)
+
+
 def rendered_episode(n_frames: int = 4, seed: int = 11) -> RenderedEpisode:
     """n_frames rest frames of one rope pushed about, rendered with depth noise (cached)."""
     from dlo_data.ingest import perceive_frames as pf
 
     rng = np.random.default_rng(seed)
     camera = pf.preset_camera("d435")
-    s = pf.random_state(rng)
+    s = random_state(rng)
     if s[0, 0] > s[-1, 0]:
         s = s[::-1].copy()  # perception's canonical end order: smaller table x first
     states, colors, depths, actions = [], [], [], []

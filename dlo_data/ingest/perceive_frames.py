@@ -148,7 +148,7 @@ class FramePerceiver:
         )
 
 
-# --- ground truth for tests ----------------------------------------------------------------
+# --- rendered frames of known states (scripts/make_samples.py, tests) ----------------------
 def render_frame(state: np.ndarray, camera: Any, *, seed: int = 0, scene: str | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(colour (H, W, 3) uint8, depth (H, W) uint16) of a rope state: the perception renderer."""
@@ -157,10 +157,3 @@ def render_frame(state: np.ndarray, camera: Any, *, seed: int = 0, scene: str | 
     frame = render(np.asarray(state, dtype=np.float64), camera,
                    SCENES[scene] if scene else None, seed=seed)
     return frame.color, frame.depth
-
-
-def random_state(rng: np.random.Generator) -> np.ndarray:
-    """A random flat rope state (70, 3) inside a 640x480 D435 view, for tests."""
-    from dlo_data.perception.synthetic import random_rope
-
-    return np.asarray(random_rope(rng, loop=False, lift=False).state, dtype=np.float64)

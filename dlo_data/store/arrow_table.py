@@ -38,7 +38,7 @@ def _fixed_list(values: np.ndarray, spec: FieldSpec) -> pa.Array:
     told by the nullable scalar columns. Nulls inside fixed_size_list columns written by pyarrow
     26 are unreadable by older pyarrow ("Expected all lists to be of size=2"), so none are written.
     """
-    flat = np.ascontiguousarray(values, dtype=_NP_DTYPES[spec.type]).reshape(-1)
+    flat: np.ndarray = np.ascontiguousarray(values, dtype=_NP_DTYPES[spec.type]).reshape(-1)
     return pa.FixedSizeListArray.from_arrays(pa.array(flat), spec.size)
 
 
@@ -70,7 +70,7 @@ def records_to_table(
         last_null[-1] = True
         none = np.zeros(rows, dtype=bool)
         all_null = np.ones(rows, dtype=bool)
-        per_step = {
+        per_step: dict[str, np.ndarray] = {
             "episode_id": np.full(rows, rec.episode_id, dtype=np.int64),
             "step": np.arange(rows, dtype=np.int32),
             "source": np.array([rec.source] * rows, dtype=object),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 _VEC3 = {
     "type": "object",
     "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
@@ -20,7 +22,7 @@ _COLOR = {
     "properties": {k: {"type": "number"} for k in ("r", "g", "b", "a")},
 }
 
-POINT_CLOUD = {
+POINT_CLOUD: dict[str, Any] = {
     "title": "foxglove.PointCloud",
     "type": "object",
     "properties": {
@@ -43,7 +45,7 @@ POINT_CLOUD = {
     },
 }
 
-SCENE_UPDATE = {
+SCENE_UPDATE: dict[str, Any] = {
     "title": "foxglove.SceneUpdate",
     "type": "object",
     "properties": {

@@ -13,7 +13,7 @@ import bisect
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
 from pathlib import Path
-from typing import TYPE_CHECKING, Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar, cast
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -98,6 +98,6 @@ class RowGroupCache(Generic[T]):
     def rows(self, path: Path, row: int, rows: int) -> pa.Table:
         """Rows [row, row + rows) as one Arrow table, across row groups (needs convert = table)."""
         first, last = self.group_of(path, row), self.group_of(path, row + rows - 1)
-        parts = [self.group(path, g) for g in range(first, last + 1)]
-        t = parts[0] if len(parts) == 1 else pa.concat_tables(parts)  # type: ignore[arg-type]
-        return t.slice(row - self.starts(path)[first], rows)  # type: ignore[attr-defined]
+        parts = cast("list[pa.Table]", [self.group(path, g) for g in range(first, last + 1)])
+        t = parts[0] if len(parts) == 1 else pa.concat_tables(parts)
+        return t.slice(row - self.starts(path)[first], rows)

@@ -169,7 +169,8 @@ class Moments:
         hist = _decode_hist(d["_hist"])
         if hist.ndim == 1:  # first-cut format: one pooled histogram; spread it to every dim
             hist = np.tile(hist, (dims, 1))
-        m = cls.empty(dims, *d["_range"], bins=hist.shape[1])
+        lo, hi = d["_range"]
+        m = cls.empty(dims, lo, hi, bins=hist.shape[1])
         m.count = int(d["count"])
         if m.count:
             if "_m2" in d:
