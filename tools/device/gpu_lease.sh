@@ -7,16 +7,16 @@
 #   call 1, carry [.gpu3/site.part.00, .gpu3/deps]:
 #     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
 #   call 2, carry [.gpu3/site.part.01, a CPU dataset to fall back on]:
-#     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash scripts/gpu_lease.sh ...
+#     cp .gpu3/site.part.01 /tmp/parts/ && CPU_DATA=... bash tools/device/gpu_lease.sh ...
 # Run it as
-#   bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
+#   bash tools/device/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 # Shortest check of the Ray GPU-actor path (about 150 s after install): the forwarddlo
 # physics in 3-transition episodes, 512 of them on 256 worlds of one actor (one unit since units
 # became 4 rounds of worlds; 2026-12-13 it ran as two, the first done in 128 s cold), with the
 # actors' own log lines (start-up, world build, frames every 30 s, unit time) returned
 # in $OUT/raylogs.txt:
 #   STAGES=gen PROFILE=0 BENCH_WORLDS= RECIPE=quick EPISODES=512 WORLDS=256 GEN_S=150 \
-#     MIN_EPISODES=1 bash scripts/gpu_lease.sh 2>&1 | tee $OUT/lease.log
+#     MIN_EPISODES=1 bash tools/device/gpu_lease.sh 2>&1 | tee $OUT/lease.log
 #   EPISODES (512) WORLDS (512: one Ray unit of 512 episodes on one actor) GEN_S (330). A batch
 #   of 512 took ~160 s on an H200 (181 tr/s); a cold actor needs ~100 s more for kernel compile
 #   and world building (H100, 2026-12-13). On that H100, W = 256, forwarddlo: 256-episode units
@@ -32,7 +32,7 @@
 #   them) keep the first call's results even if the machine is taken back during the second
 #   RESUME (0): 1 continues the training run of an earlier call of this lease (/tmp/run)
 set -uo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 . scripts/gpu_install.sh
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
 TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 files)

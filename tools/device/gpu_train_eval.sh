@@ -2,7 +2,7 @@
 # ForwardDLO on one GPU, end to end: generate (or reuse) a Newton dataset, train for a fixed
 # time, evaluate open loop at horizon 50, time planning throughput, print a short table.
 #
-#   scripts/gpu_train_eval.sh [all|generate|train|eval]       (default: all)
+#   tools/device/gpu_train_eval.sh [all|generate|train|eval]       (default: all)
 #
 # Every stage fits one 10-minute device call, and a stage run again continues its work
 # (generation and training resume), so on a warm machine run: generate, train, eval. State lives
@@ -16,7 +16,7 @@
 # Needs torch, numpy, pyarrow, typer, tqdm, matplotlib; generation also warp-lang 1.19, newton
 # 1.8, mcap and zstandard.
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "$(dirname "$0")/../.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 STAGE=${1:-all}
 WORK=${WORK:-out/gpu}
