@@ -54,7 +54,7 @@ _LAZY = {
     "PerceptionResult": "pipeline", "Perceiver": "pipeline", "perceive": "pipeline",
     "RenderedFrame": "render", "Scene": "render", "SCENES": "render", "Gripper": "render",
     "render": "render", "Segmentation": "segment", "Segmenter": "segment",
-    "make_segmenter": "segment", "SyntheticRope": "synthetic", "random_rope": "synthetic",
+    "make_segmenter": "segmenters", "SyntheticRope": "synthetic", "random_rope": "synthetic",
     "check_frame": "frames", "load_color": "frames", "load_depth": "frames",
     "point_errors": "resample", "resample": "resample", "evaluate": "evaluation",
     "fit_table_pose": "table",
@@ -71,7 +71,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.perception.quality import FrameQuality
     from dlo_data.perception.render import SCENES, Gripper, RenderedFrame, Scene, render
     from dlo_data.perception.resample import point_errors, resample
-    from dlo_data.perception.segment import Segmentation, Segmenter, make_segmenter
+    from dlo_data.perception.segment import Segmentation, Segmenter
+    from dlo_data.perception.segmenters import make_segmenter
     from dlo_data.perception.synthetic import SyntheticRope, random_rope
     from dlo_data.perception.table import fit_table_pose
 

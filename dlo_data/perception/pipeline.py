@@ -20,7 +20,8 @@ from dlo_data.perception.lift3d import lift_chain
 from dlo_data.perception.profile import PerceptionProfile
 from dlo_data.perception.quality import FrameQuality, assess
 from dlo_data.perception.resample import arc_length, orient, resample
-from dlo_data.perception.segment import Segmentation, Segmenter, make_segmenter
+from dlo_data.perception.segment import Segmentation, Segmenter
+from dlo_data.perception.segmenters import make_segmenter
 
 
 @dataclass

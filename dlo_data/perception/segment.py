@@ -3,7 +3,8 @@
 The default (`classical`) needs no weights: CIE Lab distance from the table's colour thresholded by
 Otsu (or a profile's HSV range), minus pixels whose measured depth puts them far from the table
 (arms, grippers, the floor), morphological clean-up, then the pieces whose summed length best
-matches the rope's known length. SAM backends live in `sam.py` and are imported only when chosen.
+matches the rope's known length. SAM backends live in `sam.py`; `segmenters.make_segmenter`
+picks the backend, importing SAM only when chosen.
 """
 
 from __future__ import annotations
@@ -38,16 +39,6 @@ class Segmenter(Protocol):
         self, color: np.ndarray, depth: np.ndarray | None = None,
         camera: CameraModel | None = None,
     ) -> Segmentation: ...
-
-
-def make_segmenter(profile: PerceptionProfile) -> Segmenter:
-    """The backend the profile names; SAM adapters import torch/transformers only here."""
-    backend = profile.segmentation.backend
-    if backend == "classical":
-        return ClassicalSegmenter(profile)
-    from dlo_data.perception import sam
-
-    return sam.make_sam_segmenter(profile)
 
 
 def _cv2():
