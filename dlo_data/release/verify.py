@@ -70,12 +70,14 @@ class ReleaseCheckError(DloDataError):
 def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport) -> None:
     """Each split's files against its manifest entry, and each config's episodes against that
     config's own action bounds (the manifest holds the union), reading every file once."""
-    import pyarrow.parquet as pq
+    import pyarrow as pa
 
     from dlo_data.records import ActionRules
+    from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
 
     def err(message: str) -> None:
         report.error("release_files", message)
+    crc = {s.parquet.path: s.footer_crc32 for s in m.shards}
     seen: dict[int, str] = {}
     by_episode = _rules_by_episode(rel, m)
     on_disk = {p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet")}
@@ -96,9 +98,11 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                 p = root / f
                 if not p.exists():
                     continue  # reported by the checksum and file rules
-                try:
-                    pf = pq.ParquetFile(p)
-                    t = pf.read(columns=["episode_id", "source", *ACTION_COLUMNS])
+                try:  # the store's checked open and row-group reads: footer, version, CRC-32s
+                    pf = open_checked_shard(p, footer_crc32=crc.get(f), name=f)
+                    cols = ["episode_id", "source", *ACTION_COLUMNS]
+                    groups = read_row_groups(p, cols, footer_crc32=crc.get(f))
+                    t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
                 except Exception as exc:
                     err(f"{f}: unreadable Parquet ({exc})")
                     continue
