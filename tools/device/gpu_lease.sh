@@ -2,7 +2,7 @@
 # One GPU call, time-boxed (under 10 minutes): the Ray GPU-actor generation path (`generate --ray`
 # with one actor per GPU) makes a Newton dataset, then the ForwardDLO reference trainer, open-loop
 # evaluation and planning throughput run on CUDA (figures in docs/models.md). Packages:
-# scripts/gpu_pack.sh here, then two device calls back to back (the machine stays warm ~30 s
+# tools/device/gpu_pack.sh here, then two device calls back to back (the machine stays warm ~30 s
 # between calls; /tmp survives them):
 #   call 1, carry [.gpu3/site.part.00, .gpu3/deps]:
 #     mkdir -p /tmp/parts && cp .gpu3/site.part.00 /tmp/parts/ && cp -r .gpu3/deps /tmp/parts/
@@ -33,7 +33,7 @@
 #   RESUME (0): 1 continues the training run of an earlier call of this lease (/tmp/run)
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-. scripts/gpu_install.sh
+. tools/device/gpu_install.sh
 OUT=${OUT:-out/gpu-lease}; mkdir -p "$OUT"
 TXT=/tmp/lease; mkdir -p "$TXT"  # small reports (the device returns at most 8 files)
 CPU_DATA=${CPU_DATA:-out/cpu_fdlo}
