@@ -12,10 +12,12 @@ path is smoothed for sub-pixel accuracy.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from dlo_data.perception.budget import UNBOUNDED, Deadline
 from dlo_data.perception.profile import CentrelineSpec
 from dlo_data.perception.skeleton_graph import SkeletonGraph, build_graph
 
@@ -36,6 +38,8 @@ class Centreline:
     width_px: float
     node_of_point: np.ndarray  # (M,) int: junction node a point bridges, -1 elsewhere
     reason: str = ""
+    n_ropes: int = 1  # open strands of rope length found; 2+ means several ropes, not one
+
 
     @property
     def length_px(self) -> float:
@@ -77,11 +81,32 @@ def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
     return out
 
 
-def _node_options(g: SkeletonGraph, n: int, reach: float) -> list[tuple[float, list, list]]:
+def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
+    """Least-bending pairs first: the one pairing offered at a junction too big to enumerate."""
+    cand = sorted((float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))), a, b)
+                  for k, a in enumerate(halves) for b in halves[k + 1:])
+    used: set = set()
+    pairs = []
+    for _, a, b in cand:
+        if a not in used and b not in used:
+            pairs.append((a, b))
+            used |= {a, b}
+    return pairs, [h for h in halves if h not in used]
+
+
+def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
+                  ) -> list[tuple[float, list, list]]:
+    """Pairings of a junction's branches, least bending first.
+
+    A rope crossing has degree 4 (6 where three strands meet); a junction above `max_degree` is
+    clutter, whose pairings (51!! at degree 52) cannot be enumerated: it gets the greedy one only.
+    """
     halves = g.incident(n)
     dirs = {h: _direction(g, h, reach) for h in halves}
     opts = []
-    for pairs, single in _matchings(halves, len(halves) % 2):
+    matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
+                 else [_greedy_matching(halves, dirs)])
+    for pairs, single in matchings:
         cost = sum(float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))) for a, b in pairs)
         opts.append((cost + _UNPAIRED_COST * len(single), pairs, single))
     opts.sort(key=lambda o: o[0])
@@ -133,35 +158,63 @@ def _chain_length(g: SkeletonGraph, walk: list[tuple[int, int]]) -> float:
     return sum(g.branches[i].length for i, _ in walk)
 
 
-def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec):
+def _through_cost(g: SkeletonGraph, walk: list[tuple[int, int]], shared: frozenset,
+                  reach: float) -> float:
+    """Bending of each strand across a shared stretch, from the branch before to the one after.
+
+    Two strands crossing at a shallow angle share a stretch of skeleton between two Y junctions;
+    at each Y alone both continuations bend alike (a tie), but a strand goes on straight across
+    the whole stretch: entering from the upper left, it leaves to the lower right.
+    """
+    cost = 0.0
+    for k in range(1, len(walk) - 1):
+        if walk[k][0] not in shared:
+            continue
+        (ip, sp), (i_next, s_next) = walk[k - 1], walk[k + 1]
+        back = _direction(g, (ip, 1 - sp), reach)  # along the branch before, away from it
+        ahead = _direction(g, (i_next, s_next), reach)  # along the branch after
+        cost += float(np.arccos(np.clip(-back @ ahead, -1, 1)))
+    return cost
+
+
+def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
+                  shared: frozenset = frozenset()):
     junctions = [n for n, nd in g.nodes.items() if nd.junction]
     reach = max(1.5 * g.width_px, 6.0)
-    options = [_node_options(g, n, reach) for n in junctions]
+    options = []
+    for n in junctions:
+        options.append(_node_options(g, n, reach, spec.max_junction_degree))
+        deadline.check("crossing resolution")
     best = [o[0] for o in options]
     valid, chains = _evaluate(g, best)
     best_cost = sum(c[0] for c in best)
-    if not valid:
+    if not valid or shared:  # with a shared stretch the per-junction optimum may be a tie
         sizes = [len(o) for o in options]
-        total = int(np.prod(sizes)) if sizes else 1
+        total = math.prod(sizes)  # Python ints: np.prod wrapped past int64 and skipped the cap
         best_cost = np.inf
         if total <= spec.max_combinations:
-            for combo in itertools.product(*options):
+            for k, combo in enumerate(itertools.product(*options)):
+                if k % 64 == 0:
+                    deadline.check("crossing resolution")
                 cost = sum(c[0] for c in combo)
                 if cost >= best_cost:
                     continue
                 ok, ch = _evaluate(g, list(combo))
-                if ok:
+                if ok and shared:
+                    cost += _through_cost(g, ch[0][1], shared, 2 * reach)
+                if ok and cost < best_cost:
                     best_cost, best, valid, chains = cost, list(combo), True, ch
     return valid, best, chains, best_cost, options
 
 
-def resolve(g: SkeletonGraph, spec: CentrelineSpec) -> tuple[bool, list[tuple[int, int]], int]:
+def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+            ) -> tuple[bool, list[tuple[int, int]], int]:
     """Pick junction pairings; returns (one chain?, the walk, crossings passed twice).
 
     When no pairing gives one chain, a branch joining two odd junctions may be one that two
     strands share (a shallow crossing, or strands lying side by side): it is then walked twice.
     """
-    valid, best, chains, _, options = _resolve_once(g, spec)
+    valid, best, chains, _, options = _resolve_once(g, spec, deadline)
     if not valid:
         odd = {n for n, nd in g.nodes.items() if nd.junction and g.degree(n) % 2 == 1}
         shared = sorted((b.length, i) for i, b in g.branches.items()
@@ -170,7 +223,7 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec) -> tuple[bool, list[tuple[in
             b = g.branches[i]
             dup = max(g.branches) + 1
             g.branches[dup] = type(b)(b.pixels, b.a, b.b, b.length)
-            ok, choice, ch, _, _ = _resolve_once(g, spec)
+            ok, choice, ch, _, _ = _resolve_once(g, spec, deadline, frozenset((i, dup)))
             if ok:
                 valid, best, chains = True, choice, ch
                 break
@@ -182,6 +235,26 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec) -> tuple[bool, list[tuple[in
         return False, walk, 0
     crossings = sum(1 for c in best if len(c[1]) >= 2)
     return True, chains[0][1], crossings
+
+
+MIN_ROPE_WIDTHS = 15.0  # an open strand shorter than this many widths is a spur, not a rope
+
+
+def _count_ropes(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED) -> int:
+    """Open chains of the least-bending pairing that are long enough to be ropes.
+
+    With every junction's branches paired, an open chain ends at two free ends: one rope gives
+    one chain, two cables crossing each other give two (their four ends), however they cross.
+    """
+    reach = max(1.5 * g.width_px, 6.0)
+    choice = []
+    for n, nd in g.nodes.items():
+        if nd.junction:
+            choice.append(_node_options(g, n, reach, spec.max_junction_degree)[0])
+            deadline.check("counting ropes")
+    _, chains = _evaluate(g, choice)
+    long = [c for c in chains if c[0] and _chain_length(g, c[1]) >= MIN_ROPE_WIDTHS * g.width_px]
+    return max(len(long), 1)
 
 
 def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
@@ -257,37 +330,54 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     return p[0] + t * np.linspace(ext, ext / n, n)[:, None]
 
 
+MAX_BRIDGE_ANGLE = np.radians(60)  # an occluded stretch leaves and enters about straight
 BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (occluded)
 
 
-def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None) -> Centreline:
+def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
+                     deadline: Deadline | None = None, working_size_px: int = 0) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
     are then joined end to end in the order and orientation of least gap + bending, bridged by
     a curve that leaves and enters along the ends' tangents (points tagged BRIDGED).
+    `deadline` bounds the work (BudgetExceeded past it); a mask whose long side exceeds
+    `working_size_px` (> 0) is traced downscaled and its points scaled back.
     """
     spec = spec or CentrelineSpec()
+    deadline = deadline or UNBOUNDED
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
+    from dlo_data.perception.budget import working_scale
+
+    scale = working_scale(*mask.shape[:2], working_size_px)
+    if scale < 1.0:
+        h0, w0 = mask.shape[:2]
+        size = (max(int(round(w0 * scale)), 1), max(int(round(h0 * scale)), 1))
+        small = cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) > 127
+        line = trace_centreline(small, spec, deadline)
+        sx, sy = mask.shape[1] / size[0], mask.shape[0] / size[1]
+        line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
+        line.width_px *= 0.5 * (sx + sy)
+        return line
     m8 = mask.astype(np.uint8)
     x, y, w, h = cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(m8[y:y + h, x:x + w], connectivity=8)
     if n <= 2:
-        return _trace_piece(mask, spec)
+        return _trace_piece(mask, spec, deadline)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
         piece = np.zeros(mask.shape, bool)
         piece[y:y + h, x:x + w] = labels == i
-        parts.append(_trace_piece(piece, spec))
+        parts.append(_trace_piece(piece, spec, deadline))
     parts = [p for p in parts if len(p.points) >= 2]
     if len(parts) <= 1:
-        return parts[0] if parts else _trace_piece(mask, spec)
-    return _join(parts, spec)
+        return parts[0] if parts else _trace_piece(mask, spec, deadline)
+    return _join(parts, spec, deadline)
 
 
 def _tangent(p: np.ndarray, reach: float) -> np.ndarray:
@@ -304,7 +394,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
                                    -1, 1)))
 
 
-def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
+def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+          ) -> Centreline:
     width = float(np.median([p.width_px for p in parts]))
     reach = max(2.0 * width, 6.0)
     max_gap = spec.max_gap_factor * width
@@ -312,6 +403,7 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
     for perm in itertools.permutations(range(len(parts))):
         if perm[0] > perm[-1]:
             continue  # the reversed order is the same chain
+        deadline.check("joining mask pieces")
         for flips in itertools.product((False, True), repeat=len(parts)):
             paths = [parts[i].points[::-1] if f else parts[i].points for i, f in zip(perm, flips)]
             cost = 0.0
@@ -323,6 +415,9 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
                     break
                 t_out, t_in = _tangent(a, reach), -_tangent(b[::-1], reach)
                 bend = _angle(t_out, gap) + _angle(gap, t_in) if g > 1 else _angle(t_out, t_in)
+                if g > 2 * width and max(_angle(t_out, gap), _angle(gap, t_in)) > MAX_BRIDGE_ANGLE:
+                    cost = np.inf  # the ends do not point at each other: two ropes, not one cut
+                    break
                 cost += g / width + 3.0 * bend
             if best is None or cost < best[0]:
                 best = (cost, [(perm, flips, paths)])
@@ -331,7 +426,10 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
         total = sum(p.length_px for p in parts)
         longest.coverage *= longest.length_px / total
         longest.ok = False
-        longest.reason = f"{len(parts)} mask pieces too far apart to join"
+        n_ropes = sum(p.n_ropes for p in parts if p.length_px >= MIN_ROPE_WIDTHS * width)
+        longest.n_ropes = max(n_ropes, 1)
+        longest.reason = (f"{n_ropes} ropes, not one" if n_ropes > 1
+                          else f"{len(parts)} mask pieces too far apart to join")
         return longest
     perm, flips, paths = best[1][0]
     pts, tags = [], []
@@ -363,10 +461,12 @@ def _join(parts: list[Centreline], spec: CentrelineSpec) -> Centreline:
         width_px=width, node_of_point=np.concatenate(tags),
         reason="; ".join(p.reason for p in parts if p.reason)
         or f"{len(parts)} pieces joined across {len(parts) - 1} gap(s)",
+        n_ropes=max(p.n_ropes for p in parts),
     )
 
 
-def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
+def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
+                 ) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
@@ -376,14 +476,15 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     r0, r1 = max(by - 2, 0), min(by + bh + 2, mask.shape[0])
     c0, c1 = max(bx - 2, 0), min(bx + bw + 2, mask.shape[1])
     crop = mask[r0:r1, c0:c1]
-    g = build_graph(crop, spec.spur_factor, spec.merge_factor)
+    g = build_graph(crop, spec.spur_factor, spec.merge_factor, deadline)
     n_end = sum(1 for nd in g.nodes.values() if not nd.junction)
     n_junc = sum(1 for nd in g.nodes.values() if nd.junction)
     if not g.branches:
         return Centreline(empty, False, n_end, n_junc, 0, 0, 0.0, g.width_px, np.zeros(0, int),
                           "no skeleton")
-    ok, walk, crossings = resolve(g, spec)
-    total_len = sum(b.length for b in g.branches.values())
+    deadline.check("skeleton graph")
+    ok, walk, crossings = resolve(g, spec, deadline)
+    total_len = sum(b.length for b in g.branches.values()) + g.lost_px  # lost: never walked
     coverage = _chain_length(g, walk) / total_len if total_len > 0 else 0.0
     pts, tags = _walk_points(g, walk)
     # smooth at ~1 px spacing, then extend both ends to the caps
@@ -400,12 +501,16 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec) -> Centreline:
     head = _extend_end(uni, crop, half, reach) if not g.nodes[start_node].junction else uni[:0]
     tail = (_extend_end(uni[::-1], crop, half, reach)[::-1]
             if not g.nodes[end_node].junction else uni[:0])
-    pts = np.concatenate([head[::-1], uni, tail])
+    # _extend_end returns its points far-to-near (cap centre first): the head goes in as it is
+    pts = np.concatenate([head, uni, tail])
     tags = np.concatenate([np.full(len(head), -1), utag, np.full(len(tail), -1)])
     uv = np.column_stack([pts[:, 1] + c0, pts[:, 0] + r0])  # (row, col) -> (u, v)
     reason = "" if ok else f"no pairing gives one chain through all {len(g.branches)} branches"
+    n_ropes = 1 if ok else _count_ropes(g, spec, deadline)
+    if n_ropes > 1:
+        reason = f"{n_ropes} ropes ({n_end} free ends), not one"
     return Centreline(
         points=uv, ok=ok, n_endpoints=n_end, n_junctions=n_junc, n_crossings=crossings,
         crossings_resolved=crossings if ok else 0, coverage=float(coverage),
-        width_px=g.width_px, node_of_point=tags, reason=reason,
+        width_px=g.width_px, node_of_point=tags, reason=reason, n_ropes=n_ropes,
     )

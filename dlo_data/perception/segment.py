@@ -51,9 +51,14 @@ def height_above_table(
     uv: np.ndarray, depth_counts: np.ndarray, camera: CameraModel
 ) -> np.ndarray:
     """Table-frame z (m) of the surface seen at pixels uv (M, 2) with depth counts (M,)."""
-    rays = camera.rays(uv)
     z = depth_counts.astype(np.float64) * camera.depth_scale
-    return camera.origin[2] + z * rays[:, 2]
+    if any(camera.distortion):
+        return camera.origin[2] + z * camera.rays(uv)[:, 2]
+    # without distortion a ray's table z is linear in (u, v): no (M, 3) rays for 70k pixels
+    R = camera.T_table_from_camera
+    rz = (R[2, 0] / camera.fx) * (uv[:, 0] - camera.cx) + (R[2, 1] / camera.fy) * (
+        uv[:, 1] - camera.cy) + R[2, 2]
+    return camera.origin[2] + z * rz
 
 
 class ClassicalSegmenter:
@@ -91,6 +96,17 @@ class ClassicalSegmenter:
         d8 = cv2.convertScaleAbs(dist)  # saturates at 255
         thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         fg = binary > 0
+        rope_lab = self._rope_lab()
+        if rope_lab is not None:
+            # the profile's rope.color: keep pixels within half the rope-table colour separation
+            # of it (lightness weighed down: shading across the tube changes L, hardly chroma)
+            w = np.array([0.09, 1.0, 1.0], np.float32)  # squared weights (0.3 on L)
+            dr = cv2.subtract(lab, (*map(float, rope_lab), 0.0))
+            d_rope = cv2.sqrt(cv2.transform(cv2.multiply(dr, dr), w[None, :]))
+            if spec.blur_px > 0:
+                d_rope = cv2.GaussianBlur(d_rope, (0, 0), spec.blur_px)
+            sep = float(np.sqrt((((table - rope_lab) ** 2) * w).sum()))
+            fg &= d_rope < max(0.5 * sep, 12.0)
         # Otsu's separability from the histogram: between-class over total variance
         hist = cv2.calcHist([d8], [0], None, [256], [0, 256]).ravel().astype(np.float64)
         levels = np.arange(256.0)
@@ -108,7 +124,16 @@ class ClassicalSegmenter:
         return fg, float(np.clip(eta, 0, 1)), {"method": "lab_otsu", "threshold": float(thr),
                                                "table_lab": table.tolist()}
 
-    def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict) -> np.ndarray:
+    def _rope_lab(self) -> np.ndarray | None:
+        """CIE Lab of the profile's `rope.color` (RGB), None when it is to be learnt."""
+        rgb = self.profile.rope.color
+        if rgb is None:
+            return None
+        px = np.uint8([[list(rgb)]])
+        return _cv2().cvtColor(px, _cv2().COLOR_RGB2LAB).astype(np.float32)[0, 0]
+
+    def _drop_other_colours(self, color: np.ndarray, fg: np.ndarray, info: dict,
+                            expected_width_px: float = 0.0) -> np.ndarray:
         """Remove wide blobs of foreground whose colour is not the rope's (a gripper, a tool).
 
         The rope's colour is learnt from the thin parts of the foreground (a rope is thin, a
@@ -121,7 +146,7 @@ class ClassicalSegmenter:
             return fg
         r0, c0 = v.min(), u.min()
         sub = fg[r0:v.max() + 1, c0:u.max() + 1].astype(np.uint8)
-        width = _width_px(sub.astype(bool))
+        width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         wide = cv2.morphologyEx(sub, cv2.MORPH_OPEN, k).astype(bool)
@@ -131,9 +156,15 @@ class ClassicalSegmenter:
         # lightness varies with shading across the tube, chroma much less: weigh L down
         lab = lab.astype(np.float32) * np.array([0.3, 1.0, 1.0], np.float32)
         thin = sub.astype(bool) & ~wide
-        if thin.sum() < 50:
+        known = self._rope_lab()
+        if known is not None:  # the profile says the rope's colour: nothing to learn
+            rope_lab = known * np.array([0.3, 1.0, 1.0], np.float32)
+        elif thin.sum() < 50:
             return fg
-        rope_lab = np.median(lab[thin], axis=0)
+        else:
+            rope_lab = np.median(lab[thin], axis=0)
+        if not thin.any():
+            thin = sub.astype(bool)
         d = np.linalg.norm(lab - rope_lab, axis=2)
         dt = d[thin]
         thr = max(12.0, float(np.median(dt)) + 4.0 * 1.4826 * float(
@@ -157,18 +188,27 @@ class ClassicalSegmenter:
         spec, rope = self.spec, self.profile.rope
         fg, separability, info = self._foreground(color)
         if depth is not None and camera is not None:
-            v, u = np.nonzero(fg & (depth > 0))
+            # height above the table is the first cue where depth exists: texture, stains and
+            # grain lie in the table's plane, a rope of radius r rises r..2r above it
+            d_med = cv2.medianBlur(depth, 3) if depth.dtype == np.uint16 else depth
+            v, u = np.nonzero(fg & (d_med > 0))
             if len(v):
-                h = height_above_table(np.column_stack([u, v]), depth[v, u], camera)
+                h = height_above_table(np.column_stack([u, v]), d_med[v, u], camera)
                 off = (h < spec.min_height_m) | (h > spec.max_height_m)
-                fg[v[off], u[off]] = False
+                flat_m = min(spec.table_flat_m, 0.5 * rope.radius_m)
+                flat = ~off & (h < flat_m) if flat_m > 0 else np.zeros_like(off)
+                fg[v[off | flat], u[off | flat]] = False
                 info["rejected_by_height"] = int(off.sum())
-        if spec.rope_color_filter and spec.method == "lab_otsu":
-            fg = self._drop_other_colours(color, fg, info)
+                info["rejected_as_flat"] = int(flat.sum())
         m = fg.astype(np.uint8)
-        if spec.open_px > 0:
+        if spec.open_px > 0:  # before the colour filter: it learns from thin parts, not specks
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        if spec.rope_color_filter and spec.method == "lab_otsu":
+            expected = 0.0
+            if camera is not None:
+                expected = 2 * rope.radius_m / camera.metres_per_pixel()
+            m = self._drop_other_colours(color, m.astype(bool), info, expected).astype(np.uint8)
         if spec.close_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
@@ -206,7 +246,9 @@ class ClassicalSegmenter:
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
-        info.update(pieces=len(keep), est_length=total)
+        # pieces each about a whole rope long: several ropes in view (the length match keeps one)
+        whole = int(((lengths > 0.65 * target) & (lengths < 1.5 * target)).sum()) if target else 0
+        info.update(pieces=len(keep), est_length=total, whole_rope_pieces=whole)
         return Segmentation(
             mask=mask, score=float(separability * length_match), backend=self.name,
             n_components=int(n - 1), area_px=int(mask.sum()), info=info,
