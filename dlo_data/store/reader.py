@@ -18,12 +18,12 @@ import numpy as np
 import pyarrow as pa
 
 from dlo_data.errors import DatasetCorruptError, DloDataError, SchemaVersionError
-from dlo_data.records import ActionRules, EpisodeRecord
-from dlo_data.schema import check_readable, current_schema
-from dlo_data.store.arrow_table import fixed_list_view, scalar_view
+from dlo_data.records import EpisodeRecord
+from dlo_data.schema import current_schema
+from dlo_data.store.arrow_table import decode_rows, diagnostics_of, scalar_view
 from dlo_data.store.integrity import file_violations, footer_violations
 from dlo_data.store.manifest import Manifest, load_manifest
-from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
+from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
 
 N_SEG = current_schema().n_segments
 
@@ -43,22 +43,10 @@ class Block:
 
     @classmethod
     def from_table(cls, table: pa.Table, first_row: int) -> Block:
-        def col(name: str) -> Any:
-            return table.column(name)
-
-        return cls(
-            table=table,
-            first_row=first_row,
-            states=fixed_list_view(col("state"), (N_SEG, 3)),
-            episode_id=scalar_view(col("episode_id")),
-            step=scalar_view(col("step")),
-            active=np.stack([scalar_view(col("left_active")), scalar_view(col("right_active"))], 1),
-            index=np.stack([scalar_view(col("left_index")), scalar_view(col("right_index"))], 1),
-            delta=np.stack(
-                [fixed_list_view(col(f"{hand}_delta"), (2,)) for hand in ("left", "right")],
-                axis=1,
-            ),
-        )
+        rows = decode_rows(table, N_SEG)
+        return cls(table=table, first_row=first_row, states=rows.states,
+                   episode_id=rows.episode_id, step=rows.step, active=rows.active,
+                   index=rows.index, delta=rows.delta)
 
 
 @dataclass
@@ -111,13 +99,6 @@ class Windows:
     active: np.ndarray  # (W, K, 2)
     index: np.ndarray  # (W, K, 2)
     delta: np.ndarray  # (W, K, 2, 2)
-
-
-_DIAGNOSTIC_COLUMNS = (
-    "settle_time", "settle_timed_out", "max_motion", "left_release_pos", "left_settled_pos",
-    "left_target_error", "right_release_pos", "right_settled_pos", "right_target_error",
-    "perception_quality", "perception_status",
-)
 
 
 READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
@@ -181,7 +162,7 @@ class Dataset:
     def __init__(self, root: str | Path, *, verify: str = "fast") -> None:
         self.root = Path(root)
         self.manifest: Manifest = load_manifest(self.root)
-        self.rules = ActionRules.from_dict(self.manifest.rules)
+        self.rules = self.manifest.action_rules
         self._blocks = ShardCache(reader_cache_bytes())
         idx = self.manifest.episodes
         self.episode_ids = np.asarray(idx.id, dtype=np.int64)
@@ -233,9 +214,7 @@ class Dataset:
         if cached is None:
             path = self.shard_path(shard_id)
             footer = self._shards[shard_id].footer_crc32
-            pf = open_parquet_shard(path, footer_crc32=footer)
-            version = (pf.schema_arrow.metadata or {}).get(b"dlo_data.schema_version", b"?")
-            check_readable(version.decode(), file=str(path))
+            open_checked_shard(path, footer_crc32=footer)  # footer CRC-32 + version
             tables = read_row_groups(path, footer_crc32=footer)  # each group's CRC-32 checked
             blocks, first = [], 0
             for t in tables:
@@ -280,20 +259,9 @@ class Dataset:
                 file=str(self.shard_path(int(self._ep_shard[self._pos[int(episode_id)]]))),
             )
         diag: dict[str, np.ndarray] = {}
-        if diagnostics:
-            for name in _DIAGNOSTIC_COLUMNS:
-                if name not in t.column_names:
-                    continue
-                c = t.column(name)
-                if c.null_count == len(c):
-                    continue
-                if pa.types.is_fixed_size_list(c.type):
-                    v = fixed_list_view(c, (c.type.list_size,))
-                elif pa.types.is_floating(c.type):  # null (not applicable) reads as NaN
-                    v = c.to_numpy(zero_copy_only=False).astype(np.float32)
-                else:
-                    v = scalar_view(c)
-                diag[name] = v if name.startswith("perception") else v[:-1]
+        if diagnostics:  # diagnostics belong to transitions (no last row), quality to states
+            diag = {name: v if name.startswith("perception") else v[:-1]
+                    for name, v in diagnostics_of(t).items()}
         return Episode(
             episode_id=int(episode_id),
             states=b.states[sl],
@@ -361,10 +329,8 @@ class Dataset:
         return out
 
 
-def open_dataset(
-    path: str | Path, *, verify: str = "fast", cache_dir: str | Path | None = None
-) -> Dataset:
-    """Open a dataset folder written by dlo-data, or a dataset URL (any fsspec URL).
+def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
+    """Open a local dataset folder written by dlo-data (URLs: `dlo_data.open_dataset`).
 
     `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
     unknown file is present and that every footer has a readable schema version and (for shards
@@ -373,11 +339,6 @@ def open_dataset(
     checksums is checked against its CRC-32 when it is decoded (`dlo_data.store.checksums`), so
     a corrupted byte raises `DatasetCorruptError` naming the shard instead of reading wrong.
     Faults raise `DloDataError` subclasses with the same message `dlo-data validate` prints.
-    A URL (http(s)://, s3://, gs://, file://) is mirrored into `cache_dir` first, each shard
-    verified against the manifest's sha256.
+    The store reads folders only; `dlo_data.opener` (above it) resolves URLs.
     """
-    if "://" in str(path):
-        from dlo_data.remote import resolve_dataset_path
-
-        path = resolve_dataset_path(str(path), cache_dir)
     return Dataset(path, verify=verify)
