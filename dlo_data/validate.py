@@ -335,7 +335,31 @@ def _rules_per_episode(m: Manifest) -> dict[int, ActionRules]:
     return {int(e): parsed[n] for e, n in zip(m.episodes.id, names)}
 
 
-def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
+def _shard_checks(root: Path, s: ShardEntry, rules: ActionRules,
+                  rules_of: dict[int, ActionRules], check_mcap: bool
+                  ) -> tuple[list[Violation], StatsAccumulator]:
+    """Everything `validate` checks inside one shard: its files' sha256, its Parquet rows, its
+    MCAP twin; with the statistics of its rows. One unit of work for `--jobs`."""
+    from dlo_data.store.atomic import sha256_file
+
+    v: list[Violation] = []
+    acc = StatsAccumulator()
+    for entry in (s.parquet, s.mcap):
+        p = root / entry.path if entry is not None else None
+        if p is not None and p.exists() and p.stat().st_size == entry.bytes \
+                and sha256_file(p) != entry.sha256:
+            v.append(Violation("file_sha256", "sha256 differs from the manifest (corrupted)",
+                               entry.path))
+    if (root / s.parquet.path).exists():
+        v += _check_parquet_shard(root, s, rules, acc, rules_of)
+    if check_mcap:
+        v += _check_mcap(root, s, rules.n_segments)
+    return v, acc
+
+
+def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1) -> Report:
+    """Every rule on a dataset folder. `jobs` > 1 checks shards in that many processes (the
+    report is the same, in the same order); the manifest-level checks run once."""
     root = Path(path)
     report = Report(str(root))
     try:
@@ -346,13 +370,19 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True) -> Report:
     rules = ActionRules.from_dict(m.rules)
     v = report.violations
     acc = StatsAccumulator()
-    v += file_violations(root, m, hash_files=True)
+    v += file_violations(root, m, hash_files=False)  # missing, extra, sizes; sha256 per shard
     rules_of = _rules_per_episode(m)
-    for s in m.shards:
-        if (root / s.parquet.path).exists():
-            v += _check_parquet_shard(root, s, rules, acc, rules_of)
-        if check_mcap:
-            v += _check_mcap(root, s, rules.n_segments)
+    args = [(root, s, rules, rules_of, check_mcap) for s in m.shards]
+    if jobs > 1 and len(args) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(jobs, len(args))) as pool:
+            results = list(pool.map(_shard_checks, *zip(*args)))
+    else:
+        results = [_shard_checks(*a) for a in args]
+    for shard_violations, shard_acc in results:  # shard order, whatever finished first
+        v += shard_violations
+        acc.merge(shard_acc)
     v += _check_index(root, m)
     v += _check_totals(root, m)
     if not report.errors:  # stats of damaged shards would only repeat what is reported
