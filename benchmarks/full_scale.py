@@ -524,6 +524,8 @@ class Rehearsal:
         lab_h, anc_hash = self.anchor("anchor_hash_read", ds)
         for name, args_, goal, limit, linear, al, an in (
             ("validate", ["validate", str(ds)], "<= 120 s", 120.0, True, lab_h, anc_hash),
+            ("validate --jobs 0", ["validate", str(ds), "--jobs", "0"], "<= 120 s", 120.0, True,
+             lab_h, anc_hash),
             ("info", ["info", str(ds)], "", None, False, "", None),
             ("stats", ["stats", str(ds)], "", None, False, "", None),
             ("stats --recompute", ["stats", str(ds), "--recompute"], "", None, True, lab,
