@@ -33,6 +33,8 @@ NEEDS: dict[str, dict[str, str]] = {  # test module -> {importable module: why}
     "test_serve_cli.py": _SERVE,
     "test_serve_hardening.py": _SERVE,
     "test_torch_hf.py": {"datasets": "needs Hugging Face datasets (extra 'hf')"},
+    "test_perception_tracking.py": {"cv2": "perception needs OpenCV (extra 'vision')",
+                                    "skimage": "perception needs scikit-image (extra 'vision')"},
 }
 
 

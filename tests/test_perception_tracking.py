@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _ingest_helpers import random_state
 
-pytest.importorskip("cv2")
-pytest.importorskip("skimage")
-
-from dlo_data.ingest import perceive_frames as pf  # noqa: E402
-from dlo_data.perception.tracking import jump_m, jump_problem, plausible_move_m  # noqa: E402
+from dlo_data.ingest import perceive_frames as pf
+from dlo_data.perception.tracking import jump_m, jump_problem, plausible_move_m
 
 
 def _line(n: int = 70, x0: float = -0.2, y: float = 0.0) -> np.ndarray:
@@ -36,10 +34,10 @@ def _render(state, camera, seed):
 def test_rendered_sequence_keeps_end_order_and_fails_only_the_wrong_frame():
     rng = np.random.default_rng(3)
     camera = pf.preset_camera("d435")
-    start = pf.random_state(rng)
+    start = random_state(rng)
     step = np.array([0.008, 0.004, 0.0])
     truth = [start + k * step for k in range(6)]
-    other = pf.random_state(np.random.default_rng(11))  # a different rope lay: a wrong trace
+    other = random_state(np.random.default_rng(11))  # a different rope lay: a wrong trace
     assert jump_m(other, truth[2]) > 0.06
     frames = [_render(s, camera, seed=k) for k, s in enumerate(truth)]
     frames[3] = _render(other, camera, seed=3)
