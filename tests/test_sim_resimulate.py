@@ -109,3 +109,13 @@ def test_edited_recorded_physics_fails_the_check(tmp_path):
     (ep,) = report.episodes
     assert not report.ok and ep.actions_equal  # same seeds, same actions; other physics
     assert ep.max_abs_diff_m > report.tolerance_m
+
+
+def test_the_sim_facade_loads_no_physics_until_a_run():
+    """`dlo_data.sim` names its API lazily: a recipe can be read without Newton or Warp."""
+    code = ("import sys, dlo_data.sim as s; r = s.load_recipe('quick'); s.resimulate; "
+            "s.generate_dataset; assert r.name == 'quick'; "
+            "assert 'warp' not in sys.modules and 'newton' not in sys.modules, 'heavy import'")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
