@@ -266,25 +266,32 @@ def load_recipe(name_or_path: str) -> Recipe:
     unknown = sorted(set(doc) - set(_SECTIONS) - {"recipe"})
     if unknown:
         raise RecipeError(f"unknown tables {unknown}", file=spath)
+    return _built(head, doc, spath, default_name=path.stem, source_path=spath)
+
+
+def _built(head: dict[str, Any], sections: dict[str, Any], where: str, *, default_name: str,
+           source_path: str, what: str = "recipe") -> Recipe:
+    """A checked Recipe from its [recipe] head and its section tables (a TOML file's, or what a
+    manifest recorded): the one place both ways construct it."""
     try:
         recipe = Recipe(
-            name=str(head.get("name", path.stem)),
+            name=str(head.get("name", default_name)),
             episodes=int(head.get("episodes", 1)),
             transitions=int(head.get("transitions", 56)),
             seed=int(head.get("seed", 0)),
             description=str(head.get("description", "")),
-            rope=_section(doc, "rope", RopeSpec, spath),
-            solver=_section(doc, "solver", SolverSpec, spath),
-            grasp=_section(doc, "grasp", GraspSpec, spath),
-            settle=_section(doc, "settle", SettleSpec, spath),
-            shape=_section(doc, "initial_shape", ShapeSpec, spath),
-            actions=_section(doc, "actions", ActionLaw, spath),
-            health=_section(doc, "health", HealthSpec, spath),
-            source_path=spath,
+            rope=_section(sections, "rope", RopeSpec, where),
+            solver=_section(sections, "solver", SolverSpec, where),
+            grasp=_section(sections, "grasp", GraspSpec, where),
+            settle=_section(sections, "settle", SettleSpec, where),
+            shape=_section(sections, "initial_shape", ShapeSpec, where),
+            actions=_section(sections, "actions", ActionLaw, where),
+            health=_section(sections, "health", HealthSpec, where),
+            source_path=source_path,
         )
     except (TypeError, ValueError) as exc:
-        raise RecipeError(f"malformed recipe: {exc}", file=spath) from exc
-    _check(recipe, spath)
+        raise RecipeError(f"malformed {what}: {exc}", file=where) from exc
+    _check(recipe, where)
     return recipe
 
 
@@ -309,24 +316,8 @@ def recipe_from_dict(doc: dict[str, Any], where: str) -> Recipe:
     unknown = sorted(set(doc) - head - {_FIELD_OF_SECTION.get(s, s) for s in _SECTIONS})
     if unknown:
         raise RecipeError(f"recorded recipe has unknown parts {unknown}", file=where)
-    try:
-        recipe = Recipe(
-            name=str(doc.get("name", "")), episodes=int(doc.get("episodes", 1)),
-            transitions=int(doc.get("transitions", 56)), seed=int(doc.get("seed", 0)),
-            description=str(doc.get("description", "")),
-            rope=_section(sections, "rope", RopeSpec, where),
-            solver=_section(sections, "solver", SolverSpec, where),
-            grasp=_section(sections, "grasp", GraspSpec, where),
-            settle=_section(sections, "settle", SettleSpec, where),
-            shape=_section(sections, "initial_shape", ShapeSpec, where),
-            actions=_section(sections, "actions", ActionLaw, where),
-            health=_section(sections, "health", HealthSpec, where),
-            source_path=str(doc.get("source_path", "")),
-        )
-    except (TypeError, ValueError) as exc:
-        raise RecipeError(f"malformed recorded recipe: {exc}", file=where) from exc
-    _check(recipe, where)
-    return recipe
+    return _built(doc, sections, where, default_name="",
+                  source_path=str(doc.get("source_path", "")), what="recorded recipe")
 
 
 def with_overrides(recipe: Recipe, settings: list[str]) -> Recipe:
