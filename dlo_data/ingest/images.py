@@ -19,26 +19,17 @@ from dlo_data.ingest.limits import check_image_size
 
 
 def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image
+    """The image decoded, after its header's size was checked (`_header`)."""
+    from PIL import Image
+
+    img = _header(src, file, frame)
     try:
-        from PIL import Image, UnidentifiedImageError
-    except ImportError:  # pragma: no cover - pillow ships with the ingest extra
-        raise IngestError("reading images needs Pillow: pip install pillow", file=file,
-                          frame=frame, reason="missing_dependency") from None
-    try:
-        with warnings.catch_warnings():  # the size is checked below, against our own limit
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            img = Image.open(io.BytesIO(src) if isinstance(src, (bytes, bytearray, memoryview))
-                             else src)  # reads the header only
-        check_image_size(*img.size, file=file, frame=frame)
         img.load()  # decode now: a truncated file fails here, not later
         return img
     except Image.DecompressionBombError as e:
         raise IngestError(f"image refused before decoding: {e}", file=file, frame=frame,
                           reason="too_large") from None
-    except FileNotFoundError:
-        raise IngestError("image file is missing", file=file, frame=frame,
-                          reason="missing_image") from None
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+    except (OSError, ValueError, SyntaxError) as e:
         raise IngestError(f"corrupt image: {e}", file=file, frame=frame,
                           reason="corrupt_image") from None
 
@@ -58,7 +49,11 @@ def _read(src: bytes | Path, file: str, frame: int | None) -> bytes | Path:
 
 def _header(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image, unloaded
     """The image's header only (format, mode, size), its size checked against our limit."""
-    from PIL import Image, UnidentifiedImageError
+    try:
+        from PIL import Image, UnidentifiedImageError
+    except ImportError:  # pragma: no cover - pillow ships with the ingest extra
+        raise IngestError("reading images needs Pillow: pip install pillow", file=file,
+                          frame=frame, reason="missing_dependency") from None
 
     try:
         with warnings.catch_warnings():  # the size is checked below, against our own limit
