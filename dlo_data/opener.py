@@ -28,13 +28,8 @@ def open_dataset(
 ) -> Dataset | RemoteDataset:
     """Open a dataset folder written by dlo-data, or a dataset URL (any fsspec URL).
 
-    `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
-    unknown file is present and that every footer has a readable schema version and (for shards
-    written with read checksums) its recorded CRC-32; "full" adds whole-file sha256 checksums;
-    "none" trusts the manifest. Whatever `verify` says, every row group of a shard with read
-    checksums is checked against its CRC-32 when it is decoded (`dlo_data.store.checksums`), so
-    a corrupted byte raises `DatasetCorruptError` naming the shard instead of reading wrong.
-    Faults raise `DloDataError` subclasses with the same message `dlo-data validate` prints.
+    `verify` ("fast" default, "full", "none") and the row-group checks on every decode are the
+    store's: see `dlo_data.store.reader.open_dataset`.
 
     A URL is, with `fetch="mirror"` (default), mirrored into `cache_dir` first, each shard
     verified against the manifest's sha256, then read like a folder; `fetch="shard"` or
