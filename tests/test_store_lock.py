@@ -33,10 +33,14 @@ _HOLDER = textwrap.dedent("""
         w.add(random_episode(e, t=4, seed=0))
     w.commit()
     w.add(random_episode(3, t=4, seed=0))  # buffered, never committed: lost with the kill
+    ready_r, ready_w = os.pipe()
     child = os.fork() if sys.argv[2] == "fork" else 0
     if child == 0 and sys.argv[2] == "fork":
+        os.write(ready_w, b"1")  # fork's at-fork hooks have run in this child by now
         time.sleep(60)
         os._exit(0)
+    if child:
+        os.read(ready_r, 1)  # the child has dropped its copy of the lock before we report it
     print(child, flush=True)  # the forked child's pid, or 0
     time.sleep(60)
 """)
