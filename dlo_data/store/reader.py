@@ -105,15 +105,20 @@ READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
 DEFAULT_READER_CACHE_MB = 512
 
 
+def env_size_bytes(name: str, default: float, unit: str) -> int:
+    """A size budget from environment variable `name`, in `unit` ("megabytes" or "gigabytes"),
+    as bytes; `default` when unset; a value that is not a number is one clear error."""
+    raw = os.environ.get(name, "")
+    try:
+        value = float(raw) if raw.strip() else float(default)
+    except ValueError:
+        raise DloDataError(f"{name} must be a number of {unit}, not {raw!r}") from None
+    return max(int(value * (1 << (20 if unit == "megabytes" else 30))), 0)
+
+
 def reader_cache_bytes() -> int:
     """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 512)."""
-    raw = os.environ.get(READER_CACHE_ENV, "")
-    try:
-        mb = float(raw) if raw.strip() else DEFAULT_READER_CACHE_MB
-    except ValueError:
-        raise DloDataError(f"{READER_CACHE_ENV} must be a number of megabytes, not {raw!r}"
-                           ) from None
-    return max(int(mb * (1 << 20)), 0)
+    return env_size_bytes(READER_CACHE_ENV, DEFAULT_READER_CACHE_MB, "megabytes")
 
 
 class ShardCache:

@@ -60,13 +60,9 @@ STALE_TMP_S = 3600.0  # a build temporary untouched this long belongs to a crash
 def column_cache_limit() -> int:
     """The column cache budget in bytes: `$DLO_DATA_COLUMN_CACHE_GB` (default 20; 0 keeps only
     the cache in use)."""
-    raw = os.environ.get(COLUMN_CACHE_ENV, "")
-    try:
-        gb = float(raw) if raw.strip() else DEFAULT_COLUMN_CACHE_GB
-    except ValueError:
-        raise DloDataError(f"{COLUMN_CACHE_ENV} must be a number of gigabytes, not {raw!r}"
-                           ) from None
-    return max(int(gb * (1 << 30)), 0)
+    from dlo_data.store.reader import env_size_bytes
+
+    return env_size_bytes(COLUMN_CACHE_ENV, DEFAULT_COLUMN_CACHE_GB, "gigabytes")
 
 
 def _tree_bytes(path: Path) -> int:
