@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from _ingest_helpers import rope_state, write_chain
+from _release_helpers import write_sim_input
 from typer.testing import CliRunner
 
 from dlo_data.cli import app
@@ -43,13 +44,7 @@ def _cli(*args: str) -> object:
 
 
 def _make_inputs(base: Path) -> tuple[Path, Path]:
-    recipe = load_recipe("quick")
-    sim = base / "sim"
-    source = {"kind": "sim", "recipe_name": "quick", "recipe": recipe.to_dict(), "seed": 7}
-    with DatasetWriter(sim, producer={"stage": "generate"}, source=source,
-                       rules=recipe.rules()) as w:
-        for e in range(N_SIM):
-            w.add(random_episode(e, T_SIM, seed=7, rope_id="sim"))
+    sim = write_sim_input(base / "sim", N_SIM, T_SIM)
     raw = base / "raw"
     rng = np.random.default_rng(3)
     for k in range(8):  # 8 recordings (MPC runs) of two episodes each, two ropes

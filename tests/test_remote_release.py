@@ -12,15 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _release_helpers import write_sim_input
 from typer.testing import CliRunner
 
-from dlo_data import DatasetWriter, open_dataset
+from dlo_data import open_dataset
 from dlo_data.cli import app
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote import resolve_dataset_path
 from dlo_data.remote.paths import is_safe_dataset_path, path_problem
-from dlo_data.sim.recipe import load_recipe
-from dlo_data.synthetic import random_episode
 
 N_SIM, T_SIM = 24, 4
 
@@ -29,13 +28,7 @@ N_SIM, T_SIM = 24, 4
 def release(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real release (`dlo-data release`) of a synthetic sim dataset, under tmp/lab/REL."""
     base = tmp_path_factory.mktemp("relurl")
-    recipe = load_recipe("quick")
-    sim = base / "sim"
-    source = {"kind": "sim", "recipe_name": "quick", "recipe": recipe.to_dict(), "seed": 7}
-    with DatasetWriter(sim, producer={"stage": "generate"}, source=source,
-                       rules=recipe.rules()) as w:
-        for e in range(N_SIM):
-            w.add(random_episode(e, T_SIM, seed=7, rope_id="sim"))
+    sim = write_sim_input(base / "sim", N_SIM, T_SIM)
     rel = base / "lab" / "REL"
     r = CliRunner().invoke(app, ["release", str(sim), "--out", str(rel), "--name", "rope-url",
                                  "--version", "0.1.0", "--no-figures"])
