@@ -35,11 +35,14 @@ class ActionLaw:
 
 @dataclass(frozen=True)
 class ShapeLaw:
-    """Random planar curve: AR(1) curvature per joint, rejected while any two parts touch."""
+    """Random planar curve: AR(1) curvature per joint, rejected while any two parts touch.
 
-    n_segments: int = 70
-    segment_length: float = 0.01
-    radius: float = 0.005
+    The one initial-shape type: a recipe's [initial_shape] table is one (`sim.recipe`) and the
+    sampler draws from one. As with `ActionLaw`, the rope's geometry (segment count, length,
+    radius) belongs to the rope, so the sampler is given it. Field order is the recorded JSON's.
+    """
+
+    law: str = "ar1_curvature"  # the only law so far; recorded so a new one cannot be confused
     curvature_std_max: float = 0.25  # rad per joint; per episode std ~ U[0, max]
     curvature_correlation: float = 0.9  # AR(1) coefficient between neighbouring joints
     min_clearance: float = 0.0105  # m between centreline samples >= 3 segments apart
@@ -114,9 +117,13 @@ def min_clearance(nodes: np.ndarray, min_index_gap: int = 3) -> float:
     return float(d[far].min()) if far.any() else float("inf")
 
 
-def sample_initial_shape(rng: np.random.Generator, law: ShapeLaw) -> np.ndarray:
-    """Node points (N+1, 3) of a planar rope lying on the table (z = radius), no self-contact."""
-    n = law.n_segments
+def sample_initial_shape(
+    rng: np.random.Generator, law: ShapeLaw, *, n_segments: int = 70,
+    segment_length: float = 0.01, radius: float = 0.005,
+) -> np.ndarray:
+    """Node points (N+1, 3) of a planar rope of `n_segments` segments of `segment_length`
+    lying on the table (z = `radius`), no self-contact."""
+    n = n_segments
     for _ in range(law.max_tries):
         sigma = rng.uniform(0.0, law.curvature_std_max)
         rho = law.curvature_correlation
@@ -126,11 +133,11 @@ def sample_initial_shape(rng: np.random.Generator, law: ShapeLaw) -> np.ndarray:
         for j in range(1, n - 1):
             kappa[j] = rho * kappa[j - 1] + np.sqrt(1.0 - rho * rho) * sigma * eps[j]
         heading = rng.uniform(0.0, 2.0 * np.pi) + np.concatenate([[0.0], np.cumsum(kappa)])
-        steps = law.segment_length * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        steps = segment_length * np.stack([np.cos(heading), np.sin(heading)], axis=1)
         xy = np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
         jitter = rng.uniform(-law.center_jitter, law.center_jitter, size=2)
         if min_clearance(xy) < law.min_clearance:
             continue
         xy = xy - xy.mean(axis=0) + jitter
-        return np.column_stack([xy, np.full(n + 1, law.radius)])
+        return np.column_stack([xy, np.full(n + 1, radius)])
     raise RuntimeError(f"no self-contact-free rope shape found in {law.max_tries} tries")

@@ -57,9 +57,10 @@ SINGLE_HAND_LAW = ActionLaw(p_left=0.5, p_right=0.5, p_both=0.0)
 def planar_rope(rng: np.random.Generator) -> np.ndarray:
     """(70, 3) float64: the paper's initial-shape law, 0.01 m spacing, flat on the table at
     z = radius, inside the view of the 640x480 D435 preset, ends ordered by table x."""
-    law = ShapeLaw(n_segments=N_POINTS - 1, segment_length=SEGMENT_M, radius=RADIUS_M)
+    law = ShapeLaw()
     while True:
-        state = sample_initial_shape(rng, law)  # N_POINTS nodes = our 70 points
+        state = sample_initial_shape(rng, law, n_segments=N_POINTS - 1,  # N_POINTS nodes
+                                     segment_length=SEGMENT_M, radius=RADIUS_M)  # = our 70 points
         if np.all(np.abs(state[:, :2]).max(axis=0) <= VIEW_HALF_EXTENT_M):
             break
     if state[0, 0] > state[-1, 0]:

@@ -8,7 +8,6 @@ import numpy as np
 
 from dlo_data.actions import (
     EpisodeActions,
-    ShapeLaw,
     episode_rngs,
     sample_actions,
     sample_initial_shape,
@@ -20,26 +19,14 @@ from dlo_data.sim.frames import rope_poses
 from dlo_data.sim.recipe import Recipe
 
 
-def shape_law(recipe: Recipe) -> ShapeLaw:
-    s, r = recipe.shape, recipe.rope
-    return ShapeLaw(
-        n_segments=r.segments,
-        segment_length=r.segment_length,
-        radius=r.radius,
-        curvature_std_max=s.curvature_std_max,
-        curvature_correlation=s.curvature_correlation,
-        min_clearance=s.min_clearance,
-        center_jitter=s.center_jitter,
-        max_tries=s.max_tries,
-    )
-
-
 def plan_episode(
     recipe: Recipe, seed: int, episode: int, attempt: int = 0
 ) -> tuple[np.ndarray, EpisodeActions]:
     """Initial node points (N+1, 3) and the T actions: a pure function of its arguments."""
     shape_rng, action_rng = episode_rngs(seed, episode, attempt)
-    nodes = sample_initial_shape(shape_rng, shape_law(recipe))
+    r = recipe.rope
+    nodes = sample_initial_shape(shape_rng, recipe.shape, n_segments=r.segments,
+                                 segment_length=r.segment_length, radius=r.radius)
     actions = sample_actions(action_rng, recipe.transitions, recipe.actions, recipe.rope.segments)
     return nodes, actions
 

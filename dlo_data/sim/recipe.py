@@ -15,7 +15,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10, which requires-python allows
     import tomli as tomllib  # type: ignore[no-redef]
 
-from dlo_data.actions import ActionLaw
+from dlo_data.actions import ActionLaw, ShapeLaw
 from dlo_data.errors import RecipeError
 from dlo_data.records import ActionRules
 from dlo_data.resources import resource_dir
@@ -105,21 +105,6 @@ class SettleSpec:
 
 
 @dataclass(frozen=True)
-class ShapeSpec:
-    """The initial-shape law: a random planar curve without self-contact, rejection-sampled."""
-
-    law: str = "ar1_curvature"
-    curvature_std_max: float = 0.25
-    curvature_correlation: float = 0.9
-    min_clearance: float = 0.0105
-    center_jitter: float = 0.05
-    max_tries: int = 1000
-
-
-ActionLawSpec = ActionLaw  # the recipe's [actions] section is the one action-law type
-
-
-@dataclass(frozen=True)
 class HealthSpec:
     """Limits beyond which a world is discarded and its episode regenerated."""
 
@@ -142,7 +127,7 @@ class Recipe:
     solver: SolverSpec
     grasp: GraspSpec
     settle: SettleSpec
-    shape: ShapeSpec
+    shape: ShapeLaw  # [initial_shape]: the sampler's own type, as [actions] is ActionLaw
     actions: ActionLaw
     health: HealthSpec
     source_path: str = ""
@@ -182,7 +167,7 @@ _SECTIONS = {
     "solver": SolverSpec,
     "grasp": GraspSpec,
     "settle": SettleSpec,
-    "initial_shape": ShapeSpec,
+    "initial_shape": ShapeLaw,
     "actions": ActionLaw,
     "health": HealthSpec,
 }
@@ -284,7 +269,7 @@ def _built(head: dict[str, Any], sections: dict[str, Any], where: str, *, defaul
             solver=_section(sections, "solver", SolverSpec, where),
             grasp=_section(sections, "grasp", GraspSpec, where),
             settle=_section(sections, "settle", SettleSpec, where),
-            shape=_section(sections, "initial_shape", ShapeSpec, where),
+            shape=_section(sections, "initial_shape", ShapeLaw, where),
             actions=_section(sections, "actions", ActionLaw, where),
             health=_section(sections, "health", HealthSpec, where),
             source_path=source_path,
