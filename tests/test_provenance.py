@@ -12,7 +12,13 @@ from dlo_data import DatasetWriter, open_dataset
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.records import ActionRules
 from dlo_data.store.manifest import Manifest, load_manifest
-from dlo_data.store.provenance import OtherSource, RealSource, ReleaseSource, SimSource
+from dlo_data.store.provenance import (
+    OtherSource,
+    Producer,
+    RealSource,
+    ReleaseSource,
+    SimSource,
+)
 from dlo_data.synthetic import random_episode
 from dlo_data.validate import validate_dataset
 
@@ -71,6 +77,36 @@ def test_a_provenance_field_of_the_wrong_type_is_one_clear_line(tmp_path, field,
     root = _write(tmp_path / "ds", {"kind": "sim", "recipe_name": "synthetic", "seed": 0})
     doc = json.loads((root / "manifest.json").read_text())
     doc["source"][field] = value
+    (root / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetCorruptError, match=where) as err:
+        open_dataset(root)
+    assert str(root / "manifest.json") in str(err.value) and "\n" not in str(err.value)
+    report = validate_dataset(root)
+    assert not report.ok and any(where in v.message for v in report.errors)
+
+
+def test_the_producer_block_is_typed_and_written_back_unchanged(tmp_path):
+    m = open_dataset(NEWTON_SHORT).manifest
+    p = m.producer_info
+    assert isinstance(p, Producer)
+    assert (p.tool, p.version, p.command, p.device, p.worlds) == ("dlo-data", "0.1.0",
+                                                                 "generate", "cpu", 8)
+    assert (p.newton, p.warp, p.stage) == ("1.8.0", "1.19.0", None)
+    doc = json.loads((NEWTON_SHORT / "manifest.json").read_text())
+    assert list(Manifest.from_dict(doc).to_dict()["producer"]) == list(doc["producer"])
+    new = load_manifest(_write(tmp_path / "ds", {"kind": "test"})).producer_info
+    assert new.tool == "dlo-data" and new.device is None  # a writer records tool and version
+
+
+@pytest.mark.parametrize("field, value, where", [
+    ("worlds", "eight", "producer.worlds must be an integer"),
+    ("device", 0, "producer.device must be a string"),
+    ("version", [0, 1], "producer.version must be a string"),
+])
+def test_a_producer_field_of_the_wrong_type_is_one_clear_line(tmp_path, field, value, where):
+    root = _write(tmp_path / "ds", {"kind": "test"})
+    doc = json.loads((root / "manifest.json").read_text())
+    doc["producer"][field] = value
     (root / "manifest.json").write_text(json.dumps(doc))
     with pytest.raises(DatasetCorruptError, match=where) as err:
         open_dataset(root)

@@ -92,7 +92,7 @@ def _sim_inputs(manifest: Any) -> list[dict[str, Any]]:
 
     src = manifest.provenance
     if src.kind == "sim":
-        return [{**src.raw, "device": manifest.producer.get("device", "")}]
+        return [{**src.raw, "device": manifest.producer_info.device or ""}]
     if isinstance(src, ReleaseSource):
         inputs = src.release.inputs if src.release else []
         return [{**i, "device": (i.get("producer") or {}).get("device", "")}

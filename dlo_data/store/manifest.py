@@ -17,7 +17,7 @@ from dlo_data.records import ActionRules
 from dlo_data.schema import check_readable
 from dlo_data.store.atomic import write_bytes_atomic
 from dlo_data.store.layout import FORMAT_NAME, MANIFEST
-from dlo_data.store.provenance import Source, parse_source
+from dlo_data.store.provenance import Producer, Source, parse_producer, parse_source
 
 
 def _now() -> str:
@@ -137,6 +137,11 @@ class Manifest:
         return parse_source(self.source)
 
     @property
+    def producer_info(self) -> Producer:
+        """`producer` typed: tool, version, command or stage, device, worlds, engine versions."""
+        return parse_producer(self.producer)
+
+    @property
     def action_rules(self) -> ActionRules:
         """`rules` as the one rules type (unknown keys ignored, missing ones the defaults)."""
         return ActionRules.from_dict(self.rules)
@@ -188,6 +193,7 @@ class Manifest:
             raise DatasetCorruptError(f"not a {FORMAT_NAME} manifest (format field)", file=file)
         check_readable(d.get("schema_version", "?"), file=file)
         parse_source(d.get("source", {}), file)  # provenance checked on load, kept as written
+        parse_producer(d.get("producer", {}), file)  # likewise the producer block
         try:
             return cls(
                 schema_version=d["schema_version"],

@@ -4,7 +4,9 @@ The manifest's `source` block is written by three producers: generation (`SimSou
 seed), ingest of recordings (`RealSource`: format, source folder, perception profile, rope) and
 `dlo-data release` (`ReleaseSource` with its `ReleaseInfo`: splits, origin, per-input
 provenance). Readers use these fields instead of string keys, and a field of the wrong type is
-one `DatasetCorruptError` naming the manifest and the field, not a crash later. The JSON on
+one `DatasetCorruptError` naming the manifest and the field, not a crash later. The
+`producer` block (which tool and version wrote the files, with which command, device and engine
+versions) is typed the same way (`Producer`). The JSON on
 disk does not change: every parsed object keeps the dict it was read from (`raw`), key order
 and unknown keys included, and `Manifest.to_dict` writes that dict back.
 """
@@ -153,6 +155,44 @@ class OtherSource:
 
 
 Source = SimSource | RealSource | ReleaseSource | OtherSource
+
+
+@dataclass(frozen=True)
+class Producer:
+    """The manifest's `producer` block: what wrote the files, and how.
+
+    Every writer records `tool` and `version`; generation adds `command`, `device`, `worlds`
+    (and `mode`, `actors` on Ray) and the Newton and Warp versions, ingest and release their `stage`.
+    `verify --resimulate` compares its device with `device`; `info` prints tool and version.
+    Any field may be absent in an older manifest; unknown keys stay in `raw`.
+    """
+
+    tool: str | None
+    version: str | None
+    command: str | None
+    stage: str | None
+    mode: str | None
+    device: str | None
+    worlds: int | None
+    actors: int | None
+    newton: str | None
+    warp: str | None
+    raw: dict[str, Any] = field(repr=False, compare=False)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None, file: str | None = None) -> Producer:
+        raw = d if isinstance(d, dict) else dict(d or {})
+        w = "producer"
+        text = {k: _get(raw, k, str, None, w, file)
+                for k in ("tool", "version", "command", "stage", "mode", "device", "newton",
+                          "warp")}
+        return cls(**text, worlds=_get(raw, "worlds", int, None, w, file),
+                   actors=_get(raw, "actors", int, None, w, file), raw=raw)
+
+
+def parse_producer(d: Mapping[str, Any] | None, file: str | None = None) -> Producer:
+    """The typed view of a manifest's `producer` block (raises on a field of the wrong type)."""
+    return Producer.from_dict(d, file)
 
 
 def parse_source(d: Mapping[str, Any] | None, file: str | None = None) -> Source:
