@@ -162,7 +162,8 @@ class Producer:
     """The manifest's `producer` block: what wrote the files, and how.
 
     Every writer records `tool` and `version`; generation adds `command`, `device`, `worlds`
-    (and `mode`, `actors` on Ray) and the Newton and Warp versions, ingest and release their `stage`.
+    (and `mode`, `actors` on Ray) and the Newton and Warp versions, ingest and release their
+    `stage`.
     `verify --resimulate` compares its device with `device`; `info` prints tool and version.
     Any field may be absent in an older manifest; unknown keys stay in `raw`.
     """
