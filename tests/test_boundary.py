@@ -58,7 +58,7 @@ def test_open_dataset_dispatches_paths_and_urls(tmp_path):
     mirrored = dlo_data.open_dataset(root.as_uri(), cache_dir=tmp_path / "c1")
     assert type(mirrored) is Dataset and mirrored.root != root  # read from the verified cache
     lazy = dlo_data.open_dataset(root.as_uri(), cache_dir=tmp_path / "c2", fetch="row_group")
-    assert type(lazy).__name__ == "RemoteDataset"
+    assert type(lazy) is Dataset and type(lazy.source).__name__ == "RemoteShards"
     for ds in (mirrored, lazy):
         assert ds.episode_ids.tolist() == local.episode_ids.tolist()
         for e in (0, 5):

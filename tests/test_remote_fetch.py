@@ -134,7 +134,7 @@ def test_lazy_remote_dataset_fetches_only_the_shard_it_reads(lab, tmp_path):
         last = int(local.episode_ids[-1])
         np.testing.assert_array_equal(ds.episode(last).states, local.episode(last).states)
         assert len(faults.requests) == 1  # one shard fetched, the one holding that episode
-        ds.prefetch()
+        ds.source.prefetch()
         assert len(faults.requests) == len(local.manifest.shards)
         for e in local.episode_ids:
             np.testing.assert_array_equal(ds.episode(int(e)).delta, local.episode(int(e)).delta)
@@ -261,14 +261,14 @@ def test_row_group_mode_reads_only_the_episode(tmp_path):
         for e in (0, 17, 39):
             np.testing.assert_array_equal(ds.episode(e).states, local.episode(e).states)
             np.testing.assert_array_equal(ds.episode(e).index, local.episode(e).index)
-        reader = ds._readers[0]
+        reader = ds.source.readers[0]
         assert faults.requests["shard-00000.parquet"] == reader.file.requests == 4  # footer + 3
         assert sum(len(d) for _, d in reader.file._spans) < size / 2
         # bounded: decoded groups are an LRU, and a decoded group's bytes are not kept
-        ds._groups.keep = 2
+        ds.source.groups.keep = 2
         for e in (5, 25, 39):
             ds.episode(e)
-        assert len(ds._groups) <= 2
+        assert len(ds.source.groups) <= 2
         held = sum(len(d) for _, d in reader.file._spans)
         n = reader.file.requests
         ds.episode(0)  # evicted long ago: fetched again, then its bytes dropped again

@@ -254,7 +254,6 @@ def test_dataset_reopened_after_it_grows(site, tmp_path):
 
 def test_server_reader_keeps_few_row_groups_decoded(tmp_path):
     from dlo_data import DatasetWriter
-    from dlo_data.serve.episodes import RowGroupDataset
     from dlo_data.synthetic import random_episode
 
     root = tmp_path / "rg"
@@ -262,8 +261,8 @@ def test_server_reader_keeps_few_row_groups_decoded(tmp_path):
                        target_shard_bytes=150_000) as w:
         for e in range(30):
             w.add(random_episode(e, t=12, seed=9))
-    local, bounded = open_dataset(root), RowGroupDataset(root, max_groups=2)
+    local, bounded = open_dataset(root), open_dataset(root, fetch="row_group", max_groups=2)
     for e in [*range(30), *range(29, -1, -3)]:
         np.testing.assert_array_equal(bounded.episode(e).states, local.episode(e).states)
-        assert len(bounded._groups) <= 2
-    assert not bounded._blocks  # whole shards were never decoded
+        assert len(bounded.source.groups) <= 2
+    assert not bounded.source.shards  # whole shards were never decoded

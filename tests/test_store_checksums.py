@@ -97,8 +97,6 @@ def test_the_footer_records_row_group_checksums(clean):
 def test_random_byte_flips_never_read_as_good_data(clean, tmp_path):
     import pyarrow.parquet as pq
 
-    from dlo_data.serve.episodes import RowGroupDataset
-
     expected = _episodes(open_dataset(clean))
     outcomes: dict[str, list[str]] = {"open_dataset": [], "service": []}
     work = tmp_path / "ds"
@@ -113,7 +111,7 @@ def test_random_byte_flips_never_read_as_good_data(clean, tmp_path):
         outcomes["open_dataset"].append(
             _outcome(lambda: _episodes(open_dataset(work)), lambda g: _same(g, expected), shard))
         outcomes["service"].append(
-            _outcome(lambda: _episodes(RowGroupDataset(work, max_groups=2)),
+            _outcome(lambda: _episodes(open_dataset(work, fetch="row_group", max_groups=2)),
                      lambda g: _same(g, expected), shard))
         shard.write_bytes(original)
     for reader, got in outcomes.items():

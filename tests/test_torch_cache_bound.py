@@ -11,7 +11,8 @@ import pytest
 from loader_fixtures import make_records, write_dataset
 
 from dlo_data.errors import DloDataError
-from dlo_data.store.reader import ShardCache, open_dataset, reader_cache_bytes
+from dlo_data.store.reader import open_dataset
+from dlo_data.store.sources import ShardCache, reader_cache_bytes
 from dlo_data.torch_data import TransitionDataset
 from dlo_data.torch_data.columns import (
     COLUMN_CACHE_ENV,
@@ -90,14 +91,14 @@ def test_reader_keeps_a_bounded_number_of_decoded_shards(
     states0 = np.array(first.states)
     for ep in ds.episodes():
         assert ep.states.shape == (10, 70, 3)
-        assert len(ds._blocks) == 1
+        assert len(ds.source.shards) == 1
     # arrays handed out before eviction stay valid
     np.testing.assert_array_equal(first.states, states0)
     # with the default budget every (small) shard stays decoded
     monkeypatch.delenv("DLO_DATA_READER_CACHE_MB")
     ds = open_dataset(root)
     list(ds.episodes())
-    assert len(ds._blocks) == len(ds.manifest.shards)
+    assert len(ds.source.shards) == len(ds.manifest.shards)
 
 
 def test_shard_cache_drops_least_recently_used() -> None:

@@ -23,7 +23,8 @@ from dlo_data.remote.fetch import RetryPolicy
 from dlo_data.urls import is_url
 
 if TYPE_CHECKING:  # pragma: no cover
-    from dlo_data.remote.dataset import RemoteDataset
+    from dlo_data.remote.dataset import LazyFetch
+    from dlo_data.store.reader import Dataset
 
 __all__ = [
     "ChecksumMismatchError",
@@ -70,14 +71,22 @@ def open_remote_dataset(
     token: str | None = None,
     storage_options: dict[str, Any] | None = None,
     policy: RetryPolicy = RetryPolicy(),
-    fetch: str = "shard",
-) -> RemoteDataset:
+    fetch: LazyFetch = "shard",
+    max_groups: int = 32,
+) -> Dataset:
     """Open a URL with data fetched on first read (one manifest download up front).
 
-    `fetch="shard"`: whole shards, sha256-verified, cached; `fetch="row_group"`: only the
-    episode's row group by byte range (structural checks), for browsing large datasets.
+    The store's reader over a `RemoteShards` source (`ds.source`; `ds.source.prefetch()`
+    downloads every shard now). `fetch="shard"`: whole shards, sha256-verified, cached;
+    `fetch="row_group"`: only the episode's row group by byte range (structural checks, the
+    last `max_groups` decoded groups kept), for browsing large datasets.
     """
-    from dlo_data.remote.dataset import RemoteDataset
+    from dlo_data.remote.dataset import RemoteShards
+    from dlo_data.remote.mirror import Mirror
+    from dlo_data.store.reader import Dataset
 
-    return RemoteDataset(url, cache_dir, token=token, storage_options=storage_options,
-                         policy=policy, fetch=fetch)
+    mirror = Mirror(url, cache_dir, token=token, storage_options=storage_options, policy=policy)
+    source = RemoteShards(mirror, fetch=fetch, max_groups=max_groups)  # checks `fetch` first
+    mirror.sync_manifest()
+    # Shards are verified by sha256 as they arrive, which is stronger than verify="full".
+    return Dataset(mirror.root, verify="none", source=source)

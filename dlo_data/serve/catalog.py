@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
+from dlo_data.opener import open_dataset
 from dlo_data.remote.paths import path_problem
-from dlo_data.serve.episodes import RowGroupDataset
 from dlo_data.store.integrity import Violation, file_violations, footer_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, load_manifest
@@ -169,7 +169,9 @@ class Catalog:
                 self._open.move_to_end(ds.id)
                 return hit[1], hit[2]
         self.check(ds)
-        opened = RowGroupDataset(ds.path, verify="none")  # check() did the "fast" checks
+        # one row group decoded per episode request, a few kept: memory stays bounded however
+        # many datasets are served; check() did the "fast" checks
+        opened = open_dataset(ds.path, verify="none", fetch="row_group")
         with self._lock:
             entry = (stamp, opened, threading.Lock())
             self._open[ds.id] = entry

@@ -1,52 +1,27 @@
-"""Read a dataset folder: episodes, transitions and K-step windows as numpy views.
+"""Read a dataset: episodes, transitions and K-step windows as numpy views.
 
 Each Parquet row group (whole episodes by construction) is decoded once into Arrow buffers; the
 state arrays handed out are zero-copy numpy views of those buffers, and transitions / windows
-are slices and stride tricks over them, never copies.
+are slices and stride tricks over them, never copies. Where the decoded row groups come from is
+the dataset's `BlockSource` (`dlo_data.store.sources`): local shard files by default; the
+facade `dlo_data.open_dataset` hands in a row-group or remote source instead.
 """
 
 from __future__ import annotations
 
-import os
-from collections import OrderedDict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 
-from dlo_data.errors import DatasetCorruptError, DloDataError, SchemaVersionError
+from dlo_data.errors import DatasetCorruptError, SchemaVersionError
 from dlo_data.records import EpisodeRecord
-from dlo_data.schema import current_schema
-from dlo_data.store.arrow_table import decode_rows, diagnostics_of, scalar_view
+from dlo_data.store.arrow_table import diagnostics_of, scalar_view
 from dlo_data.store.integrity import file_violations, footer_violations
 from dlo_data.store.manifest import Manifest, load_manifest
-from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
-
-N_SEG = current_schema().n_segments
-
-
-@dataclass
-class Block:
-    """One decoded row group: columns as numpy (states zero-copy) plus its Arrow table."""
-
-    table: pa.Table
-    first_row: int  # row offset of this block within its shard
-    states: np.ndarray  # (rows, 70, 3) float32 view
-    episode_id: np.ndarray
-    step: np.ndarray
-    active: np.ndarray  # (rows, 2) bool; False on last rows
-    index: np.ndarray  # (rows, 2) int16
-    delta: np.ndarray  # (rows, 2, 2) float32 view
-
-    @classmethod
-    def from_table(cls, table: pa.Table, first_row: int) -> Block:
-        rows = decode_rows(table, N_SEG)
-        return cls(table=table, first_row=first_row, states=rows.states,
-                   episode_id=rows.episode_id, step=rows.step, active=rows.active,
-                   index=rows.index, delta=rows.delta)
+from dlo_data.store.sources import Block, BlockSource, LocalShards
 
 
 @dataclass
@@ -101,74 +76,17 @@ class Windows:
     delta: np.ndarray  # (W, K, 2, 2)
 
 
-READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
-DEFAULT_READER_CACHE_MB = 512
-
-
-def env_size_bytes(name: str, default: float, unit: str) -> int:
-    """A size budget from environment variable `name`, in `unit` ("megabytes" or "gigabytes"),
-    as bytes; `default` when unset; a value that is not a number is one clear error."""
-    raw = os.environ.get(name, "")
-    try:
-        value = float(raw) if raw.strip() else float(default)
-    except ValueError:
-        raise DloDataError(f"{name} must be a number of {unit}, not {raw!r}") from None
-    return max(int(value * (1 << (20 if unit == "megabytes" else 30))), 0)
-
-
-def reader_cache_bytes() -> int:
-    """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 512)."""
-    return env_size_bytes(READER_CACHE_ENV, DEFAULT_READER_CACHE_MB, "megabytes")
-
-
-class ShardCache:
-    """Decoded shards by id, least recently used dropped beyond a byte budget.
-
-    Without a bound, reading a whole dataset episode by episode (release, export, stats) kept
-    every decoded shard, so memory grew with the dataset. The shard in use is always kept,
-    even when it alone exceeds the budget; arrays already handed out stay valid after eviction
-    (they hold their own reference to the Arrow buffers).
-    """
-
-    def __init__(self, max_bytes: int) -> None:
-        self.max_bytes = max_bytes
-        self._items: OrderedDict[int, tuple[list[Block], int]] = OrderedDict()
-        self.bytes = 0
-
-    def __contains__(self, shard_id: object) -> bool:
-        return shard_id in self._items
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def get(self, shard_id: int) -> list[Block] | None:
-        item = self._items.get(shard_id)
-        if item is None:
-            return None
-        self._items.move_to_end(shard_id)
-        return item[0]
-
-    def put(self, shard_id: int, blocks: list[Block]) -> None:
-        size = sum(b.table.nbytes for b in blocks)
-        old = self._items.pop(shard_id, None)
-        if old is not None:
-            self.bytes -= old[1]
-        self._items[shard_id] = (blocks, size)
-        self.bytes += size
-        while self.bytes > self.max_bytes and len(self._items) > 1:
-            _, (_, freed) = self._items.popitem(last=False)
-            self.bytes -= freed
-
-
 class Dataset:
-    """A dataset folder opened for reading; shards are decoded lazily and cached (bounded:
-    `$DLO_DATA_READER_CACHE_MB`, see `ShardCache`)."""
+    """A dataset opened for reading: its manifest from `root`, its decoded row groups from
+    `source` (default `LocalShards(root)`: shards decoded lazily and cached, bounded by
+    `$DLO_DATA_READER_CACHE_MB`)."""
 
-    def __init__(self, root: str | Path, *, verify: str = "fast") -> None:
+    def __init__(self, root: str | Path, *, verify: str = "fast",
+                 source: BlockSource | None = None) -> None:
         self.root = Path(root)
         self.manifest: Manifest = load_manifest(self.root)
         self.rules = self.manifest.action_rules
-        self._blocks = ShardCache(reader_cache_bytes())
+        self.source: BlockSource = source if source is not None else LocalShards(self.root)
         idx = self.manifest.episodes
         self.episode_ids = np.asarray(idx.id, dtype=np.int64)
         self._ep_shard = np.asarray(idx.shard, dtype=np.int64)
@@ -206,50 +124,29 @@ class Dataset:
         return self.n_episodes
 
     def __repr__(self) -> str:
+        via = "" if type(self.source) is LocalShards else f", source={self.source!r}"
         return (f"Dataset({str(self.root)!r}, episodes={self.n_episodes}, "
-                f"transitions={self.n_transitions}, schema={self.manifest.schema_version})")
+                f"transitions={self.n_transitions}, schema={self.manifest.schema_version}{via})")
 
     # -- shard access -----------------------------------------------------------------------
     def shard_path(self, shard_id: int) -> Path:
-        return self.root / self._shards[shard_id].parquet.path
+        """A local file with shard `shard_id`'s Parquet bytes (a remote source fetches it)."""
+        return self.source.shard_path(self._shards[shard_id])
 
     def blocks(self, shard_id: int) -> list[Block]:
-        """Decoded row groups of one shard (cached, least recently used dropped first)."""
-        cached = self._blocks.get(shard_id)
-        if cached is None:
-            path = self.shard_path(shard_id)
-            footer = self._shards[shard_id].footer_crc32
-            open_checked_shard(path, footer_crc32=footer)  # footer CRC-32 + version
-            tables = read_row_groups(path, footer_crc32=footer)  # each group's CRC-32 checked
-            blocks, first = [], 0
-            for t in tables:
-                try:
-                    blocks.append(Block.from_table(t, first))
-                except (KeyError, pa.ArrowInvalid) as exc:
-                    raise DatasetCorruptError(f"column layout differs from the schema ({exc})",
-                                              file=str(path)) from exc
-                first += t.num_rows
-            self._blocks.put(shard_id, blocks)
-            return blocks
-        return cached
+        """Decoded row groups of one shard (the source caches them)."""
+        return self.source.shard_blocks(self._shards[shard_id])
 
     def _locate(self, episode_id: int) -> tuple[Block, int, int]:
+        """The block holding an episode, the episode's first row in it, and its row count."""
         try:
             i = self._pos[int(episode_id)]
         except KeyError:
             raise DatasetCorruptError(f"no episode {episode_id} in this dataset",
                                       file=str(self.root)) from None
         shard, row, rows = int(self._ep_shard[i]), int(self._ep_row[i]), int(self._ep_rows[i])
-        for b in self.blocks(shard):
-            if b.first_row <= row < b.first_row + len(b.step):
-                local = row - b.first_row
-                if local + rows > len(b.step):
-                    break
-                return b, local, rows
-        raise DatasetCorruptError(
-            f"episode {episode_id} not found at rows {row}..{row + rows} of its shard",
-            file=str(self.shard_path(shard)),
-        )
+        b = self.source.episode_block(self._shards[shard], int(episode_id), row, rows)
+        return b, row - b.first_row, rows
 
     # -- episodes / transitions / windows ---------------------------------------------------
     def episode(self, episode_id: int, *, diagnostics: bool = True) -> Episode:
@@ -334,7 +231,8 @@ class Dataset:
         return out
 
 
-def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
+def open_dataset(path: str | Path, *, verify: str = "fast",
+                 source: BlockSource | None = None) -> Dataset:
     """Open a local dataset folder written by dlo-data (URLs: `dlo_data.open_dataset`).
 
     `verify`: "fast" (default) checks that every shard exists with its recorded size, that no
@@ -344,6 +242,8 @@ def open_dataset(path: str | Path, *, verify: str = "fast") -> Dataset:
     checksums is checked against its CRC-32 when it is decoded (`dlo_data.store.checksums`), so
     a corrupted byte raises `DatasetCorruptError` naming the shard instead of reading wrong.
     Faults raise `DloDataError` subclasses with the same message `dlo-data validate` prints.
-    The store reads folders only; `dlo_data.opener` (above it) resolves URLs.
+    `source` (default: `LocalShards`, whole shards decoded on first read) is where the decoded
+    row groups come from (`dlo_data.store.sources`). The store reads folders only;
+    `dlo_data.opener` (above it) resolves URLs and picks a remote source.
     """
-    return Dataset(path, verify=verify)
+    return Dataset(path, verify=verify, source=source)

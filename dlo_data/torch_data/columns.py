@@ -35,7 +35,8 @@ from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.schema import check_readable, current_schema
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
-from dlo_data.store.reader import Block, Dataset, open_dataset
+from dlo_data.store.reader import Dataset, open_dataset
+from dlo_data.store.sources import Block
 
 CACHE_VERSION = "1"
 N_SEG = current_schema().n_segments
@@ -60,7 +61,7 @@ STALE_TMP_S = 3600.0  # a build temporary untouched this long belongs to a crash
 def column_cache_limit() -> int:
     """The column cache budget in bytes: `$DLO_DATA_COLUMN_CACHE_GB` (default 20; 0 keeps only
     the cache in use)."""
-    from dlo_data.store.reader import env_size_bytes
+    from dlo_data.store.sources import env_size_bytes
 
     return env_size_bytes(COLUMN_CACHE_ENV, DEFAULT_COLUMN_CACHE_GB, "gigabytes")
 

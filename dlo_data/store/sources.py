@@ -1,0 +1,198 @@
+"""Where an open dataset's decoded row groups come from: pluggable block sources.
+
+The reader (`dlo_data.store.reader.Dataset`) knows the manifest's episode index and how to cut
+episodes, transitions and windows out of decoded row groups (`Block`s); a `BlockSource` knows
+where those blocks come from. Two local sources live here: `LocalShards` (the default: a
+shard decoded whole on first read and kept within a byte budget, right for trainers) and
+`RowGroupShards` (only the row group an episode lives in, the last few kept, right for a
+long-running server). A remote source (`dlo_data.remote.dataset.RemoteShards`) fetches shards
+or single row groups from a URL; it lives above the store and the facade
+(`dlo_data.open_dataset(path_or_url, fetch=...)`) picks it, as mcap's `make_reader` picks a
+reader, so the store itself never imports anything above it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pyarrow as pa
+
+from dlo_data.errors import DatasetCorruptError, DloDataError
+from dlo_data.schema import current_schema
+from dlo_data.store.arrow_table import decode_rows
+from dlo_data.store.manifest import ShardEntry
+from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
+from dlo_data.store.row_groups import RowGroupCache
+
+N_SEG = current_schema().n_segments
+
+
+@dataclass
+class Block:
+    """One decoded row group: columns as numpy (states zero-copy) plus its Arrow table."""
+
+    table: pa.Table
+    first_row: int  # row offset of this block within its shard
+    states: np.ndarray  # (rows, 70, 3) float32 view
+    episode_id: np.ndarray
+    step: np.ndarray
+    active: np.ndarray  # (rows, 2) bool; False on last rows
+    index: np.ndarray  # (rows, 2) int16
+    delta: np.ndarray  # (rows, 2, 2) float32 view
+
+    @classmethod
+    def from_table(cls, table: pa.Table, first_row: int) -> Block:
+        rows = decode_rows(table, N_SEG)
+        return cls(table=table, first_row=first_row, states=rows.states,
+                   episode_id=rows.episode_id, step=rows.step, active=rows.active,
+                   index=rows.index, delta=rows.delta)
+
+
+class BlockSource(Protocol):
+    """What a reader needs from wherever a dataset's shards are."""
+
+    def shard_path(self, shard: ShardEntry) -> Path:
+        """A local file with the shard's Parquet bytes (fetched and verified first if remote)."""
+        ...
+
+    def shard_blocks(self, shard: ShardEntry) -> list[Block]:
+        """Every row group of the shard, decoded (whole-dataset reads such as `arrays()`)."""
+        ...
+
+    def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
+        """The decoded row group holding rows [row, row + rows) of the shard: one episode,
+        whole in one group by construction; a group that does not hold them is an error."""
+        ...
+
+
+READER_CACHE_ENV = "DLO_DATA_READER_CACHE_MB"
+DEFAULT_READER_CACHE_MB = 512
+
+
+def env_size_bytes(name: str, default: float, unit: str) -> int:
+    """A size budget from environment variable `name`, in `unit` ("megabytes" or "gigabytes"),
+    as bytes; `default` when unset; a value that is not a number is one clear error."""
+    raw = os.environ.get(name, "")
+    try:
+        value = float(raw) if raw.strip() else float(default)
+    except ValueError:
+        raise DloDataError(f"{name} must be a number of {unit}, not {raw!r}") from None
+    return max(int(value * (1 << (20 if unit == "megabytes" else 30))), 0)
+
+
+def reader_cache_bytes() -> int:
+    """The decoded-shard budget of one open dataset: `$DLO_DATA_READER_CACHE_MB` (default 512)."""
+    return env_size_bytes(READER_CACHE_ENV, DEFAULT_READER_CACHE_MB, "megabytes")
+
+
+class ShardCache:
+    """Decoded shards by id, least recently used dropped beyond a byte budget.
+
+    Without a bound, reading a whole dataset episode by episode (release, export, stats) kept
+    every decoded shard, so memory grew with the dataset. The shard in use is always kept,
+    even when it alone exceeds the budget; arrays already handed out stay valid after eviction
+    (they hold their own reference to the Arrow buffers).
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[int, tuple[list[Block], int]] = OrderedDict()
+        self.bytes = 0
+
+    def __contains__(self, shard_id: object) -> bool:
+        return shard_id in self._items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, shard_id: int) -> list[Block] | None:
+        item = self._items.get(shard_id)
+        if item is None:
+            return None
+        self._items.move_to_end(shard_id)
+        return item[0]
+
+    def put(self, shard_id: int, blocks: list[Block]) -> None:
+        size = sum(b.table.nbytes for b in blocks)
+        old = self._items.pop(shard_id, None)
+        if old is not None:
+            self.bytes -= old[1]
+        self._items[shard_id] = (blocks, size)
+        self.bytes += size
+        while self.bytes > self.max_bytes and len(self._items) > 1:
+            _, (_, freed) = self._items.popitem(last=False)
+            self.bytes -= freed
+
+
+def decode_shard(path: Path, footer_crc32: int | None) -> list[Block]:
+    """Every row group of one shard file as Blocks: footer CRC-32 and schema version checked
+    first, each group's CRC-32 before it is decoded, the columns against the schema."""
+    open_checked_shard(path, footer_crc32=footer_crc32)
+    blocks, first = [], 0
+    for t in read_row_groups(path, footer_crc32=footer_crc32):
+        try:
+            blocks.append(Block.from_table(t, first))
+        except (KeyError, pa.ArrowInvalid) as exc:
+            raise DatasetCorruptError(f"column layout differs from the schema ({exc})",
+                                      file=str(path)) from exc
+        first += t.num_rows
+    return blocks
+
+
+class LocalShards:
+    """The default source: shard files under a dataset folder, each decoded whole on first read
+    and kept in a `ShardCache` (`$DLO_DATA_READER_CACHE_MB`)."""
+
+    def __init__(self, root: str | Path, *, cache_bytes: int | None = None) -> None:
+        self.root = Path(root)
+        self.shards = ShardCache(reader_cache_bytes() if cache_bytes is None else cache_bytes)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.root)!r})"
+
+    def shard_path(self, shard: ShardEntry) -> Path:
+        return self.root / shard.parquet.path
+
+    def shard_blocks(self, shard: ShardEntry) -> list[Block]:
+        cached = self.shards.get(shard.id)
+        if cached is None:
+            cached = decode_shard(self.shard_path(shard), shard.footer_crc32)
+            self.shards.put(shard.id, cached)
+        return cached
+
+    def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
+        for b in self.shard_blocks(shard):
+            if b.first_row <= row < b.first_row + len(b.step):
+                if row - b.first_row + rows > len(b.step):
+                    break
+                return b
+        raise DatasetCorruptError(
+            f"episode {episode_id} not found at rows {row}..{row + rows} of its shard",
+            file=str(self.shard_path(shard)))
+
+
+class RowGroupShards(LocalShards):
+    """Local shard files read one row group at a time: an episode read decodes only the group it
+    lives in and at most `keep` groups stay decoded (`open_dataset(path, fetch="row_group")`).
+
+    Whole-shard decoding is right for a trainer but would let a long-running server grow to the
+    size of every dataset it ever served; the service opens its datasets this way. Whole-shard
+    reads (`arrays()`) still go through the `LocalShards` cache. Not thread-safe.
+    """
+
+    def __init__(self, root: str | Path, *, keep: int = 32) -> None:
+        super().__init__(root)
+        self.groups: RowGroupCache[Block] = RowGroupCache(Block.from_table, keep=keep)
+
+    def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
+        path = self.shard_path(shard)
+        block = self.groups.group(path, self.groups.group_of(path, row))
+        if row - block.first_row + rows > len(block.step):
+            raise DatasetCorruptError(f"episode {episode_id} crosses a row group boundary",
+                                      file=str(path))
+        return block
