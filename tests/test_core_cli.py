@@ -94,6 +94,61 @@ def test_usage_errors_are_short_and_exit_2(args, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+# (command line, option, its choices): choices typed as Literal, so typer lists and checks them
+CHOICES = [
+    (["generate", "--out", "x"], "--solver-path", ["newton", "fused"]),
+    (["ingest", "src", "--out", "x"], "--format",
+     ["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag"]),
+    (["ingest", "src", "--out", "x"], "--units", ["m", "cm", "mm"]),
+    (["ingest", "src", "--out", "x"], "--source", ["real", "sim"]),
+    (["release", "a", "--out", "x"], "--group-real-by", ["run", "episode"]),
+    (["export", "a", "--out", "x"], "--format", ["lerobot"]),
+    (["train", "a", "--out", "x"], "--layout", ["table2", "loaders"]),
+    (["eval", "run", "a"], "--checkpoint", ["best", "last"]),
+    (["eval", "run", "a"], "--episodes", ["auto", "val", "test", "all"]),
+    (["serve", "a"], "--log-level", ["critical", "error", "warning", "info", "debug", "trace"]),
+]
+
+
+@pytest.mark.parametrize("args, option, choices", CHOICES, ids=lambda v: str(v)[:20])
+def test_choices_are_listed_in_help_and_a_wrong_one_is_one_clear_line(args, option, choices,
+                                                                      tmp_path):
+    import os
+
+    env = {**os.environ, "COLUMNS": "200"}
+    shown = subprocess.run([sys.executable, "-m", "dlo_data.cli", args[0], "--help"],
+                           capture_output=True, text=True, env=env, timeout=120).stdout
+    assert "<" + "|".join(choices) + ">" in shown, shown
+    out = subprocess.run([sys.executable, "-m", "dlo_data.cli", *args, option, "banana"],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    errors = [line for line in out.stderr.splitlines() if line.startswith("Error: ")]
+    assert len(errors) == 1 and f"'{option}'" in errors[0]
+    assert "'banana' is not one of " + ", ".join(f"'{c}'" for c in choices) in errors[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_choices_agree_with_the_library():
+    """The choices are spelled out in the command modules (so --help imports nothing heavy);
+    they must be the library's own lists."""
+    from typing import get_args, get_type_hints
+
+    from uvicorn.config import LOG_LEVELS
+
+    from dlo_data.commands import generate, ingest, serve, train
+    from dlo_data.ingest.formats import FORMATS
+    from dlo_data.ingest.rope_profile import SOURCES, UNITS
+    from dlo_data.models.forwarddlo import ForwardDLOConfig
+    from dlo_data.sim.recipe import SOLVER_PATHS
+
+    assert get_args(generate.SolverPath) == SOLVER_PATHS
+    assert get_args(ingest.Format) == ("auto", *FORMATS)
+    assert get_args(ingest.Units) == tuple(UNITS)
+    assert get_args(ingest.SourceKind) == SOURCES
+    assert get_args(serve.LogLevel) == tuple(LOG_LEVELS)
+    assert get_args(train.Layout) == get_args(get_type_hints(ForwardDLOConfig)["layout"])
+
+
 def test_version_prints_the_package_version():
     out = _run("--version")
     assert out.returncode == 0

@@ -176,5 +176,6 @@ def test_cli_prints_summary_and_fails_cleanly(rig, tmp_path):
     assert "episodes" in res.stdout and "transitions" in res.stdout and "12" in res.stdout
     res = subprocess.run(run[:5] + ["--format", "nope", "--out", str(tmp_path / "x")],
                          capture_output=True, text=True)
-    assert res.returncode == 2 and "unknown format 'nope'" in res.stderr
+    assert res.returncode == 2 and "'--format'" in res.stderr  # typer's own choice check
+    assert "'nope' is not one of 'auto', 'tuples'" in res.stderr
     assert "Traceback" not in res.stderr

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 
 from dlo_data.urls import is_url
+
+# `dlo_data.sim.recipe.SOLVER_PATHS`, spelled out so `--help` needs no sim import
+# (tests/test_core_cli.py checks the two agree)
+SolverPath = Literal["newton", "fused"]
 
 
 def generate(
@@ -39,10 +44,10 @@ def generate(
     actors: int = typer.Option(
         None, "--actors", help="With --ray: number of generator actors (default: GPUs or CPUs)."
     ),
-    solver_path: str | None = typer.Option(
+    solver_path: SolverPath | None = typer.Option(
         None, "--solver-path",
-        help="How the VBD iterations run: 'newton' (SolverVBD's launches) or 'fused' (one block "
-        "per world, the same equations; docs/generate.md). Default: the recipe's [solver] path.",
+        help="How the VBD iterations run: newton (SolverVBD's launches) or fused (one block per "
+        "world, the same equations; docs/generate.md). Default: the recipe's [solver] path.",
     ),
     unit_episodes: int = typer.Option(
         None, "--unit-episodes", min=1,
@@ -53,10 +58,6 @@ def generate(
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
     lowered and released, then the rope settles and the state is recorded."""
     from dlo_data.sim.generate import check_run_arguments
-    from dlo_data.sim.recipe import SOLVER_PATHS
-
-    if solver_path is not None and solver_path not in SOLVER_PATHS:
-        raise typer.BadParameter(f"must be {' or '.join(SOLVER_PATHS)}", param_hint="--solver-path")
 
     local_out = Path(out) if ray is None or not is_url(out) else Path(".")
     check_run_arguments(local_out, episodes, device, worlds)  # before Newton loads

@@ -5,20 +5,25 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import typer
 
 if TYPE_CHECKING:
     from dlo_data.ingest.pipeline import RecordingOutcome
 
+# The ingest registries (`ingest.formats.FORMATS`, `rope_profile.UNITS` and `SOURCES`), spelled
+# out so `--help` imports no reader; tests/test_core_cli.py checks that they agree.
+Format = Literal["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag"]
+Units = Literal["m", "cm", "mm"]
+SourceKind = Literal["real", "sim"]
+
 SHOW_REJECTIONS = 3  # rejection reasons printed per recording (all are counted in the table)
 
 def ingest(
     src: Path = typer.Argument(..., help="Recording folder or file (layout given by --format)."),
-    fmt: str = typer.Option(
-        "auto", "--format", "-f",
-        help="tuples, rgbd, aloha-hdf5, lerobot, rosbag, or auto (detect from SRC).",
+    fmt: Format = typer.Option(
+        "auto", "--format", "-f", help="Recording layout; auto detects it from SRC.",
     ),
     out: Path = typer.Option(..., "--out", "-o", help="New dataset folder to write."),
     perception: str = typer.Option(
@@ -48,14 +53,14 @@ def ingest(
         help="TOML/JSON rope profile (units, resample, z_offset, source, rules, action_hook; "
              "see docs/ingest.md); the options below override its keys.",
     ),
-    units: str | None = typer.Option(
-        None, "--units", help="Unit of lengths in the recording: m (default), cm or mm."),
+    units: Units | None = typer.Option(
+        None, "--units", help="Unit of lengths in the recording (default m)."),
     resample: bool | None = typer.Option(
         None, "--resample/--no-resample",
         help="Resample any recorded point count to 70 points by arc length."),
     z_offset: float | None = typer.Option(
         None, "--z-offset", help="Metres added to every recorded height (table height fix)."),
-    source_kind: str | None = typer.Option(
+    source_kind: SourceKind | None = typer.Option(
         None, "--source", help="Mark the episodes as real (default) or sim."),
     segment_length: float | None = typer.Option(
         None, "--segment-length", help="Rule: this rope's point spacing in metres (0.01)."),

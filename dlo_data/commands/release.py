@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Literal
 
 import typer
 
-from dlo_data.errors import DloDataError
+GroupRealBy = Literal["run", "episode"]
+ExportFormat = Literal["lerobot"]
 
 
 def release(
@@ -24,7 +26,7 @@ def release(
     test_share: float = typer.Option(0.10, "--test-share", help="Share of episodes in test."),
     val_share: float = typer.Option(0.05, "--val-share", help="Share in validation."),
     seed: int = typer.Option(0, "--seed", help="Seed of the split assignment."),
-    group_real_by: str = typer.Option(
+    group_real_by: GroupRealBy = typer.Option(
         "run", "--group-real-by",
         help="run: episodes of one real run/recording stay in one split (one run: all in "
              "train); episode: split real data by episode (correlated episodes, optimistic "
@@ -42,8 +44,6 @@ def release(
     """
     from dlo_data.release.build import ReleaseOptions, build_release
 
-    if group_real_by not in ("run", "episode"):
-        raise DloDataError(f"--group-real-by must be 'run' or 'episode', not {group_real_by!r}")
     opts = ReleaseOptions(
         name=name, version=version, pretty_name=pretty_name, license=license,
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
@@ -175,14 +175,12 @@ def _echo_resimulation(resim) -> None:  # noqa: ANN001 - ResimulationReport, imp
 
 def export(
     src: Path = typer.Argument(..., help="Dataset or release folder."),
-    fmt: str = typer.Option("lerobot", "--format", "-f", help="Export format: lerobot."),
+    fmt: ExportFormat = typer.Option("lerobot", "--format", "-f", help="Export format."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write."),
     fps: int = typer.Option(1, "--fps", help="Frame rate written to info.json (1 step = 1 frame)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing export."),
 ) -> None:
     """Export a dataset to another layout (LeRobot v3)."""
-    if fmt != "lerobot":
-        raise DloDataError(f"unknown export format {fmt!r}; available: lerobot")
     from dlo_data.export.lerobot import export_lerobot
 
     info = export_lerobot(src, out, fps=fps, overwrite=overwrite)

@@ -6,8 +6,11 @@ import ipaddress
 import os
 import socket
 from pathlib import Path
+from typing import Literal
 
 import typer
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug", "trace"]  # uvicorn's
 
 HELP = """Serve the datasets under PATH... over HTTP: JSON API, shard files, viewer.
 
@@ -62,7 +65,7 @@ def serve(
                                       "names to answer (e.g. a DNS alias); '*' answers any."),
     workers: int = typer.Option(1, "--workers", min=1, help="Server processes sharing the "
                                 "port (about one per core for many clients)."),
-    log_level: str = typer.Option("info", "--log-level", help="uvicorn log level."),
+    log_level: LogLevel = typer.Option("info", "--log-level", help="uvicorn log level."),
 ) -> None:
     try:
         from dlo_data.serve.catalog import Catalog

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
+
+Layout = Literal["table2", "loaders"]  # ForwardDLOConfig.layout
+Checkpoint = Literal["best", "last"]
+EvalEpisodes = Literal["auto", "val", "test", "all"]
 
 
 def _threads(n: int | None) -> None:
@@ -35,7 +40,7 @@ def train(
         None, "--max-minutes", help="Stop after this many minutes of this call."
     ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
-    layout: str = typer.Option(
+    layout: Layout = typer.Option(
         "table2", "--layout", help="Action inputs: table2 (paper counts) or loaders."
     ),
     threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
@@ -47,8 +52,6 @@ def train(
     from dlo_data.models.train import TrainConfig
     from dlo_data.models.train import train as run_training
 
-    if layout not in ("table2", "loaders"):
-        raise DloDataError(f"--layout must be table2 or loaders, not {layout!r}")
     if not 0.0 < train_fraction <= 1.0:
         raise DloDataError(f"--train-fraction must be in (0, 1], not {train_fraction}")
     _threads(threads)
@@ -56,7 +59,7 @@ def train(
         epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
         seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
         train_fraction=train_fraction,
-        model=ForwardDLOConfig(layout=layout).to_dict(),  # type: ignore[arg-type]
+        model=ForwardDLOConfig(layout=layout).to_dict(),
     )
     def opening(info: dict) -> None:  # one line; per-epoch figures go to the bar and the log
         again = f", resuming at step {info['resumed_at_step']}" if info["resumed_at_step"] else ""
@@ -82,12 +85,12 @@ def evaluate(
     run: Path = typer.Argument(..., help="Run folder written by dlo-data train."),
     dataset: Path = typer.Argument(..., help="Dataset folder to roll out on."),
     horizon: int = typer.Option(50, "--horizon", help="Open-loop steps (paper: 50)."),
-    episodes: str = typer.Option(
+    episodes: EvalEpisodes = typer.Option(
         "auto", "--episodes",
         help="auto (the run's held-out episodes if DATASET is its training set, else all), "
         "val, test (a release's test split) or all.",
     ),
-    checkpoint: str = typer.Option("best", "--checkpoint", help="best or last."),
+    checkpoint: Checkpoint = typer.Option("best", "--checkpoint", help="Which checkpoint."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     out: Path = typer.Option(None, "--out", help="Report folder; default RUN/eval/<dataset>."),
     threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
@@ -99,13 +102,9 @@ def evaluate(
     from dlo_data.models.train import load_checkpoint
 
     _threads(threads)
-    if checkpoint not in ("best", "last"):
-        raise DloDataError(f"--checkpoint must be best or last, not {checkpoint!r}")
     which = f"{checkpoint}.pt"
     ckpt = load_checkpoint(run, which)
     same = Path(ckpt["dataset"]).resolve() == dataset.resolve()
-    if episodes not in ("auto", "val", "test", "all"):
-        raise DloDataError(f"--episodes must be auto, val, test or all, not {episodes!r}")
     if episodes == "val" and not same:
         raise DloDataError("--episodes val needs the run's own training dataset",
                            file=str(dataset))
