@@ -11,11 +11,15 @@ import typer
 def info(
     path: Path = typer.Argument(..., help="Dataset folder (holds manifest.json)."),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
+    physics: bool = typer.Option(
+        False, "--physics",
+        help="Also read every episode's diagnostics: grasp error, settle times and timeouts, "
+             "motion at record time, event details (a pass over the data)."),
 ) -> None:
     """Summarise a dataset: episodes, transitions, sources, ropes, action split, sizes."""
     from dlo_data.info import dataset_info, format_info
 
-    data = dataset_info(path)
+    data = dataset_info(path, physics=physics)
     typer.echo(json.dumps(data, indent=2) if as_json else format_info(data))
     if data["file_problems"]:
         raise typer.Exit(1)

@@ -79,9 +79,8 @@ if [[ $STAGES == *gen* ]]; then
     (( $(episodes /tmp/gpu_data1) >= MIN_EPISODES )) || DATA=$CPU_DATA
   fi
   if [[ $DATA != "$CPU_DATA" ]]; then
-    python -m dlo_data.cli info "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
+    python -m dlo_data.cli info --physics "$DATA" > "$TXT/gpu_data_info.txt" 2>&1
     python -m dlo_data.cli validate "$DATA" 2>&1 | tail -2 >> "$TXT/gpu_data_info.txt"
-    python scripts/dataset_summary.py "$DATA" >> "$TXT/gpu_data_info.txt" 2>&1
     cat "$TXT/gpu_data_info.txt"
   fi
   # Where a generation frame's GPU time goes (the per-kernel split of docs/generate.md; the goal is
