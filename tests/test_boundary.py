@@ -1,5 +1,5 @@
 """The store's boundary: it imports nothing above it, it alone writes dataset shards, and
-`dlo_data.open_dataset` (above it) picks the source for a folder or a URL."""
+`dlo_data.open_dataset` (above it) picks the block source for a folder or a URL."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import dlo_data
 from dlo_data import DatasetWriter
 from dlo_data.store.reader import Dataset
+from dlo_data.store.sources import LocalShards, RowGroupShards
 from dlo_data.synthetic import random_episode
 
 PKG = Path(dlo_data.__file__).parent
@@ -54,13 +56,25 @@ def test_open_dataset_dispatches_paths_and_urls(tmp_path):
         for e in range(6):
             w.add(random_episode(e, t=12))
     local = dlo_data.open_dataset(root)
-    assert type(local) is Dataset
+    assert type(local) is Dataset and type(local.source) is LocalShards
+    rows = dlo_data.open_dataset(root, fetch="row_group", max_groups=2)
+    assert type(rows) is Dataset and type(rows.source) is RowGroupShards
+    with pytest.raises(ValueError, match="fetch must be one of mirror, shard, row_group"):
+        dlo_data.open_dataset(root, fetch="everything")  # type: ignore[arg-type]
     mirrored = dlo_data.open_dataset(root.as_uri(), cache_dir=tmp_path / "c1")
     assert type(mirrored) is Dataset and mirrored.root != root  # read from the verified cache
     lazy = dlo_data.open_dataset(root.as_uri(), cache_dir=tmp_path / "c2", fetch="row_group")
     assert type(lazy) is Dataset and type(lazy.source).__name__ == "RemoteShards"
-    for ds in (mirrored, lazy):
+    for ds in (rows, mirrored, lazy):
         assert ds.episode_ids.tolist() == local.episode_ids.tolist()
         for e in (0, 5):
             np.testing.assert_array_equal(ds.episode(e).states, local.episode(e).states)
             np.testing.assert_array_equal(ds.episode(e).delta, local.episode(e).delta)
+
+
+def test_no_reader_overrides_the_store_readers_private_methods():
+    """Remote and served datasets plug in a block source (`store/sources.py`) instead of
+    subclassing `Dataset` and overriding its private `_locate`."""
+    outside = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
+                     if p != PKG / "store" / "reader.py" and "_locate" in p.read_text())
+    assert outside == []
