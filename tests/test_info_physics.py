@@ -1,8 +1,9 @@
 """`dlo-data info --physics`: the physics summary of a generated dataset, through the CLI.
 
-It replaced `scripts/dataset_summary.py`; the figures pinned below for `tests/data/newton_short`
-are the ones that script printed on main, and the counts and medians are checked again straight
-from the Parquet files with pyarrow (not through the store's reader).
+It replaced the dataset summary script that `scripts/` used to hold; the figures pinned below
+for `tests/data/newton_short` are the ones that script printed on main, and the counts and
+medians are checked again straight from the Parquet files with pyarrow (not through the store's
+reader).
 """
 
 from __future__ import annotations
