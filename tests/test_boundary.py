@@ -74,7 +74,14 @@ def test_open_dataset_dispatches_paths_and_urls(tmp_path):
 
 def test_no_reader_overrides_the_store_readers_private_methods():
     """Remote and served datasets plug in a block source (`store/sources.py`) instead of
-    subclassing `Dataset` and overriding its private `_locate`."""
-    outside = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
-                     if p != PKG / "store" / "reader.py" and "_locate" in p.read_text())
-    assert outside == []
+    subclassing `Dataset` and overriding the private method that finds an episode's block:
+    no module but the reader defines or calls any of `Dataset`'s private methods."""
+    private = {n for n in vars(Dataset) if n.startswith("_") and not n.startswith("__")}
+    assert len(private) >= 2  # the episode lookup and the open-time file check
+    found = sorted(
+        f"{p.relative_to(PKG)}: {name}" for p in PKG.rglob("*.py")
+        if p != PKG / "store" / "reader.py" for node in ast.walk(ast.parse(p.read_text()))
+        for name in [getattr(node, "attr", None) if isinstance(node, ast.Attribute) else
+                     node.name if isinstance(node, ast.FunctionDef) else None]
+        if name in private)
+    assert found == []
