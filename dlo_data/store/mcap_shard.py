@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterator, Mapping, Sequence
+import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -89,98 +91,157 @@ def _time(t_ns: int) -> dict[str, int]:
     return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
 
 
-def _point_cloud(points: np.ndarray, t_ns: int, episode_id: int, step: int) -> dict:
+# -- the documents: one builder per message kind, used with real values (reference_messages)
+# and with holes (the column templates of the fast path), so both write the same keys in the
+# same order.
+def _point_cloud_doc(time: Any, data: Any, episode_id: Any, step: Any) -> dict:
     return {
-        "timestamp": _time(t_ns),
+        "timestamp": time,
         "frame_id": FRAME,
         "pose": {"position": _ORIGIN, "orientation": _IDENTITY},
         "point_stride": 12,
         "fields": [{"name": n, "offset": 4 * i, "type": _FLOAT32} for i, n in enumerate("xyz")],
-        "data": base64.b64encode(np.ascontiguousarray(points, dtype="<f4").tobytes()).decode(),
+        "data": data,
         "episode_id": episode_id, "step": step,
     }
 
 
-def _frame_transform(t_ns: int) -> dict:
-    return {"timestamp": _time(t_ns), "parent_frame_id": ROOT_FRAME, "child_frame_id": FRAME,
+def _point_cloud(points: np.ndarray, t_ns: int, episode_id: int, step: int) -> dict:
+    data = base64.b64encode(np.ascontiguousarray(points, dtype="<f4").tobytes()).decode()
+    return _point_cloud_doc(_time(t_ns), data, episode_id, step)
+
+
+def _frame_transform_doc(time: Any) -> dict:
+    return {"timestamp": time, "parent_frame_id": ROOT_FRAME, "child_frame_id": FRAME,
             "translation": _ORIGIN, "rotation": _IDENTITY}
 
 
-def _entity(t_ns: int, name: str) -> dict:
-    return {"timestamp": _time(t_ns), "frame_id": FRAME, "id": name,
+def _frame_transform(t_ns: int) -> dict:
+    return _frame_transform_doc(_time(t_ns))
+
+
+def _entity(time: Any, name: str) -> dict:
+    return {"timestamp": time, "frame_id": FRAME, "id": name,
             "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
             "lines": [], "arrows": [], "spheres": []}
 
 
-def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, step: int
-           ) -> dict:
-    """The rope as a line strip through the segment centres, and the grasp markers: a sphere on
-    each grasped segment and an arrow along its commanded delta (none on the last state)."""
-    rope = _entity(t_ns, "rope")
+def _scene_doc(rope_time: Any, points: list, grasps_time: Any, arrows: list, spheres: list,
+               episode_id: Any, step: Any) -> dict:
+    rope = _entity(rope_time, "rope")
     rope["lines"].append({
         "type": _LINE_STRIP, "pose": {"position": _ORIGIN, "orientation": _IDENTITY},
         "thickness": 0.004, "scale_invariant": False,
-        # for drawing, to 10 micrometres (the exact float32 state is in /rope/points)
-        "points": [{"x": x, "y": y, "z": z}
-                   for x, y, z in np.round(np.asarray(points, np.float64), 5).tolist()],
+        "points": points,
         "color": _ROPE_COLOR, "colors": [], "indices": [],
     })
-    grasps = _entity(t_ns, "grasps")
+    grasps = _entity(grasps_time, "grasps")
+    grasps["arrows"] = arrows
+    grasps["spheres"] = spheres
+    return {"deletions": [], "entities": [rope, grasps], "episode_id": episode_id, "step": step}
+
+
+def _arrow_doc(hand: str, position: list, values: list) -> dict:
+    """values: orientation z and w (a yaw about +z), shaft length, head length."""
+    qz, qw, shaft, head = values
+    return {
+        "pose": {"position": dict(zip("xyz", position)),
+                 "orientation": {"x": 0, "y": 0, "z": qz, "w": qw}},
+        "shaft_length": shaft, "shaft_diameter": 0.003,
+        "head_length": head, "head_diameter": 0.008,
+        "color": _HAND_COLORS[hand],
+    }
+
+
+def _sphere_doc(hand: str, position: list) -> dict:
+    return {"pose": {"position": dict(zip("xyz", position)), "orientation": _IDENTITY},
+            "size": {"x": 0.015, "y": 0.015, "z": 0.015}, "color": _HAND_COLORS[hand]}
+
+
+def _arrow_values(delta: np.ndarray) -> list[np.ndarray]:
+    """(..., 2) deltas -> [qz, qw, shaft length, head length] of the arrows along them."""
+    d = np.asarray(delta, np.float64)
+    length = np.hypot(d[..., 0], d[..., 1])
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    return [np.sin(yaw / 2), np.cos(yaw / 2), np.maximum(length * 0.7, 1e-4),
+            np.maximum(length * 0.3, 1e-4)]
+
+
+def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, step: int
+           ) -> dict:
+    """The rope as a line strip through the segment centres (rounded to 10 um, for drawing;
+    the exact float32 state is in /rope/points), and the grasp markers: a sphere on each
+    grasped segment and an arrow along its commanded delta (none on the last state), their
+    numbers rounded to 1e-9."""
+    strip = [{"x": x, "y": y, "z": z}
+             for x, y, z in np.round(np.asarray(points, np.float64), _STRIP_DECIMALS).tolist()]
+    arrows, spheres = [], []
     for hand in HANDS:
         a = (action or {}).get(hand)
         if not a or not a["active"]:
             continue
-        p = [float(x) for x in points[a["index"]]]
-        dx, dy = a["delta"]
-        length = float(np.hypot(dx, dy))
-        yaw = float(np.arctan2(dy, dx))
-        position = {"x": p[0], "y": p[1], "z": p[2]}
-        grasps["arrows"].append({
-            "pose": {"position": position, "orientation": {
-                "x": 0, "y": 0, "z": float(np.sin(yaw / 2)), "w": float(np.cos(yaw / 2))}},
-            "shaft_length": max(length * 0.7, 1e-4), "shaft_diameter": 0.003,
-            "head_length": max(length * 0.3, 1e-4), "head_diameter": 0.008,
-            "color": _HAND_COLORS[hand],
-        })
-        grasps["spheres"].append({
-            "pose": {"position": position, "orientation": _IDENTITY},
-            "size": {"x": 0.015, "y": 0.015, "z": 0.015}, "color": _HAND_COLORS[hand],
-        })
-    return {"deletions": [], "entities": [rope, grasps], "episode_id": episode_id, "step": step}
+        pos = np.round(np.asarray(points[a["index"]], np.float64), _MARKER_DECIMALS).tolist()
+        vals = [float(np.round(v, _MARKER_DECIMALS))
+                for v in _arrow_values(np.asarray(a["delta"], np.float64))]
+        arrows.append(_arrow_doc(hand, pos, vals))
+        spheres.append(_sphere_doc(hand, pos))
+    return _scene_doc(_time(t_ns), strip, _time(t_ns), arrows, spheres, episode_id, step)
 
 
-def _action_dict(rec: EpisodeRecord, t: int) -> dict:
-    out: dict = {"episode_id": rec.episode_id, "step": t}
-    for h, hand in enumerate(HANDS):
-        out[hand] = {
-            "active": bool(rec.active[t, h]),
-            "index": int(rec.index[t, h]),
-            "delta": [float(x) for x in rec.delta[t, h]],
-        }
+def _state_doc(episode_id: Any, step: Any, source: Any, rope_id: Any, recipe_id: Any,
+               timestamp: Any, n_segments: Any) -> dict:
+    return {"episode_id": episode_id, "step": step, "source": source, "rope_id": rope_id,
+            "recipe_id": recipe_id, "timestamp": timestamp, "n_segments": n_segments}
+
+
+def _action_doc(episode_id: Any, step: Any, hands: list) -> dict:
+    out: dict = {"episode_id": episode_id, "step": step}
+    for hand, (active, index, delta) in zip(HANDS, hands):
+        out[hand] = {"active": active, "index": index, "delta": delta}
     return out
 
 
+def _action_dict(rec: EpisodeRecord, t: int) -> dict:
+    return _action_doc(rec.episode_id, t, [
+        (bool(rec.active[t, h]), int(rec.index[t, h]), [float(x) for x in rec.delta[t, h]])
+        for h in range(len(HANDS))])
+
+
+CHUNK_BYTES = 1 << 20  # uncompressed chunk size, as mcap's Writer (whole episodes per chunk)
+_BATCH_ROWS = 2048  # states encoded together (bounded memory: ~8 KB of columns per state)
+ZSTD_LEVEL = 1
+_MARKER_DECIMALS = 9  # grasp markers: 1 nm / 1e-9, fixed point (the line strip: 5, 10 um)
+_STRIP_DECIMALS = 5
+# message order within a state, and whether each is there: points, scene, state, tf, action
+_ORDER = ("/rope/points", "/rope/scene", "/rope/state", "/tf", "/rope/action")
+
+
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
-                     starts: Mapping[int, float] | None = None) -> None:
+                     starts: Mapping[int, float] | None = None, *,
+                     workers: int | None = None) -> None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
-    `packed_starts` over every episode of a release.
+    `packed_starts` over every episode of a release. Messages are encoded many states at a
+    time (`_encode_rows`, numpy text columns) and written a chunk at a time
+    (`store/mcap_file.py`); episodes whose values the fixed-point columns cannot hold exactly
+    (|x| too large, non-finite) go through the reference dict builders and `json.dumps`. The
+    JSON documents are the same either way (tests/test_mcap_encode.py). `workers` threads
+    (default `default_workers()`) encode batches at once; the file is the same for any count.
     """
-    from mcap.writer import CompressionType, Writer
+    if workers is None:
+        workers = default_workers()
+    from dlo_data.store.mcap_file import ChunkedWriter
 
     with open(path, "wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="dlo-data")
-        channels = {}
-        for topic, (name, schema) in TOPICS.items():
-            sid = writer.register_schema(
-                name=name, encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            channels[topic] = writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=sid
-            )
+        w = ChunkedWriter(f)
+        w.start(profile="", library="dlo-data")
+        channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
+                                      schema_encoding="jsonschema", message_encoding="json")
+                    for topic, (name, schema) in TOPICS.items()}
+        ids = [channels[t] for t in _ORDER]
         timeline: dict[str, list[int]] = {}
+        logs = []
         for rec in records:
             e = rec.episode_id
             if starts is not None:
@@ -188,61 +249,409 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             else:
                 log = _log_times(rec, episode_start_s(e), EPISODE_SLOT_S - EPISODE_GAP_S)
             timeline[str(e)] = [int(log[0]), int(log[-1])]
-            ts = rec.timestamps_or_default()
-            for t in range(rec.states.shape[0]):
-                t_ns = int(log[t])
-                action = _action_dict(rec, t) if t < rec.n_transitions else None
-                msgs = {
-                    "/rope/points": _point_cloud(rec.states[t], t_ns, e, t),
-                    "/rope/scene": _scene(rec.states[t], t_ns, action, e, t),
-                    "/rope/state": {
-                        "episode_id": e, "step": t, "source": rec.source,
-                        "rope_id": rec.rope_id, "recipe_id": rec.recipe_id,
-                        "timestamp": float(ts[t]), "n_segments": int(rec.states.shape[1]),
-                    },
-                }
-                if t == 0:
-                    msgs["/tf"] = _frame_transform(t_ns)
-                if action is not None:
-                    msgs["/rope/action"] = action
-                for topic, msg in msgs.items():
-                    writer.add_message(
-                        channel_id=channels[topic], log_time=t_ns, publish_time=t_ns,
-                        data=json.dumps(msg, separators=(",", ":")).encode(), sequence=t,
-                    )
-        writer.add_metadata("dlo_data.timeline", {
+            logs.append(log)
+
+        def encode(batch: list[int]) -> list:
+            return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids)
+
+        for built in _in_order(encode, list(_batches(records)), workers):
+            for chunk in built:
+                w.write_chunk(chunk)
+        w.add_metadata("dlo_data.timeline", {
             "rule": ("log time = episode start + (timestamp - first timestamp of the episode); "
                      "episodes: episode id -> [first, last] log time in ns"),
             "layout": "default: episode_id x 3600 s" if starts is None else "packed",
             "episodes": json.dumps(timeline, separators=(",", ":")),
         })
-        writer.finish()
+        w.finish()
+
+
+def default_workers() -> int:
+    """Threads that encode a shard's MCAP batches: one per core, at most 4 (numpy and zstd
+    release the GIL for the bulk of the work)."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def _in_order(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[Any]:
+    """fn(item) for every item, in order; `workers` > 1 runs them in threads with at most
+    2 x workers results waiting (bounded memory). Same output either way."""
+    if workers <= 1 or len(items) <= 1:
+        yield from map(fn, items)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mcap-encode") as pool:
+        pending: deque = deque()
+        it = iter(items)
+        for item in it:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            yield pending.popleft().result()
+            for item in it:
+                pending.append(pool.submit(fn, item))
+                break
+
+
+def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]) -> list:
+    from dlo_data.store.mcap_file import build_chunk
+
+    return [build_chunk(c, compression_level=ZSTD_LEVEL) for c in _encode_chunks(recs, logs, ids)]
+
+
+def _batches(records: Sequence[EpisodeRecord]) -> Iterator[list[int]]:
+    """Indices of records encoded together: ~_BATCH_ROWS states of one segment count."""
+    batch: list[int] = []
+    rows = 0
+    for i, rec in enumerate(records):
+        if batch and (rows + rec.states.shape[0] > _BATCH_ROWS
+                      or rec.states.shape[1:] != records[batch[0]].states.shape[1:]):
+            yield batch
+            batch, rows = [], 0
+        batch.append(i)
+        rows += rec.states.shape[0]
+    if batch:
+        yield batch
+
+
+def _encode_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]
+                   ) -> Iterator:
+    """The batch's message records cut into chunks of whole episodes (~CHUNK_BYTES each)."""
+    from dlo_data.store.mcap_file import ChunkMessages
+
+    log = np.concatenate(logs)
+    flat, sizes = _encode_rows(recs, log, ids)  # sizes: (rows, 5) record bytes, 0 = absent
+    row_end = np.cumsum(sizes.sum(axis=1))
+    msg_off = (row_end - sizes.sum(axis=1))[:, None] + np.cumsum(sizes, axis=1) - sizes
+    ep_end = np.cumsum([r.states.shape[0] for r in recs])
+    r0 = 0
+    for k, r1 in enumerate(ep_end):
+        b0 = int(row_end[r0 - 1]) if r0 else 0
+        if int(row_end[r1 - 1]) - b0 < CHUNK_BYTES and k + 1 < len(ep_end):
+            continue
+        index = {}
+        for j, ch in enumerate(ids):
+            present = sizes[r0:r1, j] > 0
+            index[ch] = (log[r0:r1][present], msg_off[r0:r1, j][present] - b0)
+        yield ChunkMessages(records=flat[b0:int(row_end[r1 - 1])], index=index,
+                            start_time=int(log[r0:r1].min()), end_time=int(log[r0:r1].max()))
+        r0 = int(r1)
+
+
+def _rows(recs: list[EpisodeRecord]) -> dict[str, np.ndarray]:
+    """Per-state arrays of a batch (one row per state; action fields zero on last states)."""
+    n = sum(r.states.shape[0] for r in recs)
+    n_hands = len(HANDS)
+    active = np.zeros((n, n_hands), bool)
+    index = np.zeros((n, n_hands), np.int64)
+    delta = np.zeros((n, n_hands, 2), np.float64)
+    has_action = np.zeros(n, bool)
+    at = 0
+    for r in recs:
+        t = r.n_transitions
+        active[at:at + t] = r.active
+        index[at:at + t] = r.index
+        delta[at:at + t] = r.delta
+        has_action[at:at + t] = True
+        at += r.states.shape[0]
+    counts = [r.states.shape[0] for r in recs]
+    return {
+        "states": np.concatenate([r.states for r in recs]),
+        "episode": np.repeat([r.episode_id for r in recs], counts),
+        "step": np.concatenate([np.arange(c) for c in counts]),
+        "timestamp": np.concatenate([r.timestamps_or_default() for r in recs]),
+        "active": active, "index": index, "delta": delta, "has_action": has_action,
+    }
+
+
+def _encodable(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> bool:
+    """The fixed-point columns are exact for these values (else: the reference encoder)."""
+    from dlo_data.store import json_columns as J
+
+    return (J.fixed_fits(rows["states"], _MARKER_DECIMALS)
+            and bool(np.isfinite(rows["timestamp"]).all())
+            and J.fixed_fits(rows["delta"] * 1.5, _MARKER_DECIMALS)  # arrow lengths too
+            and all(0 <= i < r.states.shape[1] for r in recs for i in (r.index.min(initial=0),
+                                                                          r.index.max(initial=0))))
+
+
+def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
+                 ) -> tuple[memoryview, np.ndarray]:
+    """Every message record of a batch, state after state in `_ORDER`: the concatenated bytes
+    and (rows, 5) record sizes (0 where a state has no such message)."""
+    from dlo_data.store import json_columns as J
+    from dlo_data.store.mcap_file import MSG_HEADER_BYTES, message_headers
+
+    rows = _rows(recs)
+    if not _encodable(recs, rows):
+        return _encode_rows_reference(recs, log, ids)
+    n = len(log)
+    step = rows["step"]
+    present = np.ones((n, len(_ORDER)), bool)
+    present[:, 3] = step == 0
+    present[:, 4] = rows["has_action"]
+    texts = [_points_text(rows, log), _scene_text(rows, log), _state_text(recs, rows),
+             _tf_text(log), _action_text(rows)]
+    parts: list[np.ndarray] = []
+    head_cols = []
+    width = 0
+    lengths = np.zeros((n, len(_ORDER)), np.int64)
+    for j, text in enumerate(texts):
+        text[~present[:, j]] = 0
+        lengths[:, j] = np.count_nonzero(text, axis=1)
+        parts += [message_headers(ids[j], lengths[:, j], step, log), text]
+        head_cols.append((width, width + MSG_HEADER_BYTES, j))
+        width += MSG_HEADER_BYTES + text.shape[1]
+    full = J.join(parts)
+    keep = full != 0
+    for a, b, j in head_cols:
+        keep[:, a:b] = present[:, j, None]
+    sizes = np.where(present, lengths + MSG_HEADER_BYTES, 0)
+    return memoryview(full[keep]), sizes
+
+
+def _time_cols(log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from dlo_data.store import json_columns as J
+
+    sec, nsec = np.divmod(log.astype(np.uint64), np.uint64(1_000_000_000))
+    return J.integers(sec.astype(np.int64)), J.integers(nsec.astype(np.int64))
+
+
+def _points_text(rows: dict[str, np.ndarray], log: np.ndarray) -> np.ndarray:
+    from dlo_data.store import json_columns as J
+
+    n = len(log)
+    tpl = J.Template(_point_cloud_doc(
+        {"sec": J.hole(0), "nsec": J.hole(1)}, J.hole(2), J.hole(3), J.hole(4)))
+    raw = np.ascontiguousarray(rows["states"], dtype="<f4")
+    b64 = np.frombuffer(base64.b64encode(raw.tobytes()), np.uint8).reshape(n, -1)
+    quote = J.const('"', n)
+    sec, nsec = _time_cols(log)
+    return J.join(tpl.fill(n, [sec, nsec, J.join([quote, b64, quote]),
+                               J.integers(rows["episode"]), J.integers(rows["step"])]))
+
+
+def _scene_text(rows: dict[str, np.ndarray], log: np.ndarray) -> np.ndarray:
+    from dlo_data.store import json_columns as J
+
+    n = len(log)
+    pts = rows["states"]
+    strip = _strip_text(pts)
+    arrows, spheres = [], []
+    hands_on = rows["active"] & rows["has_action"][:, None]
+    for h, hand in enumerate(HANDS):
+        idx = rows["index"][:, h]
+        p = pts[np.arange(n), idx].astype(np.float64)
+        arrow = _arrow_values(rows["delta"][:, h])
+        atpl = J.Template(_arrow_doc(hand, [J.hole(i) for i in range(3)],
+                                     [J.hole(i) for i in range(3, 7)]))
+        pos = [J.fixed(p[:, c], _MARKER_DECIMALS) for c in range(3)]
+        a_col = J.join(atpl.fill(n, pos + [J.fixed(v, _MARKER_DECIMALS) for v in arrow]))
+        stpl = J.Template(_sphere_doc(hand, [J.hole(i) for i in range(3)]))
+        s_col = J.join(stpl.fill(n, pos))
+        a_col[~hands_on[:, h]] = 0
+        s_col[~hands_on[:, h]] = 0
+        arrows.append(a_col)
+        spheres.append(s_col)
+    # a comma before a hand's marker when an earlier hand has one too
+    commas = [np.where(hands_on[:, h] & hands_on[:, :h].any(axis=1), ord(","), 0)
+              .astype(np.uint8)[:, None] for h in range(1, len(HANDS))]
+    sec, nsec = _time_cols(log)
+    tpl = J.Template(_scene_doc({"sec": J.hole(0), "nsec": J.hole(1)}, [J.hole(2)],
+                                {"sec": J.hole(3), "nsec": J.hole(4)}, [J.hole(5)], [J.hole(6)],
+                                J.hole(7), J.hole(8)))
+    # a list's one hole stands for its whole content: ["<<hole>>"] -> [a,b,...] or []
+    return J.join(tpl.fill(n, [sec, nsec, strip, sec, nsec, J.join(_interleave(arrows, commas)),
+                               J.join(_interleave(spheres, commas)),
+                               J.integers(rows["episode"]), J.integers(rows["step"])]))
+
+
+def _strip_text(pts: np.ndarray) -> np.ndarray:
+    """The line strip's points, `{"x":..,"y":..,"z":..},` per segment (no comma after the
+    last), one row per state."""
+    from dlo_data.store import json_columns as J
+
+    n, n_seg = pts.shape[:2]
+    ptpl = J.Template({"x": J.hole(0), "y": J.hole(1), "z": J.hole(2)})
+    codes = J.fixed8(pts, _STRIP_DECIMALS)
+    if codes is None:  # a coordinate of 10 m or more: byte columns, slower
+        num = J.fixed(pts, _STRIP_DECIMALS)  # (n, n_seg, 3, w)
+        m = n * n_seg
+        point = J.join(ptpl.fill(m, [num[:, :, c].reshape(m, -1) for c in range(3)])
+                       + [J.const(",", m)]).reshape(n, n_seg, -1)
+    else:  # one packed record per point: constant pieces and three uint64 numbers
+        pieces = ptpl.pieces + [b","]
+        pieces[-2:] = [pieces[-2] + pieces[-1]]
+        fields = []
+        for i, piece in enumerate(pieces):
+            fields.append((f"k{i}", f"S{len(piece)}"))
+            if i < 3:
+                fields.append((f"v{i}", "<u8"))
+        rec = np.empty((n, n_seg), np.dtype(fields))
+        for i, piece in enumerate(pieces):
+            rec[f"k{i}"] = piece
+            if i < 3:
+                rec[f"v{i}"] = codes[:, :, i]
+        point = rec.view(np.uint8).reshape(n, n_seg, -1)
+    point[:, -1, -1] = 0  # no comma after the last point
+    return point.reshape(n, -1)
+
+
+def _interleave(cols: list[np.ndarray], seps: list[np.ndarray]) -> list[np.ndarray]:
+    out = [cols[0]]
+    for sep, c in zip(seps, cols[1:]):
+        out += [sep, c]
+    return out
+
+
+def _state_text(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> np.ndarray:
+    from dlo_data.store import json_columns as J
+
+    n = len(rows["step"])
+    counts = [r.states.shape[0] for r in recs]
+    tpl = J.Template(_state_doc(*(J.hole(i) for i in range(7))))
+    per_ep = [J.texts([json.dumps(getattr(r, k)).encode() for r in recs])
+              for k in ("source", "rope_id", "recipe_id")]
+    strs = [np.repeat(c, counts, axis=0) for c in per_ep]
+    n_seg = np.repeat([r.states.shape[1] for r in recs], counts)
+    return J.join(tpl.fill(n, [J.integers(rows["episode"]), J.integers(rows["step"]), *strs,
+                               J.reprs(rows["timestamp"]), J.integers(n_seg)]))
+
+
+def _tf_text(log: np.ndarray) -> np.ndarray:
+    from dlo_data.store import json_columns as J
+
+    tpl = J.Template(_frame_transform_doc({"sec": J.hole(0), "nsec": J.hole(1)}))
+    return J.join(tpl.fill(len(log), list(_time_cols(log))))
+
+
+def _action_text(rows: dict[str, np.ndarray]) -> np.ndarray:
+    from dlo_data.store import json_columns as J
+
+    n = len(rows["step"])
+    tpl = J.Template(_action_doc(J.hole(0), J.hole(1), [
+        (J.hole(2 + 4 * h), J.hole(3 + 4 * h), [J.hole(4 + 4 * h), J.hole(5 + 4 * h)])
+        for h in range(len(HANDS))]))
+    true_false = J.texts([b"false", b"true"])
+    d = J.reprs(rows["delta"])  # (n, hands, 2, w)
+    cols = [J.integers(rows["episode"]), J.integers(rows["step"])]
+    for h in range(len(HANDS)):
+        cols += [true_false[rows["active"][:, h].astype(np.int64)],
+                 J.integers(rows["index"][:, h]), d[:, h, 0], d[:, h, 1]]
+    return J.join(tpl.fill(n, cols))
+
+
+def _encode_rows_reference(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
+                           ) -> tuple[memoryview, np.ndarray]:
+    """`_encode_rows` through the dict builders and json.dumps, one message at a time."""
+    import struct
+
+    out = []
+    sizes = np.zeros((len(log), len(_ORDER)), np.int64)
+    row = 0
+    for rec in recs:
+        for t, doc in enumerate(reference_messages(rec, log[row:row + rec.states.shape[0]])):
+            t_ns = int(log[row])
+            for j, topic in enumerate(_ORDER):
+                if topic not in doc:
+                    continue
+                data = json.dumps(doc[topic], separators=(",", ":")).encode()
+                rec_bytes = struct.pack("<BQHIQQ", 0x05, 22 + len(data), ids[j], t, t_ns,
+                                        t_ns) + data
+                sizes[row, j] = len(rec_bytes)
+                out.append(rec_bytes)
+            row += 1
+    return memoryview(b"".join(out)), sizes
+
+
+def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str, dict]]:
+    """topic -> JSON document of every state of `rec` at log times `log` (ns): the definition
+    of the MCAP content, one state at a time (the fast path is checked against it)."""
+    ts = rec.timestamps_or_default()
+    for t in range(rec.states.shape[0]):
+        t_ns = int(log[t])
+        action = _action_dict(rec, t) if t < rec.n_transitions else None
+        msgs = {
+            "/rope/points": _point_cloud(rec.states[t], t_ns, rec.episode_id, t),
+            "/rope/scene": _scene(rec.states[t], t_ns, action, rec.episode_id, t),
+            "/rope/state": _state_doc(rec.episode_id, t, rec.source, rec.rope_id,
+                                      rec.recipe_id, float(ts[t]), int(rec.states.shape[1])),
+        }
+        if t == 0:
+            msgs["/tf"] = _frame_transform(t_ns)
+        if action is not None:
+            msgs["/rope/action"] = action
+        yield msgs
 
 
 def iter_mcap_states(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
-    """(episode_id, step, points (N, 3) float32) for every state, CRCs checked."""
+    """(episode_id, step, points (N, 3) float32) for every state, CRCs checked.
+
+    Chunks in file order (no log-time merge), only the channels needed: `/rope/points`, whose
+    messages name their episode and step; files from before that (e.g. tests/data/newton_short)
+    pair each point cloud with the `/rope/state` message of the same log time.
+    """
+    from mcap.reader import make_reader
+
+    from dlo_data.store.mcap_file import iter_chunk_messages
+
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f, validate_crcs=True).get_summary()
+            if summary is None or not summary.chunk_indexes:
+                yield from _iter_states_unindexed(path)
+                return
+            by_topic = {c.topic: c.id for c in summary.channels.values()}
+            points, state = by_topic.get("/rope/points"), by_topic.get("/rope/state")
+            wanted = {c for c in (points, state) if c is not None}
+            ids_in_points: bool | None = None
+            episode_by_time: dict[int, tuple[int, int]] = {}
+            pending: dict[int, np.ndarray] = {}
+            f.seek(0)
+            for channel, log_time, data in iter_chunk_messages(f, wanted):
+                if channel == points:
+                    doc = json.loads(data)
+                    pts = np.frombuffer(base64.b64decode(doc["data"]), dtype="<f4").reshape(-1, 3)
+                    if ids_in_points is None:
+                        ids_in_points = "episode_id" in doc
+                    if ids_in_points:
+                        yield int(doc["episode_id"]), int(doc["step"]), pts
+                    elif log_time in episode_by_time:
+                        yield (*episode_by_time.pop(log_time), pts)
+                    else:
+                        pending[log_time] = pts
+                elif not ids_in_points:
+                    doc = json.loads(data)
+                    key = (int(doc["episode_id"]), int(doc["step"]))
+                    if log_time in pending:
+                        yield (*key, pending.pop(log_time))
+                    else:
+                        episode_by_time[log_time] = key
+    except Exception as exc:  # any decode failure deep in mcap/zstd means a corrupt file
+        raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
+
+
+def _iter_states_unindexed(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
+    """A file without a chunk index (no writer of ours makes one): the mcap reader, in order."""
     from mcap.reader import make_reader
 
     episode_by_time: dict[int, tuple[int, int]] = {}
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            pending: dict[int, np.ndarray] = {}
-            for _schema, channel, message in reader.iter_messages(
-                topics=["/rope/state", "/rope/points"]
-            ):
-                doc = json.loads(message.data)
-                if channel.topic == "/rope/state":
-                    key = (int(doc["episode_id"]), int(doc["step"]))
-                    if message.log_time in pending:
-                        yield (*key, pending.pop(message.log_time))
-                    else:
-                        episode_by_time[message.log_time] = key
+    pending: dict[int, np.ndarray] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+                topics=["/rope/state", "/rope/points"], log_time_order=False):
+            doc = json.loads(message.data)
+            if channel.topic == "/rope/state":
+                key = (int(doc["episode_id"]), int(doc["step"]))
+                if message.log_time in pending:
+                    yield (*key, pending.pop(message.log_time))
                 else:
-                    pts = np.frombuffer(base64.b64decode(doc["data"]), dtype="<f4").reshape(-1, 3)
-                    if message.log_time in episode_by_time:
-                        yield (*episode_by_time.pop(message.log_time), pts)
-                    else:
-                        pending[message.log_time] = pts
-    except Exception as exc:  # any decode failure deep in mcap/zstd means a corrupt file
-        raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
+                    episode_by_time[message.log_time] = key
+            else:
+                pts = np.frombuffer(base64.b64decode(doc["data"]), dtype="<f4").reshape(-1, 3)
+                if message.log_time in episode_by_time:
+                    yield (*episode_by_time.pop(message.log_time), pts)
+                else:
+                    pending[message.log_time] = pts

@@ -4,7 +4,8 @@
 cut, the footer checksums, the temporary-name-then-rename commit and the `ShardEntry` (sizes,
 sha256, footer CRC-32) are the same for every shard whoever produced it. Both files are finished
 under temporary names before either gets its final one; a crash leaves only `.tmp` files, which
-the next writer removes.
+the next writer removes. The two are written at the same time (Parquet in a thread, the MCAP
+encoder in threads of its own): what is committed, and when, is unchanged.
 """
 
 from __future__ import annotations
@@ -62,11 +63,21 @@ def write_shard(
     pq_final = root / parquet_path
     pq_final.parent.mkdir(parents=True, exist_ok=True)
     pq_tmp = tmp_path_for(pq_final)
-    footer_crc32 = write_parquet_shard(table, pq_tmp, bounds, dict(metadata), checksums=checksums)
     mc_final = root / mcap_path if mcap_path is not None else None
-    if mc_final is not None:
+    if mc_final is None:
+        footer_crc32 = write_parquet_shard(table, pq_tmp, bounds, dict(metadata),
+                                           checksums=checksums)
+    else:  # the two files at once: pyarrow's write runs outside the GIL beside the MCAP encoder
+        from concurrent.futures import ThreadPoolExecutor
+
         mc_final.parent.mkdir(parents=True, exist_ok=True)
-        write_mcap_shard(records, tmp_path_for(mc_final), mcap_starts)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet-shard") as pool:
+            parquet = pool.submit(write_parquet_shard, table, pq_tmp, bounds, dict(metadata),
+                                  checksums=checksums)
+            try:
+                write_mcap_shard(records, tmp_path_for(mc_final), mcap_starts)
+            finally:
+                footer_crc32 = parquet.result()  # its error first: the shard is the Parquet
     commit_file(pq_tmp, pq_final)
     mcap_entry = None
     if mc_final is not None and mcap_path is not None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import base64
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -202,21 +202,41 @@ class StatsAccumulator:
         """One episode given as arrays: states (T+1, N, 3), active/index (T, 2), delta (T, 2, 2)."""
         self.episodes += 1
         self.transitions += int(active.shape[0])
-        a = np.asarray(active, dtype=bool)
+        self._add_actions(np.asarray(active, dtype=bool), index, delta)
+        self.fields["state"].add(states.reshape(-1, 3))
+        self.fields["displacement"].add(np.diff(states, axis=0).reshape(-1, 3))
+
+    def _add_actions(self, a: np.ndarray, index: np.ndarray, delta: np.ndarray) -> None:
         self.split["left"] += int((a[:, 0] & ~a[:, 1]).sum())
         self.split["right"] += int((~a[:, 0] & a[:, 1]).sum())
         self.split["both"] += int((a[:, 0] & a[:, 1]).sum())
         idx = np.asarray(index)[a].astype(np.int64)
         n = self.grasp_index_hist.shape[0]
         self.grasp_index_hist += np.bincount(idx[(idx >= 0) & (idx < n)], minlength=n)
-        self.fields["state"].add(states.reshape(-1, 3))
         deltas = np.asarray(delta)[a]
         self.fields["delta"].add(deltas)
         self.fields["delta_magnitude"].add(np.linalg.norm(deltas, axis=-1)[:, None])
-        self.fields["displacement"].add(np.diff(states, axis=0).reshape(-1, 3))
 
     def add_record(self, rec: EpisodeRecord) -> None:
         self.add_arrays(rec.states, rec.active, rec.index, rec.delta)
+
+    def add_records(self, records: Sequence[EpisodeRecord], batch: int = 64) -> None:
+        """Many episodes, `batch` at a time: the same counts, histograms and extremes as
+        `add_record` one by one, moments equal to float round-off (merged per batch, not per
+        episode). Why: per-episode numpy calls were ~2 ms an episode, more than the Parquet
+        write of its rows."""
+        for i in range(0, len(records), batch):
+            group = records[i:i + batch]
+            states = [np.asarray(r.states) for r in group]
+            active = np.concatenate([np.asarray(r.active, dtype=bool) for r in group])
+            index = np.concatenate([np.asarray(r.index) for r in group])
+            delta = np.concatenate([np.asarray(r.delta) for r in group])
+            self.episodes += len(group)
+            self.transitions += int(active.shape[0])
+            self._add_actions(active, index, delta)
+            self.fields["state"].add(np.concatenate(states).reshape(-1, 3))
+            self.fields["displacement"].add(
+                np.concatenate([np.diff(s, axis=0) for s in states]).reshape(-1, 3))
 
     def merge(self, other: StatsAccumulator) -> None:
         """Fold another dataset's statistics into this one (e.g. several folders)."""

@@ -194,7 +194,7 @@ class DatasetWriter:
             if rec.meta:
                 self.manifest.episode_meta[str(rec.episode_id)] = rec.meta
             row += rec.states.shape[0]
-            self._stats.add_record(rec)
+        self._stats.add_records(records)
         self.manifest.shards.append(entry)
         self.manifest.stats = self._stats.to_dict()
         self.manifest.save(self.root)
