@@ -282,39 +282,56 @@ def json_text(v: Any) -> str:
 
 
 def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
-    """MCAP readable (CRCs) and holding exactly the Parquet states."""
+    """MCAP readable (CRCs) and holding exactly the Parquet states: the point clouds of a
+    chunk at a time against the Parquet rows they name (one array comparison per chunk)."""
     import pyarrow.parquet as pq
 
     from dlo_data.store.arrow_table import scalar_view, states_of
-    from dlo_data.store.mcap_shard import iter_mcap_states
+    from dlo_data.store.mcap_shard import iter_mcap_state_batches
 
     if s.mcap is None or not (root / s.mcap.path).exists():
         return
     try:
         t = pq.read_table(root / s.parquet.path, columns=["episode_id", "step", "state"])
         states = states_of(t, n_seg)
-        keys = list(zip(scalar_view(t.column("episode_id")).tolist(),
-                        scalar_view(t.column("step")).tolist()))
+        eid = scalar_view(t.column("episode_id")).astype(np.int64)
+        step = scalar_view(t.column("step")).astype(np.int64)
     except Exception:
         return  # reported by the Parquet rule
-    where = {k: i for i, k in enumerate(keys)}
+    # row of (episode, step): a sorted key table, looked up a chunk at a time
+    order = np.lexsort((step, eid))
+    keys_e, keys_s = eid[order], step[order]
     seen = 0
     try:
-        for e, st, pts in iter_mcap_states(root / s.mcap.path):
-            i = where.get((e, st))
-            if i is None:
+        for e, st, pts in iter_mcap_state_batches(root / s.mcap.path):
+            lo = np.searchsorted(keys_e, e, side="left")  # the episode's run of keys
+            hi = np.searchsorted(keys_e, e, side="right")
+            pos = lo + st  # where the step is when the episode's steps are 0, 1, 2, ...
+            found = (st >= 0) & (pos < hi)
+            found[found] = keys_s[pos[found]] == st[found]
+            for i in np.flatnonzero(~found & (lo < hi)):  # other step layouts: search
+                k = int(lo[i]) + int(np.searchsorted(keys_s[lo[i]:hi[i]], st[i]))
+                if k < hi[i] and keys_s[k] == st[i]:
+                    pos[i], found[i] = k, True
+            for i in np.flatnonzero(~found):
                 yield Violation("mcap_agreement", "state not in the Parquet shard", s.mcap.path,
-                                e, st)
-                continue
-            seen += 1
-            if pts.shape != states[i].shape or not np.array_equal(pts, states[i]):
+                                int(e[i]), int(st[i]))
+            rows = order[pos[found]]
+            seen += len(rows)
+            got = pts[found]
+            if got.dtype == object or got.shape[1:] != states.shape[1:]:
+                same = np.array([p.shape == states[r].shape and np.array_equal(p, states[r])
+                                 for p, r in zip(got, rows)], bool)
+            else:
+                same = (got == states[rows]).reshape(len(rows), -1).all(axis=1)
+            for i in np.flatnonzero(~same):
                 yield Violation("mcap_agreement", "state differs from the Parquet shard",
-                                s.mcap.path, e, st)
+                                s.mcap.path, int(eid[rows[i]]), int(step[rows[i]]))
     except DloDataError as exc:
         yield Violation("mcap_readable", exc.reason, s.mcap.path)
         return
-    if seen != len(keys):
-        yield Violation("mcap_agreement", f"{seen} states in MCAP, {len(keys)} in Parquet",
+    if seen != len(eid):
+        yield Violation("mcap_agreement", f"{seen} states in MCAP, {len(eid)} in Parquet",
                         s.mcap.path)
 
 

@@ -239,11 +239,9 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
     raise ValueError(f"unknown chunk compression {compression!r}")
 
 
-def iter_chunk_messages(stream: IO[bytes], channels: set[int] | None = None
-                        ) -> Iterator[tuple[int, int, bytes]]:
-    """(channel id, log time, data) of every message, chunk by chunk in file order, each chunk's
-    CRC checked; only `channels` when given. Needs a chunk index (every file the store writes
-    has one); raises ValueError when the file has none."""
+def iter_chunks(stream: IO[bytes]) -> Iterator[tuple[bytes, Mapping[int, object]]]:
+    """(records, channels by id) of every chunk in file order, decompressed and CRC checked.
+    Needs a chunk index (every file the store writes has one); ValueError when there is none."""
     from mcap.data_stream import ReadDataStream
     from mcap.reader import make_reader
     from mcap.records import Chunk
@@ -252,7 +250,6 @@ def iter_chunk_messages(stream: IO[bytes], channels: set[int] | None = None
     summary = reader.get_summary()
     if summary is None or not summary.chunk_indexes:
         raise ValueError("no chunk index")
-    unpack = struct.Struct("<BQH4xQ").unpack_from  # opcode, length, channel, (seq), log time
     for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
         stream.seek(ci.chunk_start_offset + 1 + 8)
         chunk = Chunk.read(ReadDataStream(stream))
@@ -262,13 +259,34 @@ def iter_chunk_messages(stream: IO[bytes], channels: set[int] | None = None
                              f"expected {chunk.uncompressed_size}")
         if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
             raise ValueError(f"chunk at {ci.chunk_start_offset}: CRC mismatch")
-        at, end = 0, len(data)
-        while at < end:
-            op, length, channel, log_time = unpack(data, at) if data[at] == _OP_MESSAGE \
-                else (data[at], struct.unpack_from("<Q", data, at + 1)[0], 0, 0)
-            stop = at + 9 + length
-            if stop > end:
-                raise ValueError(f"chunk at {ci.chunk_start_offset}: record runs past its end")
-            if op == _OP_MESSAGE and (channels is None or channel in channels):
-                yield channel, log_time, data[at + MSG_HEADER_BYTES:stop]
-            at = stop
+        yield data, summary.channels
+
+
+def chunk_messages(data: bytes, channels: set[int] | None = None
+                   ) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time, data) of the messages in one chunk's records, in order; only
+    `channels` when given. Other records (schemas, channels) are skipped."""
+    unpack = struct.Struct("<BQH4xQ").unpack_from  # opcode, length, channel, (seq), log time
+    length_of = struct.Struct("<Q").unpack_from
+    at, end = 0, len(data)
+    while at < end:
+        if data[at] == _OP_MESSAGE:
+            _op, length, channel, log_time = unpack(data, at)
+            if length < MSG_HEADER_BYTES - 9:
+                raise ValueError("message record shorter than its header")
+        else:
+            (length,), channel = length_of(data, at + 1), -1
+        stop = at + 9 + length
+        if stop > end:
+            raise ValueError("record runs past the end of its chunk")
+        if channel >= 0 and (channels is None or channel in channels):
+            yield channel, log_time, data[at + MSG_HEADER_BYTES:stop]
+        at = stop
+
+
+def iter_chunk_messages(stream: IO[bytes], channels: set[int] | None = None
+                        ) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time, data) of every message, chunk by chunk in file order (no
+    log-time merge), each chunk's CRC checked; only `channels` when given."""
+    for data, _ in iter_chunks(stream):
+        yield from chunk_messages(data, channels)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -587,54 +588,87 @@ def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str
 
 
 def iter_mcap_states(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
-    """(episode_id, step, points (N, 3) float32) for every state, CRCs checked.
+    """(episode_id, step, points (N, 3) float32) for every state, CRCs checked."""
+    for episodes, steps, points in iter_mcap_state_batches(path):
+        yield from zip(episodes.tolist(), steps.tolist(), points)
 
-    Chunks in file order (no log-time merge), only the channels needed: `/rope/points`, whose
-    messages name their episode and step; files from before that (e.g. tests/data/newton_short)
-    pair each point cloud with the `/rope/state` message of the same log time.
+
+# the tail of a /rope/points message as write_mcap_shard writes it: "data":"...",<_POINTS_TAIL>
+_POINTS_TAIL = re.compile(rb'","episode_id":(-?[0-9]+),"step":([0-9]+)}')
+
+
+def iter_mcap_state_batches(path: Path
+                            ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(episode ids, steps, points (k, N, 3) float32) of the states in each chunk, in file
+    order, CRCs checked.
+
+    Reads only `/rope/points`, whose messages name their episode and step (its schema says
+    so); the compact layout this module writes is read from the message's tail and the point
+    buffers of a chunk are base64-decoded at once, anything else through json.loads. Files
+    from before the ids were in the point clouds (e.g. tests/data/newton_short) pair each point
+    cloud with the `/rope/state` message of the same log time.
     """
-    from mcap.reader import make_reader
-
-    from dlo_data.store.mcap_file import iter_chunk_messages
+    from dlo_data.store.mcap_file import chunk_messages, iter_chunks
 
     try:
         with open(path, "rb") as f:
+            from mcap.reader import make_reader
+
             summary = make_reader(f, validate_crcs=True).get_summary()
             if summary is None or not summary.chunk_indexes:
-                yield from _iter_states_unindexed(path)
+                yield from _batched(_iter_states_paired(path))
                 return
-            by_topic = {c.topic: c.id for c in summary.channels.values()}
-            points, state = by_topic.get("/rope/points"), by_topic.get("/rope/state")
-            wanted = {c for c in (points, state) if c is not None}
-            ids_in_points: bool | None = None
-            episode_by_time: dict[int, tuple[int, int]] = {}
-            pending: dict[int, np.ndarray] = {}
+            points = next((c for c in summary.channels.values()
+                           if c.topic == "/rope/points"), None)
+            schema = summary.schemas.get(points.schema_id) if points is not None else None
+            if schema is None or b'"episode_id"' not in schema.data:
+                yield from _batched(_iter_states_paired(path))
+                return
             f.seek(0)
-            for channel, log_time, data in iter_chunk_messages(f, wanted):
-                if channel == points:
-                    doc = json.loads(data)
-                    pts = np.frombuffer(base64.b64decode(doc["data"]), dtype="<f4").reshape(-1, 3)
-                    if ids_in_points is None:
-                        ids_in_points = "episode_id" in doc
-                    if ids_in_points:
-                        yield int(doc["episode_id"]), int(doc["step"]), pts
-                    elif log_time in episode_by_time:
-                        yield (*episode_by_time.pop(log_time), pts)
-                    else:
-                        pending[log_time] = pts
-                elif not ids_in_points:
-                    doc = json.loads(data)
-                    key = (int(doc["episode_id"]), int(doc["step"]))
-                    if log_time in pending:
-                        yield (*key, pending.pop(log_time))
-                    else:
-                        episode_by_time[log_time] = key
+            for data, _ in iter_chunks(f):
+                msgs = [m for _c, _t, m in chunk_messages(data, {points.id})]
+                if msgs:
+                    yield _decode_points(msgs)
     except Exception as exc:  # any decode failure deep in mcap/zstd means a corrupt file
         raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
 
 
-def _iter_states_unindexed(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
-    """A file without a chunk index (no writer of ours makes one): the mcap reader, in order."""
+def _decode_points(msgs: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ids, b64 = [], []
+    for m in msgs:
+        tail = m.rfind(b'","episode_id":')
+        head = m.rfind(b'"data":"', 0, tail) if tail > 0 else -1
+        hit = _POINTS_TAIL.fullmatch(m, tail) if head >= 0 else None
+        if hit is None or b'"' in m[head + 8:tail]:  # not our layout: the JSON way
+            doc = json.loads(m)
+            ids.append((int(doc["episode_id"]), int(doc["step"])))
+            b64.append(doc["data"].encode())
+        else:
+            ids.append((int(hit.group(1)), int(hit.group(2))))
+            b64.append(m[head + 8:tail])
+    e, st = (np.array(c, np.int64) for c in zip(*ids))
+    if len({len(b) for b in b64}) == 1 and len(b64[0]) % 16 == 0:  # whole (x, y, z) triples
+        flat = np.frombuffer(base64.b64decode(b"".join(b64), validate=True), dtype="<f4")
+        return e, st, flat.reshape(len(msgs), -1, 3)
+    pts = [np.frombuffer(base64.b64decode(b), dtype="<f4").reshape(-1, 3) for b in b64]
+    if len({p.shape for p in pts}) == 1:
+        return e, st, np.stack(pts)
+    out = np.empty(len(pts), dtype=object)  # mixed sizes: one array per state
+    out[:] = pts
+    return e, st, out
+
+
+def _batched(states: Iterator[tuple[int, int, np.ndarray]]
+             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    for e, st, pts in states:
+        one = np.empty(1, dtype=object)
+        one[0] = pts
+        yield np.array([e], np.int64), np.array([st], np.int64), one
+
+
+def _iter_states_paired(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Point clouds paired with /rope/state by log time, through the mcap reader in file
+    order: older files, whose point clouds do not name their episode and step."""
     from mcap.reader import make_reader
 
     episode_by_time: dict[int, tuple[int, int]] = {}
