@@ -96,18 +96,21 @@ def _files(root: Path, pattern: str) -> list[Path]:
 def w_write(a: argparse.Namespace) -> dict[str, Any]:
     from dlo_data import DatasetWriter
 
-    spent, n_tr = 0.0, 0
+    spent, cpu, n_tr = 0.0, 0.0, 0
     with DatasetWriter(a.ds, source=SOURCE, overwrite=True) as w:
         for first in range(0, a.episodes, CHUNK):
             recs = synthetic_chunk(first, min(CHUNK, a.episodes - first))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()  # process: all its threads
             w.add_many(recs)
             spent += time.perf_counter() - t0
+            cpu += time.process_time() - c0
             n_tr += sum(r.n_transitions for r in recs)
             del recs
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
     spent += time.perf_counter() - t0  # the final commit
-    return {"seconds": spent, "transitions": n_tr, "note": "generation excluded"}
+    cpu += time.process_time() - c0
+    return {"seconds": spent, "transitions": n_tr, "cpu_seconds": cpu,
+            "note": f"generation excluded; {cpu:.1f} CPU-s, {n_tr / cpu:,.0f} tr per CPU-s"}
 
 
 def w_anchor_write(a: argparse.Namespace) -> dict[str, Any]:
@@ -119,16 +122,18 @@ def w_anchor_write(a: argparse.Namespace) -> dict[str, Any]:
 
     n = min(a.episodes, 4000)
     out = Path(tempfile.mkdtemp(dir=a.out))
-    spent, n_tr = 0.0, 0
+    spent, cpu, n_tr = 0.0, 0.0, 0
     for first in range(0, n, CHUNK):
         recs = synthetic_chunk(first, min(CHUNK, n - first))
         table = records_to_table(recs, current_schema())
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pq.write_table(table, out / f"{first}.parquet", compression="zstd", compression_level=3)
         spent += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         n_tr += sum(r.n_transitions for r in recs)
     shutil.rmtree(out)
-    return {"seconds": spent, "transitions": n_tr, "label": f"pq.write_table ({n:,} ep.)"}
+    return {"seconds": spent, "transitions": n_tr, "cpu_seconds": cpu,
+            "label": f"pq.write_table ({n:,} ep.)"}
 
 
 def _read_all(root: Path) -> int:
@@ -421,8 +426,12 @@ class Result:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+LAST_CPU_S: list[float] = [0.0]  # CPU seconds (user + system) of the last child's tree
+
+
 def run_child(argv: list[str], timeout: float, env: dict[str, str]) -> tuple[int, float, int, str]:
-    """(returncode, wall seconds, peak RSS bytes of the tree, last stderr line)."""
+    """(returncode, wall seconds, peak RSS bytes of the tree, last stderr line); the CPU
+    seconds of the tree go to LAST_CPU_S (wall time on a shared machine follows its load)."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as err, tempfile.TemporaryFile() as out:
         p = subprocess.Popen(argv, stdout=out, stderr=err, env=env, cwd=REPO)
@@ -439,6 +448,7 @@ def run_child(argv: list[str], timeout: float, env: dict[str, str]) -> tuple[int
             time.sleep(0.05)
         p.returncode = os.waitstatus_to_exitcode(status)
         wall = time.perf_counter() - t0
+        LAST_CPU_S[0] = ru.ru_utime + ru.ru_stime
         err.seek(0)
         lines = [ln for ln in err.read().decode(errors="replace").splitlines() if ln.strip()]
         out.seek(0)
@@ -455,6 +465,7 @@ class Rehearsal:
                         PYTHONPATH=os.pathsep.join(
                             [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]))
         self.results: list[Result] = []
+        self.anchor_cpu: dict[str, float | None] = {}
         self.n_tr = args.episodes * T
         self.scale = FULL_EPISODES / args.episodes
 
@@ -480,6 +491,7 @@ class Rehearsal:
         got, _, err = self.worker(name, target)
         if err:
             return f"{name} failed: {err}", None
+        self.anchor_cpu[name] = got.get("cpu_seconds")
         return got.get("label", name), got["seconds"]
 
     def add(self, r: Result, goal: str = "", limit_s: float | None = None,
@@ -519,6 +531,11 @@ class Rehearsal:
                        lab, anc, error=err, note=got.get("note", ""))
             if anc is not None:
                 r.anchor_seconds = anc * self.n_tr / min(self.n_tr, 4000 * T)  # same size
+                a_cpu = self.anchor_cpu.get("anchor_write")
+                if a_cpu and got.get("cpu_seconds"):
+                    a_cpu *= self.n_tr / min(self.n_tr, 4000 * T)
+                    r.note += (f"; anchor {a_cpu:.1f} CPU-s "
+                               f"({got['cpu_seconds'] / a_cpu:.1f}x per CPU-s)")
             self.add(r, ">= 50k tr/s", min_rate=50_000)
         lab, anc_read = self.anchor("anchor_read", ds)
         lab_h, anc_hash = self.anchor("anchor_hash_read", ds)
@@ -536,8 +553,11 @@ class Rehearsal:
             if not want(name.split()[0]):
                 continue
             wall, rss, err = self.cli(args_)
-            self.add(Result(name, wall, self.n_tr if linear else None, rss, al, an, error=err),
-                     goal, limit, linear=linear)
+            cpu = LAST_CPU_S[0]
+            note = (f"{cpu:.1f} CPU-s, {self.n_tr / cpu:,.0f} tr per CPU-s"
+                    if linear and cpu > 0 and not err else "")
+            self.add(Result(name, wall, self.n_tr if linear else None, rss, al, an, error=err,
+                            note=note), goal, limit, linear=linear)
         if want("release"):
             shutil.rmtree(rel, ignore_errors=True)
             wall, rss, err = self.cli(["release", str(ds), "--out", str(rel), "--no-figures",
