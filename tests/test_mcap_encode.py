@@ -141,18 +141,21 @@ def test_json_columns_numbers() -> None:
     v = np.concatenate([rng.normal(0, 3, 5000), [0.0, -0.0, 9.999994, -9.999996, 1e-5,
                                                   -4e-6, 123456.789, 5e-6, -5e-6, 1.5e-5]])
 
-    def texts(col: np.ndarray) -> list:
-        return [bytes(r).replace(b"\0", b"") for r in col.reshape(len(v), -1)]
+    def texts(col: np.ndarray, pad: bytes = b"") -> list:
+        return [bytes(r).replace(b"\0", pad) for r in col.reshape(len(v), -1)]
 
     for d in (1, 5, 9):
-        got = [json.loads(t) for t in texts(J.fixed(v, d))]
-        assert got == np.round(v, d).tolist()
+        for pad in (b"", b" "):  # unused width dropped, or as JSON whitespace
+            got = [json.loads(t) for t in texts(J.fixed(v, d), pad)]
+            assert got == np.round(v, d).tolist()
     packed = J.fixed8(v[np.abs(v) < 9.9999], 5)
     assert packed is not None
     as_text = [bytes(x).replace(b"\0", b"") for x in packed.view(np.uint8).reshape(-1, 8)]
     assert [json.loads(t) for t in as_text] == np.round(v[np.abs(v) < 9.9999], 5).tolist()
     assert J.fixed8(np.array([10.0]), 5) is None
     ints = np.array([0, 7, -7, 10, 1234567890123, -(2**40)])
-    assert [json.loads(bytes(r).replace(b"\0", b"")) for r in J.integers(ints)] == ints.tolist()
+    for pad in (b"", b" "):
+        assert [json.loads(bytes(r).replace(b"\0", pad)) for r in J.integers(ints)] == \
+            ints.tolist()
     assert [bytes(r).replace(b"\0", b"").decode() for r in J.reprs(v[:50])] == \
         [json.dumps(x) for x in v[:50].tolist()]

@@ -4,8 +4,10 @@ Why: the MCAP twin holds ~4.5 JSON messages per state (millions per dataset), an
 `json.dumps` per message was most of the writer's time. Every message of one topic has the
 same shape, so its text is a row of fixed-width fields: constant pieces (keys, braces) and
 values written as digits into (rows, width) uint8 columns. Unused width is NUL, which JSON
-text never contains (json.dumps escapes U+0000), so dropping every NUL byte of a row leaves
-compact, valid JSON. A whole message or a piece of one is left out by zeroing its bytes.
+text never contains (json.dumps escapes U+0000); NUL only ever stands before or after a
+token (the sign sits right before the first digit), so turning every NUL into a space gives
+valid JSON that parses as the compact text would, with every message of a batch the same
+width. A piece of a message (a grasp marker) is left out by zeroing its bytes.
 
 Numbers: integers exactly; floats either in fixed point (`fixed`, k = rint(v x 10^d) written
 exactly, so the parsed value is `np.round(v, d)`), or as Python's shortest repr (`reprs`,
@@ -57,8 +59,18 @@ def integers(values: np.ndarray) -> Column:
     if w > 1:  # leading zeros (never the units digit) -> NUL
         lead = np.cumprod(dig[:, :-1] == _ZERO, axis=1).astype(bool)
         dig[:, :-1][lead] = 0
-    sign = np.where(neg, ord("-"), 0).astype(np.uint8)[:, None]
-    return np.concatenate([sign, dig], axis=1).reshape(*v.shape, w + 1)
+    return _signed(dig, neg).reshape(*v.shape, w + 1)
+
+
+def _signed(dig: np.ndarray, neg: np.ndarray) -> np.ndarray:
+    """(m, w) digits with leading NULs -> (m, w + 1): '-' right before the first digit of
+    the negative ones (NUL may become whitespace: '- 5' would not be JSON)."""
+    m, w = dig.shape
+    out = np.zeros((m, w + 1), np.uint8)
+    out[:, 1:] = dig
+    lead = np.count_nonzero(dig == 0, axis=1)  # the NULs are all leading
+    out[np.arange(m), lead] = np.where(neg, ord("-"), 0)
+    return out
 
 
 def fixed(values: np.ndarray, decimals: int) -> Column:
@@ -82,8 +94,7 @@ def fixed(values: np.ndarray, decimals: int) -> Column:
         trail = np.cumprod(fdig[:, :0:-1] == _ZERO, axis=1)[:, ::-1].astype(bool)
         fdig[:, 1:][trail] = 0
     out = np.empty((k.size, 2 + w + decimals), np.uint8)
-    out[:, 0] = np.where(neg, ord("-"), 0)
-    out[:, 1:1 + w] = idig
+    out[:, :1 + w] = _signed(np.ascontiguousarray(idig), neg)
     out[:, 1 + w] = ord(".")
     out[:, 2 + w:] = fdig
     return out.reshape(*v.shape, out.shape[1])

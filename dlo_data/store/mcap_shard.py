@@ -381,7 +381,10 @@ def _encodable(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> bool:
 def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
                  ) -> tuple[memoryview, np.ndarray]:
     """Every message record of a batch, state after state in `_ORDER`: the concatenated bytes
-    and (rows, 5) record sizes (0 where a state has no such message)."""
+    and (rows, 5) record sizes (0 where a state has no such message). A topic's messages
+    all have the same width in a batch: the unused width of numbers and of absent grasp
+    markers is JSON whitespace (outside any string), so the documents parse as the compact
+    text would, and the records are block copies of whole columns."""
     from dlo_data.store import json_columns as J
     from dlo_data.store.mcap_file import MSG_HEADER_BYTES, message_headers
 
@@ -396,21 +399,26 @@ def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
     texts = [_points_text(rows, log), _scene_text(rows, log), _state_text(recs, rows),
              _tf_text(log), _action_text(rows)]
     parts: list[np.ndarray] = []
-    head_cols = []
+    cols: list[tuple[int, int]] = []  # each message's columns: header and text
     width = 0
-    lengths = np.zeros((n, len(_ORDER)), np.int64)
     for j, text in enumerate(texts):
-        text[~present[:, j]] = 0
-        lengths[:, j] = np.count_nonzero(text, axis=1)
-        parts += [message_headers(ids[j], lengths[:, j], step, log), text]
-        head_cols.append((width, width + MSG_HEADER_BYTES, j))
-        width += MSG_HEADER_BYTES + text.shape[1]
+        np.maximum(text, np.uint8(ord(" ")), out=text)  # unused width: JSON whitespace
+        parts += [message_headers(ids[j], np.full(n, text.shape[1]), step, log), text]
+        cols.append((width, width + MSG_HEADER_BYTES + text.shape[1]))
+        width = cols[-1][1]
     full = J.join(parts)
-    keep = full != 0
-    for a, b, j in head_cols:
-        keep[:, a:b] = present[:, j, None]
-    sizes = np.where(present, lengths + MSG_HEADER_BYTES, 0)
-    return memoryview(full[keep]), sizes
+    sizes = np.where(present, np.diff(np.array(cols), axis=1).T, 0)
+    # the rows in runs of the same messages (per episode: first state, middle, last), each
+    # run one block copy of the columns of the messages it has
+    kind = present @ (1 << np.arange(len(_ORDER)))
+    cuts = np.flatnonzero(np.diff(kind)) + 1
+    out = []
+    for r0, r1 in zip(np.r_[0, cuts], np.r_[cuts, n]):
+        have = [c for c, p in zip(cols, present[r0]) if p]
+        block = full[r0:r1, have[0][0]:have[0][1]] if len(have) == 1 else np.concatenate(
+            [full[r0:r1, a:b] for a, b in have], axis=1)
+        out.append(block.tobytes())
+    return memoryview(b"".join(out)), sizes
 
 
 def _time_cols(log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
