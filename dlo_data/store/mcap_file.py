@@ -231,9 +231,9 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
 
         return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
     if compression == "lz4":
-        import lz4.frame  # type: ignore[import-not-found]
+        import importlib
 
-        return bytes(lz4.frame.decompress(data))
+        return bytes(importlib.import_module("lz4.frame").decompress(data))
     if compression == "":
         return data
     raise ValueError(f"unknown chunk compression {compression!r}")

@@ -629,7 +629,7 @@ def iter_mcap_state_batches(path: Path
             points = next((c for c in summary.channels.values()
                            if c.topic == "/rope/points"), None)
             schema = summary.schemas.get(points.schema_id) if points is not None else None
-            if schema is None or b'"episode_id"' not in schema.data:
+            if points is None or schema is None or b'"episode_id"' not in schema.data:
                 yield from _batched(_iter_states_paired(path))
                 return
             f.seek(0)
