@@ -78,20 +78,24 @@ class Moments:
         return int(self.mean_.shape[0])
 
     def add(self, x: np.ndarray) -> None:
-        x = np.asarray(x, dtype=np.float64).reshape(-1, self.dims)
-        x = x[np.isfinite(x).all(axis=1)]  # non-finite values are a rule violation, reported
-        if x.size == 0:                    # by the checks; statistics describe the rest
+        # one row per dimension, contiguous: numpy reduces along a contiguous row 20-30x
+        # faster than down a column of an (n, 3) array (and sums it pairwise)
+        xt = np.ascontiguousarray(np.asarray(x).reshape(-1, self.dims).T, dtype=np.float64)
+        finite = np.isfinite(xt).all(axis=0)
+        if not finite.all():  # non-finite values are a rule violation, reported by the
+            xt = xt[:, finite]  # checks; statistics describe the rest
+        if xt.size == 0:
             return
-        n_b = x.shape[0]
-        mean_b = x.mean(axis=0)
-        m2_b = np.square(x - mean_b).sum(axis=0)
+        n_b = xt.shape[1]
+        mean_b = xt.sum(axis=1) / n_b
+        m2_b = np.square(xt - mean_b[:, None]).sum(axis=1)
         self._merge(n_b, mean_b, m2_b)
-        self.minimum = np.minimum(self.minimum, x.min(axis=0))
-        self.maximum = np.maximum(self.maximum, x.max(axis=0))
+        self.minimum = np.minimum(self.minimum, xt.min(axis=1))
+        self.maximum = np.maximum(self.maximum, xt.max(axis=1))
         bins = self.hist.shape[1]
-        pos = np.clip((x - self.lo) / (self.hi - self.lo) * bins, 0, bins - 1).astype(np.int64)
+        pos = np.clip((xt - self.lo) / (self.hi - self.lo) * bins, 0, bins - 1).astype(np.int64)
         for d in range(self.dims):
-            self.hist[d] += np.bincount(pos[:, d], minlength=bins)
+            self.hist[d] += np.bincount(pos[d], minlength=bins)
 
     def _merge(self, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
         n_a = self.count
