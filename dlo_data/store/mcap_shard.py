@@ -285,15 +285,19 @@ def _in_order(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[A
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mcap-encode") as pool:
         pending: deque = deque()
         it = iter(items)
-        for item in it:
-            pending.append(pool.submit(fn, item))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            yield pending.popleft().result()
+        try:
             for item in it:
                 pending.append(pool.submit(fn, item))
-                break
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                yield pending.popleft().result()
+                for item in it:
+                    pending.append(pool.submit(fn, item))
+                    break
+        finally:  # an error or an interrupt: do not encode what nobody will write
+            for fut in pending:
+                fut.cancel()
 
 
 def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]) -> list:
