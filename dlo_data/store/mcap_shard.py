@@ -389,7 +389,6 @@ def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
     all have the same width in a batch: the unused width of numbers and of absent grasp
     markers is JSON whitespace (outside any string), so the documents parse as the compact
     text would, and the records are block copies of whole columns."""
-    from dlo_data.store import json_columns as J
     from dlo_data.store.mcap_file import MSG_HEADER_BYTES, message_headers
 
     rows = _rows(recs)
@@ -402,27 +401,30 @@ def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
     present[:, 4] = rows["has_action"]
     texts = [_points_text(rows, log), _scene_text(rows, log), _state_text(recs, rows),
              _tf_text(log), _action_text(rows)]
-    parts: list[np.ndarray] = []
-    cols: list[tuple[int, int]] = []  # each message's columns: header and text
-    width = 0
+    heads = []
     for j, text in enumerate(texts):
         np.maximum(text, np.uint8(ord(" ")), out=text)  # unused width: JSON whitespace
-        parts += [message_headers(ids[j], np.full(n, text.shape[1]), step, log), text]
-        cols.append((width, width + MSG_HEADER_BYTES + text.shape[1]))
-        width = cols[-1][1]
-    full = J.join(parts)
-    sizes = np.where(present, np.diff(np.array(cols), axis=1).T, 0)
-    # the rows in runs of the same messages (per episode: first state, middle, last), each
-    # run one block copy of the columns of the messages it has
+        heads.append(message_headers(ids[j], np.full(n, text.shape[1]), step, log))
+    record = np.array([MSG_HEADER_BYTES + t.shape[1] for t in texts])
+    sizes = np.where(present, record, 0)
+    row_bytes = sizes.sum(axis=1)
+    out = np.empty(int(row_bytes.sum()), np.uint8)
+    # rows in runs of the same messages (per episode: first state, middle, last); each run is
+    # a (rows, width) block of the output, filled column block by column block
     kind = present @ (1 << np.arange(len(_ORDER)))
     cuts = np.flatnonzero(np.diff(kind)) + 1
-    out = []
-    for r0, r1 in zip(np.r_[0, cuts], np.r_[cuts, n]):
-        have = [c for c, p in zip(cols, present[r0]) if p]
-        block = full[r0:r1, have[0][0]:have[0][1]] if len(have) == 1 else np.concatenate(
-            [full[r0:r1, a:b] for a, b in have], axis=1)
-        out.append(block.tobytes())
-    return memoryview(b"".join(out)), sizes
+    at = 0
+    for r0, r1 in zip(np.r_[0, cuts].tolist(), np.r_[cuts, n].tolist()):
+        width = int(row_bytes[r0])
+        block = out[at:at + (r1 - r0) * width].reshape(r1 - r0, width)
+        c = 0
+        for j in np.flatnonzero(present[r0]).tolist():
+            block[:, c:c + MSG_HEADER_BYTES] = heads[j][r0:r1]
+            c += MSG_HEADER_BYTES
+            block[:, c:c + texts[j].shape[1]] = texts[j][r0:r1]
+            c += texts[j].shape[1]
+        at += (r1 - r0) * width
+    return memoryview(out), sizes
 
 
 def _time_cols(log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
