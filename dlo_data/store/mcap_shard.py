@@ -424,7 +424,7 @@ def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
             block[:, c:c + texts[j].shape[1]] = texts[j][r0:r1]
             c += texts[j].shape[1]
         at += (r1 - r0) * width
-    return memoryview(out), sizes
+    return out.data, sizes  # a memoryview of the buffer
 
 
 def _time_cols(log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
