@@ -159,3 +159,6 @@ def test_json_columns_numbers() -> None:
             ints.tolist()
     assert [bytes(r).replace(b"\0", b"").decode() for r in J.reprs(v[:50])] == \
         [json.dumps(x) for x in v[:50].tolist()]
+    signed = J.reprs(np.array([0.0, -0.0, 2.5, 0.0, -0.0]))  # repeated values, sign of zero
+    assert [bytes(r).replace(b"\0", b"") for r in signed] == [b"0.0", b"-0.0", b"2.5", b"0.0",
+                                                              b"-0.0"]

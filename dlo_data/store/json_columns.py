@@ -183,7 +183,10 @@ def reprs(values: np.ndarray) -> Column:
     """Floats as Python's shortest repr (what json.dumps writes): exact round trip. Finite
     values only (json.dumps would write NaN/Infinity, not JSON)."""
     v = np.asarray(values, np.float64)
-    col = texts([repr(x).encode() for x in v.reshape(-1).tolist()])
+    # each distinct value once (timestamps repeat from episode to episode, idle hands' deltas
+    # are zeros); distinct by bit pattern, so -0.0 keeps its sign
+    bits, inverse = np.unique(v.reshape(-1).view(np.int64), return_inverse=True)
+    col = texts([repr(x).encode() for x in bits.view(np.float64).tolist()])[inverse]
     return col.reshape(*v.shape, col.shape[-1])
 
 
