@@ -40,7 +40,7 @@ def test_junction_of_degree_50_is_not_enumerated():
     """51!! pairings at a junction of degree 52 ran for 13 CPU-minutes (FASTDLO 1.jpg)."""
     g = _hub(50)
     t0 = time.perf_counter()
-    ok, walk, _ = resolve(g, CentrelineSpec(), Deadline(30.0))  # the cap bounds it, not time
+    ok, walk, *_ = resolve(g, CentrelineSpec(), Deadline(30.0))  # the cap bounds it, not time
     assert time.perf_counter() - t0 < 1.0
     assert not ok and len(walk) >= 1
 

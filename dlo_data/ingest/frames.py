@@ -81,7 +81,7 @@ def episodes_from_frames(
     local_id = 0
     last_time: float | None = None
     checked_scale = False
-    previous: np.ndarray | None = None  # last perceived state, in perception's own end order
+    track: pf.FrameTrack | None = None  # the recording's perception, prior = last accepted
     flip: bool | None = None  # reverse perceived states to the rig's end order; None: unknown
     last_raw: np.ndarray | None = None  # recorded state of the last frame (None if perceived)
 
@@ -120,11 +120,18 @@ def episodes_from_frames(
             if not checked_scale:
                 pf.check_depth_scale(camera, fr.depth, file=fr.file, frame=fr.index)
                 checked_scale = True
-            seen = ctx.perceiver.perceive(fr.color, fr.depth, camera, previous,
-                                          file=fr.file, frame=fr.index)
+            if track is None:
+                track = ctx.perceiver.track(limits.max_delta_m)
+            moved = _moved_since(actions, track.frame, fr.index, track.state, limits)
+            seen = track.perceive(fr.color, fr.depth, camera, file=fr.file, frame=fr.index,
+                                  moved_m=moved)
             if seen.status == "fail":
-                ctx.reject("perception_fail", f"perception failed: {seen.reason}",
-                           file=fr.file, frame=fr.index)
+                if seen.jumped:
+                    ctx.reject("track_jump", f"disagrees with the recording's track: "
+                               f"{seen.reason}", file=fr.file, frame=fr.index)
+                else:
+                    ctx.reject("perception_fail", f"perception failed: {seen.reason}",
+                               file=fr.file, frame=fr.index)
                 yield from close()
                 continue
             state, quality, status = seen.points, seen.quality, seen.status
@@ -141,10 +148,8 @@ def episodes_from_frames(
             yield from close()
             continue
         perceived = fr.state is None
-        if perceived:
-            previous = state
-            if flip:
-                state = state[::-1]
+        if perceived and flip:
+            state = state[::-1]
         if ep.frames and ep.frames[-1] == fr.index - 1:
             k = fr.index - 1
             try:
@@ -176,6 +181,44 @@ def episodes_from_frames(
         ep.quality.append(quality)
         ep.status.append(status)
     yield from close()
+
+
+def _moved_since(actions: Sequence[StepAction], last: int | None, frame: int,
+                 state: np.ndarray | None, limits: ActionLimits) -> float | None:
+    """How far the recorded actions from frame `last` to `frame` move a hand in total (m), the
+    bound on how far a rope at rest can have moved; None when an action does not say."""
+    if last is None or not 0 <= last < frame <= len(actions):
+        return None
+    total = 0.0
+    for k in range(last, frame):
+        move = _action_move_m(actions[k], state, limits)
+        if move is None:
+            return None
+        total += move
+    return total
+
+
+def _action_move_m(step: StepAction, state: np.ndarray | None, limits: ActionLimits
+                   ) -> float | None:
+    """The largest in-plane hand move of one recorded action (m), at most the largest move
+    ingest accepts (so a unit mix-up only loosens the bound); 0 when no hand is active; None
+    when the action does not say (a hook's raw row, a flagged action)."""
+    if step.raw is not None or step.problem is not None:
+        return None
+    moves = [0.0]
+    for cmd in (step.left, step.right):
+        if not cmd.active:
+            continue
+        if cmd.delta is not None:
+            moves.append(float(np.hypot(*cmd.delta[:2])))
+        elif cmd.target is not None and state is not None and 0 <= cmd.index < len(state):
+            t = np.asarray(cmd.target[:2], np.float64)
+            n = len(state)
+            moves.append(max(float(np.hypot(*(t - state[cmd.index, :2]))),
+                             float(np.hypot(*(t - state[n - 1 - cmd.index, :2])))))
+        else:
+            return None
+    return min(max(moves), limits.max_delta_m)
 
 
 def end_order_from_targets(step: StepAction, state: np.ndarray) -> bool | None:

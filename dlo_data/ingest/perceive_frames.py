@@ -27,6 +27,7 @@ class Perceived:
     quality: float  # [0, 1], stored as perception_quality
     status: str  # ok / warn / fail, stored as perception_status
     reason: str  # why warn/fail ("" when ok)
+    jumped: bool = False  # failed by the tracking prior (disagrees with the track), not alone
 
 
 # --- cameras -------------------------------------------------------------------------------
@@ -121,7 +122,6 @@ class FramePerceiver:
         self.profile_name = profile
         self._impl = Perceiver(profile)
         self.profile = self._impl.profile
-        self._last: tuple[np.ndarray, int | None, str] | None = None  # last state handed out
 
     @property
     def n_points(self) -> int:
@@ -136,18 +136,10 @@ class FramePerceiver:
         *,
         file: str = "",
         frame: int | None = None,
-        max_step_m: float | None = None,
     ) -> Perceived:
-        """One frame; a bad input raises PerceptionError naming file and frame.
-
-        With `previous` (the state this perceiver handed out for an earlier frame of the same
-        recording) the state is also checked against it: a typical point farther than the
-        actions since then can move a rope (`max_step_m` each, default the largest action
-        ingest accepts) fails the frame (perception/tracking.py). The gap counts the frames
-        since that state, so after rejected frames the bound widens and the track resumes.
-        """
-        from dlo_data.perception.tracking import jump_problem
-
+        """One frame on its own (the per-frame path, for single images); a bad input raises
+        PerceptionError naming file and frame. `previous` only orders the ends like it; a
+        recording's frames go through `track()` instead, which also checks agreement."""
         result = self._impl.perceive(color, depth, camera, previous, file=file or None,
                                      frame=frame)
         q = result.quality
@@ -157,22 +149,56 @@ class FramePerceiver:
             broken = store_rule_problem(points)
             if broken:  # fails here, as one frame, not later as the whole recording
                 status, reason = "fail", broken
-        if status != "fail" and previous is not None:
-            prev_frame, steps = None, 1
-            if self._last is not None and self._last[0] is previous and frame is not None \
-                    and self._last[1] is not None:
-                prev_frame, steps = self._last[1], max(frame - self._last[1], 1)
-            if max_step_m is None:
-                from dlo_data.ingest.rope_action import ActionLimits
+        return Perceived(points=points, quality=float(q.score), status=status, reason=reason)
 
-                max_step_m = ActionLimits().max_delta_m
-            jumped = jump_problem(points, previous, max_step_m, steps, prev_frame)
-            if jumped:
-                status, reason = "fail", jumped
-        out = Perceived(points=points, quality=float(q.score), status=status, reason=reason)
-        if status != "fail":
-            self._last = (points, frame, file)
-        return out
+    def track(self, max_step_m: float | None = None) -> FrameTrack:
+        """A tracker for one recording's frames, in order (perception/tracking.py).
+
+        `max_step_m`: the largest move one action may make (default: the largest ingest
+        accepts), used when the recorded actions do not say how far a hand moved."""
+        from dlo_data.perception.tracking import Tracker
+
+        if max_step_m is None:
+            from dlo_data.ingest.rope_action import ActionLimits
+
+            max_step_m = ActionLimits().max_delta_m
+        return FrameTrack(Tracker(self._impl, max_step_m=max_step_m, check=store_rule_problem))
+
+
+class FrameTrack:
+    """One recording's perception with the previous accepted state as the prior: end order,
+    crossings and plausibility follow the track; a failed frame does not end it."""
+
+    def __init__(self, tracker: Any) -> None:
+        self._tracker = tracker
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """accepted / failed / jumped / reacquired / prior_decided frames so far."""
+        return dict(self._tracker.counts)
+
+    def perceive(self, color: np.ndarray, depth: np.ndarray, camera: Any, *, file: str = "",
+                 frame: int | None = None, moved_m: float | None = None) -> Perceived:
+        """The frame's state, numbered like the track's; `moved_m`: how far the recorded
+        actions since the last accepted frame move a hand (None: unknown)."""
+        before = self._tracker.counts["jumped"]
+        result = self._tracker.perceive(color, depth, camera, frame=frame, file=file or None,
+                                        moved_m=moved_m)
+        q = result.quality
+        return Perceived(points=np.asarray(result.points, dtype=np.float64),
+                         quality=float(q.score), status=str(q.status),
+                         reason=str(q.reason or ""),
+                         jumped=self._tracker.counts["jumped"] > before)
+
+    @property
+    def frame(self) -> int | None:
+        """Index of the last accepted frame (None before the first)."""
+        return self._tracker.frame
+
+    @property
+    def state(self) -> np.ndarray | None:
+        """The last accepted state, in the track's end order."""
+        return self._tracker.state
 
 
 def store_rule_problem(points: np.ndarray) -> str:

@@ -39,6 +39,7 @@ class Centreline:
     node_of_point: np.ndarray  # (M,) int: junction node a point bridges, -1 elsewhere
     reason: str = ""
     n_ropes: int = 1  # open strands of rope length found; 2+ means several ropes, not one
+    prior_decided: int = 0  # 1 when the previous frame's state chose the crossing pairing
 
 
     @property
@@ -207,14 +208,19 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = U
     return valid, best, chains, best_cost, options
 
 
-def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
-            ) -> tuple[bool, list[tuple[int, int]], int]:
-    """Pick junction pairings; returns (one chain?, the walk, crossings passed twice).
+def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
+            prior_rc: np.ndarray | None = None
+            ) -> tuple[bool, list[tuple[int, int]], int, int]:
+    """Pick junction pairings; returns (one chain?, the walk, crossings passed twice, 1 if the
+    prior decided the pairing else 0).
 
     When no pairing gives one chain, a branch joining two odd junctions may be one that two
     strands share (a shallow crossing, or strands lying side by side): it is then walked twice.
+    `prior_rc` (the previous frame's state in this image's (row, col) pixels) settles pairings
+    that bend alike (`_agree_with_prior`).
     """
     valid, best, chains, _, options = _resolve_once(g, spec, deadline)
+    shared_pair: frozenset = frozenset()
     if not valid:
         odd = {n for n, nd in g.nodes.items() if nd.junction and g.degree(n) % 2 == 1}
         shared = sorted((b.length, i) for i, b in g.branches.items()
@@ -223,18 +229,92 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUND
             b = g.branches[i]
             dup = max(g.branches) + 1
             g.branches[dup] = type(b)(b.pixels, b.a, b.b, b.length)
-            ok, choice, ch, _, _ = _resolve_once(g, spec, deadline, frozenset((i, dup)))
+            ok, choice, ch, _, opts = _resolve_once(g, spec, deadline, frozenset((i, dup)))
             if ok:
-                valid, best, chains = True, choice, ch
+                valid, best, chains, options = True, choice, ch, opts
+                shared_pair = frozenset((i, dup))
                 break
             del g.branches[dup]
     if not valid:  # fall back to the longest open chain of the least-bending pairing
         _, chains = _evaluate(g, [o[0] for o in options])
         open_chains = [c for c in chains if c[0]] or chains
         walk = max(open_chains, key=lambda c: _chain_length(g, c[1]))[1]
-        return False, walk, 0
+        return False, walk, 0, 0
     crossings = sum(1 for c in best if len(c[1]) >= 2)
-    return True, chains[0][1], crossings
+    walk = chains[0][1]
+    if prior_rc is not None and options and _prior_applies(g, prior_rc):
+        alt = _agree_with_prior(g, spec, options, walk, prior_rc, deadline, shared_pair)
+        if alt is not None:
+            return True, alt[0], alt[1], 1
+    return True, walk, crossings, 0
+
+
+PRIOR_WEIGHT = 0.2  # radians of bending one rope width of disagreement with the prior is worth
+_PRIOR_POINTS = 64
+
+
+def _polyline_at(p: np.ndarray, k: int) -> np.ndarray:
+    """k points at equal arc length along a polyline (M, 2)."""
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    if len(p) < 2 or cum[-1] <= 0:
+        return np.repeat(p[:1], k, axis=0)
+    s = np.linspace(0.0, cum[-1], k)
+    return np.column_stack([np.interp(s, cum, p[:, 0]), np.interp(s, cum, p[:, 1])])
+
+
+def prior_distance_px(path_rc: np.ndarray, prior_rc: np.ndarray) -> float:
+    """Mean distance (px) between a pixel path and the prior, point by point at equal arc
+    length, under the better of the two end orders: the order matters, not just the pixels
+    (a loop walked the wrong way round covers the same pixels but disagrees point by point)."""
+    a, b = _polyline_at(path_rc, _PRIOR_POINTS), _polyline_at(prior_rc, _PRIOR_POINTS)
+    return float(min(np.linalg.norm(a - b, axis=1).mean(),
+                     np.linalg.norm(a[::-1] - b, axis=1).mean()))
+
+
+def _prior_applies(g: SkeletonGraph, prior_rc: np.ndarray) -> bool:
+    """The prior describes this piece only when the piece is about the whole rope (a piece cut
+    off by an occluder would be compared with the whole rope's arc length)."""
+    seen = sum(b.length for b in g.branches.values())
+    expected = float(np.linalg.norm(np.diff(prior_rc, axis=0), axis=1).sum())
+    return expected > 0 and 0.75 <= seen / expected <= 1.33
+
+
+def _agree_with_prior(g: SkeletonGraph, spec: CentrelineSpec, options: list, walk: list,
+                      prior_rc: np.ndarray, deadline: Deadline, shared: frozenset = frozenset()
+                      ) -> tuple[list[tuple[int, int]], int] | None:
+    """The valid pairing of least bending + PRIOR_WEIGHT x (disagreement with the previous
+    frame, in rope widths), if it is not the one geometry alone chose; else None.
+
+    Geometry decides a crossing whose pairings bend very differently (a rope goes straight
+    across); where they bend alike (shallow crossings, blobs that blur the branch directions)
+    the previous frame's state, projected into this image, decides: a rope at rest between two
+    frames keeps its crossings (issue 22, tracking across frames)."""
+    if math.prod(len(o) for o in options) > spec.max_combinations:
+        return None
+    width = max(g.width_px, 1.0)
+    pts, _ = _walk_points(g, walk)
+    chosen_cost = None
+    best: tuple[float, list, int] | None = None
+    for k, combo in enumerate(itertools.product(*options)):
+        if k % 64 == 0:
+            deadline.check("crossing resolution (prior)")
+        ok, ch = _evaluate(g, list(combo))
+        if not ok:
+            continue
+        w = ch[0][1]
+        bend = sum(c[0] for c in combo)
+        if shared:
+            bend += _through_cost(g, w, shared, 2 * max(1.5 * g.width_px, 6.0))
+        p, _ = _walk_points(g, w)
+        total = bend + PRIOR_WEIGHT * prior_distance_px(p, prior_rc) / width
+        if len(p) == len(pts) and np.array_equal(p, pts):
+            chosen_cost = total
+        if best is None or total < best[0]:
+            best = (total, w, sum(1 for c in combo if len(c[1]) >= 2))
+    if best is None or chosen_cost is None or best[0] >= chosen_cost - 1e-9:
+        return None
+    return best[1], best[2]
 
 
 MIN_ROPE_WIDTHS = 15.0  # an open strand shorter than this many widths is a spur, not a rope
@@ -335,14 +415,17 @@ BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (
 
 
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
-                     deadline: Deadline | None = None, working_size_px: int = 0) -> Centreline:
+                     deadline: Deadline | None = None, working_size_px: int = 0,
+                     prior_uv: np.ndarray | None = None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
     are then joined end to end in the order and orientation of least gap + bending, bridged by
     a curve that leaves and enters along the ends' tangents (points tagged BRIDGED).
     `deadline` bounds the work (BudgetExceeded past it); a mask whose long side exceeds
-    `working_size_px` (> 0) is traced downscaled and its points scaled back.
+    `working_size_px` (> 0) is traced downscaled and its points scaled back. `prior_uv` (M, 2):
+    the previous frame's state projected into this image (tracking); it settles crossings whose
+    pairings bend alike, in a mask of one piece.
     """
     spec = spec or CentrelineSpec()
     deadline = deadline or UNBOUNDED
@@ -356,7 +439,10 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
         h0, w0 = mask.shape[:2]
         size = (max(int(round(w0 * scale)), 1), max(int(round(h0 * scale)), 1))
         small = cv2.resize(mask.astype(np.uint8) * 255, size, interpolation=cv2.INTER_AREA) > 127
-        line = trace_centreline(small, spec, deadline)
+        sx0, sy0 = size[0] / mask.shape[1], size[1] / mask.shape[0]
+        small_prior = None if prior_uv is None else \
+            (np.asarray(prior_uv, np.float64) + 0.5) * np.array([sx0, sy0]) - 0.5
+        line = trace_centreline(small, spec, deadline, prior_uv=small_prior)
         sx, sy = mask.shape[1] / size[0], mask.shape[0] / size[1]
         line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
         line.width_px *= 0.5 * (sx + sy)
@@ -369,7 +455,7 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
 
     n, labels, stats, _ = connected_components(m8[y:y + h, x:x + w], 8)
     if n <= 2:
-        return _trace_piece(mask, spec, deadline)
+        return _trace_piece(mask, spec, deadline, prior_uv)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
@@ -467,8 +553,8 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
     )
 
 
-def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED
-                 ) -> Centreline:
+def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
+                 prior_uv: np.ndarray | None = None) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
@@ -485,7 +571,10 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
         return Centreline(empty, False, n_end, n_junc, 0, 0, 0.0, g.width_px, np.zeros(0, int),
                           "no skeleton")
     deadline.check("skeleton graph")
-    ok, walk, crossings = resolve(g, spec, deadline)
+    prior_rc = None
+    if prior_uv is not None and len(prior_uv) >= 2 and np.all(np.isfinite(prior_uv)):
+        prior_rc = np.column_stack([prior_uv[:, 1] - r0, prior_uv[:, 0] - c0])
+    ok, walk, crossings, decided = resolve(g, spec, deadline, prior_rc)
     total_len = sum(b.length for b in g.branches.values()) + g.lost_px  # lost: never walked
     coverage = _chain_length(g, walk) / total_len if total_len > 0 else 0.0
     pts, tags = _walk_points(g, walk)
@@ -515,4 +604,5 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
         points=uv, ok=ok, n_endpoints=n_end, n_junctions=n_junc, n_crossings=crossings,
         crossings_resolved=crossings if ok else 0, coverage=float(coverage),
         width_px=g.width_px, node_of_point=tags, reason=reason, n_ropes=n_ropes,
+        prior_decided=decided,
     )

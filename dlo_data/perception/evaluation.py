@@ -164,3 +164,83 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
         quality.append(res.quality.to_dict())
         tags.append({**rf.tags, "crossings": rf.rope.crossings})
     return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality)
+
+
+@dataclass
+class SequenceReport:
+    """Robustness recordings perceived frame by frame and as tracked sequences (tracking.py)."""
+
+    errors_m: dict[str, np.ndarray]  # mode -> (frames, N) errors vs the recording's state
+    status: dict[str, list[str]]
+    flips: dict[str, int]  # end-order changes between consecutive kept frames of a recording
+    bad: np.ndarray  # (frames,) bool: frame shows another lay (must not be stored)
+    cpu_seconds: dict[str, float]
+    counts: dict[str, int]  # the tracker's tallies
+    recordings: int = 0
+
+    def table(self, mode: str) -> dict[str, float]:
+        e = self.errors_m[mode]
+        kept = np.array([s != "fail" for s in self.status[mode]])
+        good = ~self.bad
+        end_to_end = e.max(axis=1) <= 0.020
+        return {"frames": int(len(e)), "median_mm": float(np.median(e[good]) * 1000),
+                "p95_mm": float(np.percentile(e[good], 95) * 1000),
+                "traversed": float((end_to_end & kept)[good].mean()),
+                "stored_wrong": int((kept & ~end_to_end).sum()),
+                "bad_stored": int((kept & self.bad).sum()), "bad_frames": int(self.bad.sum()),
+                "good_failed": int((~kept & good).sum()), "end_order_flips": self.flips[mode],
+                "fps_per_core": float(len(e) / self.cpu_seconds[mode])}
+
+
+def evaluate_sequences(n: int = 40, length: int = 5, seed: int = 0,
+                       profile: PerceptionProfile | str = "default") -> SequenceReport:
+    """n robustness recordings (robustness.robustness_sequences), each frame perceived alone
+    (`per_frame`) and through a Tracker (`tracked`, the actions' true moves as the bound)."""
+    from dlo_data.perception._deps import require
+    from dlo_data.perception.robustness import robustness_sequences
+    from dlo_data.perception.tracking import Tracker
+
+    require("cv2", "opencv-python-headless").setNumThreads(1)
+    perceiver = Perceiver(profile)
+    modes = ("per_frame", "tracked")
+    errs: dict[str, list] = {m: [] for m in modes}
+    status: dict[str, list[str]] = {m: [] for m in modes}
+    flips = dict.fromkeys(modes, 0)
+    cpu = dict.fromkeys(modes, 0.0)
+    bad: list[bool] = []
+    counts: dict[str, int] = {}
+    recordings = 0
+    for seq in robustness_sequences(n, length, seed):
+        recordings += 1
+        tracker = Tracker(perceiver, max_step_m=0.05)
+        last_order: dict[str, int | None] = dict.fromkeys(modes, None)
+        since = 0.0
+        for k, rf in enumerate(seq.frames):
+            truth = seq.truth[k]
+            since += seq.moved_m[k]
+            for mode in modes:
+                t0 = time.process_time()
+                if mode == "per_frame":
+                    res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
+                else:
+                    res = tracker.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k,
+                                           moved_m=since if tracker.frame is not None else None)
+                cpu[mode] += time.process_time() - t0
+                pts = res.points.astype(np.float64)
+                if not np.all(np.isfinite(pts)):
+                    pts = np.zeros_like(pts)
+                errs[mode].append(point_errors(pts, truth))
+                status[mode].append(res.quality.status)
+                if res.quality.status != "fail" and k not in seq.bad:
+                    order = int(np.linalg.norm(pts - truth, axis=1).mean()
+                                > np.linalg.norm(pts[::-1] - truth, axis=1).mean())
+                    if last_order[mode] is not None and order != last_order[mode]:
+                        flips[mode] += 1
+                    last_order[mode] = order
+                if mode == "tracked" and res.quality.status != "fail":
+                    since = 0.0 if tracker.frame == k else since
+            bad.append(k in seq.bad)
+        for key, v in tracker.counts.items():
+            counts[key] = counts.get(key, 0) + int(v)
+    return SequenceReport({m: np.asarray(errs[m]) for m in modes}, status, flips,
+                          np.asarray(bad), cpu, counts, recordings)

@@ -81,7 +81,8 @@ class Perceiver:
         try:
             seg = self.segmenter.segment(color, depth, camera)
             deadline.check("segmentation")
-            line = trace_centreline(seg.mask, prof.centreline, deadline)
+            line = trace_centreline(seg.mask, prof.centreline, deadline,
+                                    prior_uv=_prior_pixels(previous, camera))
             result = self._finish(seg, line, depth, camera, previous, t0)
         except BudgetExceeded as e:
             result = self._failed(str(e), color.shape[:2], t0)
@@ -135,12 +136,24 @@ class Perceiver:
             valid_depth_share=valid_share, lifted_share=lifted_share,
         )
         q.flat_share, q.width_ratio = checks.flat_share, checks.width_ratio
+        q.prior_decided = line.prior_decided
         q.n_ropes = max(line.n_ropes, int(seg.info.get("whole_rope_pieces", 0)))
         if q.n_ropes == 1 and nominal > 0 and length >= 1.6 * nominal:
             q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
         return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
+
+
+def _prior_pixels(previous: np.ndarray | None, camera: CameraModel) -> np.ndarray | None:
+    """The previous frame's state in this (working-size) image's pixels, for the tracer."""
+    if previous is None:
+        return None
+    prev = np.asarray(previous, np.float64)
+    if prev.ndim != 2 or prev.shape[1] != 3 or len(prev) < 2 or not np.all(np.isfinite(prev)):
+        return None
+    uv, z = camera.project(prev)
+    return uv if np.all(z > 0) else None
 
 
 def _load_libraries() -> None:
@@ -204,7 +217,9 @@ def perceive(
 
     color: (H, W, 3) uint8 RGB; depth: (H, W) uint16 counts of `camera.depth_scale`, aligned to
     colour; camera: intrinsics + depth_scale + T_table_from_camera; previous: the last frame's
-    (N, 3) state of the same episode, to keep the end order. file/episode/frame only label errors.
+    (N, 3) state of the same recording: it keeps the end order and settles crossings whose
+    pairings bend alike (a whole recording: `tracking.Tracker`). file/episode/frame only label
+    errors.
     Raises PerceptionError for a bad frame; a frame that is valid but unreadable as a rope comes
     back with `quality.status == "fail"` and the reason.
     """

@@ -39,6 +39,8 @@ class FrameQuality:
     n_ropes: int = 1  # ropes seen (free-end pairs, unjoinable pieces, length); 2+ is a fail
     flat_share: float = 0.0  # chain points whose measured surface is the table's (selfcheck.py)
     width_ratio: float = 1.0  # mask width along the chain / the rope's width there
+    prior_decided: int = 0  # 1 when the previous frame's state settled the crossing pairing
+    jump_m: float = 0.0  # median point distance from the previous accepted state (tracking)
 
     def to_dict(self) -> dict:
         return asdict(self)

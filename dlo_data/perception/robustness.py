@@ -106,3 +106,74 @@ def robustness_frames(n: int, seed: int = 0, camera: CameraModel | None = None
                 and table_name in WOOD, "camera": cam.name}
         yield RobustFrame(frame, rope, cam, scene, tags)
         made += 1
+
+
+@dataclass
+class RobustSequence:
+    """One recording of robustness frames: a rope moved between rest frames, same scene and
+    camera; `bad` frames show another lay of a rope (a trace that looks right on its own but is
+    not the recording's state: the case only agreement with the previous frame can catch)."""
+
+    frames: list[RobustFrame]
+    truth: list[np.ndarray]  # (N, 3) the recording's state at each frame, one end order
+    bad: list[int]
+    moved_m: list[float]  # largest point move from the frame before (0 for the first frame)
+
+
+def _moved(state: np.ndarray, rng: np.random.Generator, shift_m: float, turn_deg: float
+           ) -> np.ndarray:
+    """The state after a rigid in-plane move (a push; spacing and crossings unchanged)."""
+    a = np.radians(rng.uniform(-turn_deg, turn_deg))
+    c, s = np.cos(a), np.sin(a)
+    out = state.astype(np.float64).copy()
+    centre = out[:, :2].mean(axis=0)
+    out[:, :2] = (out[:, :2] - centre) @ np.array([[c, s], [-s, c]]) + centre \
+        + rng.uniform(-shift_m, shift_m, 2)
+    return out
+
+
+def turned(state: np.ndarray, deg: float) -> np.ndarray:
+    """The state turned by `deg` about its centre, in the table plane."""
+    a = np.radians(deg)
+    out = np.asarray(state, np.float64).copy()
+    centre = out[:, :2].mean(axis=0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    out[:, :2] = (out[:, :2] - centre) @ rot.T + centre
+    return out
+
+
+def robustness_sequences(n: int, length: int = 5, seed: int = 0, bad_share: float = 0.25,
+                         shift_m: float = 0.015, turn_deg: float = 8.0
+                         ) -> Iterator[RobustSequence]:
+    """n recordings of `length` frames: the first frame is a robustness frame, each next one
+    the rope pushed (shift up to `shift_m`, turn up to `turn_deg` about its centre) and rendered
+    in the same scene; in a `bad_share` of recordings one later frame shows another lay (a new
+    random rope turned 30-150 deg: as wrong as a trace of a stripe or of a second rope)."""
+    rng = np.random.default_rng(seed + 7919)
+    for first in robustness_frames(n, seed):
+        frames, truth, moved = [first], [first.rope.state.astype(np.float64)], [0.0]
+        bad: list[int] = []
+        bad_at = int(rng.integers(1, length)) if length > 1 and rng.random() < bad_share else -1
+        for k in range(1, length):
+            state = truth[-1]
+            for _ in range(20):
+                nxt = _moved(truth[-1], rng, shift_m, turn_deg)
+                if _in_view(first.camera, nxt):
+                    state = nxt
+                    break
+            shown = state
+            if k == bad_at:  # another lay, turned away from the rope's: a plain wrong trace
+                for _ in range(20):
+                    other = _moved(random_rope(rng).state, rng, 0.0, 0.0)
+                    other = turned(other, float(rng.uniform(30, 150)))
+                    if _in_view(first.camera, other):
+                        shown = other
+                        bad.append(k)
+                        break
+            frame = render(shown.astype(np.float32), first.camera, first.scene,
+                           seed=int(rng.integers(1 << 31)))
+            rope = SyntheticRope(shown.astype(np.float32), first.rope.crossings, None)
+            frames.append(RobustFrame(frame, rope, first.camera, first.scene, first.tags))
+            moved.append(float(np.linalg.norm(state - truth[-1], axis=1).max()))
+            truth.append(state)
+        yield RobustSequence(frames, truth, bad, moved)
