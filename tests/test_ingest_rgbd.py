@@ -173,17 +173,17 @@ def test_nan_state_from_perception_is_rejected(ep, tmp_path, monkeypatch):
     from dlo_data.ingest import perceive_frames as pf
 
     folder = write_rgbd_episode(tmp_path / "ep", ep)
-    real = pf.FramePerceiver.perceive
+    real = pf.FrameTrack.perceive  # a recording's frames go through its track
 
-    def nan_on_frame_1(self, color, depth, camera, previous=None, *, file="", frame=None):
-        seen = real(self, color, depth, camera, previous, file=file, frame=frame)
+    def nan_on_frame_1(self, color, depth, camera, *, file="", frame=None, moved_m=None):
+        seen = real(self, color, depth, camera, file=file, frame=frame, moved_m=moved_m)
         if frame == 1:
             pts = seen.points.copy()
             pts[5] = np.nan
             return pf.Perceived(pts, seen.quality, seen.status, seen.reason)
         return seen
 
-    monkeypatch.setattr(pf.FramePerceiver, "perceive", nan_on_frame_1)
+    monkeypatch.setattr(pf.FrameTrack, "perceive", nan_on_frame_1)
     summary = _ingest_one(folder, tmp_path / "ds")
     assert summary.rejected == {"nan_state": 1, "isolated_frame": 1}  # frame 0 left alone
     assert "000001.png, frame 1: state has non-finite values" in str(summary.rejections[0])
