@@ -13,7 +13,7 @@ Sets:
               0.45-0.80 m tilted 0-15 deg, 40 % self-crossings, z^2 depth noise
 
     python benchmarks/perception.py [--frames 200] [--seed 0] [--set both|renderer|robustness]
-                                    [--ingest-frames 100] [--through-ingest]
+                                    [--ingest-frames 100] [--runs 1] [--through-ingest]
 """
 
 from __future__ import annotations
@@ -93,26 +93,35 @@ def run_renderer(n: int, seed: int) -> dict:
     return row
 
 
-def _write_recording(rec: Path, n: int, seed: int, cam) -> None:
-    """One rgbd recording of n robustness frames (640x480 PNG colour + 16-bit depth)."""
+def _write_recordings(src: Path, n: int, seed: int, cam, per_recording: int = 5) -> None:
+    """rgbd recordings of n robustness frames in all (640x480 PNG colour + 16-bit depth): each
+    recording one scene, its rope pushed between frames (robustness.robustness_sequences), with
+    actions.jsonl deltas as long as the largest point move, so the tracking prior sees the
+    sequence a rig would record (a different rope every frame would be a jump every frame)."""
     from dlo_data.ingest.images import encode_png
-    from dlo_data.perception.robustness import robustness_frames
+    from dlo_data.perception.robustness import robustness_sequences
 
-    (rec / "color").mkdir(parents=True)
-    (rec / "depth").mkdir()
-    cam.to_json(rec / "camera.json")
-    for k, rf in enumerate(robustness_frames(n, seed, camera=cam)):
-        (rec / "color" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.color))
-        (rec / "depth" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.depth))
-    rows = [{"left_active": True, "left_index": 10, "left_delta": [0.01, 0.0],
-             "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
-            for _ in range(n - 1)]
-    (rec / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    sizes = [per_recording] * (n // per_recording) + ([n % per_recording] if n % per_recording
+                                                      else [])
+    for r, size in enumerate(sizes):
+        rec = src / f"episode_{r:03d}"
+        (rec / "color").mkdir(parents=True)
+        (rec / "depth").mkdir()
+        cam.to_json(rec / "camera.json")
+        seq = next(robustness_sequences(1, size, seed + r, bad_share=0.0, camera=cam))
+        for k, rf in enumerate(seq.frames):
+            (rec / "color" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.color))
+            (rec / "depth" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.depth))
+        rows = [{"left_active": True, "left_index": 10, "left_delta": [seq.moved_m[k + 1], 0.0],
+                 "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
+                for k in range(size - 1)]
+        (rec / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
-def run_ingest(n: int, seed: int) -> float:
-    """Frames/s per core of `dlo-data ingest` (one worker) on one rgbd recording of robustness
-    frames, against the anchor of decoding the same PNGs alone (measured in the same run).
+def run_ingest(n: int, seed: int, runs: int = 1) -> float:
+    """Frames/s per core of `dlo-data ingest` (one worker) on rgbd recordings of robustness
+    frames (5 a recording: 20 scenes in 100 frames), against the anchor of decoding the same
+    PNGs alone (same run).
 
     A 3-frame ingest runs first: one-off imports (OpenCV, pyarrow's lazy pandas import on the
     first Parquet write, ~0.7 s) are process start-up, not per-frame work.
@@ -125,30 +134,37 @@ def run_ingest(n: int, seed: int) -> float:
     require("cv2", "opencv-python-headless").setNumThreads(1)
     cam = CameraModel.preset("d435", height_m=0.75, tilt_deg=10.0)
     with tempfile.TemporaryDirectory() as tmp:
-        warm = Path(tmp) / "warm" / "episode_000"
-        _write_recording(warm, 3, seed + 1, cam)
+        warm = Path(tmp) / "warm"
+        _write_recordings(warm, 3, seed + 1000, cam)
         t0 = time.process_time()
-        ingest(warm.parent, Path(tmp) / "ds_warm", fmt="rgbd", workers=1)
+        ingest(warm, Path(tmp) / "ds_warm", fmt="rgbd", workers=1)
         cold_s = time.process_time() - t0
-        rec = Path(tmp) / "src" / "episode_000"
-        _write_recording(rec, n, seed, cam)
-        t0 = time.process_time()
-        for k in range(n):
-            c, d = rec / "color" / f"{k:06d}.png", rec / "depth" / f"{k:06d}.png"
-            decode_color(c, file=str(c), frame=k)
-            decode_depth(d, file=str(d), frame=k)
-        decode_fps = n / (time.process_time() - t0)
-        t0 = time.process_time()
-        summary = ingest(rec.parent, Path(tmp) / "ds", fmt="rgbd", workers=1)
-        cpu = time.process_time() - t0
-    fps = n / cpu
-    print(f"[ingest] {n} frames of one rgbd recording (640x480 PNG, robustness scenes), one "
-          f"worker: {fps:.1f} frames/s per core ({cpu:.2f} s CPU, {1000 * cpu / n:.1f} ms a "
-          f"frame), {summary.transitions} transitions stored, rejected "
-          f"{dict(summary.rejected)}")
-    print(f"  anchor, decoding colour + depth PNG only: {decode_fps:.1f} frames/s per core "
-          f"({1000 / decode_fps:.1f} ms a frame); ingest / decode-only = "
-          f"{fps / decode_fps:.2f}; first 3-frame ingest of the process {cold_s:.2f} s CPU "
+        src = Path(tmp) / "src"
+        _write_recordings(src, n, seed, cam)
+        pngs = sorted(src.glob("episode_*/color/*.png"))
+        rates = []
+        for run in range(runs):
+            t0 = time.process_time()
+            for k, c in enumerate(pngs):
+                d = c.parent.parent / "depth" / c.name
+                decode_color(c, file=str(c), frame=k)
+                decode_depth(d, file=str(d), frame=k)
+            decode_fps = n / (time.process_time() - t0)
+            load = os.getloadavg()
+            t0 = time.process_time()
+            summary = ingest(src, Path(tmp) / f"ds{run}", fmt="rgbd", workers=1)
+            cpu = time.process_time() - t0
+            fps = n / cpu
+            rates.append(fps)
+            print(f"[ingest run {run + 1}/{runs}] {n} frames in rgbd recordings of 5 (640x480 "
+                  f"PNG, robustness scenes), one worker, load average {load[0]:.2f}: {fps:.1f} "
+                  f"frames/s per core ({1000 * cpu / n:.1f} ms a frame), "
+                  f"{summary.transitions} transitions stored, rejected {dict(summary.rejected)}; "
+                  f"anchor (decoding colour + depth PNG only) {1000 / decode_fps:.1f} ms a "
+                  f"frame, ingest / decode-only = {fps / decode_fps:.2f}")
+    fps = float(min(rates))
+    print(f"  through ingest: min {fps:.1f}, median {float(np.median(rates)):.1f} frames/s per "
+          f"core over {runs} run(s); first 3-frame ingest of the process {cold_s:.2f} s CPU "
           "(one-off imports, not counted)")
     return fps
 
@@ -159,11 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", choices=("both", "renderer", "robustness"), default="both")
     ap.add_argument("--ingest-frames", type=int, default=100, help="0 = skip the ingest run")
+    ap.add_argument("--runs", type=int, default=1, help="ingest throughput runs (min is kept)")
     ap.add_argument("--through-ingest", action="store_true",
                     help="only the ingest throughput run (no accuracy sets)")
     args = ap.parse_args(argv)
     if args.through_ingest:
-        fps = run_ingest(args.ingest_frames or 100, args.seed)
+        fps = run_ingest(args.ingest_frames or 100, args.seed, args.runs)
         print(f"through ingest >= {GOALS['fps_per_core']:g} frames/s/core: "
               f"{'MET' if fps >= GOALS['fps_per_core'] else 'NOT MET'}")
         return 0 if fps >= GOALS["fps_per_core"] else 1
@@ -174,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run_renderer(args.frames, args.seed))
     if args.set in ("both", "robustness"):
         rows.append(run_robustness(args.frames, args.seed))
-    fps = run_ingest(args.ingest_frames, args.seed) if args.ingest_frames > 0 else None
+    fps = run_ingest(args.ingest_frames, args.seed, args.runs) if args.ingest_frames > 0 \
+        else None
     met = all("NOT" not in _verdict(r) for r in rows) and (fps is None or fps >= 30.0)
     print(f"all goals {'MET' if met else 'NOT MET'}")
     return 0 if met else 1

@@ -39,12 +39,13 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, half: int) -> np.ndarray:
     vv = np.clip(v[:, None] + dv.ravel()[None, :], 0, H - 1)
     win = depth[vv, uu].astype(np.float64)
     win[win == 0] = np.nan
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(win, axis=1)
+    # np.nanmedian row by row, without its masked-array path (~1 ms a frame): NaNs sort last,
+    # so the median of a row's n valid values sits at (n - 1) // 2 and n // 2
+    win.sort(axis=1)
+    n = np.isfinite(win).sum(axis=1)
+    lo = np.take_along_axis(win, np.maximum((n - 1) // 2, 0)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(win, (n // 2)[:, None], axis=1)[:, 0]
+    return np.where(n > 0, (lo + hi) / 2, np.nan)
 
 
 def _fill(x: np.ndarray) -> np.ndarray:

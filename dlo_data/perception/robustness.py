@@ -143,14 +143,15 @@ def turned(state: np.ndarray, deg: float) -> np.ndarray:
 
 
 def robustness_sequences(n: int, length: int = 5, seed: int = 0, bad_share: float = 0.25,
-                         shift_m: float = 0.015, turn_deg: float = 8.0
-                         ) -> Iterator[RobustSequence]:
+                         shift_m: float = 0.015, turn_deg: float = 8.0,
+                         camera: CameraModel | None = None) -> Iterator[RobustSequence]:
     """n recordings of `length` frames: the first frame is a robustness frame, each next one
     the rope pushed (shift up to `shift_m`, turn up to `turn_deg` about its centre) and rendered
     in the same scene; in a `bad_share` of recordings one later frame shows another lay (a new
-    random rope turned 30-150 deg: as wrong as a trace of a stripe or of a second rope)."""
+    random rope turned 30-150 deg: as wrong as a trace of a stripe or of a second rope).
+    `camera` fixes the camera of every recording."""
     rng = np.random.default_rng(seed + 7919)
-    for first in robustness_frames(n, seed):
+    for first in robustness_frames(n, seed, camera=camera):
         frames, truth, moved = [first], [first.rope.state.astype(np.float64)], [0.0]
         bad: list[int] = []
         bad_at = int(rng.integers(1, length)) if length > 1 and rng.random() < bad_share else -1

@@ -222,7 +222,14 @@ class ClassicalSegmenter:
         if spec.close_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
-        n, labels, stats, _ = connected_components(m, 8)
+        # components of the foreground's box only (the same pieces, less to label)
+        bx, by, bw, bh = cv2.boundingRect(m)
+        if bw == 0 or bh == 0:
+            bx, by, bw, bh = 0, 0, m.shape[1], m.shape[0]
+        n, labels, stats, _ = connected_components(m[by:by + bh, bx:bx + bw], 8)
+        stats = stats.copy()
+        stats[:, 0] += bx
+        stats[:, 1] += by
         areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
         # length of a piece ~ area / rope width, in metres when the camera says how big a pixel is
         if camera is not None and rope.length_m > 0:
@@ -250,7 +257,9 @@ class ClassicalSegmenter:
             c0, r0 = st[:, 0].min(), st[:, 1].min()
             c1 = (st[:, 0] + st[:, 2]).max()
             r1 = (st[:, 1] + st[:, 3]).max()
-            sub = np.isin(labels[r0:r1, c0:c1], np.asarray(keep) + 1)
+            lab_box = labels[r0 - by:r1 - by, c0 - bx:c1 - bx]
+            sub = (lab_box == keep[0] + 1) if len(keep) == 1 else \
+                np.isin(lab_box, np.asarray(keep) + 1)
             # glints only: a small loop of rope leaves a hole of a few widths squared
             mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(0.3 * _width_px(sub) ** 2 + 2))
         length_match = 1.0

@@ -59,13 +59,21 @@ class SkeletonGraph:
         return out
 
 
+_CODE_KERNEL = np.zeros((3, 3), np.float32)
+for _k, (_dr, _dc) in enumerate(_OFFS):
+    _CODE_KERNEL[1 + _dr, 1 + _dc] = 1 << _k
+
+
 def _neighbour_code(skel: np.ndarray) -> np.ndarray:
-    p = np.pad(skel.astype(np.uint8), 1)
-    H, W = skel.shape
-    code = np.zeros((H, W), dtype=np.uint8)
-    for k, (dr, dc) in enumerate(_OFFS):
-        code |= p[1 + dr:1 + dr + H, 1 + dc:1 + dc + W] << k
-    return code
+    """8-bit code of each pixel's skeleton neighbours (bit k: neighbour _OFFS[k]).
+
+    One cv2.filter2D pass (a correlation with the bit weights, exact in float, outside = 0)
+    instead of eight shifted ORs over a padded copy: the same codes, a fraction of the time."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    s8 = skel.view(np.uint8) if skel.dtype == np.bool_ else skel.astype(np.uint8)
+    return cv2.filter2D(s8, cv2.CV_8U, _CODE_KERNEL, borderType=cv2.BORDER_CONSTANT)
 
 
 def _walk(pixels: set[tuple[int, int]], start: tuple[int, int]) -> list[tuple[int, int]]:
@@ -135,8 +143,12 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     to leave part of its segment behind (hidden junctions) and how many pixels it left."""
     from scipy import ndimage as ndi
 
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
     # node regions: junction pixels grown by one pixel along the skeleton
-    grown = ndi.binary_dilation(junction, np.ones((3, 3), bool)) & skel
+    grown = cv2.dilate(junction.view(np.uint8), np.ones((3, 3), np.uint8),
+                       borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool) & skel
     node_lab, n_nodes = ndi.label(grown, np.ones((3, 3)))
     rest = skel & ~grown
     seg_lab, n_seg = ndi.label(rest, np.ones((3, 3)))
