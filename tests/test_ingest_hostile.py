@@ -200,6 +200,14 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
         real_imdecode = cv2.imdecode
         monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: decoded.append(
             "cv2") or real_imdecode(buf, flags))
+    try:  # and 8-bit RGB PNGs by libspng before OpenCV, where pyspng is installed
+        import pyspng
+    except ImportError:
+        pyspng = None
+    else:
+        real_spng = pyspng.load
+        monkeypatch.setattr(pyspng, "load", lambda data, *a, **k: decoded.append(
+            "spng") or real_spng(data, *a, **k))
     with pytest.raises(IngestError, match=r"x\.png, frame 0: image declares 12000 x 12000"):
         decode_color(png, file="x.png", frame=0)
     assert decoded == []  # not a pixel decoded
@@ -208,7 +216,8 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
 
     Image.new("RGB", (8, 4)).save(small, format="PNG")
     assert decode_color(small.getvalue(), file="y.png").shape == (4, 8, 3)
-    assert decoded == (["cv2"] if cv2 is not None else [(8, 4)])
+    assert decoded == (["spng"] if pyspng is not None else ["cv2"] if cv2 is not None
+                       else [(8, 4)])
 
 
 def test_rgbd_recording_with_a_huge_png_is_skipped_and_named(tmp_path):

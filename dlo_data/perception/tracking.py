@@ -46,9 +46,17 @@ def jump_m(points: np.ndarray, previous: np.ndarray) -> float:
     p, q = np.asarray(points, np.float64), np.asarray(previous, np.float64)
     if p.shape != q.shape or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         return 0.0  # nothing to compare (shape and NaN are checked elsewhere)
-    direct = np.quantile(np.linalg.norm(p - q, axis=1), JUMP_QUANTILE)
-    flipped = np.quantile(np.linalg.norm(p[::-1] - q, axis=1), JUMP_QUANTILE)
-    return float(min(direct, flipped))
+    return min(_quantile(np.linalg.norm(p - q, axis=1)),
+               _quantile(np.linalg.norm(p[::-1] - q, axis=1)))
+
+
+def _quantile(d: np.ndarray, q: float = JUMP_QUANTILE) -> float:
+    """np.quantile's linear rule for one small vector, without its generic machinery."""
+    s = np.sort(d)
+    pos = q * (len(s) - 1)
+    i = min(int(pos), len(s) - 1)
+    j = min(i + 1, len(s) - 1)
+    return float(s[i] + (s[j] - s[i]) * (pos - i))
 
 
 def plausible_move_m(max_step_m: float, steps: int = 1) -> float:
