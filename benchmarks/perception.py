@@ -11,8 +11,12 @@ Sets:
   robustness  unseen-style frames (perception/robustness.py, docs/ingest.md 'Perception'):
               strong wood grain, tinted tables, +/-10 % light gradients, D405/D435 at
               0.45-0.80 m tilted 0-15 deg, 40 % self-crossings, z^2 depth noise
+  sequences   robustness recordings of 5 frames (a pushed rope, a quarter with one frame of
+              another lay), per frame and tracked: tracking must not regress and must keep
+              wrong frames out and the end order fixed
 
-    python benchmarks/perception.py [--frames 200] [--seed 0] [--set both|renderer|robustness]
+    python benchmarks/perception.py [--frames 200] [--seed 0] [--recordings 40]
+                                    [--set both|renderer|robustness|sequences|all]
                                     [--ingest-frames 100] [--runs 1] [--through-ingest]
 """
 
@@ -41,10 +45,34 @@ def _verdict(row: dict) -> str:
 
 
 def _print_row(name: str, row: dict) -> None:
+    extra = ""
+    if "max_cpu_s" in row:
+        extra = (f"  max {row['max_cpu_s']:.2f} s CPU / {row['max_wall_s']:.2f} s wall a frame"
+                 f"  upper strand at crossings median {row['upper_median_mm']:.2f} / p95 "
+                 f"{row['upper_p95_mm']:.2f} mm")
     print(f"  {name:>22}: frames {row['frames']:4d}  median {row['median_mm']:5.2f} mm  "
           f"p95 {row['p95_mm']:6.2f} mm  traversed {row['traversed']:6.1%}  stored >20 mm off "
           f"{row['stored_wrong']}  ok/warn/fail {row['ok']}/{row['warn']}/{row['fail']}  "
-          f"{row['fps_per_core']:5.1f} frames/s/core")
+          f"{row['fps_per_core']:5.1f} frames/s/core{extra}")
+
+
+def run_sequences(n: int, seed: int) -> dict:
+    """Robustness recordings (5 frames, a pushed rope; a quarter with one frame of another
+    lay) perceived frame by frame and tracked (perception/tracking.py)."""
+    from dlo_data.perception.evaluation import evaluate_sequences
+
+    t = time.time()
+    r = evaluate_sequences(n, 5, seed)
+    print(f"[robustness sequences] {r.recordings} recordings of 5 frames, "
+          f"{time.time() - t:.0f} s wall incl. rendering; tracker: {r.counts}")
+    for mode in ("per_frame", "tracked"):
+        row = r.table(mode)
+        print(f"  {mode:>9}: median {row['median_mm']:.2f} mm, p95 {row['p95_mm']:.2f} mm, "
+              f"traversed {row['traversed']:.1%}, stored > 20 mm off {row['stored_wrong']} "
+              f"(of them frames of another lay {row['bad_stored']} of {row['bad_frames']}), "
+              f"good frames failed {row['good_failed']}, end-order flips "
+              f"{row['end_order_flips']}, {row['fps_per_core']:.1f} frames/s/core")
+    return r.table("tracked")
 
 
 def run_robustness(n: int, seed: int) -> dict:
@@ -173,7 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", choices=("both", "renderer", "robustness"), default="both")
+    ap.add_argument("--set", choices=("both", "renderer", "robustness", "sequences", "all"),
+                    default="both")
+    ap.add_argument("--recordings", type=int, default=40, help="robustness sequences")
     ap.add_argument("--ingest-frames", type=int, default=100, help="0 = skip the ingest run")
     ap.add_argument("--runs", type=int, default=1, help="ingest throughput runs (min is kept)")
     ap.add_argument("--through-ingest", action="store_true",
@@ -187,10 +217,12 @@ def main(argv: list[str] | None = None) -> int:
     cpu = platform.processor() or platform.machine()
     print(f"machine: {cpu}, {os.cpu_count()} cores, python {platform.python_version()}")
     rows = []
-    if args.set in ("both", "renderer"):
+    if args.set in ("both", "renderer", "all"):
         rows.append(run_renderer(args.frames, args.seed))
-    if args.set in ("both", "robustness"):
+    if args.set in ("both", "robustness", "all"):
         rows.append(run_robustness(args.frames, args.seed))
+    if args.set in ("sequences", "all"):
+        rows.append(run_sequences(args.recordings, args.seed))
     fps = run_ingest(args.ingest_frames, args.seed, args.runs) if args.ingest_frames > 0 \
         else None
     met = all("NOT" not in _verdict(r) for r in rows) and (fps is None or fps >= 30.0)

@@ -116,6 +116,8 @@ class RobustnessReport:
     cpu_seconds: np.ndarray
     tags: list[dict]
     quality: list[dict] = field(default_factory=list)  # FrameQuality.to_dict() per frame
+    upper: list[np.ndarray] = field(default_factory=list)  # per frame: truth indices of the
+    # upper strand within 2 points of a self-crossing (issue 22, point 3)
 
     @property
     def n(self) -> int:
@@ -139,7 +141,20 @@ class RobustnessReport:
                 "traversed": float(self.end_to_end()[sel].mean()),
                 "stored_wrong": int(self.stored_wrong()[sel].sum()),
                 "ok": st.count("ok"), "warn": st.count("warn"), "fail": st.count("fail"),
-                "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum())}
+                "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum()),
+                "max_cpu_s": float(self.cpu_seconds[sel].max()),
+                "max_wall_s": float(max(q["seconds"] for q, k in zip(self.quality, sel) if k)),
+                **self.crossing_table(sel)}
+
+    def crossing_table(self, select: np.ndarray) -> dict[str, float]:
+        """Errors of the upper strand at self-crossings, on frames traversed end to end."""
+        ok = self.end_to_end()
+        errs = [self.errors_m[i][self.upper[i]] for i in np.flatnonzero(select & ok)
+                if i < len(self.upper) and len(self.upper[i])]
+        if not errs:
+            return {"upper_median_mm": float("nan"), "upper_p95_mm": float("nan")}
+        e = np.concatenate(errs) * 1000
+        return {"upper_median_mm": float(np.median(e)), "upper_p95_mm": float(np.percentile(e, 95))}
 
 
 def evaluate_robustness(n: int = 200, seed: int = 0,
@@ -150,7 +165,7 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
 
     require("cv2", "opencv-python-headless").setNumThreads(1)
     perceiver = Perceiver(profile)
-    errs, status, reasons, cpu, tags, quality = [], [], [], [], [], []
+    errs, status, reasons, cpu, tags, quality, upper = [], [], [], [], [], [], []
     for k, rf in enumerate(robustness_frames(n, seed)):
         t0 = time.process_time()
         res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
@@ -163,7 +178,23 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
         reasons.append(res.quality.reason)
         quality.append(res.quality.to_dict())
         tags.append({**rf.tags, "crossings": rf.rope.crossings})
-    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality)
+        upper.append(upper_strand_points(rf.rope.state))
+    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality,
+                            upper)
+
+
+def upper_strand_points(state: np.ndarray, reach: int = 2) -> np.ndarray:
+    """Indices of the points of the upper strand within `reach` points of each self-crossing."""
+    from dlo_data.perception.synthetic import _segment_crossings
+
+    p = np.asarray(state, np.float64)
+    out: set[int] = set()
+    for i, j, ti, tj in _segment_crossings(p[:, :2]):
+        zi = p[i, 2] + ti * (p[i + 1, 2] - p[i, 2])
+        zj = p[j, 2] + tj * (p[j + 1, 2] - p[j, 2])
+        top = i if zi > zj else j
+        out.update(range(max(top - reach + 1, 0), min(top + reach + 1, len(p))))
+    return np.asarray(sorted(out), dtype=int)
 
 
 @dataclass
