@@ -81,3 +81,21 @@ def test_large_cluttered_frame_fails_within_its_budget():
     assert elapsed < 1.0, f"{elapsed:.2f} s"
     assert res.quality.status == "fail"
     assert res.mask.shape == (H, W)  # reported in the frame's own pixels
+
+
+def test_a_frame_past_its_budget_is_reported_failed_not_waited_for():
+    """The deadline itself fires: with a budget shorter than any frame takes, an ordinary frame
+    comes back failed with the stage it was in, no state, and nothing waits past the budget."""
+    from dlo_data.ingest import perceive_frames as pf
+    from dlo_data.perception.synthetic import random_rope
+
+    cam = CameraModel.preset("d435")
+    color, depth = pf.render_frame(random_rope(np.random.default_rng(4), loop=True).state, cam)
+    base = PerceptionProfile.load("default")
+    assert Perceiver(base).perceive(color, depth, cam).quality.status != "fail"
+    tight = Perceiver(dataclasses.replace(base, budget=BudgetSpec(frame_s=1e-6)))
+    t0 = time.perf_counter()
+    res = tight.perceive(color, depth, cam)
+    assert time.perf_counter() - t0 < 1.0
+    assert res.quality.status == "fail" and "time budget 1e-06 s exceeded in" in res.quality.reason
+    assert not np.isfinite(res.points).any()
