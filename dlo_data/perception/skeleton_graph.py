@@ -76,6 +76,24 @@ def _neighbour_code(skel: np.ndarray) -> np.ndarray:
     return cv2.filter2D(s8, cv2.CV_8U, _CODE_KERNEL, borderType=cv2.BORDER_CONSTANT)
 
 
+def _label8(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """8-connected labels of a bool mask, numbered like scipy.ndimage.label (first pixel in
+    raster order), by OpenCV's pixel-scan SAUF algorithm: the same arrays, a third of the time."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
+        else np.ascontiguousarray(mask, dtype=np.uint8)
+    algo = getattr(cv2, "CCL_SAUF", None)
+    if algo is None or not hasattr(cv2, "connectedComponentsWithAlgorithm"):
+        from scipy import ndimage as ndi
+
+        lab, n = ndi.label(mask, np.ones((3, 3)))
+        return lab, int(n)
+    n, lab = cv2.connectedComponentsWithAlgorithm(m8, 8, cv2.CV_32S, algo)
+    return lab, int(n) - 1
+
+
 def _walk(pixels: set[tuple[int, int]], start: tuple[int, int]) -> list[tuple[int, int]]:
     """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases)."""
     path = [start]
@@ -103,7 +121,6 @@ def _length(p: np.ndarray) -> float:
 def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float = 2.0,
                 deadline: Deadline = UNBOUNDED) -> SkeletonGraph:
     """Skeletonise `mask` and return its pruned graph (pixel coords are those of `mask`)."""
-    from scipy import ndimage as ndi
 
     from dlo_data.perception._deps import require
 
@@ -119,7 +136,7 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     count = np.where(skel, _LUT_COUNT[code], 0)
     junction = skel & (trans >= 3)
     endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
-    n_raw_end, n_raw_junc = int(endpoint.sum()), int(ndi.label(junction, np.ones((3, 3)))[1])
+    n_raw_end, n_raw_junc = int(endpoint.sum()), _label8(junction)[1]
 
     # A segment can hold a junction the crossing number misses (a small blob of skeleton
     # pixels): the walk then leaves part of it behind. Such a pixel becomes a junction and the
@@ -149,9 +166,9 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     # node regions: junction pixels grown by one pixel along the skeleton
     grown = cv2.dilate(junction.view(np.uint8), np.ones((3, 3), np.uint8),
                        borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool) & skel
-    node_lab, n_nodes = ndi.label(grown, np.ones((3, 3)))
+    node_lab, n_nodes = _label8(grown)
     rest = skel & ~grown
-    seg_lab, n_seg = ndi.label(rest, np.ones((3, 3)))
+    seg_lab, n_seg = _label8(rest)
     rest_count = _LUT_COUNT[_neighbour_code(rest)]
 
     nodes: dict[int, Node] = {}
