@@ -12,25 +12,32 @@ transformers; those load on first use, and a missing one raises MissingDependenc
     perceive(color, depth, camera, profile="default", previous=None, *, file=None,
              episode=None, frame=None) -> PerceptionResult
     Perceiver(profile="default", camera=None).perceive(...)  # keeps a (SAM) backend loaded
+    Tracker(perceiver, max_step_m=0.25, check=None).perceive(color, depth, camera, *, frame=,
+            file=, moved_m=None)  # a recording's frames in order, the last accepted state as
+        prior (end order, crossings, implausible jumps fail the frame); .counts, .state, .frame
     PerceptionResult(points (N, 3) float32, quality FrameQuality, mask, centreline_px, flipped)
     FrameQuality(status ok/warn/fail, reason, score, backend, backend_score, mask_area_px,
                  mask_components, n_endpoints, n_junctions, n_crossings, crossings_resolved,
                  traversed, chain_coverage, length_m, nominal_length_m, length_error,
-                 valid_depth_share, lifted_share, seconds, n_ropes)
+                 valid_depth_share, lifted_share, seconds, n_ropes, flat_share, width_ratio,
+                 prior_decided, jump_m)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
-    trace_centreline(mask, spec=None, deadline=None, working_size_px=0) -> Centreline  # 2D path
+    trace_centreline(mask, spec=None, deadline=None, working_size_px=0, prior_uv=None)
+        -> Centreline  # 2D path
         (photos without depth); .n_ropes > 1: several ropes, never one chain
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)
     render(state, camera, scene=None, grippers=(), seed=0) -> RenderedFrame  (ground truth)
     random_rope(rng, loop=None, lift=None) -> SyntheticRope
     evaluate(n=200, seed=0, profile="default", gripper_share=0.0) -> EvaluationReport
+    (evaluation.py also has evaluate_robustness and evaluate_sequences: per frame vs tracked)
     fit_table_pose(depth, camera) -> CameraModel   # used when camera.json has no pose
     PerceptionError(DloDataError): names the file, episode and frame of a bad input.
 
 Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skeleton_graph.py +
 centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
 selfcheck.py (flat share, width) -> quality.py, glued by pipeline.py; budget.py bounds the work
-per frame (working size, time budget); frames.py checks inputs, table.py fits a missing table
+per frame (working size, time budget); tracking.py follows a recording (Tracker); heap.py keeps
+frame buffers in the heap; frames.py checks inputs, table.py fits a missing table
 pose, render.py + synthetic.py + robustness.py + evaluation.py give ground truth. The state
 convention: point 0 and point N-1 are the centres of the rope's end caps, neighbours equally
 spaced along the rope; with `previous` the end order follows the previous frame, without it
@@ -47,7 +54,7 @@ __all__ = [
     "PerceptionProfile", "PerceptionResult", "Perceiver", "RenderedFrame", "Scene", "SCENES",
     "Segmentation", "Segmenter", "SyntheticRope", "check_frame", "load_color", "load_depth",
     "evaluate", "fit_table_pose", "make_segmenter", "perceive", "point_errors", "random_rope",
-    "render", "resample", "trace_centreline",
+    "render", "resample", "trace_centreline", "Tracker",
 ]
 
 _LAZY = {
@@ -59,7 +66,7 @@ _LAZY = {
     "make_segmenter": "segmenters", "SyntheticRope": "synthetic", "random_rope": "synthetic",
     "check_frame": "frames", "load_color": "frames", "load_depth": "frames",
     "point_errors": "resample", "resample": "resample", "evaluate": "evaluation",
-    "fit_table_pose": "table",
+    "fit_table_pose": "table", "Tracker": "tracking",
 }
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -77,6 +84,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from dlo_data.perception.segmenters import make_segmenter
     from dlo_data.perception.synthetic import SyntheticRope, random_rope
     from dlo_data.perception.table import fit_table_pose
+    from dlo_data.perception.tracking import Tracker
 
 
 def __getattr__(name: str) -> Any:
