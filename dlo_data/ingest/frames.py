@@ -6,6 +6,11 @@ rejects, or an action that is flagged, is reported and splits the episode there;
 make the whole recording untrustworthy (image sizes, depth unit, time going backwards, counts
 that disagree) raise IngestError naming the file and frame.
 
+Perception follows the recording (perception/tracking.py through `FramePerceiver.track()`): the
+last accepted state is the prior of the next frame, and the recorded actions since bound how far
+the rope can have moved; a frame that cannot follow is rejected as `track_jump`, its neighbours
+are kept (the episode splits there).
+
 End order: perception numbers the points from one end it picks (and keeps along the recording);
 the rig's grasp indices count from the end the rig picked. When actions are commanded targets,
 the first target that tells the ends apart decides: if it lies at the mirrored index, every
