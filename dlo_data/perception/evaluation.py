@@ -116,6 +116,8 @@ class RobustnessReport:
     cpu_seconds: np.ndarray
     tags: list[dict]
     quality: list[dict] = field(default_factory=list)  # FrameQuality.to_dict() per frame
+    upper: list[np.ndarray] = field(default_factory=list)  # per frame: truth indices of the
+    # upper strand within 2 points of a self-crossing (issue 22, point 3)
 
     @property
     def n(self) -> int:
@@ -139,7 +141,20 @@ class RobustnessReport:
                 "traversed": float(self.end_to_end()[sel].mean()),
                 "stored_wrong": int(self.stored_wrong()[sel].sum()),
                 "ok": st.count("ok"), "warn": st.count("warn"), "fail": st.count("fail"),
-                "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum())}
+                "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum()),
+                "max_cpu_s": float(self.cpu_seconds[sel].max()),
+                "max_wall_s": float(max(q["seconds"] for q, k in zip(self.quality, sel) if k)),
+                **self.crossing_table(sel)}
+
+    def crossing_table(self, select: np.ndarray) -> dict[str, float]:
+        """Errors of the upper strand at self-crossings, on frames traversed end to end."""
+        ok = self.end_to_end()
+        errs = [self.errors_m[i][self.upper[i]] for i in np.flatnonzero(select & ok)
+                if i < len(self.upper) and len(self.upper[i])]
+        if not errs:
+            return {"upper_median_mm": float("nan"), "upper_p95_mm": float("nan")}
+        e = np.concatenate(errs) * 1000
+        return {"upper_median_mm": float(np.median(e)), "upper_p95_mm": float(np.percentile(e, 95))}
 
 
 def evaluate_robustness(n: int = 200, seed: int = 0,
@@ -150,7 +165,7 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
 
     require("cv2", "opencv-python-headless").setNumThreads(1)
     perceiver = Perceiver(profile)
-    errs, status, reasons, cpu, tags, quality = [], [], [], [], [], []
+    errs, status, reasons, cpu, tags, quality, upper = [], [], [], [], [], [], []
     for k, rf in enumerate(robustness_frames(n, seed)):
         t0 = time.process_time()
         res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
@@ -163,4 +178,100 @@ def evaluate_robustness(n: int = 200, seed: int = 0,
         reasons.append(res.quality.reason)
         quality.append(res.quality.to_dict())
         tags.append({**rf.tags, "crossings": rf.rope.crossings})
-    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality)
+        upper.append(upper_strand_points(rf.rope.state))
+    return RobustnessReport(np.asarray(errs), status, reasons, np.asarray(cpu), tags, quality,
+                            upper)
+
+
+def upper_strand_points(state: np.ndarray, reach: int = 2) -> np.ndarray:
+    """Indices of the points of the upper strand within `reach` points of each self-crossing."""
+    from dlo_data.perception.synthetic import _segment_crossings
+
+    p = np.asarray(state, np.float64)
+    out: set[int] = set()
+    for i, j, ti, tj in _segment_crossings(p[:, :2]):
+        zi = p[i, 2] + ti * (p[i + 1, 2] - p[i, 2])
+        zj = p[j, 2] + tj * (p[j + 1, 2] - p[j, 2])
+        top = i if zi > zj else j
+        out.update(range(max(top - reach + 1, 0), min(top + reach + 1, len(p))))
+    return np.asarray(sorted(out), dtype=int)
+
+
+@dataclass
+class SequenceReport:
+    """Robustness recordings perceived frame by frame and as tracked sequences (tracking.py)."""
+
+    errors_m: dict[str, np.ndarray]  # mode -> (frames, N) errors vs the recording's state
+    status: dict[str, list[str]]
+    flips: dict[str, int]  # end-order changes between consecutive kept frames of a recording
+    bad: np.ndarray  # (frames,) bool: frame shows another lay (must not be stored)
+    cpu_seconds: dict[str, float]
+    counts: dict[str, int]  # the tracker's tallies
+    recordings: int = 0
+
+    def table(self, mode: str) -> dict[str, float]:
+        e = self.errors_m[mode]
+        kept = np.array([s != "fail" for s in self.status[mode]])
+        good = ~self.bad
+        end_to_end = e.max(axis=1) <= 0.020
+        return {"frames": int(len(e)), "median_mm": float(np.median(e[good]) * 1000),
+                "p95_mm": float(np.percentile(e[good], 95) * 1000),
+                "traversed": float((end_to_end & kept)[good].mean()),
+                "stored_wrong": int((kept & ~end_to_end).sum()),
+                "bad_stored": int((kept & self.bad).sum()), "bad_frames": int(self.bad.sum()),
+                "good_failed": int((~kept & good).sum()), "end_order_flips": self.flips[mode],
+                "fps_per_core": float(len(e) / self.cpu_seconds[mode])}
+
+
+def evaluate_sequences(n: int = 40, length: int = 5, seed: int = 0,
+                       profile: PerceptionProfile | str = "default") -> SequenceReport:
+    """n robustness recordings (robustness.robustness_sequences), each frame perceived alone
+    (`per_frame`) and through a Tracker (`tracked`, the actions' true moves as the bound)."""
+    from dlo_data.perception._deps import require
+    from dlo_data.perception.robustness import robustness_sequences
+    from dlo_data.perception.tracking import Tracker
+
+    require("cv2", "opencv-python-headless").setNumThreads(1)
+    perceiver = Perceiver(profile)
+    modes = ("per_frame", "tracked")
+    errs: dict[str, list] = {m: [] for m in modes}
+    status: dict[str, list[str]] = {m: [] for m in modes}
+    flips = dict.fromkeys(modes, 0)
+    cpu = dict.fromkeys(modes, 0.0)
+    bad: list[bool] = []
+    counts: dict[str, int] = {}
+    recordings = 0
+    for seq in robustness_sequences(n, length, seed):
+        recordings += 1
+        tracker = Tracker(perceiver, max_step_m=0.05)
+        last_order: dict[str, int | None] = dict.fromkeys(modes, None)
+        since = 0.0
+        for k, rf in enumerate(seq.frames):
+            truth = seq.truth[k]
+            since += seq.moved_m[k]
+            for mode in modes:
+                t0 = time.process_time()
+                if mode == "per_frame":
+                    res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
+                else:
+                    res = tracker.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k,
+                                           moved_m=since if tracker.frame is not None else None)
+                cpu[mode] += time.process_time() - t0
+                pts = res.points.astype(np.float64)
+                if not np.all(np.isfinite(pts)):
+                    pts = np.zeros_like(pts)
+                errs[mode].append(point_errors(pts, truth))
+                status[mode].append(res.quality.status)
+                if res.quality.status != "fail" and k not in seq.bad:
+                    order = int(np.linalg.norm(pts - truth, axis=1).mean()
+                                > np.linalg.norm(pts[::-1] - truth, axis=1).mean())
+                    if last_order[mode] is not None and order != last_order[mode]:
+                        flips[mode] += 1
+                    last_order[mode] = order
+                if mode == "tracked" and res.quality.status != "fail":
+                    since = 0.0 if tracker.frame == k else since
+            bad.append(k in seq.bad)
+        for key, v in tracker.counts.items():
+            counts[key] = counts.get(key, 0) + int(v)
+    return SequenceReport({m: np.asarray(errs[m]) for m in modes}, status, flips,
+                          np.asarray(bad), cpu, counts, recordings)
