@@ -2,11 +2,17 @@
 
 Rules never raise on bad data: they collect `Violation`s naming the file, episode and step, so a
 user sees every problem in one run. Exit status is 0 only when the list is empty.
+
+Shards are independent units of work (`jobs` processes check them, `dlo_data.jobs`): each
+unit hashes its files, checks its Parquet rows (`dlo_data.shard_checks`, every rule on every
+episode) and its MCAP twin, and brings back its statistics and the facts the manifest-level
+checks need (episode runs, labels), so no shard is read twice. `dlo-data verify` runs this same
+code on a release and uses those facts for its split checks.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,14 +20,29 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from dlo_data.checks import check_actions, check_finite, check_physics, check_timestamps
 from dlo_data.errors import DloDataError, SchemaVersionError
 from dlo_data.records import ActionRules
 from dlo_data.schema import current_schema
+from dlo_data.shard_checks import RulesOf
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
+
+_LABELS = ("source", "rope_id", "recipe_id")
+
+
+@dataclass
+class ShardFacts:
+    """What one shard's rows hold, gathered while its rows are checked, so the manifest-level
+    checks (`_check_index`) and `verify`'s split checks need not read the shard again."""
+
+    rows: int  # rows in the file (footer)
+    ids: np.ndarray  # episode id of each run of equal ids, in row order
+    starts: np.ndarray  # first row of each run
+    ends: np.ndarray  # one past its last row
+    labels: dict[str, list[Any]]  # source, rope_id, recipe_id at each run's first row
+    sources: list[str]  # every distinct `source` value of the rows, sorted
 
 
 @dataclass
@@ -29,6 +50,9 @@ class Report:
     path: str
     violations: list[Violation] = field(default_factory=list)
     checked: dict[str, int] = field(default_factory=dict)
+    # not in to_dict: for `verify`, which runs validate and checks the same shards further
+    facts: dict[str, ShardFacts] = field(default_factory=dict, repr=False)  # Parquet path ->
+    sha256: dict[str, str] = field(default_factory=dict, repr=False)  # shard file -> digest
 
     @property
     def errors(self) -> list[Violation]:
@@ -47,107 +71,84 @@ class Report:
                 "violations": [asdict(v) for v in self.violations]}
 
 
+def _facts(table: pa.Table, rows: int) -> ShardFacts | None:
+    import pyarrow.compute as pc
+
+    from dlo_data.shard_checks import episode_runs
+    from dlo_data.store.arrow_table import scalar_view
+
+    try:
+        eid = scalar_view(table.column("episode_id"))
+        starts, ends = episode_runs(eid)
+        at = pa.array(starts, type=pa.int64())
+        labels = {k: table.column(k).take(at).to_pylist() for k in _LABELS}
+        sources = sorted(str(x) for x in pc.unique(table.column("source")).to_pylist())
+    except Exception:  # a column missing or mistyped: reported by the column rules
+        return None
+    return ShardFacts(rows, eid[starts], starts, ends, labels, sources)
+
+
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
-                         acc: StatsAccumulator,
-                         rules_of: dict[int, ActionRules] | None = None) -> Iterator[Violation]:
-    from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard
+                         acc: StatsAccumulator, rules_of: RulesOf | None = None
+                         ) -> tuple[list[Violation], ShardFacts | None]:
+    from dlo_data.shard_checks import check_rows
+    from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard, read_row_groups
 
     path = root / s.parquet.path
     rel = s.parquet.path
+    v: list[Violation] = []
     try:  # footer CRC-32 is the file rules' job (store/integrity.py): not checked twice here
         pf = open_checked_shard(path, name=rel)
     except SchemaVersionError as exc:
-        yield Violation("schema_version", exc.reason, rel)
-        return
+        return [Violation("schema_version", exc.reason, rel)], None
     except ShardOpenError as exc:
-        yield Violation(exc.rule, exc.reason, rel)
-        return
+        return [Violation(exc.rule, exc.reason, rel)], None
     schema = current_schema()
     for f in schema.fields:
         if f.name not in pf.schema_arrow.names:
             if f.nullable:
                 continue  # older minor versions may lack optional columns
-            yield Violation("column_missing", f"column {f.name!r} is missing", rel)
+            v.append(Violation("column_missing", f"column {f.name!r} is missing", rel))
             continue
         got = pf.schema_arrow.field(f.name).type
         if got != f.arrow_type:
-            yield Violation("column_type", f"column {f.name!r} is {got}, expected {f.arrow_type}",
-                            rel)
+            v.append(Violation("column_type", f"column {f.name!r} is {got}, expected "
+                               f"{f.arrow_type}", rel))
     if pf.metadata.num_rows != s.rows:
-        yield Violation("row_count", f"{pf.metadata.num_rows} rows, manifest says {s.rows}", rel)
-    from dlo_data.store.parquet_shard import read_row_groups
-
+        v.append(Violation("row_count", f"{pf.metadata.num_rows} rows, manifest says {s.rows}",
+                           rel))
     try:  # each row group checked against its CRC-32 before decoding: damage is named, not read
-        table = pa.concat_tables(read_row_groups(path, footer_crc32=s.footer_crc32))
+        groups = read_row_groups(path, footer_crc32=s.footer_crc32)
+        table = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
     except DloDataError as exc:
-        yield Violation("parquet_data", exc.reason, rel)
-        return
+        return [*v, Violation("parquet_data", exc.reason, rel)], None
     except Exception as exc:
-        yield Violation("parquet_data", f"cannot decode data pages ({exc})", rel)
-        return
-    yield from _check_rows(table, rel, rules, acc, rules_of)
+        return [*v, Violation("parquet_data", f"cannot decode data pages ({exc})", rel)], None
+    v += check_rows(table, rel, rules, acc, rules_of)
+    return v, _facts(table, pf.metadata.num_rows)
 
 
-def _check_rows(table: pa.Table, rel: str, rules: ActionRules,
-                acc: StatsAccumulator | None = None,
-                rules_of: dict[int, ActionRules] | None = None) -> Iterator[Violation]:
-    """Every rule on every episode of one shard; `rules_of` gives an episode its own source's
-    rules (a release of several inputs), `rules` the rest."""
-    from dlo_data.store.arrow_table import actions_of, scalar_view, states_of
+def _labels_from_file(path: Path) -> ShardFacts | None:
+    """The facts `_check_index` needs, read from the file (a shard whose rows could not be
+    checked: its labels may still be readable, and an index edit is still worth naming)."""
+    import pyarrow.parquet as pq
 
     try:
-        states = states_of(table, rules.n_segments)
-    except Exception as exc:
-        yield Violation("state_shape", f"state column is not (70, 3) float32 per row ({exc})", rel)
-        return
-    eid = scalar_view(table.column("episode_id"))
-    step = scalar_view(table.column("step"))
-    ts = scalar_view(table.column("timestamp"))
-    act, idx, dl = actions_of(table)
-    valid = (scalar_view(table.column("has_action")).astype(bool)  # a release's rows have
-             if "has_action" in table.column_names  # no nulls (dlo_data/release/rows.py)
-             else np.asarray(table.column("left_active").is_valid()))
-    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-    ends = np.r_[starts[1:], len(eid)]
-    seen: set[int] = set()
-    for a, b in zip(starts, ends):
-        e = int(eid[a])
-        if e in seen:
-            yield Violation("episode_continuity", "episode rows are split within the shard", rel, e)
-        seen.add(e)
-        if not np.array_equal(step[a:b], np.arange(b - a)):
-            bad = int(np.flatnonzero(step[a:b] != np.arange(b - a))[0])
-            yield Violation("step_contiguity", f"step {int(step[a + bad])} found where step "
-                            f"{bad} was expected", rel, e, bad)
-            continue
-        if b - a < 2:
-            yield Violation("episode_length", "episode has no transition", rel, e)
-            continue
-        if valid[b - 1] or not valid[a : b - 1].all():
-            yield Violation("action_rows", "actions must be present on every row but the last",
-                            rel, e)
-        for p in check_finite(states[a:b], dl[a : b - 1]):
-            yield Violation(p.rule, p.message, rel, e, p.step)
-        own = rules_of.get(e, rules) if rules_of else rules
-        for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], own):
-            yield Violation(p.rule, p.message, rel, e, p.step)
-        for p in check_physics(states[a:b], own):
-            yield Violation(p.rule, p.message, rel, e, p.step)
-        for p in check_timestamps(ts[a:b]):
-            yield Violation(p.rule, p.message, rel, e, p.step)
-        if acc is not None:
-            acc.add_arrays(states[a:b], act[a : b - 1], idx[a : b - 1], dl[a : b - 1])
+        t = pq.read_table(path, columns=[*_LABELS, "episode_id"])
+    except Exception:
+        return None  # reported by the shard rule
+    return _facts(t, t.num_rows)
 
 
-def _check_index(root: Path, m: Manifest) -> Iterator[Violation]:
+def _check_index(root: Path, m: Manifest, facts: Mapping[str, ShardFacts] | None = None
+                 ) -> Iterator[Violation]:
     """The episode index and shard entries agree with what the shards actually hold.
 
     For every shard: the same episode ids as the index lists for it (none dropped, none added),
     each at the first row and with the row count the index names, with the index's source, rope
     and recipe; and the shard entry's episode and transition counts equal to the shard's.
+    `facts` (from the shard checks) saves reading the shards again.
     """
-    import pyarrow.parquet as pq
-
     ids = m.episodes.id
     if len(set(ids)) != len(ids):
         dup = sorted({e for e in ids if ids.count(e) > 1})[:5]
@@ -163,24 +164,20 @@ def _check_index(root: Path, m: Manifest) -> Iterator[Violation]:
         p = root / s.parquet.path
         if not p.exists():
             continue
-        try:
-            t = pq.read_table(p, columns=[*_LABELS, "episode_id"])
-            col = t.column("episode_id").to_numpy()
-            labels = {k: t.column(k) for k in _LABELS}
-        except Exception:
-            continue  # reported by the shard rule
-        starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]]) if len(col) else np.zeros(0,
-                                                                                         int)
-        ends = np.r_[starts[1:], len(col)]
-        held = {int(col[a]): (int(a), int(b)) for a, b in zip(starts, ends)}
+        f = (facts or {}).get(s.parquet.path) or _labels_from_file(p)
+        if f is None:
+            continue
+        n_rows = int(f.ends[-1]) if len(f.ends) else 0
+        held = {int(e): (int(a), int(b), k)
+                for k, (e, a, b) in enumerate(zip(f.ids, f.starts, f.ends))}
         rows = by_shard.get(s.id, [])
         listed = {idx.id[i] for i in rows}
         if s.episodes != len(held):
             yield Violation("shard_totals", f"shard entry says {s.episodes} episodes, the shard "
                             f"holds {len(held)}", s.parquet.path)
-        if s.transitions != len(col) - len(held):
+        if s.transitions != n_rows - len(held):
             yield Violation("shard_totals", f"shard entry says {s.transitions} transitions, the "
-                            f"shard holds {len(col) - len(held)}", s.parquet.path)
+                            f"shard holds {n_rows - len(held)}", s.parquet.path)
         for e in sorted(set(held) - listed)[:20]:
             yield Violation("episode_index", "episode is in the shard but missing from the "
                             "manifest's episode index (readers would skip it)", s.parquet.path, e)
@@ -190,21 +187,18 @@ def _check_index(root: Path, m: Manifest) -> Iterator[Violation]:
                 yield Violation("episode_index", f"index places this episode at rows {r}..{r + n} "
                                 "of the shard, which does not hold it", s.parquet.path, e)
                 continue
-            a, b = held[e]
+            a, b, k = held[e]
             if (r, n) != (a, b - a):
                 yield Violation("episode_index", f"index says rows {r}..{r + n} ({n} rows), the "
                                 f"shard holds this episode at rows {a}..{b} ({b - a} rows)",
                                 s.parquet.path, e)
                 continue
-            for k in _LABELS:
-                want = getattr(idx, k)[i] if i < len(getattr(idx, k)) else None
-                got = labels[k][a].as_py()
+            for lab in _LABELS:
+                want = getattr(idx, lab)[i] if i < len(getattr(idx, lab)) else None
+                got = f.labels[lab][k]
                 if want != got:
-                    yield Violation("episode_index", f"index says {k} {want!r}, the shard's rows "
-                                    f"say {got!r}", s.parquet.path, e)
-
-
-_LABELS = ("source", "rope_id", "recipe_id")
+                    yield Violation("episode_index", f"index says {lab} {want!r}, the shard's "
+                                    f"rows say {got!r}", s.parquet.path, e)
 
 
 def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
@@ -335,48 +329,81 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
                         s.mcap.path)
 
 
-def _rules_per_episode(m: Manifest) -> dict[int, ActionRules]:
-    """A release of several inputs: each episode's own input's rules (the manifest's `rules` is
-    their hull, loose enough for all), from `source.release.origin` and its provenance."""
+def rules_per_episode(m: Manifest) -> dict[int, tuple[ActionRules, str]]:
+    """A release: the rules each episode is held to, beyond the manifest's `rules` (the hull
+    of all inputs, loose enough for every one): its own input's rules (recorded in
+    `source.release.provenance.inputs[].rules`, found by `origin.input`), else, for a release
+    without that record, its config's rules (`source.release.rules[source]`). Each comes with
+    the label its violations carry. Empty for a plain dataset."""
     from dlo_data.store.provenance import ReleaseSource
 
     p = m.provenance
     if not isinstance(p, ReleaseSource) or p.release is None:
         return {}
-    by_name = {i.get("name"): i.get("rules") for i in p.release.inputs if isinstance(i, dict)}
+    by_input = {i.get("name"): ActionRules.from_dict(i["rules"]) for i in p.release.inputs
+                if isinstance(i, dict) and isinstance(i.get("rules"), dict)}
+    by_config = {c: ActionRules.from_dict(r) for c, r in (p.release.rules or {}).items()
+                 if isinstance(r, dict)}
     names = p.release.origin.get("input") or []
-    if len(names) != len(m.episodes.id) or not all(isinstance(by_name.get(n), dict)
-                                                   for n in set(names)):
-        return {}
-    parsed = {n: ActionRules.from_dict(by_name[n]) for n in set(names)}
-    return {int(e): parsed[n] for e, n in zip(m.episodes.id, names)}
+    if len(names) != len(m.episodes.id):
+        names = []
+    out: dict[int, tuple[ActionRules, str]] = {}
+    own_input = {n: (r, f"rules of input {n!r}") for n, r in by_input.items()}
+    own_config = {c: (r, f"{c} rules") for c, r in by_config.items()}
+    for pos, e in enumerate(m.episodes.id):
+        name = names[pos] if names else None
+        if name in own_input:
+            out[int(e)] = own_input[name]
+        elif pos < len(m.episodes.source) and m.episodes.source[pos] in own_config:
+            out[int(e)] = own_config[m.episodes.source[pos]]
+    return out
 
 
-def _shard_checks(root: Path, s: ShardEntry, rules: ActionRules,
-                  rules_of: dict[int, ActionRules], check_mcap: bool
-                  ) -> tuple[list[Violation], StatsAccumulator]:
+@dataclass
+class ShardResult:
+    """One shard's checks, as a worker hands them back."""
+
+    violations: list[Violation]
+    stats: StatsAccumulator
+    facts: ShardFacts | None
+    sha256: dict[str, str]  # file -> digest, for the files that were hashed or given
+
+
+def _shard_checks(root: Path, s: ShardEntry, rules: ActionRules, rules_of: RulesOf,
+                  check_mcap: bool, known: Mapping[str, str] | None = None) -> ShardResult:
     """Everything `validate` checks inside one shard: its files' sha256, its Parquet rows, its
-    MCAP twin; with the statistics of its rows. One unit of work for `--jobs`."""
+    MCAP twin; with the statistics of its rows. One unit of work for `--jobs`. `known` holds
+    digests the caller has just computed of these very files (verify hashes every file of a
+    release once): they are compared instead of hashing the file a second time."""
     from dlo_data.store.atomic import sha256_file
 
     v: list[Violation] = []
     acc = StatsAccumulator()
+    digests: dict[str, str] = {}
     for entry in (s.parquet, s.mcap):
         p = root / entry.path if entry is not None else None
-        if p is not None and p.exists() and p.stat().st_size == entry.bytes \
-                and sha256_file(p) != entry.sha256:
-            v.append(Violation("file_sha256", "sha256 differs from the manifest (corrupted)",
-                               entry.path))
+        if p is not None and entry is not None and p.exists() and p.stat().st_size == entry.bytes:
+            got = (known or {}).get(entry.path) or sha256_file(p)
+            digests[entry.path] = got
+            if got != entry.sha256:
+                v.append(Violation("file_sha256", "sha256 differs from the manifest (corrupted)",
+                                   entry.path))
+    facts = None
     if (root / s.parquet.path).exists():
-        v += _check_parquet_shard(root, s, rules, acc, rules_of)
+        shard_v, facts = _check_parquet_shard(root, s, rules, acc, rules_of)
+        v += shard_v
     if check_mcap:
         v += _check_mcap(root, s, rules.n_segments)
-    return v, acc
+    return ShardResult(v, acc, facts, digests)
 
 
-def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1) -> Report:
+def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
+                     known_sha256: Mapping[str, str] | None = None) -> Report:
     """Every rule on a dataset folder. `jobs` > 1 checks shards in that many processes (the
-    report is the same, in the same order); the manifest-level checks run once."""
+    report is the same, in the same order); the manifest-level checks run once.
+    `known_sha256` (file -> digest just computed by the caller) spares hashing those again."""
+    from dlo_data.jobs import ordered_map
+
     root = Path(path)
     report = Report(str(root))
     try:
@@ -388,22 +415,29 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1
     v = report.violations
     acc = StatsAccumulator()
     v += file_violations(root, m, hash_files=False)  # missing, extra, sizes; sha256 per shard
-    rules_of = _rules_per_episode(m)
-    args = [(root, s, rules, rules_of, check_mcap) for s in m.shards]
-    if jobs > 1 and len(args) > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=min(jobs, len(args))) as pool:
-            results = list(pool.map(_shard_checks, *zip(*args)))
-    else:
-        results = [_shard_checks(*a) for a in args]
-    for shard_violations, shard_acc in results:  # shard order, whatever finished first
-        v += shard_violations
-        acc.merge(shard_acc)
-    v += _check_index(root, m)
+    rules_of = rules_per_episode(m)
+    known = dict(known_sha256 or {})
+    own: dict[int, dict[int, tuple[ActionRules, str]]] = {}  # shard id -> its episodes' rules
+    for e, sid in zip(m.episodes.id, m.episodes.shard):
+        if int(e) in rules_of:
+            own.setdefault(sid, {})[int(e)] = rules_of[int(e)]
+    calls = [(root, s, rules, own.get(s.id, {}), check_mcap,
+              {k: known[k] for k in _files_of(s) if k in known}) for s in m.shards]
+    results = ordered_map(_shard_checks, calls, jobs)
+    for r in results:  # shard order, whatever finished first
+        v += r.violations
+        acc.merge(r.stats)
+        report.sha256.update(r.sha256)
+    report.facts = {s.parquet.path: r.facts for s, r in zip(m.shards, results)
+                    if r.facts is not None}
+    v += _check_index(root, m, report.facts)
     v += _check_totals(root, m)
     if not report.errors:  # stats of damaged shards would only repeat what is reported
         v += _check_stats(m, acc)
     report.checked = {"shards": len(m.shards), "episodes": m.n_episodes,
                       "transitions": m.n_transitions}
     return report
+
+
+def _files_of(s: ShardEntry) -> list[str]:
+    return [e.path for e in (s.parquet, s.mcap) if e is not None]

@@ -1,0 +1,86 @@
+"""Work spread over processes (`--jobs`): how many by default, and an ordered map over them.
+
+`release`, `verify` and `validate` cut their work into independent units (a shard to write, a
+shard to check, a file to hash) and hand them here. Results always come back in the order of
+the units, whatever finished first, so every report and every written byte is the same for any
+number of processes; one process runs the units in order without a pool at all.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from dlo_data.errors import DloDataError
+
+T = TypeVar("T")
+MAX_DEFAULT_JOBS = 8  # each process holds one decoded shard (~0.5 GiB): bounded by default
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (the affinity mask, e.g. a container's limit)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def default_jobs() -> int:
+    """One process per usable CPU, at most `MAX_DEFAULT_JOBS` (memory stays bounded)."""
+    return min(cpu_count(), MAX_DEFAULT_JOBS)
+
+
+def resolve_jobs(jobs: int | None) -> int:
+    """`None` or 0: the default; otherwise the number given (at least 1)."""
+    return default_jobs() if not jobs else max(1, int(jobs))
+
+
+@dataclass
+class _Raised:
+    """A `DloDataError` raised in a worker, carried back with its fields (file, episode, step)
+    intact; plain pickling of the exception would keep only its formatted text."""
+
+    cls: type[DloDataError]
+    reason: str
+    file: str | None
+    episode: int | None
+    step: int | None
+
+
+def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    try:
+        return fn(*args)
+    except DloDataError as exc:
+        return _Raised(type(exc), exc.reason, exc.file, exc.episode, exc.step)
+
+
+def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: int) -> list[T]:
+    """`[fn(*args) for args in calls]`, in `jobs` processes when that is > 1 (in order).
+
+    The first `DloDataError` (in call order) is raised again in the caller as the same class
+    with the same fields; any other exception propagates as the pool raises it.
+    """
+    if jobs <= 1 or len(calls) <= 1:
+        return [fn(*args) for args in calls]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(jobs, len(calls))) as pool:
+        futures = [pool.submit(_call, fn, args) for args in calls]
+        out = []
+        for f in futures:
+            r = f.result()
+            if isinstance(r, _Raised):
+                for g in futures:  # nothing more starts; the running ones finish
+                    g.cancel()
+                raise _rebuilt(r)
+            out.append(r)
+    return out
+
+
+def _rebuilt(r: _Raised) -> DloDataError:
+    try:
+        return r.cls(r.reason, file=r.file, episode=r.episode, step=r.step)
+    except TypeError:  # a subclass with a constructor of its own: the base class says it
+        return DloDataError(r.reason, file=r.file, episode=r.episode, step=r.step)
