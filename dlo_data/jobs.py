@@ -60,7 +60,8 @@ def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: in
     """`[fn(*args) for args in calls]`, in `jobs` processes when that is > 1 (in order).
 
     The first `DloDataError` (in call order) is raised again in the caller as the same class
-    with the same fields; any other exception propagates as the pool raises it.
+    with the same fields; any other exception propagates as the pool raises it. Either way
+    the calls not yet started are dropped and the running ones finished before it is raised.
     """
     if jobs <= 1 or len(calls) <= 1:
         return [fn(*args) for args in calls]
@@ -69,13 +70,16 @@ def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: in
     with ProcessPoolExecutor(max_workers=min(jobs, len(calls))) as pool:
         futures = [pool.submit(_call, fn, args) for args in calls]
         out = []
-        for f in futures:
-            r = f.result()
-            if isinstance(r, _Raised):
-                for g in futures:  # nothing more starts; the running ones finish
-                    g.cancel()
-                raise _rebuilt(r)
-            out.append(r)
+        try:
+            for f in futures:
+                r = f.result()
+                if isinstance(r, _Raised):
+                    raise _rebuilt(r)
+                out.append(r)
+        except BaseException:
+            for g in futures:  # nothing more starts; leaving the pool waits for the running
+                g.cancel()  # ones, so no worker still writes when the caller cleans up
+            raise
     return out
 
 

@@ -393,29 +393,43 @@ def test_overwrite_never_deletes_a_folder_that_is_not_a_release(
     assert (precious / "notes.txt").read_text() == "keep me"
 
 
-def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path]) -> None:
+def test_verify_holds_each_config_to_its_own_rules(built: dict[str, Path], tmp_path: Path
+                                                   ) -> None:
+    """verify runs validate's rules with each episode's own rules: those of the input it came
+    from, else (an older release without that record) those of its config."""
     from dlo_data.records import ActionRules
-    from dlo_data.release.verify import VerifyReport, _split_files
 
     m = load_manifest(built["rel"])
     rel = m.source["release"]
     assert ActionRules.from_dict(rel["rules"]["sim"]).delta_max == 0.030  # the recipe's law
-    report = VerifyReport(str(built["rel"]))
-    _split_files(built["rel"], rel, m, report)
-    assert report.ok
-    # each episode is held to the rules of the input it came from ...
-    strict = json.loads(json.dumps(rel))
-    for inp in strict["provenance"]["inputs"]:
-        if inp["name"] == "real":
-            inp["rules"] = ActionRules().to_dict()  # real deltas reach ~40 mm
-    _split_files(built["rel"], strict, m, report)
-    assert any("data/real/" in e and "rules of input 'real'" in e for e in report.errors)
+    assert verify_release(built["rel"], check_mcap=False, full=True).ok
+
+    def edited(name: str, edit) -> Path:  # noqa: ANN001 - a function of the release block
+        copy = tmp_path / name
+        shutil.copytree(built["rel"], copy)
+        doc = json.loads((copy / "manifest.json").read_text())
+        edit(doc["source"]["release"])
+        (copy / "manifest.json").write_text(json.dumps(doc))
+        return copy
+
+    def strict_real_input(r: dict) -> None:
+        for inp in r["provenance"]["inputs"]:
+            if inp["name"] == "real":
+                inp["rules"] = ActionRules().to_dict()  # real deltas reach ~40 mm
+
+    report = verify_release(edited("strict", strict_real_input), check_mcap=False)
+    rule_errors = [e for e in report.errors if "delta_bounds" in e]
+    assert rule_errors and all("data/real/" in e and "rules of input 'real'" in e
+                               for e in rule_errors)
     assert "delta_bounds" in report.counts()
-    # ... and a release without that record (older) to its config's rules
-    older = dict(rel, rules={"real": ActionRules().to_dict()}, origin={})
-    report = VerifyReport(str(built["rel"]))
-    _split_files(built["rel"], older, m, report)
-    assert any("data/real/" in e and "real rules" in e for e in report.errors)
+
+    def older(r: dict) -> None:  # no origin record: each config's rules hold
+        r["origin"] = {}
+        r["rules"]["real"] = ActionRules().to_dict()
+
+    report = verify_release(edited("older", older), check_mcap=False)
+    rule_errors = [e for e in report.errors if "delta_bounds" in e]
+    assert rule_errors and all("data/real/" in e and "(real rules)" in e for e in rule_errors)
 
 
 def test_verify_tolerates_the_resumable_upload_state(built: dict[str, Path], tmp_path: Path

@@ -14,7 +14,7 @@ import pytest
 
 from dlo_data.records import ActionRules
 from dlo_data.release.build import ReleaseOptions, build_release
-from dlo_data.release.verify import ReleaseCheckError, VerifyReport, _split_files, verify_release
+from dlo_data.release.verify import ReleaseCheckError, verify_release
 from dlo_data.sim.recipe import load_recipe
 from dlo_data.store.writer import DatasetWriter
 from dlo_data.synthetic import random_episode
@@ -70,14 +70,17 @@ def test_mixed_rules_release_verifies_and_keeps_each_inputs_rules(
         1 + hull.spacing_tolerance)
     assert lo <= 0.01 * 0.98 and hi >= LONG * 1.1
     # each episode is still held to its own input's rules: a sim rope of 15 mm would not pass
-    strict = json.loads(json.dumps(block))
-    for i in strict["provenance"]["inputs"]:
+    strict = tmp_path / "strict"
+    shutil.copytree(rel, strict)
+    doc = json.loads((strict / "manifest.json").read_text())
+    for i in doc["source"]["release"]["provenance"]["inputs"]:
         if i["name"] == "long":
             i["rules"]["segment_length"] = 0.01
-    check = VerifyReport(str(rel))
-    _split_files(rel, strict, m, check)
-    assert check.counts() == {"spacing": 6 * 4}  # every state of the 6 long-rope episodes
-    assert all("rules of input 'long'" in e for e in check.errors)
+    (strict / "manifest.json").write_text(json.dumps(doc))
+    check = verify_release(strict, check_mcap=False)
+    # every state of the 6 long-rope episodes, and the edited manifest's checksum
+    assert check.counts() == {"spacing": 6 * 4, "checksums": 1}
+    assert all("rules of input 'long'" in e for e in check.errors if "[spacing]" in e)
 
 
 def test_failed_release_leaves_nothing_and_summarises(inputs: tuple[Path, Path],

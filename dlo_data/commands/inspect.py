@@ -30,8 +30,8 @@ def validate(
     as_json: bool = typer.Option(False, "--json", help="Print a machine-readable report."),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="Skip the MCAP agreement check."),
     jobs: int = typer.Option(
-        1, "--jobs", "-j", min=0,
-        help="Shards checked in parallel processes; 0 = one per CPU core."),
+        0, "--jobs", "-j", min=0,
+        help="Shards checked in parallel processes; 0 = one per CPU core (at most 8)."),
 ) -> None:
     """Check every rule of a dataset; exit 0 only when all hold.
 
@@ -43,9 +43,9 @@ def validate(
 
     if not Path(path).is_dir():  # a usage error (exit 2, as info and stats), not a bad dataset
         raise DloDataError(f"{path}: dataset folder does not exist")
-    import os
+    from dlo_data.jobs import resolve_jobs
 
-    report = validate_dataset(path, check_mcap=not no_mcap, jobs=jobs or os.cpu_count() or 1)
+    report = validate_dataset(path, check_mcap=not no_mcap, jobs=resolve_jobs(jobs))
     if as_json:
         typer.echo(json.dumps(report.to_dict(), indent=2))
     else:

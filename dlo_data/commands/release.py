@@ -36,6 +36,12 @@ def release(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing release."),
     push: str | None = typer.Option(None, "--push", help="Upload to this Hub dataset repo id."),
     private: bool = typer.Option(False, "--private", help="Create the Hub repo private."),
+    jobs: int = typer.Option(
+        0, "--jobs", "-j", min=0,
+        help="Processes writing and verifying shards; 0 = one per CPU core (at most 8). "
+             "The release is the same bytes for any number."),
+    shard_mb: float = typer.Option(
+        128.0, "--shard-mb", min=1.0, help="Target size of one shard's rows, in MB."),
 ) -> None:
     """Combine dataset folders into a release: splits, HF layout, card, figures, checksums.
 
@@ -47,7 +53,8 @@ def release(
     opts = ReleaseOptions(
         name=name, version=version, pretty_name=pretty_name, license=license,
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
-        mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push)
+        mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push,
+        jobs=jobs, target_shard_bytes=int(shard_mb * (1 << 20)))
     from dlo_data.outputs import check_output_folder
 
     check_output_folder(out)  # before any source is read
@@ -89,6 +96,13 @@ def verify(
         help="Largest state difference that passes --resimulate, in mm (bit-identical is "
              "reported separately)."),
     pick_seed: int = typer.Option(0, "--pick-seed", help="Seed of the episode draw."),
+    jobs: int = typer.Option(
+        0, "--jobs", "-j", min=0,
+        help="Processes hashing files and checking shards; 0 = one per CPU core (at most 8)."),
+    full: bool = typer.Option(
+        False, "--full",
+        help="Run every check even when this installation already verified these exact "
+             "bytes in full (the default then hashes every file and reports that verification)."),
 ) -> None:
     """Check a release: checksums, manifest, every dataset rule, card metadata vs the files.
 
@@ -97,8 +111,10 @@ def verify(
     published dataset is what its recipe makes. A plain generated dataset (not a release) gets
     `validate`'s checks instead of the release checks.
     """
+    from dlo_data.jobs import resolve_jobs
     from dlo_data.release.verify import verify_release
 
+    n_jobs = resolve_jobs(jobs)
     if resimulate:  # argument errors before anything slow
         from dlo_data.sim.generate import check_device_arguments
 
@@ -106,13 +122,13 @@ def verify(
     if resimulate and not _is_release_folder(path):
         from dlo_data.validate import validate_dataset
 
-        vr = validate_dataset(path, check_mcap=not no_mcap)
+        vr = validate_dataset(path, check_mcap=not no_mcap, jobs=n_jobs)
         errors, warnings = [str(v) for v in vr.errors], [str(v) for v in vr.warnings]
         checked = vr.checked
         payload: dict = {"validate": vr.to_dict()}
         summary = f"{len(errors)} error(s)" if errors else ""
     else:
-        report = verify_release(path, check_mcap=not no_mcap)
+        report = verify_release(path, check_mcap=not no_mcap, jobs=n_jobs, full=full)
         errors, warnings, checked = report.errors, report.warnings, report.checked
         payload = report.to_dict()
         summary = report.summary()
@@ -143,6 +159,11 @@ def verify(
         verdict = "OK" if ok else "FAILED: " + ", ".join(problems)
         files = (f"{checked['files']} files" if "files" in checked
                  else f"{checked.get('shards', 0)} shards")
+        reused = checked.get("reused")
+        if ok and isinstance(reused, dict):
+            typer.echo(f"every file hashed: the same bytes {reused.get('by')} "
+                       f"verified in full at {reused.get('verified_at')}; its deep checks are "
+                       "not repeated (--full repeats them)")
         typer.echo(f"{path}: {verdict} ({files}, {checked.get('episodes', 0)} episodes, "
                    f"{checked.get('transitions', 0)} transitions)")
     raise typer.Exit(0 if ok else 1)

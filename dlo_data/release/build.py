@@ -17,21 +17,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import pyarrow as pa
+import numpy as np
 
 from dlo_data import __version__
 from dlo_data.errors import DloDataError
+from dlo_data.jobs import ordered_map, resolve_jobs
 from dlo_data.opener import open_dataset
 from dlo_data.records import ActionRules
 from dlo_data.release import layout as L
 from dlo_data.release.card import write_card
 from dlo_data.release.checksums import write_checksums
-from dlo_data.release.rows import release_rows
+from dlo_data.release.shards import InputShard
 from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits, split_warnings
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
-from dlo_data.store.arrow_table import scalar_view, table_to_record
 from dlo_data.store.atomic import (
     publish_dir,
     sha256_file,
@@ -39,11 +39,10 @@ from dlo_data.store.atomic import (
 )
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry
-from dlo_data.store.mcap_shard import packed_starts
+from dlo_data.store.mcap_shard import EPISODE_GAP_S
 from dlo_data.store.provenance import ReleaseSource
 from dlo_data.store.reader import Dataset
-from dlo_data.store.row_groups import RowGroupCache
-from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES, write_shard
+from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES
 
 
 @dataclass
@@ -63,6 +62,7 @@ class ReleaseOptions:
     target_shard_bytes: int = DEFAULT_SHARD_BYTES
     overwrite: bool = False
     verify: bool = True  # run `verify` on the built folder before it gets its final name
+    jobs: int = 0  # processes writing (and verifying) shards; 0: one per CPU (dlo_data.jobs)
     repo_id: str | None = None  # the Hub repo the card's snippets name (set by --push)
 
 
@@ -107,7 +107,8 @@ def _open_inputs(sources: Sequence[Path]) -> list[_Input]:
     inputs, names = [], set()
     for src in sources:
         src = Path(src)
-        ds = open_dataset(src, verify="full")  # a release seals data: hash every input shard
+        ds = open_dataset(src)  # sizes and footers here; every file is hashed in parallel
+        # before any of its rows is used (`shards.check_input_shard`): a release seals data
         if isinstance(ds.manifest.provenance, ReleaseSource):
             raise DloDataError("is already a release; give the dataset folders it was made from",
                                file=str(src))
@@ -194,80 +195,105 @@ def _buckets(eps: list[_Ep], target_bytes: int) -> list[_Bucket]:
     return out
 
 
-def _episode_table(t: pa.Table, new_id: int) -> pa.Table:
-    """The stored rows of one episode (every column, quality included), renumbered."""
-    schema = current_schema().arrow()
-    rows = t.num_rows
-    cols = []
-    for f in schema:
-        if f.name == "episode_id":
-            cols.append(pa.array([new_id] * rows, type=pa.int64()))
-        elif f.name in t.column_names:
-            cols.append(t.column(f.name).combine_chunks().cast(f.type))
-        else:  # written by an older minor version without this optional column
-            cols.append(pa.nulls(rows, type=f.type))
-    return pa.Table.from_arrays(cols, schema=schema)
+def _input_shards(inputs: list[_Input]) -> list[list[InputShard]]:
+    """Each input's shards as the workers get them (absolute paths, recorded digests)."""
+    out = []
+    for inp in inputs:
+        out.append([InputShard(
+            str(inp.path / s.parquet.path), s.parquet.sha256, s.footer_crc32,
+            str(inp.path / s.mcap.path) if s.mcap is not None else None,
+            s.mcap.sha256 if s.mcap is not None else None) for s in inp.ds.manifest.shards])
+    return out
+
+
+def _check_inputs(inputs: list[_Input], eps: list[_Ep], files: list[list[InputShard]],
+                  jobs: int) -> dict[tuple[int, int], float]:
+    """Hash every input shard (in parallel) and read each episode's duration: (input, pos)
+    -> seconds, for the release's MCAP timeline."""
+    from dlo_data.release.shards import check_input_shard
+
+    shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
+    wanted: dict[tuple[int, int], list[_Ep]] = {}
+    for e in eps:
+        k = shard_pos[e.input][inputs[e.input].ds.manifest.episodes.shard[e.pos]]
+        wanted.setdefault((e.input, k), []).append(e)
+    keys = [(i, k) for i in range(len(inputs)) for k in range(len(files[i]))]
+    idx = [inputs[i].ds.manifest.episodes for i in range(len(inputs))]
+    calls = [(files[i][k], [(idx[i].row[e.pos], idx[i].rows[e.pos])
+                            for e in wanted.get((i, k), [])]) for i, k in keys]
+    durations: dict[tuple[int, int], float] = {}
+    for (i, k), d in zip(keys, ordered_map(check_input_shard, calls, jobs)):
+        for e, sec in zip(wanted.get((i, k), []), d.tolist()):
+            durations[(e.input, e.pos)] = float(sec)
+    return durations
 
 
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
-    shards: list[ShardEntry] = []
-    summary: dict[str, dict[str, dict[str, Any]]] = {}
-    reader: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
-    n_seg = current_schema().n_segments
+    """Every release shard, `opts.jobs` at a time; results are taken in shard order, so the
+    manifest, the statistics and every byte written are the same for any number of jobs."""
+    from dlo_data.release.shards import ShardTask, write_release_shard
+
+    jobs = resolve_jobs(opts.jobs)
+    files = _input_shards(inputs)
+    eps = [e for b in buckets for members in b.shards for e in members]
+    durations = _check_inputs(inputs, eps, files, jobs)
     shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
+    tasks: list[ShardTask] = []
+    where: list[tuple[_Bucket, int]] = []
     clock_s = 0.0  # one MCAP timeline over the whole release, in file order
     for b in buckets:
         n = len(b.shards)
-        info = summary.setdefault(b.config, {}).setdefault(b.split, {
-            "episodes": 0, "transitions": 0, "rows": 0, "num_bytes": 0, "parquet_bytes": 0,
-            "files": [], "episode_ids": []})
         for i, members in enumerate(b.shards):
-            sid = len(shards)
-            tables, records = [], []
+            sid = len(tasks)
+            used: dict[tuple[int, int], int] = {}
+            src, starts = [], []
             for e in members:
-                m = inputs[e.input].ds.manifest
-                idx = m.episodes
-                path = inputs[e.input].path / m.shards[shard_pos[e.input][idx.shard[e.pos]]
-                                                      ].parquet.path
-                raw = reader.rows(path, idx.row[e.pos], idx.rows[e.pos])
-                if scalar_view(raw.column("episode_id")[:1])[0] != e.orig_id:
-                    raise DloDataError("rows named by the episode index hold another episode",
-                                       file=str(path), episode=e.orig_id)
-                tables.append(release_rows(_episode_table(raw, e.new_id)))
-                rec = table_to_record(raw, e.new_id, n_segments=n_seg)  # MCAP twin, stats
-                records.append(rec)
-                stats.setdefault((b.config, b.split), StatsAccumulator()).add_arrays(
-                    rec.states, rec.active, rec.index, rec.delta)
-                ep_meta = m.episode_meta.get(str(e.orig_id))
-                if ep_meta:
-                    meta[str(e.new_id)] = ep_meta
-            table = pa.concat_tables(tables)
-            starts = None
-            if opts.mcap:
-                starts, clock_s = packed_starts(records, clock_s)
-            rel = L.parquet_path(b.config, b.split, i, n)
-            entry = write_shard(  # row groups checked on every read, as the writer's
-                root, sid, table, records, parquet_path=rel,
+                k = shard_pos[e.input][inputs[e.input].ds.manifest.episodes.shard[e.pos]]
+                src.append(used.setdefault((e.input, k), len(used)))
+                starts.append(clock_s)  # as store.mcap_shard.packed_starts lays them out
+                clock_s += durations[(e.input, e.pos)] + EPISODE_GAP_S
+            idx = [inputs[e.input].ds.manifest.episodes for e in members]
+            tasks.append(ShardTask(
+                root=str(root), shard_id=sid, parquet_path=L.parquet_path(b.config, b.split, i, n),
                 mcap_path=L.mcap_path(b.config, b.split, i, n) if opts.mcap else None,
                 metadata={"dlo_data.shard_id": str(sid),
                           "dlo_data.release": f"{opts.name} {opts.version}",
                           "dlo_data.config": b.config, "dlo_data.split": b.split},
-                mcap_starts=starts)
-            shards.append(entry)
-            row = 0
-            for e in members:
-                index.append(e.new_id, sid, row, e.rows, e.source, e.rope_id, e.recipe_id)
-                row += e.rows
-            info["episodes"] += entry.episodes
-            info["transitions"] += entry.transitions
-            info["rows"] += entry.rows
-            info["num_bytes"] += int(table.nbytes)
-            info["parquet_bytes"] += entry.parquet.bytes
-            info["files"].append(rel)
-            info["episode_ids"] += [e.new_id for e in members]
+                inputs=[files[ii][k] for ii, k in used],
+                src=np.asarray(src, dtype=np.int64),
+                row=np.asarray([x.row[e.pos] for x, e in zip(idx, members)], dtype=np.int64),
+                rows=np.asarray([e.rows for e in members], dtype=np.int64),
+                orig_id=np.asarray([e.orig_id for e in members], dtype=np.int64),
+                new_id=np.asarray([e.new_id for e in members], dtype=np.int64),
+                mcap_start_s=np.asarray(starts, dtype=np.float64)))
+            where.append((b, i))
+    done = ordered_map(write_release_shard, [(t,) for t in tasks], jobs)
+    shards: list[ShardEntry] = []
+    summary: dict[str, dict[str, dict[str, Any]]] = {}
+    for (b, i), task, res in zip(where, tasks, done):
+        info = summary.setdefault(b.config, {}).setdefault(b.split, {
+            "episodes": 0, "transitions": 0, "rows": 0, "num_bytes": 0, "parquet_bytes": 0,
+            "files": [], "episode_ids": []})
+        entry = res.entry
+        shards.append(entry)
+        stats.setdefault((b.config, b.split), StatsAccumulator()).merge(res.stats)
+        row = 0
+        for e in b.shards[i]:
+            index.append(e.new_id, entry.id, row, e.rows, e.source, e.rope_id, e.recipe_id)
+            row += e.rows
+            ep_meta = inputs[e.input].ds.manifest.episode_meta.get(str(e.orig_id))
+            if ep_meta:
+                meta[str(e.new_id)] = ep_meta
+        info["episodes"] += entry.episodes
+        info["transitions"] += entry.transitions
+        info["rows"] += entry.rows
+        info["num_bytes"] += res.num_bytes
+        info["parquet_bytes"] += entry.parquet.bytes
+        info["files"].append(task.parquet_path)
+        info["episode_ids"] += [e.new_id for e in b.shards[i]]
     return shards, summary
 
 
@@ -432,11 +458,12 @@ def build_release(
 
             write_card_figures(work)
         write_card(work)
-        write_checksums(work)
-        if opts.verify:
+        write_checksums(work, {f.path: f.sha256 for s in shards
+                               for f in (s.parquet, s.mcap) if f is not None})
+        if opts.verify:  # in full (unless these exact bytes passed before): every file hashed
             from dlo_data.release.verify import ReleaseCheckError, verify_release
 
-            report = verify_release(work, check_mcap=opts.mcap)
+            report = verify_release(work, check_mcap=opts.mcap, jobs=resolve_jobs(opts.jobs))
             if not report.ok:
                 raise ReleaseCheckError(report, file=str(out))
         publish_dir(work, out)

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 from dlo_data.errors import DloDataError
@@ -28,8 +29,11 @@ def release_files(root: Path) -> list[str]:
     return out
 
 
-def write_checksums(root: Path) -> dict[str, str]:
-    sums = {rel: sha256_file(root / rel) for rel in release_files(root)}
+def write_checksums(root: Path, known: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Write the list; `known` holds digests of files just written and hashed by their writer
+    (the shards: `store.shard_sink` hashes each committed file), the rest are hashed here."""
+    known = known or {}
+    sums = {rel: known.get(rel) or sha256_file(root / rel) for rel in release_files(root)}
     text = "".join(f"{h}  {rel}\n" for rel, h in sums.items())
     write_bytes_atomic(root / CHECKSUMS, text.encode())
     return sums
@@ -50,14 +54,16 @@ def read_checksums(root: Path) -> dict[str, str]:
     return sums
 
 
-def checksum_problems(root: Path) -> list[str]:
-    """Files missing, unlisted or whose content changed, one message each (empty when intact)."""
+def checksum_problems(root: Path, digests: Mapping[str, str] | None = None) -> list[str]:
+    """Files missing, unlisted or whose content changed, one message each (empty when intact).
+    `digests` holds the sha256 of files just hashed by the caller (not hashed again)."""
+    digests = digests or {}
     listed = read_checksums(root)
     present = set(release_files(root))
     missing = sorted(set(listed) - present)
     problems = [f"{rel}: listed in {CHECKSUMS} but missing" for rel in missing]
     problems += [f"{rel}: file not listed in {CHECKSUMS}" for rel in sorted(present - set(listed))]
     for rel in sorted(present & set(listed)):
-        if sha256_file(root / rel) != listed[rel]:
+        if (digests.get(rel) or sha256_file(root / rel)) != listed[rel]:
             problems.append(f"{rel}: sha256 differs from {CHECKSUMS} (modified or corrupted)")
     return problems

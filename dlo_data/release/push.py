@@ -27,9 +27,10 @@ def push_release(
         raise MissingDependencyError("--push needs huggingface_hub: pip install 'dlo-data[hf]'"
                                      ) from exc
     if verify:
+        from dlo_data.jobs import default_jobs
         from dlo_data.release.verify import verify_release
 
-        report = verify_release(root)
+        report = verify_release(root, jobs=default_jobs())
         if not report.ok:
             raise DloDataError(f"release does not verify ({len(report.errors)} error(s), first: "
                                f"{report.errors[0]}); nothing uploaded", file=str(root))

@@ -54,13 +54,25 @@ def _fill(col: pa.ChunkedArray) -> pa.ChunkedArray:
     return pc.fill_null(col, pa.scalar(fill, type=t))
 
 
-def release_rows(table: pa.Table) -> pa.Table:
-    """One episode's schema rows as the release stores them: no nulls, `has_action` appended."""
+def release_table(table: pa.Table, new_ids: np.ndarray, rows: np.ndarray) -> pa.Table:
+    """Whole episodes' schema rows (`rows[k]` rows of episode k, in order) as the release
+    stores them: renumbered to `new_ids`, no nulls, `has_action` appended; column by column
+    over the whole table, never row by row."""
     n = table.num_rows
-    cols = [_fill(table.column(i)) for i in range(table.num_columns)]
-    fields = [f.with_nullable(f.nullable) for f in table.schema]
+    ends = np.cumsum(np.asarray(rows, dtype=np.int64))
+    if n != (int(ends[-1]) if len(ends) else 0):
+        raise ValueError(f"{n} rows, but the episodes hold {int(ends[-1]) if len(ends) else 0}")
     has = np.ones(n, dtype=bool)
-    has[-1] = False
+    has[ends - 1] = False
+    cols, fields = [], []
+    for i, f in enumerate(table.schema):
+        if f.name == "episode_id":
+            col = pa.chunked_array([pa.array(np.repeat(np.asarray(new_ids, dtype=np.int64),
+                                                       rows), type=f.type)])
+        else:
+            col = _fill(table.column(i))
+        cols.append(col)
+        fields.append(f)
     cols.append(pa.chunked_array([pa.array(has)]))
     fields.append(pa.field(HAS_ACTION, pa.bool_(), nullable=False))
     return pa.Table.from_arrays(cols, schema=pa.schema(fields, metadata=table.schema.metadata))

@@ -1,15 +1,23 @@
 """`dlo-data verify REL`: is this release exactly what its card and manifest say it is?
 
 Checks, in order: every file against `checksums.sha256`; the manifest and every dataset rule
-(`dlo-data validate`); the release block (splits disjoint, covering the episode index, their
-files, rows, bytes and episode ids as on disk); the card's YAML metadata against the metadata
+(`dlo-data validate`'s own code, which holds each episode to the rules of the input it came
+from); the release block (splits disjoint, covering the episode index, their files, rows,
+bytes, sources and episode ids as on disk); the card's YAML metadata against the metadata
 re-derived from the files. Any error makes the command exit non-zero.
+
+Every file is hashed once (in parallel, `jobs`): the digests serve the checksum list, the
+manifest's sha256 per shard and the key of `verified` records; the shards are read once, by
+validate's shard checks, whose facts (episode runs, sources, rows) the split checks reuse.
+When this installation already verified these exact bytes in full (`dlo_data.release.verified`
+says when that is sound), the deep checks are not run again unless `full` is asked for.
 """
 
 from __future__ import annotations
 
 import fnmatch
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +25,6 @@ from typing import Any
 from dlo_data.errors import DloDataError
 from dlo_data.release import layout as L
 from dlo_data.release.checksums import checksum_problems, read_checksums
-from dlo_data.store.arrow_table import ACTION_COLUMNS
 from dlo_data.store.manifest import Manifest, load_manifest
 
 
@@ -67,24 +74,18 @@ class ReleaseCheckError(DloDataError):
         super().__init__("\n".join(lines), file=file)
 
 
-def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport) -> None:
-    """Each split's files against its manifest entry, and each config's episodes against that
-    config's own action bounds (the manifest holds the union), reading every file once."""
-    import pyarrow as pa
-
-    from dlo_data.records import ActionRules
-    from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
-
+def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyReport,
+                 facts: Mapping[str, Any] | None = None) -> None:
+    """Each split's files against its manifest entry: names, rows, bytes, sources, episode
+    ids; splits disjoint and covering the episode index. `facts` (validate's, per Parquet file)
+    saves reading the files again; a file without facts is opened here."""
     def err(message: str) -> None:
         report.error("release_files", message)
     crc = {s.parquet.path: s.footer_crc32 for s in m.shards}
     seen: dict[int, str] = {}
-    by_episode = _rules_by_episode(rel, m)
     on_disk = {p.relative_to(root).as_posix() for p in (root / "data").rglob("*.parquet")}
     listed: set[str] = set()
     for config, by_split in rel["splits"].items():
-        rules_dict = (rel.get("rules") or {}).get(config)
-        rules = ActionRules.from_dict(rules_dict) if rules_dict else None
         for split, d in by_split.items():
             where = f"{config}/{split}"
             pattern = L.data_files_glob(config, split)
@@ -98,23 +99,15 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                 p = root / f
                 if not p.exists():
                     continue  # reported by the checksum and file rules
-                try:  # the store's checked open and row-group reads: footer, version, CRC-32s
-                    pf = open_checked_shard(p, footer_crc32=crc.get(f), name=f)
-                    cols = ["episode_id", "source", *ACTION_COLUMNS]
-                    groups = read_row_groups(p, cols, footer_crc32=crc.get(f))
-                    t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
-                except Exception as exc:
-                    err(f"{f}: unreadable Parquet ({exc})")
+                got = (facts or {}).get(f) or _read_facts(p, f, crc.get(f), err)
+                if got is None:
                     continue
-                rows += pf.metadata.num_rows
+                n_rows, file_ids, sources = got
+                rows += n_rows
                 nbytes += p.stat().st_size
-                ids |= set(t.column("episode_id").to_pylist())
-                sources = set(t.column("source").to_pylist())
-                if sources != {config}:
-                    err(f"{f}: holds source {sorted(sources)}, expected only {config!r}")
-                if rules is not None:  # episodes without input rules (older releases)
-                    _config_rules(f, t, config, rules, report, skip=by_episode)
-                _input_rules(f, p, t, by_episode, report)
+                ids |= file_ids
+                if sources != [config]:
+                    err(f"{f}: holds source {sources}, expected only {config!r}")
             if rows != d["rows"]:
                 err(f"{where}: {rows} rows in its files, the manifest says {d['rows']}")
             if nbytes != d["parquet_bytes"]:
@@ -135,62 +128,25 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
     report.checked["episodes_in_splits"] = len(seen)
 
 
-def _rules_by_episode(rel: dict[str, Any], m: Manifest) -> dict[int, tuple[str, Any]]:
-    """Release episode id -> (input name, that input's own rules), from the release block."""
-    from dlo_data.records import ActionRules
+def _read_facts(p: Path, f: str, footer_crc32: int | None, err: Any
+                ) -> tuple[int, set[int], list[str]] | None:
+    """(rows, episode ids, sorted sources) of one Parquet file, through the store's checked
+    open and row-group reads (footer, version, CRC-32s); None, reported, when unreadable."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
 
-    rules = {i["name"]: ActionRules.from_dict(i["rules"])
-             for i in rel.get("provenance", {}).get("inputs", []) if i.get("rules")}
-    names = (rel.get("origin") or {}).get("input") or []
-    return {e: (n, rules[n]) for e, n in zip(m.episodes.id, names) if n in rules}
+    from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
 
-
-def _input_rules(f: str, path: Path, t: Any, by_episode: dict[int, tuple[str, Any]],
-                 report: VerifyReport) -> None:
-    """Every episode of one file against the rules of the input it came from (rope geometry
-    and action law), since the manifest's `rules` are only the hull of all inputs."""
-    import numpy as np
-    import pyarrow.parquet as pq
-
-    from dlo_data.checks import check_actions, check_physics
-    from dlo_data.store.arrow_table import actions_of, scalar_view, states_of
-
-    eid = scalar_view(t.column("episode_id"))
-    if not any(int(e) in by_episode for e in np.unique(eid)):
-        return
-    n_seg = next(iter(by_episode.values()))[1].n_segments
-    states = states_of(pq.read_table(path, columns=["state"]), n_seg)
-    act, idx, dl = actions_of(t)
-    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-    for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
-        found = by_episode.get(int(eid[a]))
-        if found is None:
-            continue
-        name, rules = found
-        problems = [*check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules),
-                    *check_physics(states[a:b], rules)]
-        for p in problems:
-            report.error(p.rule, f"{f}, episode {int(eid[a])}, step {p.step}: [{p.rule}] "
-                                 f"{p.message} (rules of input {name!r})")
-
-
-def _config_rules(f: str, t: Any, config: str, rules: Any, report: VerifyReport,
-                  skip: dict[int, Any] | None = None) -> None:
-    """One file's episodes against its config's action rules."""
-    import numpy as np
-
-    from dlo_data.checks import check_actions
-    from dlo_data.store.arrow_table import actions_of, scalar_view
-
-    eid = scalar_view(t.column("episode_id"))
-    act, idx, dl = actions_of(t)
-    starts = np.flatnonzero(np.r_[True, eid[1:] != eid[:-1]])
-    for a, b in zip(starts, np.r_[starts[1:], len(eid)]):
-        if skip and int(eid[a]) in skip:
-            continue
-        for p in check_actions(act[a : b - 1], idx[a : b - 1], dl[a : b - 1], rules):
-            report.error(p.rule, f"{f}, episode {int(eid[a])}, step {p.step}: "
-                                 f"[{p.rule}] {p.message} ({config} rules)")
+    try:
+        pf = open_checked_shard(p, footer_crc32=footer_crc32, name=f)
+        groups = read_row_groups(p, ["episode_id", "source"], footer_crc32=footer_crc32)
+        t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
+        ids = {int(x) for x in pc.unique(t.column("episode_id")).to_pylist()}
+        sources = sorted(str(x) for x in pc.unique(t.column("source")).to_pylist())
+    except Exception as exc:
+        err(f"{f}: unreadable Parquet ({exc})")
+        return None
+    return pf.metadata.num_rows, ids, sources
 
 
 def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
@@ -240,7 +196,34 @@ def _short(v: Any, n: int = 160) -> str:
     return s if len(s) <= n else s[:n] + "..."
 
 
-def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport:
+def _hash(root: Path, rel: str) -> str:
+    from dlo_data.store.atomic import sha256_file
+
+    return sha256_file(root / rel)
+
+
+def folder_digests(root: Path, jobs: int = 1) -> dict[str, str]:
+    """sha256 of every file of the folder (relative posix path -> digest), `.cache/` (an
+    interrupted push's state, which no check reads) left out; `jobs` processes."""
+    from dlo_data.jobs import ordered_map
+    from dlo_data.release.checksums import UPLOAD_CACHE
+
+    files = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    files = [f for f in files if not f.startswith(UPLOAD_CACHE)]
+    big = [f for f in files if (root / f).stat().st_size >= (1 << 20)]
+    small = [f for f in files if f not in set(big)]
+    out = {f: _hash(root, f) for f in small}  # not worth a process each
+    out.update(zip(big, ordered_map(_hash, [(root, f) for f in big], jobs)))
+    return dict(sorted(out.items()))
+
+
+def verify_release(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
+                   full: bool = False) -> VerifyReport:
+    """Every check on a release folder. `jobs` processes hash files and check shards (the
+    report is the same for any number). Unless `full`, a passing full verification of these
+    exact bytes by this code (`dlo_data.release.verified`) is reported instead of repeating
+    the deep checks; `checked["reused"]` then says so."""
+    from dlo_data.release import verified
     from dlo_data.release.block import release_block
     from dlo_data.validate import validate_dataset
 
@@ -249,26 +232,46 @@ def verify_release(path: str | Path, *, check_mcap: bool = True) -> VerifyReport
     if not root.is_dir():
         report.error("release_folder", f"{root}: no such release folder")
         return report
+    digests = folder_digests(root, jobs)
     try:
-        for problem in checksum_problems(root):
+        for problem in checksum_problems(root, digests):
             report.error("checksums", problem)
         report.checked["files"] = len(read_checksums(root))
     except DloDataError as exc:
         report.error("checksums", str(exc))
+    key = verified.content_key(digests, check_mcap)
+    if not full and report.ok:
+        keys = [key] if check_mcap else [key, verified.content_key(digests, True)]
+        for k in keys:  # a verification with the MCAP check covers one without
+            doc = verified.lookup(k)
+            if doc is not None:
+                report.checked.update(doc.get("checked") or {})
+                report.warnings += [str(w) for w in doc.get("warnings") or []]
+                report.checked["reused"] = {
+                    "verified_at": doc.get("verified_at"), "by": doc.get("tool"),
+                    "check_mcap": doc.get("check_mcap"),
+                    "why": "every file has the sha256 of a release this installation verified "
+                           "in full; pass --full to run the deep checks again"}
+                return report
     try:
         m = load_manifest(root)
         rel = release_block(m, file=str(root / "manifest.json"))
     except DloDataError as exc:
         report.error("manifest", str(exc))
         return report
-    v = validate_dataset(root, check_mcap=check_mcap)
+    v = validate_dataset(root, check_mcap=check_mcap, jobs=jobs, known_sha256=digests)
     for x in v.violations:  # .cache/ (an interrupted push's state) is allowed by integrity
         if x.severity == "error":
             report.error(x.rule, str(x))
         else:
             report.warnings.append(str(x))
-    _split_files(root, rel, m, report)
+    facts = {f: (x.rows, {int(e) for e in x.ids.tolist()}, x.sources)
+             for f, x in v.facts.items()}
+    _split_files(root, rel, m, report, facts)
     _card(root, m, report)
     report.checked.update({"episodes": m.n_episodes,
                            "transitions": m.n_transitions, "configs": list(rel["splits"])})
+    if report.ok:
+        verified.record(key, checked=report.checked, warnings=report.warnings,
+                        check_mcap=check_mcap)
     return report
