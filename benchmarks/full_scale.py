@@ -93,11 +93,23 @@ def _files(root: Path, pattern: str) -> list[Path]:
     return sorted(root.rglob(pattern))
 
 
+def shard_bytes(a: argparse.Namespace) -> int | None:
+    """With --shard-scale, the target shard size scaled with the episode count, so a reduced
+    run cuts as many shards as the full-size one (what parallel steps spread over)."""
+    if not a.shard_scale:
+        return None
+    from dlo_data.store.shard_sink import DEFAULT_SHARD_BYTES
+
+    return max(1 << 20, int(DEFAULT_SHARD_BYTES * min(1.0, a.episodes / FULL_EPISODES)))
+
+
 def w_write(a: argparse.Namespace) -> dict[str, Any]:
     from dlo_data import DatasetWriter
 
     spent, cpu, n_tr = 0.0, 0.0, 0
-    with DatasetWriter(a.ds, source=SOURCE, overwrite=True) as w:
+    size = shard_bytes(a)
+    kw = {"target_shard_bytes": size} if size else {}
+    with DatasetWriter(a.ds, source=SOURCE, overwrite=True, **kw) as w:
         for first in range(0, a.episodes, CHUNK):
             recs = synthetic_chunk(first, min(CHUNK, a.episodes - first))
             t0, c0 = time.perf_counter(), time.process_time()  # process: all its threads
@@ -424,6 +436,16 @@ class Result:
     error: str = ""
     note: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    cpu: float | None = None  # user + system seconds of the step's process tree
+
+
+def _jobs() -> int:
+    """What `--jobs 0` (the default of validate, release, verify) gives: dlo_data.jobs."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return min(n, 8)
 
 
 LAST_CPU_S: list[float] = [0.0]  # CPU seconds (user + system) of the last child's tree
@@ -444,6 +466,7 @@ def run_child(argv: list[str], timeout: float, env: dict[str, str]) -> tuple[int
                 p.kill()
                 pid, status, ru = os.wait4(p.pid, 0)
                 p.returncode = -9
+                LAST_CPU_S[0] = ru.ru_utime + ru.ru_stime
                 return -9, time.perf_counter() - t0, ru.ru_maxrss * 1024, f"timeout {timeout:.0f} s"
             time.sleep(0.05)
         p.returncode = os.waitstatus_to_exitcode(status)
@@ -471,7 +494,8 @@ class Rehearsal:
 
     def worker(self, name: str, target: Path | None = None) -> tuple[dict[str, Any], int, str]:
         argv = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--out",
-                str(self.a.out), "--episodes", str(self.a.episodes)]
+                str(self.a.out), "--episodes", str(self.a.episodes),
+                *(["--shard-scale"] if self.a.shard_scale else [])]
         if target is not None:
             argv += ["--target", str(target)]
         res_file = self.a.out / "results" / f"{name}.json"
@@ -540,9 +564,10 @@ class Rehearsal:
         lab, anc_read = self.anchor("anchor_read", ds)
         lab_h, anc_hash = self.anchor("anchor_hash_read", ds)
         for name, args_, goal, limit, linear, al, an in (
-            ("validate", ["validate", str(ds)], "<= 120 s", 120.0, True, lab_h, anc_hash),
-            ("validate --jobs 0", ["validate", str(ds), "--jobs", "0"], "<= 120 s", 120.0, True,
-             lab_h, anc_hash),
+            ("validate --jobs 1", ["validate", str(ds), "--jobs", "1"], "(one process)", None,
+             True, lab_h, anc_hash),
+            (f"validate (default: --jobs {_jobs()})", ["validate", str(ds)], "<= 120 s", 120.0,
+             True, lab_h, anc_hash),
             ("info", ["info", str(ds)], "", None, False, "", None),
             ("stats", ["stats", str(ds)], "", None, False, "", None),
             ("stats --recompute", ["stats", str(ds), "--recompute"], "", None, True, lab,
@@ -557,32 +582,45 @@ class Rehearsal:
             note = (f"{cpu:.1f} CPU-s, {self.n_tr / cpu:,.0f} tr per CPU-s"
                     if linear and cpu > 0 and not err else "")
             self.add(Result(name, wall, self.n_tr if linear else None, rss, al, an, error=err,
-                            note=note), goal, limit, linear=linear)
+                            note=note, cpu=cpu), goal, limit, linear=linear)
+        shard_mb = ([] if shard_bytes(a) is None else
+                    ["--shard-mb", f"{(shard_bytes(a) or 0) / (1 << 20):.3f}"])
         if want("release"):
             shutil.rmtree(rel, ignore_errors=True)
             wall, rss, err = self.cli(["release", str(ds), "--out", str(rel), "--no-figures",
-                                       "--overwrite"])
+                                       "--overwrite", *shard_mb])
+            cpu = LAST_CPU_S[0]
             la, an = self.anchor("anchor_copy")
             self.add(Result("release (incl. its verify)", wall, self.n_tr, rss, la, an,
-                            error=err), "release+verify <= 180 s")
+                            error=err, cpu=cpu), "release+verify <= 180 s")
             if a.diagnostics:
                 nomcap = a.out / "release-no-mcap"
                 wall, rss, err = self.cli(["release", str(ds), "--out", str(nomcap),
-                                           "--no-figures", "--overwrite", "--no-mcap"])
-                self.add(Result("release --no-mcap", wall, self.n_tr, rss, la, an, error=err),
-                         "(diagnostic)")
+                                           "--no-figures", "--overwrite", "--no-mcap", *shard_mb])
+                self.add(Result("release --no-mcap", wall, self.n_tr, rss, la, an, error=err,
+                                cpu=LAST_CPU_S[0]), "(diagnostic)")
                 shutil.rmtree(nomcap, ignore_errors=True)
         if want("verify"):
             wall, rss, err = self.cli(["verify", str(rel)])
+            cpu = LAST_CPU_S[0]
             la, an = self.anchor("anchor_hash_read", rel) if rel.exists() else ("", None)
-            self.add(Result("verify", wall, self.n_tr, rss, la, an, error=err),
+            self.add(Result("verify", wall, self.n_tr, rss, la, an, error=err, cpu=cpu,
+                            note="after release: every file hashed, its full check reused"),
                      "release+verify <= 180 s")
             rs = [r for r in self.results if r.step in ("release (incl. its verify)", "verify")]
             if len(rs) == 2 and all(r.seconds for r in rs):
                 tot = sum(r.est_full or r.seconds for r in rs)  # type: ignore[misc]
                 for r in rs:
                     r.met = r.met.replace("yes", "yes" if tot <= 180 else "NO")
-                    r.note = f"release + verify {tot:.0f} s" + (" est." if self.scale > 1 else "")
+                    r.note = (f"release + verify {tot:.0f} s" + (" est." if self.scale > 1 else "")
+                              + (f"; {r.note}" if r.note else ""))
+            for name, extra in (("verify --full", []), *([("verify --full --no-mcap",
+                                                            ["--no-mcap"])]
+                                                          if a.diagnostics else [])):
+                wall, rss, err = self.cli(["verify", str(rel), "--full", *extra])
+                self.add(Result(name, wall, self.n_tr, rss, la, an, error=err, cpu=LAST_CPU_S[0],
+                                note="every check again (a release not verified here before)"),
+                         "(diagnostic)")
         if want("load_dataset"):
             got, rss, err = self.worker("load_dataset")
             la, an = self.anchor("anchor_read", rel / "data") if rel.exists() else ("", None)
@@ -635,9 +673,10 @@ def fmt_rss(b: int | None) -> str:
 
 
 def table(results: list[Result], scaled: bool) -> str:
-    head = ["step", "seconds", "transitions/s", "peak RSS", "anchor", "ratio", "goal", "met?"]
+    head = ["step", "seconds", "CPU s", "transitions/s", "peak RSS", "anchor", "ratio", "goal",
+            "met?"]
     if scaled:
-        head.insert(2, "full size s (est.)")
+        head.insert(3, "full size s (est.)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         rate = (f"{r.transitions / r.seconds:,.0f}" if r.seconds and r.transitions else "-")
@@ -645,9 +684,10 @@ def table(results: list[Result], scaled: bool) -> str:
         ratio = (f"{r.seconds / r.anchor_seconds:.1f}x" if r.seconds and r.anchor_seconds
                  else "-")
         secs = "failed: " + r.error if r.error else fmt_s(r.seconds)
-        row = [r.step, secs, rate, fmt_rss(r.rss), anc, ratio, r.goal or "-", r.met or "-"]
+        row = [r.step, secs, fmt_s(r.cpu), rate, fmt_rss(r.rss), anc, ratio, r.goal or "-",
+               r.met or "-"]
         if scaled:
-            row.insert(2, fmt_s(r.est_full) if r.est_full else "-")
+            row.insert(3, fmt_s(r.est_full) if r.est_full else "-")
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -664,6 +704,9 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per step")
     ap.add_argument("--diagnostics", action="store_true",
                     help="also time validate and release without MCAP (where the time goes)")
+    ap.add_argument("--shard-scale", action="store_true",
+                    help="scale the shard size with --episodes (the dataset and the release "
+                         "then have as many shards as at full size: what --jobs spreads over)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--target", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)
