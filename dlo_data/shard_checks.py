@@ -194,16 +194,19 @@ def moments_add(m: Moments, x: np.ndarray) -> None:
     if n_b == 0:
         return
     mean_b = xt.mean(axis=1)
-    dev = xt - mean_b[:, None]
-    m2_b = np.einsum("ij,ij->i", dev, dev)
-    del dev
+    t = np.subtract(xt, mean_b[:, None])  # one scratch buffer, reused in place below
+    m2_b = np.einsum("ij,ij->i", t, t)
     m._merge(n_b, mean_b, m2_b)
     m.minimum = np.minimum(m.minimum, xt.min(axis=1))
     m.maximum = np.maximum(m.maximum, xt.max(axis=1))
     bins = m.hist.shape[1]
-    for d in range(dims):
-        pos = np.clip((xt[d] - m.lo) / (m.hi - m.lo) * bins, 0, bins - 1).astype(np.int64)
-        m.hist[d] += np.bincount(pos, minlength=bins)
+    np.subtract(xt, m.lo, out=t)  # the bin of each value: Moments.add's arithmetic, in place
+    t /= m.hi - m.lo
+    t *= bins
+    np.clip(t, 0, bins - 1, out=t)
+    pos = t.astype(np.int64)
+    pos += (np.arange(dims, dtype=np.int64) * bins)[:, None]
+    m.hist += np.bincount(pos.ravel(), minlength=dims * bins).reshape(dims, bins)
 
 
 def add_episodes(acc: StatsAccumulator, states: np.ndarray, active: np.ndarray,

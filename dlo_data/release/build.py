@@ -206,71 +206,74 @@ def _input_shards(inputs: list[_Input]) -> list[list[InputShard]]:
     return out
 
 
-def _check_inputs(inputs: list[_Input], eps: list[_Ep], files: list[list[InputShard]],
-                  jobs: int) -> dict[tuple[int, int], float]:
-    """Hash every input shard (in parallel) and read each episode's duration: (input, pos)
-    -> seconds, for the release's MCAP timeline."""
-    from dlo_data.release.shards import check_input_shard
-
-    shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
-    wanted: dict[tuple[int, int], list[_Ep]] = {}
-    for e in eps:
-        k = shard_pos[e.input][inputs[e.input].ds.manifest.episodes.shard[e.pos]]
-        wanted.setdefault((e.input, k), []).append(e)
-    keys = [(i, k) for i in range(len(inputs)) for k in range(len(files[i]))]
-    idx = [inputs[i].ds.manifest.episodes for i in range(len(inputs))]
-    calls = [(files[i][k], [(idx[i].row[e.pos], idx[i].rows[e.pos])
-                            for e in wanted.get((i, k), [])]) for i, k in keys]
-    durations: dict[tuple[int, int], float] = {}
-    for (i, k), d in zip(keys, ordered_map(check_input_shard, calls, jobs)):
-        for e, sec in zip(wanted.get((i, k), []), d.tolist()):
-            durations[(e.input, e.pos)] = float(sec)
-    return durations
-
-
 def _write_shards(
     root: Path, inputs: list[_Input], buckets: list[_Bucket], opts: ReleaseOptions,
     index: EpisodeIndex, stats: dict[tuple[str, str], StatsAccumulator], meta: dict[str, Any],
 ) -> tuple[list[ShardEntry], dict[str, dict[str, dict[str, Any]]]]:
-    """Every release shard, `opts.jobs` at a time; results are taken in shard order, so the
-    manifest, the statistics and every byte written are the same for any number of jobs."""
-    from dlo_data.release.shards import ShardTask, write_release_shard
+    """Every release shard, `opts.jobs` processes at a time (`release.shards`): input shards
+    split into per-release-shard parts, then release shards written from their parts. Results
+    are taken in order, so the manifest, the statistics and every byte written are the same
+    for any number of jobs."""
+    from dlo_data.release.shards import ShardTask, split_input_shard, write_release_shard
 
     jobs = resolve_jobs(opts.jobs)
     files = _input_shards(inputs)
-    eps = [e for b in buckets for members in b.shards for e in members]
-    durations = _check_inputs(inputs, eps, files, jobs)
     shard_pos = [{s.id: k for k, s in enumerate(i.ds.manifest.shards)} for i in inputs]
-    tasks: list[ShardTask] = []
-    where: list[tuple[_Bucket, int]] = []
-    clock_s = 0.0  # one MCAP timeline over the whole release, in file order
-    for b in buckets:
-        n = len(b.shards)
-        for i, members in enumerate(b.shards):
-            sid = len(tasks)
-            used: dict[tuple[int, int], int] = {}
-            src, starts = [], []
+    where: list[tuple[_Bucket, int]] = [(b, i) for b in buckets for i in range(len(b.shards))]
+    # 1. every input shard: hashed, decoded once, its episodes sent to their release shards
+    wanted: dict[tuple[int, int], list[tuple[_Ep, int]]] = {}  # input shard -> (episode, dest)
+    for sid, (b, i) in enumerate(where):
+        for e in b.shards[i]:
+            k = shard_pos[e.input][inputs[e.input].ds.manifest.episodes.shard[e.pos]]
+            wanted.setdefault((e.input, k), []).append((e, sid))
+    keys = [(i, k) for i in range(len(inputs)) for k in range(len(files[i]))]
+    parts_dir = root / f"{TMP_PREFIX}parts"
+    parts_dir.mkdir()
+    try:
+        calls = []
+        for tag, (i, k) in enumerate(keys):
+            got = wanted.get((i, k), [])
+            idx = inputs[i].ds.manifest.episodes
+            calls.append((files[i][k],
+                          np.asarray([idx.row[e.pos] for e, _ in got], dtype=np.int64),
+                          np.asarray([e.rows for e, _ in got], dtype=np.int64),
+                          np.asarray([e.orig_id for e, _ in got], dtype=np.int64),
+                          np.asarray([d for _, d in got], dtype=np.int64), str(parts_dir), tag))
+        splits = ordered_map(split_input_shard, calls, jobs)
+        placed: dict[tuple[int, int], tuple[float, tuple[int, int], int]] = {}
+        for tag, ((i, k), sp) in enumerate(zip(keys, splits)):
+            for j, (e, _d) in enumerate(wanted.get((i, k), [])):
+                placed[(e.input, e.pos)] = (float(sp.durations[j]), (tag, _d),
+                                            int(sp.offsets[j]))
+        # 2. every release shard, from its parts
+        tasks: list[ShardTask] = []
+        clock_s = 0.0  # one MCAP timeline over the whole release, in file order
+        for sid, (b, i) in enumerate(where):
+            members = b.shards[i]
+            n = len(b.shards)
+            part_ix: dict[int, int] = {}  # input tag -> index in this task's parts
+            part, offset, starts = [], [], []
             for e in members:
-                k = shard_pos[e.input][inputs[e.input].ds.manifest.episodes.shard[e.pos]]
-                src.append(used.setdefault((e.input, k), len(used)))
+                sec, (tag, _d), off = placed[(e.input, e.pos)]
+                part.append(part_ix.setdefault(tag, len(part_ix)))
+                offset.append(off)
                 starts.append(clock_s)  # as store.mcap_shard.packed_starts lays them out
-                clock_s += durations[(e.input, e.pos)] + EPISODE_GAP_S
-            idx = [inputs[e.input].ds.manifest.episodes for e in members]
+                clock_s += sec + EPISODE_GAP_S
             tasks.append(ShardTask(
                 root=str(root), shard_id=sid, parquet_path=L.parquet_path(b.config, b.split, i, n),
                 mcap_path=L.mcap_path(b.config, b.split, i, n) if opts.mcap else None,
                 metadata={"dlo_data.shard_id": str(sid),
                           "dlo_data.release": f"{opts.name} {opts.version}",
                           "dlo_data.config": b.config, "dlo_data.split": b.split},
-                inputs=[files[ii][k] for ii, k in used],
-                src=np.asarray(src, dtype=np.int64),
-                row=np.asarray([x.row[e.pos] for x, e in zip(idx, members)], dtype=np.int64),
+                parts=[splits[tag].parts[sid] for tag in part_ix],
+                part=np.asarray(part, dtype=np.int64), offset=np.asarray(offset, dtype=np.int64),
                 rows=np.asarray([e.rows for e in members], dtype=np.int64),
                 orig_id=np.asarray([e.orig_id for e in members], dtype=np.int64),
                 new_id=np.asarray([e.new_id for e in members], dtype=np.int64),
                 mcap_start_s=np.asarray(starts, dtype=np.float64)))
-            where.append((b, i))
-    done = ordered_map(write_release_shard, [(t,) for t in tasks], jobs)
+        done = ordered_map(write_release_shard, [(t,) for t in tasks], jobs)
+    finally:
+        shutil.rmtree(parts_dir, ignore_errors=True)
     shards: list[ShardEntry] = []
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     for (b, i), task, res in zip(where, tasks, done):

@@ -1,21 +1,27 @@
-"""One release shard, made from its episodes' stored rows with Arrow operations.
+"""Release shards made from their episodes' stored rows with Arrow operations, in two kinds
+of unit of work for `release --jobs` (`dlo_data.jobs.ordered_map`).
 
-A unit of work for `release --jobs` (`dlo_data.jobs.ordered_map`): everything a shard needs
-travels in its `ShardTask` (input files, rows, new ids, where its episodes sit on the MCAP
-clock), so a shard is the same bytes whichever process writes it and in whatever order.
-Rows are taken as slices of the input row groups (each group's CRC-32 checked before it is
-decoded), renumbered and filled (`rows.release_table`) on whole columns, never row by row;
-statistics come from one pass over the shard (`dlo_data.shard_checks.stats_of_rows`).
+1. `split_input_shard`, one per input shard: its files hashed against the manifest (a release
+   seals data), each row group decoded once (its CRC-32 checked first), each episode's rows
+   appended to the part file of the release shard it goes to (uncompressed Arrow IPC in the
+   work folder, CRC-32 recorded), and each episode's duration for the MCAP timeline.
+2. `write_release_shard`, one per release shard: its parts memory-mapped (CRC-32 checked),
+   its rows put in order, renumbered and filled (`rows.release_table`) on whole columns,
+   never row by row, its statistics from one pass (`dlo_data.shard_checks.stats_of_rows`),
+   then written through the store's shard sink (Parquet and the MCAP twin).
 
-`check_input_shard` is the other unit: an input shard's files against the sha256 its manifest
-records (a release seals data), with the durations of its episodes for the MCAP timeline.
+Everything a unit needs travels in its arguments, so a shard is the same bytes whichever
+process makes it and in whatever order. Decoding each input row group once matters because a
+small split's episodes are scattered over every row group of the inputs: gathering them from
+the inputs directly decoded the inputs once per split.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -39,26 +45,95 @@ class InputShard:
     mcap_sha256: str | None = None
 
 
-def check_input_shard(shard: InputShard, rows: Sequence[tuple[int, int]]) -> np.ndarray:
-    """Hash the shard's files against the manifest; return, for each (first row, rows) of
-    `rows`, the episode's duration in seconds (last minus first timestamp)."""
+@dataclass
+class Part:
+    """The rows one input shard gives one release shard: an uncompressed Arrow IPC file in
+    the release's work folder, with the CRC-32 of its bytes as written."""
+
+    path: str
+    crc32: int
+
+
+@dataclass
+class InputSplit:
+    """What `split_input_shard` hands back, per wanted episode (in the order asked)."""
+
+    durations: np.ndarray  # last minus first timestamp, seconds
+    offsets: np.ndarray  # first row of the episode in its release shard's part
+    parts: dict[int, Part]  # release shard id -> part
+
+
+def _flush(writers: dict[int, tuple[Any, Any, Any]], pending: dict[int, list[pa.Table]],
+           dest: int, parts_dir: Path, tag: int) -> None:
+    from dlo_data.store.checksums import HashingSink
+
+    tables = pending.pop(dest, [])
+    if not tables:
+        return
+    table = pa.concat_tables(tables).combine_chunks()
+    if dest not in writers:
+        f = open(parts_dir / f"{dest:05d}-{tag:05d}.arrow", "wb")  # noqa: SIM115 - kept open
+        sink = HashingSink(f)
+        writers[dest] = (f, sink, pa.ipc.new_file(sink, table.schema))
+    writers[dest][2].write_table(table)
+
+
+def split_input_shard(shard: InputShard, row: np.ndarray, rows: np.ndarray, orig_id: np.ndarray,
+                      dest: np.ndarray, parts_dir: str, tag: int) -> InputSplit:
+    """One input shard's part of a release, each of its row groups decoded once.
+
+    Its files are hashed against the manifest first (a release seals data). Episode j (rows
+    `row[j]` .. `row[j] + rows[j]`, id `orig_id[j]`) goes to release shard `dest[j]`: its rows,
+    in the current schema's columns, are appended to that shard's part file (`tag` names this
+    input shard). Each release shard then reads only its parts (`write_release_shard`)
+    instead of decoding every input row group its scattered episodes touch (a validation
+    split's episodes touch them all).
+    """
     from dlo_data.store.atomic import sha256_file
-    from dlo_data.store.parquet_shard import read_row_groups
+    from dlo_data.store.row_groups import RowGroupCache
 
     for path, want in ((shard.parquet, shard.parquet_sha256), (shard.mcap, shard.mcap_sha256)):
         if path is not None and sha256_file(Path(path)) != want:
             raise DatasetCorruptError("sha256 differs from the manifest (corrupted)", file=path)
-    if not rows:
-        return np.zeros(0)
-    groups = read_row_groups(Path(shard.parquet), ["timestamp"], footer_crc32=shard.footer_crc32)
-    ts = np.concatenate([g.column("timestamp").to_numpy(zero_copy_only=False) for g in groups])
-    ts = np.nan_to_num(ts, nan=0.0)  # a null stamp reads as 0, as the reader's records do
-    first = np.asarray([r for r, _ in rows], dtype=np.int64)
-    last = first + np.asarray([n for _, n in rows], dtype=np.int64) - 1
-    if len(ts) == 0 or last.max() >= len(ts):
-        raise DatasetCorruptError(f"the episode index names rows beyond the shard's {len(ts)}",
-                                  file=shard.parquet)
-    return ts[last] - ts[first]
+    n = len(row)
+    durations, offsets = np.zeros(n), np.zeros(n, dtype=np.int64)
+    cache: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: _conform(t), keep=2)
+    writers: dict[int, tuple[Any, Any, Any]] = {}
+    pending: dict[int, list[pa.Table]] = {}
+    pending_rows: dict[int, int] = {}
+    filled: dict[int, int] = {}
+    out = Path(parts_dir)
+    path = Path(shard.parquet)
+    try:
+        for j in np.argsort(row, kind="stable").tolist():
+            d = int(dest[j])
+            t = cache.rows(path, int(row[j]), int(rows[j]))  # each group's CRC-32 checked
+            if t.num_rows != rows[j] or not np.array_equal(
+                    t.column("episode_id").to_numpy(), np.full(t.num_rows, orig_id[j])):
+                raise DatasetCorruptError("rows named by the episode index hold another "
+                                          "episode", file=shard.parquet, episode=int(orig_id[j]))
+            ts = t.column("timestamp")
+            first, last = ts[0].as_py(), ts[t.num_rows - 1].as_py()  # a null stamp reads as 0
+            durations[j] = float((last or 0.0) - (first or 0.0))
+            offsets[j] = filled.get(d, 0)
+            filled[d] = offsets[j] + t.num_rows
+            pending.setdefault(d, []).append(t)
+            pending_rows[d] = pending_rows.get(d, 0) + t.num_rows
+            if pending_rows[d] >= FLUSH_ROWS:
+                _flush(writers, pending, d, out, tag)
+                pending_rows[d] = 0
+        for d in list(pending):
+            _flush(writers, pending, d, out, tag)
+    finally:
+        for f, _sink, w in writers.values():
+            w.close()
+            f.close()
+    parts = {d: Part(str(out / f"{d:05d}-{tag:05d}.arrow"), w[1].tail().crc32)
+             for d, w in writers.items()}
+    return InputSplit(durations, offsets, parts)
+
+
+FLUSH_ROWS = 8192  # rows gathered for one release shard before they are written to its part
 
 
 @dataclass
@@ -70,9 +145,9 @@ class ShardTask:
     parquet_path: str  # relative to root
     mcap_path: str | None
     metadata: dict[str, str]
-    inputs: list[InputShard]  # the input shards its episodes come from
-    src: np.ndarray  # per episode: index into `inputs`
-    row: np.ndarray  # per episode: first row in that input shard
+    parts: list[Part]  # the parts its episodes are in
+    part: np.ndarray  # per episode: index into `parts`
+    offset: np.ndarray  # per episode: first row in that part
     rows: np.ndarray  # per episode: row count
     orig_id: np.ndarray  # per episode: id in its input
     new_id: np.ndarray  # per episode: id in the release
@@ -86,32 +161,30 @@ class ShardDone:
     num_bytes: int  # Arrow size of the rows (the card's `num_bytes`)
 
 
+def _read_part(part: Part) -> pa.Table:
+    """A part file, its CRC-32 checked (it crossed the disk), memory-mapped (zero copy)."""
+    buf = pa.memory_map(part.path).read_buffer()
+    if zlib.crc32(memoryview(buf)) != part.crc32:
+        raise DatasetCorruptError("a release part file changed on disk between its writing and "
+                                  "its reading (CRC-32 differs)", file=part.path)
+    return pa.ipc.open_file(buf).read_all()
+
+
 def _gather(task: ShardTask) -> pa.Table:
     """The stored rows of the task's episodes, in order, in the current schema's columns."""
-    from dlo_data.store.row_groups import RowGroupCache
-
-    cache: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: t, keep=4)
-    parts: list[pa.Table] = []
-    run: list[pa.Table] = []
-    run_src = -1
-    for k in range(len(task.src)):
-        s = int(task.src[k])
-        if s != run_src and run:  # one input file's consecutive episodes share a schema
-            parts.append(_conform(pa.concat_tables(run)))
-            run = []
-        run_src = s
-        path = Path(task.inputs[s].parquet)  # its footer was checked when the input was opened
-        run.append(cache.rows(path, int(task.row[k]), int(task.rows[k])))
-    if run:
-        parts.append(_conform(pa.concat_tables(run)))
-    table = pa.concat_tables(parts).combine_chunks()
-    want = np.repeat(task.orig_id, task.rows)
-    got = table.column("episode_id").to_numpy()
-    if not np.array_equal(got, want):
-        k = int(np.flatnonzero(np.repeat(np.arange(len(task.rows)), task.rows)[got != want])[0])
-        raise DatasetCorruptError("rows named by the episode index hold another episode",
-                                  file=task.inputs[int(task.src[k])].parquet,
-                                  episode=int(task.orig_id[k]))
+    tables = [_read_part(p) for p in task.parts]
+    base = np.cumsum([0] + [t.num_rows for t in tables])
+    start = base[task.part] + task.offset
+    table = pa.concat_tables(tables) if tables else current_schema().arrow().empty_table()
+    total = int(task.rows.sum())
+    if table.num_rows != total or not np.array_equal(start, np.cumsum(task.rows) - task.rows):
+        idx = np.repeat(start - (np.cumsum(task.rows) - task.rows), task.rows) + np.arange(total)
+        table = table.take(pa.array(idx, type=pa.int64()))
+    table = table.combine_chunks()
+    if not np.array_equal(table.column("episode_id").to_numpy(),
+                          np.repeat(task.orig_id, task.rows)):  # pragma: no cover - our parts
+        raise DatasetCorruptError("a release part holds other rows than planned",
+                                  file=task.parts[0].path if task.parts else None)
     return table
 
 
