@@ -59,14 +59,28 @@ def _action_rows(act: np.ndarray, idx: np.ndarray, dl: np.ndarray, r: ActionRule
     return row
 
 
+SCREEN_MARGIN = 1e-4  # relative spacing: float32 rounding is < 2e-6 where it matters
+
+
 def _physics_rows(states: np.ndarray, r: ActionRules) -> np.ndarray:
-    """Rows whose state breaks a rule of `check_physics` (same expressions), per row."""
+    """Rows whose state breaks a rule of `check_physics` (same expressions), per row.
+
+    The spacing is first computed in float32 (half the memory traffic): a row whose every
+    spacing is within the tolerance less `SCREEN_MARGIN` there is within it in float64 too
+    (the float32 error of a spacing near the segment length is < 2e-6 of it), and every other
+    row, NaN included, is decided by `check_physics`'s own float64 expression.
+    """
     out = np.zeros(len(states), dtype=bool)
+    seg, tol = r.segment_length, r.spacing_tolerance
     for c in range(0, len(states), CHUNK_ROWS):
         s = states[c : c + CHUNK_ROWS]
-        spacing = np.linalg.norm(np.diff(s.astype(np.float64), axis=1), axis=-1)
-        rel = np.abs(spacing - r.segment_length) / r.segment_length
-        bad = rel.max(axis=1) > r.spacing_tolerance
+        d = np.diff(s, axis=1)
+        near = np.abs(np.sqrt(np.einsum("ijk,ijk->ij", d, d)) - np.float32(seg)) / np.float32(seg)
+        rows = np.flatnonzero(~(near.max(axis=1) <= tol - SCREEN_MARGIN))
+        bad = np.zeros(len(s), dtype=bool)
+        if len(rows):
+            spacing = np.linalg.norm(np.diff(s[rows].astype(np.float64), axis=1), axis=-1)
+            bad[rows] = (np.abs(spacing - seg) / seg).max(axis=1) > tol
         bad |= s[:, :, 2].min(axis=1) < r.table_z_min
         bad |= np.abs(s).max(axis=(1, 2)) > r.workspace_radius
         out[c : c + CHUNK_ROWS] = bad

@@ -398,16 +398,18 @@ def _shard_checks(root: Path, s: ShardEntry, rules: ActionRules, rules_of: Rules
 
 
 def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
-                     known_sha256: Mapping[str, str] | None = None) -> Report:
+                     known_sha256: Mapping[str, str] | None = None,
+                     manifest: Manifest | None = None) -> Report:
     """Every rule on a dataset folder. `jobs` > 1 checks shards in that many processes (the
     report is the same, in the same order); the manifest-level checks run once.
-    `known_sha256` (file -> digest just computed by the caller) spares hashing those again."""
+    `known_sha256` (file -> digest just computed by the caller) spares hashing those again;
+    `manifest`, the folder's manifest the caller has just loaded, loading it again."""
     from dlo_data.jobs import ordered_map
 
     root = Path(path)
     report = Report(str(root))
-    try:
-        m = load_manifest(root)  # structure checked first (schemas/manifest-v1.json)
+    try:  # structure checked first (schemas/manifest-v1.json)
+        m = manifest if manifest is not None else load_manifest(root)
     except DloDataError as exc:
         report.violations.append(Violation("manifest", exc.reason, exc.file or str(root)))
         return report

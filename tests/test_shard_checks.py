@@ -153,6 +153,13 @@ def _spacing(c, rng):
     c["state"][_row(rng.integers(N_EP), rng.integers(T + 1)), 30, 0] += 0.004
 
 
+def _spacing_at_the_edge(c, rng):  # a straight chain within 0.1 % of the 2 % tolerance: inside
+    r = _row(rng.integers(N_EP), rng.integers(T + 1))  # the float32 screen's margin, so float64
+    sign = 1.0 if rng.random() < 0.5 else -1.0  # decides (either way)
+    x = np.arange(70, dtype=np.float64) * 0.01 * (1 + sign * 0.02 * (1 + rng.uniform(-1e-3, 1e-3)))
+    c["state"][r] = np.stack([x, np.zeros(70), np.full(70, 0.005)], axis=1).astype(np.float32)
+
+
 def _below(c, rng):
     c["state"][_row(rng.integers(N_EP), rng.integers(T + 1)), :, 2] = -0.01
 
@@ -193,8 +200,9 @@ def _one_row_episode(c, rng):  # an episode cut to its first row
 
 
 DAMAGES: list[Damage] = [_nan_state, _inf_delta, _big_delta, _idle_dirty, _gap, _no_hand,
-                         _index_range, _spacing, _below, _far, _timestamps, _steps,
-                         _action_on_last, _missing_action, _split_episode, _one_row_episode]
+                         _index_range, _spacing, _spacing_at_the_edge, _below, _far,
+                         _timestamps, _steps, _action_on_last, _missing_action, _split_episode,
+                         _one_row_episode]
 
 
 @pytest.fixture(scope="module")
@@ -231,7 +239,7 @@ def test_each_damage_is_reported_as_episode_by_episode(base: pa.Table, damage: D
     c = _cols(base)
     order = damage(c, np.random.default_rng(1))
     got, want, acc, ref = _both(_table(base, c, order))
-    assert want, "the damage must break a rule"
+    assert want or damage is _spacing_at_the_edge, "the damage must break a rule"
     assert got == want
     _same_stats(acc, ref)
 

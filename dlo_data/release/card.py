@@ -312,8 +312,8 @@ def _split_notes(rel: dict[str, Any]) -> str:
     return "".join(f"\n> **Splits:** {n}\n" for n in notes)
 
 
-def render_card(root: Path) -> str:
-    m = load_manifest(root)
+def render_card(root: Path, manifest: Manifest | None = None) -> str:
+    m = manifest or load_manifest(root)
     rel = _release(m)
     meta = card_metadata(root, m)
     prov = rel["provenance"]
@@ -369,5 +369,5 @@ def _public_provenance(prov: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def write_card(root: Path) -> None:
-    write_bytes_atomic(root / L.CARD, render_card(root).encode())
+def write_card(root: Path, manifest: Manifest | None = None) -> None:
+    write_bytes_atomic(root / L.CARD, render_card(root, manifest).encode())

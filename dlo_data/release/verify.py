@@ -173,7 +173,7 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     for fig in L.FIGURES.values():
         if f"]({fig})" in text and not (root / fig).exists():
             report.error("card", f"{L.CARD}: embeds {fig}, which is missing")
-    if text != render_card(root):
+    if text != render_card(root, m):
         report.warnings.append(f"{L.CARD}: prose differs from what dlo-data renders for these "
                                "files (edited by hand?)")
 
@@ -232,7 +232,8 @@ def verify_release(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
     if not root.is_dir():
         report.error("release_folder", f"{root}: no such release folder")
         return report
-    digests = folder_digests(root, jobs)
+    # not a release (no checksum list): said below without hashing a whole dataset first
+    digests = folder_digests(root, jobs) if (root / L.CHECKSUMS).exists() else {}
     try:
         for problem in checksum_problems(root, digests):
             report.error("checksums", problem)
@@ -259,7 +260,8 @@ def verify_release(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
     except DloDataError as exc:
         report.error("manifest", str(exc))
         return report
-    v = validate_dataset(root, check_mcap=check_mcap, jobs=jobs, known_sha256=digests)
+    v = validate_dataset(root, check_mcap=check_mcap, jobs=jobs, known_sha256=digests,
+                         manifest=m)
     for x in v.violations:  # .cache/ (an interrupted push's state) is allowed by integrity
         if x.severity == "error":
             report.error(x.rule, str(x))
