@@ -92,9 +92,9 @@ def split_input_shard(shard: InputShard, row: np.ndarray, rows: np.ndarray, orig
     from dlo_data.store.atomic import sha256_file
     from dlo_data.store.row_groups import RowGroupCache
 
-    for path, want in ((shard.parquet, shard.parquet_sha256), (shard.mcap, shard.mcap_sha256)):
-        if path is not None and sha256_file(Path(path)) != want:
-            raise DatasetCorruptError("sha256 differs from the manifest (corrupted)", file=path)
+    for file, want in ((shard.parquet, shard.parquet_sha256), (shard.mcap, shard.mcap_sha256)):
+        if file is not None and sha256_file(Path(file)) != want:
+            raise DatasetCorruptError("sha256 differs from the manifest (corrupted)", file=file)
     n = len(row)
     durations, offsets = np.zeros(n), np.zeros(n, dtype=np.int64)
     cache: RowGroupCache[pa.Table] = RowGroupCache(lambda t, _first: _conform(t), keep=2)

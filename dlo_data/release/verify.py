@@ -94,7 +94,8 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
                 err(f"{where}: files matching {pattern} are {sorted(matched)}, the manifest lists "
                     f"{sorted(d['files'])}")
             listed |= set(d["files"])
-            rows, nbytes, ids = 0, 0, set()
+            rows, nbytes = 0, 0
+            ids: set[int] = set()
             for f in d["files"]:
                 p = root / f
                 if not p.exists():
