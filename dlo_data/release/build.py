@@ -108,7 +108,7 @@ def _open_inputs(sources: Sequence[Path]) -> list[_Input]:
     for src in sources:
         src = Path(src)
         ds = open_dataset(src)  # sizes and footers here; every file is hashed in parallel
-        # before any of its rows is used (`shards.check_input_shard`): a release seals data
+        # before any of its rows is used (`shards.split_input_shard`): a release seals data
         if isinstance(ds.manifest.provenance, ReleaseSource):
             raise DloDataError("is already a release; give the dataset folders it was made from",
                                file=str(src))
