@@ -31,6 +31,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dlo_data.errors import DloDataError
+from dlo_data.export.lerobot_stats import STAT_NAMES, DatasetStats, episode_stats
 from dlo_data.lerobot_format import (
     CHUNKS_SIZE,
     CODEBASE_VERSION,
@@ -39,7 +40,6 @@ from dlo_data.lerobot_format import (
     EPISODES_PATH,
     FEATURES,
     INFO_PATH,
-    QUANTILES,
     STATS_PATH,
     TASKS_PATH,
 )
@@ -47,6 +47,7 @@ from dlo_data.store.atomic import publish_dir, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
 from dlo_data.store.provenance import ReleaseSource
 
+ROW_GROUP_ROWS = 16_384  # rows per block / row group: ~15 MB of frames, bounded memory
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(),
           "bool": pa.bool_()}
 
@@ -61,32 +62,6 @@ def _schema() -> pa.Schema:
 
 def _task(source: str, rope: str) -> str:
     return f"bimanual pick-lift-move-place of a rope on a table ({source}, rope {rope})"
-
-
-def _stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-dimension stats of one feature over one episode, as LeRobot computes them."""
-    x2 = x.reshape(len(x), -1).astype(np.float64)
-    out = {"min": x2.min(0), "max": x2.max(0), "mean": x2.mean(0), "std": x2.std(0),
-           "count": np.array([len(x2)])}
-    for q in QUANTILES:
-        out[f"q{round(q * 100):02d}"] = np.quantile(x2, q, axis=0)
-    return out
-
-
-def _aggregate(parts: list[dict[str, np.ndarray]]) -> dict[str, list]:
-    """Combine per-episode stats like LeRobot's `aggregate_stats` (exact moments, weighted q)."""
-    counts = np.array([p["count"][0] for p in parts], dtype=np.float64)
-    total = counts.sum()
-    means = np.stack([p["mean"] for p in parts])
-    mean = (means * counts[:, None]).sum(0) / total
-    var = ((np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2)
-           * counts[:, None]).sum(0) / total
-    out = {"min": np.min([p["min"] for p in parts], 0), "max": np.max([p["max"] for p in parts], 0),
-           "mean": mean, "std": np.sqrt(var), "count": np.array([int(total)])}
-    for q in QUANTILES:
-        k = f"q{round(q * 100):02d}"
-        out[k] = (np.stack([p[k] for p in parts]) * counts[:, None]).sum(0) / total
-    return {k: v.tolist() for k, v in out.items()}
 
 
 def _order(ds: Any) -> tuple[list[int], dict[str, str]]:
@@ -127,46 +102,200 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
-def _list_column(rows: list[np.ndarray]) -> pa.Array:
-    """Equal-length vectors as a `list<double>` (or `list<int64>`) column, built in one go."""
-    values = np.stack(rows)
+def _list_column(values: np.ndarray) -> pa.Array:
+    """(rows, dims) as a `list<double>` (or `list<int64>`) column, built in one go."""
     offsets = np.arange(0, values.size + 1, values.shape[1], dtype=np.int32)
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values.reshape(-1)))
 
 
-def _write_episodes(work: Path, rows: list[dict[str, Any]],
-                    stats: dict[str, list[dict[str, np.ndarray]]]) -> None:
-    """meta/episodes/chunk-CCC/file-FFF.parquet: one row per episode with its stats, files of
-    about DATA_FILE_MB each (per-episode stats of 218 numbers x 10 add up at 43,200 episodes)."""
-    per_episode = sum(8 * 10 * f["shape"][0] for f in FEATURES.values()) + 200
-    per_file = max(1, int(DATA_FILE_MB * 1_000_000 // per_episode))
-    for f_index, start in enumerate(range(0, len(rows), per_file)):
-        part = rows[start : start + per_file]
-        cols: dict[str, Any] = {k: [r[k] for r in part] for k in part[0]}
-        for k in FEATURES:
-            for name in stats[k][0]:
-                vecs = [stats[k][i][name] for i in range(start, start + len(part))]
-                col = _list_column(vecs)
-                if name == "count":
-                    col = col.cast(pa.list_(pa.int64()))
-                cols[f"stats/{k}/{name}"] = col
-        cols["meta/episodes/chunk_index"] = [f_index // CHUNKS_SIZE] * len(part)
-        cols["meta/episodes/file_index"] = [f_index % CHUNKS_SIZE] * len(part)
-        table = pa.table(cols)
-        _write_parquet(table, work / EPISODES_PATH.format(chunk_index=f_index // CHUNKS_SIZE,
-                                                          file_index=f_index % CHUNKS_SIZE))
+def _episode_nbytes(schema: pa.Schema, n: int) -> int:
+    """Arrow bytes of an episode's n rows (`pa.Table.nbytes` of them alone): what the data
+    files are cut by, so a file holds about DATA_FILE_MB of rows."""
+    total = 0
+    for f in schema:
+        t, size = f.type, 1
+        if pa.types.is_fixed_size_list(t):
+            t, size = t.value_type, t.list_size
+        total += (n * size + 7) // 8 if pa.types.is_boolean(t) else n * size * t.bit_width // 8
+    return total
 
 
-def _write_parquet(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
-    pq.write_table(table, tmp, compression="snappy")
-    tmp.replace(path)
+def _dictionary_paths(schema: pa.Schema) -> list[str]:
+    """Parquet column paths worth dictionary encoding: all but floating-point values (states,
+    actions, times, stats), where pyarrow's default tries a dictionary, finds it too large and
+    falls back, at about a third of the write time (measured: docs/full-scale.md)."""
+    paths = []
+    for f in schema:
+        t, path = f.type, f.name
+        if pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
+            t, path = t.value_type, f"{f.name}.list.element"
+        if not pa.types.is_floating(t):
+            paths.append(path)
+    return paths
+
+
+class _RollingParquet:
+    """Parquet files of one path pattern, written one row group at a time.
+
+    `write(table, index)` appends `table` as row group(s) of file `index`; moving on to a new
+    index closes the current file (written under a temporary name, renamed when complete).
+    Nothing but the row group being written is held, whatever the dataset's size.
+    """
+
+    def __init__(self, work: Path, pattern: str) -> None:
+        self.work, self.pattern = work, pattern
+        self.index = -1
+        self.paths: list[Path] = []
+        self._writer: pq.ParquetWriter | None = None
+        self._tmp: Path | None = None
+
+    def write(self, table: pa.Table, index: int) -> None:
+        if index != self.index:
+            self.close()
+            path = self.work / self.pattern.format(chunk_index=index // CHUNKS_SIZE,
+                                                   file_index=index % CHUNKS_SIZE)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
+            self._writer = pq.ParquetWriter(self._tmp, table.schema, compression="snappy",
+                                            use_dictionary=_dictionary_paths(table.schema))
+            self.index = index
+            self.paths.append(path)
+        assert self._writer is not None
+        self._writer.write_table(table)
+
+    def close(self) -> None:
+        if self._writer is not None and self._tmp is not None:
+            self._writer.close()
+            self._tmp.replace(self.paths[-1])
+        self._writer = self._tmp = None
+
+
+def _runs(keys: np.ndarray) -> list[tuple[int, int, int]]:
+    """(key, start, stop) of each run of equal consecutive keys."""
+    cut = np.flatnonzero(np.diff(keys)) + 1
+    starts = np.concatenate([[0], cut])
+    stops = np.concatenate([cut, [len(keys)]])
+    return [(int(keys[a]), int(a), int(b)) for a, b in zip(starts, stops)]
+
+
+class _Block:
+    """Consecutive episodes in export order, gathered until about ROW_GROUP_ROWS rows: the
+    unit of work (one row group of a data file, one pass of the per-episode statistics)."""
+
+    def __init__(self) -> None:
+        self.states: list[np.ndarray] = []
+        self.active: list[np.ndarray] = []
+        self.index: list[np.ndarray] = []
+        self.delta: list[np.ndarray] = []
+        self.timestamps: list[np.ndarray] = []
+        self.eids: list[int] = []
+        self.tasks: list[int] = []
+        self.task_names: list[str] = []
+        self.is_real: list[bool] = []
+        self.lengths: list[int] = []
+        self.rows = 0
+
+    def add(self, ep: Any, task_index: int, task: str) -> None:
+        n = int(ep.states.shape[0])
+        self.states.append(ep.states)
+        self.active.append(ep.active)
+        self.index.append(ep.index)
+        self.delta.append(ep.delta)
+        self.timestamps.append(ep.timestamps)
+        self.eids.append(int(ep.episode_id))
+        self.tasks.append(task_index)
+        self.task_names.append(task)
+        self.is_real.append(ep.source == "real")
+        self.lengths.append(n)
+        self.rows += n
+
+    def columns(self, first_episode: int, first_row: int, fps: int) -> dict[str, np.ndarray]:
+        """The block's frames, one array per LeRobot feature (the last frame of an episode:
+        both hands idle, `next.done` true)."""
+        lens = np.asarray(self.lengths, dtype=np.int64)
+        rows = int(lens.sum())
+        starts = np.cumsum(lens) - lens
+        frame = np.arange(rows, dtype=np.int64) - np.repeat(starts, lens)
+        last = frame == np.repeat(lens - 1, lens)
+        moved = np.flatnonzero(~last)  # rows with an action: all but each episode's last
+        active = np.concatenate(self.active).reshape(-1, 2)
+        index = np.concatenate(self.index).reshape(-1, 2)
+        delta = np.concatenate(self.delta).reshape(-1, 2, 2)
+        action = np.zeros((rows, 8), dtype=np.float32)
+        for h in range(2):
+            action[moved, 4 * h] = active[:, h]
+            action[moved, 4 * h + 1] = index[:, h]
+            action[moved, 4 * h + 2 : 4 * h + 4] = delta[:, h]
+        return {
+            "observation.state": np.concatenate(self.states).astype(np.float32, copy=False)
+            .reshape(rows, 210),
+            "action": action,
+            "next.done": last,
+            "dlo.episode_id": np.repeat(np.asarray(self.eids, dtype=np.int64), lens),
+            "dlo.timestamp": np.concatenate(self.timestamps).astype(np.float64, copy=False),
+            "dlo.is_real": np.repeat(np.asarray(self.is_real, dtype=bool), lens),
+            "timestamp": (frame / fps).astype(np.float32),
+            "frame_index": frame,
+            "episode_index": np.repeat(
+                np.arange(first_episode, first_episode + len(lens), dtype=np.int64), lens),
+            "index": np.arange(first_row, first_row + rows, dtype=np.int64),
+            "task_index": np.repeat(np.asarray(self.tasks, dtype=np.int64), lens),
+        }
+
+
+def _data_table(schema: pa.Schema, cols: dict[str, np.ndarray]) -> pa.Table:
+    arrays = []
+    for f in schema:
+        v = cols[f.name]
+        if pa.types.is_fixed_size_list(f.type):
+            arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)),
+                                                            f.type.list_size))
+        else:
+            arrays.append(pa.array(v, type=f.type))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _episodes_table(first_episode: int, first_row: int, block: _Block, data_file: np.ndarray,
+                    meta_file: np.ndarray,
+                    stats: dict[str, dict[str, np.ndarray]]) -> pa.Table:
+    """meta/episodes rows of a block: one per episode, its place in the data files and its
+    per-episode stats (columns in LeRobot's order: episode fields, stats, own file)."""
+    lens = np.asarray(block.lengths, dtype=np.int64)
+    to = first_row + np.cumsum(lens)
+    cols: dict[str, pa.Array] = {
+        "episode_index": pa.array(np.arange(first_episode, first_episode + len(lens))),
+        "tasks": pa.array([[t] for t in block.task_names], pa.list_(pa.string())),
+        "length": pa.array(lens),
+        "data/chunk_index": pa.array(data_file // CHUNKS_SIZE),
+        "data/file_index": pa.array(data_file % CHUNKS_SIZE),
+        "dataset_from_index": pa.array(to - lens),
+        "dataset_to_index": pa.array(to),
+    }
+    for k in FEATURES:
+        for name in STAT_NAMES:
+            cols[f"stats/{k}/{name}"] = _list_column(stats[k][name])
+    cols["meta/episodes/chunk_index"] = pa.array(meta_file // CHUNKS_SIZE)
+    cols["meta/episodes/file_index"] = pa.array(meta_file % CHUNKS_SIZE)
+    return pa.table(cols)
+
+
+def _keep_one_shard(ds: Any) -> None:
+    """Export reads episodes in shard order (ids sorted; a release's splits are shards of
+    their own), so a decoded shard is never needed again once the next one starts: keep only
+    the shard in use, not the reader's default budget (memory flat in the dataset's size)."""
+    cache = getattr(ds, "_blocks", None)
+    if cache is not None and hasattr(cache, "max_bytes"):
+        cache.max_bytes = 0
 
 
 def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
                    overwrite: bool = False) -> dict[str, Any]:
-    """Write the dataset (or release) at `src` as a LeRobot v3.0 dataset at `out`."""
+    """Write the dataset (or release) at `src` as a LeRobot v3.0 dataset at `out`.
+
+    Streams: episodes are read in export order and handled a block at a time (about
+    ROW_GROUP_ROWS rows: one row group of a data file, one vectorised pass of the per-episode
+    statistics, one row group of the episode files); only running sums outlive a block.
+    """
     from dlo_data.opener import open_dataset
 
     out = Path(out)
@@ -180,81 +309,71 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
     if fps < 1:
         raise DloDataError(f"--fps must be a positive integer, not {fps}")
     ds = open_dataset(src)
+    _keep_one_shard(ds)
     order, splits = _order(ds)
     work = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{out.name}")
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     schema = _schema()
-    tasks: dict[str, int] = {}
-    ep_rows: list[dict[str, Any]] = []
-    ep_stats: dict[str, list[dict[str, np.ndarray]]] = {k: [] for k in FEATURES}
-    pending: list[pa.Table] = []
-    pending_bytes, file_index, index = 0, 0, 0
+    data_files = _RollingParquet(work, DATA_PATH)
+    episode_files = _RollingParquet(work, EPISODES_PATH)
+    per_episode = sum(8 * 10 * f["shape"][0] for f in FEATURES.values()) + 200
+    per_meta_file = max(1, int(DATA_FILE_MB * 1_000_000 // per_episode))
     limit = DATA_FILE_MB * 1_000_000
+    totals = {k: DatasetStats() for k in FEATURES}
+    tasks: dict[str, int] = {}
+    n_episodes = n_rows = 0
+    file_index, file_bytes = 0, 0
 
-    def flush() -> None:
-        nonlocal pending, pending_bytes, file_index
-        if pending:
-            path = work / DATA_PATH.format(chunk_index=file_index // CHUNKS_SIZE,
-                                           file_index=file_index % CHUNKS_SIZE)
-            _write_parquet(pa.concat_tables(pending), path)
-            pending, pending_bytes, file_index = [], 0, file_index + 1
+    def flush(block: _Block) -> None:
+        nonlocal n_episodes, n_rows, file_index, file_bytes
+        lens = block.lengths
+        data_file = np.empty(len(lens), dtype=np.int64)
+        for i, n in enumerate(lens):  # a new file when this episode would pass the limit
+            nbytes = _episode_nbytes(schema, n)
+            if file_bytes and file_bytes + nbytes > limit:
+                file_index, file_bytes = file_index + 1, 0
+            data_file[i] = file_index
+            file_bytes += nbytes
+        cols = block.columns(n_episodes, n_rows, fps)
+        table = _data_table(schema, cols)
+        row_of = np.concatenate([[0], np.cumsum(lens)])
+        for f_index, a, b in _runs(data_file):
+            data_files.write(table.slice(row_of[a], row_of[b] - row_of[a]), f_index)
+        del table
+        stats = {k: episode_stats(v, np.asarray(lens)) for k, v in cols.items()}
+        del cols
+        for k, s in stats.items():
+            totals[k].add(s)
+        meta_file = np.arange(n_episodes, n_episodes + len(lens)) // per_meta_file
+        eps = _episodes_table(n_episodes, n_rows, block, data_file, meta_file, stats)
+        for f_index, a, b in _runs(meta_file):
+            episode_files.write(eps.slice(a, b - a), f_index)
+        n_episodes += len(lens)
+        n_rows += block.rows
 
     try:
-        for ep_index, eid in enumerate(order):
+        block = _Block()
+        for eid in order:
             ep = ds.episode(eid, diagnostics=False)
-            n = ep.states.shape[0]
             task = _task(ep.source, ep.rope_id)
-            task_index = tasks.setdefault(task, len(tasks))
-            action = np.zeros((n, 8), dtype=np.float32)
-            for h in range(2):
-                action[:-1, 4 * h] = ep.active[:, h]
-                action[:-1, 4 * h + 1] = ep.index[:, h]
-                action[:-1, 4 * h + 2 : 4 * h + 4] = ep.delta[:, h]
-            frame = np.arange(n, dtype=np.int64)
-            cols = {
-                "observation.state": np.asarray(ep.states, dtype=np.float32).reshape(n, 210),
-                "action": action,
-                "next.done": frame == n - 1,
-                "dlo.episode_id": np.full(n, eid, dtype=np.int64),
-                "dlo.timestamp": np.asarray(ep.timestamps, dtype=np.float64),
-                "dlo.is_real": np.full(n, ep.source == "real", dtype=bool),
-                "timestamp": (frame / fps).astype(np.float32),
-                "frame_index": frame,
-                "episode_index": np.full(n, ep_index, dtype=np.int64),
-                "index": np.arange(index, index + n, dtype=np.int64),
-                "task_index": np.full(n, task_index, dtype=np.int64),
-            }
-            arrays = []
-            for f in schema:
-                v = cols[f.name]
-                if pa.types.is_fixed_size_list(f.type):
-                    arrays.append(pa.FixedSizeListArray.from_arrays(
-                        pa.array(v.reshape(-1)), f.type.list_size))
-                else:
-                    arrays.append(pa.array(v, type=f.type))
-            table = pa.Table.from_arrays(arrays, schema=schema)
-            if pending and pending_bytes + table.nbytes > limit:
-                flush()
-            for k, v in cols.items():
-                ep_stats[k].append(_stats(np.asarray(v, dtype=np.float64)))
-            ep_rows.append({"episode_index": ep_index, "tasks": [task], "length": n,
-                            "data/chunk_index": file_index // CHUNKS_SIZE,
-                            "data/file_index": file_index % CHUNKS_SIZE,
-                            "dataset_from_index": index, "dataset_to_index": index + n})
-            pending.append(table)
-            pending_bytes += table.nbytes
-            index += n
-        flush()
-        if not ep_rows:
+            block.add(ep, tasks.setdefault(task, len(tasks)), task)
+            if block.rows >= ROW_GROUP_ROWS:
+                flush(block)
+                block = _Block()
+        if block.lengths:
+            flush(block)
+        data_files.close()
+        episode_files.close()
+        if not n_episodes:
             raise DloDataError("dataset has no episodes to export", file=str(src))
-        _write_episodes(work, ep_rows, ep_stats)
+        _variance_pass(episode_files.paths, totals)
         _write_parquet(_tasks_table(list(tasks)), work / TASKS_PATH)
-        stats = {k: _aggregate(v) for k, v in ep_stats.items()}
+        stats = {k: v.result() for k, v in totals.items()}
         write_bytes_atomic(work / STATS_PATH, json.dumps(stats, indent=1).encode())
         info = {
             "codebase_version": CODEBASE_VERSION, "robot_type": "bimanual_rope_dlo_data",
-            "total_episodes": len(ep_rows), "total_frames": index, "total_tasks": len(tasks),
+            "total_episodes": n_episodes, "total_frames": n_rows, "total_tasks": len(tasks),
             "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB,
             "video_files_size_in_mb": 200, "fps": fps, "splits": splits,
             "data_path": DATA_PATH, "video_path": None, "features": FEATURES,
@@ -262,6 +381,33 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
         write_bytes_atomic(work / INFO_PATH, json.dumps(info, indent=4).encode())
         publish_dir(work, out)
     except BaseException:
+        data_files.close()
+        episode_files.close()
         shutil.rmtree(work, ignore_errors=True)
         raise
     return info
+
+
+def _variance_pass(paths: list[Path], totals: dict[str, DatasetStats]) -> None:
+    """The dataset std needs the dataset mean, known only now: read the per-episode means,
+    stds and counts back from the episode files just written, one file at a time."""
+    for path in paths:
+        names = [f"stats/{k}/{s}" for k in totals for s in ("mean", "std", "count")]
+        table = pq.read_table(path, columns=names)
+        for k, agg in totals.items():
+            mean, std, count = (_matrix(table.column(f"stats/{k}/{s}"))
+                                for s in ("mean", "std", "count"))
+            agg.add_variance(mean, std, count)
+
+
+def _matrix(col: pa.ChunkedArray) -> np.ndarray:
+    """A list column of equal-length vectors as (rows, dims)."""
+    arr = col.combine_chunks()
+    return np.asarray(arr.flatten()).reshape(len(arr), -1)
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
+    pq.write_table(table, tmp, compression="snappy")
+    tmp.replace(path)
