@@ -38,11 +38,20 @@ def grasp_targets(
 ) -> torch.Tensor:
     """state (..., N, 3), index (..., 2), delta (..., 2, 2), active (..., 2) -> (..., 2, 3)."""
     idx = index.long().clamp(0, state.shape[-2] - 1)
-    grasped = torch.gather(state, -2, idx[..., None].expand(*idx.shape, 3))  # (..., 2, 3)
+    # the 6 coordinates per item from the (..., N * 3) view: a gather along (..., N, 3) with
+    # an expanded index cost 5x more (docs/full-scale.md)
+    cols = torch.repeat_interleave(idx * 3, 3, dim=-1) + _xyz_offsets(idx.device)
+    grasped = torch.gather(state.flatten(-2), -1, cols).view(*idx.shape, 3)  # (..., 2, 3)
     xy = grasped[..., :2] + delta
     zz = grasped[..., 2:] if z is None else torch.full_like(grasped[..., 2:], float(z))
     target = torch.cat([xy, zz], dim=-1)
     return target * active[..., None].to(target.dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _xyz_offsets(device: torch.device) -> torch.Tensor:
+    """Column offsets of (x, y, z) for both hands, 0 1 2 0 1 2 (one copy per device)."""
+    return torch.arange(3, device=device).repeat(2)
 
 
 def phi(
@@ -75,27 +84,57 @@ def phi(
         return slow if out is None else out.copy_(slow)
     idx = index.reshape(-1, 2).long()
     act = active.reshape(-1, 2)
-    if bool(((idx < 0) | (idx >= n_segments))[act].any()):
-        slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
-        return slow if out is None else out.copy_(slow)
+    if idx.numel():  # an active index outside 0..N-1: one min/max (a masked select cost 5x)
+        lo, hi = torch.aminmax(torch.where(act, idx, 0))
+        if bool((lo < 0) | (hi >= n_segments)):
+            slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+            return slow if out is None else out.copy_(slow)
     table = _phi_table(n_segments, float(tau), dtype, target.device)
     m = idx.shape[0]
     code = torch.where(act, idx, n_segments)  # n_segments = idle hand
     if out is not None:
         flat = out.view(m, n_segments * PHI_DIM)
         torch.index_select(table, 0, code[:, 0] * (n_segments + 1) + code[:, 1], out=flat)
-        row = torch.zeros(m, 2, 6, dtype=dtype, device=target.device)
-        torch.mul(target.reshape(m, 2, 3), act[..., None].to(dtype), out=row[..., :3])
-        flat.view(m, n_segments, PHI_DIM).add_(row.view(m, 1, PHI_DIM))
+        _add_targets(flat, target.reshape(m, 2, 3), act, n_segments)
         return out
-    rows = torch.empty(m, 7, dtype=torch.long, device=idx.device)
-    torch.add(code[:, 0] * (n_segments + 1), code[:, 1], out=rows[:, 0])
-    rows[:, 1:] = torch.arange((n_segments + 1) ** 2, (n_segments + 1) ** 2 + 6,
+    # fresh output: one embedding_bag over the per-hand table (left row + right row + 6
+    # weighted target rows per item; 0.5 MB, cache-resident, vs the 17 MB pair table: ~1.5x
+    # faster on CPU for the same sums, each output element has one non-zero term)
+    hands = _phi_hand_table(n_segments, float(tau), dtype, target.device)
+    rows = torch.empty(m, 8, dtype=torch.long, device=idx.device)
+    rows[:, :2] = code
+    rows[:, 1] += n_segments + 1
+    rows[:, 2:] = torch.arange(2 * (n_segments + 1), 2 * (n_segments + 1) + 6,
                                device=idx.device)
-    weights = torch.cat([torch.ones(m, 1, dtype=dtype, device=target.device),
+    weights = torch.cat([torch.ones(m, 2, dtype=dtype, device=target.device),
                          (target.reshape(m, 2, 3) * act[..., None].to(dtype)).view(m, 6)], 1)
-    out = torch.nn.functional.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
+    out = torch.nn.functional.embedding_bag(rows, hands, mode="sum", per_sample_weights=weights)
     return out.view(*lead, n_segments, PHI_DIM)
+
+
+def _add_targets(flat: torch.Tensor, target: torch.Tensor, act: torch.Tensor, n: int) -> None:
+    """flat (m, n * 12) += each item's 12 target slots ([t_left, 0, t_right, 0]) on every
+    segment, in place.
+
+    On CPU a (m, 1, 12) row broadcast over n segments runs a 12-wide inner loop per segment
+    and took half of phi's time at batch 4096 (3.3 of 6.3 ms, one thread). Written as a
+    batched outer product, flat += ones(n, 1) @ row per item (`baddbmm_`, K = 1: each element
+    gets 1 * t added, the same sum), it runs about 2x faster with no temporary (docs/
+    full-scale.md). Other devices keep the broadcast add (no TF32 matmul can touch the sum).
+    """
+    m = flat.shape[0]
+    row = torch.zeros(m, 1, PHI_DIM, dtype=flat.dtype, device=flat.device)
+    torch.mul(target, act[..., None].to(flat.dtype), out=row.view(m, 2, 6)[..., :3])
+    per_segment = flat.view(m, n, PHI_DIM)
+    if flat.device.type == "cpu" and m:
+        per_segment.baddbmm_(_ones_column(n, flat.dtype).expand(m, n, 1), row)
+    else:
+        per_segment.add_(row)
+
+
+@functools.lru_cache(maxsize=16)
+def _ones_column(n: int, dtype: torch.dtype) -> torch.Tensor:
+    return torch.ones(1, n, 1, dtype=dtype)
 
 
 @functools.lru_cache(maxsize=8)
@@ -117,6 +156,17 @@ def _phi_table(n: int, tau: float, dtype: torch.dtype, device: torch.device) -> 
             onehot[h, j, :, h, j] = 1.0
     table = torch.cat([pair.reshape(-1, n * PHI_DIM), onehot.reshape(6, n * PHI_DIM)])
     return table.to(dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=8)
+def _phi_hand_table(n: int, tau: float, dtype: torch.dtype,
+                    device: torch.device) -> torch.Tensor:
+    """(2 (N+1) + 6, N * 12): row c = the left hand's block for code c (right idle), row
+    N + 1 + c the right hand's (left idle), then the 6 one-hot target rows: what
+    `embedding_bag` sums per item (left + right + weighted targets)."""
+    pair = _phi_table(n, tau, dtype, device)
+    codes = torch.arange(n + 1, device=device)
+    return torch.cat([pair[codes * (n + 1) + n], pair[n * (n + 1) + codes], pair[-6:]])
 
 
 def phi_formula(
