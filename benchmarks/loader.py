@@ -143,14 +143,16 @@ def throughput(make: Callable[[], Iterable], seconds: float) -> tuple[float, flo
 
 
 class _Synced:
-    """Wraps a device loader so the clock sees finished GPU work."""
+    """Wraps a device loader so the clock sees finished GPU work (no-op off CUDA)."""
 
-    def __init__(self, loader) -> None:
+    def __init__(self, loader, device: torch.device) -> None:
         self.loader, self.sampler = loader, loader.sampler
+        self.cuda = device.type == "cuda"
 
     def __iter__(self):
         for b in self.loader:
-            torch.cuda.synchronize()
+            if self.cuda:
+                torch.cuda.synchronize()
             yield b
 
 
@@ -236,12 +238,19 @@ def main() -> None:
         if args.device:
             from dlo_data.torch_data import DeviceDataset, DeviceLoader
 
-            for what, ds in (("transitions", ours_t), (f"windows k={K}", ours_w)):
+            # the same three datasets as the CPU loaders, phi and normalisation included:
+            # gathered, featurised and normalised on the device
+            for what, ds in (("transitions", ours_t), ("trans.+phi,norm", ours_phi),
+                             (f"windows k={K}", ours_w)):
                 dev = DeviceDataset(ds, args.device)
                 for b in args.batches:
                     def make(dev=dev, b=b):
-                        return _Synced(DeviceLoader(dev, b, seed=0))
-                    results[(what, f"on {args.device}", b, 0)] = throughput(make, args.seconds)[0]
+                        return _Synced(DeviceLoader(dev, b, seed=0), dev.device)
+                    r, c = throughput(make, args.seconds)
+                    results[(what, f"on {args.device}", b, 0)] = r
+                    cpu[(what, f"on {args.device}", b, 0)] = c
+                    print(f"  {what:14s} {'on ' + args.device:13s} batch {b:5d}: {r:12,.0f}/s "
+                          f"({c:,.0f} per CPU-second of the host)", flush=True)
 
         names = sorted({k[1] for k in results}, key=lambda s: (s != "dlo-data", s))
         for title, table, ws in (("items per wall-clock second", results, args.workers),

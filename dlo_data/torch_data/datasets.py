@@ -303,12 +303,16 @@ class _ColumnDataset(Dataset[Batch]):
 
 
 def _affine(nz: Normalizer, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(1/std, -mean/std) of the state field for x's dtype and device, computed once."""
+    """(1/std, -mean/std) of the state field for x's dtype and device, computed once, spread
+    to x's (N, 3): a (3,) operand broadcast over (..., N, 3) runs a 3-wide inner loop on CPU
+    (the normalisation was 44 % of a phi + norm batch); (N, 3) runs one 3N-wide loop, same
+    numbers."""
     cache = nz.__dict__.setdefault("_affine_cache", {})
-    key = (str(x.device), x.dtype)
+    key = (str(x.device), x.dtype, tuple(x.shape[-2:]))
     if key not in cache:
         mean, std = nz._params("state", x)
-        cache[key] = (1.0 / std, -mean / std)
+        cache[key] = (torch.broadcast_to(1.0 / std, x.shape[-2:]).contiguous(),
+                      torch.broadcast_to(-mean / std, x.shape[-2:]).contiguous())
     return cache[key]
 
 
