@@ -172,3 +172,28 @@ def test_phi_into_a_given_buffer_matches() -> None:
     odd[0, 0], active[0, 0] = 90, True  # out of range: formula path, still into the buffer
     got = phi_from_state(state, odd, delta, active, out=buf)
     assert got.data_ptr() == buf.data_ptr() and torch.isfinite(got).all()
+
+
+def test_phi_paths_give_the_same_bits_for_every_hand_code() -> None:
+    """Into a buffer (index_select + batched outer product) and fresh (per-hand embedding_bag):
+    the same bits as the pair-table gather plus a plain broadcast add, for all 71 x 71 codes."""
+    from dlo_data.torch_data.features import _phi_table
+
+    codes = torch.cartesian_prod(torch.arange(N + 1), torch.arange(N + 1))
+    active = codes < N
+    index = torch.where(active, codes, 7)
+    g = torch.Generator().manual_seed(1)
+    for dtype in (torch.float32, torch.float64):
+        target = torch.randn(len(codes), 2, 3, generator=g, dtype=dtype) * 4
+        target[0, 0, 0] = -0.0  # signed zeros survive
+        table = _phi_table(N, 5.0, dtype, torch.device("cpu"))
+        row = torch.zeros(len(codes), 1, 12, dtype=dtype)
+        row.view(-1, 2, 6)[..., :3] = target * active[..., None]
+        code = torch.where(active, codes, N)
+        plain = (table[code[:, 0] * (N + 1) + code[:, 1]].view(-1, N, 12) + row)
+        fresh = phi(target, index, active)
+        into = phi(target, index, active, out=torch.full((len(codes), N, 12), float("nan"),
+                                                         dtype=dtype))
+        for got in (fresh, into):
+            assert torch.equal(got, plain)
+            assert torch.equal(torch.signbit(got), torch.signbit(plain))
