@@ -161,16 +161,22 @@ def test_a_failed_export_leaves_nothing(dataset: Path, tmp_path: Path,
     assert list(tmp_path.iterdir()) == []
 
 
-def test_export_keeps_one_decoded_shard(dataset: Path, tmp_path: Path,
-                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    """The reader's cache is told to keep only the shard in use (export never goes back)."""
+def test_export_keeps_one_decoded_shard_when_shards_come_in_order(
+        dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dataset's ids run shard by shard: the reader keeps only the shard in use. An order
+    that comes back to a shard (a release's split of sim and real shards) keeps the budget."""
     seen: list[int] = []
     real = exp._keep_one_shard
 
-    def spy(ds: object) -> None:
-        real(ds)
+    def spy(ds: object, order: list[int]) -> None:
+        real(ds, order)
         seen.append(ds._blocks.max_bytes)  # type: ignore[attr-defined]
 
     monkeypatch.setattr(exp, "_keep_one_shard", spy)
     exp.export_lerobot(dataset, tmp_path / "lr")
     assert seen == [0]
+    ds = open_dataset(dataset)
+    budget = ds._blocks.max_bytes
+    ds.manifest.episodes.shard[1] = 1  # as if episode 1 lay in another shard than 0 and 2
+    real(ds, [int(e) for e in ds.episode_ids])
+    assert ds._blocks.max_bytes == budget > 0

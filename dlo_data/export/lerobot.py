@@ -20,6 +20,7 @@ are ordered train, validation, test so `info.json` `splits` are episode ranges.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -169,6 +170,13 @@ class _RollingParquet:
             self._tmp.replace(self.paths[-1])
         self._writer = self._tmp = None
 
+    def abort(self) -> None:
+        """Close the open file without publishing it (the work folder is removed next)."""
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.close()
+        self._writer = self._tmp = None
+
 
 def _runs(keys: np.ndarray) -> list[tuple[int, int, int]]:
     """(key, start, stop) of each run of equal consecutive keys."""
@@ -279,12 +287,20 @@ def _episodes_table(first_episode: int, first_row: int, block: _Block, data_file
     return pa.table(cols)
 
 
-def _keep_one_shard(ds: Any) -> None:
-    """Export reads episodes in shard order (ids sorted; a release's splits are shards of
-    their own), so a decoded shard is never needed again once the next one starts: keep only
-    the shard in use, not the reader's default budget (memory flat in the dataset's size)."""
+def _keep_one_shard(ds: Any, order: list[int]) -> None:
+    """When the export order visits every shard in one run (a dataset: ids sorted in shard
+    order), a decoded shard is never needed again once the next starts: have the reader keep
+    only the shard in use, not its default budget, so memory stays flat in the dataset's size.
+    A release's split mixes its sim and real shards in id order; there the reader's bounded
+    budget stays, or every switch would decode a shard again."""
     cache = getattr(ds, "_blocks", None)
-    if cache is not None and hasattr(cache, "max_bytes"):
+    if cache is None or not hasattr(cache, "max_bytes"):
+        return
+    idx = ds.manifest.episodes
+    shard_of = dict(zip((int(e) for e in idx.id), (int(s) for s in idx.shard)))
+    seq = [shard_of[e] for e in order]
+    runs = 1 + sum(a != b for a, b in zip(seq, seq[1:])) if seq else 0
+    if runs == len(set(seq)):
         cache.max_bytes = 0
 
 
@@ -309,8 +325,8 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
     if fps < 1:
         raise DloDataError(f"--fps must be a positive integer, not {fps}")
     ds = open_dataset(src)
-    _keep_one_shard(ds)
     order, splits = _order(ds)
+    _keep_one_shard(ds, order)
     work = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{out.name}")
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -381,8 +397,8 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
         write_bytes_atomic(work / INFO_PATH, json.dumps(info, indent=4).encode())
         publish_dir(work, out)
     except BaseException:
-        data_files.close()
-        episode_files.close()
+        data_files.abort()
+        episode_files.abort()
         shutil.rmtree(work, ignore_errors=True)
         raise
     return info
