@@ -67,15 +67,17 @@ def phi(
 
     The index-only part of the block (distance, proximity, activity of both hands) takes one of
     (N + 1)^2 values (each hand: grasped index 0..N-1, or idle), so it is a precomputed table
-    row; the targets are added as weighted one-hot rows. One `embedding_bag` sums the 7 rows per
-    item straight into the output: one pass over the output memory instead of a dozen
-    broadcast passes (about 7x faster on CPU at batch 4096, docs/full-scale.md). Dtypes the
-    kernel lacks, and grasped indices outside 0..N-1, take the arithmetic path `phi_formula`.
+    row; the targets are added on top. One `embedding_bag` over a per-hand table sums, per
+    item, the left hand's row, the right hand's and 6 target-weighted one-hot rows straight
+    into the output: one pass over the output memory instead of a dozen broadcast passes
+    (docs/full-scale.md). Dtypes the kernel lacks, and grasped indices outside 0..N-1, take
+    the arithmetic path `phi_formula`.
 
-    `out` (contiguous, (..., N, 12), no grad): write there instead, by one table gather plus
-    one broadcast add of the targets. Slower than `embedding_bag` into fresh memory in
-    isolation, but a reused buffer skips the page faults a fresh 14 MB output costs at batch
-    4096 inside a loader (where they dominated: docs/full-scale.md).
+    `out` (contiguous, (..., N, 12), no grad): write there instead, by one gather of the pair
+    table's rows plus the targets (`_add_targets`). About as fast as `embedding_bag` into fresh
+    memory in isolation, and a reused buffer skips the page faults a fresh 14 MB output costs
+    at batch 4096 inside a loader (docs/full-scale.md). Both paths give the same bits: every
+    output element is one non-zero term plus zeros.
     """
     lead = index.shape[:-1]
     dtype = target.dtype
