@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import functools
+import threading
 
 import torch
 
@@ -74,10 +75,10 @@ def phi(
     the arithmetic path `phi_formula`.
 
     `out` (contiguous, (..., N, 12), no grad): write there instead, by one gather of the pair
-    table's rows plus the targets (`_add_targets`). About as fast as `embedding_bag` into fresh
-    memory in isolation, and a reused buffer skips the page faults a fresh 14 MB output costs
-    at batch 4096 inside a loader (docs/full-scale.md). Both paths give the same bits: every
-    output element is one non-zero term plus zeros.
+    table's rows plus a tiled add of the targets (`_add_targets`). About as fast as
+    `embedding_bag` into fresh memory in isolation, and a reused buffer skips the page faults
+    a fresh 14 MB output costs at batch 4096 inside a loader (docs/full-scale.md). Both paths
+    give the same bits: every output element is one non-zero term plus zeros.
     """
     lead = index.shape[:-1]
     dtype = target.dtype
@@ -119,24 +120,43 @@ def _add_targets(flat: torch.Tensor, target: torch.Tensor, act: torch.Tensor, n:
     segment, in place.
 
     On CPU a (m, 1, 12) row broadcast over n segments runs a 12-wide inner loop per segment
-    and took half of phi's time at batch 4096 (3.3 of 6.3 ms, one thread). Written as a
-    batched outer product, flat += ones(n, 1) @ row per item (`baddbmm_`, K = 1: each element
-    gets 1 * t added, the same sum), it runs about 2x faster with no temporary (docs/
-    full-scale.md). Other devices keep the broadcast add (no TF32 matmul can touch the sum).
+    and took half of phi's time at batch 4096 (3.3 of 6.3 ms, one thread). Here the row is
+    first tiled k segments wide (k divides n, k <= 10: 10 for 70 segments) into a reused
+    buffer, so the add runs 12 k-wide loops: about 2.5x faster, the same sums element for
+    element (docs/full-scale.md). Other devices keep the plain broadcast add.
     """
-    m = flat.shape[0]
-    row = torch.zeros(m, 1, PHI_DIM, dtype=flat.dtype, device=flat.device)
-    torch.mul(target, act[..., None].to(flat.dtype), out=row.view(m, 2, 6)[..., :3])
-    per_segment = flat.view(m, n, PHI_DIM)
-    if flat.device.type == "cpu" and m:
-        per_segment.baddbmm_(_ones_column(n, flat.dtype).expand(m, n, 1), row)
-    else:
-        per_segment.add_(row)
+    m, dtype = flat.shape[0], flat.dtype
+    k = _tile_width(n) if flat.device.type == "cpu" else 1
+    tile = (_scratch(m, k * PHI_DIM, dtype) if k > 1 else
+            torch.empty(m, PHI_DIM, dtype=dtype, device=flat.device))
+    first = tile[:, :PHI_DIM].view(m, 2, 6)
+    first[..., 3:].zero_()
+    torch.mul(target, act[..., None].to(dtype), out=first[..., :3])
+    width = PHI_DIM
+    while width < k * PHI_DIM:  # doubling copies: log2(k) wide ones, not k narrow ones
+        step = min(width, k * PHI_DIM - width)
+        tile[:, width : width + step].copy_(tile[:, :step])
+        width += step
+    flat.view(m, n // k, k * PHI_DIM).add_(tile[:, None])
 
 
-@functools.lru_cache(maxsize=16)
-def _ones_column(n: int, dtype: torch.dtype) -> torch.Tensor:
-    return torch.ones(1, n, 1, dtype=dtype)
+@functools.lru_cache(maxsize=64)
+def _tile_width(n: int) -> int:
+    """The largest divisor of n up to 10: segments per tile in `_add_targets`."""
+    return max([k for k in range(1, min(n, 10) + 1) if n % k == 0], default=1)
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(m: int, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """A (m, width) CPU buffer reused by this thread: a fresh 2 MB temporary per batch page-
+    faults on every call (it cost as much as the add); one per thread, so threads never share
+    one."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf.shape != (m, width) or buf.dtype != dtype:
+        buf = _SCRATCH.buf = torch.empty(m, width, dtype=dtype)
+    return buf
 
 
 @functools.lru_cache(maxsize=8)
