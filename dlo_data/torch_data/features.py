@@ -39,20 +39,11 @@ def grasp_targets(
 ) -> torch.Tensor:
     """state (..., N, 3), index (..., 2), delta (..., 2, 2), active (..., 2) -> (..., 2, 3)."""
     idx = index.long().clamp(0, state.shape[-2] - 1)
-    # the 6 coordinates per item from the (..., N * 3) view: a gather along (..., N, 3) with
-    # an expanded index cost 5x more (docs/full-scale.md)
-    cols = torch.repeat_interleave(idx * 3, 3, dim=-1) + _xyz_offsets(idx.device)
-    grasped = torch.gather(state.flatten(-2), -1, cols).view(*idx.shape, 3)  # (..., 2, 3)
+    grasped = torch.gather(state, -2, idx[..., None].expand(*idx.shape, 3))  # (..., 2, 3)
     xy = grasped[..., :2] + delta
     zz = grasped[..., 2:] if z is None else torch.full_like(grasped[..., 2:], float(z))
     target = torch.cat([xy, zz], dim=-1)
     return target * active[..., None].to(target.dtype)
-
-
-@functools.lru_cache(maxsize=8)
-def _xyz_offsets(device: torch.device) -> torch.Tensor:
-    """Column offsets of (x, y, z) for both hands, 0 1 2 0 1 2 (one copy per device)."""
-    return torch.arange(3, device=device).repeat(2)
 
 
 def phi(
