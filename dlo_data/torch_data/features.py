@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import functools
+import threading
 
 import torch
 
@@ -58,15 +59,17 @@ def phi(
 
     The index-only part of the block (distance, proximity, activity of both hands) takes one of
     (N + 1)^2 values (each hand: grasped index 0..N-1, or idle), so it is a precomputed table
-    row; the targets are added as weighted one-hot rows. One `embedding_bag` sums the 7 rows per
-    item straight into the output: one pass over the output memory instead of a dozen
-    broadcast passes (about 7x faster on CPU at batch 4096, docs/full-scale.md). Dtypes the
-    kernel lacks, and grasped indices outside 0..N-1, take the arithmetic path `phi_formula`.
+    row; the targets are added on top. One `embedding_bag` over a per-hand table sums, per
+    item, the left hand's row, the right hand's and 6 target-weighted one-hot rows straight
+    into the output: one pass over the output memory instead of a dozen broadcast passes
+    (docs/full-scale.md). Dtypes the kernel lacks, and grasped indices outside 0..N-1, take
+    the arithmetic path `phi_formula`.
 
-    `out` (contiguous, (..., N, 12), no grad): write there instead, by one table gather plus
-    one broadcast add of the targets. Slower than `embedding_bag` into fresh memory in
-    isolation, but a reused buffer skips the page faults a fresh 14 MB output costs at batch
-    4096 inside a loader (where they dominated: docs/full-scale.md).
+    `out` (contiguous, (..., N, 12), no grad): write there instead, by one gather of the pair
+    table's rows plus a tiled add of the targets (`_add_targets`). About as fast as
+    `embedding_bag` into fresh memory in isolation, and a reused buffer skips the page faults
+    a fresh 14 MB output costs at batch 4096 inside a loader (docs/full-scale.md). Both paths
+    give the same bits: every output element is one non-zero term plus zeros.
     """
     lead = index.shape[:-1]
     dtype = target.dtype
@@ -75,27 +78,76 @@ def phi(
         return slow if out is None else out.copy_(slow)
     idx = index.reshape(-1, 2).long()
     act = active.reshape(-1, 2)
-    if bool(((idx < 0) | (idx >= n_segments))[act].any()):
-        slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
-        return slow if out is None else out.copy_(slow)
+    if idx.numel():  # an active index outside 0..N-1: one min/max (a masked select cost 5x)
+        lo, hi = torch.aminmax(torch.where(act, idx, 0))
+        if bool((lo < 0) | (hi >= n_segments)):
+            slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)
+            return slow if out is None else out.copy_(slow)
     table = _phi_table(n_segments, float(tau), dtype, target.device)
     m = idx.shape[0]
     code = torch.where(act, idx, n_segments)  # n_segments = idle hand
     if out is not None:
         flat = out.view(m, n_segments * PHI_DIM)
         torch.index_select(table, 0, code[:, 0] * (n_segments + 1) + code[:, 1], out=flat)
-        row = torch.zeros(m, 2, 6, dtype=dtype, device=target.device)
-        torch.mul(target.reshape(m, 2, 3), act[..., None].to(dtype), out=row[..., :3])
-        flat.view(m, n_segments, PHI_DIM).add_(row.view(m, 1, PHI_DIM))
+        _add_targets(flat, target.reshape(m, 2, 3), act, n_segments)
         return out
-    rows = torch.empty(m, 7, dtype=torch.long, device=idx.device)
-    torch.add(code[:, 0] * (n_segments + 1), code[:, 1], out=rows[:, 0])
-    rows[:, 1:] = torch.arange((n_segments + 1) ** 2, (n_segments + 1) ** 2 + 6,
+    # fresh output: one embedding_bag over the per-hand table (left row + right row + 6
+    # weighted target rows per item; 0.5 MB, cache-resident, vs the 17 MB pair table: ~1.5x
+    # faster on CPU for the same sums, each output element has one non-zero term)
+    hands = _phi_hand_table(n_segments, float(tau), dtype, target.device)
+    rows = torch.empty(m, 8, dtype=torch.long, device=idx.device)
+    rows[:, :2] = code
+    rows[:, 1] += n_segments + 1
+    rows[:, 2:] = torch.arange(2 * (n_segments + 1), 2 * (n_segments + 1) + 6,
                                device=idx.device)
-    weights = torch.cat([torch.ones(m, 1, dtype=dtype, device=target.device),
+    weights = torch.cat([torch.ones(m, 2, dtype=dtype, device=target.device),
                          (target.reshape(m, 2, 3) * act[..., None].to(dtype)).view(m, 6)], 1)
-    out = torch.nn.functional.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
+    out = torch.nn.functional.embedding_bag(rows, hands, mode="sum", per_sample_weights=weights)
     return out.view(*lead, n_segments, PHI_DIM)
+
+
+def _add_targets(flat: torch.Tensor, target: torch.Tensor, act: torch.Tensor, n: int) -> None:
+    """flat (m, n * 12) += each item's 12 target slots ([t_left, 0, t_right, 0]) on every
+    segment, in place.
+
+    On CPU a (m, 1, 12) row broadcast over n segments runs a 12-wide inner loop per segment
+    and took half of phi's time at batch 4096 (3.3 of 6.3 ms, one thread). Here the row is
+    first tiled k segments wide (k divides n, k <= 10: 10 for 70 segments) into a reused
+    buffer, so the add runs 12 k-wide loops: about 2.5x faster, the same sums element for
+    element (docs/full-scale.md). Other devices keep the plain broadcast add.
+    """
+    m, dtype = flat.shape[0], flat.dtype
+    k = _tile_width(n) if flat.device.type == "cpu" else 1
+    tile = (_scratch(m, k * PHI_DIM, dtype) if k > 1 else
+            torch.empty(m, PHI_DIM, dtype=dtype, device=flat.device))
+    first = tile[:, :PHI_DIM].view(m, 2, 6)
+    first[..., 3:].zero_()
+    torch.mul(target, act[..., None].to(dtype), out=first[..., :3])
+    width = PHI_DIM
+    while width < k * PHI_DIM:  # doubling copies: log2(k) wide ones, not k narrow ones
+        step = min(width, k * PHI_DIM - width)
+        tile[:, width : width + step].copy_(tile[:, :step])
+        width += step
+    flat.view(m, n // k, k * PHI_DIM).add_(tile[:, None])
+
+
+@functools.lru_cache(maxsize=64)
+def _tile_width(n: int) -> int:
+    """The largest divisor of n up to 10: segments per tile in `_add_targets`."""
+    return max([k for k in range(1, min(n, 10) + 1) if n % k == 0], default=1)
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(m: int, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """A (m, width) CPU buffer reused by this thread: a fresh 2 MB temporary per batch page-
+    faults on every call (it cost as much as the add); one per thread, so threads never share
+    one."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf.shape != (m, width) or buf.dtype != dtype:
+        buf = _SCRATCH.buf = torch.empty(m, width, dtype=dtype)
+    return buf
 
 
 @functools.lru_cache(maxsize=8)
@@ -117,6 +169,17 @@ def _phi_table(n: int, tau: float, dtype: torch.dtype, device: torch.device) -> 
             onehot[h, j, :, h, j] = 1.0
     table = torch.cat([pair.reshape(-1, n * PHI_DIM), onehot.reshape(6, n * PHI_DIM)])
     return table.to(dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=8)
+def _phi_hand_table(n: int, tau: float, dtype: torch.dtype,
+                    device: torch.device) -> torch.Tensor:
+    """(2 (N+1) + 6, N * 12): row c = the left hand's block for code c (right idle), row
+    N + 1 + c the right hand's (left idle), then the 6 one-hot target rows: what
+    `embedding_bag` sums per item (left + right + weighted targets)."""
+    pair = _phi_table(n, tau, dtype, device)
+    codes = torch.arange(n + 1, device=device)
+    return torch.cat([pair[codes * (n + 1) + n], pair[n * (n + 1) + codes], pair[-6:]])
 
 
 def phi_formula(
