@@ -46,8 +46,8 @@ def test_only_the_store_writes_dataset_shards():
     writer = re.compile(r"ParquetWriter\(|pq\.write_table\(|from mcap\.writer|"
                         r"write_parquet_shard\(|write_mcap_shard\(")
     outside = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
-                     if p.parent.name not in ("store", "export") and writer.search(p.read_text()))
-    assert outside == []  # export writes LeRobot's own files, not dlo-data shards
+                     if p.parent.name != "store" and writer.search(p.read_text()))
+    assert outside == []  # LeRobot's own files too: store/plain_parquet.py
 
 
 def test_open_dataset_dispatches_paths_and_urls(tmp_path):

@@ -170,13 +170,13 @@ def test_export_keeps_one_decoded_shard_when_shards_come_in_order(
 
     def spy(ds: object, order: list[int]) -> None:
         real(ds, order)
-        seen.append(ds._blocks.max_bytes)  # type: ignore[attr-defined]
+        seen.append(ds.source.shards.max_bytes)  # type: ignore[attr-defined]
 
     monkeypatch.setattr(exp, "_keep_one_shard", spy)
     exp.export_lerobot(dataset, tmp_path / "lr")
     assert seen == [0]
     ds = open_dataset(dataset)
-    budget = ds._blocks.max_bytes
+    budget = ds.source.shards.max_bytes  # type: ignore[attr-defined]
     ds.manifest.episodes.shard[1] = 1  # as if episode 1 lay in another shard than 0 and 2
     real(ds, [int(e) for e in ds.episode_ids])
-    assert ds._blocks.max_bytes == budget > 0
+    assert ds.source.shards.max_bytes == budget > 0  # type: ignore[attr-defined]

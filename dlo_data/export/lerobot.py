@@ -20,7 +20,6 @@ are ordered train, validation, test so `info.json` `splits` are episode ranges.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -46,7 +45,9 @@ from dlo_data.lerobot_format import (
 )
 from dlo_data.store.atomic import publish_dir, write_bytes_atomic
 from dlo_data.store.layout import TMP_PREFIX
+from dlo_data.store.plain_parquet import RollingParquetFiles, write_plain_parquet
 from dlo_data.store.provenance import ReleaseSource
+from dlo_data.store.sources import LocalShards
 
 ROW_GROUP_ROWS = 16_384  # rows per block / row group: ~15 MB of frames, bounded memory
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(),
@@ -121,61 +122,27 @@ def _episode_nbytes(schema: pa.Schema, n: int) -> int:
     return total
 
 
-def _dictionary_paths(schema: pa.Schema) -> list[str]:
-    """Parquet column paths worth dictionary encoding: all but floating-point values (states,
-    actions, times, stats), where pyarrow's default tries a dictionary, finds it too large and
-    falls back, at about a third of the write time (measured: docs/full-scale.md)."""
-    paths = []
-    for f in schema:
-        t, path = f.type, f.name
-        if pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
-            t, path = t.value_type, f"{f.name}.list.element"
-        if not pa.types.is_floating(t):
-            paths.append(path)
-    return paths
-
-
 class _RollingParquet:
-    """Parquet files of one path pattern, written one row group at a time.
-
-    `write(table, index)` appends `table` as row group(s) of file `index`; moving on to a new
-    index closes the current file (written under a temporary name, renamed when complete).
-    Nothing but the row group being written is held, whatever the dataset's size.
-    """
+    """LeRobot's files of one path pattern (data or episode files), by file index, written
+    through the store's `RollingParquetFiles` one row group at a time."""
 
     def __init__(self, work: Path, pattern: str) -> None:
         self.work, self.pattern = work, pattern
-        self.index = -1
-        self.paths: list[Path] = []
-        self._writer: pq.ParquetWriter | None = None
-        self._tmp: Path | None = None
+        self.files = RollingParquetFiles(compression="snappy")
+
+    @property
+    def paths(self) -> list[Path]:
+        return self.files.paths
 
     def write(self, table: pa.Table, index: int) -> None:
-        if index != self.index:
-            self.close()
-            path = self.work / self.pattern.format(chunk_index=index // CHUNKS_SIZE,
-                                                   file_index=index % CHUNKS_SIZE)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
-            self._writer = pq.ParquetWriter(self._tmp, table.schema, compression="snappy",
-                                            use_dictionary=_dictionary_paths(table.schema))
-            self.index = index
-            self.paths.append(path)
-        assert self._writer is not None
-        self._writer.write_table(table)
+        self.files.write(table, self.work / self.pattern.format(
+            chunk_index=index // CHUNKS_SIZE, file_index=index % CHUNKS_SIZE))
 
     def close(self) -> None:
-        if self._writer is not None and self._tmp is not None:
-            self._writer.close()
-            self._tmp.replace(self.paths[-1])
-        self._writer = self._tmp = None
+        self.files.close()
 
     def abort(self) -> None:
-        """Close the open file without publishing it (the work folder is removed next)."""
-        if self._writer is not None:
-            with contextlib.suppress(Exception):
-                self._writer.close()
-        self._writer = self._tmp = None
+        self.files.abort()
 
 
 def _runs(keys: np.ndarray) -> list[tuple[int, int, int]]:
@@ -293,15 +260,14 @@ def _keep_one_shard(ds: Any, order: list[int]) -> None:
     only the shard in use, not its default budget, so memory stays flat in the dataset's size.
     A release's split mixes its sim and real shards in id order; there the reader's bounded
     budget stays, or every switch would decode a shard again."""
-    cache = getattr(ds, "_blocks", None)
-    if cache is None or not hasattr(cache, "max_bytes"):
+    if not isinstance(ds.source, LocalShards):
         return
     idx = ds.manifest.episodes
     shard_of = dict(zip((int(e) for e in idx.id), (int(s) for s in idx.shard)))
     seq = [shard_of[e] for e in order]
     runs = 1 + sum(a != b for a, b in zip(seq, seq[1:])) if seq else 0
     if runs == len(set(seq)):
-        cache.max_bytes = 0
+        ds.source.shards.max_bytes = 0
 
 
 def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
@@ -384,7 +350,7 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
         if not n_episodes:
             raise DloDataError("dataset has no episodes to export", file=str(src))
         _variance_pass(episode_files.paths, totals)
-        _write_parquet(_tasks_table(list(tasks)), work / TASKS_PATH)
+        write_plain_parquet(_tasks_table(list(tasks)), work / TASKS_PATH)
         stats = {k: v.result() for k, v in totals.items()}
         write_bytes_atomic(work / STATS_PATH, json.dumps(stats, indent=1).encode())
         info = {
@@ -420,10 +386,3 @@ def _matrix(col: pa.ChunkedArray) -> np.ndarray:
     """A list column of equal-length vectors as (rows, dims)."""
     arr = col.combine_chunks()
     return np.asarray(arr.flatten()).reshape(len(arr), -1)
-
-
-def _write_parquet(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
-    pq.write_table(table, tmp, compression="snappy")
-    tmp.replace(path)
