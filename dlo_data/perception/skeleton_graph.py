@@ -94,24 +94,30 @@ def _label8(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return lab, int(n) - 1
 
 
-def _walk(pixels: set[tuple[int, int]], start: tuple[int, int]) -> list[tuple[int, int]]:
-    """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases)."""
+_WALK_ORDER = ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1))
+
+
+def _walk(pixels: set[int], start: int, stride: int) -> list[int]:
+    """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases).
+
+    Pixels are ids r * stride + c with stride > width + 1, so a neighbour's id is the pixel's
+    plus a fixed step and no step wraps onto a pixel of another row: one int set lookup per
+    neighbour instead of building and hashing tuples (the walk visits every skeleton pixel)."""
+    steps = tuple(dr * stride + dc for dr, dc in _WALK_ORDER)
+    left = set(pixels)
+    left.discard(start)
     path = [start]
-    seen = {start}
     cur = start
     while True:
-        r, c = cur
-        nxt = None
-        for dr, dc in ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1)):
-            q = (r + dr, c + dc)
-            if q in pixels and q not in seen:
-                nxt = q
+        for s in steps:
+            q = cur + s
+            if q in left:
                 break
-        if nxt is None:
+        else:
             return path
-        path.append(nxt)
-        seen.add(nxt)
-        cur = nxt
+        left.remove(q)
+        path.append(q)
+        cur = q
 
 
 def _length(p: np.ndarray) -> float:
@@ -182,6 +188,7 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     next_id = n_nodes + 1
     branches: dict[int, Branch] = {}
     H, W = skel.shape
+    stride = W + 2  # pixel ids r * stride + c (see _walk)
     hidden: list[tuple[int, int]] = []
     lost = 0
     seg_slices = ndi.find_objects(seg_lab)
@@ -192,7 +199,7 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
             deadline.check("skeleton graph")
         rr, cc = np.nonzero(seg_lab[sl] == k)
         rr, cc = rr + sl[0].start, cc + sl[1].start
-        pix = set(zip(rr.tolist(), cc.tolist()))
+        pix = set((rr * stride + cc).tolist())
 
         def touching(p: tuple[int, int]) -> int:
             for dr, dc in _OFFS:
@@ -201,26 +208,27 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
                     return int(node_lab[q])
             return 0
 
-        # branch ends: pixels with one neighbour inside the branch
+        # free ends of the segment first, one touching a node before the others
         sel = rest_count[rr, cc] <= 1
         ends = list(zip(rr[sel].tolist(), cc[sel].tolist()))
         if not ends:  # a closed ring without junctions: cut it anywhere
-            ends = [min(pix)]
-        # start from an end touching a node if any, so the walk covers the branch
+            ends = [min(zip(rr.tolist(), cc.tolist()))]
         ends.sort(key=lambda p: -touching(p))
-        path = _walk(pix, ends[0])
+        path = _walk(pix, ends[0][0] * stride + ends[0][1], stride)
         if len(path) < len(pix) * 0.5 and len(ends) > 1:
-            path = _walk(pix, ends[1])
+            path = _walk(pix, ends[1][0] * stride + ends[1][1], stride)
         if len(path) < len(pix):
             left = pix.difference(path)
             lost += len(left)
             if len(left) >= 3:  # a branch, not a staircase corner
-                at = [q for q in path
-                      if any((q[0] + dr, q[1] + dc) in left for dr, dc in _OFFS)]
+                at = [divmod(q, stride) for q in path
+                      if any(q + dr * stride + dc in left for dr, dc in _OFFS)]
                 hidden.append(max(at, key=lambda q: count[q]))
-        arr = np.asarray(path, dtype=np.float64)
+        ids_arr = np.asarray(path)
+        arr = np.column_stack([ids_arr // stride, ids_arr % stride]).astype(np.float64)
+        ends_rc = (divmod(path[0], stride), divmod(path[-1], stride))
         ids = []
-        for p in (path[0], path[-1]):
+        for p in ends_rc:
             t = touching(p)
             if t == 0:
                 nodes[next_id] = Node(np.asarray(p, dtype=np.float64), False, [p])
