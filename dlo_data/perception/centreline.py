@@ -451,11 +451,12 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     x, y, w, h = cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
-    from dlo_data.perception.segment import connected_components
+    from dlo_data.perception.segment import connected_components, count_components
 
-    n, labels, stats, _ = connected_components(m8[y:y + h, x:x + w], 8)
-    if n <= 2:
+    box = m8[y:y + h, x:x + w]
+    if count_components(box, 8) <= 1:  # one piece, the usual case: no stats needed
         return _trace_piece(mask, spec, deadline, prior_uv)
+    n, labels, stats, _ = connected_components(box, 8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:

@@ -284,6 +284,16 @@ def connected_components(mask8: np.ndarray, connectivity: int):
     return cv2.connectedComponentsWithStatsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)
 
 
+def count_components(mask8: np.ndarray, connectivity: int) -> int:
+    """How many foreground pieces a uint8 mask has: the labelling of `connected_components`
+    without its per-piece statistics (a fraction of the time where only the count matters)."""
+    cv2 = _cv2()
+    algo = getattr(cv2, "CCL_BBDT", None)
+    if algo is None or not hasattr(cv2, "connectedComponentsWithAlgorithm"):
+        return int(cv2.connectedComponents(mask8, connectivity=connectivity)[0]) - 1
+    return int(cv2.connectedComponentsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)[0]) - 1
+
+
 def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of a 2-D mask's true pixels, as np.nonzero gives them (~10x faster)."""
     flat = np.flatnonzero(mask)
@@ -321,23 +331,29 @@ def _width_px(mask: np.ndarray) -> float:
     if not mask.any():
         return 0.0
     cv2 = _cv2()
-    dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
-    ridge = dt[dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6]
-    ridge = ridge[ridge > 0]
+    dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
+                               mask.astype(np.uint8), cv2.DIST_L2, 3)
+    ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
     return float(2 * np.median(ridge)) if len(ridge) else 0.0
 
 
 def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
-    """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop."""
+    """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop.
+
+    The background 4-connected to the border is flood-filled away first; what is left are the
+    holes, labelled only when there are any (most rope masks have none: one fill pass instead of
+    labelling the whole inverted box)."""
     cv2 = _cv2()
-    inv = np.pad(~mask, 1, constant_values=True).astype(np.uint8)  # outside = one background
-    n, labels, stats, _ = connected_components(inv, 4)
-    outside = int(labels[0, 0])
-    labels = labels[1:-1, 1:-1]
-    if n <= 2:
+    h, w = mask.shape
+    holes = np.ones((h + 2, w + 2), np.uint8)  # outside = one background
+    holes[1:-1, 1:-1] = ~mask
+    cv2.floodFill(holes, None, (0, 0), 0, flags=4)
+    holes = holes[1:-1, 1:-1]
+    if not cv2.countNonZero(holes):
         return mask
+    n, labels, stats, _ = connected_components(np.ascontiguousarray(holes), 4)
     small = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] <= max_area)
-    small = small[(small != 0) & (small != outside)]
+    small = small[small != 0]
     if not len(small):
         return mask
     return mask | np.isin(labels, small)
