@@ -73,20 +73,45 @@ def _header(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Im
                           reason="corrupt_image") from None
 
 
-def _fast_png(data: bytes | Path, img, depth: bool) -> np.ndarray | None:
-    """Pixels of an 8-bit RGB (or 16-bit grey, `depth`) PNG decoded by OpenCV, else None.
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
-    OpenCV's PNG path takes ~25-30 % less CPU than Pillow's on 640x480 sensor frames, the
-    largest share of ingest after perception (issue 22: >= 30 frames/s/core through ingest).
-    Anything else, or any doubt (no OpenCV, a failed or mis-sized decode), returns None and
-    Pillow decodes, naming a corrupt file as before. EXIF orientation is ignored, as by Pillow.
-    """
-    if img.format != "PNG" or not isinstance(data, (bytes, bytearray, memoryview)):
+
+def _png_ihdr(data: bytes | Path) -> tuple[int, int, int, int] | None:
+    """(width, height, bit depth, colour type) from a PNG's IHDR chunk, None if `data` is not
+    PNG bytes that start with a well-formed IHDR (Pillow then reads the header).
+
+    24 bytes read in place of opening the file with Pillow (~0.3 ms an image, a few per cent of
+    ingest's time per frame); the size is checked against the limit all the same."""
+    if not isinstance(data, (bytes, bytearray, memoryview)) or len(data) < 33:
         return None
-    if img.mode != ("I;16" if depth else "RGB") and not (depth and img.mode in ("I;16B", "I")):
+    head = bytes(data[:33])
+    if head[:8] != _PNG_SIGNATURE or head[8:16] != b"\x00\x00\x00\rIHDR":
+        return None
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if width == 0 or height == 0:
+        return None
+    return width, height, head[24], head[25]
+
+
+def _fast_png(data: bytes | Path, depth: bool, file: str, frame: int | None
+              ) -> np.ndarray | None:
+    """Pixels of an 8-bit RGB (or 16-bit grey, `depth`) PNG decoded by libspng/OpenCV, else
+    None.
+
+    The fast decoders take ~25-35 % less CPU than Pillow on 640x480 sensor frames, the largest
+    share of ingest after perception (issue 22: >= 30 frames/s/core through ingest). Anything
+    else, or any doubt (no OpenCV, a failed or mis-sized decode), returns None and Pillow
+    decodes, naming a corrupt file as before. EXIF orientation is ignored, as by Pillow.
+    """
+    ihdr = _png_ihdr(data)
+    if ihdr is None:
+        return None
+    width, height, bits, ctype = ihdr
+    check_image_size(width, height, file=file, frame=frame)
+    if (bits, ctype) != ((16, 0) if depth else (8, 2)):  # 16-bit grey / 8-bit RGB only
         return None
     if not depth:
-        arr = _spng_rgb(data, img)
+        arr = _spng_rgb(data, width, height)
         if arr is not None:
             return arr
     try:
@@ -107,12 +132,12 @@ def _fast_png(data: bytes | Path, img, depth: bool) -> np.ndarray | None:
             return None
         if rgb_flag is None:
             arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-    if arr.shape[:2] != (img.size[1], img.size[0]):
+    if arr.shape[:2] != (height, width):
         return None
     return arr
 
 
-def _spng_rgb(data: bytes, img) -> np.ndarray | None:
+def _spng_rgb(data: bytes, width: int, height: int) -> np.ndarray | None:
     """An 8-bit RGB PNG decoded by libspng (pyspng), ~35 % less CPU than OpenCV's libpng on
     640x480 sensor frames; None without pyspng or on any doubt (OpenCV or Pillow then decode)."""
     try:
@@ -123,7 +148,7 @@ def _spng_rgb(data: bytes, img) -> np.ndarray | None:
         arr = pyspng.load(bytes(data))
     except Exception:  # noqa: BLE001 - a corrupt file: Pillow names it
         return None
-    if arr.dtype != np.uint8 or arr.shape != (img.size[1], img.size[0], 3):
+    if arr.dtype != np.uint8 or arr.shape != (height, width, 3):
         return None
     return arr
 
@@ -131,7 +156,7 @@ def _spng_rgb(data: bytes, img) -> np.ndarray | None:
 def decode_color(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a colour image; palette/alpha/grey are converted to RGB."""
     data = _read(src, file, frame)
-    fast = _fast_png(data, _header(data, file, frame), depth=False)
+    fast = _fast_png(data, False, file, frame)
     if fast is not None:
         return fast
     img = _open(data, file, frame)
@@ -146,7 +171,7 @@ def decode_color(src: bytes | Path, *, file: str, frame: int | None = None) -> n
 def decode_depth(src: bytes | Path, *, file: str, frame: int | None = None) -> np.ndarray:
     """(H, W) uint16 depth counts of a 16-bit single-channel PNG."""
     data = _read(src, file, frame)
-    fast = _fast_png(data, _header(data, file, frame), depth=True)
+    fast = _fast_png(data, True, file, frame)
     if fast is not None:
         return fast
     img = _open(data, file, frame)
