@@ -146,6 +146,21 @@ def _write_recordings(src: Path, n: int, seed: int, cam, per_recording: int = 5)
         (rec / "actions.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
+def _library_decode_ms(pngs: list[Path]) -> float:
+    """CPU ms a frame to read and decode colour (pyspng) + depth (OpenCV) PNGs with the
+    libraries alone: an anchor of the machine's speed that no change of ingest's own decoding
+    code moves (the decode-only anchor above does move with it)."""
+    import cv2
+    import pyspng
+
+    t0 = time.process_time()
+    for c in pngs:
+        pyspng.load(c.read_bytes())
+        buf = np.frombuffer((c.parent.parent / "depth" / c.name).read_bytes(), np.uint8)
+        cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return 1000 * (time.process_time() - t0) / len(pngs)
+
+
 def run_ingest(n: int, seed: int, runs: int = 1) -> float:
     """Frames/s per core of `dlo-data ingest` (one worker) on rgbd recordings of robustness
     frames (5 a recording: 20 scenes in 100 frames), against the anchor of decoding the same
@@ -178,6 +193,7 @@ def run_ingest(n: int, seed: int, runs: int = 1) -> float:
                 decode_color(c, file=str(c), frame=k)
                 decode_depth(d, file=str(d), frame=k)
             decode_fps = n / (time.process_time() - t0)
+            lib_ms = _library_decode_ms(pngs)
             load = os.getloadavg()
             t0 = time.process_time()
             summary = ingest(src, Path(tmp) / f"ds{run}", fmt="rgbd", workers=1)
@@ -189,7 +205,9 @@ def run_ingest(n: int, seed: int, runs: int = 1) -> float:
                   f"frames/s per core ({1000 * cpu / n:.1f} ms a frame), "
                   f"{summary.transitions} transitions stored, rejected {dict(summary.rejected)}; "
                   f"anchor (decoding colour + depth PNG only) {1000 / decode_fps:.1f} ms a "
-                  f"frame, ingest / decode-only = {fps / decode_fps:.2f}")
+                  f"frame, ingest / decode-only = {fps / decode_fps:.2f}; library anchor "
+                  f"(the same PNGs by pyspng + OpenCV, no project code) {lib_ms:.1f} ms, "
+                  f"ingest / library anchor = {lib_ms * fps / 1000:.2f}")
     fps = float(min(rates))
     print(f"  through ingest: min {fps:.1f}, median {float(np.median(rates)):.1f} frames/s per "
           f"core over {runs} run(s); first 3-frame ingest of the process {cold_s:.2f} s CPU "
