@@ -157,9 +157,10 @@ class ClassicalSegmenter:
         width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
-        wide = cv2.morphologyEx(sub, cv2.MORPH_OPEN, k).astype(bool)
-        if not wide.any():
+        core = cv2.erode(sub, k)  # the opening, erode then dilate, stopped where it is empty
+        if not cv2.countNonZero(core):
             return fg
+        wide = cv2.dilate(core, k).astype(bool)
         box = (slice(r0, r1), slice(c0, c1))
         lab = cv2.cvtColor(color[box], cv2.COLOR_RGB2LAB) if lab is None else lab[box]
         # lightness varies with shading across the tube, chroma much less: weigh L down

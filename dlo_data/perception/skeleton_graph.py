@@ -138,8 +138,10 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     sk_dt = dt[skel]
     width = float(2 * np.median(sk_dt)) if len(sk_dt) else 1.0
     code = _neighbour_code(skel)
-    trans = np.where(skel, _LUT_TRANS[code], 0)
-    count = np.where(skel, _LUT_COUNT[code], 0)
+    # 256-entry tables by cv2.LUT (one pass) instead of NumPy fancy indexing, 0 off the skeleton
+    s8 = skel.view(np.uint8) if skel.dtype == np.bool_ else skel.astype(np.uint8)
+    trans = cv2.LUT(code, _LUT_TRANS) * s8
+    count = cv2.LUT(code, _LUT_COUNT) * s8
     junction = skel & (trans >= 3)
     endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
     n_raw_end, n_raw_junc = int(endpoint.sum()), _label8(junction)[1]
@@ -175,7 +177,7 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     node_lab, n_nodes = _label8(grown)
     rest = skel & ~grown
     seg_lab, n_seg = _label8(rest)
-    rest_count = _LUT_COUNT[_neighbour_code(rest)]
+    rest_count = cv2.LUT(_neighbour_code(rest), _LUT_COUNT)
 
     nodes: dict[int, Node] = {}
     if n_nodes:
