@@ -97,6 +97,27 @@ def _label8(mask: np.ndarray) -> tuple[np.ndarray, int]:
 _WALK_ORDER = ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1))
 
 
+def _label8_boxes(mask: np.ndarray) -> tuple[np.ndarray, list[tuple[slice, slice]]]:
+    """8-connected labels as `_label8` and each label's bounding box as slices (what
+    scipy.ndimage.find_objects returns for them), from the labelling pass's own statistics
+    instead of a second scan of the label image."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    algo = getattr(cv2, "CCL_SAUF", None)
+    if algo is None or not hasattr(cv2, "connectedComponentsWithStatsWithAlgorithm"):
+        from scipy import ndimage as ndi
+
+        lab, _ = _label8(mask)
+        return lab, list(ndi.find_objects(lab))
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
+        else np.ascontiguousarray(mask, dtype=np.uint8)
+    _, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m8, 8, cv2.CV_32S, algo)
+    boxes = [(slice(int(y), int(y + h)), slice(int(x), int(x + w)))
+             for x, y, w, h in stats[1:, :4].tolist()]
+    return lab, boxes
+
+
 def _walk(pixels: set[int], start: int, stride: int) -> list[int]:
     """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases).
 
@@ -166,7 +187,6 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
                         deadline: Deadline):
     """Nodes and branches of the skeleton cut at `junction`; plus the pixels where a walk had
     to leave part of its segment behind (hidden junctions) and how many pixels it left."""
-    from scipy import ndimage as ndi
 
     from dlo_data.perception._deps import require
 
@@ -174,15 +194,15 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     # node regions: junction pixels grown by one pixel along the skeleton
     grown = cv2.dilate(junction.view(np.uint8), np.ones((3, 3), np.uint8),
                        borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool) & skel
-    node_lab, n_nodes = _label8(grown)
+    node_lab, node_boxes = _label8_boxes(grown)
+    n_nodes = len(node_boxes)
     rest = skel & ~grown
-    seg_lab, n_seg = _label8(rest)
+    seg_lab, seg_slices = _label8_boxes(rest)
     rest_count = cv2.LUT(_neighbour_code(rest), _LUT_COUNT)
 
     nodes: dict[int, Node] = {}
     if n_nodes:
-        idx = ndi.find_objects(node_lab)
-        for k, sl in enumerate(idx, start=1):
+        for k, sl in enumerate(node_boxes, start=1):
             rr, cc = np.nonzero(node_lab[sl] == k)
             rr, cc = rr + sl[0].start, cc + sl[1].start
             pix = list(zip(rr.tolist(), cc.tolist()))
@@ -193,7 +213,6 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     stride = W + 2  # pixel ids r * stride + c (see _walk)
     hidden: list[tuple[int, int]] = []
     lost = 0
-    seg_slices = ndi.find_objects(seg_lab)
     for k, sl in enumerate(seg_slices, start=1):
         if sl is None:
             continue
