@@ -9,6 +9,7 @@ picks the backend, importing SAM only when chosen.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -262,7 +263,8 @@ class ClassicalSegmenter:
             sub = (lab_box == keep[0] + 1) if len(keep) == 1 else \
                 np.isin(lab_box, np.asarray(keep) + 1)
             # glints only: a small loop of rope leaves a hole of a few widths squared
-            mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(0.3 * _width_px(sub) ** 2 + 2))
+            mask[r0:r1, c0:c1] = _fill_small_holes(
+                sub, max_area=lambda: int(0.3 * _width_px(sub) ** 2 + 2))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
@@ -338,12 +340,13 @@ def _width_px(mask: np.ndarray) -> float:
     return float(2 * np.median(ridge)) if len(ridge) else 0.0
 
 
-def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
+def _fill_small_holes(mask: np.ndarray, max_area: int | Callable[[], int]) -> np.ndarray:
     """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop.
 
     The background 4-connected to the border is flood-filled away first; what is left are the
     holes, labelled only when there are any (most rope masks have none: one fill pass instead of
-    labelling the whole inverted box)."""
+    labelling the whole inverted box). `max_area` may be a function, called only then (the
+    rope width it is made of costs a distance transform)."""
     cv2 = _cv2()
     h, w = mask.shape
     holes = np.ones((h + 2, w + 2), np.uint8)  # outside = one background
@@ -352,6 +355,8 @@ def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
     holes = holes[1:-1, 1:-1]
     if not cv2.countNonZero(holes):
         return mask
+    if callable(max_area):
+        max_area = max_area()
     n, labels, stats, _ = connected_components(np.ascontiguousarray(holes), 4)
     small = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] <= max_area)
     small = small[small != 0]
