@@ -9,6 +9,7 @@ picks the backend, importing SAM only when chosen.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -157,9 +158,10 @@ class ClassicalSegmenter:
         width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
-        wide = cv2.morphologyEx(sub, cv2.MORPH_OPEN, k).astype(bool)
-        if not wide.any():
+        core = cv2.erode(sub, k)  # the opening, erode then dilate, stopped where it is empty
+        if not cv2.countNonZero(core):
             return fg
+        wide = cv2.dilate(core, k).astype(bool)
         box = (slice(r0, r1), slice(c0, c1))
         lab = cv2.cvtColor(color[box], cv2.COLOR_RGB2LAB) if lab is None else lab[box]
         # lightness varies with shading across the tube, chroma much less: weigh L down
@@ -261,7 +263,8 @@ class ClassicalSegmenter:
             sub = (lab_box == keep[0] + 1) if len(keep) == 1 else \
                 np.isin(lab_box, np.asarray(keep) + 1)
             # glints only: a small loop of rope leaves a hole of a few widths squared
-            mask[r0:r1, c0:c1] = _fill_small_holes(sub, max_area=int(0.3 * _width_px(sub) ** 2 + 2))
+            mask[r0:r1, c0:c1] = _fill_small_holes(
+                sub, max_area=lambda: int(0.3 * _width_px(sub) ** 2 + 2))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
@@ -282,6 +285,16 @@ def connected_components(mask8: np.ndarray, connectivity: int):
     if algo is None or not hasattr(cv2, "connectedComponentsWithStatsWithAlgorithm"):
         return cv2.connectedComponentsWithStats(mask8, connectivity=connectivity)
     return cv2.connectedComponentsWithStatsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)
+
+
+def count_components(mask8: np.ndarray, connectivity: int) -> int:
+    """How many foreground pieces a uint8 mask has: the labelling of `connected_components`
+    without its per-piece statistics (a fraction of the time where only the count matters)."""
+    cv2 = _cv2()
+    algo = getattr(cv2, "CCL_BBDT", None)
+    if algo is None or not hasattr(cv2, "connectedComponentsWithAlgorithm"):
+        return int(cv2.connectedComponents(mask8, connectivity=connectivity)[0]) - 1
+    return int(cv2.connectedComponentsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)[0]) - 1
 
 
 def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -321,23 +334,32 @@ def _width_px(mask: np.ndarray) -> float:
     if not mask.any():
         return 0.0
     cv2 = _cv2()
-    dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
-    ridge = dt[dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6]
-    ridge = ridge[ridge > 0]
+    dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
+                               mask.astype(np.uint8), cv2.DIST_L2, 3)
+    ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
     return float(2 * np.median(ridge)) if len(ridge) else 0.0
 
 
-def _fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
-    """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop."""
+def _fill_small_holes(mask: np.ndarray, max_area: int | Callable[[], int]) -> np.ndarray:
+    """Fill holes (specular glints, texture) smaller than max_area, never the inside of a loop.
+
+    The background 4-connected to the border is flood-filled away first; what is left are the
+    holes, labelled only when there are any (most rope masks have none: one fill pass instead of
+    labelling the whole inverted box). `max_area` may be a function, called only then (the
+    rope width it is made of costs a distance transform)."""
     cv2 = _cv2()
-    inv = np.pad(~mask, 1, constant_values=True).astype(np.uint8)  # outside = one background
-    n, labels, stats, _ = connected_components(inv, 4)
-    outside = int(labels[0, 0])
-    labels = labels[1:-1, 1:-1]
-    if n <= 2:
+    h, w = mask.shape
+    holes = np.ones((h + 2, w + 2), np.uint8)  # outside = one background
+    holes[1:-1, 1:-1] = ~mask
+    cv2.floodFill(holes, None, (0, 0), 0, flags=4)
+    holes = holes[1:-1, 1:-1]
+    if not cv2.countNonZero(holes):
         return mask
+    if callable(max_area):
+        max_area = max_area()
+    n, labels, stats, _ = connected_components(np.ascontiguousarray(holes), 4)
     small = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] <= max_area)
-    small = small[(small != 0) & (small != outside)]
+    small = small[small != 0]
     if not len(small):
         return mask
     return mask | np.isin(labels, small)

@@ -94,24 +94,51 @@ def _label8(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return lab, int(n) - 1
 
 
-def _walk(pixels: set[tuple[int, int]], start: tuple[int, int]) -> list[tuple[int, int]]:
-    """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases)."""
+_WALK_ORDER = ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1))
+
+
+def _label8_boxes(mask: np.ndarray) -> tuple[np.ndarray, list[tuple[slice, slice]]]:
+    """8-connected labels as `_label8` and each label's bounding box as slices (what
+    scipy.ndimage.find_objects returns for them), from the labelling pass's own statistics
+    instead of a second scan of the label image."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    algo = getattr(cv2, "CCL_SAUF", None)
+    if algo is None or not hasattr(cv2, "connectedComponentsWithStatsWithAlgorithm"):
+        from scipy import ndimage as ndi
+
+        lab, _ = _label8(mask)
+        return lab, list(ndi.find_objects(lab))
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
+        else np.ascontiguousarray(mask, dtype=np.uint8)
+    _, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m8, 8, cv2.CV_32S, algo)
+    boxes = [(slice(int(y), int(y + h)), slice(int(x), int(x + w)))
+             for x, y, w, h in stats[1:, :4].tolist()]
+    return lab, boxes
+
+
+def _walk(pixels: set[int], start: int, stride: int) -> list[int]:
+    """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases).
+
+    Pixels are ids r * stride + c with stride > width + 1, so a neighbour's id is the pixel's
+    plus a fixed step and no step wraps onto a pixel of another row: one int set lookup per
+    neighbour instead of building and hashing tuples (the walk visits every skeleton pixel)."""
+    steps = tuple(dr * stride + dc for dr, dc in _WALK_ORDER)
+    left = set(pixels)
+    left.discard(start)
     path = [start]
-    seen = {start}
     cur = start
     while True:
-        r, c = cur
-        nxt = None
-        for dr, dc in ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1)):
-            q = (r + dr, c + dc)
-            if q in pixels and q not in seen:
-                nxt = q
+        for s in steps:
+            q = cur + s
+            if q in left:
                 break
-        if nxt is None:
+        else:
             return path
-        path.append(nxt)
-        seen.add(nxt)
-        cur = nxt
+        left.remove(q)
+        path.append(q)
+        cur = q
 
 
 def _length(p: np.ndarray) -> float:
@@ -132,8 +159,10 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     sk_dt = dt[skel]
     width = float(2 * np.median(sk_dt)) if len(sk_dt) else 1.0
     code = _neighbour_code(skel)
-    trans = np.where(skel, _LUT_TRANS[code], 0)
-    count = np.where(skel, _LUT_COUNT[code], 0)
+    # 256-entry tables by cv2.LUT (one pass) instead of NumPy fancy indexing, 0 off the skeleton
+    s8 = skel.view(np.uint8) if skel.dtype == np.bool_ else skel.astype(np.uint8)
+    trans = cv2.LUT(code, _LUT_TRANS) * s8
+    count = cv2.LUT(code, _LUT_COUNT) * s8
     junction = skel & (trans >= 3)
     endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
     n_raw_end, n_raw_junc = int(endpoint.sum()), _label8(junction)[1]
@@ -158,7 +187,6 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
                         deadline: Deadline):
     """Nodes and branches of the skeleton cut at `junction`; plus the pixels where a walk had
     to leave part of its segment behind (hidden junctions) and how many pixels it left."""
-    from scipy import ndimage as ndi
 
     from dlo_data.perception._deps import require
 
@@ -166,15 +194,15 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     # node regions: junction pixels grown by one pixel along the skeleton
     grown = cv2.dilate(junction.view(np.uint8), np.ones((3, 3), np.uint8),
                        borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool) & skel
-    node_lab, n_nodes = _label8(grown)
+    node_lab, node_boxes = _label8_boxes(grown)
+    n_nodes = len(node_boxes)
     rest = skel & ~grown
-    seg_lab, n_seg = _label8(rest)
-    rest_count = _LUT_COUNT[_neighbour_code(rest)]
+    seg_lab, seg_slices = _label8_boxes(rest)
+    rest_count = cv2.LUT(_neighbour_code(rest), _LUT_COUNT)
 
     nodes: dict[int, Node] = {}
     if n_nodes:
-        idx = ndi.find_objects(node_lab)
-        for k, sl in enumerate(idx, start=1):
+        for k, sl in enumerate(node_boxes, start=1):
             rr, cc = np.nonzero(node_lab[sl] == k)
             rr, cc = rr + sl[0].start, cc + sl[1].start
             pix = list(zip(rr.tolist(), cc.tolist()))
@@ -182,9 +210,9 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     next_id = n_nodes + 1
     branches: dict[int, Branch] = {}
     H, W = skel.shape
+    stride = W + 2  # pixel ids r * stride + c (see _walk)
     hidden: list[tuple[int, int]] = []
     lost = 0
-    seg_slices = ndi.find_objects(seg_lab)
     for k, sl in enumerate(seg_slices, start=1):
         if sl is None:
             continue
@@ -192,7 +220,7 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
             deadline.check("skeleton graph")
         rr, cc = np.nonzero(seg_lab[sl] == k)
         rr, cc = rr + sl[0].start, cc + sl[1].start
-        pix = set(zip(rr.tolist(), cc.tolist()))
+        pix = set((rr * stride + cc).tolist())
 
         def touching(p: tuple[int, int]) -> int:
             for dr, dc in _OFFS:
@@ -201,26 +229,27 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
                     return int(node_lab[q])
             return 0
 
-        # branch ends: pixels with one neighbour inside the branch
+        # free ends of the segment first, one touching a node before the others
         sel = rest_count[rr, cc] <= 1
         ends = list(zip(rr[sel].tolist(), cc[sel].tolist()))
         if not ends:  # a closed ring without junctions: cut it anywhere
-            ends = [min(pix)]
-        # start from an end touching a node if any, so the walk covers the branch
+            ends = [min(zip(rr.tolist(), cc.tolist()))]
         ends.sort(key=lambda p: -touching(p))
-        path = _walk(pix, ends[0])
+        path = _walk(pix, ends[0][0] * stride + ends[0][1], stride)
         if len(path) < len(pix) * 0.5 and len(ends) > 1:
-            path = _walk(pix, ends[1])
+            path = _walk(pix, ends[1][0] * stride + ends[1][1], stride)
         if len(path) < len(pix):
             left = pix.difference(path)
             lost += len(left)
             if len(left) >= 3:  # a branch, not a staircase corner
-                at = [q for q in path
-                      if any((q[0] + dr, q[1] + dc) in left for dr, dc in _OFFS)]
+                at = [divmod(q, stride) for q in path
+                      if any(q + dr * stride + dc in left for dr, dc in _OFFS)]
                 hidden.append(max(at, key=lambda q: count[q]))
-        arr = np.asarray(path, dtype=np.float64)
+        ids_arr = np.asarray(path)
+        arr = np.column_stack([ids_arr // stride, ids_arr % stride]).astype(np.float64)
+        ends_rc = (divmod(path[0], stride), divmod(path[-1], stride))
         ids = []
-        for p in (path[0], path[-1]):
+        for p in ends_rc:
             t = touching(p)
             if t == 0:
                 nodes[next_id] = Node(np.asarray(p, dtype=np.float64), False, [p])
