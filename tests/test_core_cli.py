@@ -131,21 +131,30 @@ def test_choices_are_listed_in_help_and_a_wrong_one_is_one_clear_line(args, opti
 def test_cli_choices_agree_with_the_library():
     """The choices are spelled out in the command modules (so --help imports nothing heavy);
     they must be the library's own lists."""
-    from typing import get_args, get_type_hints
+    from typing import get_args
 
-    from uvicorn.config import LOG_LEVELS
-
-    from dlo_data.commands import generate, ingest, serve, train
+    from dlo_data.commands import generate, ingest
     from dlo_data.ingest.formats import FORMATS
     from dlo_data.ingest.rope_profile import SOURCES, UNITS
-    from dlo_data.models.forwarddlo import ForwardDLOConfig
     from dlo_data.sim.recipe import SOLVER_PATHS
 
     assert get_args(generate.SolverPath) == SOLVER_PATHS
     assert get_args(ingest.Format) == ("auto", *FORMATS)
     assert get_args(ingest.Units) == tuple(UNITS)
     assert get_args(ingest.SourceKind) == SOURCES
-    assert get_args(serve.LogLevel) == tuple(LOG_LEVELS)
+
+
+def test_cli_choices_of_the_extras_agree_with_their_libraries():
+    """serve's log levels are uvicorn's, train's layouts the model config's (extras the core
+    on Python 3.10 does not install: skipped there, run on the main Python)."""
+    from typing import get_args, get_type_hints
+
+    uvicorn_config = pytest.importorskip("uvicorn.config")
+    pytest.importorskip("torch")
+    from dlo_data.commands import serve, train
+    from dlo_data.models.forwarddlo import ForwardDLOConfig
+
+    assert get_args(serve.LogLevel) == tuple(uvicorn_config.LOG_LEVELS)
     assert get_args(train.Layout) == get_args(get_type_hints(ForwardDLOConfig)["layout"])
 
 
