@@ -37,26 +37,6 @@ def resolve_jobs(jobs: int | None) -> int:
     return default_jobs() if not jobs else max(1, int(jobs))
 
 
-def keep_freed_memory() -> None:
-    """Ask glibc to keep freed memory for reuse instead of returning it to the system at once.
-
-    The shard checks and the release's statistics work in cache-sized numpy chunks of a few MB
-    each; with glibc's dynamic thresholds every such chunk was fresh memory mapped in and out,
-    page-faulted on first touch: 0.75 of 3.3 CPU-s of `validate --no-mcap` (2,000 episodes,
-    here) was that system time. Raising the mmap and trim thresholds keeps those chunks in the
-    heap (at most ~256 MB kept beyond what is in use). For the commands that do bulk checking
-    (validate, verify, release), called at their start; a no-op where there is no glibc.
-    """
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 64 << 20)  # M_MMAP_THRESHOLD: blocks below 64 MB from the heap
-        libc.mallopt(-1, 256 << 20)  # M_TRIM_THRESHOLD: keep up to 256 MB of free heap top
-    except (OSError, AttributeError):
-        return
-
-
 @dataclass
 class _Raised:
     """A `DloDataError` raised in a worker, carried back with its fields (file, episode, step)

@@ -43,7 +43,8 @@ def validate(
 
     if not Path(path).is_dir():  # a usage error (exit 2, as info and stats), not a bad dataset
         raise DloDataError(f"{path}: dataset folder does not exist")
-    from dlo_data.jobs import keep_freed_memory, resolve_jobs
+    from dlo_data.heap import keep_freed_memory
+    from dlo_data.jobs import resolve_jobs
 
     keep_freed_memory()
     report = validate_dataset(path, check_mcap=not no_mcap, jobs=resolve_jobs(jobs))

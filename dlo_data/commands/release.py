@@ -55,7 +55,7 @@ def release(
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
         mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push,
         jobs=jobs, target_shard_bytes=int(shard_mb * (1 << 20)))
-    from dlo_data.jobs import keep_freed_memory
+    from dlo_data.heap import keep_freed_memory
     from dlo_data.outputs import check_output_folder
 
     check_output_folder(out)  # before any source is read
@@ -113,7 +113,8 @@ def verify(
     published dataset is what its recipe makes. A plain generated dataset (not a release) gets
     `validate`'s checks instead of the release checks.
     """
-    from dlo_data.jobs import keep_freed_memory, resolve_jobs
+    from dlo_data.heap import keep_freed_memory
+    from dlo_data.jobs import resolve_jobs
     from dlo_data.release.verify import verify_release
 
     keep_freed_memory()

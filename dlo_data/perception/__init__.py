@@ -36,8 +36,8 @@ transformers; those load on first use, and a missing one raises MissingDependenc
 Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skeleton_graph.py +
 centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
 selfcheck.py (flat share, width) -> quality.py, glued by pipeline.py; budget.py bounds the work
-per frame (working size, time budget); tracking.py follows a recording (Tracker); heap.py keeps
-frame buffers in the heap; frames.py checks inputs, table.py fits a missing table
+per frame (working size, time budget); tracking.py follows a recording (Tracker); `dlo_data.heap`
+keeps frame buffers in the heap; frames.py checks inputs, table.py fits a missing table
 pose, render.py + synthetic.py + robustness.py + evaluation.py give ground truth. The state
 convention: point 0 and point N-1 are the centres of the rope's end caps, neighbours equally
 spaced along the rope; with `previous` the end order follows the previous frame, without it

@@ -51,9 +51,9 @@ class Perceiver:
         self.camera = camera
         self.segmenter: Segmenter = make_segmenter(self.profile)
         _load_libraries()  # their import time must not count against the first frame's budget
-        from dlo_data.perception.heap import keep_frame_buffers
+        from dlo_data.heap import keep_freed_memory
 
-        keep_frame_buffers()  # image-sized buffers reused, not faulted in again every frame
+        keep_freed_memory()  # image-sized buffers reused, not faulted in again every frame
 
     def perceive(
         self,
