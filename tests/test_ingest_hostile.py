@@ -208,6 +208,17 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
         real_spng = pyspng.load
         monkeypatch.setattr(pyspng, "load", lambda data, *a, **k: decoded.append(
             "spng") or real_spng(data, *a, **k))
+    from dlo_data.ingest import png_rows
+
+    try:  # and before either, by libdeflate + NumPy unfiltering where `deflate` is installed
+        import deflate  # noqa: F401
+    except ImportError:
+        rows = False
+    else:
+        rows = True
+        real_rows = png_rows.decode
+        monkeypatch.setattr(png_rows, "decode", lambda data, library: decoded.append(
+            "rows") or real_rows(data, library))
     with pytest.raises(IngestError, match=r"x\.png, frame 0: image declares 12000 x 12000"):
         decode_color(png, file="x.png", frame=0)
     assert decoded == []  # not a pixel decoded
@@ -216,8 +227,8 @@ def test_huge_png_is_refused_before_decoding(tmp_path, monkeypatch):
 
     Image.new("RGB", (8, 4)).save(small, format="PNG")
     assert decode_color(small.getvalue(), file="y.png").shape == (4, 8, 3)
-    assert decoded == (["spng"] if pyspng is not None else ["cv2"] if cv2 is not None
-                       else [(8, 4)])
+    assert decoded == (["rows"] if rows and cv2 is not None else ["spng"] if pyspng is not None
+                       else ["cv2"] if cv2 is not None else [(8, 4)])
 
 
 def test_rgbd_recording_with_a_huge_png_is_skipped_and_named(tmp_path):

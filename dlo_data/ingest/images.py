@@ -95,14 +95,17 @@ def _png_ihdr(data: bytes | Path) -> tuple[int, int, int, int] | None:
 
 def _fast_png(data: bytes | Path, depth: bool, file: str, frame: int | None
               ) -> np.ndarray | None:
-    """Pixels of an 8-bit RGB (or 16-bit grey, `depth`) PNG decoded by libspng/OpenCV, else
-    None.
+    """Pixels of an 8-bit RGB (or 16-bit grey, `depth`) PNG decoded without Pillow, else None.
 
-    The fast decoders take ~25-35 % less CPU than Pillow on 640x480 sensor frames, the largest
-    share of ingest after perception (issue 22: >= 30 frames/s/core through ingest). Anything
-    else, or any doubt (no OpenCV, a failed or mis-sized decode), returns None and Pillow
-    decodes, naming a corrupt file as before. EXIF orientation is ignored, as by Pillow.
+    Decoding the two PNGs of a frame is the largest share of ingest after perception (issue 22:
+    >= 30 frames/s/core through ingest). First libdeflate + NumPy row unfiltering
+    (`png_rows`, ~40 % less CPU than libspng on 640x480 sensor frames), then libspng/OpenCV.
+    A damaged file (a bad chunk CRC, a broken zlib stream, ...) is a `corrupt_image` error
+    naming the file. Any other doubt (another format, a missing library, a mis-sized decode)
+    returns None and Pillow decodes. EXIF orientation is ignored, as by Pillow.
     """
+    from dlo_data.ingest import png_rows
+
     ihdr = _png_ihdr(data)
     if ihdr is None:
         return None
@@ -110,8 +113,25 @@ def _fast_png(data: bytes | Path, depth: bool, file: str, frame: int | None
     check_image_size(width, height, file=file, frame=frame)
     if (bits, ctype) != ((16, 0) if depth else (8, 2)):  # 16-bit grey / 8-bit RGB only
         return None
+    data = bytes(data)
+    try:
+        arr = png_rows.decode(data, _library_png)
+        if arr is None:
+            png_rows.chunks(data)  # libspng reads a damaged IDAT chunk as good: CRCs first
+            arr = _library_png(data, depth)
+    except png_rows.DamagedPNG as e:
+        raise IngestError(f"corrupt image: {e}", file=file, frame=frame,
+                          reason="corrupt_image") from None
+    if arr is None or arr.shape[:2] != (height, width):
+        return None
+    return arr
+
+
+def _library_png(data: bytes, depth: bool) -> np.ndarray | None:
+    """A PNG decoded by libspng (RGB) or OpenCV's libpng: (H, W, 3) uint8 RGB, or (H, W)
+    uint16 when `depth`; None without the library, on a failed decode or another format."""
     if not depth:
-        arr = _spng_rgb(data, width, height)
+        arr = _spng_rgb(data)
         if arr is not None:
             return arr
     try:
@@ -123,21 +143,19 @@ def _fast_png(data: bytes | Path, depth: bool, file: str, frame: int | None
         arr = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
         if arr is None or arr.dtype != np.uint16 or arr.ndim != 2:
             return None
-    else:
-        rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10: no BGR swap pass
-        flags = (rgb_flag if rgb_flag is not None else cv2.IMREAD_COLOR) | \
-            cv2.IMREAD_IGNORE_ORIENTATION
-        arr = cv2.imdecode(buf, flags)
-        if arr is None or arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
-            return None
-        if rgb_flag is None:
-            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-    if arr.shape[:2] != (height, width):
+        return arr
+    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10: no BGR swap pass
+    flags = (rgb_flag if rgb_flag is not None else cv2.IMREAD_COLOR) | \
+        cv2.IMREAD_IGNORE_ORIENTATION
+    arr = cv2.imdecode(buf, flags)
+    if arr is None or arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
         return None
+    if rgb_flag is None:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
     return arr
 
 
-def _spng_rgb(data: bytes, width: int, height: int) -> np.ndarray | None:
+def _spng_rgb(data: bytes) -> np.ndarray | None:
     """An 8-bit RGB PNG decoded by libspng (pyspng), ~35 % less CPU than OpenCV's libpng on
     640x480 sensor frames; None without pyspng or on any doubt (OpenCV or Pillow then decode)."""
     try:
@@ -145,10 +163,10 @@ def _spng_rgb(data: bytes, width: int, height: int) -> np.ndarray | None:
     except ImportError:
         return None
     try:
-        arr = pyspng.load(bytes(data))
+        arr = pyspng.load(data)
     except Exception:  # noqa: BLE001 - a corrupt file: Pillow names it
         return None
-    if arr.dtype != np.uint8 or arr.shape != (height, width, 3):
+    if arr.dtype != np.uint8 or arr.ndim != 3 or arr.shape[2] != 3:
         return None
     return arr
 
