@@ -107,6 +107,18 @@ def test_paeth_rows_go_to_the_library_and_only_they():
 
     np.testing.assert_array_equal(png_rows.decode(_png(img, filters), library), img)
     assert seen == [4]  # the row above + the Paeth run up to the next Sub row
+    seen.clear()
+    filters = [2, 4, 1, 2, 2, 3, 2, 0] + [1] * 20 + [4] * 9
+    np.testing.assert_array_equal(png_rows.decode(_png(img, filters), library), img)
+    assert seen == [(1 + 1) + (1 + 2) + (1 + 9)]  # all runs of an image in one decode
+
+
+def test_row_sums_stay_exact_past_the_int32_range():
+    """Sub rows of a large frame are summed in blocks of rows (the integral image is int32)."""
+    rows = np.random.default_rng(5).integers(0, 256, (2200, 4000, 3), dtype=np.uint8)
+    assert rows.shape[0] * rows.shape[1] * 255 > 2**31  # one integral image would overflow
+    np.testing.assert_array_equal(png_rows._row_sums(rows),
+                                  np.cumsum(rows, axis=1, dtype=np.uint8))
 
 
 def test_real_encoders_output_matches_the_libraries():

@@ -94,71 +94,100 @@ def _png(width: int, rows: np.ndarray, bits: int, ctype: int) -> bytes:
             + chunk(b"IDAT", deflate.zlib_compress(rows.tobytes(), 0)) + chunk(b"IEND", b""))
 
 
-def _library_rows(prev: np.ndarray, raw: np.ndarray, width: int, bits: int, ctype: int,
-                  library: LibraryDecode) -> np.ndarray | None:
-    """Filtered rows `raw` (Average/Paeth among them) undone by the PNG library: decoded as a
-    PNG whose first row is `prev`, the reconstructed row above them, unfiltered."""
+def _library_rows(runs: list[tuple[np.ndarray, np.ndarray]], width: int, bits: int,
+                  ctype: int, library: LibraryDecode) -> list[np.ndarray] | None:
+    """Runs of filtered rows (Average/Paeth among them) undone by the PNG library in one call.
+
+    Each run is given with `prev`, the reconstructed row above it. The PNG decoded stacks, per
+    run, `prev` as an unfiltered row and then the run's rows: every run starts afresh from its
+    own unfiltered row, so one decode serves all runs of an image (one call costs ~0.1 ms).
+    """
     lanes = _LANES[(bits, ctype)]
-    first = np.zeros((1, raw.shape[1]), np.uint8)
-    first[0, 1:] = prev.reshape(-1)
-    arr = library(_png(width, np.concatenate([first, raw]), bits, ctype), bits == 16)
-    k = raw.shape[0]
-    if arr is None or arr.shape[:2] != (k + 1, width):
+    blocks = []
+    for prev, raw in runs:
+        first = np.zeros((1, raw.shape[1]), np.uint8)
+        first[0, 1:] = prev.reshape(-1)
+        blocks += [first, raw]
+    stacked = np.concatenate(blocks)
+    arr = library(_png(width, stacked, bits, ctype), bits == 16)
+    if arr is None or arr.shape[:2] != (stacked.shape[0], width):
         return None
     if bits == 16:  # native uint16 back to the PNG's big-endian bytes
-        return np.ascontiguousarray(arr[1:], dtype=">u2").view(np.uint8).reshape(k, width, lanes)
-    return arr[1:].reshape(k, width, lanes)
+        arr = np.ascontiguousarray(arr, dtype=">u2").view(np.uint8)
+    arr = arr.reshape(-1, width, lanes)
+    out, at = [], 0
+    for _, raw in runs:
+        out.append(arr[at + 1:at + 1 + raw.shape[0]])
+        at += 1 + raw.shape[0]
+    return out
+
+
+def _row_sums(rows: np.ndarray) -> np.ndarray:
+    """Running sums along each row per byte lane, modulo 256 (PNG's Sub filter undone), from
+    OpenCV integral images: exact in int32 for blocks of rows whose total stays < 2**31."""
+    import cv2
+
+    h, w = rows.shape[:2]
+    step = max(1, (2**31 - 1) // (255 * w + 1))
+    if h <= step:
+        integral = cv2.integral(rows, sdepth=cv2.CV_32S)
+        return np.subtract(integral[1:, 1:], integral[:-1, 1:]).astype(np.uint8)
+    return np.concatenate([_row_sums(rows[a:a + step]) for a in range(0, h, step)])
 
 
 def unfilter(raw: np.ndarray, width: int, bits: int, ctype: int, library: LibraryDecode
              ) -> np.ndarray | None:
     """Reconstructed bytes (H, W, lanes) of PNG scanlines `raw` (H, 1 + W * lanes), or None
-    when the library refused the rows handed to it; DamagedPNG for an unknown filter type."""
-    import cv2
+    when the library refused the rows handed to it; DamagedPNG for an unknown filter type.
 
+    Sub and None rows need nothing above them; an Up row needs the reconstructed row above;
+    an Average/Paeth row starts a run, up to the next Sub/None row, that the library undoes.
+    The Up rows before a segment's first Average/Paeth row are added first, so every run's row
+    above is known and all runs go to the library together.
+    """
     lanes = _LANES[(bits, ctype)]
     h = raw.shape[0]
     filt = raw[:, 0]
     if int(filt.max(initial=0)) > 4:
         raise DamagedPNG(f"row filter type {int(filt.max())} (PNG has 0-4)")
     data = raw[:, 1:].reshape(h, width, lanes)
-    out = np.empty_like(data)
     sub = filt == 1
+    if sub.all():
+        return _row_sums(data)
+    out = np.empty_like(data)
     if sub.any():
-        rows = data if sub.all() else np.ascontiguousarray(data[sub])
-        # running sums along each row, per byte lane, from one integral image: exact in int32
-        # (<= 480 x 640 x 255 at 640x480) and wrapped to bytes as PNG's modulo-256 sums are
-        integral = cv2.integral(rows, sdepth=cv2.CV_32S)
-        sums = np.subtract(integral[1:, 1:], integral[:-1, 1:]).astype(np.uint8)
-        if rows is data:
-            out = sums
-        else:
-            out[sub] = sums
+        out[sub] = _row_sums(np.ascontiguousarray(data[sub]))
     plain = filt == 0
     if plain.any():
         out[plain] = data[plain]
-    later = np.flatnonzero(filt >= 2).tolist()  # rows that need the row above, in order
-    k = 0
-    while k < len(later):
-        r = later[k]
-        if filt[r] == 2:
+    kinds = filt.tolist()
+    add = np.add
+    runs: list[tuple[int, int]] = []
+    r = 0
+    while r < h:
+        f = kinds[r]
+        if f == 2:
             if r == 0:
                 out[0] = data[0]
             else:
-                np.add(data[r], out[r - 1], out=out[r])
-            k += 1
-            continue
-        # an Average/Paeth row: it and the rows after it up to the next Sub/None row
-        end = r + 1
-        while end < h and filt[end] >= 2:
-            end += 1
-        prev = out[r - 1] if r else np.zeros((width, lanes), np.uint8)
-        rows = _library_rows(prev, raw[r:end], width, bits, ctype, library)
-        if rows is None:
+                add(data[r], out[r - 1], out=out[r])
+            r += 1
+        elif f >= 3:  # an Average/Paeth row: the run to the next Sub/None row
+            end = r + 1
+            while end < h and kinds[end] >= 2:
+                end += 1
+            runs.append((r, end))
+            r = end
+        else:
+            r += 1
+    if runs:
+        zero = np.zeros((width, lanes), np.uint8)
+        done = _library_rows([(out[a - 1] if a else zero, raw[a:e]) for a, e in runs],
+                             width, bits, ctype, library)
+        if done is None:
             return None
-        out[r:end] = rows
-        while k < len(later) and later[k] < end:
-            k += 1
+        for (a, e), rows in zip(runs, done):
+            out[a:e] = rows
     return out
 
 
