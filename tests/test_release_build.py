@@ -525,3 +525,47 @@ def test_release_shards_are_checked_on_every_read(built: dict[str, Path], tmp_pa
         ds = open_dataset(rel)
         for e in ds.episode_ids:
             ds.episode(int(e))
+
+
+def test_a_killed_release_leaves_nothing_for_the_next_one(built: dict[str, Path],
+                                                         tmp_path: Path) -> None:
+    """A SIGKILLed release's work folder (host + pid in its name) is removed by the next
+    release of the same folder; a live build's and another host's are left alone."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from dlo_data.store.atomic import work_dir_for
+    from dlo_data.store.layout import TMP_PREFIX
+
+    out = tmp_path / "REL"
+    # a real release process, killed with SIGKILL once its work folder holds files
+    proc = subprocess.Popen([sys.executable, "-m", "dlo_data.cli", "release", str(built["sim"]),
+                             str(built["real"]), "--out", str(out), "--name", "k",
+                             "--version", "0.1.0", "--no-figures"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    killed = out.with_name(f"{TMP_PREFIX}{socket.gethostname()}-{proc.pid}-{out.name}")
+    for _ in range(600):
+        if killed.is_dir() and any(killed.rglob("*")) or proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    if not killed.exists():  # the release finished first: leave such a folder by hand
+        killed.mkdir()
+        (killed / "part.arrow").write_bytes(b"x" * 1000)
+    live = work_dir_for(out).with_name(
+        f"{TMP_PREFIX}{socket.gethostname()}-{os.getppid()}-{out.name}")
+    live.mkdir()
+    other_host = out.with_name(f"{TMP_PREFIX}elsewhere-{proc.pid}-{out.name}")
+    other_host.mkdir()
+    r = _cli("release", built["sim"], built["real"], "--out", out, "--name", "k",
+             "--version", "0.1.0", "--no-figures", "--overwrite")
+    assert r.exit_code == 0, r.output
+    assert not killed.exists()
+    assert live.is_dir() and other_host.is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["REL", live.name, other_host.name])

@@ -21,7 +21,6 @@ are ordered train, validation, test so `info.json` `splits` are episode ranges.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -43,8 +42,12 @@ from dlo_data.lerobot_format import (
     STATS_PATH,
     TASKS_PATH,
 )
-from dlo_data.store.atomic import publish_dir, write_bytes_atomic
-from dlo_data.store.layout import TMP_PREFIX
+from dlo_data.store.atomic import (
+    publish_dir,
+    remove_dead_work_dirs,
+    work_dir_for,
+    write_bytes_atomic,
+)
 from dlo_data.store.plain_parquet import RollingParquetFiles, write_plain_parquet
 from dlo_data.store.provenance import ReleaseSource
 from dlo_data.store.sources import LocalShards
@@ -293,7 +296,8 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
     ds = open_dataset(src)
     order, splits = _order(ds)
     _keep_one_shard(ds, order)
-    work = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{out.name}")
+    remove_dead_work_dirs(out)  # what a killed export left
+    work = work_dir_for(out)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     schema = _schema()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,7 +33,9 @@ from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.atomic import (
     publish_dir,
+    remove_dead_work_dirs,
     sha256_file,
+    work_dir_for,
     write_bytes_atomic,
 )
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
@@ -407,7 +408,8 @@ def build_release(
     for e in eps:
         e.split = plan.assignment[e.new_id]
     out.parent.mkdir(parents=True, exist_ok=True)
-    work = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{out.name}")
+    remove_dead_work_dirs(out)  # a killed release's ~2 GB of parts and half-built shards
+    work = work_dir_for(out)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir()
     try:

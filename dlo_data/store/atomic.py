@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import socket
 from pathlib import Path
 
 from dlo_data.store.layout import TMP_PREFIX
@@ -11,6 +13,47 @@ from dlo_data.store.layout import TMP_PREFIX
 
 def tmp_path_for(final: Path) -> Path:
     return final.with_name(f"{TMP_PREFIX}{os.getpid()}-{final.name}")
+
+
+def work_dir_for(out: Path) -> Path:
+    """The temporary sibling a whole folder (a release, an export) is built in before
+    `publish_dir`: named by host and pid, so a later build can tell a killed builder's
+    leftovers (`remove_dead_work_dirs`) from a live one's."""
+    return out.with_name(f"{TMP_PREFIX}{socket.gethostname()}-{os.getpid()}-{out.name}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_dead_work_dirs(out: Path) -> list[Path]:
+    """Delete the work folders of builds of `out` on this host whose process is gone.
+
+    A SIGKILL (or SIGTERM, which skips Python's clean-up) during a release leaves its work
+    folder behind, and at full size that holds ~2 GB of Arrow parts and half-built shards. Only
+    folders named by `work_dir_for` for this host and a dead pid are removed: another host's
+    build on a shared disk, or a live one here, is left alone.
+    """
+    prefix = f"{TMP_PREFIX}{socket.gethostname()}-"
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for p in out.parent.iterdir():
+        name = p.name
+        if not (name.startswith(prefix) and name.endswith(f"-{out.name}")):
+            continue
+        pid = name[len(prefix):len(name) - len(out.name) - 1]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
 
 
 def fsync_path(path: Path) -> None:
@@ -41,8 +84,6 @@ def write_bytes_atomic(final: Path, data: bytes) -> None:
 
 def publish_dir(work: Path, out: Path) -> None:
     """Swap a finished folder built under a temporary name into place (an old one is removed)."""
-    import shutil
-
     if out.exists():
         shutil.rmtree(out)
     os.replace(work, out)
