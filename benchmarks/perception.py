@@ -18,6 +18,7 @@ Sets:
     python benchmarks/perception.py [--frames 200] [--seed 0] [--recordings 40]
                                     [--set both|renderer|robustness|sequences|all]
                                     [--ingest-frames 100] [--runs 1] [--through-ingest]
+                                    [--png-writer pillow|opencv]
 """
 
 from __future__ import annotations
@@ -121,12 +122,27 @@ def run_renderer(n: int, seed: int) -> dict:
     return row
 
 
-def _write_recordings(src: Path, n: int, seed: int, cam, per_recording: int = 5) -> None:
+def _png_bytes(arr: np.ndarray, writer: str) -> bytes:
+    """PNG bytes as a recorder would write them: Pillow (adaptive filters: Sub, Up and ~7 % Paeth
+    rows, level 1) or OpenCV's `cv2.imwrite` defaults (Sub rows only), which decode differently
+    fast (docs/ingest.md, PNG decoding)."""
+    if writer == "opencv":
+        import cv2
+
+        ok, buf = cv2.imencode(".png", arr if arr.ndim == 2 else arr[..., ::-1])
+        assert ok
+        return buf.tobytes()
+    from dlo_data.ingest.images import encode_png
+
+    return encode_png(arr)
+
+
+def _write_recordings(src: Path, n: int, seed: int, cam, per_recording: int = 5,
+                      writer: str = "pillow") -> None:
     """rgbd recordings of n robustness frames in all (640x480 PNG colour + 16-bit depth): each
     recording one scene, its rope pushed between frames (robustness.robustness_sequences), with
     actions.jsonl deltas as long as the largest point move, so the tracking prior sees the
     sequence a rig would record (a different rope every frame would be a jump every frame)."""
-    from dlo_data.ingest.images import encode_png
     from dlo_data.perception.robustness import robustness_sequences
 
     sizes = [per_recording] * (n // per_recording) + ([n % per_recording] if n % per_recording
@@ -138,8 +154,8 @@ def _write_recordings(src: Path, n: int, seed: int, cam, per_recording: int = 5)
         cam.to_json(rec / "camera.json")
         seq = next(robustness_sequences(1, size, seed + r, bad_share=0.0, camera=cam))
         for k, rf in enumerate(seq.frames):
-            (rec / "color" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.color))
-            (rec / "depth" / f"{k:06d}.png").write_bytes(encode_png(rf.frame.depth))
+            (rec / "color" / f"{k:06d}.png").write_bytes(_png_bytes(rf.frame.color, writer))
+            (rec / "depth" / f"{k:06d}.png").write_bytes(_png_bytes(rf.frame.depth, writer))
         rows = [{"left_active": True, "left_index": 10, "left_delta": [seq.moved_m[k + 1], 0.0],
                  "right_active": False, "right_index": 0, "right_delta": [0.0, 0.0]}
                 for k in range(size - 1)]
@@ -161,7 +177,7 @@ def _library_decode_ms(pngs: list[Path]) -> float:
     return 1000 * (time.process_time() - t0) / len(pngs)
 
 
-def run_ingest(n: int, seed: int, runs: int = 1) -> float:
+def run_ingest(n: int, seed: int, runs: int = 1, writer: str = "pillow") -> float:
     """Frames/s per core of `dlo-data ingest` (one worker) on rgbd recordings of robustness
     frames (5 a recording: 20 scenes in 100 frames), against the anchor of decoding the same
     PNGs alone (same run).
@@ -183,7 +199,7 @@ def run_ingest(n: int, seed: int, runs: int = 1) -> float:
         ingest(warm, Path(tmp) / "ds_warm", fmt="rgbd", workers=1)
         cold_s = time.process_time() - t0
         src = Path(tmp) / "src"
-        _write_recordings(src, n, seed, cam)
+        _write_recordings(src, n, seed, cam, writer=writer)
         pngs = sorted(src.glob("episode_*/color/*.png"))
         rates = []
         for run in range(runs):
@@ -201,8 +217,8 @@ def run_ingest(n: int, seed: int, runs: int = 1) -> float:
             fps = n / cpu
             rates.append(fps)
             print(f"[ingest run {run + 1}/{runs}] {n} frames in rgbd recordings of 5 (640x480 "
-                  f"PNG, robustness scenes), one worker, load average {load[0]:.2f}: {fps:.1f} "
-                  f"frames/s per core ({1000 * cpu / n:.1f} ms a frame), "
+                  f"PNG by {writer}, robustness scenes), one worker, load average "
+                  f"{load[0]:.2f}: {fps:.1f} frames/s per core ({1000 * cpu / n:.1f} ms a frame), "
                   f"{summary.transitions} transitions stored, rejected {dict(summary.rejected)}; "
                   f"anchor (decoding colour + depth PNG only) {1000 / decode_fps:.1f} ms a "
                   f"frame, ingest / decode-only = {fps / decode_fps:.2f}; library anchor "
@@ -224,11 +240,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recordings", type=int, default=40, help="robustness sequences")
     ap.add_argument("--ingest-frames", type=int, default=100, help="0 = skip the ingest run")
     ap.add_argument("--runs", type=int, default=1, help="ingest throughput runs (min is kept)")
+    ap.add_argument("--png-writer", choices=("pillow", "opencv"), default="pillow",
+                    help="who writes the benchmark's PNGs (their row filters differ)")
     ap.add_argument("--through-ingest", action="store_true",
                     help="only the ingest throughput run (no accuracy sets)")
     args = ap.parse_args(argv)
     if args.through_ingest:
-        fps = run_ingest(args.ingest_frames or 100, args.seed, args.runs)
+        fps = run_ingest(args.ingest_frames or 100, args.seed, args.runs, args.png_writer)
         print(f"through ingest >= {GOALS['fps_per_core']:g} frames/s/core: "
               f"{'MET' if fps >= GOALS['fps_per_core'] else 'NOT MET'}")
         return 0 if fps >= GOALS["fps_per_core"] else 1
@@ -241,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run_robustness(args.frames, args.seed))
     if args.set in ("sequences", "all"):
         rows.append(run_sequences(args.recordings, args.seed))
-    fps = run_ingest(args.ingest_frames, args.seed, args.runs) if args.ingest_frames > 0 \
-        else None
+    fps = (run_ingest(args.ingest_frames, args.seed, args.runs, args.png_writer)
+           if args.ingest_frames > 0 else None)
     met = all("NOT" not in _verdict(r) for r in rows) and (fps is None or fps >= 30.0)
     print(f"all goals {'MET' if met else 'NOT MET'}")
     return 0 if met else 1
