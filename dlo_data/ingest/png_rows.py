@@ -85,7 +85,7 @@ def _png(width: int, rows: np.ndarray, bits: int, ctype: int) -> bytes:
     """A whole PNG of filtered `rows` (each with its filter byte), stored uncompressed."""
     import deflate
 
-    def chunk(kind: bytes, body: bytes) -> bytes:
+    def chunk(kind: bytes, body: bytes | bytearray) -> bytes:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(
             ">I", deflate.crc32(body, deflate.crc32(kind)))
 

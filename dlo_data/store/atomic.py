@@ -41,7 +41,7 @@ def remove_dead_work_dirs(out: Path) -> list[Path]:
     build on a shared disk, or a live one here, is left alone.
     """
     prefix = f"{TMP_PREFIX}{socket.gethostname()}-"
-    removed = []
+    removed: list[Path] = []
     if not out.parent.is_dir():
         return removed
     for p in out.parent.iterdir():
