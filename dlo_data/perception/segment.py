@@ -320,8 +320,20 @@ def _lab_distance(lab: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> np.n
 
     Each channel's squared, weighted difference takes 256 values: one cv2.LUT pass gives them,
     one cv2.transform sums the channels (no float copy of the image).
+
+    Unit weights and a whole-number reference (the table's median colour, nearly always) take
+    a faster path: cv2.absdiff on uint8, squares by cv2.multiply into float32. Every square
+    and sum there is a whole number below 2^24, exact in float32 whatever the order of
+    summation, so the distances are bit-identical to the LUT's (a 3-channel float cv2.LUT is
+    a scalar loop: 1.3 of 1.4 ms at 640x480; this path takes 0.4 ms).
     """
     cv2 = _cv2()
+    ref64 = np.asarray(ref, np.float64)
+    if lab.shape[-1] == 3 and np.all(np.asarray(weights) == 1) and np.all(
+            ref64 == np.round(ref64)) and np.all((ref64 >= 0) & (ref64 <= 255)):
+        diff = cv2.absdiff(np.ascontiguousarray(lab), (*ref64.tolist(), 0.0))
+        sq = cv2.multiply(diff, diff, dtype=cv2.CV_32F)
+        return cv2.sqrt(cv2.transform(sq, np.ones((1, 3), np.float32))).reshape(lab.shape[:2])
     levels = np.arange(256, dtype=np.float32)[:, None]
     ref32 = np.asarray(ref, np.float32)[None, :]
     lut = (np.asarray(weights, np.float32)[None, :] * np.square(levels - ref32))[None]
