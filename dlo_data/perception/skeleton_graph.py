@@ -97,27 +97,6 @@ def _label8(mask: np.ndarray) -> tuple[np.ndarray, int]:
 _WALK_ORDER = ((-1, 0), (0, 1), (1, 0), (0, -1), (-1, 1), (1, 1), (1, -1), (-1, -1))
 
 
-def _label8_boxes(mask: np.ndarray) -> tuple[np.ndarray, list[tuple[slice, slice]]]:
-    """8-connected labels as `_label8` and each label's bounding box as slices (what
-    scipy.ndimage.find_objects returns for them), from the labelling pass's own statistics
-    instead of a second scan of the label image."""
-    from dlo_data.perception._deps import require
-
-    cv2 = require("cv2", "opencv-python-headless")
-    algo = getattr(cv2, "CCL_SAUF", None)
-    if algo is None or not hasattr(cv2, "connectedComponentsWithStatsWithAlgorithm"):
-        from scipy import ndimage as ndi
-
-        lab, _ = _label8(mask)
-        return lab, list(ndi.find_objects(lab))
-    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
-        else np.ascontiguousarray(mask, dtype=np.uint8)
-    _, lab, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(m8, 8, cv2.CV_32S, algo)
-    boxes = [(slice(int(y), int(y + h)), slice(int(x), int(x + w)))
-             for x, y, w, h in stats[1:, :4].tolist()]
-    return lab, boxes
-
-
 def _walk(pixels: set[int], start: int, stride: int) -> list[int]:
     """Order the pixels of a thin branch from `start`, preferring 4-neighbours (staircases).
 
@@ -165,7 +144,8 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     count = cv2.LUT(code, _LUT_COUNT) * s8
     junction = skel & (trans >= 3)
     endpoint = skel & ((trans == 1) & (count <= 2) | (count == 1))
-    n_raw_end, n_raw_junc = int(endpoint.sum()), _label8(junction)[1]
+    n_raw_end = int(endpoint.sum())
+    n_raw_junc = len(_components_of(junction, skel.shape[1] + 2))
 
     # A segment can hold a junction the crossing number misses (a small blob of skeleton
     # pixels): the walk then leaves part of it behind. Such a pixel becomes a junction and the
@@ -183,6 +163,55 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     return g
 
 
+def _components8(ids: list[int], stride: int) -> list[list[int]]:
+    """8-connected components of a few pixels given as ids r * stride + c in raster order
+    (stride > width + 1, see `_walk`), each component's ids in raster order, components in
+    the order of their first pixel: what `_label8` numbers 1, 2, ...
+
+    Union-find over the pixels alone: junction and node pixels are a few dozen in a frame, and
+    labelling the whole skeleton box for them (twice, plus once for the junction count) cost
+    more than the rest of the graph building."""
+    parent: dict[int, int] = {}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    back = (-stride - 1, -stride, -stride + 1, -1)  # neighbours earlier in raster order
+    for p in ids:
+        parent[p] = p
+        for d in back:
+            q = p + d
+            if q in parent:
+                rp, rq = find(p), find(q)
+                if rp != rq:  # the root is the smallest id: the component's first pixel
+                    parent[max(rp, rq)] = min(rp, rq)
+    groups: dict[int, list[int]] = {}
+    for p in ids:
+        groups.setdefault(find(p), []).append(p)
+    return list(groups.values())
+
+
+_FEW_PX = 4096  # above this many pixels OpenCV's labelling is cheaper than union-find
+
+
+def _components_of(mask: np.ndarray, stride: int) -> list[list[int]]:
+    """`_components8` of a mask's pixels (OpenCV's labelling where there are many)."""
+    H, W = mask.shape
+    flat = np.flatnonzero(mask)
+    r, c = np.divmod(flat, W)
+    ids = r * stride + c
+    if len(flat) <= _FEW_PX:
+        return _components8(ids.tolist(), stride)
+    lab, n = _label8(mask)
+    labs = lab.ravel()[flat]
+    order = np.argsort(labs, kind="stable")
+    cuts = np.cumsum(np.bincount(labs, minlength=n + 1)[1:])[:-1]
+    return [g.tolist() for g in np.split(ids[order], cuts)]
+
+
 def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarray,
                         deadline: Deadline):
     """Nodes and branches of the skeleton cut at `junction`; plus the pixels where a walk had
@@ -194,40 +223,48 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     # node regions: junction pixels grown by one pixel along the skeleton
     grown = cv2.dilate(junction.view(np.uint8), np.ones((3, 3), np.uint8),
                        borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool) & skel
-    node_lab, node_boxes = _label8_boxes(grown)
-    n_nodes = len(node_boxes)
+    H, W = skel.shape
+    stride = W + 2  # pixel ids r * stride + c (see _walk)
+    node_px = _components_of(grown, stride)
+    node_at: dict[int, int] = {}  # pixel id -> node label, for the node pixels only
+    n_nodes = len(node_px)
     rest = skel & ~grown
-    seg_lab, seg_slices = _label8_boxes(rest)
+    seg_lab, n_seg = _label8(rest)
     rest_count = cv2.LUT(_neighbour_code(rest), _LUT_COUNT)
 
     nodes: dict[int, Node] = {}
-    if n_nodes:
-        for k, sl in enumerate(node_boxes, start=1):
-            rr, cc = np.nonzero(node_lab[sl] == k)
-            rr, cc = rr + sl[0].start, cc + sl[1].start
-            pix = list(zip(rr.tolist(), cc.tolist()))
-            nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, pix)
+    for k, px in enumerate(node_px, start=1):
+        rr, cc = np.divmod(np.asarray(px), stride)
+        pix = list(zip(rr.tolist(), cc.tolist()))
+        nodes[k] = Node(np.array([rr.mean(), cc.mean()]), True, pix)
+        node_at.update(dict.fromkeys(px, k))
     next_id = n_nodes + 1
     branches: dict[int, Branch] = {}
-    H, W = skel.shape
-    stride = W + 2  # pixel ids r * stride + c (see _walk)
     hidden: list[tuple[int, int]] = []
     lost = 0
-    for k, sl in enumerate(seg_slices, start=1):
-        if sl is None:
-            continue
+    # every segment's pixels in raster order, segments by label, from one pass over the mask
+    flat = np.flatnonzero(rest)
+    labs = seg_lab.ravel()[flat]
+    order = np.argsort(labs, kind="stable")
+    cuts = np.cumsum(np.bincount(labs, minlength=n_seg + 1)[1:])[:-1]
+    seg_flat = np.split(flat[order], cuts) if n_seg else []
+    steps8 = tuple(dr * stride + dc for dr, dc in _OFFS)
+
+    def touching(p: tuple[int, int]) -> int:
+        """The first node label among p's 8 neighbours (in _OFFS order), 0 if none; ids
+        off the image never hold a node."""
+        pid = p[0] * stride + p[1]
+        for d in steps8:
+            t = node_at.get(pid + d)
+            if t:
+                return t
+        return 0
+
+    for k, fl in enumerate(seg_flat, start=1):
         if k % 32 == 0:
             deadline.check("skeleton graph")
-        rr, cc = np.nonzero(seg_lab[sl] == k)
-        rr, cc = rr + sl[0].start, cc + sl[1].start
+        rr, cc = np.divmod(fl, W)
         pix = set((rr * stride + cc).tolist())
-
-        def touching(p: tuple[int, int]) -> int:
-            for dr, dc in _OFFS:
-                q = (p[0] + dr, p[1] + dc)
-                if 0 <= q[0] < H and 0 <= q[1] < W and node_lab[q]:
-                    return int(node_lab[q])
-            return 0
 
         # free ends of the segment first, one touching a node before the others
         sel = rest_count[rr, cc] <= 1
