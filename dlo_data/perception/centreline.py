@@ -19,6 +19,7 @@ import numpy as np
 
 from dlo_data.perception.budget import UNBOUNDED, Deadline
 from dlo_data.perception.profile import CentrelineSpec
+from dlo_data.perception.resample import row_norms, segment_lengths
 from dlo_data.perception.skeleton_graph import SkeletonGraph, build_graph
 
 _UNPAIRED_COST = np.pi / 2  # a chain end at a junction (a rope end touching a strand)
@@ -44,7 +45,7 @@ class Centreline:
 
     @property
     def length_px(self) -> float:
-        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+        return float(segment_lengths(self.points).sum())
 
 
 def _direction(g: SkeletonGraph, half: tuple[int, int], reach: float) -> np.ndarray:
@@ -53,14 +54,14 @@ def _direction(g: SkeletonGraph, half: tuple[int, int], reach: float) -> np.ndar
     p = g.branches[i].pixels
     if side == 1:
         p = p[::-1]
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k0 = int(np.searchsorted(cum, min(0.5 * reach, cum[-1] * 0.3)))
     k1 = int(np.searchsorted(cum, min(1.5 * reach, cum[-1])))
     k1 = min(max(k1, k0 + 1), len(p) - 1)
     k0 = min(k0, k1 - 1) if k1 > 0 else 0
     d = p[k1] - p[k0] if k1 > k0 else p[-1] - p[0]
-    n = np.linalg.norm(d)
+    n = math.sqrt(d.dot(d))  # np.linalg.norm(d)'s arithmetic, without its overhead
     return d / n if n > 0 else np.zeros(2)
 
 
@@ -255,7 +256,7 @@ _PRIOR_POINTS = 64
 
 def _polyline_at(p: np.ndarray, k: int) -> np.ndarray:
     """k points at equal arc length along a polyline (M, 2)."""
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if len(p) < 2 or cum[-1] <= 0:
         return np.repeat(p[:1], k, axis=0)
@@ -268,15 +269,15 @@ def prior_distance_px(path_rc: np.ndarray, prior_rc: np.ndarray) -> float:
     length, under the better of the two end orders: the order matters, not just the pixels
     (a loop walked the wrong way round covers the same pixels but disagrees point by point)."""
     a, b = _polyline_at(path_rc, _PRIOR_POINTS), _polyline_at(prior_rc, _PRIOR_POINTS)
-    return float(min(np.linalg.norm(a - b, axis=1).mean(),
-                     np.linalg.norm(a[::-1] - b, axis=1).mean()))
+    return float(min(row_norms(a - b).mean(),
+                     row_norms(a[::-1] - b).mean()))
 
 
 def _prior_applies(g: SkeletonGraph, prior_rc: np.ndarray) -> bool:
     """The prior describes this piece only when the piece is about the whole rope (a piece cut
     off by an occluder would be compared with the whole rope's arc length)."""
     seen = sum(b.length for b in g.branches.values())
-    expected = float(np.linalg.norm(np.diff(prior_rc, axis=0), axis=1).sum())
+    expected = float(segment_lengths(prior_rc).sum())
     return expected > 0 and 0.75 <= seen / expected <= 1.33
 
 
@@ -348,7 +349,7 @@ def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndar
         for node, sl in ((start_node, slice(0, None)), (end_node, slice(None, None, -1))):
             if g.nodes[node].junction:
                 c = g.nodes[node].centre
-                near = np.linalg.norm(p - c, axis=1) < 0.75 * g.width_px
+                near = row_norms(p - c) < 0.75 * g.width_px
                 # only the run of points next to that end
                 run = np.cumprod(near[sl]).astype(bool)
                 tag[sl][run] = node
@@ -360,7 +361,7 @@ def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndar
 
 
 def _resample_uniform(p: np.ndarray, step: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if cum[-1] <= 0:
         return p[:1], np.zeros(1)
@@ -385,13 +386,13 @@ def _smooth(p: np.ndarray, sigma: float) -> np.ndarray:
 def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float) -> np.ndarray:
     """Points to add before p[0] so the chain ends at the cap centre of the mask's end."""
     H, W = mask.shape
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k = min(int(np.searchsorted(cum, reach)), len(p) - 1)
     if k == 0:
         return p[:0]
     t = p[0] - p[k]
-    t /= np.linalg.norm(t)
+    t /= math.sqrt(t.dot(t))
     e = 0.0
     border = False
     while e < 4 * half_width + 2:
@@ -471,7 +472,7 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
 
 def _tangent(p: np.ndarray, reach: float) -> np.ndarray:
     """Unit direction leaving the path at p[-1] (its last `reach` pixels)."""
-    seg = np.linalg.norm(np.diff(p[::-1], axis=0), axis=1)
+    seg = segment_lengths(p[::-1])
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k = min(int(np.searchsorted(cum, reach)), len(p) - 1)
     d = p[-1] - p[-1 - k] if k > 0 else np.array([1.0, 0.0])

@@ -9,14 +9,30 @@ from __future__ import annotations
 import numpy as np
 
 
+def row_norms(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm of each row: np.linalg.norm(x, axis=1) computed the same way (the square
+    roots of add.reduce of the squares: the same floats) without its generic argument handling,
+    which cost more than the arithmetic on the few hundred points of a chain."""
+    x = np.asarray(x)
+    if x.dtype.kind != "f":
+        x = x.astype(float)
+    return np.sqrt(np.add.reduce(x * x, axis=1))
+
+
+def segment_lengths(points: np.ndarray) -> np.ndarray:
+    """Lengths of a polyline's segments: np.linalg.norm(np.diff(points, axis=0), axis=1)."""
+    p = np.asarray(points)
+    return row_norms(p[1:] - p[:-1])
+
+
 def arc_length(points: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 else 0.0
+    return float(segment_lengths(points).sum()) if len(points) > 1 else 0.0
 
 
 def resample(points: np.ndarray, n: int = 70) -> np.ndarray:
     """n points at equal arc length along a polyline (M, D), both ends included."""
     p = np.asarray(points, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if len(p) < 2 or cum[-1] <= 0:
         return np.repeat(p[:1], n, axis=0)
@@ -30,8 +46,8 @@ def orient(points: np.ndarray, previous: np.ndarray | None = None) -> tuple[np.n
     p = np.asarray(points)
     if previous is not None and np.shape(previous) == p.shape:
         prev = np.asarray(previous, dtype=np.float64)
-        direct = np.linalg.norm(p - prev, axis=1).sum()
-        flipped = np.linalg.norm(p[::-1] - prev, axis=1).sum()
+        direct = row_norms(p - prev).sum()
+        flipped = row_norms(p[::-1] - prev).sum()
         return (p[::-1].copy(), True) if flipped < direct else (p, False)
     if (p[-1, 0], p[-1, 1]) < (p[0, 0], p[0, 1]):
         return p[::-1].copy(), True

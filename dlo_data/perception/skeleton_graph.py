@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dlo_data.perception.budget import UNBOUNDED, Deadline
+from dlo_data.perception.resample import segment_lengths
 
 # crossing number (0->1 transitions around the 8-neighbourhood) for every neighbour code
 _OFFS = [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]  # circular order
@@ -103,25 +104,25 @@ def _walk(pixels: set[int], start: int, stride: int) -> list[int]:
     Pixels are ids r * stride + c with stride > width + 1, so a neighbour's id is the pixel's
     plus a fixed step and no step wraps onto a pixel of another row: one int set lookup per
     neighbour instead of building and hashing tuples (the walk visits every skeleton pixel)."""
-    steps = tuple(dr * stride + dc for dr, dc in _WALK_ORDER)
+    s0, s1, s2, s3, s4, s5, s6, s7 = (dr * stride + dc for dr, dc in _WALK_ORDER)
     left = set(pixels)
     left.discard(start)
     path = [start]
+    append, remove = path.append, left.remove
     cur = start
-    while True:
-        for s in steps:
-            q = cur + s
-            if q in left:
-                break
+    while True:  # the neighbour tests unrolled, in _WALK_ORDER (a fifth faster than a loop)
+        if (q := cur + s0) in left or (q := cur + s1) in left or (q := cur + s2) in left \
+                or (q := cur + s3) in left or (q := cur + s4) in left \
+                or (q := cur + s5) in left or (q := cur + s6) in left or (q := cur + s7) in left:
+            remove(q)
+            append(q)
+            cur = q
         else:
             return path
-        left.remove(q)
-        path.append(q)
-        cur = q
 
 
 def _length(p: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+    return float(segment_lengths(p).sum()) if len(p) > 1 else 0.0
 
 
 def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float = 2.0,

@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dlo_data.perception.resample import row_norms
+
 if TYPE_CHECKING:
     from dlo_data.perception.camera import CameraModel
     from dlo_data.perception.pipeline import Perceiver, PerceptionResult
@@ -46,8 +48,7 @@ def jump_m(points: np.ndarray, previous: np.ndarray) -> float:
     p, q = np.asarray(points, np.float64), np.asarray(previous, np.float64)
     if p.shape != q.shape or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         return 0.0  # nothing to compare (shape and NaN are checked elsewhere)
-    return min(_quantile(np.linalg.norm(p - q, axis=1)),
-               _quantile(np.linalg.norm(p[::-1] - q, axis=1)))
+    return min(_quantile(row_norms(p - q)), _quantile(row_norms(p[::-1] - q)))
 
 
 def _quantile(d: np.ndarray, q: float = JUMP_QUANTILE) -> float:
