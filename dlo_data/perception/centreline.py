@@ -417,7 +417,9 @@ BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (
 
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
                      deadline: Deadline | None = None, working_size_px: int = 0,
-                     prior_uv: np.ndarray | None = None) -> Centreline:
+                     prior_uv: np.ndarray | None = None,
+                     box: tuple[int, int, int, int] | None = None,
+                     pieces: int | None = None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
@@ -426,7 +428,9 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     `deadline` bounds the work (BudgetExceeded past it); a mask whose long side exceeds
     `working_size_px` (> 0) is traced downscaled and its points scaled back. `prior_uv` (M, 2):
     the previous frame's state projected into this image (tracking); it settles crossings whose
-    pairings bend alike, in a mask of one piece.
+    pairings bend alike, in a mask of one piece. `box` (x, y, w, h: the mask's bounding box)
+    and `pieces` (its 8-connected pieces), where the segmenter knows them, spare scans of the
+    mask (`Segmentation.box`, `.pieces`).
     """
     spec = spec or CentrelineSpec()
     deadline = deadline or UNBOUNDED
@@ -448,16 +452,19 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
         line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
         line.width_px *= 0.5 * (sx + sy)
         return line
-    m8 = mask.astype(np.uint8)
-    x, y, w, h = cv2.boundingRect(m8)
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous else \
+        np.ascontiguousarray(mask, dtype=np.uint8)
+    x, y, w, h = box if box is not None else cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
     from dlo_data.perception.segment import connected_components, count_components
 
-    box = m8[y:y + h, x:x + w]
-    if count_components(box, 8) <= 1:  # one piece, the usual case: no stats needed
-        return _trace_piece(mask, spec, deadline, prior_uv)
-    n, labels, stats, _ = connected_components(box, 8)
+    m8 = m8[y:y + h, x:x + w]
+    if pieces is None:
+        pieces = count_components(m8, 8)
+    if pieces <= 1:  # one piece, the usual case: no stats needed
+        return _trace_piece(mask, spec, deadline, prior_uv, (x, y, w, h))
+    n, labels, stats, _ = connected_components(m8, 8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
@@ -556,11 +563,13 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
 
 
 def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
-                 prior_uv: np.ndarray | None = None) -> Centreline:
+                 prior_uv: np.ndarray | None = None,
+                 box: tuple[int, int, int, int] | None = None) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
-    bx, by, bw, bh = require("cv2", "opencv-python-headless").boundingRect(mask.astype(np.uint8))
+    bx, by, bw, bh = box if box is not None else \
+        require("cv2", "opencv-python-headless").boundingRect(mask.astype(np.uint8))
     if bw == 0 or bh == 0:
         return Centreline(empty, False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int), "empty mask")
     r0, r1 = max(by - 2, 0), min(by + bh + 2, mask.shape[0])

@@ -85,7 +85,8 @@ class Perceiver:
             seg = self.segmenter.segment(color, depth, camera)
             deadline.check("segmentation")
             line = trace_centreline(seg.mask, prof.centreline, deadline,
-                                    prior_uv=_prior_pixels(previous, camera))
+                                    prior_uv=_prior_pixels(previous, camera), box=seg.box,
+                                    pieces=seg.pieces)
             result = self._finish(seg, line, depth, camera, previous, t0)
         except BudgetExceeded as e:
             result = self._failed(str(e), color.shape[:2], t0)
@@ -116,7 +117,7 @@ class Perceiver:
             valid_share = float(lifted.valid_depth.mean())
             lifted_share = float((lifted.lift_weight > 0.5).mean())
             checks = check_chain(line.points, line.node_of_point, lifted, seg.mask, camera,
-                                 rope.radius_m)
+                                 rope.radius_m, box=seg.box)
         else:
             pts3 = np.zeros((1, 3))
             valid_share = lifted_share = 0.0

@@ -29,6 +29,10 @@ class Segmentation:
     n_components: int  # foreground pieces after clean-up, before choosing the rope
     area_px: int
     info: dict[str, Any] = field(default_factory=dict)
+    # what the backend already knows of its mask, so later stages need not scan it again:
+    # its bounding box (x, y, w, h; w == 0 when empty) and its 8-connected pieces (None: unknown)
+    box: tuple[int, int, int, int] | None = None
+    pieces: int | None = None
 
 
 class Segmenter(Protocol):
@@ -254,6 +258,7 @@ class ClassicalSegmenter:
             keep.append(int(i))
             total += float(lengths[i])
         mask = np.zeros(fg.shape, bool)
+        box = (0, 0, 0, 0)
         if keep:
             st = stats[np.asarray(keep) + 1]
             c0, r0 = st[:, 0].min(), st[:, 1].min()
@@ -265,6 +270,8 @@ class ClassicalSegmenter:
             # glints only: a small loop of rope leaves a hole of a few widths squared
             mask[r0:r1, c0:c1] = _fill_small_holes(
                 sub, max_area=lambda: int(0.3 * _width_px(sub) ** 2 + 2))
+            # the kept pieces' box; filling holes inside them neither grows it nor joins them
+            box = (int(c0), int(r0), int(c1 - c0), int(r1 - r0))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
@@ -273,7 +280,8 @@ class ClassicalSegmenter:
         info.update(pieces=len(keep), est_length=total, whole_rope_pieces=whole)
         return Segmentation(
             mask=mask, score=float(separability * length_match), backend=self.name,
-            n_components=int(n - 1), area_px=int(mask.sum()), info=info,
+            n_components=int(n - 1), area_px=int(cv2.countNonZero(mask.view(np.uint8))),
+            info=info, box=box, pieces=len(keep),
         )
 
 

@@ -26,7 +26,10 @@ class ChainChecks:
 
 
 def check_chain(uv: np.ndarray, tags: np.ndarray, lifted: LiftedChain, mask: np.ndarray,
-                camera: CameraModel, radius_m: float) -> ChainChecks:
+                camera: CameraModel, radius_m: float,
+                box: tuple[int, int, int, int] | None = None) -> ChainChecks:
+    """The two checks of the module docstring; `box` (x, y, w, h) is the mask's bounding box
+    where the segmenter knows it (`Segmentation.box`)."""
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
@@ -37,10 +40,12 @@ def check_chain(uv: np.ndarray, tags: np.ndarray, lifted: LiftedChain, mask: np.
             flat_share = float((lifted.surface_m[seen] < radius_m).mean())
     plain = tags == -1  # not at a crossing (wider there) nor bridged (no mask)
     width_ratio = 1.0
-    if plain.sum() >= 10 and mask.any():
+    if plain.sum() >= 10 and box is None:
         m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous \
             else mask.astype(np.uint8)
-        c0, r0, bw, bh = cv2.boundingRect(m8)  # the mask's box, one pass (no index arrays)
+        box = cv2.boundingRect(m8)  # the mask's box, one pass (no index arrays)
+    if plain.sum() >= 10 and box is not None and box[2] > 0:  # an empty mask has w == 0
+        c0, r0, bw, bh = box
         r1, c1 = r0 + bh + 1, c0 + bw + 1
         dt = cv2.distanceTransform(mask[r0:r1, c0:c1].astype(np.uint8), cv2.DIST_L2, 3)
         u = np.clip(np.round(uv[plain, 0]).astype(int) - c0, 0, dt.shape[1] - 1)
