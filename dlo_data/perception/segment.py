@@ -56,13 +56,20 @@ def height_above_table(
     uv: np.ndarray, depth_counts: np.ndarray, camera: CameraModel
 ) -> np.ndarray:
     """Table-frame z (m) of the surface seen at pixels uv (M, 2) with depth counts (M,)."""
+    return _height_at(uv[:, 0], uv[:, 1], depth_counts, camera, uv)
+
+
+def _height_at(u: np.ndarray, v: np.ndarray, depth_counts: np.ndarray, camera: CameraModel,
+               uv: np.ndarray | None = None) -> np.ndarray:
+    """`height_above_table` of pixels given as columns u and rows v (no (M, 2) stack)."""
     z = depth_counts.astype(np.float64) * camera.depth_scale
     if any(camera.distortion):
+        uv = np.column_stack([u, v]) if uv is None else uv
         return camera.origin[2] + z * camera.rays(uv)[:, 2]
     # without distortion a ray's table z is linear in (u, v): no (M, 3) rays for 70k pixels
     R = camera.T_table_from_camera
-    rz = (R[2, 0] / camera.fx) * (uv[:, 0] - camera.cx) + (R[2, 1] / camera.fy) * (
-        uv[:, 1] - camera.cy) + R[2, 2]
+    rz = (R[2, 0] / camera.fx) * (u - camera.cx) + (R[2, 1] / camera.fy) * (
+        v - camera.cy) + R[2, 2]
     return camera.origin[2] + z * rz
 
 
@@ -206,16 +213,22 @@ class ClassicalSegmenter:
             # height above the table is the first cue where depth exists: texture, stains and
             # grain lie in the table's plane, a rope of radius r rises r..2r above it
             d_med = cv2.medianBlur(depth, 3) if depth.dtype == np.uint16 else depth
-            v, u = _nonzero(fg & (d_med > 0))
-            if len(v):
-                h = height_above_table(np.column_stack([u, v]), d_med[v, u], camera)
+            # the foreground's pixels with valid depth, raster order: gathered from the few
+            # foreground pixels instead of two more passes over the frame
+            at = np.flatnonzero(fg)
+            counts = d_med.reshape(-1)[at]
+            valid = counts > 0
+            at, counts = at[valid], counts[valid]
+            if len(at):
+                v, u = np.divmod(at, fg.shape[1])
+                h = _height_at(u, v, counts, camera)
                 off = (h < spec.min_height_m) | (h > spec.max_height_m)
                 flat_m = min(spec.table_flat_m, 0.5 * rope.radius_m)
                 flat = ~off & (h < flat_m) if flat_m > 0 else np.zeros_like(off)
-                fg[v[off | flat], u[off | flat]] = False
+                fg.reshape(-1)[at[off | flat]] = False
                 info["rejected_by_height"] = int(off.sum())
                 info["rejected_as_flat"] = int(flat.sum())
-        m = fg.astype(np.uint8)
+        m = fg.view(np.uint8)  # 0/1 bytes: the bool mask as OpenCV's uint8, no copy
         if spec.open_px > 0:  # before the colour filter: it learns from thin parts, not specks
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
@@ -223,8 +236,8 @@ class ClassicalSegmenter:
             expected = 0.0
             if camera is not None:
                 expected = 2 * rope.radius_m / camera.metres_per_pixel()
-            m = self._drop_other_colours(color, m.astype(bool), info, expected,
-                                         lab).astype(np.uint8)
+            m = self._drop_other_colours(color, m.view(bool), info, expected,
+                                         lab).view(np.uint8)
         if spec.close_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
@@ -303,12 +316,6 @@ def count_components(mask8: np.ndarray, connectivity: int) -> int:
     if algo is None or not hasattr(cv2, "connectedComponentsWithAlgorithm"):
         return int(cv2.connectedComponents(mask8, connectivity=connectivity)[0]) - 1
     return int(cv2.connectedComponentsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)[0]) - 1
-
-
-def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of a 2-D mask's true pixels, as np.nonzero gives them (~10x faster)."""
-    flat = np.flatnonzero(mask)
-    return np.divmod(flat, mask.shape[1])
 
 
 def _channel_median(values: np.ndarray) -> np.ndarray:
