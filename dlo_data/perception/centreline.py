@@ -395,9 +395,12 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     t /= math.sqrt(t.dot(t))
     e = 0.0
     border = False
+    # the march in Python floats: the same IEEE operations as on the 2-vectors, a fraction of
+    # their overhead (up to 4 widths / 0.5 px steps a chain end)
+    (p0, p1), (t0, t1) = p[0].tolist(), t.tolist()
     while e < 4 * half_width + 2:
-        q = p[0] + (e + 0.5) * t
-        r, c = int(round(q[0])), int(round(q[1]))
+        s = e + 0.5
+        r, c = int(round(p0 + s * t0)), int(round(p1 + s * t1))
         if not (0 <= r < H and 0 <= c < W):
             border = True
             break

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Protocol
 
 import numpy as np
@@ -166,8 +167,11 @@ class ClassicalSegmenter:
         c0, r0, bw, bh = cv2.boundingRect(fg8)
         r1, c1 = r0 + bh, c0 + bw
         sub = fg8[r0:r1, c0:c1].copy()
-        width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
+        seen_width, dt_max = _width_and_depth_px(sub.view(bool))
+        width = max(seen_width, 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
+        if dt_max < CHAMFER_BOUND * _outside_distance(r):
+            return fg  # no pixel is deep enough for the kernel to fit: the erosion is empty
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         core = cv2.erode(sub, k)  # the opening, erode then dilate, stopped where it is empty
         if not cv2.countNonZero(core):
@@ -358,13 +362,37 @@ def _lab_distance(lab: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> np.n
 
 def _width_px(mask: np.ndarray) -> float:
     """Typical rope width in pixels: twice the median distance-transform value on the ridge."""
+    return _width_and_depth_px(mask)[0]
+
+
+def _width_and_depth_px(mask: np.ndarray) -> tuple[float, float]:
+    """`_width_px` and the largest distance-transform value (OpenCV's 3x3 chamfer, the image's
+    outside counting as foreground as in cv2.erode); (0, 0) for an empty mask."""
     if not mask.any():
-        return 0.0
+        return 0.0, 0.0
     cv2 = _cv2()
     dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
                                mask.astype(np.uint8), cv2.DIST_L2, 3)
     ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
-    return float(2 * np.median(ridge)) if len(ridge) else 0.0
+    width = float(2 * np.median(ridge)) if len(ridge) else 0.0
+    return width, float(cv2.minMaxLoc(dt)[1])
+
+
+# A kernel fits around a pixel only if the nearest background pixel lies outside the kernel, at
+# least `_outside_distance(r)` away (Euclidean). OpenCV's 3x3 chamfer distance is >= 0.955 times
+# the Euclidean one (its axial step; the diagonal step 1.3693 is 0.968 x sqrt 2), so a pixel
+# whose chamfer distance is below 0.955 x that cannot hold the kernel: the erosion is empty and
+# need not be run (0.99: a margin for the float32 sums of the transform).
+CHAMFER_BOUND = 0.99 * 0.955
+
+
+@lru_cache(maxsize=64)
+def _outside_distance(r: int) -> float:
+    """Least Euclidean length of an offset outside the (2r+1)^2 ellipse kernel of OpenCV."""
+    k = _cv2().getStructuringElement(_cv2().MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    dy, dx = np.nonzero(k == 0)
+    inside_box = np.hypot(dy - r, dx - r).min() if len(dy) else np.inf
+    return float(min(inside_box, r + 1))
 
 
 def _fill_small_holes(mask: np.ndarray, max_area: int | Callable[[], int]) -> np.ndarray:
