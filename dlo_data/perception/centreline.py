@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlo_data.perception.budget import UNBOUNDED, Deadline
+from dlo_data.perception.numeric import row_norms, segment_lengths
 from dlo_data.perception.profile import CentrelineSpec
-from dlo_data.perception.resample import row_norms, segment_lengths
 from dlo_data.perception.skeleton_graph import SkeletonGraph, build_graph
 
 _UNPAIRED_COST = np.pi / 2  # a chain end at a junction (a rope end touching a strand)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.numeric import median
 from dlo_data.perception.profile import LiftSpec, RopeSpec
 
 
@@ -91,7 +92,7 @@ def occluded_at_crossings(
         for (s, e), (w0, w1) in zip(runs, windows):
             around = np.concatenate([height[w0:s], height[e + 1:w1]])
             around = around[np.isfinite(around)]
-            level.append(np.median(around) if len(around) else np.nan)
+            level.append(median(around) if len(around) else np.nan)
         if not np.all(np.isfinite(level)):
             continue
         lower, upper = (0, 1) if level[0] <= level[1] else (1, 0)

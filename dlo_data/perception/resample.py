@@ -8,21 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def row_norms(x: np.ndarray) -> np.ndarray:
-    """Euclidean norm of each row: np.linalg.norm(x, axis=1) computed the same way (the square
-    roots of add.reduce of the squares: the same floats) without its generic argument handling,
-    which cost more than the arithmetic on the few hundred points of a chain."""
-    x = np.asarray(x)
-    if x.dtype.kind != "f":
-        x = x.astype(float)
-    return np.sqrt(np.add.reduce(x * x, axis=1))
-
-
-def segment_lengths(points: np.ndarray) -> np.ndarray:
-    """Lengths of a polyline's segments: np.linalg.norm(np.diff(points, axis=0), axis=1)."""
-    p = np.asarray(points)
-    return row_norms(p[1:] - p[:-1])
+from dlo_data.perception.numeric import row_norms, segment_lengths
 
 
 def arc_length(points: np.ndarray) -> float:

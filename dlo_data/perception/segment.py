@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.numeric import median
 from dlo_data.perception.profile import PerceptionProfile
 
 
@@ -192,8 +193,8 @@ class ClassicalSegmenter:
             thin = sub.astype(bool)
         d = _lab_distance(lab, rope_lab, np.array([0.09, 1.0, 1.0], np.float32))
         dt = d[thin]
-        thr = max(12.0, float(np.median(dt)) + 4.0 * 1.4826 * float(
-            np.median(np.abs(dt - np.median(dt)))))
+        thr = max(12.0, float(median(dt)) + 4.0 * 1.4826 * float(
+            median(np.abs(dt - median(dt)))))
         drop = wide & (d > thr)
         if not drop.any():
             return fg
@@ -374,7 +375,7 @@ def _width_and_depth_px(mask: np.ndarray) -> tuple[float, float]:
     dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
                                mask.astype(np.uint8), cv2.DIST_L2, 3)
     ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
-    width = float(2 * np.median(ridge)) if len(ridge) else 0.0
+    width = float(2 * median(ridge)) if len(ridge) else 0.0
     return width, float(cv2.minMaxLoc(dt)[1])
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from dlo_data.perception.camera import CameraModel
 from dlo_data.perception.lift3d import LiftedChain
+from dlo_data.perception.numeric import median
 
 
 @dataclass
@@ -54,5 +55,5 @@ def check_chain(uv: np.ndarray, tags: np.ndarray, lifted: LiftedChain, mask: np.
         measured = 2 * dt[v, u] + 1.0
         _, z = camera.project(lifted.points[plain])
         expected = 2 * radius_m * 0.5 * (camera.fx + camera.fy) / np.maximum(z, 1e-3)
-        width_ratio = float(np.median(measured / expected))
+        width_ratio = float(median(measured / expected))
     return ChainChecks(flat_share, width_ratio)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dlo_data.perception.budget import UNBOUNDED, Deadline
-from dlo_data.perception.resample import segment_lengths
+from dlo_data.perception.numeric import median, segment_lengths
 
 # crossing number (0->1 transitions around the 8-neighbourhood) for every neighbour code
 _OFFS = [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]  # circular order
@@ -137,7 +137,7 @@ def build_graph(mask: np.ndarray, spur_factor: float = 2.0, merge_factor: float 
     deadline.check("skeletonisation")
     dt = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
     sk_dt = dt[skel]
-    width = float(2 * np.median(sk_dt)) if len(sk_dt) else 1.0
+    width = float(2 * median(sk_dt)) if len(sk_dt) else 1.0
     code = _neighbour_code(skel)
     # 256-entry tables by cv2.LUT (one pass) instead of NumPy fancy indexing, 0 off the skeleton
     s8 = skel.view(np.uint8) if skel.dtype == np.bool_ else skel.astype(np.uint8)

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dlo_data.perception.resample import row_norms
+from dlo_data.perception.numeric import row_norms
 
 if TYPE_CHECKING:
     from dlo_data.perception.camera import CameraModel
