@@ -110,7 +110,7 @@ class ClassicalSegmenter:
             px = np.uint8([[list(spec.table_color)]])
             table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
         else:  # the dominant colour: the rope covers a few percent of the frame
-            table = _channel_median(lab[::4, ::4].reshape(-1, 3)).astype(np.float32)
+            table = _channel_median(_every_fourth(lab).reshape(-1, 3)).astype(np.float32)
         dist = _lab_distance(lab, table, np.ones(3, np.float32))
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
@@ -321,6 +321,16 @@ def count_components(mask8: np.ndarray, connectivity: int) -> int:
     if algo is None or not hasattr(cv2, "connectedComponentsWithAlgorithm"):
         return int(cv2.connectedComponents(mask8, connectivity=connectivity)[0]) - 1
     return int(cv2.connectedComponentsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)[0]) - 1
+
+
+def _every_fourth(img: np.ndarray) -> np.ndarray:
+    """img[::4, ::4], contiguous. Where both sides divide by 4 by cv2.resize INTER_NEAREST,
+    which samples source pixel 4 x exactly there (x * (W / w) with W / w = 4.0): the same
+    pixels at a quarter of NumPy's strided 3-byte copy."""
+    h, w = img.shape[:2]
+    if h % 4 or w % 4 or h < 4 or w < 4:
+        return np.ascontiguousarray(img[::4, ::4])
+    return _cv2().resize(img, (w // 4, h // 4), interpolation=_cv2().INTER_NEAREST)
 
 
 def _channel_median(values: np.ndarray) -> np.ndarray:
