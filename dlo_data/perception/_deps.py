@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import importlib
+import sys
 from types import ModuleType
 
 from dlo_data.errors import MissingDependencyError
 
 
 def require(module: str, package: str, extra: str = "vision") -> ModuleType:
-    """Import `module` or say which package (and dlo-data extra) provides it."""
+    """Import `module` or say which package (and dlo-data extra) provides it.
+
+    A module already imported comes straight from sys.modules: the stages ask for OpenCV a
+    few dozen times a frame, and importlib's lookup cost ~10 us each time."""
+    mod = sys.modules.get(module)
+    if mod is not None:
+        return mod
     try:
         return importlib.import_module(module)
     except ImportError as e:
