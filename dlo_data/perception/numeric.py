@@ -13,11 +13,19 @@ import numpy as np
 
 
 def row_norms(x: np.ndarray) -> np.ndarray:
-    """np.linalg.norm(x, axis=1): the square roots of add.reduce of the squares."""
+    """np.linalg.norm(x, axis=1): the square roots of add.reduce of the squares.
+
+    add.reduce over a row of 2 or 3 adds its squares left to right, (s0 + s1) + s2; those
+    additions column by column are the same floats without a reduction's per-row loop."""
     x = np.asarray(x)
     if x.dtype.kind != "f":
         x = x.astype(float)
-    return np.sqrt(np.add.reduce(x * x, axis=1))
+    sq = x * x
+    if sq.ndim == 2 and sq.shape[1] == 2:
+        return np.sqrt(sq[:, 0] + sq[:, 1])
+    if sq.ndim == 2 and sq.shape[1] == 3:
+        return np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2])
+    return np.sqrt(np.add.reduce(sq, axis=1))
 
 
 def segment_lengths(points: np.ndarray) -> np.ndarray:
