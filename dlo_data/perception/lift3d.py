@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlo_data.perception.camera import CameraModel
-from dlo_data.perception.numeric import median
+from dlo_data.perception.numeric import median, row_norms
 from dlo_data.perception.profile import LiftSpec, RopeSpec
 
 
@@ -98,7 +98,9 @@ def occluded_at_crossings(
         lower, upper = (0, 1) if level[0] <= level[1] else (1, 0)
         lw, uw = windows[lower], windows[upper]
         lo_pts, up_pts = uv[lw[0]:lw[1]], uv[uw[0]:uw[1]]
-        d = np.linalg.norm(lo_pts[:, None, :] - up_pts[None, :, :], axis=2).min(axis=1)
+        du = lo_pts[:, None, 0] - up_pts[None, :, 0]  # np.linalg.norm(..., axis=2)'s sums
+        dv = lo_pts[:, None, 1] - up_pts[None, :, 1]
+        d = np.sqrt(du * du + dv * dv).min(axis=1)
         occ[lw[0]:lw[1]] |= d < 0.5 * width_px + 2.0
     return occ
 
@@ -116,7 +118,7 @@ def lift_chain(
     r = rope.radius_m
     rays = camera.rays(uv)  # camera z = 1
     C = camera.origin
-    unit = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    unit = rays / row_norms(rays)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         t_flat = (r - C[2]) / rays[:, 2]
     flat = C + t_flat[:, None] * rays
