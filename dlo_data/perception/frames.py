@@ -107,7 +107,7 @@ def check_frame(
         raise PerceptionError(
             f"camera model is for {camera.width}x{camera.height} but the frame is "
             f"{color.shape[1]}x{color.shape[0]}", **where)
-    if not depth.any():
+    if not _any_nonzero(depth):
         raise PerceptionError("depth image has no valid pixel (all zero)", **where)
     # a depth_scale off by 10x puts the table far from where the pose says it is
     table_z = _median_table_depth(depth, camera)
@@ -117,6 +117,16 @@ def check_frame(
             f"depth_scale {camera.depth_scale} puts the table at {table_z:.3f} m but the camera "
             f"pose puts it at {expected:.3f} m; the depth_scale is probably wrong "
             "(D400: 0.001, D405: 0.0001 m per count)", **where)
+
+
+def _any_nonzero(depth: np.ndarray) -> bool:
+    """depth.any() by cv2.countNonZero where OpenCV is loaded (one SIMD pass, no bool array)."""
+    import sys
+
+    cv2 = sys.modules.get("cv2")
+    if cv2 is None or depth.dtype != np.uint16 or not depth.flags.c_contiguous:
+        return bool(depth.any())
+    return cv2.countNonZero(depth) > 0
 
 
 def _median_table_depth(depth: np.ndarray, camera: CameraModel) -> float:
