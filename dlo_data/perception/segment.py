@@ -168,11 +168,17 @@ class ClassicalSegmenter:
         c0, r0, bw, bh = cv2.boundingRect(fg8)
         r1, c1 = r0 + bh, c0 + bw
         sub = fg8[r0:r1, c0:c1].copy()
-        seen_width, dt_max = _width_and_depth_px(sub.view(bool))
-        width = max(seen_width, 0.8 * expected_width_px)
+        dt, dt_max = _chamfer(sub)
+        # no pixel deep enough for the kernel to fit: the erosion would be empty. The kernel is
+        # at least the expected width's (_outside_distance grows with r), so a thin mask is
+        # known to pass before its ridge width is measured
+        if dt_max < CHAMFER_BOUND * _outside_distance(
+                max(2, int(round(0.9 * 0.8 * expected_width_px)))):
+            return fg
+        width = max(_ridge_width(dt), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
         if dt_max < CHAMFER_BOUND * _outside_distance(r):
-            return fg  # no pixel is deep enough for the kernel to fit: the erosion is empty
+            return fg
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         core = cv2.erode(sub, k)  # the opening, erode then dilate, stopped where it is empty
         if not cv2.countNonZero(core):
@@ -373,20 +379,26 @@ def _lab_distance(lab: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> np.n
 
 def _width_px(mask: np.ndarray) -> float:
     """Typical rope width in pixels: twice the median distance-transform value on the ridge."""
-    return _width_and_depth_px(mask)[0]
-
-
-def _width_and_depth_px(mask: np.ndarray) -> tuple[float, float]:
-    """`_width_px` and the largest distance-transform value (OpenCV's 3x3 chamfer, the image's
-    outside counting as foreground as in cv2.erode); (0, 0) for an empty mask."""
     if not mask.any():
-        return 0.0, 0.0
+        return 0.0
+    return _ridge_width(_chamfer(mask)[0])
+
+
+def _chamfer(mask: np.ndarray) -> tuple[np.ndarray, float]:
+    """OpenCV's 3x3 chamfer distance transform of a mask (the image's outside counts as
+    foreground, as in cv2.erode) and its largest value."""
     cv2 = _cv2()
-    dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
-                               mask.astype(np.uint8), cv2.DIST_L2, 3)
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ else \
+        mask if mask.dtype == np.uint8 else mask.astype(np.uint8)
+    dt = cv2.distanceTransform(m8, cv2.DIST_L2, 3)
+    return dt, float(cv2.minMaxLoc(dt)[1])
+
+
+def _ridge_width(dt: np.ndarray) -> float:
+    """Twice the median distance on the ridge (local maxima) of a distance transform."""
+    cv2 = _cv2()
     ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
-    width = float(2 * median(ridge)) if len(ridge) else 0.0
-    return width, float(cv2.minMaxLoc(dt)[1])
+    return float(2 * median(ridge)) if len(ridge) else 0.0
 
 
 # A kernel fits around a pixel only if the nearest background pixel lies outside the kernel, at
@@ -399,7 +411,8 @@ CHAMFER_BOUND = 0.99 * 0.955
 
 @lru_cache(maxsize=64)
 def _outside_distance(r: int) -> float:
-    """Least Euclidean length of an offset outside the (2r+1)^2 ellipse kernel of OpenCV."""
+    """Least Euclidean length of an offset outside the (2r+1)^2 ellipse kernel of OpenCV
+    (just above r: r + 0.001 to r + 0.24 for r = 2..400, growing with r; tests check it)."""
     k = _cv2().getStructuringElement(_cv2().MORPH_ELLIPSE, (2 * r + 1,) * 2)
     dy, dx = np.nonzero(k == 0)
     inside_box = np.hypot(dy - r, dx - r).min() if len(dy) else np.inf
