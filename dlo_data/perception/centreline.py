@@ -65,6 +65,12 @@ def _direction(g: SkeletonGraph, half: tuple[int, int], reach: float) -> np.ndar
     return d / n if n > 0 else np.zeros(2)
 
 
+def _bend(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (rad) between direction a reversed and direction b: arccos of -a.b clipped to
+    [-1, 1] (by min/max: np.clip's value, a tenth of its overhead on a scalar; NaN stays NaN)."""
+    return float(np.arccos(min(max(-a @ b, -1.0), 1.0)))
+
+
 def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
     """All ways to pair up `halves`, leaving exactly `allow_unpaired` of them unpaired."""
     if not halves:
@@ -85,7 +91,7 @@ def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
 
 def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
     """Least-bending pairs first: the one pairing offered at a junction too big to enumerate."""
-    cand = sorted((float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))), a, b)
+    cand = sorted((_bend(dirs[a], dirs[b]), a, b)
                   for k, a in enumerate(halves) for b in halves[k + 1:])
     used: set = set()
     pairs = []
@@ -109,7 +115,7 @@ def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
     matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
                  else [_greedy_matching(halves, dirs)])
     for pairs, single in matchings:
-        cost = sum(float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))) for a, b in pairs)
+        cost = sum(_bend(dirs[a], dirs[b]) for a, b in pairs)
         opts.append((cost + _UNPAIRED_COST * len(single), pairs, single))
     opts.sort(key=lambda o: o[0])
     return opts
@@ -175,7 +181,7 @@ def _through_cost(g: SkeletonGraph, walk: list[tuple[int, int]], shared: frozens
         (ip, sp), (i_next, s_next) = walk[k - 1], walk[k + 1]
         back = _direction(g, (ip, 1 - sp), reach)  # along the branch before, away from it
         ahead = _direction(g, (i_next, s_next), reach)  # along the branch after
-        cost += float(np.arccos(np.clip(-back @ ahead, -1, 1)))
+        cost += _bend(back, ahead)
     return cost
 
 

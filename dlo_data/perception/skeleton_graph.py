@@ -360,6 +360,8 @@ def _rebase(g: SkeletonGraph, n: int) -> None:
     """Make the branches touching junction n start/end exactly at its centre."""
     c = g.nodes[n].centre
     for b in g.branches.values():
+        if b.a != n and b.b != n:
+            continue  # pixels unchanged: its length stands (it is _length(pixels) already)
         if b.a == n:
             b.pixels = b.pixels.copy()
             b.pixels[0] = c
