@@ -67,6 +67,18 @@ def test_lab_distance_fast_path_equals_lookup_tables():
     assert np.allclose(half, want, rtol=1e-6)
 
 
+def test_image_channel_median_equals_numpy():
+    from dlo_data.perception.segment import _channel_median, _image_channel_median
+
+    rng = np.random.default_rng(8)
+    for h, w in ((120, 160), (1, 1), (2, 3), (7, 5), (240, 320)):
+        img = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+        img[: h // 2] = rng.integers(100, 104, (h // 2, w, 3))  # ties at the median
+        want = np.median(img.reshape(-1, 3), axis=0)
+        assert np.array_equal(_image_channel_median(img), want)
+        assert np.array_equal(_channel_median(img.reshape(-1, 3)), want)
+
+
 def test_every_fourth_equals_slicing():
     from dlo_data.perception.segment import _every_fourth
 

@@ -110,7 +110,7 @@ class ClassicalSegmenter:
             px = np.uint8([[list(spec.table_color)]])
             table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
         else:  # the dominant colour: the rope covers a few percent of the frame
-            table = _channel_median(_every_fourth(lab).reshape(-1, 3)).astype(np.float32)
+            table = _image_channel_median(_every_fourth(lab)).astype(np.float32)
         dist = _lab_distance(lab, table, np.ones(3, np.float32))
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
@@ -345,6 +345,22 @@ def _channel_median(values: np.ndarray) -> np.ndarray:
     out = np.empty(values.shape[1], np.float64)
     for c in range(values.shape[1]):
         cum = np.cumsum(np.bincount(values[:, c], minlength=256))
+        lo = np.searchsorted(cum, (n - 1) // 2 + 1)
+        hi = np.searchsorted(cum, n // 2 + 1)
+        out[c] = 0.5 * (lo + hi)
+    return out
+
+
+def _image_channel_median(img: np.ndarray) -> np.ndarray:
+    """`_channel_median` of an (H, W, C) uint8 image's pixels, the histograms by cv2.calcHist
+    on the contiguous image (no (H*W, C) copy, no strided bincount); counts in float64."""
+    cv2 = _cv2()
+    img = np.ascontiguousarray(img)
+    n = img.shape[0] * img.shape[1]
+    out = np.empty(img.shape[2], np.float64)
+    for c in range(img.shape[2]):
+        cum = np.cumsum(cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(
+            np.float64))
         lo = np.searchsorted(cum, (n - 1) // 2 + 1)
         hi = np.searchsorted(cum, n // 2 + 1)
         out[c] = 0.5 * (lo + hi)
