@@ -115,8 +115,8 @@ class ClassicalSegmenter:
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
         d8 = cv2.convertScaleAbs(dist)  # saturates at 255
-        thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        fg = binary > 0
+        thr, binary = cv2.threshold(d8, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        fg = binary.view(bool)  # 0/1 bytes: the mask itself, no comparison pass
         rope_lab = self._rope_lab()
         if rope_lab is not None:
             # the profile's rope.color: keep pixels within half the rope-table colour separation
