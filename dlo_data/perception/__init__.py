@@ -22,8 +22,9 @@ transformers; those load on first use, and a missing one raises MissingDependenc
                  valid_depth_share, lifted_share, seconds, n_ropes, flat_share, width_ratio,
                  prior_decided, jump_m)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
-    trace_centreline(mask, spec=None, deadline=None, working_size_px=0, prior_uv=None)
-        -> Centreline  # 2D path
+    trace_centreline(mask, spec=None, deadline=None, working_size_px=0, prior_uv=None,
+                     box=None, pieces=None) -> Centreline  # 2D path; box/pieces: the
+        segmenter's Segmentation.box/.pieces where known (spares scans of the mask)
         (photos without depth); .n_ropes > 1: several ropes, never one chain
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)
     render(state, camera, scene=None, grippers=(), seed=0) -> RenderedFrame  (ground truth)
@@ -37,8 +38,9 @@ Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skele
 centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
 selfcheck.py (flat share, width) -> quality.py, glued by pipeline.py; budget.py bounds the work
 per frame (working size, time budget); tracking.py follows a recording (Tracker); `dlo_data.heap`
-keeps frame buffers in the heap; frames.py checks inputs, table.py fits a missing table
-pose, render.py + synthetic.py + robustness.py + evaluation.py give ground truth. The state
+keeps frame buffers in the heap; numeric.py has norms and medians without NumPy's wrappers;
+frames.py checks inputs, table.py fits a missing table pose, render.py + synthetic.py +
+robustness.py + evaluation.py give ground truth. The state
 convention: point 0 and point N-1 are the centres of the rope's end caps, neighbours equally
 spaced along the rope; with `previous` the end order follows the previous frame, without it
 the end with the smaller table x comes first.
