@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dlo_data.perception.budget import UNBOUNDED, Deadline
+from dlo_data.perception.numeric import row_norms, segment_lengths
 from dlo_data.perception.profile import CentrelineSpec
 from dlo_data.perception.skeleton_graph import SkeletonGraph, build_graph
 
@@ -44,7 +45,7 @@ class Centreline:
 
     @property
     def length_px(self) -> float:
-        return float(np.linalg.norm(np.diff(self.points, axis=0), axis=1).sum())
+        return float(segment_lengths(self.points).sum())
 
 
 def _direction(g: SkeletonGraph, half: tuple[int, int], reach: float) -> np.ndarray:
@@ -53,15 +54,21 @@ def _direction(g: SkeletonGraph, half: tuple[int, int], reach: float) -> np.ndar
     p = g.branches[i].pixels
     if side == 1:
         p = p[::-1]
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k0 = int(np.searchsorted(cum, min(0.5 * reach, cum[-1] * 0.3)))
     k1 = int(np.searchsorted(cum, min(1.5 * reach, cum[-1])))
     k1 = min(max(k1, k0 + 1), len(p) - 1)
     k0 = min(k0, k1 - 1) if k1 > 0 else 0
     d = p[k1] - p[k0] if k1 > k0 else p[-1] - p[0]
-    n = np.linalg.norm(d)
+    n = math.sqrt(d.dot(d))  # np.linalg.norm(d)'s arithmetic, without its overhead
     return d / n if n > 0 else np.zeros(2)
+
+
+def _bend(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (rad) between direction a reversed and direction b: arccos of -a.b clipped to
+    [-1, 1] (by min/max: np.clip's value, a tenth of its overhead on a scalar; NaN stays NaN)."""
+    return float(np.arccos(min(max(-a @ b, -1.0), 1.0)))
 
 
 def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
@@ -84,7 +91,7 @@ def _matchings(halves: list, allow_unpaired: int) -> list[tuple[list, list]]:
 
 def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
     """Least-bending pairs first: the one pairing offered at a junction too big to enumerate."""
-    cand = sorted((float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))), a, b)
+    cand = sorted((_bend(dirs[a], dirs[b]), a, b)
                   for k, a in enumerate(halves) for b in halves[k + 1:])
     used: set = set()
     pairs = []
@@ -108,7 +115,7 @@ def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
     matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
                  else [_greedy_matching(halves, dirs)])
     for pairs, single in matchings:
-        cost = sum(float(np.arccos(np.clip(-dirs[a] @ dirs[b], -1, 1))) for a, b in pairs)
+        cost = sum(_bend(dirs[a], dirs[b]) for a, b in pairs)
         opts.append((cost + _UNPAIRED_COST * len(single), pairs, single))
     opts.sort(key=lambda o: o[0])
     return opts
@@ -174,7 +181,7 @@ def _through_cost(g: SkeletonGraph, walk: list[tuple[int, int]], shared: frozens
         (ip, sp), (i_next, s_next) = walk[k - 1], walk[k + 1]
         back = _direction(g, (ip, 1 - sp), reach)  # along the branch before, away from it
         ahead = _direction(g, (i_next, s_next), reach)  # along the branch after
-        cost += float(np.arccos(np.clip(-back @ ahead, -1, 1)))
+        cost += _bend(back, ahead)
     return cost
 
 
@@ -255,7 +262,7 @@ _PRIOR_POINTS = 64
 
 def _polyline_at(p: np.ndarray, k: int) -> np.ndarray:
     """k points at equal arc length along a polyline (M, 2)."""
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if len(p) < 2 or cum[-1] <= 0:
         return np.repeat(p[:1], k, axis=0)
@@ -268,15 +275,15 @@ def prior_distance_px(path_rc: np.ndarray, prior_rc: np.ndarray) -> float:
     length, under the better of the two end orders: the order matters, not just the pixels
     (a loop walked the wrong way round covers the same pixels but disagrees point by point)."""
     a, b = _polyline_at(path_rc, _PRIOR_POINTS), _polyline_at(prior_rc, _PRIOR_POINTS)
-    return float(min(np.linalg.norm(a - b, axis=1).mean(),
-                     np.linalg.norm(a[::-1] - b, axis=1).mean()))
+    return float(min(row_norms(a - b).mean(),
+                     row_norms(a[::-1] - b).mean()))
 
 
 def _prior_applies(g: SkeletonGraph, prior_rc: np.ndarray) -> bool:
     """The prior describes this piece only when the piece is about the whole rope (a piece cut
     off by an occluder would be compared with the whole rope's arc length)."""
     seen = sum(b.length for b in g.branches.values())
-    expected = float(np.linalg.norm(np.diff(prior_rc, axis=0), axis=1).sum())
+    expected = float(segment_lengths(prior_rc).sum())
     return expected > 0 and 0.75 <= seen / expected <= 1.33
 
 
@@ -348,7 +355,7 @@ def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndar
         for node, sl in ((start_node, slice(0, None)), (end_node, slice(None, None, -1))):
             if g.nodes[node].junction:
                 c = g.nodes[node].centre
-                near = np.linalg.norm(p - c, axis=1) < 0.75 * g.width_px
+                near = row_norms(p - c) < 0.75 * g.width_px
                 # only the run of points next to that end
                 run = np.cumprod(near[sl]).astype(bool)
                 tag[sl][run] = node
@@ -360,7 +367,7 @@ def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndar
 
 
 def _resample_uniform(p: np.ndarray, step: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if cum[-1] <= 0:
         return p[:1], np.zeros(1)
@@ -385,18 +392,21 @@ def _smooth(p: np.ndarray, sigma: float) -> np.ndarray:
 def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float) -> np.ndarray:
     """Points to add before p[0] so the chain ends at the cap centre of the mask's end."""
     H, W = mask.shape
-    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k = min(int(np.searchsorted(cum, reach)), len(p) - 1)
     if k == 0:
         return p[:0]
     t = p[0] - p[k]
-    t /= np.linalg.norm(t)
+    t /= math.sqrt(t.dot(t))
     e = 0.0
     border = False
+    # the march in Python floats: the same IEEE operations as on the 2-vectors, a fraction of
+    # their overhead (up to 4 widths / 0.5 px steps a chain end)
+    (p0, p1), (t0, t1) = p[0].tolist(), t.tolist()
     while e < 4 * half_width + 2:
-        q = p[0] + (e + 0.5) * t
-        r, c = int(round(q[0])), int(round(q[1]))
+        s = e + 0.5
+        r, c = int(round(p0 + s * t0)), int(round(p1 + s * t1))
         if not (0 <= r < H and 0 <= c < W):
             border = True
             break
@@ -416,7 +426,9 @@ BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (
 
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
                      deadline: Deadline | None = None, working_size_px: int = 0,
-                     prior_uv: np.ndarray | None = None) -> Centreline:
+                     prior_uv: np.ndarray | None = None,
+                     box: tuple[int, int, int, int] | None = None,
+                     pieces: int | None = None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
@@ -425,7 +437,9 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     `deadline` bounds the work (BudgetExceeded past it); a mask whose long side exceeds
     `working_size_px` (> 0) is traced downscaled and its points scaled back. `prior_uv` (M, 2):
     the previous frame's state projected into this image (tracking); it settles crossings whose
-    pairings bend alike, in a mask of one piece.
+    pairings bend alike, in a mask of one piece. `box` (x, y, w, h: the mask's bounding box)
+    and `pieces` (its 8-connected pieces), where the segmenter knows them, spare scans of the
+    mask (`Segmentation.box`, `.pieces`).
     """
     spec = spec or CentrelineSpec()
     deadline = deadline or UNBOUNDED
@@ -447,16 +461,19 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
         line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
         line.width_px *= 0.5 * (sx + sy)
         return line
-    m8 = mask.astype(np.uint8)
-    x, y, w, h = cv2.boundingRect(m8)
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ and mask.flags.c_contiguous else \
+        np.ascontiguousarray(mask, dtype=np.uint8)
+    x, y, w, h = box if box is not None else cv2.boundingRect(m8)
     if w == 0 or h == 0:
         return _trace_piece(mask, spec)
     from dlo_data.perception.segment import connected_components, count_components
 
-    box = m8[y:y + h, x:x + w]
-    if count_components(box, 8) <= 1:  # one piece, the usual case: no stats needed
-        return _trace_piece(mask, spec, deadline, prior_uv)
-    n, labels, stats, _ = connected_components(box, 8)
+    m8 = m8[y:y + h, x:x + w]
+    if pieces is None:
+        pieces = count_components(m8, 8)
+    if pieces <= 1:  # one piece, the usual case: no stats needed
+        return _trace_piece(mask, spec, deadline, prior_uv, (x, y, w, h))
+    n, labels, stats, _ = connected_components(m8, 8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
@@ -471,7 +488,7 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
 
 def _tangent(p: np.ndarray, reach: float) -> np.ndarray:
     """Unit direction leaving the path at p[-1] (its last `reach` pixels)."""
-    seg = np.linalg.norm(np.diff(p[::-1], axis=0), axis=1)
+    seg = segment_lengths(p[::-1])
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     k = min(int(np.searchsorted(cum, reach)), len(p) - 1)
     d = p[-1] - p[-1 - k] if k > 0 else np.array([1.0, 0.0])
@@ -555,11 +572,13 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
 
 
 def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
-                 prior_uv: np.ndarray | None = None) -> Centreline:
+                 prior_uv: np.ndarray | None = None,
+                 box: tuple[int, int, int, int] | None = None) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
-    bx, by, bw, bh = require("cv2", "opencv-python-headless").boundingRect(mask.astype(np.uint8))
+    bx, by, bw, bh = box if box is not None else \
+        require("cv2", "opencv-python-headless").boundingRect(mask.astype(np.uint8))
     if bw == 0 or bh == 0:
         return Centreline(empty, False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int), "empty mask")
     r0, r1 = max(by - 2, 0), min(by + bh + 2, mask.shape[0])

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Protocol
 
 import numpy as np
 
 from dlo_data.perception.camera import CameraModel
+from dlo_data.perception.numeric import median
 from dlo_data.perception.profile import PerceptionProfile
 
 
@@ -29,6 +31,10 @@ class Segmentation:
     n_components: int  # foreground pieces after clean-up, before choosing the rope
     area_px: int
     info: dict[str, Any] = field(default_factory=dict)
+    # what the backend already knows of its mask, so later stages need not scan it again:
+    # its bounding box (x, y, w, h; w == 0 when empty) and its 8-connected pieces (None: unknown)
+    box: tuple[int, int, int, int] | None = None
+    pieces: int | None = None
 
 
 class Segmenter(Protocol):
@@ -52,13 +58,20 @@ def height_above_table(
     uv: np.ndarray, depth_counts: np.ndarray, camera: CameraModel
 ) -> np.ndarray:
     """Table-frame z (m) of the surface seen at pixels uv (M, 2) with depth counts (M,)."""
+    return _height_at(uv[:, 0], uv[:, 1], depth_counts, camera, uv)
+
+
+def _height_at(u: np.ndarray, v: np.ndarray, depth_counts: np.ndarray, camera: CameraModel,
+               uv: np.ndarray | None = None) -> np.ndarray:
+    """`height_above_table` of pixels given as columns u and rows v (no (M, 2) stack)."""
     z = depth_counts.astype(np.float64) * camera.depth_scale
     if any(camera.distortion):
+        uv = np.column_stack([u, v]) if uv is None else uv
         return camera.origin[2] + z * camera.rays(uv)[:, 2]
     # without distortion a ray's table z is linear in (u, v): no (M, 3) rays for 70k pixels
     R = camera.T_table_from_camera
-    rz = (R[2, 0] / camera.fx) * (uv[:, 0] - camera.cx) + (R[2, 1] / camera.fy) * (
-        uv[:, 1] - camera.cy) + R[2, 2]
+    rz = (R[2, 0] / camera.fx) * (u - camera.cx) + (R[2, 1] / camera.fy) * (
+        v - camera.cy) + R[2, 2]
     return camera.origin[2] + z * rz
 
 
@@ -97,13 +110,13 @@ class ClassicalSegmenter:
             px = np.uint8([[list(spec.table_color)]])
             table = cv2.cvtColor(px, cv2.COLOR_RGB2LAB).astype(np.float32)[0, 0]
         else:  # the dominant colour: the rope covers a few percent of the frame
-            table = _channel_median(lab[::4, ::4].reshape(-1, 3)).astype(np.float32)
+            table = _image_channel_median(_every_fourth(lab)).astype(np.float32)
         dist = _lab_distance(lab, table, np.ones(3, np.float32))
         if spec.blur_px > 0:
             dist = cv2.GaussianBlur(dist, (0, 0), spec.blur_px)
         d8 = cv2.convertScaleAbs(dist)  # saturates at 255
-        thr, binary = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-        fg = binary > 0
+        thr, binary = cv2.threshold(d8, 0, 1, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        fg = binary.view(bool)  # 0/1 bytes: the mask itself, no comparison pass
         rope_lab = self._rope_lab()
         if rope_lab is not None:
             # the profile's rope.color: keep pixels within half the rope-table colour separation
@@ -155,8 +168,17 @@ class ClassicalSegmenter:
         c0, r0, bw, bh = cv2.boundingRect(fg8)
         r1, c1 = r0 + bh, c0 + bw
         sub = fg8[r0:r1, c0:c1].copy()
-        width = max(_width_px(sub.astype(bool)), 0.8 * expected_width_px)
+        dt, dt_max = _chamfer(sub)
+        # no pixel deep enough for the kernel to fit: the erosion would be empty. The kernel is
+        # at least the expected width's (_outside_distance grows with r), so a thin mask is
+        # known to pass before its ridge width is measured
+        if dt_max < CHAMFER_BOUND * _outside_distance(
+                max(2, int(round(0.9 * 0.8 * expected_width_px)))):
+            return fg
+        width = max(_ridge_width(dt), 0.8 * expected_width_px)
         r = max(2, int(round(0.9 * width)))
+        if dt_max < CHAMFER_BOUND * _outside_distance(r):
+            return fg
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         core = cv2.erode(sub, k)  # the opening, erode then dilate, stopped where it is empty
         if not cv2.countNonZero(core):
@@ -177,8 +199,8 @@ class ClassicalSegmenter:
             thin = sub.astype(bool)
         d = _lab_distance(lab, rope_lab, np.array([0.09, 1.0, 1.0], np.float32))
         dt = d[thin]
-        thr = max(12.0, float(np.median(dt)) + 4.0 * 1.4826 * float(
-            np.median(np.abs(dt - np.median(dt)))))
+        thr = max(12.0, float(median(dt)) + 4.0 * 1.4826 * float(
+            median(np.abs(dt - median(dt)))))
         drop = wide & (d > thr)
         if not drop.any():
             return fg
@@ -202,16 +224,22 @@ class ClassicalSegmenter:
             # height above the table is the first cue where depth exists: texture, stains and
             # grain lie in the table's plane, a rope of radius r rises r..2r above it
             d_med = cv2.medianBlur(depth, 3) if depth.dtype == np.uint16 else depth
-            v, u = _nonzero(fg & (d_med > 0))
-            if len(v):
-                h = height_above_table(np.column_stack([u, v]), d_med[v, u], camera)
+            # the foreground's pixels with valid depth, raster order: gathered from the few
+            # foreground pixels instead of two more passes over the frame
+            at = np.flatnonzero(fg)
+            counts = d_med.reshape(-1)[at]
+            valid = counts > 0
+            at, counts = at[valid], counts[valid]
+            if len(at):
+                v, u = np.divmod(at, fg.shape[1])
+                h = _height_at(u, v, counts, camera)
                 off = (h < spec.min_height_m) | (h > spec.max_height_m)
                 flat_m = min(spec.table_flat_m, 0.5 * rope.radius_m)
                 flat = ~off & (h < flat_m) if flat_m > 0 else np.zeros_like(off)
-                fg[v[off | flat], u[off | flat]] = False
+                fg.reshape(-1)[at[off | flat]] = False
                 info["rejected_by_height"] = int(off.sum())
                 info["rejected_as_flat"] = int(flat.sum())
-        m = fg.astype(np.uint8)
+        m = fg.view(np.uint8)  # 0/1 bytes: the bool mask as OpenCV's uint8, no copy
         if spec.open_px > 0:  # before the colour filter: it learns from thin parts, not specks
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.open_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
@@ -219,8 +247,8 @@ class ClassicalSegmenter:
             expected = 0.0
             if camera is not None:
                 expected = 2 * rope.radius_m / camera.metres_per_pixel()
-            m = self._drop_other_colours(color, m.astype(bool), info, expected,
-                                         lab).astype(np.uint8)
+            m = self._drop_other_colours(color, m.view(bool), info, expected,
+                                         lab).view(np.uint8)
         if spec.close_px > 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * spec.close_px + 1,) * 2)
             m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
@@ -254,6 +282,7 @@ class ClassicalSegmenter:
             keep.append(int(i))
             total += float(lengths[i])
         mask = np.zeros(fg.shape, bool)
+        box = (0, 0, 0, 0)
         if keep:
             st = stats[np.asarray(keep) + 1]
             c0, r0 = st[:, 0].min(), st[:, 1].min()
@@ -265,6 +294,8 @@ class ClassicalSegmenter:
             # glints only: a small loop of rope leaves a hole of a few widths squared
             mask[r0:r1, c0:c1] = _fill_small_holes(
                 sub, max_area=lambda: int(0.3 * _width_px(sub) ** 2 + 2))
+            # the kept pieces' box; filling holes inside them neither grows it nor joins them
+            box = (int(c0), int(r0), int(c1 - c0), int(r1 - r0))
         length_match = 1.0
         if target:
             length_match = float(np.exp(-abs(total / target - 1) / 0.25))
@@ -273,7 +304,8 @@ class ClassicalSegmenter:
         info.update(pieces=len(keep), est_length=total, whole_rope_pieces=whole)
         return Segmentation(
             mask=mask, score=float(separability * length_match), backend=self.name,
-            n_components=int(n - 1), area_px=int(mask.sum()), info=info,
+            n_components=int(n - 1), area_px=int(cv2.countNonZero(mask.view(np.uint8))),
+            info=info, box=box, pieces=len(keep),
         )
 
 
@@ -297,10 +329,14 @@ def count_components(mask8: np.ndarray, connectivity: int) -> int:
     return int(cv2.connectedComponentsWithAlgorithm(mask8, connectivity, cv2.CV_32S, algo)[0]) - 1
 
 
-def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of a 2-D mask's true pixels, as np.nonzero gives them (~10x faster)."""
-    flat = np.flatnonzero(mask)
-    return np.divmod(flat, mask.shape[1])
+def _every_fourth(img: np.ndarray) -> np.ndarray:
+    """img[::4, ::4], contiguous. Where both sides divide by 4 by cv2.resize INTER_NEAREST,
+    which samples source pixel 4 x exactly there (x * (W / w) with W / w = 4.0): the same
+    pixels at a quarter of NumPy's strided 3-byte copy."""
+    h, w = img.shape[:2]
+    if h % 4 or w % 4 or h < 4 or w < 4:
+        return np.ascontiguousarray(img[::4, ::4])
+    return _cv2().resize(img, (w // 4, h // 4), interpolation=_cv2().INTER_NEAREST)
 
 
 def _channel_median(values: np.ndarray) -> np.ndarray:
@@ -315,13 +351,41 @@ def _channel_median(values: np.ndarray) -> np.ndarray:
     return out
 
 
+def _image_channel_median(img: np.ndarray) -> np.ndarray:
+    """`_channel_median` of an (H, W, C) uint8 image's pixels, the histograms by cv2.calcHist
+    on the contiguous image (no (H*W, C) copy, no strided bincount); counts in float64."""
+    cv2 = _cv2()
+    img = np.ascontiguousarray(img)
+    n = img.shape[0] * img.shape[1]
+    out = np.empty(img.shape[2], np.float64)
+    for c in range(img.shape[2]):
+        cum = np.cumsum(cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(
+            np.float64))
+        lo = np.searchsorted(cum, (n - 1) // 2 + 1)
+        hi = np.searchsorted(cum, n // 2 + 1)
+        out[c] = 0.5 * (lo + hi)
+    return out
+
+
 def _lab_distance(lab: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(H, W) float32 sqrt(sum_c weights_c * (lab_c - ref_c)^2) of a uint8 Lab image.
 
     Each channel's squared, weighted difference takes 256 values: one cv2.LUT pass gives them,
     one cv2.transform sums the channels (no float copy of the image).
+
+    Unit weights and a whole-number reference (the table's median colour, nearly always) take
+    a faster path: cv2.absdiff on uint8, squares by cv2.multiply into float32. Every square
+    and sum there is a whole number below 2^24, exact in float32 whatever the order of
+    summation, so the distances are bit-identical to the LUT's (a 3-channel float cv2.LUT is
+    a scalar loop: 1.3 of 1.4 ms at 640x480; this path takes 0.4 ms).
     """
     cv2 = _cv2()
+    ref64 = np.asarray(ref, np.float64)
+    if lab.shape[-1] == 3 and np.all(np.asarray(weights) == 1) and np.all(
+            ref64 == np.round(ref64)) and np.all((ref64 >= 0) & (ref64 <= 255)):
+        diff = cv2.absdiff(np.ascontiguousarray(lab), (*ref64.tolist(), 0.0))
+        sq = cv2.multiply(diff, diff, dtype=cv2.CV_32F)
+        return cv2.sqrt(cv2.transform(sq, np.ones((1, 3), np.float32))).reshape(lab.shape[:2])
     levels = np.arange(256, dtype=np.float32)[:, None]
     ref32 = np.asarray(ref, np.float32)[None, :]
     lut = (np.asarray(weights, np.float32)[None, :] * np.square(levels - ref32))[None]
@@ -333,11 +397,42 @@ def _width_px(mask: np.ndarray) -> float:
     """Typical rope width in pixels: twice the median distance-transform value on the ridge."""
     if not mask.any():
         return 0.0
+    return _ridge_width(_chamfer(mask)[0])
+
+
+def _chamfer(mask: np.ndarray) -> tuple[np.ndarray, float]:
+    """OpenCV's 3x3 chamfer distance transform of a mask (the image's outside counts as
+    foreground, as in cv2.erode) and its largest value."""
     cv2 = _cv2()
-    dt = cv2.distanceTransform(mask.view(np.uint8) if mask.dtype == np.bool_ else
-                               mask.astype(np.uint8), cv2.DIST_L2, 3)
+    m8 = mask.view(np.uint8) if mask.dtype == np.bool_ else \
+        mask if mask.dtype == np.uint8 else mask.astype(np.uint8)
+    dt = cv2.distanceTransform(m8, cv2.DIST_L2, 3)
+    return dt, float(cv2.minMaxLoc(dt)[1])
+
+
+def _ridge_width(dt: np.ndarray) -> float:
+    """Twice the median distance on the ridge (local maxima) of a distance transform."""
+    cv2 = _cv2()
     ridge = dt[(dt >= cv2.dilate(dt, np.ones((3, 3), np.uint8)) - 1e-6) & (dt > 0)]
-    return float(2 * np.median(ridge)) if len(ridge) else 0.0
+    return float(2 * median(ridge)) if len(ridge) else 0.0
+
+
+# A kernel fits around a pixel only if the nearest background pixel lies outside the kernel, at
+# least `_outside_distance(r)` away (Euclidean). OpenCV's 3x3 chamfer distance is >= 0.955 times
+# the Euclidean one (its axial step; the diagonal step 1.3693 is 0.968 x sqrt 2), so a pixel
+# whose chamfer distance is below 0.955 x that cannot hold the kernel: the erosion is empty and
+# need not be run (0.99: a margin for the float32 sums of the transform).
+CHAMFER_BOUND = 0.99 * 0.955
+
+
+@lru_cache(maxsize=64)
+def _outside_distance(r: int) -> float:
+    """Least Euclidean length of an offset outside the (2r+1)^2 ellipse kernel of OpenCV
+    (just above r: r + 0.001 to r + 0.24 for r = 2..400, growing with r; tests check it)."""
+    k = _cv2().getStructuringElement(_cv2().MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    dy, dx = np.nonzero(k == 0)
+    inside_box = np.hypot(dy - r, dx - r).min() if len(dy) else np.inf
+    return float(min(inside_box, r + 1))
 
 
 def _fill_small_holes(mask: np.ndarray, max_area: int | Callable[[], int]) -> np.ndarray:
