@@ -23,7 +23,7 @@ import pyarrow as pa
 from dlo_data.checks import check_actions, check_finite, check_physics, check_timestamps
 from dlo_data.records import ActionRules
 from dlo_data.store.integrity import Violation
-from dlo_data.store.statistics import Moments, StatsAccumulator
+from dlo_data.store.statistics import StatsAccumulator
 
 CHUNK_ROWS = 2048  # rows per numpy pass: float64 temporaries of ~3 MB (cache-sized), ~20 %
 # faster than 8192 rows here, and never of a whole shard
@@ -195,38 +195,6 @@ def check_rows(table: pa.Table, rel: str, rules: ActionRules,
             acc.add_arrays(states[a:b], act[a : b - 1], idx[a : b - 1], dl[a : b - 1])
 
 
-def moments_add(m: Moments, x: np.ndarray) -> None:
-    """`m.add(x)` with one contiguous pass per dimension: the same count, min, max and
-    histogram (the same per-value arithmetic), mean and m2 equal up to float round-off
-    (summation order). `Moments.add` reduces an (n, dims) array along its long axis, ~5x
-    slower for the few dimensions these fields have."""
-    dims = m.dims
-    xt = np.ascontiguousarray(np.asarray(x).reshape(-1, dims).T, dtype=np.float64)
-    finite = np.isfinite(xt).all(axis=0)
-    if not finite.all():  # non-finite values are a rule violation, reported by the checks;
-        xt = xt[:, finite]  # statistics describe the rest (as Moments.add)
-    n_b = xt.shape[1]
-    if n_b == 0:
-        return
-    # mean and m2 in one pass around a shift near the mean (the running mean, else the first
-    # values): m2 = sum((x - k)^2) - n (mean - k)^2 is then free of cancellation
-    k = (m.mean_ if m.count else xt[:, 0]).copy()
-    t = np.subtract(xt, k[:, None])  # one scratch buffer, reused in place below
-    s1 = t.sum(axis=1)
-    m2_b = np.maximum(np.einsum("ij,ij->i", t, t) - s1 * s1 / n_b, 0.0)
-    m._merge(n_b, k + s1 / n_b, m2_b)
-    m.minimum = np.minimum(m.minimum, xt.min(axis=1))
-    m.maximum = np.maximum(m.maximum, xt.max(axis=1))
-    bins = m.hist.shape[1]
-    np.subtract(xt, m.lo, out=t)  # the bin of each value: Moments.add's arithmetic, in place
-    t /= m.hi - m.lo
-    t *= bins
-    np.clip(t, 0, bins - 1, out=t)
-    pos = t.astype(np.int64)
-    pos += (np.arange(dims, dtype=np.int64) * bins)[:, None]
-    m.hist += np.bincount(pos.ravel(), minlength=dims * bins).reshape(dims, bins)
-
-
 def add_episodes(acc: StatsAccumulator, states: np.ndarray, active: np.ndarray,
                  index: np.ndarray, delta: np.ndarray, starts: np.ndarray, ends: np.ndarray
                  ) -> None:
@@ -245,26 +213,18 @@ def add_episodes(acc: StatsAccumulator, states: np.ndarray, active: np.ndarray,
     acc.episodes += len(starts)
     acc.transitions += int(trans.sum())
     fields = acc.fields
-    n_hist = acc.grasp_index_hist.shape[0]
     for c in range(0, rows, CHUNK_ROWS):
         d = slice(c, c + CHUNK_ROWS)
         m, t = member[d], trans[d]
-        a = np.asarray(active[d][t], dtype=bool)
-        acc.split["left"] += int((a[:, 0] & ~a[:, 1]).sum())
-        acc.split["right"] += int((~a[:, 0] & a[:, 1]).sum())
-        acc.split["both"] += int((a[:, 0] & a[:, 1]).sum())
-        gi = np.asarray(index[d][t])[a].astype(np.int64)
-        acc.grasp_index_hist += np.bincount(gi[(gi >= 0) & (gi < n_hist)], minlength=n_hist)
+        acc.add_actions(np.asarray(active[d][t], dtype=bool), np.asarray(index[d][t]),
+                        np.asarray(delta[d][t]))
         s = states[d]
-        moments_add(fields["state"], s if m.all() else s[m])
-        deltas = np.asarray(delta[d][t])[a]
-        moments_add(fields["delta"], deltas)
-        moments_add(fields["delta_magnitude"], np.linalg.norm(deltas, axis=-1)[:, None])
+        fields["state"].add(s if m.all() else s[m])
         stop = min(c + CHUNK_ROWS, rows - 1)  # row i's displacement needs row i + 1
         if stop > c:
             disp = states[c + 1 : stop + 1] - states[c:stop]
             keep = trans[c:stop]
-            moments_add(fields["displacement"], disp if keep.all() else disp[keep])
+            fields["displacement"].add(disp if keep.all() else disp[keep])
 
 
 def stats_of_rows(states: np.ndarray, active: np.ndarray, index: np.ndarray,

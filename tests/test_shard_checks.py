@@ -16,7 +16,7 @@ import pytest
 
 from dlo_data.checks import check_actions, check_finite, check_physics, check_timestamps
 from dlo_data.records import ActionRules
-from dlo_data.shard_checks import add_episodes, check_rows, episode_runs, moments_add
+from dlo_data.shard_checks import add_episodes, check_rows, episode_runs
 from dlo_data.store.arrow_table import actions_of, records_to_table, scalar_view, states_of
 from dlo_data.store.integrity import Violation
 from dlo_data.store.statistics import Moments, StatsAccumulator
@@ -270,13 +270,30 @@ def test_each_episode_is_held_to_its_own_rules(base: pa.Table) -> None:
     assert not any("sim rules" in g for g in got)
 
 
-def test_moments_add_equals_moments_add() -> None:
+def _two_pass_add(m: Moments, x: np.ndarray) -> None:
+    """`Moments.add` as it was before its one-pass arithmetic: the mean, then the squared
+    deviations from it (kept here as the reference the one-pass moments must match)."""
+    xt = np.ascontiguousarray(np.asarray(x).reshape(-1, m.dims).T, dtype=np.float64)
+    xt = xt[:, np.isfinite(xt).all(axis=0)]
+    n_b = xt.shape[1]
+    mean_b = xt.sum(axis=1) / n_b
+    m2_b = np.square(xt - mean_b[:, None]).sum(axis=1)
+    m._merge(n_b, mean_b, m2_b)
+    m.minimum = np.minimum(m.minimum, xt.min(axis=1))
+    m.maximum = np.maximum(m.maximum, xt.max(axis=1))
+    bins = m.hist.shape[1]
+    pos = np.clip((xt - m.lo) / (m.hi - m.lo) * bins, 0, bins - 1).astype(np.int64)
+    for d in range(m.dims):
+        m.hist[d] += np.bincount(pos[d], minlength=bins)
+
+
+def test_one_pass_moments_equal_the_two_pass_reference() -> None:
     rng = np.random.default_rng(0)
     x = (rng.normal(size=(50_000, 3)) * 0.3).astype(np.float32)
     x[5, 1] = np.nan
     a, b = Moments.empty(3, -2.0, 2.0), Moments.empty(3, -2.0, 2.0)
-    a.add(x)
-    moments_add(b, x)
+    _two_pass_add(a, x)
+    b.add(x)
     assert a.count == b.count == 49_999
     np.testing.assert_array_equal(a.hist, b.hist)
     np.testing.assert_array_equal(a.minimum, b.minimum)

@@ -78,24 +78,37 @@ class Moments:
         return int(self.mean_.shape[0])
 
     def add(self, x: np.ndarray) -> None:
-        # one row per dimension, contiguous: numpy reduces along a contiguous row 20-30x
-        # faster than down a column of an (n, 3) array (and sums it pairwise)
-        xt = np.ascontiguousarray(np.asarray(x).reshape(-1, self.dims).T, dtype=np.float64)
+        """Fold the rows of x (n, dims) in; non-finite rows are left out (a rule violation,
+        reported by the checks; statistics describe the rest).
+
+        One contiguous row per dimension (numpy reduces along a contiguous row 20-30x faster
+        than down a column of an (n, 3) array); mean and m2 in one pass around a shift near
+        the mean (the running mean, else the first values): m2 = sum((x - k)^2) - n (mean -
+        k)^2 is then free of cancellation; one scratch buffer, reused in place for the bins.
+        """
+        dims = self.dims
+        xt = np.ascontiguousarray(np.asarray(x).reshape(-1, dims).T, dtype=np.float64)
         finite = np.isfinite(xt).all(axis=0)
-        if not finite.all():  # non-finite values are a rule violation, reported by the
-            xt = xt[:, finite]  # checks; statistics describe the rest
-        if xt.size == 0:
-            return
+        if not finite.all():
+            xt = xt[:, finite]
         n_b = xt.shape[1]
-        mean_b = xt.sum(axis=1) / n_b
-        m2_b = np.square(xt - mean_b[:, None]).sum(axis=1)
-        self._merge(n_b, mean_b, m2_b)
+        if n_b == 0:
+            return
+        k = (self.mean_ if self.count else xt[:, 0]).copy()
+        t = np.subtract(xt, k[:, None])
+        s1 = t.sum(axis=1)
+        m2_b = np.maximum(np.einsum("ij,ij->i", t, t) - s1 * s1 / n_b, 0.0)
+        self._merge(n_b, k + s1 / n_b, m2_b)
         self.minimum = np.minimum(self.minimum, xt.min(axis=1))
         self.maximum = np.maximum(self.maximum, xt.max(axis=1))
         bins = self.hist.shape[1]
-        pos = np.clip((xt - self.lo) / (self.hi - self.lo) * bins, 0, bins - 1).astype(np.int64)
-        for d in range(self.dims):
-            self.hist[d] += np.bincount(pos[d], minlength=bins)
+        np.subtract(xt, self.lo, out=t)  # each value's bin: (x - lo) / (hi - lo) * bins
+        t /= self.hi - self.lo
+        t *= bins
+        np.clip(t, 0, bins - 1, out=t)
+        pos = t.astype(np.int64)
+        pos += (np.arange(dims, dtype=np.int64) * bins)[:, None]
+        self.hist += np.bincount(pos.ravel(), minlength=dims * bins).reshape(dims, bins)
 
     def _merge(self, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
         n_a = self.count
@@ -206,11 +219,13 @@ class StatsAccumulator:
         """One episode given as arrays: states (T+1, N, 3), active/index (T, 2), delta (T, 2, 2)."""
         self.episodes += 1
         self.transitions += int(active.shape[0])
-        self._add_actions(np.asarray(active, dtype=bool), index, delta)
+        self.add_actions(np.asarray(active, dtype=bool), index, delta)
         self.fields["state"].add(states.reshape(-1, 3))
         self.fields["displacement"].add(np.diff(states, axis=0).reshape(-1, 3))
 
-    def _add_actions(self, a: np.ndarray, index: np.ndarray, delta: np.ndarray) -> None:
+    def add_actions(self, a: np.ndarray, index: np.ndarray, delta: np.ndarray) -> None:
+        """The action statistics of transitions: active a (T, 2) bool, index (T, 2), delta
+        (T, 2, 2) (hand split, grasp-index histogram, deltas and their magnitudes)."""
         self.split["left"] += int((a[:, 0] & ~a[:, 1]).sum())
         self.split["right"] += int((~a[:, 0] & a[:, 1]).sum())
         self.split["both"] += int((a[:, 0] & a[:, 1]).sum())
@@ -237,7 +252,7 @@ class StatsAccumulator:
             delta = np.concatenate([np.asarray(r.delta) for r in group])
             self.episodes += len(group)
             self.transitions += int(active.shape[0])
-            self._add_actions(active, index, delta)
+            self.add_actions(active, index, delta)
             self.fields["state"].add(np.concatenate(states).reshape(-1, 3))
             self.fields["displacement"].add(
                 np.concatenate([np.diff(s, axis=0) for s in states]).reshape(-1, 3))
