@@ -342,13 +342,15 @@ def _every_fourth(img: np.ndarray) -> np.ndarray:
 def _channel_median(values: np.ndarray) -> np.ndarray:
     """Per-channel median of (M, C) uint8 values from their histograms (= np.median, ~3x faster)."""
     n = len(values)
-    out = np.empty(values.shape[1], np.float64)
-    for c in range(values.shape[1]):
-        cum = np.cumsum(np.bincount(values[:, c], minlength=256))
-        lo = np.searchsorted(cum, (n - 1) // 2 + 1)
-        hi = np.searchsorted(cum, n // 2 + 1)
-        out[c] = 0.5 * (lo + hi)
-    return out
+    return np.array([_histogram_median(np.bincount(values[:, c], minlength=256), n)
+                     for c in range(values.shape[1])], np.float64)
+
+
+def _histogram_median(hist: np.ndarray, n: int) -> float:
+    """np.median of n uint8 values from their 256-bin histogram: the mean of the two middle
+    values' levels (the same one for odd n)."""
+    cum = np.cumsum(hist)
+    return 0.5 * float(np.searchsorted(cum, (n - 1) // 2 + 1) + np.searchsorted(cum, n // 2 + 1))
 
 
 def _image_channel_median(img: np.ndarray) -> np.ndarray:
@@ -357,14 +359,9 @@ def _image_channel_median(img: np.ndarray) -> np.ndarray:
     cv2 = _cv2()
     img = np.ascontiguousarray(img)
     n = img.shape[0] * img.shape[1]
-    out = np.empty(img.shape[2], np.float64)
-    for c in range(img.shape[2]):
-        cum = np.cumsum(cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(
-            np.float64))
-        lo = np.searchsorted(cum, (n - 1) // 2 + 1)
-        hi = np.searchsorted(cum, n // 2 + 1)
-        out[c] = 0.5 * (lo + hi)
-    return out
+    return np.array([_histogram_median(cv2.calcHist([img], [c], None, [256], [0, 256]).ravel()
+                                       .astype(np.float64), n)
+                     for c in range(img.shape[2])], np.float64)
 
 
 def _lab_distance(lab: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -207,10 +207,17 @@ def _components_of(mask: np.ndarray, stride: int) -> list[list[int]]:
     if len(flat) <= _FEW_PX:
         return _components8(ids.tolist(), stride)
     lab, n = _label8(mask)
-    labs = lab.ravel()[flat]
-    order = np.argsort(labs, kind="stable")
-    cuts = np.cumsum(np.bincount(labs, minlength=n + 1)[1:])[:-1]
-    return [g.tolist() for g in np.split(ids[order], cuts)]
+    return [g.tolist() for g in _by_label(ids, lab.ravel()[flat], n)]
+
+
+def _by_label(values: np.ndarray, labels: np.ndarray, n: int) -> list[np.ndarray]:
+    """values grouped by their labels 1..n (each group in its given order): one stable sort
+    instead of a scan of the label image per label."""
+    if n == 0:
+        return []
+    order = np.argsort(labels, kind="stable")
+    cuts = np.cumsum(np.bincount(labels, minlength=n + 1)[1:])[:-1]
+    return np.split(values[order], cuts)
 
 
 def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarray,
@@ -245,10 +252,7 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     lost = 0
     # every segment's pixels in raster order, segments by label, from one pass over the mask
     flat = np.flatnonzero(rest)
-    labs = seg_lab.ravel()[flat]
-    order = np.argsort(labs, kind="stable")
-    cuts = np.cumsum(np.bincount(labs, minlength=n_seg + 1)[1:])[:-1]
-    seg_flat = np.split(flat[order], cuts) if n_seg else []
+    seg_flat = _by_label(flat, seg_lab.ravel()[flat], n_seg)
     steps8 = tuple(dr * stride + dc for dr, dc in _OFFS)
 
     def touching(p: tuple[int, int]) -> int:
