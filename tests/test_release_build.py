@@ -538,7 +538,6 @@ def test_a_killed_release_leaves_nothing_for_the_next_one(built: dict[str, Path]
     import sys
     import time
 
-    from dlo_data.store.atomic import work_dir_for
     from dlo_data.store.layout import TMP_PREFIX
 
     out = tmp_path / "REL"
@@ -557,8 +556,7 @@ def test_a_killed_release_leaves_nothing_for_the_next_one(built: dict[str, Path]
     if not killed.exists():  # the release finished first: leave such a folder by hand
         killed.mkdir()
         (killed / "part.arrow").write_bytes(b"x" * 1000)
-    live = work_dir_for(out).with_name(
-        f"{TMP_PREFIX}{socket.gethostname()}-{os.getppid()}-{out.name}")
+    live = out.with_name(f"{TMP_PREFIX}{socket.gethostname()}-{os.getppid()}-{out.name}")
     live.mkdir()
     other_host = out.with_name(f"{TMP_PREFIX}elsewhere-{proc.pid}-{out.name}")
     other_host.mkdir()
