@@ -68,6 +68,19 @@ def test_a_release_block_is_typed(tmp_path):
     assert sum(s["episodes"] for s in info.splits["sim"].values()) == 1
 
 
+def _edited_field_is_one_clear_line(root, block: str, field: str, value, where: str) -> None:
+    """Set manifest[block][field] = value: opening says so in one line naming the manifest,
+    and validate reports it."""
+    doc = json.loads((root / "manifest.json").read_text())
+    doc[block][field] = value
+    (root / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetCorruptError, match=where) as err:
+        open_dataset(root)
+    assert str(root / "manifest.json") in str(err.value) and "\n" not in str(err.value)
+    report = validate_dataset(root)
+    assert not report.ok and any(where in v.message for v in report.errors)
+
+
 @pytest.mark.parametrize("field, value, where", [
     ("seed", "zero", "source.seed must be an integer"),
     ("recipe", [1, 2], "source.recipe must be an object"),
@@ -75,14 +88,7 @@ def test_a_release_block_is_typed(tmp_path):
 ])
 def test_a_provenance_field_of_the_wrong_type_is_one_clear_line(tmp_path, field, value, where):
     root = _write(tmp_path / "ds", {"kind": "sim", "recipe_name": "synthetic", "seed": 0})
-    doc = json.loads((root / "manifest.json").read_text())
-    doc["source"][field] = value
-    (root / "manifest.json").write_text(json.dumps(doc))
-    with pytest.raises(DatasetCorruptError, match=where) as err:
-        open_dataset(root)
-    assert str(root / "manifest.json") in str(err.value) and "\n" not in str(err.value)
-    report = validate_dataset(root)
-    assert not report.ok and any(where in v.message for v in report.errors)
+    _edited_field_is_one_clear_line(root, "source", field, value, where)
 
 
 def test_the_producer_block_is_typed_and_written_back_unchanged(tmp_path):
@@ -105,11 +111,4 @@ def test_the_producer_block_is_typed_and_written_back_unchanged(tmp_path):
 ])
 def test_a_producer_field_of_the_wrong_type_is_one_clear_line(tmp_path, field, value, where):
     root = _write(tmp_path / "ds", {"kind": "test"})
-    doc = json.loads((root / "manifest.json").read_text())
-    doc["producer"][field] = value
-    (root / "manifest.json").write_text(json.dumps(doc))
-    with pytest.raises(DatasetCorruptError, match=where) as err:
-        open_dataset(root)
-    assert str(root / "manifest.json") in str(err.value) and "\n" not in str(err.value)
-    report = validate_dataset(root)
-    assert not report.ok and any(where in v.message for v in report.errors)
+    _edited_field_is_one_clear_line(root, "producer", field, value, where)
