@@ -35,6 +35,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from dlo_data.store.atomic import write_bytes_atomic
+
 KEEP = 256
 FORMAT = 1
 
@@ -112,9 +114,7 @@ def record(key: str, *, checked: Mapping[str, Any], warnings: list[str], check_m
            "checked": dict(checked), "warnings": list(warnings)}
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / f".tmp-{os.getpid()}-{key}.json"
-        tmp.write_text(json.dumps(doc))
-        os.replace(tmp, folder / f"{key}.json")
+        write_bytes_atomic(folder / f"{key}.json", json.dumps(doc).encode())
         _prune(folder)
     except OSError:
         return
