@@ -56,6 +56,34 @@ def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
         return _Raised(type(exc), exc.reason, exc.file, exc.episode, exc.step)
 
 
+def _die_with_parent(parent: int) -> None:
+    """Worker initializer: end this worker when the process that started it dies.
+
+    A SIGKILLed `release` otherwise leaves its workers behind for good: forked, they hold both
+    ends of the pool's pipes, so they never read EOF and wait on the queue forever. On Linux
+    the kernel signals them at once (PR_SET_PDEATHSIG); elsewhere a thread checks the parent
+    twice a second."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
+            raise OSError(ctypes.get_errno(), "prctl")
+    except (OSError, AttributeError):
+        import threading
+        import time
+
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent:  # it died before the signal was asked for
+        os._exit(1)
+
+
 def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: int) -> list[T]:
     """`[fn(*args) for args in calls]`, in `jobs` processes when that is > 1 (in order).
 
@@ -67,7 +95,8 @@ def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: in
         return [fn(*args) for args in calls]
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(jobs, len(calls))) as pool:
+    with ProcessPoolExecutor(max_workers=min(jobs, len(calls)), initializer=_die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(_call, fn, args) for args in calls]
         out = []
         try:

@@ -553,6 +553,22 @@ def test_a_killed_release_leaves_nothing_for_the_next_one(built: dict[str, Path]
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+
+    def leftovers() -> list[str]:  # its pool's workers, forked with its command line
+        found = []
+        for cmd in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                if str(out).encode() in cmd.read_bytes():
+                    found.append(cmd.parent.name)
+            except OSError:
+                continue
+        return found
+
+    for _ in range(100):
+        if not leftovers():
+            break
+        time.sleep(0.05)
+    assert not leftovers(), "the killed release's workers outlived it"
     if not killed.exists():  # the release finished first: leave such a folder by hand
         killed.mkdir()
         (killed / "part.arrow").write_bytes(b"x" * 1000)
