@@ -62,7 +62,10 @@ def _die_with_parent(parent: int) -> None:
     A SIGKILLed `release` otherwise leaves its workers behind for good: forked, they hold both
     ends of the pool's pipes, so they never read EOF and wait on the queue forever. On Linux
     the kernel signals them at once (PR_SET_PDEATHSIG); elsewhere a thread checks the parent
-    twice a second."""
+    twice a second. A worker a fork server started (another parent from the start) is left
+    as it is."""
+    if os.getppid() != parent:
+        return
     try:
         import ctypes
         import signal
@@ -80,7 +83,7 @@ def _die_with_parent(parent: int) -> None:
             os._exit(1)
 
         threading.Thread(target=watch, daemon=True).start()
-    if os.getppid() != parent:  # it died before the signal was asked for
+    if os.getppid() != parent:  # it died after the check above, before the signal was asked for
         os._exit(1)
 
 
