@@ -1,29 +1,38 @@
 """ForwardDLO trainer throughput at the paper's settings, and what the paper's regime would take.
 
     python benchmarks/train_throughput.py                    # CPU, eager
-    python benchmarks/train_throughput.py --device cuda      # eager and whole-step CUDA graph
+    python benchmarks/train_throughput.py --device cuda --json out.json   # + CUDA graph
 
 Paper settings (Sec. V): batch 32, whole-episode windows (56 transitions of the forwarddlo
 recipe), Adam 5e-4, gradient-norm clip 100 (ours). The batches are synthetic ropes of the right
 shapes (the step's cost does not depend on the values). Prints steps/s, transitions/s and the
 projected wall time of the paper's regime: 200 epochs over the training share (85 %) of 43,200
 episodes = 229,500 steps. On a GPU the step is a chain of small kernels (the belief recursion
-runs 56 steps one after the other), so launch overhead, not arithmetic, sets the pace; the CUDA
-graph variant captures one whole training step (forward, backward, clip, Adam with
-`capturable=True`) and replays it, which removes that overhead. It is measured here first; the
-trainer adopts it only where it pays.
+runs 56 steps one after the other), so launch overhead, not arithmetic, sets the pace. Three
+variants, each trained from seed 0:
+- "eager, autograd loop": the belief recursion as a plain loop autograd differentiates (the
+  reference: every weight gradient per step, accumulated);
+- "eager": the trainer's recursion with its hand-written backward (`dlo_data.models.belief`:
+  weight gradients as one matmul over all steps);
+- "cuda graph": that step captured whole (forward, backward, clip, Adam with
+  `capturable=True`) and replayed, the trainer's default on CUDA (`dlo_data.models.train_step`).
+Each prints its first steps' losses against the first variant's (same seed, same batches: they
+agree to float rounding when the variants train alike).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
+import subprocess
 import time
 from pathlib import Path
 
 import torch
 
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization
+from dlo_data.models.train_step import TrainStep, make_optimizer
 
 PAPER_STEPS = 200 * (43_200 * 0.85) / 32
 
@@ -43,38 +52,59 @@ def batch(device: torch.device, b: int, k: int, seed: int = 0) -> dict[str, torc
 
 def eager(model: ForwardDLO, opt: torch.optim.Optimizer, x: dict[str, torch.Tensor],
           beta: float) -> None:
-    loss, _, _ = model.loss(x["states"], x["active"], x["index"], x["delta"], beta,
-                            mask=x["mask"])
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 100.0)
-    opt.step()
+    """The plain step (the trainer's eager mode), kept for callers of this module."""
+    TrainStep(model, opt, 100.0, "eager", x["states"].shape[0])(x, beta)
 
 
-def graphed(model: ForwardDLO, x: dict[str, torch.Tensor]):  # noqa: ANN201 - a replay closure
-    """One whole training step captured as a CUDA graph; returns (replay, static inputs)."""
-    opt = torch.optim.Adam(model.parameters(), lr=5e-4, capturable=True)
-    static = {k: v.clone() for k, v in x.items()}
-    beta = torch.ones((), device=x["states"].device)
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):  # warm-up on a side stream, as capture requires
-        for _ in range(3):
-            eager(model, opt, static, beta)  # type: ignore[arg-type]
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    opt.zero_grad(set_to_none=True)
-    with torch.cuda.graph(graph):
-        loss, _, _ = model.loss(static["states"], static["active"], static["index"],
-                                static["delta"], beta, mask=static["mask"])  # type: ignore
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 100.0)
-        opt.step()
-    return graph.replay, static
+VARIANTS = {  # name -> (belief recursion: the autograd loop?, step mode)
+    "eager, autograd loop": (True, "eager"),
+    "eager": (False, "eager"),
+    "cuda graph": (False, "graph"),
+}
+
+
+def build(name: str, device: torch.device, batch_size: int) -> TrainStep:
+    reference, mode = VARIANTS[name]
+    torch.manual_seed(0)
+    model = ForwardDLO().to(device)
+    model.set_normalization(Normalization([0.35, 0.0, 0.005], 0.2, 0.005))
+    model.reference_recursion = reference
+    model.train()
+    return TrainStep(model, make_optimizer(model, 5e-4, mode), 100.0, mode, batch_size)  # type: ignore[arg-type]
+
+
+def first_losses(name: str, device: torch.device, xs: list[dict[str, torch.Tensor]]) -> list[float]:
+    """The losses of the first steps from seed 0 on fixed batches: equal across variants up to
+    float rounding when they train the same model the same way."""
+    step = build(name, device, xs[0]["states"].shape[0])
+    torch.manual_seed(1)
+    if device.type == "cuda":
+        torch.cuda.manual_seed(1)
+    return [float(step(x, 0.5)["loss"]) for x in xs]
+
+
+def gradient_check(device: torch.device) -> float:
+    """Largest relative gradient difference, float64, between the hand-written backward of the
+    belief recursion (on CUDA through ATen's fused GRU cell) and autograd through the loop."""
+    x = {k: v.double() if v.is_floating_point() else v for k, v in batch(device, 4, 12).items()}
+    torch.manual_seed(0)
+    model = ForwardDLO().to(device).double()
+    grads = []
+    for reference in (True, False):
+        model.reference_recursion = reference
+        model.zero_grad()
+        torch.manual_seed(1)
+        if device.type == "cuda":
+            torch.cuda.manual_seed(1)
+        model.loss(x["states"], x["active"], x["index"], x["delta"], 0.7, mask=x["mask"])[0] \
+            .backward()
+        grads.append([q.grad.clone() for q in model.parameters()])
+    return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-30))
+               for a, b in zip(*grads))
 
 
 def timed(step, device: torch.device, seconds: float) -> tuple[float, int]:  # noqa: ANN001
-    for _ in range(3):
+    for _ in range(5):
         step()
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -89,44 +119,70 @@ def timed(step, device: torch.device, seconds: float) -> tuple[float, int]:  # n
     return n / (time.perf_counter() - t0), n
 
 
+def _card(device: torch.device) -> str:
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() \
+        or platform.machine()
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--window", type=int, default=56, help="transitions per whole episode")
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS),
+                   help="default: all that run on the device")
+    p.add_argument("--check-steps", type=int, default=8,
+                   help="first steps whose losses are compared across variants")
+    p.add_argument("--tf32", action="store_true", help="TF32 matmuls on CUDA (off: exact fp32)")
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     device = torch.device(a.device)
+    if a.tf32:
+        torch.backends.cuda.matmul.allow_tf32 = True
+    names = a.variants or [n for n, (_, m) in VARIANTS.items()
+                           if m != "graph" or device.type == "cuda"]
     x = batch(device, a.batch, a.window)
-    rows = []
-    variants = ["eager"] + (["cuda graph"] if device.type == "cuda" else [])
-    for name in variants:
-        torch.manual_seed(0)
-        model = ForwardDLO().to(device)
-        model.set_normalization(Normalization([0.35, 0.0, 0.005], 0.2, 0.005))
-        model.train()
+    xs = [batch(device, a.batch, a.window, seed=i) for i in range(a.check_steps)]
+    card, commit, date = _card(device), _commit(), time.strftime("%Y-%m-%d")
+    print(f"{card}, batch {a.batch}, window {a.window}, tf32 {a.tf32}, commit {commit}",
+          flush=True)
+    print(f"gradient check (float64, fused backward vs autograd loop): max rel diff "
+          f"{gradient_check(device):.1e}", flush=True)
+    rows, ref_losses = [], None
+    for name in names:
         try:
-            if name == "eager":
-                opt = torch.optim.Adam(model.parameters(), lr=5e-4)
-                sps, n = timed(lambda m=model, o=opt: eager(m, o, x, 1.0), device, a.seconds)
-            else:
-                replay, _ = graphed(model, x)
-                sps, n = timed(replay, device, a.seconds)
+            losses = first_losses(name, device, xs)
+            step = build(name, device, a.batch)
+            sps, n = timed(lambda s=step: s(x, 1.0), device, a.seconds)
         except Exception as exc:  # a variant that cannot run here is reported, not fatal
-            print(f"{name}: failed ({type(exc).__name__}: {exc})")
+            print(f"{name}: failed ({type(exc).__name__}: {exc})", flush=True)
             continue
-        row = {"device": str(device), "variant": name, "batch": a.batch, "window": a.window,
+        ref_losses = ref_losses or losses
+        rel = max(abs(u - v) / max(abs(v), 1e-12) for u, v in zip(losses, ref_losses))
+        row = {"card": card, "date": date, "commit": commit, "device": str(device),
+               "variant": name, "batch": a.batch, "window": a.window, "tf32": a.tf32,
                "steps": n, "steps_per_s": sps, "transitions_per_s": sps * a.batch * a.window,
-               "paper_regime_h": PAPER_STEPS / sps / 3600}
+               "paper_regime_h": PAPER_STEPS / sps / 3600, "first_losses": losses,
+               "max_rel_loss_diff_vs_first_variant": rel}
         rows.append(row)
-        print(f"{name:>10} on {device}: {sps:8.1f} steps/s, {row['transitions_per_s']:10,.0f} "
+        print(f"{name:>22} on {device}: {sps:8.1f} steps/s, {row['transitions_per_s']:10,.0f} "
               f"transitions/s; the paper's regime ({PAPER_STEPS:,.0f} steps) takes "
-              f"{row['paper_regime_h']:.2f} h", flush=True)
-    if len(rows) == 2:
-        print(f"cuda graph / eager: {rows[1]['steps_per_s'] / rows[0]['steps_per_s']:.2f}x")
-    if a.json:
-        a.json.write_text(json.dumps(rows, indent=2))
+              f"{row['paper_regime_h']:.2f} h; first {len(losses)} losses vs {names[0]}: "
+              f"max rel diff {rel:.1e}", flush=True)
+        if a.json:  # as it goes: a run cut short keeps what it measured
+            a.json.write_text(json.dumps(rows, indent=2))
+    if len(rows) >= 2:
+        print(f"{rows[-1]['variant']} / {rows[0]['variant']}: "
+              f"{rows[-1]['steps_per_s'] / rows[0]['steps_per_s']:.2f}x")
 
 
 if __name__ == "__main__":

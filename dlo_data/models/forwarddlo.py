@@ -25,6 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from dlo_data.models.belief import RecursionWeights, belief_recursion
 from dlo_data.torch_data.features import command_vector, grasp_targets
 from dlo_data.torch_data.features import phi as phi_features
 
@@ -156,6 +157,10 @@ class ForwardDLO(nn.Module):
         self.register_buffer("disp_scale", torch.tensor(0.003))
         self.register_buffer("phi_keep", torch.tensor(_PHI_KEEP_TABLE2), persistent=False)
 
+    #: True: the belief recursion runs as the plain autograd loop (the reference the fused
+    #: backward of `dlo_data.models.belief` is checked against); not saved in checkpoints
+    reference_recursion: bool = False
+
     # -- bookkeeping ------------------------------------------------------------------------
     def set_normalization(self, norm: Normalization) -> None:
         with torch.no_grad():
@@ -187,13 +192,24 @@ class ForwardDLO(nn.Module):
         """
         c = self.config
         act = active.to(s.dtype)[..., None]
+        # indices clamped to 0..N-1 (stored data is validated to lie there), so phi needs no
+        # range check that would wait on the host inside a captured training step
+        index = index.clamp(0, c.n_segments - 1)
         target = (self._norm(grasp_targets(s, index, delta, active)) * act)  # idle hand: 0
-        ph = phi_features(target, index, active, n_segments=c.n_segments, tau=c.tau)
+        ph = phi_features(target, index, active, n_segments=c.n_segments, tau=c.tau,
+                          check_range=False)
         cmd = command_vector(active, index.to(s.dtype) / c.n_segments, delta / DELTA_SCALE)
         if c.layout == "table2":
             ph = ph.index_select(-1, self.phi_keep)
             cmd = torch.cat([cmd, target], dim=-1)
         return cmd.flatten(-2), ph
+
+    def _recursion_weights(self) -> RecursionWeights:
+        first, second, third = (self.posterior_head[i] for i in (0, 2, 4))
+        return RecursionWeights(
+            w1h=first.weight[:, : self.config.deter], w2=second.weight, b2=second.bias,
+            w3=third.weight, b3=third.bias, wz=self.gru.weight_ih[:, : self.config.stoch],
+            whh=self.gru.weight_hh, bhh=self.gru.bias_hh)
 
     def prior(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return _gaussian(self.prior_head(h), self.config.min_std)
@@ -229,23 +245,23 @@ class ForwardDLO(nn.Module):
         `sample=False` latents are the means (validation); predictions are one step each.
         """
         bsz, k = active.shape[:2]
+        c = self.config
         s_t = states[:, :k]
         sn = self._norm(s_t)
         # teacher forcing: the action inputs and the readouts depend on the true s_t only, so
-        # only the belief recursion runs step by step; the rest is one batched call each
+        # only the belief recursion runs step by step; the rest is one batched call each. The
+        # data's parts of the posterior's first layer and of the GRU's input gates are batched
+        # too (time-major for the loop), and the noise is drawn for all steps at once.
         u, ph = self.action_inputs(s_t, active, index, delta)
-        h = self.initial(bsz, states.device)
-        hs, qms, qss, zs = [h], [], [], []
-        for t in range(k):
-            qm, qs = self.posterior(h, sn[:, t])
-            z = qm + qs * torch.randn_like(qs) if sample else qm
-            h = self.gru(torch.cat([z, u[:, t]], -1), h)
-            hs.append(h)
-            qms.append(qm)
-            qss.append(qs)
-            zs.append(z)
-        hh = torch.stack(hs, 1)  # (B, K+1, deter): h_0 .. h_K
-        qm, qs, z = torch.stack(qms, 1), torch.stack(qss, 1), torch.stack(zs, 1)
+        first = self.posterior_head[0]
+        p = F.linear(sn.flatten(-2), first.weight[:, c.deter:], first.bias).transpose(0, 1)
+        g = F.linear(u, self.gru.weight_ih[:, c.stoch:], self.gru.bias_ih).transpose(0, 1)
+        eps = (torch.randn(k, bsz, c.stoch, device=states.device, dtype=states.dtype) if sample
+               else states.new_zeros(k, bsz, c.stoch))
+        hs, qm, qs, z = belief_recursion(p, g, eps, self._recursion_weights(), c.min_std,
+                                         reference=self.reference_recursion)
+        hh = hs.transpose(0, 1)  # (B, K+1, deter): h_0 .. h_K
+        qm, qs, z = qm.transpose(0, 1), qs.transpose(0, 1), z.transpose(0, 1)
         pm, ps = self.prior(hh)
         kl = kl_diag_normal(qm, qs, pm[:, :k], ps[:, :k])  # KL(q(z_t|h_t,s_t) || p(z_t|h_t))
         rec = (self.reconstruction(torch.cat([hh[:, :k], z], -1)) - sn.flatten(-2)).pow(2).sum(-1)

@@ -29,6 +29,7 @@ from dlo_data.models.forwarddlo import (
     load_model,
     save_model,
 )
+from dlo_data.models.train_step import TrainStep, make_optimizer, resolve_mode
 
 LAST, BEST, METRICS, CONFIG = "last.pt", "best.pt", "metrics.jsonl", "config.json"
 Batch = dict[str, torch.Tensor]
@@ -42,7 +43,8 @@ class TrainConfig:
     every run of K consecutive transitions. `max_steps` counts over the whole run (resumes
     included), `max_minutes` this call only. `train_fraction` < 1 trains on a seeded share of
     the training episodes (nested: 1 % is inside 10 %), with the same held-out episodes, for
-    data-scaling curves.
+    data-scaling curves. `step` picks how each optimisation step runs (`train_step.py`): the
+    same arithmetic either way, a captured CUDA graph being ~10x faster on a GPU.
     """
 
     epochs: int = 200
@@ -58,6 +60,7 @@ class TrainConfig:
     max_steps: int | None = None
     max_minutes: float | None = None
     log_every: int = 50
+    step: str = "auto"  # auto (a CUDA graph on CUDA, else eager), eager or graph
     model: dict[str, Any] = field(default_factory=lambda: ForwardDLOConfig().to_dict())
 
     @classmethod
@@ -261,7 +264,7 @@ def train(
         # what may change on resume: how long to train, where, and how often to log
         cfg = TrainConfig(**{**asdict(saved), "epochs": cfg.epochs, "device": cfg.device,
                              "max_steps": cfg.max_steps, "max_minutes": cfg.max_minutes,
-                             "log_every": cfg.log_every})
+                             "log_every": cfg.log_every, "step": cfg.step})
         train_ids, val_ids = ckpt["split"]["train"], ckpt["split"]["val"]
     else:
         torch.manual_seed(cfg.seed)
@@ -286,10 +289,16 @@ def train(
     else:
         model = ForwardDLO(ForwardDLOConfig.from_dict(cfg.model)).to(device)
         model.set_normalization(normalization_of(train_ds))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    mode = resolve_mode(cfg.step, device)
+    opt = make_optimizer(model, cfg.lr, mode)
     st = TrainState()
     if ckpt is not None:
         opt.load_state_dict(ckpt["optimizer"])
+        for group in opt.param_groups:  # the saved groups carry the saving run's mode
+            group["capturable"] = mode == "graph"
+        for state in opt.state.values():  # capturable Adam counts its steps on the device
+            if "step" in state:
+                state["step"] = state["step"].to(device if mode == "graph" else "cpu")
         st = TrainState(**ckpt["state"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         if device.type == "cuda" and ckpt["rng"].get("cuda") is not None:
@@ -317,6 +326,7 @@ def train(
                   "params": model.param_counts()["total"], "device": str(device),
                   "resumed_at_step": st.step})
     model.train()
+    step = TrainStep(model, opt, cfg.grad_clip, mode, cfg.batch_size)
     # one bar for the whole run (epochs x batches); the epoch and validation RMSE ride on it
     bar = tqdm(total=cfg.epochs * steps_per_epoch,
                initial=min(st.epoch * steps_per_epoch + st.batch_in_epoch,
@@ -328,13 +338,7 @@ def train(
         for b in batches.epoch(st.epoch, skip=st.batch_in_epoch):
             frac = st.epoch + st.batch_in_epoch / steps_per_epoch
             beta = min(1.0, frac / cfg.beta_epochs) if cfg.beta_epochs > 0 else 1.0
-            loss, parts, _ = model.loss(b["states"], b["active"], b["index"], b["delta"], beta,
-                                        mask=b["mask"])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
+            parts = step(b, beta)
             st.step += 1
             st.batch_in_epoch += 1
             st.elapsed_s = base + time.monotonic() - t0

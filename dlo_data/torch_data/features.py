@@ -54,6 +54,7 @@ def phi(
     n_segments: int = 70,
     tau: float = TAU,
     out: torch.Tensor | None = None,
+    check_range: bool = True,
 ) -> torch.Tensor:
     """target (..., 2, 3), index (..., 2), active (..., 2) -> (..., N, 12), vectorised.
 
@@ -64,6 +65,8 @@ def phi(
     into the output: one pass over the output memory instead of a dozen broadcast passes
     (docs/full-scale.md). Dtypes the kernel lacks, and grasped indices outside 0..N-1, take
     the arithmetic path `phi_formula`.
+
+    `check_range=False`: the caller guarantees every active index is in 0..N-1 (no host sync).
 
     `out` (contiguous, (..., N, 12), no grad): write there instead, by one gather of the pair
     table's rows plus a tiled add of the targets (`_add_targets`). About as fast as
@@ -78,7 +81,10 @@ def phi(
         return slow if out is None else out.copy_(slow)
     idx = index.reshape(-1, 2).long()
     act = active.reshape(-1, 2)
-    if idx.numel():  # an active index outside 0..N-1: one min/max (a masked select cost 5x)
+    # an active index outside 0..N-1: one min/max (a masked select cost 5x). The check reads
+    # the answer on the host; `check_range=False` (indices known to lie in 0..N-1, e.g.
+    # clamped) skips it, so a CUDA-graph-captured training step never waits on the host
+    if check_range and idx.numel():
         lo, hi = torch.aminmax(torch.where(act, idx, 0))
         if bool((lo < 0) | (hi >= n_segments)):
             slow = phi_formula(target, index, active, n_segments=n_segments, tau=tau)

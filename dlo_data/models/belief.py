@@ -1,0 +1,202 @@
+"""The teacher-forced belief recursion of ForwardDLO, with a hand-written backward pass.
+
+Why: on a GPU a training step is ~56 tiny steps of this recursion one after the other, so the
+number of kernels, not arithmetic, sets the pace (19.7 steps/s eager on an H100, 2026-12-22).
+Autograd through the plain loop launches, per step and per weight, a weight-gradient matmul and
+an accumulation add, and per-step slicing of the precomputed inputs scatters gradients into
+full-size zero tensors. `BeliefRecursion` keeps only what must be sequential inside the loop
+(the matmuls that carry the gradient back through h, and the elementwise derivatives) and
+computes every weight gradient afterwards as one matmul over all K x B rows. The function is
+the same as `reference_recursion` (the loop autograd differentiates, kept as the reference the
+tests and `benchmarks/train_throughput.py` compare against); only float rounding differs.
+
+What is inside one step t (time-major tensors, h_0 = 0):
+
+    a1 = P[t] + h W1h^T,  e1 = elu(a1),  e2 = elu(e1 W2^T + b2),  o = e2 W3^T + b3
+    qm, r = split(o),  qs = softplus(r) + min_std,  z = qm + qs * eps[t]
+    gi = G[t] + z Wz^T,  gh = h Whh^T + bhh,  h' = GRU gates(gi, gh, h)
+
+P (the state's part of the posterior's first layer, plus its bias) and G (the action's part of
+the GRU input gates, plus b_ih) depend on the data only, so the caller computes them for all t
+in one batched call each, outside the loop; their gradients come back as dP and dG.
+No host synchronisation anywhere: the step can be captured in a CUDA graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch.nn import functional as F
+
+
+@dataclass(frozen=True)
+class RecursionWeights:
+    """The parameters the recursion uses inside its loop (views of the model's own)."""
+
+    w1h: torch.Tensor  # (H1, D): the belief's columns of the posterior's first layer
+    w2: torch.Tensor  # (H1, H1)
+    b2: torch.Tensor  # (H1,)
+    w3: torch.Tensor  # (2S, H1)
+    b3: torch.Tensor  # (2S,)
+    wz: torch.Tensor  # (3D, S): the latent's columns of the GRU's input weights
+    whh: torch.Tensor  # (3D, D)
+    bhh: torch.Tensor  # (3D,)
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.w1h, self.w2, self.b2, self.w3, self.b3, self.wz, self.whh, self.bhh)
+
+
+def _gru_gates(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor
+               ) -> tuple[torch.Tensor, ...]:
+    """PyTorch's GRUCell from precomputed gates: (h', r, u, n, gh_n)."""
+    i_r, i_u, i_n = gi.chunk(3, -1)
+    h_r, h_u, h_n = gh.chunk(3, -1)
+    r = torch.sigmoid(i_r + h_r)
+    u = torch.sigmoid(i_u + h_u)
+    n = torch.tanh(i_n + r * h_n)
+    return n + u * (h - n), r, u, n, h_n
+
+
+def _use_fused_gru(x: torch.Tensor) -> bool:
+    # ATen's fused GRU cell (one kernel forward, one backward) exists for CUDA tensors only
+    return x.is_cuda and hasattr(torch, "_thnn_fused_gru_cell")
+
+
+def reference_recursion(
+    p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor, w: RecursionWeights, min_std: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The recursion as a plain autograd loop: (hs (K+1, B, D), qm, qs, z (K, B, S))."""
+    k, b = p.shape[:2]
+    d = w.whh.shape[1]
+    s = w.wz.shape[1]
+    h = p.new_zeros(b, d)
+    hs, qms, qss, zs = [h], [], [], []
+    for t in range(k):
+        e1 = F.elu(p[t] + h @ w.w1h.t())
+        e2 = F.elu(F.linear(e1, w.w2, w.b2))
+        o = F.linear(e2, w.w3, w.b3)
+        qm, raw = o[:, :s], o[:, s:]
+        qs = F.softplus(raw) + min_std
+        z = qm + qs * eps[t]
+        h, *_ = _gru_gates(g[t] + z @ w.wz.t(), F.linear(h, w.whh, w.bhh), h)
+        hs.append(h)
+        qms.append(qm)
+        qss.append(qs)
+        zs.append(z)
+    return torch.stack(hs), torch.stack(qms), torch.stack(qss), torch.stack(zs)
+
+
+class BeliefRecursion(torch.autograd.Function):
+    """`reference_recursion` with the backward pass written out (see the module docstring)."""
+
+    @staticmethod
+    def forward(ctx: Any, p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor,
+                min_std: float, *weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        w1h, w2, b2, w3, b3, wz, whh, bhh = weights
+        k, b = p.shape[:2]
+        d, s = whh.shape[1], wz.shape[1]
+        fused = _use_fused_gru(p)
+        h = p.new_zeros(b, d)
+        hs, e1s, e2s, raws, qms, qss, zs, gates = [h], [], [], [], [], [], [], []
+        w1h_t, w2_t, w3_t, wz_t, whh_t = w1h.t(), w2.t(), w3.t(), wz.t(), whh.t()
+        for t in range(k):
+            e1 = F.elu(torch.addmm(p[t], h, w1h_t))
+            e2 = F.elu(torch.addmm(b2, e1, w2_t))
+            o = torch.addmm(b3, e2, w3_t)
+            qm, raw = o[:, :s], o[:, s:]
+            qs = F.softplus(raw).add_(min_std)
+            z = torch.addcmul(qm, qs, eps[t])
+            gi = torch.addmm(g[t], z, wz_t)
+            gh = torch.addmm(bhh, h, whh_t)
+            if fused:
+                h, work = torch._thnn_fused_gru_cell(gi, gh, h)
+                gates.append(work)
+            else:
+                h, r, u, n, h_n = _gru_gates(gi, gh, h)
+                gates.append((r, u, n, h_n))
+            hs.append(h)
+            e1s.append(e1)
+            e2s.append(e2)
+            raws.append(raw)
+            qms.append(qm)
+            qss.append(qs)
+            zs.append(z)
+        hs_t = torch.stack(hs)
+        z_t = torch.stack(zs)
+        ctx.fused, ctx.gates = fused, gates
+        ctx.save_for_backward(hs_t, torch.stack(e1s), torch.stack(e2s), torch.stack(raws), z_t,
+                              eps, *weights)
+        return hs_t, torch.stack(qms), torch.stack(qss), z_t
+
+    @staticmethod
+    def backward(ctx: Any, d_hs: torch.Tensor | None, d_qm: torch.Tensor | None,
+                 d_qs: torch.Tensor | None, d_z: torch.Tensor | None
+                 ) -> tuple[torch.Tensor | None, ...]:
+        hs, e1s, e2s, raws, zs, eps, *weights = ctx.saved_tensors
+        w1h, w2, b2, w3, b3, wz, whh, bhh = weights
+        k, b, d = hs.shape[0] - 1, hs.shape[1], hs.shape[2]
+        s = wz.shape[1]
+        d_hs = torch.zeros_like(hs) if d_hs is None else d_hs
+        d_qm = torch.zeros_like(zs) if d_qm is None else d_qm
+        d_qs = torch.zeros_like(zs) if d_qs is None else d_qs
+        d_z = torch.zeros_like(zs) if d_z is None else d_z
+        dh = d_hs[k].clone()
+        da1s: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
+        da2s: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
+        dos: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
+        dgis: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
+        dghs: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
+        for t in range(k - 1, -1, -1):
+            if ctx.fused:
+                dgi, dgh, dh_direct, _, _ = torch._thnn_fused_gru_cell_backward(
+                    dh, ctx.gates[t], False)
+            else:
+                r, u, n, h_n = ctx.gates[t]
+                dn = dh * (1 - u)
+                dan = dn * (1 - n * n)
+                dar = dan * h_n * r * (1 - r)
+                dau = dh * (hs[t] - n) * u * (1 - u)
+                dgi = torch.cat([dar, dau, dan], -1)
+                dgh = torch.cat([dar, dau, dan * r], -1)
+                dh_direct = dh * u
+            dzt = torch.addmm(d_z[t], dgi, wz)
+            do = torch.empty(b, 2 * s, dtype=dh.dtype, device=dh.device)
+            torch.add(dzt, d_qm[t], out=do[:, :s])
+            torch.ops.aten.softplus_backward.grad_input(
+                torch.addcmul(d_qs[t], dzt, eps[t]), raws[t], 1.0, 20.0, grad_input=do[:, s:])
+            da2 = torch.ops.aten.elu_backward(do @ w3, 1.0, 1.0, 1.0, True, e2s[t])
+            da1 = torch.ops.aten.elu_backward(da2 @ w2, 1.0, 1.0, 1.0, True, e1s[t])
+            dh = torch.addmm(dh_direct, dgh, whh).addmm_(da1, w1h).add_(d_hs[t])
+            da1s[t], da2s[t], dos[t], dgis[t], dghs[t] = da1, da2, do, dgi, dgh
+        ctx.gates = None
+        # every weight gradient at once: one matmul over all K x B rows each
+        da1_all = torch.stack(da1s).view(k * b, -1)
+        da2_all = torch.stack(da2s).view(k * b, -1)
+        do_all = torch.stack(dos).view(k * b, -1)
+        dgi_all = torch.stack(dgis)
+        dgh_all = torch.stack(dghs).view(k * b, -1)
+        h_in = hs[:k].reshape(k * b, d)
+        grads = (
+            da1_all.t() @ h_in,
+            da2_all.t() @ e1s.view(k * b, -1), da2_all.sum(0),
+            do_all.t() @ e2s.view(k * b, -1), do_all.sum(0),
+            dgi_all.view(k * b, -1).t() @ zs.view(k * b, s),
+            dgh_all.t() @ h_in, dgh_all.sum(0),
+        )
+        grads = tuple(gr if wt.requires_grad else None for gr, wt in zip(grads, weights))
+        return (da1_all.view(k, b, -1), dgi_all, None, None, *grads)
+
+
+def belief_recursion(
+    p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor, w: RecursionWeights, min_std: float,
+    *, reference: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(hs (K+1, B, D), qm, qs, z (K, B, S)) for time-major P (K, B, H1), G (K, B, 3D) and noise
+    eps (K, B, S) (zeros: the mean latents). `reference=True` runs the plain autograd loop."""
+    if reference or not torch.is_grad_enabled():
+        # no gradient wanted (validation, evaluation): the loop alone is the same forward
+        return reference_recursion(p, g, eps, w, min_std)
+    return BeliefRecursion.apply(p.contiguous(), g.contiguous(), eps.contiguous(), min_std,
+                                 *w.tensors())
