@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization
-from dlo_data.models.train_step import TrainStep, make_optimizer
+from dlo_data.models.train_step import PRECISIONS, TrainStep, make_optimizer
 
 PAPER_STEPS = 200 * (43_200 * 0.85) / 32
 
@@ -63,20 +63,23 @@ VARIANTS = {  # name -> (belief recursion: the autograd loop?, step mode)
 }
 
 
-def build(name: str, device: torch.device, batch_size: int) -> TrainStep:
+def build(name: str, device: torch.device, batch_size: int, precision: str = "fp32"
+          ) -> TrainStep:
     reference, mode = VARIANTS[name]
     torch.manual_seed(0)
     model = ForwardDLO().to(device)
     model.set_normalization(Normalization([0.35, 0.0, 0.005], 0.2, 0.005))
     model.reference_recursion = reference
     model.train()
-    return TrainStep(model, make_optimizer(model, 5e-4, mode), 100.0, mode, batch_size)  # type: ignore[arg-type]
+    return TrainStep(model, make_optimizer(model, 5e-4, mode), 100.0, mode,  # type: ignore[arg-type]
+                     batch_size, precision)  # type: ignore[arg-type]
 
 
-def first_losses(name: str, device: torch.device, xs: list[dict[str, torch.Tensor]]) -> list[float]:
+def first_losses(name: str, device: torch.device, xs: list[dict[str, torch.Tensor]],
+                 precision: str = "fp32") -> list[float]:
     """The losses of the first steps from seed 0 on fixed batches: equal across variants up to
     float rounding when they train the same model the same way."""
-    step = build(name, device, xs[0]["states"].shape[0])
+    step = build(name, device, xs[0]["states"].shape[0], precision)
     torch.manual_seed(1)
     if device.type == "cuda":
         torch.cuda.manual_seed(1)
@@ -142,42 +145,45 @@ def main() -> None:
                    help="default: all that run on the device")
     p.add_argument("--check-steps", type=int, default=8,
                    help="first steps whose losses are compared across variants")
-    p.add_argument("--tf32", action="store_true", help="TF32 matmuls on CUDA (off: exact fp32)")
+    p.add_argument("--precision", nargs="+", default=["fp32"], choices=list(PRECISIONS),
+                   help="fp32 (exact), tf32 (TF32 matmuls), bf16 (autocast heads and decoder); "
+                        "several: each variant at each, compared with the first")
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     device = torch.device(a.device)
-    if a.tf32:
-        torch.backends.cuda.matmul.allow_tf32 = True
     names = a.variants or [n for n, (_, m) in VARIANTS.items()
                            if m != "graph" or device.type == "cuda"]
     x = batch(device, a.batch, a.window)
     xs = [batch(device, a.batch, a.window, seed=i) for i in range(a.check_steps)]
     card, commit, date = _card(device), _commit(), time.strftime("%Y-%m-%d")
-    print(f"{card}, batch {a.batch}, window {a.window}, tf32 {a.tf32}, commit {commit}",
+    print(f"{card}, batch {a.batch}, window {a.window}, commit {commit}",
           flush=True)
     print(f"gradient check (float64, fused backward vs autograd loop): max rel diff "
           f"{gradient_check(device):.1e}", flush=True)
     rows, ref_losses = [], None
-    for name in names:
+    runs = [(n, pr) for pr in a.precision for n in names
+            if pr == a.precision[0] or VARIANTS[n][1] != "eager" or n == "eager"]
+    for name, precision in runs:
+        label = f"{name} [{precision}]"
         try:
-            losses = first_losses(name, device, xs)
-            step = build(name, device, a.batch)
+            losses = first_losses(name, device, xs, precision)
+            step = build(name, device, a.batch, precision)
             sps, n = timed(lambda s=step: s(x, 1.0), device, a.seconds)
         except Exception as exc:  # a variant that cannot run here is reported, not fatal
-            print(f"{name}: failed ({type(exc).__name__}: {exc})", flush=True)
+            print(f"{label}: failed ({type(exc).__name__}: {exc})", flush=True)
             continue
         ref_losses = ref_losses or losses
         rel = max(abs(u - v) / max(abs(v), 1e-12) for u, v in zip(losses, ref_losses))
         row = {"card": card, "date": date, "commit": commit, "device": str(device),
-               "variant": name, "batch": a.batch, "window": a.window, "tf32": a.tf32,
+               "variant": name, "precision": precision, "batch": a.batch, "window": a.window,
                "steps": n, "steps_per_s": sps, "transitions_per_s": sps * a.batch * a.window,
                "paper_regime_h": PAPER_STEPS / sps / 3600, "first_losses": losses,
-               "max_rel_loss_diff_vs_first_variant": rel}
+               "max_rel_loss_diff_vs_first": rel}
         rows.append(row)
-        print(f"{name:>22} on {device}: {sps:8.1f} steps/s, {row['transitions_per_s']:10,.0f} "
-              f"transitions/s; the paper's regime ({PAPER_STEPS:,.0f} steps) takes "
-              f"{row['paper_regime_h']:.2f} h; first {len(losses)} losses vs {names[0]}: "
-              f"max rel diff {rel:.1e}", flush=True)
+        print(f"{label:>29} on {device}: {sps:7.1f} steps/s, "
+              f"{row['transitions_per_s']:9,.0f} tr/s; paper regime "
+              f"({PAPER_STEPS:,.0f} steps) {row['paper_regime_h']:.2f} h; first {len(losses)} "
+              f"losses vs {runs[0][0]} [{runs[0][1]}]: max rel diff {rel:.1e}", flush=True)
         if a.json:  # as it goes: a run cut short keeps what it measured
             a.json.write_text(json.dumps(rows, indent=2))
     if len(rows) >= 2:

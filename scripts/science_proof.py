@@ -48,10 +48,13 @@ def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (
     except subprocess.TimeoutExpired:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(timeout=120)
-        except subprocess.TimeoutExpired:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:  # committed episodes survive a kill (30 s commits)
+            print("the command did not stop within 20 s of SIGINT: killed; what it committed "
+                  "is kept", flush=True)
             proc.kill()
             proc.wait()
+            return proc.returncode
     if proc.returncode not in ok + (130, -signal.SIGINT):
         raise SystemExit(f"error: command failed with exit {proc.returncode}")
     return proc.returncode

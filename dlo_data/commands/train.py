@@ -43,6 +43,12 @@ def train(
     layout: Layout = typer.Option(
         "table2", "--layout", help="Action inputs: table2 (paper counts) or loaders."
     ),
+    step: str = typer.Option(
+        "auto", "--step", help="How each optimisation step runs: auto (a captured CUDA graph "
+        "on CUDA, else eager), eager or graph. Same arithmetic; the graph is ~10x faster."),
+    precision: str = typer.Option(
+        "tf32", "--precision", help="Matmul precision on CUDA: tf32 (TF32 tensor cores), fp32 "
+        "(exact) or bf16 (autocast heads and decoder). No effect on CPU."),
     threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -54,11 +60,17 @@ def train(
 
     if not 0.0 < train_fraction <= 1.0:
         raise DloDataError(f"--train-fraction must be in (0, 1], not {train_fraction}")
+    if step not in ("auto", "eager", "graph"):
+        raise DloDataError(f"--step must be auto, eager or graph, not {step!r}")
+    if precision not in ("fp32", "tf32", "bf16"):
+        raise DloDataError(f"--precision must be fp32, tf32 or bf16, not {precision!r}")
+    if step == "graph" and not device.startswith("cuda"):
+        raise DloDataError(f"--step graph needs a CUDA --device, not {device!r}")
     _threads(threads)
     cfg = TrainConfig(
         epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
         seed=seed, device=device, max_steps=max_steps, max_minutes=max_minutes,
-        train_fraction=train_fraction,
+        train_fraction=train_fraction, step=step, precision=precision,
         model=ForwardDLOConfig(layout=layout).to_dict(),
     )
     def opening(info: dict) -> None:  # one line; per-epoch figures go to the bar and the log

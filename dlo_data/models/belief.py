@@ -92,6 +92,7 @@ class BeliefRecursion(torch.autograd.Function):
     """`reference_recursion` with the backward pass written out (see the module docstring)."""
 
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)  # fp32 under autocast
     def forward(ctx: Any, p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor,
                 min_std: float, *weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
         w1h, w2, b2, w3, b3, wz, whh, bhh = weights
@@ -131,6 +132,7 @@ class BeliefRecursion(torch.autograd.Function):
         return hs_t, torch.stack(qms), torch.stack(qss), z_t
 
     @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx: Any, d_hs: torch.Tensor | None, d_qm: torch.Tensor | None,
                  d_qs: torch.Tensor | None, d_z: torch.Tensor | None
                  ) -> tuple[torch.Tensor | None, ...]:

@@ -120,10 +120,12 @@ class SegmentDecoder(nn.Module):
         """hz (B, belief), emb (N, embed), local (B, N, local) -> (B, N, 3)."""
         w = self.first.weight
         b, e = self.belief, self.belief + self.embed
-        x = F.linear(hz, w[:, :b], self.first.bias)[:, None, :]
-        x = x + F.linear(emb, w[:, b:e])[None]
-        x = x + F.linear(local, w[:, e:])
-        return self.rest(x)
+        base = F.linear(hz, w[:, :b], self.first.bias)[:, None, :] + F.linear(emb, w[:, b:e])
+        # the per-segment part added inside the matmul (addmm): one pass over the (B, N, width)
+        # activations fewer each way than a matmul then an add
+        x = torch.addmm(base.view(-1, base.shape[-1]), local.reshape(-1, local.shape[-1]),
+                        w[:, e:].t())
+        return self.rest(x).view(*local.shape[:-1], 3)
 
 
 @dataclass

@@ -61,6 +61,7 @@ class TrainConfig:
     max_minutes: float | None = None
     log_every: int = 50
     step: str = "auto"  # auto (a CUDA graph on CUDA, else eager), eager or graph
+    precision: str = "tf32"  # CUDA matmuls: tf32, fp32 (exact) or bf16 autocast; CPU: fp32
     model: dict[str, Any] = field(default_factory=lambda: ForwardDLOConfig().to_dict())
 
     @classmethod
@@ -264,7 +265,8 @@ def train(
         # what may change on resume: how long to train, where, and how often to log
         cfg = TrainConfig(**{**asdict(saved), "epochs": cfg.epochs, "device": cfg.device,
                              "max_steps": cfg.max_steps, "max_minutes": cfg.max_minutes,
-                             "log_every": cfg.log_every, "step": cfg.step})
+                             "log_every": cfg.log_every, "step": cfg.step,
+                             "precision": cfg.precision})
         train_ids, val_ids = ckpt["split"]["train"], ckpt["split"]["val"]
     else:
         torch.manual_seed(cfg.seed)
@@ -326,7 +328,8 @@ def train(
                   "params": model.param_counts()["total"], "device": str(device),
                   "resumed_at_step": st.step})
     model.train()
-    step = TrainStep(model, opt, cfg.grad_clip, mode, cfg.batch_size)
+    step = TrainStep(model, opt, cfg.grad_clip, mode, cfg.batch_size,
+                     cfg.precision)  # type: ignore[arg-type]
     # one bar for the whole run (epochs x batches); the epoch and validation RMSE ride on it
     bar = tqdm(total=cfg.epochs * steps_per_epoch,
                initial=min(st.epoch * steps_per_epoch + st.batch_in_epoch,

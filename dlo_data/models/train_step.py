@@ -24,6 +24,8 @@ from dlo_data.models.forwarddlo import ForwardDLO
 
 Batch = dict[str, torch.Tensor]
 StepMode = Literal["auto", "eager", "graph"]
+Precision = Literal["fp32", "tf32", "bf16"]
+PRECISIONS = ("fp32", "tf32", "bf16")
 BATCH_KEYS = ("states", "active", "index", "delta", "mask")
 WARMUP_STEPS = 3
 
@@ -48,8 +50,14 @@ class TrainStep:
     """`step(batch, beta)` -> the loss parts (device tensors, valid until the next call)."""
 
     def __init__(self, model: ForwardDLO, opt: torch.optim.Optimizer, grad_clip: float,
-                 mode: Literal["eager", "graph"], batch_size: int) -> None:
+                 mode: Literal["eager", "graph"], batch_size: int,
+                 precision: Precision = "fp32") -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not "
+                             f"{precision!r}")
         self.model, self.opt, self.grad_clip, self.mode = model, opt, grad_clip, mode
+        self.precision = precision
+        self._autocast = precision == "bf16" and next(model.parameters()).is_cuda
         self.batch_size = batch_size
         self.steps = 0
         self._graph: torch.cuda.CUDAGraph | None = None
@@ -59,13 +67,21 @@ class TrainStep:
         self._side: torch.cuda.Stream | None = None
 
     def _eager(self, b: Batch, beta: float | torch.Tensor) -> dict[str, torch.Tensor]:
-        loss, parts, _ = self.model.loss(b["states"], b["active"], b["index"], b["delta"], beta,
-                                         mask=b["mask"])
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
-        self.opt.step()
+        # tf32: every matmul (backward too) on TF32 tensor cores; bf16: the forward's batched
+        # heads and decoder under bf16 autocast, the belief recursion, weights and Adam in fp32
+        matmul = torch.backends.cuda.matmul
+        saved, matmul.allow_tf32 = matmul.allow_tf32, self.precision != "fp32"
+        try:
+            with torch.autocast("cuda", torch.bfloat16, enabled=self._autocast):
+                loss, parts, _ = self.model.loss(b["states"], b["active"], b["index"],
+                                                 b["delta"], beta, mask=b["mask"])
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.grad_clip)
+            self.opt.step()
+        finally:
+            matmul.allow_tf32 = saved
         return parts
 
     def _fill(self, b: Batch) -> None:

@@ -18,12 +18,16 @@ mkdir -p "$W"
 mode=${1:-poll}
 if [[ $mode == start ]]; then
   . tools/device/gpu_install.sh
+  if [[ -d /tmp/parts/typer ]]; then  # the CLI needs typer 0.29 (the image has 0.27)
+    python -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/site \
+      /tmp/parts/typer/*.whl && python -c "import typer; print('typer', typer.__version__)"
+  fi
   nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv,noheader | tee "$W/gpu.txt"
   mkdir -p "$W/results"
   cat > "$W/job.sh" <<EOF
 cd "$PWD"
 echo "== trainer throughput, paper settings"
-timeout 120 python benchmarks/train_throughput.py --device cuda --seconds 6 --json "$W/results/train_throughput.json"
+[[ ${TT:-1} == 1 ]] && timeout 120 python benchmarks/train_throughput.py --device cuda --seconds 6 --json "$W/results/train_throughput.json"
 for path in ${PATHS_TO_TRY:-fused newton}; do
   echo "== science proof, solver path \$path, \$(date -u +%H:%M:%S)"
   if python scripts/science_proof.py --work "$W/\$path" --solver-path "\$path" --device cuda:0 \
