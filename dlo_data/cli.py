@@ -61,6 +61,12 @@ def main() -> None:
     except DloDataError as exc:
         typer.secho(f"error: {exc}", fg="red", err=True)
         sys.exit(exc.exit_code)
+    except OSError as exc:  # a full disk, an I/O error: one line naming file and errno
+        from dlo_data.store.oserrors import storage_error
+
+        err = storage_error(exc)
+        typer.secho(f"error: {err}", fg="red", err=True)
+        sys.exit(err.exit_code)
     except KeyboardInterrupt:
         typer.secho("interrupted", fg="yellow", err=True)
         sys.exit(130)

@@ -19,6 +19,7 @@ import pytest
 from dlo_data.export import lerobot as exp
 from dlo_data.export.lerobot_stats import STAT_NAMES, episode_stats
 from dlo_data.lerobot_format import FEATURES, QUANTILES
+from dlo_data.store.oserrors import StorageError
 from dlo_data.store.reader import open_dataset
 from dlo_data.store.writer import DatasetWriter
 from dlo_data.synthetic import random_episode
@@ -156,7 +157,7 @@ def test_a_failed_export_leaves_nothing(dataset: Path, tmp_path: Path,
         return episode_stats(values, lengths)
 
     monkeypatch.setattr(exp, "episode_stats", fail_late)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(StorageError, match="lr: disk full$"):  # one line, no traceback
         exp.export_lerobot(dataset, tmp_path / "lr")
     assert list(tmp_path.iterdir()) == []
 

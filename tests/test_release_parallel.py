@@ -131,11 +131,11 @@ def test_a_failing_parallel_release_leaves_nothing(sim: Path, tmp_path: Path,
     with pytest.raises(DatasetCorruptError, match="sha256 differs") as info:
         build_release([bad], out, ReleaseOptions(figures=False, jobs=2))
     assert info.value.file == str(f)  # the worker's error keeps its fields
-    assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # not even the parent it made
     r = subprocess.run([sys.executable, "-m", "dlo_data.cli", "release", str(bad), "--out",
                         str(out), "--no-figures", "--jobs", "2"], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "sha256 differs" in r.stderr
-    assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # not even the parent it made
 
 
 def test_an_index_that_names_other_rows_is_refused(sim: Path, tmp_path: Path,
@@ -148,7 +148,7 @@ def test_an_index_that_names_other_rows_is_refused(sim: Path, tmp_path: Path,
     out = tmp_path / "out" / "REL"
     with pytest.raises(DatasetCorruptError, match="hold another episode"):
         build_release([bad], out, ReleaseOptions(figures=False, jobs=2))
-    assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # not even the parent it made
 
 
 def test_verify_cli_says_when_it_reuses_and_full_runs_everything(

@@ -95,7 +95,7 @@ def test_failed_release_leaves_nothing_and_summarises(inputs: tuple[Path, Path],
     with pytest.raises(ReleaseCheckError) as info:
         build_release([sim, bad], out, ReleaseOptions(figures=False, mcap=False))
     assert info.value.report.counts()["spacing"] >= 6
-    assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # not even the parent it made
     r = subprocess.run([sys.executable, "-m", "dlo_data.cli", "release", str(sim), str(bad),
                         "--out", str(out), "--no-figures", "--no-mcap"],
                        capture_output=True, text=True)
@@ -104,7 +104,7 @@ def test_failed_release_leaves_nothing_and_summarises(inputs: tuple[Path, Path],
     assert "failed its own check, nothing was written" in lines[0]
     assert "spacing" in lines[0] and "error(s)" in lines[0]
     assert len(lines) <= 5, r.stderr  # a summary and a few examples, not every violation
-    assert not out.exists() and list((tmp_path / "out").iterdir()) == []
+    assert not (tmp_path / "out").exists()  # not even the parent it made
 
 
 def test_validate_holds_each_episode_to_its_own_inputs_rules(

@@ -42,14 +42,11 @@ from dlo_data.lerobot_format import (
     STATS_PATH,
     TASKS_PATH,
 )
-from dlo_data.store.atomic import (
-    publish_dir,
-    remove_dead_work_dirs,
-    work_dir_for,
-    write_bytes_atomic,
-)
+from dlo_data.store.atomic import work_dir_for, write_bytes_atomic
+from dlo_data.store.oserrors import one_line_os_errors
 from dlo_data.store.plain_parquet import RollingParquetFiles, write_plain_parquet
 from dlo_data.store.provenance import ReleaseSource
+from dlo_data.store.publish import claim_output, publish_folder
 from dlo_data.store.sources import LocalShards
 
 ROW_GROUP_ROWS = 16_384  # rows per block / row group: ~15 MB of frames, bounded memory
@@ -284,19 +281,30 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
     from dlo_data.opener import open_dataset
 
     out = Path(out)
+    if fps < 1:
+        raise DloDataError(f"--fps must be a positive integer, not {fps}")
+    with one_line_os_errors(file=out), claim_output(out):
+        _check_output(out, overwrite)
+        ds = open_dataset(src)
+        needed = sum(s.parquet.bytes for s in ds.manifest.shards)
+        with one_line_os_errors(file=out, needed_bytes=needed):
+            return _export(ds, src, out, fps)
+
+
+def _check_output(out: Path, overwrite: bool) -> None:
+    """May the export be written to `out`? Checked under the output lock (`claim_output`)."""
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise DloDataError("output folder exists and is not empty (pass --overwrite)",
                                file=str(out))
-        if not (out / INFO_PATH).is_file():  # --overwrite deletes: only an earlier export
+        if not (out / INFO_PATH).is_file():  # --overwrite replaces: only an earlier export
             raise DloDataError("--overwrite replaces only an earlier LeRobot export (with "
                                f"{INFO_PATH}); choose another output folder", file=str(out))
-    if fps < 1:
-        raise DloDataError(f"--fps must be a positive integer, not {fps}")
-    ds = open_dataset(src)
+
+
+def _export(ds: Any, src: str | Path, out: Path, fps: int) -> dict[str, Any]:
     order, splits = _order(ds)
     _keep_one_shard(ds, order)
-    remove_dead_work_dirs(out)  # what a killed export left
     work = work_dir_for(out)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
@@ -365,7 +373,7 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: int = 1,
             "data_path": DATA_PATH, "video_path": None, "features": FEATURES,
         }
         write_bytes_atomic(work / INFO_PATH, json.dumps(info, indent=4).encode())
-        publish_dir(work, out)
+        publish_folder(work, out)
     except BaseException:
         data_files.abort()
         episode_files.abort()

@@ -31,17 +31,13 @@ from dlo_data.release.splits import SPLITS, SplitItem, SplitPlan, plan_splits, s
 from dlo_data.resources import resource_dir
 from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
-from dlo_data.store.atomic import (
-    publish_dir,
-    remove_dead_work_dirs,
-    sha256_file,
-    work_dir_for,
-    write_bytes_atomic,
-)
+from dlo_data.store.atomic import sha256_file, work_dir_for, write_bytes_atomic
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
 from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry
 from dlo_data.store.mcap_shard import EPISODE_GAP_S
+from dlo_data.store.oserrors import one_line_os_errors
 from dlo_data.store.provenance import ReleaseSource
+from dlo_data.store.publish import claim_output, publish_folder
 from dlo_data.store.reader import Dataset
 from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES
 
@@ -273,8 +269,11 @@ def _write_shards(
                 new_id=np.asarray([e.new_id for e in members], dtype=np.int64),
                 mcap_start_s=np.asarray(starts, dtype=np.float64)))
         done = ordered_map(write_release_shard, [(t,) for t in tasks], jobs)
-    finally:
-        shutil.rmtree(parts_dir, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(parts_dir, ignore_errors=True)  # the first error is the one to report
+        raise
+    shutil.rmtree(parts_dir)  # a part that cannot be removed is a storage error, not a stray
+    # file for verify to find
     shards: list[ShardEntry] = []
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     for (b, i), task, res in zip(where, tasks, done):
@@ -381,24 +380,40 @@ def _is_release(path: Path) -> bool:
     return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
 
 
+def _check_output(out: Path, overwrite: bool) -> None:
+    """May the release be written to `out`? Checked under the output lock (`claim_output`)."""
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
+                               file=str(out))
+        if not _is_release(out):  # --overwrite replaces the folder: only ever an old release
+            raise DloDataError("--overwrite replaces only an earlier release, and this folder "
+                               "is not one; choose another output folder", file=str(out))
+
+
 def build_release(
     sources: Sequence[str | Path], out: str | Path, options: ReleaseOptions | None = None
 ) -> Manifest:
     """Build a release folder at `out` from dataset folders; returns its manifest.
 
     The folder is built under a temporary name beside `out` and verified there; only a release
-    that passes `verify` is renamed to `out`, so a failed one leaves nothing behind.
+    that passes `verify` takes the name `out` (`store.publish`: an old release is swapped out,
+    never removed first), so a failed one leaves nothing behind and an old one stays whole.
+    The output's lock is held from the check that `out` may be written to the publish: a
+    second release into the same output meanwhile is refused. Storage errors are one line.
     """
     opts = options or ReleaseOptions()
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        if not opts.overwrite:
-            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
-                               file=str(out))
-        if not _is_release(out):  # --overwrite deletes the folder: only ever an old release
-            raise DloDataError("--overwrite replaces only an earlier release, and this folder "
-                               "is not one; choose another output folder", file=str(out))
-    inputs = _open_inputs([Path(s) for s in sources])
+    with one_line_os_errors(file=out), claim_output(out):
+        _check_output(out, opts.overwrite)
+        inputs = _open_inputs([Path(s) for s in sources])
+        needed = sum(f.bytes for i in inputs for s in i.ds.manifest.shards
+                     for f in (s.parquet, s.mcap) if f is not None)
+        with one_line_os_errors(file=out, needed_bytes=needed):
+            return _build(inputs, out, opts)
+
+
+def _build(inputs: list[_Input], out: Path, opts: ReleaseOptions) -> Manifest:
     eps = _collect(inputs, opts)
     items = [SplitItem(e.new_id, (e.source, e.rope_id), e.group, e.rows - 1) for e in eps]
     plan = plan_splits(
@@ -407,8 +422,6 @@ def build_release(
         real_unit=opts.group_real_by)
     for e in eps:
         e.split = plan.assignment[e.new_id]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    remove_dead_work_dirs(out)  # a killed release's ~2 GB of parts and half-built shards
     work = work_dir_for(out)
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir()
@@ -471,7 +484,7 @@ def build_release(
             report = verify_release(work, check_mcap=opts.mcap, jobs=resolve_jobs(opts.jobs))
             if not report.ok:
                 raise ReleaseCheckError(report, file=str(out))
-        publish_dir(work, out)
+        publish_folder(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise

@@ -66,27 +66,50 @@ def fsync_path(path: Path) -> None:
 
 
 def commit_file(tmp: Path, final: Path) -> None:
-    """Make a finished temporary file visible under its final name, durably."""
-    fsync_path(tmp)
-    os.replace(tmp, final)
+    """Make a finished temporary file visible under its final name, durably; on an error the
+    temporary is removed (the final name keeps what it had)."""
+    try:
+        fsync_path(tmp)
+        os.replace(tmp, final)
+    except BaseException:
+        remove_quietly(tmp)
+        raise
     fsync_path(final.parent)
 
 
 def write_bytes_atomic(final: Path, data: bytes) -> None:
+    """Replace `final` with `data` all at once; on any error the temporary is removed and the
+    old file (if any) is left as it was."""
     tmp = tmp_path_for(final)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
+        try:
+            view = memoryview(data)
+            while view:  # os.write may write less than asked (and is what fault tests patch)
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+    except BaseException:
+        remove_quietly(tmp)
+        raise
     fsync_path(final.parent)
 
 
+def remove_quietly(path: Path) -> None:
+    """Delete a temporary on an error path; a failure to delete must not hide the error."""
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
 def publish_dir(work: Path, out: Path) -> None:
-    """Swap a finished folder built under a temporary name into place (an old one is removed)."""
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(work, out)
+    """Swap a finished folder built under a temporary name into place; see store/publish.py."""
+    from dlo_data.store.publish import publish_folder
+
+    publish_folder(work, out)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

@@ -69,11 +69,7 @@ class FolderLock:
             os.close(fd)
             raise DloDataError(f"cannot lock the dataset folder ({exc.strerror})",
                                file=str(self.path.parent)) from exc
-        info = {"pid": os.getpid(), "host": socket.gethostname(),
-                "command": " ".join([os.path.basename(sys.argv[0] or "python"), *sys.argv[1:]]),
-                "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        _record_holder(fd)
         self._fd = fd
         _HELD.add(fd)
         return self
@@ -92,6 +88,97 @@ class FolderLock:
             fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
             os.close(fd)
+
+
+class OutputLock:
+    """An exclusive, non-blocking flock on `<parent>/.<name>.lock`, beside an output folder
+    that a release or an export builds elsewhere and then swaps in (store/publish.py).
+
+    The lock cannot live inside the output: the folder it is in is exchanged at publish. It is
+    held from the check that the output may be written to the publish, so two builds of one
+    output never both pass the check and the later silently replace the earlier. The lock file
+    is removed on release (while still locked): a process that opened it just before then
+    finds, once it holds its flock, that the name now points elsewhere (or nowhere), and tries
+    again on the current file, so the removal never lets two holders in. A killed holder leaves
+    the file; the next build takes it over and removes it.
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.path = out.with_name(f".{out.name}.lock")
+        self._fd: int | None = None
+
+    def acquire(self) -> OutputLock:
+        for _ in range(100):  # a new file each time a holder removed the one opened
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                raise DloDataError(f"cannot create the output lock {self.path.name} "
+                                   f"({exc.strerror})", file=str(self.out)) from exc
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _describe(fd)
+                os.close(fd)
+                raise DloDataError(
+                    f"another release or export is writing this output ({holder}); wait for "
+                    "it to finish or choose another output folder", file=str(self.out)) from None
+            except OSError as exc:
+                os.close(fd)
+                raise DloDataError(f"cannot lock the output ({exc.strerror})",
+                                   file=str(self.out)) from exc
+            if _same_file(fd, self.path):
+                _record_holder(fd)
+                self._fd = fd
+                _HELD.add(fd)
+                return self
+            os.close(fd)
+        raise DloDataError("cannot lock the output: its lock file keeps being replaced",
+                           file=str(self.out))
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        _HELD.discard(fd)
+        try:
+            try:
+                os.unlink(self.path)  # still locked: see the class docstring
+            except OSError:
+                pass  # a leftover lock file is harmless: the next build takes it over
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _record_holder(fd: int) -> None:
+    """Who holds the lock, for the refusal another process prints."""
+    info = {"pid": os.getpid(), "host": socket.gethostname(),
+            "command": " ".join([os.path.basename(sys.argv[0] or "python"), *sys.argv[1:]]),
+            "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+    except OSError:
+        pass  # a full disk: the lock holds all the same, a refusal says "not yet recorded"
 
 
 def _describe(fd: int) -> str:

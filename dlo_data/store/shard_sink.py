@@ -16,7 +16,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from dlo_data.records import EpisodeRecord
-from dlo_data.store.atomic import commit_file, sha256_file, tmp_path_for
+from dlo_data.store.atomic import commit_file, remove_quietly, sha256_file, tmp_path_for
 from dlo_data.store.manifest import FileEntry, ShardEntry
 from dlo_data.store.mcap_shard import write_mcap_shard
 from dlo_data.store.parquet_shard import write_parquet_shard
@@ -38,6 +38,26 @@ def row_group_bounds(rows_per_episode: Sequence[int],
         rows_so_far += n
         group_rows += n
     return bounds
+
+
+def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
+                mc_tmp: Path | None, bounds: list[int], metadata: Mapping[str, str],
+                checksums: bool, mcap_starts: Mapping[int, float] | None) -> int | None:
+    """Both temporaries written (the footer's CRC-32 returned): pyarrow's write runs outside
+    the GIL beside the MCAP encoder."""
+    if mc_tmp is None:
+        return write_parquet_shard(table, pq_tmp, bounds, dict(metadata), checksums=checksums)
+    from concurrent.futures import ThreadPoolExecutor
+
+    mc_tmp.parent.mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet-shard") as pool:
+        parquet = pool.submit(write_parquet_shard, table, pq_tmp, bounds, dict(metadata),
+                              checksums=checksums)
+        try:
+            write_mcap_shard(records, mc_tmp, mcap_starts)
+        finally:
+            footer = parquet.result()  # its error first: the shard is the Parquet
+    return footer
 
 
 def write_shard(
@@ -64,31 +84,27 @@ def write_shard(
     pq_final.parent.mkdir(parents=True, exist_ok=True)
     pq_tmp = tmp_path_for(pq_final)
     mc_final = root / mcap_path if mcap_path is not None else None
-    if mc_final is None:
-        footer_crc32 = write_parquet_shard(table, pq_tmp, bounds, dict(metadata),
-                                           checksums=checksums)
-    else:  # the two files at once: pyarrow's write runs outside the GIL beside the MCAP encoder
-        from concurrent.futures import ThreadPoolExecutor
-
-        mc_final.parent.mkdir(parents=True, exist_ok=True)
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="parquet-shard") as pool:
-            parquet = pool.submit(write_parquet_shard, table, pq_tmp, bounds, dict(metadata),
-                                  checksums=checksums)
-            try:
-                write_mcap_shard(records, tmp_path_for(mc_final), mcap_starts)
-            finally:
-                footer_crc32 = parquet.result()  # its error first: the shard is the Parquet
-    commit_file(pq_tmp, pq_final)
-    mcap_entry = None
-    if mc_final is not None and mcap_path is not None:
-        commit_file(tmp_path_for(mc_final), mc_final)
-        mcap_entry = FileEntry(mcap_path, mc_final.stat().st_size, sha256_file(mc_final))
-    return ShardEntry(
-        id=shard_id,
-        rows=table.num_rows,
-        episodes=len(records),
-        transitions=sum(r.n_transitions for r in records),
-        parquet=FileEntry(parquet_path, pq_final.stat().st_size, sha256_file(pq_final)),
-        mcap=mcap_entry,
-        footer_crc32=footer_crc32,
-    )
+    mc_tmp = tmp_path_for(mc_final) if mc_final is not None else None
+    try:
+        footer_crc32 = _write_both(table, records, pq_tmp, mc_tmp, bounds, metadata,
+                                   checksums, mcap_starts)
+        commit_file(pq_tmp, pq_final)
+        mcap_entry = None
+        if mc_final is not None and mc_tmp is not None and mcap_path is not None:
+            commit_file(mc_tmp, mc_final)
+            mcap_entry = FileEntry(mcap_path, mc_final.stat().st_size, sha256_file(mc_final))
+        return ShardEntry(
+            id=shard_id,
+            rows=table.num_rows,
+            episodes=len(records),
+            transitions=sum(r.n_transitions for r in records),
+            parquet=FileEntry(parquet_path, pq_final.stat().st_size, sha256_file(pq_final)),
+            mcap=mcap_entry,
+            footer_crc32=footer_crc32,
+        )
+    except BaseException:  # a full disk, an I/O error, an interrupt: nothing of this shard
+        # stays, neither temporaries nor a file already renamed in (no manifest names it yet)
+        for p in (pq_tmp, mc_tmp, pq_final, mc_final):
+            if p is not None:
+                remove_quietly(p)
+        raise

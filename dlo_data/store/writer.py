@@ -10,6 +10,7 @@ previous manifest and every shard it names intact; stale temporaries are removed
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -22,7 +23,7 @@ from dlo_data.errors import DloDataError, InvalidRecordError
 from dlo_data.records import ActionRules, EpisodeRecord
 from dlo_data.schema import current_schema
 from dlo_data.store.arrow_table import records_to_table
-from dlo_data.store.atomic import remove_stale_tmp
+from dlo_data.store.atomic import remove_quietly, remove_stale_tmp
 from dlo_data.store.layout import (
     MANIFEST,
     MCAP_DIR,
@@ -32,6 +33,7 @@ from dlo_data.store.layout import (
 )
 from dlo_data.store.lock import FolderLock
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
+from dlo_data.store.oserrors import one_line_os_errors
 from dlo_data.store.shard_sink import (
     BYTES_PER_ROW,
     DEFAULT_ROW_GROUP_BYTES,
@@ -71,6 +73,7 @@ class DatasetWriter:
         self._buffer: list[EpisodeRecord] = []
         self._buffer_rows = 0
         self._buffer_since: float | None = None
+        self._broken = ""  # why a manifest commit failed; the writer then refuses to go on
         # One writer per folder, from before the first look at the manifest to close().
         try:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -79,7 +82,8 @@ class DatasetWriter:
                                file=str(self.root)) from exc
         self._lock = FolderLock(self.root).acquire()
         try:
-            self._open(producer, source, rules, resume=resume, overwrite=overwrite)
+            with one_line_os_errors(file=self.root):
+                self._open(producer, source, rules, resume=resume, overwrite=overwrite)
         except BaseException:
             self._lock.release()
             raise
@@ -169,10 +173,21 @@ class DatasetWriter:
         self.manifest.episode_meta[str(episode_id)] = meta
 
     def commit(self) -> ShardEntry | None:
-        """Write the buffered episodes as one shard and record it in the manifest."""
+        """Write the buffered episodes as one shard and record it in the manifest.
+
+        A storage error (a full disk, EIO) is one `StorageError` line; what was committed
+        before stays committed, and this shard leaves no file behind (`write_shard`)."""
         if not self._lock.held:
             raise DloDataError("this writer is closed (its folder lock is given up); open a new "
                                "one with resume to add more", file=str(self.root))
+        if self._broken:  # its manifest in memory may differ from the one on disk
+            raise DloDataError(f"this writer failed to commit earlier ({self._broken}); open a "
+                               "new one with resume to go on from what is committed",
+                               file=str(self.root))
+        with one_line_os_errors(file=self.root):
+            return self._commit()
+
+    def _commit(self) -> ShardEntry | None:
         if not self._buffer:
             self.manifest.save(self.root)  # events may have changed
             return None
@@ -185,6 +200,19 @@ class DatasetWriter:
             metadata={"dlo_data.shard_id": str(shard_id)},
             row_group_bytes=self.row_group_bytes, checksums=self.checksums,
         )
+        try:
+            self._record(records, shard_id, entry)
+        except BaseException as exc:
+            self._broken = f"{type(exc).__name__}: {exc}"
+            self._drop_unrecorded_shard(entry)
+            raise
+        self._buffer.clear()
+        self._buffer_rows = 0
+        self._buffer_since = None
+        return entry
+
+    def _record(self, records: list[EpisodeRecord], shard_id: int, entry: ShardEntry) -> None:
+        """The shard into the manifest, and the manifest onto disk (the commit point)."""
         row = 0
         for rec in records:
             self.manifest.episodes.append(
@@ -198,10 +226,20 @@ class DatasetWriter:
         self.manifest.shards.append(entry)
         self.manifest.stats = self._stats.to_dict()
         self.manifest.save(self.root)
-        self._buffer.clear()
-        self._buffer_rows = 0
-        self._buffer_since = None
-        return entry
+
+    def _drop_unrecorded_shard(self, entry: ShardEntry) -> None:
+        """After a failed manifest save, remove the new shard's files unless the manifest on
+        disk names them (the replace may have happened before the error, e.g. a failed folder
+        fsync); when that cannot be read, they stay for a resumed writer to sort out."""
+        try:
+            doc = json.loads((self.root / MANIFEST).read_bytes())
+            named = {s["parquet"]["path"] for s in doc["shards"]}
+        except (OSError, ValueError, KeyError, TypeError, RecursionError):
+            return
+        if entry.parquet.path not in named:
+            for f in (entry.parquet, entry.mcap):
+                if f is not None:
+                    remove_quietly(self.root / f.path)
 
     def close(self) -> Manifest:
         """Commit what is buffered and give up the folder's lock."""
