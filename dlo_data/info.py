@@ -18,8 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from dlo_data.errors import DatasetCorruptError
 from dlo_data.schema import HANDS
 from dlo_data.stats import StatsAccumulator
+from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import load_manifest
 
 
@@ -38,7 +40,8 @@ def file_problems(root: Path, m: Any) -> list[str]:
     found = [v for v in file_violations(root, m, hash_files=False)
              if v.rule in ("file_missing", "file_size")]
     named = {v.file for v in found}  # one problem per file: its footer only if its size held
-    found += [v for v in footer_violations(root, m) if v.file not in named]
+    found += [v for v in footer_violations(root, m)
+              if v.file not in named and v.severity == "error"]
     return [str(v) for v in found]
 
 
@@ -84,13 +87,18 @@ def dataset_info(path: str | Path, *, physics: bool = False) -> dict[str, Any]:
     the file check found problems: the shards are not read then)."""
     root = Path(path)
     m = load_manifest(root)
-    stats = StatsAccumulator.from_dict(m.stats)
+    try:  # a malformed block is a problem to report, not a crash (issue 33)
+        stats, stats_problem = StatsAccumulator.parse(m.stats, file=MANIFEST), None
+    except DatasetCorruptError as exc:
+        stats, stats_problem = StatsAccumulator(), str(exc)
     split = stats.split
     n_act = max(sum(split.values()), 1)
     mag = stats.fields["delta_magnitude"]
     parquet = sum(s.parquet.bytes for s in m.shards)
     mcap = sum(s.mcap.bytes for s in m.shards if s.mcap)
-    problems = file_problems(root, m)
+    files_bad = file_problems(root, m)
+    problems = files_bad + ([f"{stats_problem} (the action split and |delta| above are not "
+                             "known)"] if stats_problem else [])
     out = {
         "path": str(root),
         "schema_version": m.schema_version,
@@ -109,11 +117,12 @@ def dataset_info(path: str | Path, *, physics: bool = False) -> dict[str, Any]:
         },
         "bytes": {"parquet": parquet, "mcap": mcap, "on_disk": _disk_bytes(root)},
         "bytes_per_transition": parquet / max(m.n_transitions, 1),
-        "events": {k: v.get("count", 0) for k, v in m.events.items()},
+        "events": {k: v.get("count", 0) if isinstance(v, dict) else 0
+                   for k, v in m.events.items()},
         "file_problems": problems,
     }
     if physics:
-        out["physics"] = None if problems else physics_summary(root)
+        out["physics"] = None if files_bad else physics_summary(root)
     return out
 
 

@@ -203,9 +203,9 @@ def _check_index(root: Path, m: Manifest, facts: Mapping[str, ShardFacts] | None
 
 def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
     """The manifest's `totals` block equals the sums of its shard entries and index."""
-    import json
+    from dlo_data.store.manifest import read_manifest_doc
 
-    doc = json.loads((root / MANIFEST).read_bytes())
+    doc = read_manifest_doc(root)  # bounded and checked (store/jsonread.py)
     want = {"episodes": m.n_episodes, "transitions": m.n_transitions, "rows": m.n_rows,
             "shards": len(m.shards)}
     for k, v in (doc.get("totals") or {}).items():
@@ -215,13 +215,21 @@ def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
 
 
 def _check_stats(m: Manifest, acc: StatsAccumulator) -> Iterator[Violation]:
-    """The manifest's `stats` equal the statistics of the shards' content (recomputed here)."""
+    """The manifest's `stats` equal the statistics of the shards' content (recomputed here).
+
+    An empty or missing block on a dataset with episodes is refused too: readers would
+    normalise with nothing (`"stats": {}` passed before issue 33); a malformed one is named."""
+    from dlo_data.errors import DatasetCorruptError
+
     if not m.stats:
-        return  # older datasets may have none
+        if m.n_episodes:
+            yield Violation("manifest_stats", f"stats block is empty for {m.n_episodes} "
+                            "episodes (a resumed writer rebuilds it from the shards)", MANIFEST)
+        return
     try:
-        StatsAccumulator.from_dict(m.stats)
-    except Exception as exc:
-        yield Violation("manifest_stats", f"stats block is unreadable ({exc!r})", MANIFEST)
+        StatsAccumulator.parse(m.stats)
+    except DatasetCorruptError as exc:
+        yield Violation("manifest_stats", exc.reason, MANIFEST)
         return
     for where, a, b in _diff(m.stats, acc.to_dict(), "stats"):
         yield Violation("manifest_stats", f"{where} is {a}, the shards give {b}", MANIFEST)

@@ -112,7 +112,10 @@ def test_validate_catches_manifest_edits(clean, tmp_path, name):
 
 
 def test_a_reader_refuses_a_lowered_row_count(clean, tmp_path):
-    ds = open_dataset(_edited(clean, tmp_path, _lower_rows))
+    edited = _edited(clean, tmp_path, _lower_rows)
+    with pytest.raises(DatasetCorruptError, match="episode index places"):  # at open (footer)
+        open_dataset(edited)
+    ds = open_dataset(edited, verify="none")  # and without the open checks, at the read
     with pytest.raises(DatasetCorruptError, match="episode 4"):
         ds.episode(4)
 

@@ -174,9 +174,12 @@ def verify(
 
 
 def _is_release_folder(path: Path) -> bool:
-    try:
-        doc = json.loads((path / "manifest.json").read_text())
-    except (OSError, ValueError):
+    from dlo_data.errors import DloDataError
+    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
+
+    try:  # bounded: a 100,000-deep manifest is not a release (and no RecursionError)
+        doc = read_json(path / "manifest.json", what="manifest", max_bytes=MANIFEST_MAX_BYTES)
+    except DloDataError:
         return False
     return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
 

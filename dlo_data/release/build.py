@@ -373,9 +373,11 @@ def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[st
 
 
 def _is_release(path: Path) -> bool:
+    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
+
     try:
-        doc = json.loads((path / MANIFEST).read_text())
-    except (OSError, ValueError):
+        doc = read_json(path / MANIFEST, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
+    except DloDataError:
         return False
     return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
 

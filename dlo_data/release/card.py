@@ -256,14 +256,28 @@ def _tree(rel: dict[str, Any], has_mcap: bool) -> str:
     return "\n".join(f"{k.ljust(width)}{v}" for k, v in rows)
 
 
+def read_release_stats(path: Path) -> dict[str, dict[str, Any]]:
+    """meta/stats.json, bounded (store/jsonread.py) and shaped {"all"|"train": {config: block}};
+    anything else one `DatasetCorruptError` line (a non-UTF-8 file crashed `verify`)."""
+    from dlo_data.errors import DatasetCorruptError
+    from dlo_data.store.jsonread import read_json
+
+    doc = read_json(path, what="statistics file")
+    if not (isinstance(doc, dict) and isinstance(doc.get("all"), dict)
+            and all(isinstance(v, dict) for v in doc.values())):
+        raise DatasetCorruptError('statistics file is not {"all": {config: stats}, ...}',
+                                  file=str(path))
+    return doc
+
+
 def _stats_text(root: Path) -> str:
     path = root / L.STATS
     if not path.exists():
         return "No statistics file."
-    doc = json.loads(path.read_text())["all"]
+    doc = read_release_stats(path)["all"]
     rows = []
     for config, d in doc.items():
-        acc = StatsAccumulator.from_dict(d)
+        acc = StatsAccumulator.parse(d, file=f"{path} all.{config}")
         total = max(sum(acc.split.values()), 1)
         split = ", ".join(f"{k} {v:,} ({v / total:.1%})" for k, v in acc.split.items())
         st, mag = acc.fields["state"], acc.fields["delta_magnitude"]

@@ -43,8 +43,13 @@ def read_checksums(root: Path) -> dict[str, str]:
     path = root / CHECKSUMS
     if not path.exists():
         raise DloDataError(f"no {CHECKSUMS}: not a dlo-data release", file=str(root))
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DloDataError(f"not UTF-8 text ({exc.reason} at byte {exc.start})",
+                           file=str(path)) from None
     sums: dict[str, str] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         h, sep, rel = line.partition("  ")

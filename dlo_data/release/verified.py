@@ -35,7 +35,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from dlo_data.errors import DloDataError
 from dlo_data.store.atomic import write_bytes_atomic
+from dlo_data.store.jsonread import read_json
 
 KEEP = 256
 FORMAT = 1
@@ -95,8 +97,8 @@ def lookup(key: str) -> dict[str, Any] | None:
     """The record of a passing full verification under `key`, or None."""
     path = cache_dir() / f"{key}.json"
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
+        doc = read_json(path, what="verify record")
+    except DloDataError:  # unreadable, damaged, nested too deep: no record
         return None
     if not isinstance(doc, dict) or doc.get("key") != key or doc.get("ok") is not True:
         return None

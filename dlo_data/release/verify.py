@@ -157,13 +157,18 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     if not path.exists():
         report.error("card", f"{L.CARD}: missing (the dataset card)")
         return
-    text = path.read_text()
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        report.error("card", f"{L.CARD}: not UTF-8 text ({exc.reason} at byte {exc.start})")
+        return
     try:
         got = parse_card(text, file=str(path))
-    except DloDataError as exc:
+        want = card_metadata(root, m)
+        rendered = render_card(root, m)
+    except DloDataError as exc:  # e.g. meta/stats.json damaged: the card cannot be checked
         report.error("card", str(exc))
         return
-    want = card_metadata(root, m)
     for key, value in want.items():
         if got.get(key) != value:
             where, card_v, files_v = _first_difference(got.get(key), value, key)
@@ -174,7 +179,7 @@ def _card(root: Path, m: Manifest, report: VerifyReport) -> None:
     for fig in L.FIGURES.values():
         if f"]({fig})" in text and not (root / fig).exists():
             report.error("card", f"{L.CARD}: embeds {fig}, which is missing")
-    if text != render_card(root, m):
+    if text != rendered:
         report.warnings.append(f"{L.CARD}: prose differs from what dlo-data renders for these "
                                "files (edited by hand?)")
 

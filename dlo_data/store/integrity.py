@@ -83,14 +83,36 @@ def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iter
 
 def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
     """Every Parquet footer readable, of a schema version this reader accepts and, where the
-    manifest records one, matching its CRC-32 (a few KB read per shard)."""
+    manifest records one, matching its CRC-32 (a few KB read per shard); its row count equal
+    to the shard entry's and to the rows the episode index places in it (an episode dropped
+    from the index opened as 39 of 40 episodes, issue 33). A shard without read checksums
+    (written before them) is a warning: its corruption reads silently wrong."""
+    from dlo_data.store.checksums import ROW_GROUP_KEY
+
+    indexed: dict[int, int] = {}
+    for sid, n in zip(m.episodes.shard, m.episodes.rows):
+        indexed[sid] = indexed.get(sid, 0) + n
     for s in m.shards:
         p = root / s.parquet.path
         if not p.exists():
             continue
         try:
-            open_checked_shard(p, footer_crc32=s.footer_crc32, name=s.parquet.path)
+            pf = open_checked_shard(p, footer_crc32=s.footer_crc32, name=s.parquet.path)
         except SchemaVersionError as exc:
             yield Violation("schema_version", exc.reason, s.parquet.path)
+            continue
         except ShardOpenError as exc:
             yield Violation(exc.rule, exc.reason, s.parquet.path)
+            continue
+        rows = pf.metadata.num_rows
+        if rows != s.rows:
+            yield Violation("shard_totals", f"the file holds {rows} rows, its manifest entry "
+                            f"says {s.rows}", s.parquet.path)
+        elif indexed.get(s.id, 0) != rows:
+            yield Violation("episode_index", f"the episode index places {indexed.get(s.id, 0)} "
+                            f"rows in this shard, which holds {rows} (an episode missing from "
+                            "or added to the index)", s.parquet.path)
+        if s.footer_crc32 is None and ROW_GROUP_KEY.encode() not in (pf.metadata.metadata or {}):
+            yield Violation("no_read_checksums", "written before read checksums: a corrupted "
+                            "byte in it reads silently wrong (dlo-data validate checks its "
+                            "sha256)", s.parquet.path, severity="warning")

@@ -230,18 +230,11 @@ def load_manifest(root: Path) -> Manifest:
 def read_manifest_doc(root: Path) -> dict[str, Any]:
     """The manifest as parsed JSON, structure checked (schemas/manifest-v1.json) and format and
     schema version readable; every way it can be wrong is one `DatasetCorruptError` line."""
+    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
     from dlo_data.store.manifest_check import structure_problems
 
     path = root / MANIFEST
-    if path.is_dir():
-        raise DatasetCorruptError(f"{MANIFEST} is a folder, not a file", file=str(path))
-    try:
-        doc = json.loads(path.read_bytes())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetCorruptError(f"manifest is not valid JSON ({exc})", file=str(path)) from exc
-    except OSError as exc:
-        raise DatasetCorruptError(f"cannot read the manifest ({exc.strerror})",
-                                  file=str(path)) from exc
+    doc = read_json(path, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
     if isinstance(doc, dict) and doc.get("format") != FORMAT_NAME:
         raise DatasetCorruptError(f"not a {FORMAT_NAME} manifest (format field)", file=str(path))
     if isinstance(doc, dict) and isinstance(doc.get("schema_version"), str):

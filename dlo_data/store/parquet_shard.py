@@ -103,6 +103,19 @@ def check_footer_version(metadata: dict[bytes, bytes] | None, *, file: str | Non
     check_readable(footer_schema_version(metadata), file=file)
 
 
+def _column_type_problem(schema: pa.Schema) -> str:
+    """A column the transition schema knows stored with another type (a damaged footer read
+    without its CRC-32 turned `left_delta` into a struct, then decoding crashed)."""
+    from dlo_data.schema import current_schema
+
+    want = current_schema().arrow()
+    for f in schema:
+        i = want.get_field_index(f.name)
+        if i >= 0 and not f.type.equals(want.field(i).type):
+            return f"column {f.name!r} is {f.type}, the schema says {want.field(i).type}"
+    return ""
+
+
 def open_checked_shard(path: Path, *, footer_crc32: int | None = None,
                        name: str | None = None) -> pq.ParquetFile:
     """The one checked open every reader of a shard uses: footer CRC-32, footer, schema version.
@@ -121,9 +134,16 @@ def open_checked_shard(path: Path, *, footer_crc32: int | None = None,
             raise ShardOpenError("parquet_footer_crc32", exc.reason, file=file) from exc
     try:
         pf = pq.ParquetFile(path, memory_map=True)
-    except (pa.ArrowInvalid, OSError) as exc:
+        schema = pf.schema_arrow
+    except (pa.ArrowException, OSError, ValueError, KeyError, IndexError) as exc:
+        # ValueError: a damaged footer also gives UnicodeDecodeError (a column name that is
+        # no longer UTF-8) when the manifest has no footer CRC-32 to catch it first
         raise ShardOpenError("parquet_footer", f"unreadable Parquet footer ({exc})",
                              file=file) from exc
+    wrong = _column_type_problem(schema)
+    if wrong:
+        raise ShardOpenError("parquet_footer", f"footer damaged or not a dlo-data shard: {wrong}",
+                             file=file)
     check_footer_version(pf.schema_arrow.metadata, file=file)
     return pf
 

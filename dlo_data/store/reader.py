@@ -9,6 +9,7 @@ facade `dlo_data.open_dataset` hands in a row-group or remote source instead.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +77,11 @@ class Windows:
     delta: np.ndarray  # (W, K, 2, 2)
 
 
+class UncheckedShardsWarning(UserWarning):
+    """A dataset whose shards were written before read checksums (issue 33): reads of them
+    are not checked, so corruption reads silently wrong."""
+
+
 class Dataset:
     """A dataset opened for reading: its manifest from `root`, its decoded row groups from
     `source` (default `LocalShards(root)`: shards decoded lazily and cached, bounded by
@@ -103,7 +109,15 @@ class Dataset:
         """Raise the first fault `dlo-data validate` would report about the files."""
         problems = [v for v in file_violations(self.root, self.manifest, hash_files=full)
                     if v.severity == "error"]
-        problems += footer_violations(self.root, self.manifest)
+        unchecked = []
+        for v in footer_violations(self.root, self.manifest):
+            (problems if v.severity == "error" else unchecked).append(v)
+        if unchecked and not problems and not full:
+            warnings.warn(UncheckedShardsWarning(
+                f"{self.root}: {len(unchecked)} of {len(self.manifest.shards)} shard(s) carry no "
+                f"read checksums (written before them, e.g. {unchecked[0].file}): a corrupted "
+                "byte in them is read without an error; `dlo-data validate` and "
+                "open_dataset(verify=\"full\") check their sha256"), stacklevel=4)
         if problems:
             p = problems[0]
             more = (f" (+{len(problems) - 1} more; run dlo-data validate)"

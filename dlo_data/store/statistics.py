@@ -290,3 +290,47 @@ class StatsAccumulator:
         acc.grasp_index_hist = np.asarray(d["grasp_index_hist"], dtype=np.int64)
         acc.fields = {k: Moments.from_dict(v) for k, v in d["fields"].items()}
         return acc
+
+    @classmethod
+    def parse(cls, d: Any, *, file: str | None = None) -> StatsAccumulator:
+        """`from_dict` of a block read from disk, every way it can be malformed one
+        `DatasetCorruptError` line (a damaged `stats` crashed `info` and resumed writers):
+        the fields and their dimensions, non-negative counts, histograms of the right shape."""
+        from dlo_data.errors import DatasetCorruptError
+
+        if not isinstance(d, Mapping):
+            raise DatasetCorruptError(f"malformed stats block: expected an object, got "
+                                      f"{type(d).__name__}", file=file)
+        if not d:
+            return cls()
+        if "fields" not in d:
+            raise DatasetCorruptError("malformed stats block: no 'fields'", file=file)
+        try:
+            acc = cls.from_dict(d)
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError, zlib.error) as exc:
+            raise DatasetCorruptError(f"malformed stats block ({type(exc).__name__}: {exc})",
+                                      file=file) from None
+        problem = acc._shape_problem()
+        if problem:
+            raise DatasetCorruptError(f"malformed stats block: {problem}", file=file)
+        return acc
+
+    def _shape_problem(self) -> str:
+        if self.episodes < 0 or self.transitions < 0:
+            return "negative episode or transition count"
+        if set(self.split) != {"left", "right", "both"}:
+            return f"action_split has keys {sorted(self.split)}, not left, right, both"
+        if self.grasp_index_hist.ndim != 1:
+            return "grasp_index_hist is not a list of counts"
+        if set(self.fields) != set(_DIMS):
+            return f"fields are {sorted(self.fields)}, not {sorted(_DIMS)}"
+        for k, m in self.fields.items():
+            dims = _DIMS[k]
+            if m.count < 0:
+                return f"fields.{k}.count is negative"
+            if m.hist.ndim != 2 or m.hist.shape[0] != dims:
+                return f"fields.{k} histogram has shape {list(m.hist.shape)}, not ({dims}, bins)"
+            arrays = [m.mean_, m.m2] + ([m.minimum, m.maximum] if m.count else [])
+            if any(np.shape(a) != (dims,) for a in arrays):
+                return f"fields.{k} moments are not {dims} values each"
+        return ""

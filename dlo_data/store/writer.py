@@ -124,7 +124,7 @@ class DatasetWriter:
         (self.root / PARQUET_DIR).mkdir(exist_ok=True)
         (self.root / MCAP_DIR).mkdir(exist_ok=True)
         self._ids = set(self.manifest.episodes.id)
-        self._stats = StatsAccumulator.from_dict(self.manifest.stats)
+        self._stats = self._committed_stats()
         if not manifest_path.exists():
             self.manifest.save(self.root)
 
@@ -266,6 +266,30 @@ class DatasetWriter:
             self._lock.release()
 
     # -- helpers ----------------------------------------------------------------------------
+    def _committed_stats(self) -> StatsAccumulator:
+        """The statistics of what is committed: the manifest's block, or, when that is
+        malformed or missing while episodes are committed (a damaged or hand-edited manifest),
+        recomputed from the shards, with a `stats_rebuilt` event saying why. Folding new
+        episodes into a wrong block would commit wrong statistics; crashing on it lost the
+        resume (issue 33)."""
+        from dlo_data.errors import DatasetCorruptError
+
+        try:
+            acc = StatsAccumulator.parse(self.manifest.stats, file=str(self.root / MANIFEST))
+            why = "" if acc.episodes == self.manifest.n_episodes else (
+                f"stats block counts {acc.episodes} episodes, the index {self.manifest.n_episodes}")
+        except DatasetCorruptError as exc:
+            acc, why = StatsAccumulator(), exc.reason
+        if not why:
+            return acc
+        from dlo_data.store.reader import open_dataset
+
+        acc = StatsAccumulator()
+        for ep in open_dataset(self.root).episodes():
+            acc.add_arrays(ep.states, ep.active, ep.index, ep.delta)
+        self.record_event("stats_rebuilt", detail={"why": why[:300]})
+        return acc
+
     def _check_resume_source(self, source: dict[str, Any] | None) -> None:
         if not source:
             return
