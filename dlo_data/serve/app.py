@@ -127,8 +127,11 @@ def build_app(roots: Sequence[str | Path], *, token: str | None = None,
         for ds in cat.datasets():
             try:
                 out.append(dataset_summary(ds.id, cat.manifest(ds)))
-            except DloDataError as exc:
-                out.append({"id": ds.id, "error": exc.reason, "url": f"/d/{ds.id}"})
+            except Exception as exc:  # one bad dataset is skipped, never a 500 for all
+                why = exc.reason if isinstance(exc, DloDataError) else (
+                    f"unreadable ({type(exc).__name__})")
+                cat.warn_once(ds.id, f"skipped: {why}")
+                out.append({"id": ds.id, "error": why, "url": f"/d/{ds.id}"})
         return JSONResponse({"datasets": out})
 
     def dataset_route(request: Request) -> Response:

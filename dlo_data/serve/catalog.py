@@ -217,6 +217,14 @@ class Catalog:
             log.warning("%s: %s", ds.id, w)
         return errors, warnings
 
+    def warn_once(self, ds_id: str, message: str) -> None:
+        """Log `message` about a dataset once per server (a listing is asked for often)."""
+        with self._lock:
+            if (ds_id, message) in self._warned:
+                return
+            self._warned.add((ds_id, message))
+        log.warning("%s: %s", ds_id, message)
+
     def public(self, file: str | None) -> str | None:
         """A served file as the client knows it (`<root name>/...`), never the server's path."""
         if file is None or not Path(file).is_absolute():

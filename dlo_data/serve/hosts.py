@@ -12,6 +12,7 @@ An IP literal cannot be rebound, so IPs are never the risk; names are.
 from __future__ import annotations
 
 import ipaddress
+import re
 import socket
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -32,6 +33,25 @@ def host_name_of(header: str) -> str:
     if h.count(":") == 1:
         h = h.split(":", 1)[0]
     return h.rstrip(".")
+
+
+_PORT = r"(?::[0-9]{1,5})?"
+_BRACKETED = re.compile(r"\[([0-9a-f:.]+)\]" + _PORT)
+_NAME = re.compile(r"([a-z0-9_]([a-z0-9_.-]*[a-z0-9_.])?)" + _PORT)
+
+
+def parse_host_header(header: str) -> str | None:
+    """The host a `Host` header names, or None when it is not a well-formed `host[:port]`
+    (RFC 9110 / 3986). Strict where `host_name_of` is lenient: `[::1` (no closing bracket) and
+    `[::1]evil` (junk after it) passed as loopback before issue 33; a bare `::1` (IPv6 without
+    brackets) and an empty host are refused too."""
+    h = header.strip().lower()
+    m = _BRACKETED.fullmatch(h)
+    if m is not None:
+        ip = _ip(m.group(1))
+        return str(ip) if isinstance(ip, ipaddress.IPv6Address) else None
+    m = _NAME.fullmatch(h)
+    return m.group(1).rstrip(".") if m is not None else None
 
 
 @dataclass(frozen=True)
@@ -64,7 +84,9 @@ class HostPolicy:
     def allows(self, header: str | None) -> bool:
         if self.allow_all or header is None:  # HTTP/1.0 without Host: no browser sends that
             return True
-        name = host_name_of(header)
+        name = parse_host_header(header)
+        if name is None:
+            return False
         ip = _ip(name)
         if ip is None:
             return name in self.names

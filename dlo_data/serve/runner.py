@@ -28,6 +28,7 @@ from dlo_data.serve.app import build_app
 from dlo_data.serve.hosts import HostPolicy
 from dlo_data.serve.protocol import (
     HEADER_TIMEOUT_S,
+    MAX_HEADER_BYTES,
     STALL_TIMEOUT_S,
     GuardedH11Protocol,
     protocol_with,
@@ -35,7 +36,6 @@ from dlo_data.serve.protocol import (
 
 BACKLOG = 2048
 KEEP_ALIVE_S = 5
-MAX_HEADER_BYTES = 16 << 10
 # the same server settings for one process and for `workers` processes
 _SERVER_OPTIONS: dict[str, Any] = {"access_log": False, "lifespan": "off",
                                    "timeout_keep_alive": KEEP_ALIVE_S, "limit_concurrency": None,
