@@ -34,6 +34,7 @@ import numpy as np
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.schema import check_readable, current_schema
 from dlo_data.store.layout import MANIFEST
+from dlo_data.store.manifest import Manifest
 from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
 from dlo_data.store.reader import Dataset, open_dataset
 from dlo_data.store.sources import Block
@@ -207,12 +208,25 @@ def _cache_key(datasets: Sequence[Dataset]) -> str:
 
 
 def _decode_into(
-    datasets: Sequence[Dataset], states: np.ndarray, action: np.ndarray, meta: np.ndarray
+    datasets: Sequence[Dataset], states: np.ndarray, action: np.ndarray, meta: np.ndarray,
+    snapshot: Sequence[Manifest] | None = None,
 ) -> None:
-    """Stream every shard's row groups into the preallocated column arrays."""
+    """Stream every shard's row groups into the preallocated column arrays.
+
+    `snapshot` (the manifests the arrays were sized from) says which shards: a writer that
+    commits between sizing and filling adds shards the arrays have no room for (`could not
+    broadcast (7,70,3) into shape (0,70,3)`, issue 33), so only the snapshot's are read, and
+    each must still be in the dataset unchanged (a writer only appends)."""
     row = 0
     for d, ds in enumerate(datasets):
-        for s in sorted(ds.manifest.shards, key=lambda s: s.id):
+        shards = (snapshot[d] if snapshot is not None else ds.manifest).shards
+        now = {s.id: s for s in ds.manifest.shards}
+        for s in sorted(shards, key=lambda s: s.id):
+            cur = now.get(s.id)
+            if cur is None or cur.parquet.sha256 != s.parquet.sha256:
+                raise DatasetCorruptError(
+                    f"shard {s.id} was replaced or removed since the dataset was opened; "
+                    "open it again", file=str(ds.root))
             path = ds.shard_path(s.id)
             version = (open_parquet_shard(path).schema_arrow.metadata or {}).get(
                 b"dlo_data.schema_version", b"?")
@@ -300,6 +314,7 @@ class ColumnStore:
         self.cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         datasets = [open_dataset(r) for r in self.roots]
         self.manifests_raw = [_raw_manifest(r) for r in self.roots]
+        self.snapshot = [ds.manifest for ds in datasets]  # what the arrays are sized from
         self.episodes, self.n_rows = _episode_table(datasets)
         self.key = _cache_key(datasets)
         self._arrays: dict[str, np.ndarray] | None = None
@@ -341,7 +356,7 @@ class ColumnStore:
 
     def _fill(self, out: dict[str, np.ndarray]) -> None:
         datasets = [open_dataset(r) for r in self.roots]
-        _decode_into(datasets, out["states"], out["action"], out["meta"])
+        _decode_into(datasets, out["states"], out["action"], out["meta"], self.snapshot)
         _check_rows(self.episodes, out["meta"], self.roots)
 
     def _build_cache(self) -> None:
@@ -422,10 +437,13 @@ def _id_mask(t: EpisodeTable, episodes: Sequence[int] | Mapping[int, Sequence[in
 
 
 def _raw_manifest(root: Path) -> dict[str, Any]:
-    try:
-        return json.loads((root / MANIFEST).read_text())
-    except (OSError, json.JSONDecodeError):
+    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
+
+    try:  # bounded (store/jsonread.py); open_dataset just read the same file
+        doc = read_json(root / MANIFEST, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
+    except DloDataError:
         return {}
+    return doc if isinstance(doc, dict) else {}
 
 
 def _ids_of(v: Any) -> list[int] | None:
