@@ -81,7 +81,7 @@ def _stale_asides(out: Path) -> list[Path]:
     this process whose removal failed (the caller holds the output lock: none of this
     process's swaps of `out` is under way), newest first."""
     prefix = f"{ASIDE_PREFIX}{socket.gethostname()}-"
-    found = []
+    found: list[Path] = []
     if not out.parent.is_dir():
         return found
     for p in out.parent.iterdir():

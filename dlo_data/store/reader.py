@@ -20,7 +20,7 @@ import numpy as np
 from dlo_data.errors import DatasetCorruptError, SchemaVersionError
 from dlo_data.records import EpisodeRecord
 from dlo_data.store.arrow_table import diagnostics_of, scalar_view
-from dlo_data.store.integrity import file_violations, footer_violations
+from dlo_data.store.integrity import Violation, file_violations, footer_violations
 from dlo_data.store.manifest import Manifest, load_manifest
 from dlo_data.store.sources import Block, BlockSource, LocalShards
 
@@ -109,7 +109,7 @@ class Dataset:
         """Raise the first fault `dlo-data validate` would report about the files."""
         problems = [v for v in file_violations(self.root, self.manifest, hash_files=full)
                     if v.severity == "error"]
-        unchecked = []
+        unchecked: list[Violation] = []
         for v in footer_violations(self.root, self.manifest):
             (problems if v.severity == "error" else unchecked).append(v)
         if unchecked and not problems and not full:
