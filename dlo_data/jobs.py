@@ -56,11 +56,13 @@ def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
         return _Raised(type(exc), exc.reason, exc.file, exc.episode, exc.step)
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Worker initializer: end this worker when the process that started it dies.
 
     A SIGKILLed `release` otherwise leaves its workers behind for good: forked, they hold both
-    ends of the pool's pipes, so they never read EOF and wait on the queue forever. On Linux
+    ends of the pool's pipes, so they never read EOF and wait on the queue forever; spawned
+    (`ingest --workers`), they and the resource tracker stayed > 15 minutes holding the
+    caller's stdout/stderr. On Linux
     the kernel signals them at once (PR_SET_PDEATHSIG); elsewhere a thread checks the parent
     twice a second. A worker a fork server started (another parent from the start) is left
     as it is."""
@@ -98,7 +100,7 @@ def ordered_map(fn: Callable[..., T], calls: Sequence[tuple[Any, ...]], jobs: in
         return [fn(*args) for args in calls]
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(jobs, len(calls)), initializer=_die_with_parent,
+    with ProcessPoolExecutor(max_workers=min(jobs, len(calls)), initializer=die_with_parent,
                              initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(_call, fn, args) for args in calls]
         out = []

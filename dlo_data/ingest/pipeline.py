@@ -12,6 +12,7 @@ last commit and `resume` (`dlo_data.ingest.resume`) skips exactly the recordings
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from collections import Counter
@@ -34,6 +35,7 @@ from dlo_data.ingest.formats import detect_format, reader
 from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
 from dlo_data.ingest.rope_geometry import mm_hint
 from dlo_data.ingest.rope_profile import RopeProfile
+from dlo_data.jobs import die_with_parent
 from dlo_data.records import ActionRules, EpisodeRecord
 
 DEFAULT_COMMIT_EVERY_S = 10.0
@@ -189,7 +191,10 @@ def _outcomes(
         for r in recordings:
             yield read_recording(r, options)
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    # the workers end with this process: a SIGKILLed ingest left them (and the resource
+    # tracker) alive for good, holding the caller's stdout/stderr
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         yield from in_order(recordings, lambda r: pool.submit(read_recording, r, options),
                             Future.result, 2 * workers)
 
