@@ -50,7 +50,8 @@ def ingest(
     ),
     rope_profile: Path | None = typer.Option(
         None, "--rope-profile",
-        help="TOML/JSON rope profile (units, resample, z_offset, source, rules, action_hook; "
+        help="TOML/JSON rope profile (units, resample, z_offset, source, rules, action bounds, "
+             "action_hook; "
              "see docs/ingest.md); the options below override its keys.",
     ),
     units: Units | None = typer.Option(
@@ -70,6 +71,16 @@ def ingest(
         None, "--workspace", help="Rule: workspace radius in metres (5)."),
     table_z_min: float | None = typer.Option(
         None, "--table-z-min", help="Rule: lowest allowed point height in metres (-0.001)."),
+    max_move: float | None = typer.Option(
+        None, "--max-move",
+        help="Action bound: longest in-plane move of a grasped segment in metres (0.25)."),
+    target_xy_max: float | None = typer.Option(
+        None, "--target-xy-max",
+        help="Action bound: largest |x|, |y| of a commanded target in metres (1.0)."),
+    target_z_min: float | None = typer.Option(
+        None, "--target-z-min", help="Action bound: lowest target height in metres (-0.05)."),
+    target_z_max: float | None = typer.Option(
+        None, "--target-z-max", help="Action bound: highest target height in metres (0.5)."),
     action_hook: str | None = typer.Option(
         None, "--action-hook",
         help="module:function (or file.py:function) mapping a recording's own action fields "
@@ -92,7 +103,9 @@ def ingest(
     profile = profile.with_options(
         units=units, resample=resample, z_offset=z_offset, source=source_kind,
         segment_length=segment_length, spacing_tolerance=spacing_tolerance,
-        workspace_radius=workspace, table_z_min=table_z_min, action_hook=action_hook)
+        workspace_radius=workspace, table_z_min=table_z_min, max_move=max_move,
+        target_xy_max=target_xy_max, target_z_min=target_z_min, target_z_max=target_z_max,
+        action_hook=action_hook)
     bar: list[tqdm] = []
 
     def on_start(n: int) -> None:

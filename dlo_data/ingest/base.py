@@ -14,8 +14,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.rope_action import ActionLimits
 from dlo_data.ingest.rope_geometry import RopeGeometry
 from dlo_data.ingest.rope_profile import RopeProfile
+from dlo_data.records import ActionRules
 
 if TYPE_CHECKING:
     from dlo_data.ingest.perceive_frames import FramePerceiver
@@ -65,6 +67,16 @@ class IngestContext:
     def geometry(self) -> RopeGeometry:
         """Recorded states and actions -> metres, 70 points, the table at z = 0."""
         return RopeGeometry(self.profile)
+
+    @property
+    def rules(self) -> ActionRules:
+        """The dataset's rules, which readers check every state against as they read it."""
+        return self.profile.rules()
+
+    @property
+    def limits(self) -> ActionLimits:
+        """The action bounds steps are dropped by (the profile's, else the defaults)."""
+        return self.profile.limits()
 
     @property
     def action_hook(self) -> str | None:

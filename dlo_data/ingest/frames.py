@@ -2,7 +2,8 @@
 
 A camera recording is T+1 rest frames and T actions; action k leads from frame k to frame k+1.
 Frames stream through one at a time (only the 70 points of each are kept). A frame perception
-rejects, or an action that is flagged, is reported and splits the episode there; problems that
+rejects, a state that breaks the dataset's rules (`dlo_data.ingest.state_rules`), or an action
+that is flagged, is reported with its file and frame and splits the episode there; problems that
 make the whole recording untrustworthy (image sizes, depth unit, time going backwards, counts
 that disagree) raise IngestError naming the file and frame.
 
@@ -30,6 +31,7 @@ from dlo_data.ingest.action_hook import hook_step
 from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, StepAction, resolve
+from dlo_data.ingest.state_rules import state_message, state_problem
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import N_SEGMENTS
 
@@ -78,10 +80,13 @@ def episodes_from_frames(
     ctx: IngestContext,
     actions_file: str,
     rope: str | None = None,
-    limits: ActionLimits = ActionLimits(),
+    limits: ActionLimits | None = None,
     meta: dict[str, Any] | None = None,
 ) -> Iterator[EpisodeRecord]:
-    """Yield the episodes of one recording as soon as each is closed."""
+    """Yield the episodes of one recording as soon as each is closed (`limits`: the action
+    bounds, by default the run's rope profile's)."""
+    limits = limits or ctx.limits
+    rules = ctx.rules
     ep = _Episode()
     local_id = 0
     last_time: float | None = None
@@ -126,7 +131,7 @@ def episodes_from_frames(
                 pf.check_depth_scale(camera, fr.depth, file=fr.file, frame=fr.index)
                 checked_scale = True
             if track is None:
-                track = ctx.perceiver.track(limits.max_delta_m)
+                track = ctx.perceiver.track(limits.max_move)
             moved = _moved_since(actions, track.frame, fr.index, track.state, limits)
             seen = track.perceive(fr.color, fr.depth, camera, file=fr.file, frame=fr.index,
                                   moved_m=moved)
@@ -150,6 +155,12 @@ def episodes_from_frames(
                 )
         if not np.all(np.isfinite(state)):
             ctx.reject("nan_state", "state has non-finite values", file=fr.file, frame=fr.index)
+            yield from close()
+            continue
+        problem = state_problem(state, rules)
+        if problem is not None:  # dropped like a flagged action: the rest of the recording stays
+            ctx.reject(problem.rule, f"{state_message(problem, state, rules)}; state dropped, "
+                       "episode split here", file=fr.file, frame=fr.index)
             yield from close()
             continue
         perceived = fr.state is None
@@ -223,7 +234,7 @@ def _action_move_m(step: StepAction, state: np.ndarray | None, limits: ActionLim
                              float(np.hypot(*(t - state[n - 1 - cmd.index, :2])))))
         else:
             return None
-    return min(max(moves), limits.max_delta_m)
+    return min(max(moves), limits.max_move)
 
 
 def end_order_from_targets(step: StepAction, state: np.ndarray) -> bool | None:

@@ -161,7 +161,7 @@ class FramePerceiver:
         if max_step_m is None:
             from dlo_data.ingest.rope_action import ActionLimits
 
-            max_step_m = ActionLimits().max_delta_m
+            max_step_m = ActionLimits().max_move
         return FrameTrack(Tracker(self._impl, max_step_m=max_step_m, check=store_rule_problem))
 
 

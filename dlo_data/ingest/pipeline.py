@@ -32,9 +32,10 @@ from dlo_data.ingest.action_hook import HOOK_LAYOUTS, load_hook
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
+from dlo_data.ingest.reasons import explain
 from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
-from dlo_data.ingest.rope_geometry import mm_hint
 from dlo_data.ingest.rope_profile import RopeProfile
+from dlo_data.ingest.state_rules import rule_hint as state_rule_hint
 from dlo_data.jobs import die_with_parent
 from dlo_data.records import ActionRules, EpisodeRecord
 
@@ -80,6 +81,16 @@ class IngestSummary:
     rejections: list[Rejection] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
     resumed: int = 0  # recordings found already committed (resume) and not read again
+    examples: dict[str, Rejection] = field(default_factory=dict)  # reason -> first rejection
+
+    def reasons(self) -> dict[str, dict[str, Any]]:
+        """Every rejection reason: its count, what it means and its first example."""
+        out: dict[str, dict[str, Any]] = {}
+        for reason, n in sorted(self.rejected.items()):
+            ex = self.examples.get(reason)
+            out[reason] = {"count": n, "meaning": explain(reason), "example": None if ex is None
+                           else {"file": ex.file, "frame": ex.frame, "message": ex.message}}
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -88,7 +99,8 @@ class IngestSummary:
             "recordings_skipped": len(self.skipped),
             "recordings_already_committed": self.resumed, "episodes": self.episodes,
             "transitions": self.transitions, "frames": self.frames,
-            "rejected": dict(self.rejected), "perception_warn": dict(self.warned),
+            "rejected": dict(self.rejected), "rejected_reasons": self.reasons(),
+            "perception_warn": dict(self.warned),
             "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
         }
 
@@ -110,6 +122,12 @@ class IngestSummary:
         width = max(len(k) for k, _ in rows)
         lines = [f"ingest {self.format}: {self.src} -> {self.out}"]
         lines += [f"  {k.ljust(width)}  {v}" for k, v in rows]
+        if self.rejected:
+            lines.append("  why (each reason, then its first example):")
+        for reason, d in self.reasons().items():
+            lines.append(f"    {reason} ({d['count']}): {d['meaning']}")
+            if reason in self.examples:
+                lines.append(f"      e.g. {self.examples[reason]}")
         for rec, msg in self.skipped[:20]:
             lines.append(f"  skipped {rec}: {msg}")
         return "\n".join(lines)
@@ -131,9 +149,7 @@ def read_recording(
             problems = check_record(ep, rules)
             if problems:
                 p = problems[0]
-                first = ep.meta.get("frames", [None])[0] if ep.meta.get("frames") else None
-                at = f" (episode from frame {first})" if first is not None else ""
-                raise IngestError(f"{p.rule}: {p.message}{at}, step {p.step}"
+                raise IngestError(f"{p.rule}: {p.message} ({recorded_at(ep, p)})"
                                   f"{rule_hint(p, ep, rules)}",
                                   file=str(recording.path), reason="invalid_record")
         out.episodes = episodes
@@ -155,22 +171,35 @@ def read_recording(
     return out
 
 
+STATE_INDEXED = ("shape", "finite", "spacing", "below_table", "workspace", "timestamps")
+
+
+def recorded_at(ep: EpisodeRecord, problem: Problem) -> str:
+    """Where in the recording's own files a problem of an episode sits: the tuple file (and
+    which of its states) or the frame, not the step within the episode after a split."""
+    step = problem.step
+    if step is None:
+        return "whole episode"
+    state = problem.rule in STATE_INDEXED
+    tuples = ep.meta.get("tuples")
+    if isinstance(tuples, list) and tuples:
+        if state:
+            return f"{tuples[0]}'s s_obs" if step == 0 else f"{tuples[step - 1]}'s s_next"
+        return tuples[step] if step < len(tuples) else f"step {step}"
+    frames = ep.meta.get("frames")
+    if isinstance(frames, list) and frames and isinstance(frames[0], int):
+        return f"frame {frames[0] + step}" if state else f"action {frames[0] + step}"
+    rows = ep.meta.get("rows")
+    if isinstance(rows, list) and rows and isinstance(rows[0], int):
+        return f"row {rows[0] + step}"
+    return f"step {step}"
+
+
 def rule_hint(problem: Problem, ep: EpisodeRecord, rules: ActionRules) -> str:
     """What bound a failed rule used and which option fits this rope, for the error message."""
     states = np.asarray(ep.states, dtype=np.float64)
     step = problem.step if problem.step is not None and problem.step < len(states) else 0
-    mm = mm_hint(states[step])
-    if problem.rule == "below_table":
-        return (f"; the bound is table_z_min = {rules.table_z_min:g} m (--z-offset M lifts the "
-                f"recording, --table-z-min sets the bound){mm}")
-    if problem.rule == "workspace":
-        return f"; the bound is workspace_radius = {rules.workspace_radius:g} m (--workspace){mm}"
-    if problem.rule == "spacing":
-        spacing = np.linalg.norm(np.diff(states[step], axis=0), axis=1)
-        med = float(np.median(spacing))
-        return (f"; this rope's median spacing is {med * 1000:.2f} mm: if that is its segment "
-                f"length pass --segment-length {med:.5g} (or a rope profile){mm}")
-    return mm
+    return state_rule_hint(problem.rule, states[step], rules)
 
 
 Executor = Callable[[list[Recording], IngestOptions], Iterator[RecordingOutcome]]
@@ -345,6 +374,7 @@ def _record_rejection(writer: Any, rej: Rejection) -> None:
     detail = ({"file": rej.file, "frame": rej.frame, "message": rej.message}
               if kept < MAX_REJECTION_DETAILS else None)
     writer.record_event(name, detail=detail)
+    writer.manifest.events[name]["meaning"] = explain(rej.reason)
 
 
 def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:
@@ -366,6 +396,8 @@ def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out
 def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
     summary.frames += outcome.frames
     summary.rejected.update(r.reason for r in outcome.rejections)
+    for r in outcome.rejections:
+        summary.examples.setdefault(r.reason, r)
     if outcome.error is None:
         summary.warned.update(outcome.warned)
     if len(summary.rejections) < 1000:

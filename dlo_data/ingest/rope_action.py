@@ -23,14 +23,31 @@ __all__ = ["HANDS"]  # re-exported: the hand order of u_t
 RIG_HANDS = ("A", "B")  # rig naming: A = left, B = right
 
 
+LIMIT_KEYS = ("max_move", "target_xy_max", "target_z_min", "target_z_max")
+SENTINEL_M = 10.0  # a target this far from the table's origin is no hand's reach: a placeholder
+
+
 @dataclass(frozen=True)
 class ActionLimits:
-    """What a real rope action can be; anything beyond is flagged and the transition dropped."""
+    """What a real rope action can be; anything beyond is flagged and the transition dropped.
 
-    max_delta_m: float = 0.25  # in-plane move of the grasped segment
-    workspace_m: float = 1.0  # |x| and |y| of a target, table frame
-    z_min_m: float = -0.05  # target height range
-    z_max_m: float = 0.5
+    The defaults fit the authors' rig (a 0.7 m rope on a 2 m table); another lab's rope or
+    workspace sets each bound by the rope-profile key of the same name or its option
+    (`--max-move`, `--target-xy-max`, `--target-z-min`, `--target-z-max`), and every message
+    that rejects a step names the key it broke (`where`).
+    """
+
+    max_move: float = 0.25  # in-plane move of the grasped segment (m)
+    target_xy_max: float = 1.0  # |x| and |y| of a commanded target, table frame (m)
+    target_z_min: float = -0.05  # commanded target height range (m above the table)
+    target_z_max: float = 0.5
+
+    @staticmethod
+    def where(*keys: str) -> str:
+        """'rope-profile key k, option --k' for the message of a bound that rejected a step."""
+        return (f"rope-profile key{'s' if len(keys) > 1 else ''} {'/'.join(keys)}, option"
+                f"{'s' if len(keys) > 1 else ''} "
+                + "/".join("--" + k.replace("_", "-") for k in keys))
 
 
 @dataclass(frozen=True)
@@ -43,6 +60,7 @@ class HandCommand:
 
 
 IDLE = HandCommand(active=False)
+DEFAULT_LIMITS = ActionLimits()
 
 
 @dataclass(frozen=True)
@@ -67,7 +85,7 @@ class RejectedAction(Exception):
 
 
 def resolve(
-    step: StepAction, state: np.ndarray, limits: ActionLimits = ActionLimits()
+    step: StepAction, state: np.ndarray, limits: ActionLimits = DEFAULT_LIMITS
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(active (2,), index (2,), delta (2, 2)) of one transition leaving `state` (70, 3).
 
@@ -93,7 +111,7 @@ def resolve(
             )
         if cmd.target is not None:
             t = np.asarray(cmd.target, dtype=np.float64)
-            _check_target(name, t, limits)
+            _check_target(name, t, limits, state)
             d = t[:2] - np.asarray(state, dtype=np.float64)[cmd.index, :2]
         elif cmd.delta is not None:
             d = np.asarray(cmd.delta, dtype=np.float64)
@@ -102,11 +120,14 @@ def resolve(
         if not np.all(np.isfinite(d)):
             raise RejectedAction("bad_action", f"{name} delta {d.tolist()} is not finite")
         mag = float(np.hypot(*d))
-        if mag > limits.max_delta_m:
+        if mag > limits.max_move:
+            how = (f"its target ({t[0]:.3f}, {t[1]:.3f}) m is that far from the segment"
+                   if cmd.target is not None else "the recorded delta says so")
             raise RejectedAction(
-                "far_target",
-                f"{name} hand moves segment {cmd.index} by {mag:.3f} m (> {limits.max_delta_m} m):"
-                " not a rope action (an idle hand encoded as a far target?)",
+                "far_move",
+                f"{name} hand moves segment {cmd.index} by {mag:.3f} m in the plane ({how}), more "
+                f"than max_move = {limits.max_move:g} m; if this rope's moves are that long, "
+                f"set {limits.where('max_move')}",
             )
         active[h], index[h], delta[h] = True, cmd.index, d
     if not active.any():
@@ -114,24 +135,34 @@ def resolve(
     return active, index, delta
 
 
-def _check_target(name: str, t: np.ndarray, limits: ActionLimits) -> None:
+def _check_target(name: str, t: np.ndarray, limits: ActionLimits, state: np.ndarray) -> None:
+    """A commanded target inside the target bounds; the message says what was measured, which
+    key to set, and guesses a cause only when the values themselves point to one."""
     if t.shape != (3,) or not np.all(np.isfinite(t)):
         raise RejectedAction("bad_target", f"{name} target {t.tolist()} is not a finite 3-vector")
-    mm = (" (the values look like millimetres: pass --units mm)"
-          if float(np.abs(t).max()) > 20.0 else "")
-    if abs(t[0]) > limits.workspace_m or abs(t[1]) > limits.workspace_m:
+    big = float(np.abs(t).max())
+    mm = " (the values look like millimetres: pass --units mm)" if big > 20.0 else ""
+    sentinel = ("; a target this far is no hand's reach: an idle hand encoded as a far target? "
+                "Idle hands must have a NaN target and link -1"
+                if max(abs(t[0]), abs(t[1])) >= SENTINEL_M else "")
+    if abs(t[0]) > limits.target_xy_max or abs(t[1]) > limits.target_xy_max:
         raise RejectedAction(
             "far_target",
             f"{name} target ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m is outside the workspace "
-            f"(|x|, |y| <= {limits.workspace_m} m): an idle hand encoded as a far target? "
-            f"Idle hands must have a NaN target and link -1{mm}",
+            f"of targets, |x|, |y| <= target_xy_max = {limits.target_xy_max:g} m; if this rig "
+            f"reaches that far, set {limits.where('target_xy_max')}{sentinel}{mm}",
         )
-    if not limits.z_min_m <= t[2] <= limits.z_max_m:
+    if not limits.target_z_min <= t[2] <= limits.target_z_max:
+        zmin = float(np.min(np.asarray(state, dtype=np.float64)[:, 2]))
+        offset = (f"; the rope itself lies {zmin:+.3f} m from the table (z = 0): if the "
+                  f"recording's table is not at z = 0, --z-offset {-zmin:.4g} moves it there"
+                  if abs(zmin) > 0.01 else "")
         raise RejectedAction(
-            "far_target",
-            f"{name} target z = {t[2]:.3f} m is outside the target height bounds "
-            f"[{limits.z_min_m}, {limits.z_max_m}] m above the table (--z-offset shifts the "
-            f"recording's heights){mm}",
+            "target_height",
+            f"{name} target height z = {t[2]:.3f} m is outside [target_z_min, target_z_max] = "
+            f"[{limits.target_z_min:g}, {limits.target_z_max:g}] m above the table; if this "
+            f"rig's hands work there, set {limits.where('target_z_min', 'target_z_max')}"
+            f"{offset}{mm}",
         )
 
 
@@ -153,7 +184,7 @@ def rig_hand(
     has_target = t.size == 3 and bool(np.all(np.isfinite(t)))
     if link_i < 0:
         if np.any(np.isfinite(t)):
-            return IDLE, ("far_target", (
+            return IDLE, ("idle_with_target", (
                 f"link is {link_i} (idle) but the target is {t.tolist()}: idle hands must have a "
                 "NaN target (an idle hand encoded as a far target?)"
             ))

@@ -14,20 +14,28 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     spacing_tolerance = 0.05
     workspace_radius = 5.0
     table_z_min = -0.001
+    max_move = 0.25            # action bounds (m; a step beyond one is dropped and named):
+    target_xy_max = 1.0        #   in-plane move, |x|, |y| of a target, target height range
+    target_z_min = -0.05
+    target_z_max = 0.5
     action_hook = "my_rig:to_rope_action"   # see dlo_data/ingest/action_hook.py
 
 The rules (segment length, tolerance, workspace, table bound) become the dataset's rules, the
 way the writer records them for every dataset; the other keys are kept in the manifest's source.
+The action bounds (`dlo_data.ingest.rope_action.ActionLimits`) are what ingest drops steps by;
+unset keys keep the defaults shown, and every message that drops a step names its key.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.rope_action import LIMIT_KEYS, ActionLimits
 from dlo_data.records import ActionRules
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -46,6 +54,10 @@ class RopeProfile:
     spacing_tolerance: float | None = None
     workspace_radius: float | None = None
     table_z_min: float | None = None
+    max_move: float | None = None
+    target_xy_max: float | None = None
+    target_z_min: float | None = None
+    target_z_max: float | None = None
     action_hook: str | None = None
 
     def __post_init__(self) -> None:
@@ -54,14 +66,20 @@ class RopeProfile:
                               reason="bad_option")
         if self.source not in SOURCES:
             raise IngestError(f"source {self.source!r}: expected real or sim", reason="bad_option")
-        for k in ("z_offset", *RULE_KEYS):
+        for k in ("z_offset", *RULE_KEYS, *LIMIT_KEYS):
             v = getattr(self, k)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
-                raise IngestError(f"{k} must be a number, got {v!r}", reason="bad_option")
-        for k in ("segment_length", "spacing_tolerance", "workspace_radius"):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+                raise IngestError(f"{k} must be a finite number, got {v!r}", reason="bad_option")
+        for k in ("segment_length", "spacing_tolerance", "workspace_radius", "max_move",
+                  "target_xy_max"):
             v = getattr(self, k)
             if v is not None and not v > 0:
                 raise IngestError(f"{k} must be > 0, got {v!r}", reason="bad_option")
+        lim = self.limits()
+        if not lim.target_z_min < lim.target_z_max:
+            raise IngestError(f"target_z_min ({lim.target_z_min:g}) must be below target_z_max "
+                              f"({lim.target_z_max:g})", reason="bad_option")
 
     @property
     def scale(self) -> float:
@@ -69,10 +87,19 @@ class RopeProfile:
         return UNITS[self.units]
 
     def rules(self) -> ActionRules:
-        """The dataset's rules: ingest's permissive action rules with this rope's geometry."""
+        """The dataset's rules: ingest's permissive action rules with this rope's geometry.
+
+        A `max_move` beyond the permissive delta bound raises that bound with it, so a step
+        ingest keeps is never refused by the writer afterwards."""
         base = ActionRules.permissive()
+        base = replace(base, delta_max=max(base.delta_max, self.limits().max_move))
         return replace(base, **{k: float(getattr(self, k)) for k in RULE_KEYS
                                 if getattr(self, k) is not None})
+
+    def limits(self) -> ActionLimits:
+        """The action bounds ingest drops steps by: the defaults with this profile's keys."""
+        return replace(ActionLimits(), **{k: float(getattr(self, k)) for k in LIMIT_KEYS
+                                          if getattr(self, k) is not None})
 
     def geometry(self) -> dict[str, Any]:
         """What the manifest's source records of how recordings were mapped (not the rules)."""

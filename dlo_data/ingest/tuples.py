@@ -26,7 +26,8 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.limits import load_npz, load_npz_names
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
-from dlo_data.records import EpisodeRecord
+from dlo_data.ingest.state_rules import state_message, state_problem
+from dlo_data.records import ActionRules, EpisodeRecord
 
 FORMAT = "tuples"
 DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
@@ -99,8 +100,11 @@ def _fingerprint(data: dict[str, Any]) -> str:
 
 
 def read(
-    recording: Recording, ctx: IngestContext, limits: ActionLimits = ActionLimits()
+    recording: Recording, ctx: IngestContext, limits: ActionLimits | None = None
 ) -> Iterator[EpisodeRecord]:
+    limits = limits or ctx.limits
+    rules = ctx.rules
+    last_bad: tuple[str, np.ndarray] | None = None  # (tuple name, its bad s_next)
     files = sorted(recording.path.glob(PATTERN), key=_natural_key)
     seen: dict[str, str] = {}
     chain = _Chain()
@@ -127,6 +131,13 @@ def read(
             s_next = ctx.geometry.state(raw_next, file=str(path))
         except IngestError as e:
             ctx.reject(e.kind, e.reason, file=path, frame=None)
+            yield from close()
+            continue
+        bad = _bad_state(path, s_obs, s_next, rules, last_bad)
+        if bad is not None:
+            (reason, message), last_bad = bad
+            ctx.reject(reason, f"{message}; tuple dropped, episode split here", file=path,
+                       frame=None)
             yield from close()
             continue
         fp = _fingerprint(data)
@@ -165,6 +176,29 @@ def read(
         chain.states.append(s_next)
         chain.files.append(path.name)
     yield from close()
+
+
+def _bad_state(
+    path: Path, s_obs: np.ndarray, s_next: np.ndarray, rules: ActionRules,
+    last_bad: tuple[str, np.ndarray] | None,
+) -> tuple[tuple[str, str], tuple[str, np.ndarray] | None] | None:
+    """((reason, message), the new last bad s_next) when s_obs or s_next breaks a state rule.
+
+    The message names which state of the tuple is bad; an s_obs that is the s_next rejected
+    just before says so, so one bad state reads as one (with the two tuples it ends)."""
+    problems = {"s_obs": state_problem(s_obs, rules), "s_next": state_problem(s_next, rules)}
+    name = "s_obs" if problems["s_obs"] is not None else "s_next"
+    problem = problems[name]
+    if problem is None:
+        return None
+    state = s_obs if name == "s_obs" else s_next
+    if (name == "s_obs" and last_bad is not None
+            and np.allclose(last_bad[1], state, rtol=0.0, atol=CHAIN_ATOL_M)):
+        msg = f"s_obs is {last_bad[0]}'s s_next, rejected there ({problem.rule})"
+    else:
+        msg = f"{name}: {state_message(problem, state, rules)}"
+    return (problem.rule, msg), ((path.name, s_next) if problems["s_next"] is not None
+                                 else None)
 
 
 def _episode(
