@@ -123,8 +123,11 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
                 check_dataset(g[k], f"/rope_action/{k}", file=str(path))
         frames = np.asarray(g["frame"][()]) if "frame" in g else np.arange(n_frames)
         cam = _attr_str(g.attrs["camera"]) if "camera" in g.attrs else None
-        active = np.asarray(g["active"][()], dtype=bool)
-        index = np.asarray(g["index"][()], dtype=np.int64)
+        active = _flags(g["active"][()], "/rope_action/active", path)
+        index = _indices(g["index"][()], active, "/rope_action/index", path)
+        for k in ("delta", "target", "frame"):
+            if k in g:
+                _real(g[k], f"/rope_action/{k}", path)
         steps = []
         for k in range(len(active)):
             hands = []
@@ -159,6 +162,47 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
     )
 
 
+def _real(ds: Any, what: str, path: Path) -> None:
+    """A dataset of real numbers: complex, string or compound data is refused, not cast."""
+    kind = np.dtype(ds.dtype).kind
+    if kind not in "biuf":
+        raise IngestError(f"{what} has dtype {ds.dtype}: real numbers are needed",
+                          file=str(path), reason="bad_dtype")
+
+
+def _flags(raw: Any, what: str, path: Path) -> np.ndarray:
+    """Boolean flags stored as bool or 0/1 numbers; 0.5 or 2 is an error, not "true"."""
+    a = np.asarray(raw)
+    if a.dtype.kind == "b":
+        return a
+    if a.dtype.kind in "iuf":
+        bad = np.argwhere(~np.isin(a, (0, 1)))
+        if bad.size:
+            at = tuple(int(i) for i in bad[0])
+            raise IngestError(f"{what}{list(at)} is {a[at].item()!r}: flags must be true/false "
+                              "(0/1)", file=str(path), frame=at[0], reason="bad_actions")
+        return a.astype(bool)
+    raise IngestError(f"{what} has dtype {a.dtype}: flags must be bool or 0/1",
+                      file=str(path), reason="bad_dtype")
+
+
+def _indices(raw: Any, active: np.ndarray, what: str, path: Path) -> np.ndarray:
+    """Whole grasp indices; a fractional one of an active hand (3.7) is an error, not 3."""
+    a = np.asarray(raw)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind != "f":
+        raise IngestError(f"{what} has dtype {a.dtype}: whole numbers are needed",
+                          file=str(path), reason="bad_dtype")
+    if a.shape == active.shape:
+        bad = np.argwhere(active & ~((a == np.round(a)) & np.isfinite(a)))
+        if bad.size:
+            at = tuple(int(i) for i in bad[0])
+            raise IngestError(f"{what}{list(at)} is {a[at].item()!r}: grasp indices must be whole "
+                              "numbers", file=str(path), frame=at[0], reason="bad_actions")
+    return np.where(np.isfinite(a), a, -1).astype(np.int64)
+
+
 def _camera(f: Any, path: Path, cam: str, ctx: IngestContext) -> Any:
     g = f.get("rope_action")
     if g is not None and "camera_json" in g.attrs:
@@ -186,6 +230,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         states = f["rope_state"] if "rope_state" in f else None
         if states is not None:
             check_dataset(states, "/rope_state", file=str(path), per_row=True)
+            _real(states, "/rope_state", path)
         if "observations/images" in f:
             first = next(iter(f["observations/images"].values()))
             n_total = int(first.shape[0])

@@ -35,7 +35,14 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
-from dlo_data.ingest.rope_action import IDLE, HandCommand, StepAction
+from dlo_data.ingest.rope_action import (
+    IDLE,
+    HandCommand,
+    StepAction,
+    real_vector,
+    strict_bool,
+    strict_int,
+)
 from dlo_data.lerobot_format import ACTION_NAMES, INFO_PATH, IS_REAL, STATE_NAMES
 from dlo_data.records import EpisodeRecord
 
@@ -149,10 +156,24 @@ def _image_bytes(cell: Any) -> bytes | None:
     return bytes(cell)
 
 
-def _hand(v: np.ndarray) -> HandCommand:
-    if not bool(round(float(v[0]))):
+def _hand(v: np.ndarray, side: str) -> HandCommand:
+    """One hand of rope_action [active, index, dx, dy]: active 0/1 and a whole index, never
+    rounded (a 3.7 index is an error, not segment 4)."""
+    if not strict_bool(v[0], f"{side}_active"):
         return IDLE
-    return HandCommand(True, int(round(float(v[1]))), (float(v[2]), float(v[3])))
+    return HandCommand(True, strict_int(v[1], f"{side}_index"), (float(v[2]), float(v[3])))
+
+
+def _actions(rows: list[dict[str, Any]], key: str, where: str) -> list[StepAction]:
+    out = []
+    for k, r in enumerate(rows[:-1]):
+        try:
+            v = real_vector(r[key], key)
+            out.append(StepAction(_hand(v[:4], "left"), _hand(v[4:], "right")))
+        except (TypeError, ValueError) as e:
+            raise IngestError(f"row {k}: {e}", file=where, frame=k,
+                              reason="bad_actions") from None
+    return out
 
 
 def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
@@ -212,10 +233,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
             offset += batch.num_rows
     if not rows:
         raise IngestError(f"episode {ep_index} has no rows", file=str(src), reason="empty")
-    actions = [StepAction(_hand(np.asarray(r[action_key][:4], dtype=np.float64)),
-                          _hand(np.asarray(r[action_key][4:], dtype=np.float64)))
-               for r in rows[:-1]]
     where = f"{src}:{action_key}"
+    actions = _actions(rows, action_key, where)
     check_counts(len(rows), len(actions), file=str(src), actions_file=where)
 
     video = None

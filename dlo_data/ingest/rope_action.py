@@ -177,10 +177,8 @@ def rig_hand(
     target: Any, link: Any, executed: Any = True
 ) -> tuple[HandCommand, tuple[str, str] | None]:
     """A hand from the rig's fields; (command, (reason, message) of a problem or None)."""
-    t = np.array(
-        [math.nan] * 3 if target is None else np.asarray(target, dtype=np.float64).reshape(-1)
-    )
-    link_i = int(link) if link is not None else -1
+    t = np.array([math.nan] * 3 if target is None else real_vector(target, "target").reshape(-1))
+    link_i = strict_int(link, "link") if link is not None else -1
     has_target = t.size == 3 and bool(np.all(np.isfinite(t)))
     if link_i < 0:
         if np.any(np.isfinite(t)):
@@ -194,18 +192,29 @@ def rig_hand(
                       f"link {link_i} is grasped but the target {t.tolist()} is not finite")
     cmd = HandCommand(
         active=True, index=link_i, target=(float(t[0]), float(t[1]), float(t[2])),
-        executed=bool(executed),
+        executed=strict_bool(executed, "exec"),
     )
     return cmd, None
 
 
 def rig_step(fields: Mapping[str, Any], *, timestamp: float | None = None) -> StepAction:
-    """A step from the rig's keys: tgtA/tgtB, linkA/linkB, optional execA/execB, rc, mode."""
+    """A step from the rig's keys: tgtA/tgtB, linkA/linkB, optional execA/execB, rc, mode.
+
+    Fields are parsed strictly (issue 33): execA "false" or 2 and a grasp link 3.7 raise
+    TypeError naming the field (the caller drops the step or the recording), never truthiness
+    or truncation."""
     hands: list[HandCommand] = []
     problem: tuple[str, str] | None = None
     for h in RIG_HANDS:
-        cmd, flag = rig_hand(fields.get(f"tgt{h}"), fields.get(f"link{h}", -1),
-                             fields.get(f"exec{h}", True))
+        try:
+            cmd, flag = rig_hand(fields.get(f"tgt{h}"), fields.get(f"link{h}", -1),
+                                 fields.get(f"exec{h}", True))
+        except TypeError as e:  # name the rig's own field: "linkA must be a whole number"
+            for k in ("target", "link", "exec"):
+                if str(e).startswith(k + " "):
+                    rig = {"target": "tgt", "link": "link", "exec": "exec"}[k]
+                    raise TypeError(f"{rig}{h}{str(e)[len(k):]}") from None
+            raise
         if flag and problem is None:
             problem = (flag[0], f"hand {h}: {flag[1]}")
         hands.append(cmd)
@@ -216,27 +225,53 @@ def rig_step(fields: Mapping[str, Any], *, timestamp: float | None = None) -> St
         got = (hands[0].active, hands[1].active)
         if want is not None and want != got:
             problem = ("mode_mismatch", f"mode is {mode!r} but active hands (A, B) are {got}")
-    rc = int(fields.get("rc", 0) or 0)
+    rc = strict_int(fields.get("rc", 0) if fields.get("rc") is not None else 0, "rc")
     return StepAction(hands[0], hands[1], rc=rc, timestamp=timestamp, problem=problem)
 
 
 SCHEMA_KEYS = tuple(f"{h}_{k}" for h in HANDS for k in ("active", "index", "delta"))
 
 
-def _strict_bool(value: Any, name: str) -> bool:
-    """true/false (or 0/1); never Python truthiness, under which the string "false" is true."""
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, int) and value in (0, 1):
+def strict_bool(value: Any, name: str) -> bool:
+    """true/false (or 0/1, numpy's too); never Python truthiness, under which the string
+    "false" is true."""
+    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        value = value.item()  # a numpy scalar: its Python value (and repr, for the message)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer, float, np.floating)) and value in (0, 1):
         return bool(value)
     raise TypeError(f"{name} must be true or false, got {value!r}")
 
 
-def _strict_int(value: Any, name: str) -> int:
-    """A whole number (3 or 3.0), never a silently truncated 3.7 or a string."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+def strict_int(value: Any, name: str) -> int:
+    """A whole number (3 or 3.0, numpy's too), never a silently truncated 3.7 or a string."""
+    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        value = value.item()  # a numpy scalar: its Python value (and repr, for the message)
+    if (isinstance(value, (bool, np.bool_))
+            or not isinstance(value, (int, np.integer, float, np.floating))
+            or not math.isfinite(value) or value != int(value)):
         raise TypeError(f"{name} must be a whole number, got {value!r}")
     return int(value)
+
+
+def real_vector(value: Any, name: str) -> np.ndarray:
+    """float64 values of a real array; a complex, string or object array is an error (numpy
+    would drop an imaginary part with only a warning)."""
+    a = np.asarray(value)
+    if a.dtype.kind not in "biuf":
+        raise TypeError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def strict_float(value: Any, name: str) -> float:
+    """A real number; a string ("0.01"), a bool or a complex is an error, not converted."""
+    if isinstance(value, np.generic) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        value = value.item()  # a numpy scalar: its Python value (and repr, for the message)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, (int, np.integer, float, np.floating)):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    return float(value)
 
 
 def schema_step(row: Mapping[str, Any]) -> StepAction:
@@ -247,13 +282,16 @@ def schema_step(row: Mapping[str, Any]) -> StepAction:
     """
     hands = []
     for h in HANDS:
-        if not _strict_bool(row[f"{h}_active"], f"{h}_active"):
+        if not strict_bool(row[f"{h}_active"], f"{h}_active"):
             hands.append(IDLE)
             continue
-        d = [float(x) for x in row[f"{h}_delta"]]
+        raw = row[f"{h}_delta"]
+        if isinstance(raw, (str, bytes)):
+            raise TypeError(f"{h}_delta must be [dx, dy], got {raw!r}")
+        d = [strict_float(x, f"{h}_delta") for x in raw]
         if len(d) != 2:
             raise ValueError(f"{h}_delta must be [dx, dy], got {row[f'{h}_delta']!r}")
-        hands.append(HandCommand(active=True, index=_strict_int(row[f"{h}_index"], f"{h}_index"),
+        hands.append(HandCommand(active=True, index=strict_int(row[f"{h}_index"], f"{h}_index"),
                                  delta=(d[0], d[1])))
     ts = row.get("timestamp")
     return StepAction(hands[0], hands[1], timestamp=None if ts is None else float(ts))

@@ -47,6 +47,16 @@ def mm_hint(values: np.ndarray) -> str:
     return " (the values look like millimetres: pass --units mm)" if big or spaced else ""
 
 
+def real_array(raw: object, what: str, *, file: str, frame: int | None = None) -> np.ndarray:
+    """float64 of an array of real numbers; IngestError(bad_dtype) for complex, strings or
+    objects (a complex128 state used to lose its imaginary part with only a numpy warning)."""
+    a = np.asarray(raw)
+    if a.dtype.kind not in "iuf":
+        raise IngestError(f"{what} has dtype {a.dtype}: real numbers are needed",
+                          file=file, frame=frame, reason="bad_dtype")
+    return a.astype(np.float64, copy=False)
+
+
 class RopeGeometry:
     """The mapping of one profile; `state` and `step` are pure functions of their inputs."""
 
@@ -55,7 +65,7 @@ class RopeGeometry:
 
     def state(self, raw: np.ndarray, *, file: str, frame: int | None = None) -> np.ndarray:
         """(70, 3) metres of a recorded (N, 3) state; IngestError(bad_shape) if it cannot be."""
-        a = np.asarray(raw, dtype=np.float64)
+        a = real_array(raw, "state", file=file, frame=frame)
         if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 2:
             raise IngestError(f"state has shape {a.shape}, expected (N, 3) points",
                               file=file, frame=frame, reason="bad_shape")

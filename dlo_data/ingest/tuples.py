@@ -26,6 +26,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.limits import load_npz, load_npz_names
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
+from dlo_data.ingest.rope_geometry import real_array
 from dlo_data.ingest.state_rules import state_message, state_problem
 from dlo_data.records import ActionRules, EpisodeRecord
 
@@ -94,8 +95,12 @@ def _fingerprint(data: dict[str, Any]) -> str:
     h = hashlib.blake2b(digest_size=16)
     for k in IDENTITY:
         if k in data:
+            a = np.asarray(data[k])
             h.update(k.encode())
-            h.update(np.ascontiguousarray(np.asarray(data[k], dtype=np.float64)).tobytes())
+            if a.dtype.kind in "biuf":  # the same numbers in another dtype are the same tuple
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            else:  # strings, complex: hashed as stored (the parsers refuse them later)
+                h.update(str(a.dtype).encode() + np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
 
 
@@ -121,8 +126,8 @@ def read(
         ctx.frames_read += 1
         try:
             data = _load(path, hook=ctx.action_hook is not None)
-            raw_obs = np.asarray(data["s_obs"], dtype=np.float64)
-            raw_next = np.asarray(data["s_next"], dtype=np.float64)
+            raw_obs = real_array(data["s_obs"], "s_obs", file=str(path))
+            raw_next = real_array(data["s_next"], "s_next", file=str(path))
             if not (np.all(np.isfinite(raw_obs)) and np.all(np.isfinite(raw_next))):
                 which = "s_obs" if not np.all(np.isfinite(raw_obs)) else "s_next"
                 raise IngestError(f"{which} has non-finite values; tuple dropped",
@@ -156,6 +161,11 @@ def read(
                      ("tgtA", "tgtB", "linkA", "linkB", "execA", "execB", "rc", "mode")
                      if k in data}), raw_obs)
             active, index, delta = resolve(step, s_obs, limits)
+        except (TypeError, ValueError) as e:  # a rig field of the wrong kind ("false", 3.7)
+            ctx.reject("bad_action", f"{e}; tuple dropped, episode split here", file=path,
+                       frame=None)
+            yield from close()
+            continue
         except RejectedAction as e:
             ctx.reject(e.reason, f"{e.message}; tuple dropped, episode split here",
                        file=path, frame=None)
