@@ -34,7 +34,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
-from dlo_data.ingest.limits import check_dataset
+from dlo_data.ingest.limits import check_dataset, check_regular, read_text
 from dlo_data.ingest.rgbd import parse_schema_rows
 from dlo_data.ingest.rope_action import HandCommand, StepAction, rig_hand
 from dlo_data.records import EpisodeRecord
@@ -147,7 +147,7 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
         return frames.astype(np.int64), steps, where, cam
     if sidecar.is_file():
         try:
-            d = json.loads(sidecar.read_text())
+            d = json.loads(read_text(sidecar))
             rows = d["actions"]
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise IngestError(f"malformed rope action sidecar ({e}); expected "
@@ -221,6 +221,7 @@ def _camera(f: Any, path: Path, cam: str, ctx: IngestContext) -> Any:
 def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     h5py = _h5py()
     path = recording.path
+    check_regular(path)  # a FIFO or device named *.hdf5 is refused before h5py opens it
     try:
         f = h5py.File(path, "r")
     except OSError as e:
@@ -229,7 +230,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     with f:
         states = f["rope_state"] if "rope_state" in f else None
         if states is not None:
-            check_dataset(states, "/rope_state", file=str(path), per_row=True)
+            check_dataset(states, "/rope_state", file=str(path))  # read whole, so bounded whole
             _real(states, "/rope_state", path)
         if "observations/images" in f:
             first = next(iter(f["observations/images"].values()))

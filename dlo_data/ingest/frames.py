@@ -20,6 +20,7 @@ perceived state of the recording is reversed so that indices mean what the rig m
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +35,11 @@ from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, StepAction
 from dlo_data.ingest.state_rules import state_message, state_problem
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import N_SEGMENTS
+
+# A recording that has given no keepable state after this many frames (or seconds) is given up:
+# a hostile file declaring 10^6 empty frames burnt 9.5 minutes of CPU before "nothing ingested".
+MAX_BARREN_FRAMES = 2000
+MAX_BARREN_S = 300.0
 
 
 @dataclass
@@ -107,8 +113,16 @@ def episodes_from_frames(
                        frame=ep.frames[0])
         ep = _Episode()
 
+    started, kept_any, barren = time.monotonic(), False, 0
     for fr in frames:
         ctx.frames_read += 1
+        if not kept_any:
+            barren += 1
+            if barren > MAX_BARREN_FRAMES or time.monotonic() - started > MAX_BARREN_S:
+                raise IngestError(
+                    f"the first {barren - 1} frames ({time.monotonic() - started:.0f} s) gave no "
+                    "state that could be kept (reasons above): recording given up rather than "
+                    "read to its end", file=fr.file, frame=fr.index, reason="nothing_kept")
         if fr.timestamp is not None:
             if last_time is not None and not fr.timestamp > last_time:
                 raise IngestError(
@@ -191,6 +205,7 @@ def episodes_from_frames(
         else:
             yield from close()
         last_raw = raw
+        kept_any = True
         ep.frames.append(fr.index)
         ep.states.append(state)
         ep.times.append(fr.timestamp)

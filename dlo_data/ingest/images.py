@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from dlo_data.ingest.errors import IngestError
-from dlo_data.ingest.limits import check_image_size
+from dlo_data.ingest.limits import MAX_ARRAY_BYTES, check_image_size, read_regular
 
 
 def _open(src: bytes | Path, file: str, frame: int | None):  # -> PIL.Image.Image
@@ -38,8 +38,8 @@ def _read(src: bytes | Path, file: str, frame: int | None) -> bytes | Path:
     """The file's bytes, read once (header check and decoding both use them)."""
     if isinstance(src, (bytes, bytearray, memoryview)):
         return src
-    try:
-        return Path(src).read_bytes()
+    try:  # a regular file of bounded size only: a FIFO or /dev/zero named like a frame is refused
+        return read_regular(Path(src), max_bytes=MAX_ARRAY_BYTES, frame=frame)
     except FileNotFoundError:
         raise IngestError("image file is missing", file=file, frame=frame,
                           reason="missing_image") from None

@@ -35,6 +35,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
+from dlo_data.ingest.limits import check_regular, read_text
 from dlo_data.ingest.rope_action import (
     IDLE,
     HandCommand,
@@ -66,7 +67,7 @@ def detect(src: Path) -> bool:
 
 def _info(src: Path) -> dict[str, Any]:
     try:
-        info = json.loads((src / INFO_PATH).read_text())
+        info = json.loads(read_text(src / INFO_PATH))
     except (OSError, json.JSONDecodeError) as e:
         raise IngestError(f"cannot read LeRobot info: {e}", file=str(src / INFO_PATH),
                           reason="unknown_layout") from None
@@ -81,7 +82,10 @@ def _info(src: Path) -> dict[str, Any]:
 
 
 def _data_files(src: Path) -> list[Path]:
-    return sorted(src.glob(DATA_GLOB))
+    files = sorted(src.glob(DATA_GLOB))
+    for f in files:  # a FIFO or device named like a shard is refused, not opened
+        check_regular(f)
+    return files
 
 
 def discover(src: Path) -> list[Recording]:
@@ -195,7 +199,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     has_state = state_key is not None
     camera_doc: dict[str, Any] = {}
     if (src / CAMERA_PATH).is_file():
-        camera_doc = json.loads((src / CAMERA_PATH).read_text())
+        camera_doc = json.loads(read_text(src / CAMERA_PATH))
     color_key, depth_key = (None, None) if has_state else _features(info, camera_doc, info_file)
     if not has_state and depth_key is None:
         raise IngestError(

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.limits import read_text
 
 DEPTH_SCALE_TOLERANCE = 0.25  # measured/expected table depth outside 1 +/- this: wrong unit
 
@@ -41,9 +42,10 @@ def load_camera(path: str | Path, *, require_pose: bool = True) -> Any:
 
     from dlo_data.perception.camera import CameraModel
 
+    text = read_text(path)  # a regular file of bounded size, before the camera module reads it
     camera = CameraModel.from_json(path)
     if require_pose:
-        doc = json.loads(Path(path).read_text())
+        doc = json.loads(text)
         if "T_table_from_camera" not in doc:
             raise IngestError(
                 "camera model lacks T_table_from_camera (4x4 camera-to-table transform, table "

@@ -28,6 +28,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
+from dlo_data.ingest.limits import read_text
 from dlo_data.ingest.rope_action import (
     IDLE,
     StepAction,
@@ -68,19 +69,18 @@ def _images(d: Path) -> list[Path]:
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     rows = []
-    with path.open() as f:
-        for n, line in enumerate(f):
-            if not line.strip():
-                continue
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise IngestError(f"line {n + 1} is not JSON: {e}", file=str(path),
-                                  reason="bad_actions") from None
-            if not isinstance(row, dict):
-                raise IngestError(f"line {n + 1} is not a JSON object", file=str(path),
-                                  reason="bad_actions")
-            rows.append(row)
+    for n, line in enumerate(read_text(path).split("\n")):  # JSON may hold U+2028 raw
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise IngestError(f"line {n + 1} is not JSON: {e}", file=str(path),
+                              reason="bad_actions") from None
+        if not isinstance(row, dict):
+            raise IngestError(f"line {n + 1} is not a JSON object", file=str(path),
+                              reason="bad_actions")
+        rows.append(row)
     return rows
 
 
@@ -182,7 +182,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                           file=str(d), reason="no_rope_action")
     ts_file = d / "timestamps.txt"
     if ts_file.is_file():
-        vals = [float(x) for x in ts_file.read_text().split()]
+        vals = [float(x) for x in read_text(ts_file).split()]
         if len(vals) != len(colors):
             raise IngestError(f"{len(vals)} time stamps for {len(colors)} frames",
                               file=str(ts_file), reason="count_mismatch")
@@ -204,7 +204,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                 fr.depth = decode_depth(dpath, file=str(dpath), frame=pos)
                 fr.file = str(cpath)
             except IngestError as e:
-                if e.kind not in ("corrupt_image", "missing_depth", "missing_image"):
+                if e.kind not in ("corrupt_image", "missing_depth", "missing_image", "not_a_file"):
                     raise
                 fr.problem = (e.kind, e.reason)
             yield fr

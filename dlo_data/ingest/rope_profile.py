@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.limits import read_text
 from dlo_data.ingest.rope_action import LIMIT_KEYS, ActionLimits
 from dlo_data.records import ActionRules
 
@@ -113,7 +114,9 @@ class RopeProfile:
     def load(cls, path: str | Path) -> RopeProfile:
         p = Path(path)
         try:
-            text = p.read_text()
+            text = read_text(p, max_bytes=1 << 20)
+        except IngestError as e:
+            raise IngestError(e.reason, file=str(p), reason="bad_option") from None
         except OSError as e:
             raise IngestError(f"cannot read rope profile: {e.strerror or e}", file=str(p),
                               reason="bad_option") from None

@@ -32,6 +32,7 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
+from dlo_data.ingest.limits import check_regular, read_text
 from dlo_data.ingest.rgbd import parse_schema_rows
 from dlo_data.records import EpisodeRecord
 
@@ -93,7 +94,7 @@ def _camera(bag: Path, info: Any, depth_encoding: str) -> Any:
     extr: dict[str, Any] = {}
     for p in (bag / "camera.json", bag.parent / f"{bag.name}.camera.json"):
         if p.is_file():
-            extr = json.loads(p.read_text())
+            extr = json.loads(read_text(p))
             break
     if "T_table_from_camera" not in extr:
         raise IngestError(
@@ -148,6 +149,9 @@ def _depth(msg: Any, name: str, k: int) -> np.ndarray:
 def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     AnyReader, typestore = _rosbags()
     bag = recording.path
+    for p in sorted(bag.iterdir()):  # the bag's own files: a FIFO or device is refused
+        if p.suffix in (".mcap", ".db3", ".yaml"):
+            check_regular(p)
     try:
         reader = AnyReader([bag], default_typestore=typestore)
         reader.open()

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from dlo_data.ingest.errors import IngestError
+from dlo_data.ingest.limits import check_regular
 
 
 def _av() -> Any:
@@ -33,6 +34,10 @@ class VideoFrames:
         av = _av()
         self.path = path
         self.tolerance = 0.5 / fps
+        try:
+            check_regular(path)  # not a FIFO or device named like a video
+        except FileNotFoundError:
+            raise IngestError("no such video file", file=str(path), reason="unreadable") from None
         try:
             self._container = av.open(str(path))
             self._stream = self._container.streams.video[0]
