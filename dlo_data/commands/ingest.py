@@ -14,7 +14,7 @@ if TYPE_CHECKING:
 
 # The ingest registries (`ingest.formats.FORMATS`, `rope_profile.UNITS` and `SOURCES`), spelled
 # out so `--help` imports no reader; tests/test_core_cli.py checks that they agree.
-Format = Literal["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag"]
+Format = Literal["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag", "states"]
 Units = Literal["m", "cm", "mm"]
 SourceKind = Literal["real", "sim"]
 
@@ -81,10 +81,17 @@ def ingest(
         None, "--target-z-min", help="Action bound: lowest target height in metres (-0.05)."),
     target_z_max: float | None = typer.Option(
         None, "--target-z-max", help="Action bound: highest target height in metres (0.5)."),
+    states_key: str | None = typer.Option(
+        None, "--states-key", help="--format states: the (T+1, N, 3) states array (states)."),
+    actions_key: str | None = typer.Option(
+        None, "--actions-key",
+        help="--format states: the action array an --action-hook maps (actions)."),
+    timestamps_key: str | None = typer.Option(
+        None, "--timestamps-key", help="--format states: the (T+1,) times in s (timestamps)."),
     action_hook: str | None = typer.Option(
         None, "--action-hook",
         help="module:function (or file.py:function) mapping a recording's own action fields "
-             "to the rope action (tuples, rgbd); see dlo_data/ingest/action_hook.py.",
+             "to the rope action (tuples, rgbd, states); see dlo_data/ingest/action_hook.py.",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     no_progress: bool = typer.Option(False, "--no-progress", help="Hide the progress bar."),
@@ -105,7 +112,8 @@ def ingest(
         segment_length=segment_length, spacing_tolerance=spacing_tolerance,
         workspace_radius=workspace, table_z_min=table_z_min, max_move=max_move,
         target_xy_max=target_xy_max, target_z_min=target_z_min, target_z_max=target_z_max,
-        action_hook=action_hook)
+        action_hook=action_hook, states_key=states_key, actions_key=actions_key,
+        timestamps_key=timestamps_key)
     bar: list[tqdm] = []
 
     def on_start(n: int) -> None:

@@ -7,10 +7,12 @@ per transition:
     def to_rope_action(fields: Mapping[str, Any], state: np.ndarray) -> Mapping | None:
         ...
 
-`fields` is the recording's own record of the step: a tuple file's arrays (`tuples`), or the JSON
-row of `actions.jsonl` / `frames.jsonl` (`rgbd`). `state` is the (70, 3) state in metres the
-action leaves (after --units, --z-offset and --resample). The hook returns the action in the
-schema's form, in metres and indices of the 70 stored points:
+`fields` is the recording's own record of the step: a tuple file's arrays (`tuples`), the JSON
+row of `actions.jsonl` / `frames.jsonl` (`rgbd`), or row k of a state-array file's arrays with
+`action`, `step`, `time` and `<states>_next` (`states`; see dlo_data/ingest/states.py).
+`state` is the (70, 3) state in metres the action leaves (after --units, --z-offset and
+--resample). The hook returns the action in the schema's form, in metres and indices of the 70
+stored points:
 
     {"left_active": True, "left_index": 12, "left_delta": [0.01, -0.004],
      "right_active": False}
@@ -34,7 +36,7 @@ import numpy as np
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.rope_action import RejectedAction, StepAction, schema_step
 
-HOOK_LAYOUTS = ("tuples", "rgbd")
+HOOK_LAYOUTS = ("tuples", "rgbd", "states")
 
 ActionHook = Callable[[Mapping[str, Any], np.ndarray], "Mapping[str, Any] | None"]
 

@@ -123,11 +123,11 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
                 check_dataset(g[k], f"/rope_action/{k}", file=str(path))
         frames = np.asarray(g["frame"][()]) if "frame" in g else np.arange(n_frames)
         cam = _attr_str(g.attrs["camera"]) if "camera" in g.attrs else None
-        active = _flags(g["active"][()], "/rope_action/active", path)
-        index = _indices(g["index"][()], active, "/rope_action/index", path)
+        active = flag_array(g["active"][()], "/rope_action/active", path)
+        index = index_array(g["index"][()], active, "/rope_action/index", path)
         for k in ("delta", "target", "frame"):
             if k in g:
-                _real(g[k], f"/rope_action/{k}", path)
+                check_real(g[k], f"/rope_action/{k}", path)
         steps = []
         for k in range(len(active)):
             hands = []
@@ -162,7 +162,7 @@ def _actions(f: Any, path: Path, n_frames: int) -> tuple[np.ndarray, list[StepAc
     )
 
 
-def _real(ds: Any, what: str, path: Path) -> None:
+def check_real(ds: Any, what: str, path: Path) -> None:
     """A dataset of real numbers: complex, string or compound data is refused, not cast."""
     kind = np.dtype(ds.dtype).kind
     if kind not in "biuf":
@@ -170,7 +170,7 @@ def _real(ds: Any, what: str, path: Path) -> None:
                           file=str(path), reason="bad_dtype")
 
 
-def _flags(raw: Any, what: str, path: Path) -> np.ndarray:
+def flag_array(raw: Any, what: str, path: Path) -> np.ndarray:
     """Boolean flags stored as bool or 0/1 numbers; 0.5 or 2 is an error, not "true"."""
     a = np.asarray(raw)
     if a.dtype.kind == "b":
@@ -186,7 +186,7 @@ def _flags(raw: Any, what: str, path: Path) -> np.ndarray:
                       file=str(path), reason="bad_dtype")
 
 
-def _indices(raw: Any, active: np.ndarray, what: str, path: Path) -> np.ndarray:
+def index_array(raw: Any, active: np.ndarray, what: str, path: Path) -> np.ndarray:
     """Whole grasp indices; a fractional one of an active hand (3.7) is an error, not 3."""
     a = np.asarray(raw)
     if a.dtype.kind in "iu":
@@ -231,7 +231,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         states = f["rope_state"] if "rope_state" in f else None
         if states is not None:
             check_dataset(states, "/rope_state", file=str(path))  # read whole, so bounded whole
-            _real(states, "/rope_state", path)
+            check_real(states, "/rope_state", path)
         if "observations/images" in f:
             first = next(iter(f["observations/images"].values()))
             n_total = int(first.shape[0])

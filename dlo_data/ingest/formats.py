@@ -14,6 +14,7 @@ READERS: dict[str, str] = {
     "aloha-hdf5": "dlo_data.ingest.aloha_hdf5",
     "lerobot": "dlo_data.ingest.lerobot",
     "rosbag": "dlo_data.ingest.rosbag",
+    "states": "dlo_data.ingest.states",
 }
 FORMATS = tuple(READERS)
 DESCRIPTIONS: dict[str, str] = {
@@ -22,6 +23,7 @@ DESCRIPTIONS: dict[str, str] = {
     "aloha-hdf5": "ALOHA/ACT episode_*.hdf5 files",
     "lerobot": "a LeRobot v3 folder with meta/info.json",
     "rosbag": "ROS 2 bag folders (metadata.yaml + .mcap)",
+    "states": "files of state arrays (T+1, N, 3) + actions: .npz/.npy/.h5 (pass --format states)",
 }
 
 

@@ -268,7 +268,7 @@ def ingest(
     profile = profile or RopeProfile()
     if profile.action_hook is not None:
         if fmt not in HOOK_LAYOUTS:
-            raise IngestError(f"--action-hook applies to the {' and '.join(HOOK_LAYOUTS)} "
+            raise IngestError(f"--action-hook applies to the {', '.join(HOOK_LAYOUTS)} "
                               f"layouts, not {fmt}", reason="bad_option")
         load_hook(profile.action_hook)  # a hook that cannot load stops the run before reading
     if src.is_dir() and next(src.iterdir(), None) is None:

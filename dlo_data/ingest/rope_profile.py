@@ -19,6 +19,9 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     target_z_min = -0.05
     target_z_max = 0.5
     action_hook = "my_rig:to_rope_action"   # see dlo_data/ingest/action_hook.py
+    states_key = "states"      # --format states: the array names in the file
+    actions_key = "actions"
+    timestamps_key = "timestamps"
 
 The rules (segment length, tolerance, workspace, table bound) become the dataset's rules, the
 way the writer records them for every dataset; the other keys are kept in the manifest's source.
@@ -60,6 +63,9 @@ class RopeProfile:
     target_z_min: float | None = None
     target_z_max: float | None = None
     action_hook: str | None = None
+    states_key: str = "states"
+    actions_key: str = "actions"
+    timestamps_key: str = "timestamps"
 
     def __post_init__(self) -> None:
         if self.units not in UNITS:
@@ -77,6 +83,10 @@ class RopeProfile:
             v = getattr(self, k)
             if v is not None and not v > 0:
                 raise IngestError(f"{k} must be > 0, got {v!r}", reason="bad_option")
+        for k in ("states_key", "actions_key", "timestamps_key"):
+            v = getattr(self, k)
+            if not isinstance(v, str) or not v:
+                raise IngestError(f"{k} must be an array name, got {v!r}", reason="bad_option")
         lim = self.limits()
         if not lim.target_z_min < lim.target_z_max:
             raise IngestError(f"target_z_min ({lim.target_z_min:g}) must be below target_z_max "
