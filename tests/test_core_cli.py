@@ -98,7 +98,7 @@ def test_usage_errors_are_short_and_exit_2(args, tmp_path):
 CHOICES = [
     (["generate", "--out", "x"], "--solver-path", ["newton", "fused"]),
     (["ingest", "src", "--out", "x"], "--format",
-     ["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag"]),
+     ["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag", "states"]),
     (["ingest", "src", "--out", "x"], "--units", ["m", "cm", "mm"]),
     (["ingest", "src", "--out", "x"], "--source", ["real", "sim"]),
     (["release", "a", "--out", "x"], "--group-real-by", ["run", "episode"]),
