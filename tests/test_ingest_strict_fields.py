@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 from _ingest_helpers import nudge, rope_state, write_chain, write_tuple
 
-from dlo_data.ingest import IngestError, ingest
-from dlo_data.ingest import lerobot
+from dlo_data.ingest import IngestError, ingest, lerobot
 from dlo_data.ingest.rgbd import _rig_rows
 
 
