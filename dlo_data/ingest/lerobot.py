@@ -35,7 +35,15 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.frames import Frame, check_counts, episodes_from_frames
 from dlo_data.ingest.images import decode_color, decode_depth
-from dlo_data.ingest.rope_action import IDLE, HandCommand, StepAction
+from dlo_data.ingest.limits import check_regular, read_text
+from dlo_data.ingest.rope_action import (
+    IDLE,
+    HandCommand,
+    StepAction,
+    real_vector,
+    strict_bool,
+    strict_int,
+)
 from dlo_data.lerobot_format import ACTION_NAMES, INFO_PATH, IS_REAL, STATE_NAMES
 from dlo_data.records import EpisodeRecord
 
@@ -59,7 +67,7 @@ def detect(src: Path) -> bool:
 
 def _info(src: Path) -> dict[str, Any]:
     try:
-        info = json.loads((src / INFO_PATH).read_text())
+        info = json.loads(read_text(src / INFO_PATH))
     except (OSError, json.JSONDecodeError) as e:
         raise IngestError(f"cannot read LeRobot info: {e}", file=str(src / INFO_PATH),
                           reason="unknown_layout") from None
@@ -74,7 +82,10 @@ def _info(src: Path) -> dict[str, Any]:
 
 
 def _data_files(src: Path) -> list[Path]:
-    return sorted(src.glob(DATA_GLOB))
+    files = sorted(src.glob(DATA_GLOB))
+    for f in files:  # a FIFO or device named like a shard is refused, not opened
+        check_regular(f)
+    return files
 
 
 def discover(src: Path) -> list[Recording]:
@@ -149,10 +160,24 @@ def _image_bytes(cell: Any) -> bytes | None:
     return bytes(cell)
 
 
-def _hand(v: np.ndarray) -> HandCommand:
-    if not bool(round(float(v[0]))):
+def _hand(v: np.ndarray, side: str) -> HandCommand:
+    """One hand of rope_action [active, index, dx, dy]: active 0/1 and a whole index, never
+    rounded (a 3.7 index is an error, not segment 4)."""
+    if not strict_bool(v[0], f"{side}_active"):
         return IDLE
-    return HandCommand(True, int(round(float(v[1]))), (float(v[2]), float(v[3])))
+    return HandCommand(True, strict_int(v[1], f"{side}_index"), (float(v[2]), float(v[3])))
+
+
+def _actions(rows: list[dict[str, Any]], key: str, where: str) -> list[StepAction]:
+    out = []
+    for k, r in enumerate(rows[:-1]):
+        try:
+            v = real_vector(r[key], key)
+            out.append(StepAction(_hand(v[:4], "left"), _hand(v[4:], "right")))
+        except (TypeError, ValueError) as e:
+            raise IngestError(f"row {k}: {e}", file=where, frame=k,
+                              reason="bad_actions") from None
+    return out
 
 
 def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
@@ -174,7 +199,7 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
     has_state = state_key is not None
     camera_doc: dict[str, Any] = {}
     if (src / CAMERA_PATH).is_file():
-        camera_doc = json.loads((src / CAMERA_PATH).read_text())
+        camera_doc = json.loads(read_text(src / CAMERA_PATH))
     color_key, depth_key = (None, None) if has_state else _features(info, camera_doc, info_file)
     if not has_state and depth_key is None:
         raise IngestError(
@@ -212,10 +237,8 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
             offset += batch.num_rows
     if not rows:
         raise IngestError(f"episode {ep_index} has no rows", file=str(src), reason="empty")
-    actions = [StepAction(_hand(np.asarray(r[action_key][:4], dtype=np.float64)),
-                          _hand(np.asarray(r[action_key][4:], dtype=np.float64)))
-               for r in rows[:-1]]
     where = f"{src}:{action_key}"
+    actions = _actions(rows, action_key, where)
     check_counts(len(rows), len(actions), file=str(src), actions_file=where)
 
     video = None

@@ -26,7 +26,9 @@ from dlo_data.ingest.base import IngestContext, Recording
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.limits import load_npz, load_npz_names
 from dlo_data.ingest.rope_action import ActionLimits, RejectedAction, resolve, rig_step
-from dlo_data.records import EpisodeRecord
+from dlo_data.ingest.rope_geometry import real_array
+from dlo_data.ingest.state_rules import state_message, state_problem
+from dlo_data.records import ActionRules, EpisodeRecord
 
 FORMAT = "tuples"
 DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
@@ -93,14 +95,21 @@ def _fingerprint(data: dict[str, Any]) -> str:
     h = hashlib.blake2b(digest_size=16)
     for k in IDENTITY:
         if k in data:
+            a = np.asarray(data[k])
             h.update(k.encode())
-            h.update(np.ascontiguousarray(np.asarray(data[k], dtype=np.float64)).tobytes())
+            if a.dtype.kind in "biuf":  # the same numbers in another dtype are the same tuple
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+            else:  # strings, complex: hashed as stored (the parsers refuse them later)
+                h.update(str(a.dtype).encode() + np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
 
 
 def read(
-    recording: Recording, ctx: IngestContext, limits: ActionLimits = ActionLimits()
+    recording: Recording, ctx: IngestContext, limits: ActionLimits | None = None
 ) -> Iterator[EpisodeRecord]:
+    limits = limits or ctx.limits
+    rules = ctx.rules
+    last_bad: tuple[str, np.ndarray] | None = None  # (tuple name, its bad s_next)
     files = sorted(recording.path.glob(PATTERN), key=_natural_key)
     seen: dict[str, str] = {}
     chain = _Chain()
@@ -117,8 +126,8 @@ def read(
         ctx.frames_read += 1
         try:
             data = _load(path, hook=ctx.action_hook is not None)
-            raw_obs = np.asarray(data["s_obs"], dtype=np.float64)
-            raw_next = np.asarray(data["s_next"], dtype=np.float64)
+            raw_obs = real_array(data["s_obs"], "s_obs", file=str(path))
+            raw_next = real_array(data["s_next"], "s_next", file=str(path))
             if not (np.all(np.isfinite(raw_obs)) and np.all(np.isfinite(raw_next))):
                 which = "s_obs" if not np.all(np.isfinite(raw_obs)) else "s_next"
                 raise IngestError(f"{which} has non-finite values; tuple dropped",
@@ -127,6 +136,13 @@ def read(
             s_next = ctx.geometry.state(raw_next, file=str(path))
         except IngestError as e:
             ctx.reject(e.kind, e.reason, file=path, frame=None)
+            yield from close()
+            continue
+        bad = _bad_state(path, s_obs, s_next, rules, last_bad)
+        if bad is not None:
+            (reason, message), last_bad = bad
+            ctx.reject(reason, f"{message}; tuple dropped, episode split here", file=path,
+                       frame=None)
             yield from close()
             continue
         fp = _fingerprint(data)
@@ -145,6 +161,11 @@ def read(
                      ("tgtA", "tgtB", "linkA", "linkB", "execA", "execB", "rc", "mode")
                      if k in data}), raw_obs)
             active, index, delta = resolve(step, s_obs, limits)
+        except (TypeError, ValueError) as e:  # a rig field of the wrong kind ("false", 3.7)
+            ctx.reject("bad_action", f"{e}; tuple dropped, episode split here", file=path,
+                       frame=None)
+            yield from close()
+            continue
         except RejectedAction as e:
             ctx.reject(e.reason, f"{e.message}; tuple dropped, episode split here",
                        file=path, frame=None)
@@ -165,6 +186,29 @@ def read(
         chain.states.append(s_next)
         chain.files.append(path.name)
     yield from close()
+
+
+def _bad_state(
+    path: Path, s_obs: np.ndarray, s_next: np.ndarray, rules: ActionRules,
+    last_bad: tuple[str, np.ndarray] | None,
+) -> tuple[tuple[str, str], tuple[str, np.ndarray] | None] | None:
+    """((reason, message), the new last bad s_next) when s_obs or s_next breaks a state rule.
+
+    The message names which state of the tuple is bad; an s_obs that is the s_next rejected
+    just before says so, so one bad state reads as one (with the two tuples it ends)."""
+    problems = {"s_obs": state_problem(s_obs, rules), "s_next": state_problem(s_next, rules)}
+    name = "s_obs" if problems["s_obs"] is not None else "s_next"
+    problem = problems[name]
+    if problem is None:
+        return None
+    state = s_obs if name == "s_obs" else s_next
+    if (name == "s_obs" and last_bad is not None
+            and np.allclose(last_bad[1], state, rtol=0.0, atol=CHAIN_ATOL_M)):
+        msg = f"s_obs is {last_bad[0]}'s s_next, rejected there ({problem.rule})"
+    else:
+        msg = f"{name}: {state_message(problem, state, rules)}"
+    return (problem.rule, msg), ((path.name, s_next) if problems["s_next"] is not None
+                                 else None)
 
 
 def _episode(
