@@ -102,14 +102,16 @@ def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
     return pairs, [h for h in halves if h not in used]
 
 
-def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
+def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int,
+                  halves: list[tuple[int, int]] | None = None
                   ) -> list[tuple[float, list, list]]:
-    """Pairings of a junction's branches, least bending first.
+    """Pairings of a junction's branches, least bending first (`halves`: `g.incident(n)` where
+    the caller has it from `SkeletonGraph.halves_by_node`).
 
     A rope crossing has degree 4 (6 where three strands meet); a junction above `max_degree` is
     clutter, whose pairings (51!! at degree 52) cannot be enumerated: it gets the greedy one only.
     """
-    halves = g.incident(n)
+    halves = g.incident(n) if halves is None else halves
     dirs = {h: _direction(g, h, reach) for h in halves}
     opts = []
     matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
@@ -190,8 +192,10 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = U
     junctions = [n for n, nd in g.nodes.items() if nd.junction]
     reach = max(1.5 * g.width_px, 6.0)
     options = []
+    by_node = g.halves_by_node()
     for n in junctions:
-        options.append(_node_options(g, n, reach, spec.max_junction_degree))
+        options.append(_node_options(g, n, reach, spec.max_junction_degree,
+                                     by_node.get(n, [])))
         deadline.check("crossing resolution")
     best = [o[0] for o in options]
     valid, chains = _evaluate(g, best)
@@ -229,7 +233,8 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUND
     valid, best, chains, _, options = _resolve_once(g, spec, deadline)
     shared_pair: frozenset = frozenset()
     if not valid:
-        odd = {n for n, nd in g.nodes.items() if nd.junction and g.degree(n) % 2 == 1}
+        by_node = g.halves_by_node()
+        odd = {n for n, nd in g.nodes.items() if nd.junction and len(by_node.get(n, ())) % 2}
         shared = sorted((b.length, i) for i, b in g.branches.items()
                         if b.a != b.b and b.a in odd and b.b in odd)
         for _, i in shared[:6]:  # shortest first: the likeliest shared stretch
@@ -335,9 +340,11 @@ def _count_ropes(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UN
     """
     reach = max(1.5 * g.width_px, 6.0)
     choice = []
+    by_node = g.halves_by_node()
     for n, nd in g.nodes.items():
         if nd.junction:
-            choice.append(_node_options(g, n, reach, spec.max_junction_degree)[0])
+            choice.append(_node_options(g, n, reach, spec.max_junction_degree,
+                                        by_node.get(n, []))[0])
             deadline.check("counting ropes")
     _, chains = _evaluate(g, choice)
     long = [c for c in chains if c[0] and _chain_length(g, c[1]) >= MIN_ROPE_WIDTHS * g.width_px]

@@ -7,6 +7,8 @@ branches (spurs from a ragged silhouette) are pruned, as in mBEST and DLOFTBs.
 
 from __future__ import annotations
 
+import heapq
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +50,15 @@ class SkeletonGraph:
 
     def degree(self, n: int) -> int:
         return sum((b.a == n) + (b.b == n) for b in self.branches.values())
+
+    def halves_by_node(self) -> dict[int, list[tuple[int, int]]]:
+        """`incident(n)` of every node from one pass over the branches (the same lists, in
+        the same order): a search over all junctions must not rescan every branch for each."""
+        out: dict[int, list[tuple[int, int]]] = {}
+        for i, b in self.branches.items():
+            out.setdefault(b.a, []).append((i, 0))
+            out.setdefault(b.b, []).append((i, 1))
+        return out
 
     def incident(self, n: int) -> list[tuple[int, int]]:
         """Half-edges (branch id, 0 = its start / 1 = its end) touching node n."""
@@ -312,58 +323,157 @@ def _nodes_and_branches(skel: np.ndarray, junction: np.ndarray, count: np.ndarra
     return nodes, branches, hidden, lost
 
 
-def _merge_nodes(g: SkeletonGraph, keep: int, gone: int) -> None:
+def _incidence(g: SkeletonGraph) -> dict[int, set[int]]:
+    """Node -> ids of the branches touching it (a loop once), from one pass over the branches.
+
+    The merges and the pruning below update it as they go, so a merge costs the degree of the
+    nodes it joins instead of a scan of every branch (a cluttered frame has thousands)."""
+    inc: dict[int, set[int]] = {n: set() for n in g.nodes}
+    for i, b in g.branches.items():
+        inc.setdefault(b.a, set()).add(i)
+        inc.setdefault(b.b, set()).add(i)
+    return inc
+
+
+def _merge_nodes(g: SkeletonGraph, keep: int, gone: int, inc: dict[int, set[int]]) -> None:
+    """Node `gone` into `keep`: pixels pooled, centre their weighted mean, branches relabelled
+    and re-based on the new centre. `inc` (`_incidence`, kept up to date here) names the
+    branches to touch: a merge costs the two nodes' degrees, not a scan of every branch."""
     na, nb = g.nodes[keep], g.nodes[gone]
     wa, wb = len(na.pixels), len(nb.pixels)
     na.pixels += nb.pixels
     na.centre = (na.centre * wa + nb.centre * wb) / (wa + wb)
-    for other in g.branches.values():
+    ids = inc.pop(gone, set())
+    for i in ids:
+        other = g.branches[i]
         if other.a == gone:
             other.a = keep
         if other.b == gone:
             other.b = keep
     del g.nodes[gone]
-    _rebase(g, keep)
+    mine = inc.setdefault(keep, set())
+    mine |= ids
+    _rebase(g, keep, [g.branches[i] for i in mine])
+
+
+_GRID_NEIGHBOURS = tuple((dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1))
 
 
 def _merge_near_junctions(g: SkeletonGraph, max_dist: float,
                           deadline: Deadline = UNBOUNDED) -> None:
-    """Junction clusters a rope width apart are one crossing, joined by a branch or not."""
-    changed = True
-    while changed:
-        deadline.check("merging junctions")
-        changed = False
-        js = [n for n, nd in g.nodes.items() if nd.junction]
-        for i, a in enumerate(js):
-            for b in js[i + 1:]:
-                if np.linalg.norm(g.nodes[a].centre - g.nodes[b].centre) < max_dist:
-                    _merge_nodes(g, a, b)
-                    changed = True
-                    break
-            if changed:
+    """Junction clusters a rope width apart are one crossing, joined by a branch or not.
+
+    The rule is sequential: take the first pair of junctions (in node order) closer than
+    `max_dist`, merge the later into the earlier (whose centre moves to their weighted mean),
+    repeat. Rescanning every pair after each merge was quadratic in the junctions per merge (a
+    cluttered 4000 x 3000 photo ran > 420 s here, issue 37); this gives the same merges in the
+    same order with a grid of `max_dist` cells: a merge moves one centre, so only pairs with
+    that node can become the first pair, and nodes before the scan position stay settled.
+    """
+    js = [n for n, nd in g.nodes.items() if nd.junction]
+    if len(js) < 2 or not max_dist > 0:
+        return
+    pos = {n: k for k, n in enumerate(js)}
+    cell = float(max_dist)
+    grid: dict[tuple[int, int], set[int]] = {}
+    where: dict[int, tuple[int, int]] = {}
+    nodes = g.nodes
+    inc = _incidence(g)
+
+    def place(n: int) -> None:
+        c = nodes[n].centre
+        k = (math.floor(c[0] / cell), math.floor(c[1] / cell))
+        where[n] = k
+        grid.setdefault(k, set()).add(n)
+
+    def unplace(n: int) -> None:
+        grid[where.pop(n)].discard(n)
+
+    for n in js:
+        place(n)
+
+    def nearest_in_order(n: int, later: bool) -> int | None:
+        """The first junction (node order) after (`later`) or before n nearer than max_dist."""
+        c = nodes[n].centre
+        r, s = where[n]
+        pn = pos[n]
+        best = None
+        for dr, dc in _GRID_NEIGHBOURS:
+            for m in grid.get((r + dr, s + dc), ()):
+                pm = pos[m]
+                if pm == pn or (pm > pn) != later or (best is not None and pm >= pos[best]):
+                    continue
+                # the same arithmetic as the pairwise rescan (earlier node's centre first)
+                d = nodes[n].centre - nodes[m].centre if later else nodes[m].centre - c
+                if np.linalg.norm(d) < max_dist:
+                    best = m
+        return best
+
+    def merge(keep: int, gone: int) -> None:
+        unplace(keep)
+        unplace(gone)
+        _merge_nodes(g, keep, gone, inc)
+        place(keep)
+
+    work = 0
+    for n in js:
+        if n not in nodes:
+            continue
+        k = n
+        while True:
+            work += 1
+            if work % 64 == 0:
+                deadline.check("merging junctions")
+            p = nearest_in_order(k, later=False)  # only after k moved: (p, k) is now first
+            if p is not None:
+                merge(p, k)
+                k = p
+                continue
+            q = nearest_in_order(k, later=True)
+            if q is None:
                 break
+            merge(k, q)
 
 
 def _merge_close_junctions(g: SkeletonGraph, max_len: float,
                            deadline: Deadline = UNBOUNDED) -> None:
-    """Contract short branches between two junctions: the two Y's of one X become one node."""
-    changed = True
-    while changed:
-        deadline.check("merging junctions")
-        changed = False
-        for i, b in list(g.branches.items()):
-            na, nb = g.nodes[b.a], g.nodes[b.b]
-            if b.a != b.b and na.junction and nb.junction and b.length < max_len:
-                del g.branches[i]
-                _merge_nodes(g, b.a, b.b)
-                changed = True
-                break
+    """Contract short branches between two junctions: the two Y's of one X become one node.
+
+    Sequential like the rule it replaces (the first such branch in branch order, again after
+    every contraction), kept in a heap of branch positions: a contraction changes only the
+    branches of the merged node, so only they are re-examined (no rescan of every branch)."""
+    order = {i: k for k, i in enumerate(g.branches)}
+    inc = _incidence(g)
+
+    def short(i: int) -> bool:
+        b = g.branches.get(i)
+        return b is not None and b.a != b.b and g.nodes[b.a].junction \
+            and g.nodes[b.b].junction and b.length < max_len
+
+    heap = [order[i] for i in g.branches if short(i)]
+    by_pos = list(g.branches)
+    heapq.heapify(heap)
+    work = 0
+    while heap:
+        i = by_pos[heapq.heappop(heap)]
+        if not short(i):
+            continue
+        work += 1
+        if work % 64 == 0:
+            deadline.check("merging junctions")
+        b = g.branches.pop(i)
+        inc[b.a].discard(i)
+        inc[b.b].discard(i)
+        _merge_nodes(g, b.a, b.b, inc)
+        for j in inc[b.a]:
+            if short(j):
+                heapq.heappush(heap, order[j])
 
 
-def _rebase(g: SkeletonGraph, n: int) -> None:
-    """Make the branches touching junction n start/end exactly at its centre."""
+def _rebase(g: SkeletonGraph, n: int, touching: list[Branch]) -> None:
+    """Make the branches touching junction n (`touching`) start/end exactly at its centre."""
     c = g.nodes[n].centre
-    for b in g.branches.values():
+    for b in touching:
         if b.a != n and b.b != n:
             continue  # pixels unchanged: its length stands (it is _length(pixels) already)
         if b.a == n:
@@ -393,25 +503,38 @@ def _prune_spurs(g: SkeletonGraph, max_len: float) -> None:
                     if not g.nodes[n].junction:
                         del g.nodes[n]
                 removed = True
-        # a junction left with 2 branches is just a bend; with 1 it is a free end now
+        # a junction left with 2 branches is just a bend; with 1 it is a free end now.
+        # Degrees from one pass (a dissolve keeps every other node's degree: the joined branch
+        # has the two outer ends of the two it replaces), incidence kept up to date by
+        # _dissolve: no scan of every branch per junction (clutter has thousands of each)
+        inc = _incidence(g)
+        order = {i: k for k, i in enumerate(g.branches)}
         for n in [n for n, nd in g.nodes.items() if nd.junction]:
-            deg = g.degree(n)
+            deg = sum((g.branches[i].a == n) + (g.branches[i].b == n) for i in inc.get(n, ()))
             if deg == 0:
                 del g.nodes[n]
             elif deg == 1:
                 g.nodes[n].junction = False
             elif deg == 2:
-                _dissolve(g, n)
+                _dissolve(g, n, inc, order)
         if not removed:
             return
 
 
-def _dissolve(g: SkeletonGraph, n: int) -> None:
-    """Join the two branches through a degree-2 node into one."""
-    inc = g.incident(n)
-    if len(inc) != 2 or inc[0][0] == inc[1][0]:
+def _dissolve(g: SkeletonGraph, n: int, inc: dict[int, set[int]], order: dict[int, int]
+              ) -> None:
+    """Join the two branches through a degree-2 node into one (`inc`: `_incidence`, updated;
+    `order`: branch positions, so the half-edges come in `SkeletonGraph.incident`'s order)."""
+    halves = []
+    for i in sorted(inc.get(n, ()), key=order.__getitem__):
+        b = g.branches[i]
+        if b.a == n:
+            halves.append((i, 0))
+        if b.b == n:
+            halves.append((i, 1))
+    if len(halves) != 2 or halves[0][0] == halves[1][0]:
         return  # a loop through n: leave it
-    (i, si), (j, sj) = inc
+    (i, si), (j, sj) = halves
     bi, bj = g.branches[i], g.branches[j]
     pi = bi.pixels if si == 1 else bi.pixels[::-1]  # ends at n
     pj = bj.pixels if sj == 0 else bj.pixels[::-1]  # starts at n
@@ -421,3 +544,9 @@ def _dissolve(g: SkeletonGraph, n: int) -> None:
     del g.branches[j]
     g.branches[i] = Branch(pts, start, end, _length(pts))
     del g.nodes[n]
+    del inc[n]
+    for m in (bj.a, bj.b):
+        if m != n:
+            inc[m].discard(j)
+    for m in (start, end):
+        inc[m].add(i)
