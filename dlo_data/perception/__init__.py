@@ -22,10 +22,13 @@ transformers; those load on first use, and a missing one raises MissingDependenc
                  valid_depth_share, lifted_share, seconds, n_ropes, flat_share, width_ratio,
                  prior_decided, jump_m)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
-    trace_centreline(mask, spec=None, deadline=None, working_size_px=0, prior_uv=None,
+    trace_centreline(mask, spec=None, deadline=None (s or a Deadline), working_size_px=None,
+                     prior_uv=None,
                      box=None, pieces=None) -> Centreline  # 2D path; box/pieces: the
         segmenter's Segmentation.box/.pieces where known (spares scans of the mask)
-        (photos without depth); .n_ropes > 1: several ropes, never one chain
+        (photos without depth); .n_ropes > 1: several ropes, never one chain; bounded: no
+        deadline = the default budget (a failed Centreline past it), None = the default
+        working size (segmenters downscale larger photos too)
     load_color(path) / load_depth(path) / check_frame(color, depth, camera, file=, frame=)
     render(state, camera, scene=None, grippers=(), seed=0) -> RenderedFrame  (ground truth)
     random_rope(rng, loop=None, lift=None) -> SyntheticRope

@@ -432,10 +432,36 @@ BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (
 
 
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
-                     deadline: Deadline | None = None, working_size_px: int = 0,
+                     deadline: Deadline | float | None = None,
+                     working_size_px: int | None = None,
                      prior_uv: np.ndarray | None = None,
                      box: tuple[int, int, int, int] | None = None,
                      pieces: int | None = None) -> Centreline:
+    """Ordered centreline (u, v) of the rope in a boolean mask; see `_trace`.
+
+    Every call is bounded (issue 37): `deadline` None or a number of seconds gives the call
+    its own deadline (None: the default `BudgetSpec.frame_s`), and past it a failed Centreline
+    comes back whose reason says "time budget ... exceeded in <stage>"; a caller's `Deadline`
+    raises BudgetExceeded instead, for the caller to report (`Deadline(0)`: unbounded).
+    `working_size_px` None is the default `BudgetSpec.working_size_px` (0: never downscale)."""
+    from dlo_data.perception.budget import BudgetExceeded
+    from dlo_data.perception.profile import BudgetSpec
+
+    if working_size_px is None:
+        working_size_px = BudgetSpec().working_size_px
+    if isinstance(deadline, Deadline):
+        return _trace(mask, spec, deadline, working_size_px, prior_uv, box, pieces)
+    budget_s = BudgetSpec().frame_s if deadline is None else float(deadline)
+    try:
+        return _trace(mask, spec, Deadline(budget_s), working_size_px, prior_uv, box, pieces)
+    except BudgetExceeded as e:
+        return Centreline(np.zeros((0, 2)), False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int),
+                          str(e))
+
+
+def _trace(mask: np.ndarray, spec: CentrelineSpec | None, deadline: Deadline,
+           working_size_px: int, prior_uv: np.ndarray | None,
+           box: tuple[int, int, int, int] | None, pieces: int | None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
@@ -449,7 +475,6 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     mask (`Segmentation.box`, `.pieces`).
     """
     spec = spec or CentrelineSpec()
-    deadline = deadline or UNBOUNDED
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
@@ -463,7 +488,7 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
         sx0, sy0 = size[0] / mask.shape[1], size[1] / mask.shape[0]
         small_prior = None if prior_uv is None else \
             (np.asarray(prior_uv, np.float64) + 0.5) * np.array([sx0, sy0]) - 0.5
-        line = trace_centreline(small, spec, deadline, prior_uv=small_prior)
+        line = _trace(small, spec, deadline, 0, small_prior, None, None)
         sx, sy = mask.shape[1] / size[0], mask.shape[0] / size[1]
         line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
         line.width_px *= 0.5 * (sx + sy)

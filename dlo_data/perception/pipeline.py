@@ -84,7 +84,8 @@ class Perceiver:
         try:
             seg = self.segmenter.segment(color, depth, camera)
             deadline.check("segmentation")
-            line = trace_centreline(seg.mask, prof.centreline, deadline,
+            # the frame is at its working size already (_to_working_size): no second scaling
+            line = trace_centreline(seg.mask, prof.centreline, deadline, working_size_px=0,
                                     prior_uv=_prior_pixels(previous, camera), box=seg.box,
                                     pieces=seg.pieces)
             result = self._finish(seg, line, depth, camera, previous, t0)

@@ -216,6 +216,52 @@ class ClassicalSegmenter:
         self, color: np.ndarray, depth: np.ndarray | None = None,
         camera: CameraModel | None = None,
     ) -> Segmentation:
+        """The rope mask of a frame, in the frame's own pixels.
+
+        An image whose long side exceeds the profile's `budget.working_size_px` is segmented
+        downscaled and its mask scaled back: a photo's path (no `Perceiver`, which shrinks the
+        frame itself) then costs what a working-size frame costs, not 12 Mpx of passes (a
+        4000 x 3000 photo overshot 1 s here, issue 37). Frames at or below that size are
+        segmented as they are."""
+        from dlo_data.perception.budget import working_scale
+
+        if isinstance(color, np.ndarray) and color.ndim == 3:
+            scale = working_scale(color.shape[0], color.shape[1],
+                                  self.profile.budget.working_size_px)
+            if scale < 1.0:
+                return self._segment_downscaled(color, depth, camera, scale)
+        return self._segment(color, depth, camera)
+
+    def _segment_downscaled(self, color: np.ndarray, depth: np.ndarray | None,
+                            camera: CameraModel | None, scale: float) -> Segmentation:
+        """`_segment` at the working size (colour by area, depth by nearest: no mixed depths,
+        the camera resized with them), the mask back at full size by nearest neighbour (the
+        same 8-connected pieces)."""
+        cv2 = _cv2()
+        H, W = color.shape[:2]
+        w, h = max(int(round(W * scale)), 1), max(int(round(H * scale)), 1)
+        small = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+        # depth of another size is not this image's (the Perceiver refuses such a frame)
+        depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST) \
+            if depth is not None and getattr(depth, "shape", None) == (H, W) else None
+        if camera is not None and (camera.width, camera.height) == (W, H):
+            camera = camera.resized(w, h)
+        elif camera is not None:
+            camera, depth = None, None  # a camera of another size cannot place these pixels
+        seg = self._segment(small, depth, camera)
+        mask = cv2.resize(seg.mask.view(np.uint8), (W, H),
+                          interpolation=cv2.INTER_NEAREST).view(bool)
+        bx, by, bw, bh = cv2.boundingRect(mask.view(np.uint8))
+        seg.info["working_scale"] = float(scale)
+        return Segmentation(mask=mask, score=seg.score, backend=seg.backend,
+                            n_components=seg.n_components,
+                            area_px=int(cv2.countNonZero(mask.view(np.uint8))), info=seg.info,
+                            box=(int(bx), int(by), int(bw), int(bh)), pieces=seg.pieces)
+
+    def _segment(
+        self, color: np.ndarray, depth: np.ndarray | None = None,
+        camera: CameraModel | None = None,
+    ) -> Segmentation:
         cv2 = _cv2()
         spec, rope = self.spec, self.profile.rope
         lab = cv2.cvtColor(color, cv2.COLOR_RGB2LAB) if spec.method == "lab_otsu" else None
