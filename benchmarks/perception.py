@@ -14,9 +14,13 @@ Sets:
   sequences   robustness recordings of 5 frames (a pushed rope, a quarter with one frame of
               another lay), per frame and tracked: tracking must not regress and must keep
               wrong frames out and the end order fixed
+  crossings   the harder set of issue 37 (robustness.crossing_frames): 0-3 self-crossings a
+              frame (90 % cross), shallow to steep, near the ends, a third low-contrast ropes
+              on strong grain; `crossing-sequences`: recordings of it, per frame and tracked
 
     python benchmarks/perception.py [--frames 200] [--seed 0] [--recordings 40]
-                                    [--set both|renderer|robustness|sequences|all]
+                                    [--set both|renderer|robustness|sequences|crossings|
+                                           crossing-sequences|all]
                                     [--ingest-frames 100] [--runs 1] [--through-ingest]
                                     [--png-writer pillow|opencv]
 """
@@ -57,14 +61,15 @@ def _print_row(name: str, row: dict) -> None:
           f"{row['fps_per_core']:5.1f} frames/s/core{extra}")
 
 
-def run_sequences(n: int, seed: int) -> dict:
+def run_sequences(n: int, seed: int, source: str = "robustness") -> dict:
     """Robustness recordings (5 frames, a pushed rope; a quarter with one frame of another
-    lay) perceived frame by frame and tracked (perception/tracking.py)."""
+    lay) perceived frame by frame and tracked (perception/tracking.py); `source` "crossings":
+    recordings of the crossing set."""
     from dlo_data.perception.evaluation import evaluate_sequences
 
     t = time.time()
-    r = evaluate_sequences(n, 5, seed)
-    print(f"[robustness sequences] {r.recordings} recordings of 5 frames, "
+    r = evaluate_sequences(n, 5, seed, source=source)
+    print(f"[{source} sequences] {r.recordings} recordings of 5 frames, "
           f"{time.time() - t:.0f} s wall incl. rendering; tracker: {r.counts}")
     for mode in ("per_frame", "tracked"):
         row = r.table(mode)
@@ -76,22 +81,36 @@ def run_sequences(n: int, seed: int) -> dict:
     return r.table("tracked")
 
 
-def run_robustness(n: int, seed: int) -> dict:
+def run_robustness(n: int, seed: int, source: str = "robustness") -> dict:
+    """One of the two frame sets, with the table by crossing count (issue 37)."""
     from dlo_data.perception.evaluation import evaluate_robustness
 
     t = time.time()
-    r = evaluate_robustness(n, seed)
-    print(f"[robustness set] {n} frames, {time.time() - t:.0f} s wall incl. rendering")
+    r = evaluate_robustness(n, seed, source=source)
+    name = "crossing set" if source == "crossings" else "robustness set"
+    print(f"[{name}] {n} frames, {time.time() - t:.0f} s wall incl. rendering")
     tags = r.tags
     total = r.table()
     _print_row("all", total)
-    for name, sel in (
+    rows = [
         ("strong wood grain", [t["strong_grain"] for t in tags]),
         ("mild / plain tables", [not t["strong_grain"] for t in tags]),
         ("with self-crossings", [t["crossings"] > 0 for t in tags]),
+        ("no crossing", [t["crossings"] == 0 for t in tags]),
+        ("1 crossing", [t["crossings"] == 1 for t in tags]),
+        ("2 crossings", [t["crossings"] == 2 for t in tags]),
+        ("3+ crossings", [t["crossings"] >= 3 for t in tags]),
         ("D405 0.45-0.60 m", [t["camera"].startswith("d405") for t in tags]),
         ("D435 0.65-0.80 m", [t["camera"].startswith("d435") for t in tags]),
-    ):
+    ]
+    if source == "crossings":
+        rows += [
+            ("a crossing < 30 deg", [min(t["crossing_deg"], default=90) < 30 for t in tags]),
+            ("a crossing < 60 mm of an end",
+             [min(t["crossing_end_m"], default=1) < 0.06 for t in tags]),
+            ("low contrast, strong grain", [t["low_contrast"] for t in tags]),
+        ]
+    for name, sel in rows:
         sel = np.asarray(sel)
         if sel.any():
             _print_row(name, r.table(sel))
@@ -235,8 +254,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--set", choices=("both", "renderer", "robustness", "sequences", "all"),
-                    default="both")
+    ap.add_argument("--set", choices=("both", "renderer", "robustness", "sequences", "all",
+                                      "crossings", "crossing-sequences"),
+                    default="both", help="crossings: the harder crossing set (issue 37)")
     ap.add_argument("--recordings", type=int, default=40, help="robustness sequences")
     ap.add_argument("--ingest-frames", type=int, default=100, help="0 = skip the ingest run")
     ap.add_argument("--runs", type=int, default=1, help="ingest throughput runs (min is kept)")
@@ -259,6 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(run_robustness(args.frames, args.seed))
     if args.set in ("sequences", "all"):
         rows.append(run_sequences(args.recordings, args.seed))
+    if args.set in ("crossings", "all"):
+        rows.append(run_robustness(args.frames, args.seed, "crossings"))
+    if args.set in ("crossing-sequences", "all"):
+        rows.append(run_sequences(args.recordings, args.seed, "crossings"))
     fps = (run_ingest(args.ingest_frames, args.seed, args.runs, args.png_writer)
            if args.ingest_frames > 0 else None)
     met = all("NOT" not in _verdict(r) for r in rows) and (fps is None or fps >= 30.0)

@@ -158,15 +158,18 @@ class RobustnessReport:
 
 
 def evaluate_robustness(n: int = 200, seed: int = 0,
-                        profile: PerceptionProfile | str = "default") -> RobustnessReport:
-    """Perceive n frames of the robustness set with one thread; compare with the truth."""
+                        profile: PerceptionProfile | str = "default",
+                        source: str = "robustness") -> RobustnessReport:
+    """Perceive n frames of the robustness set (`source` "crossings": the crossing set,
+    `robustness.crossing_frames`) with one thread; compare with the truth."""
     from dlo_data.perception._deps import require
-    from dlo_data.perception.robustness import robustness_frames
+    from dlo_data.perception.robustness import crossing_frames, robustness_frames
 
     require("cv2", "opencv-python-headless").setNumThreads(1)
     perceiver = Perceiver(profile)
     errs, status, reasons, cpu, tags, quality, upper = [], [], [], [], [], [], []
-    for k, rf in enumerate(robustness_frames(n, seed)):
+    frames = crossing_frames if source == "crossings" else robustness_frames
+    for k, rf in enumerate(frames(n, seed)):
         t0 = time.process_time()
         res = perceiver.perceive(rf.frame.color, rf.frame.depth, rf.camera, frame=k)
         cpu.append(time.process_time() - t0)
@@ -224,9 +227,11 @@ class SequenceReport:
 
 
 def evaluate_sequences(n: int = 40, length: int = 5, seed: int = 0,
-                       profile: PerceptionProfile | str = "default") -> SequenceReport:
+                       profile: PerceptionProfile | str = "default",
+                       source: str = "robustness") -> SequenceReport:
     """n robustness recordings (robustness.robustness_sequences), each frame perceived alone
-    (`per_frame`) and through a Tracker (`tracked`, the actions' true moves as the bound)."""
+    (`per_frame`) and through a Tracker (`tracked`, the actions' true moves as the bound);
+    `source` "crossings" starts the recordings from the crossing set."""
     from dlo_data.perception._deps import require
     from dlo_data.perception.robustness import robustness_sequences
     from dlo_data.perception.tracking import Tracker
@@ -241,7 +246,7 @@ def evaluate_sequences(n: int = 40, length: int = 5, seed: int = 0,
     bad: list[bool] = []
     counts: dict[str, int] = {}
     recordings = 0
-    for seq in robustness_sequences(n, length, seed):
+    for seq in robustness_sequences(n, length, seed, source=source):
         recordings += 1
         tracker = Tracker(perceiver, max_step_m=0.05)
         last_order: dict[str, int | None] = dict.fromkeys(modes, None)

@@ -87,24 +87,73 @@ def robustness_frames(n: int, seed: int = 0, camera: CameraModel | None = None
         table_name = str(rng.choice(list(TABLES)))
         if np.linalg.norm(_lab(ROPES[rope_name]) - _lab(TABLES[table_name])) < 25:
             continue
-        strong = rng.random() < 0.5
-        grain = float(rng.uniform(0.35, 0.65) if strong else rng.uniform(0.0, 0.35))
-        if table_name not in WOOD:
-            grain *= 0.5
-        scene = Scene(
-            rope_color=ROPES[rope_name], table_color=TABLES[table_name],
-            table_texture=float(rng.uniform(0.04, 0.12)), grain=grain,
-            grain_period_m=float(rng.uniform(0.006, 0.02)),
-            grain_angle=float(rng.uniform(0, np.pi)),
-            light_tint=tuple(float(v) for v in rng.uniform(0.92, 1.08, 3)),
-            light_gradient=float(rng.uniform(-0.1, 0.1)),
-            gradient_angle=float(rng.uniform(0, 2 * np.pi)),
-            texture_seed=int(rng.integers(1 << 16)),
-        )
-        frame = render(rope.state, cam, scene, seed=int(rng.integers(1 << 31)))
-        tags = {"rope": rope_name, "table": table_name, "grain": grain, "strong_grain": strong
-                and table_name in WOOD, "camera": cam.name}
-        yield RobustFrame(frame, rope, cam, scene, tags)
+        yield _robust_frame(rng, rope, cam, rope_name, table_name)
+        made += 1
+
+
+def _robust_frame(rng: np.random.Generator, rope: SyntheticRope, cam: CameraModel,
+                  rope_name: str, table_name: str, strong: bool | None = None) -> RobustFrame:
+    """A rope rendered on a random table of that name: grain, light, texture drawn here
+    (`strong` None: strong grain half of the time)."""
+    strong_draw = rng.random() < 0.5
+    strong = strong_draw if strong is None else strong
+    grain = float(rng.uniform(0.35, 0.65) if strong else rng.uniform(0.0, 0.35))
+    if table_name not in WOOD:
+        grain *= 0.5
+    scene = Scene(
+        rope_color=ROPES[rope_name], table_color=TABLES[table_name],
+        table_texture=float(rng.uniform(0.04, 0.12)), grain=grain,
+        grain_period_m=float(rng.uniform(0.006, 0.02)),
+        grain_angle=float(rng.uniform(0, np.pi)),
+        light_tint=tuple(float(v) for v in rng.uniform(0.92, 1.08, 3)),
+        light_gradient=float(rng.uniform(-0.1, 0.1)),
+        gradient_angle=float(rng.uniform(0, 2 * np.pi)),
+        texture_seed=int(rng.integers(1 << 16)),
+    )
+    frame = render(rope.state, cam, scene, seed=int(rng.integers(1 << 31)))
+    tags = {"rope": rope_name, "table": table_name, "grain": grain, "strong_grain": strong
+            and table_name in WOOD, "camera": cam.name}
+    return RobustFrame(frame, rope, cam, scene, tags)
+
+
+def contrast(rope_name: str, table_name: str) -> float:
+    """CIE Lab distance of a rope colour from a table colour (the set keeps >= 25)."""
+    return float(np.linalg.norm(_lab(ROPES[rope_name]) - _lab(TABLES[table_name])))
+
+
+CROSSING_COUNTS = (0, 1, 1, 2, 2, 2, 3, 3, 3, 3)  # 90 % of the frames cross, 2-3 in 70 %
+
+
+def crossing_frames(n: int, seed: int = 0, camera: CameraModel | None = None
+                    ) -> Iterator[RobustFrame]:
+    """The harder set of issue 37, where the first robustness set failed: 0-3 self-crossings
+    a frame (`CROSSING_COUNTS`), shallow to steep and some next to a rope end
+    (`random_rope(crossings=)`), a third of the ropes of low contrast (the rope-table pairs
+    25-45 Lab units apart, the closest the set allows) on strong grain; scenes and cameras as
+    in `robustness_frames`. Tags add `crossings`, `crossing_deg`, `crossing_end_m` and
+    `low_contrast`."""
+    rng = np.random.default_rng(seed + 104729)
+    pairs = [(r, t) for r in ROPES for t in TABLES if contrast(r, t) >= 25]
+    low = [pt for pt in pairs if contrast(*pt) < 45]
+    made = 0
+    while made < n:
+        k = int(rng.choice(CROSSING_COUNTS))
+        try:
+            rope = random_rope(rng, crossings=k, lift=bool(rng.random() < 0.2))
+        except RuntimeError:
+            continue
+        cam = (camera if _in_view(camera, rope.state.astype(np.float64)) else None) \
+            if camera is not None else _camera(rng, rope.state.astype(np.float64))
+        if cam is None:
+            continue
+        weak = bool(rng.random() < 1 / 3) and bool(low)
+        choice = low if weak else pairs
+        rope_name, table_name = choice[int(rng.integers(len(choice)))]
+        rf = _robust_frame(rng, rope, cam, rope_name, table_name, strong=True if weak else None)
+        rf.tags.update(crossings=rope.crossings, low_contrast=weak,
+                       crossing_deg=rope.info.get("crossing_deg", []),
+                       crossing_end_m=rope.info.get("crossing_end_m", []))
+        yield rf
         made += 1
 
 
@@ -144,14 +193,17 @@ def turned(state: np.ndarray, deg: float) -> np.ndarray:
 
 def robustness_sequences(n: int, length: int = 5, seed: int = 0, bad_share: float = 0.25,
                          shift_m: float = 0.015, turn_deg: float = 8.0,
-                         camera: CameraModel | None = None) -> Iterator[RobustSequence]:
+                         camera: CameraModel | None = None,
+                         source: str = "robustness") -> Iterator[RobustSequence]:
     """n recordings of `length` frames: the first frame is a robustness frame, each next one
     the rope pushed (shift up to `shift_m`, turn up to `turn_deg` about its centre) and rendered
     in the same scene; in a `bad_share` of recordings one later frame shows another lay (a new
     random rope turned 30-150 deg: as wrong as a trace of a stripe or of a second rope).
-    `camera` fixes the camera of every recording."""
+    `camera` fixes the camera of every recording; `source` "crossings" starts each
+    recording from a `crossing_frames` frame instead."""
     rng = np.random.default_rng(seed + 7919)
-    for first in robustness_frames(n, seed, camera=camera):
+    firsts = crossing_frames if source == "crossings" else robustness_frames
+    for first in firsts(n, seed, camera=camera):
         frames, truth, moved = [first], [first.rope.state.astype(np.float64)], [0.0]
         bad: list[int] = []
         bad_at = int(rng.integers(1, length)) if length > 1 and rng.random() < bad_share else -1

@@ -66,8 +66,16 @@ def random_rope(
     lift: bool | None = None,
     half_extent: tuple[float, float] = (0.30, 0.22),
     max_tries: int = 200,
+    crossings: int | None = None,
 ) -> SyntheticRope:
-    """One random state; `loop`/`lift` None = random (40 % / 30 %), True/False = forced."""
+    """One random state; `loop`/`lift` None = random (40 % / 30 %), True/False = forced.
+
+    `crossings` (issue 37's harder set) asks for exactly that many self-crossings: as many
+    loops, each turning 1.03-1.4 full turns (crossing angles from ~10 deg to steep) anywhere
+    from near an end to the middle; `info` then gives each crossing's angle and its arc
+    distance from the nearer rope end. None keeps the default draw (and its random stream)."""
+    if crossings is not None:
+        loop = crossings > 0
     want_loop = bool(rng.random() < 0.4) if loop is None else loop
     want_lift = bool(rng.random() < 0.3) if lift is None else lift
     s = np.arange(n) * seg
@@ -77,7 +85,14 @@ def random_rope(
         for j in range(1, 5):
             amp = rng.normal(0, 5.0 / j)
             kappa += amp * np.sin(2 * np.pi * j * s / length + rng.uniform(0, 6.3))
-        if want_loop:
+        if crossings is not None:
+            for _ in range(crossings):
+                w = rng.uniform(0.03, 0.08)
+                s0 = rng.uniform(0.06, 0.94) * length
+                turn = rng.uniform(1.03, 1.4)
+                kappa += rng.choice([-1, 1]) * 2 * np.pi * turn / (w * np.sqrt(2 * np.pi)) \
+                    * np.exp(-((s - s0) ** 2) / (2 * w * w))
+        elif want_loop:
             w = rng.uniform(0.05, 0.09)
             s0 = rng.uniform(0.2, 0.5) * length + 0.15 * length
             kappa += rng.choice([-1, 1]) * 2 * np.pi * 1.1 / (w * np.sqrt(2 * np.pi)) * np.exp(
@@ -125,6 +140,8 @@ def random_rope(
         final = _segment_crossings(p[:, :2])
         if want_loop and not final:
             continue
+        if crossings is not None and len(final) != crossings:
+            continue
         # every crossing must have its strands a diameter apart in z where they cross
         good = True
         for i, j, ti, tj in final:
@@ -134,5 +151,25 @@ def random_rope(
                 good = False
         if not good:
             continue
-        return SyntheticRope(p.astype(np.float32), len(final), lifted_index, height)
+        info = {} if crossings is None else crossing_geometry(p, final)
+        return SyntheticRope(p.astype(np.float32), len(final), lifted_index, height, info)
     raise RuntimeError("could not draw a valid random rope state; relax half_extent")
+
+
+def crossing_geometry(p: np.ndarray, found: list[tuple[int, int, float, float]] | None = None
+                      ) -> dict[str, list[float]]:
+    """Each self-crossing's angle (deg, 0-90) and arc distance (m) from the nearer rope end of
+    either strand: what makes a crossing hard to read (shallow, or next to an end)."""
+    p = np.asarray(p, np.float64)
+    found = _segment_crossings(p[:, :2]) if found is None else found
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    angles, ends = [], []
+    for i, j, ti, tj in found:
+        a, b = p[i + 1, :2] - p[i, :2], p[j + 1, :2] - p[j, :2]
+        c = abs(float(a @ b)) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+        angles.append(float(np.degrees(np.arccos(min(c, 1.0)))))
+        si, sj = cum[i] + ti * seg[i], cum[j] + tj * seg[j]
+        ends.append(float(min(si, total - si, sj, total - sj)))
+    return {"crossing_deg": angles, "crossing_end_m": ends}
