@@ -102,14 +102,16 @@ def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
     return pairs, [h for h in halves if h not in used]
 
 
-def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int
+def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int,
+                  halves: list[tuple[int, int]] | None = None
                   ) -> list[tuple[float, list, list]]:
-    """Pairings of a junction's branches, least bending first.
+    """Pairings of a junction's branches, least bending first (`halves`: `g.incident(n)` where
+    the caller has it from `SkeletonGraph.halves_by_node`).
 
     A rope crossing has degree 4 (6 where three strands meet); a junction above `max_degree` is
     clutter, whose pairings (51!! at degree 52) cannot be enumerated: it gets the greedy one only.
     """
-    halves = g.incident(n)
+    halves = g.incident(n) if halves is None else halves
     dirs = {h: _direction(g, h, reach) for h in halves}
     opts = []
     matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
@@ -190,8 +192,10 @@ def _resolve_once(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = U
     junctions = [n for n, nd in g.nodes.items() if nd.junction]
     reach = max(1.5 * g.width_px, 6.0)
     options = []
+    by_node = g.halves_by_node()
     for n in junctions:
-        options.append(_node_options(g, n, reach, spec.max_junction_degree))
+        options.append(_node_options(g, n, reach, spec.max_junction_degree,
+                                     by_node.get(n, [])))
         deadline.check("crossing resolution")
     best = [o[0] for o in options]
     valid, chains = _evaluate(g, best)
@@ -229,7 +233,8 @@ def resolve(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UNBOUND
     valid, best, chains, _, options = _resolve_once(g, spec, deadline)
     shared_pair: frozenset = frozenset()
     if not valid:
-        odd = {n for n, nd in g.nodes.items() if nd.junction and g.degree(n) % 2 == 1}
+        by_node = g.halves_by_node()
+        odd = {n for n, nd in g.nodes.items() if nd.junction and len(by_node.get(n, ())) % 2}
         shared = sorted((b.length, i) for i, b in g.branches.items()
                         if b.a != b.b and b.a in odd and b.b in odd)
         for _, i in shared[:6]:  # shortest first: the likeliest shared stretch
@@ -335,9 +340,11 @@ def _count_ropes(g: SkeletonGraph, spec: CentrelineSpec, deadline: Deadline = UN
     """
     reach = max(1.5 * g.width_px, 6.0)
     choice = []
+    by_node = g.halves_by_node()
     for n, nd in g.nodes.items():
         if nd.junction:
-            choice.append(_node_options(g, n, reach, spec.max_junction_degree)[0])
+            choice.append(_node_options(g, n, reach, spec.max_junction_degree,
+                                        by_node.get(n, []))[0])
             deadline.check("counting ropes")
     _, chains = _evaluate(g, choice)
     long = [c for c in chains if c[0] and _chain_length(g, c[1]) >= MIN_ROPE_WIDTHS * g.width_px]
@@ -425,10 +432,36 @@ BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (
 
 
 def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
-                     deadline: Deadline | None = None, working_size_px: int = 0,
+                     deadline: Deadline | float | None = None,
+                     working_size_px: int | None = None,
                      prior_uv: np.ndarray | None = None,
                      box: tuple[int, int, int, int] | None = None,
                      pieces: int | None = None) -> Centreline:
+    """Ordered centreline (u, v) of the rope in a boolean mask; see `_trace`.
+
+    Every call is bounded (issue 37): `deadline` None or a number of seconds gives the call
+    its own deadline (None: the default `BudgetSpec.frame_s`), and past it a failed Centreline
+    comes back whose reason says "time budget ... exceeded in <stage>"; a caller's `Deadline`
+    raises BudgetExceeded instead, for the caller to report (`Deadline(0)`: unbounded).
+    `working_size_px` None is the default `BudgetSpec.working_size_px` (0: never downscale)."""
+    from dlo_data.perception.budget import BudgetExceeded
+    from dlo_data.perception.profile import BudgetSpec
+
+    if working_size_px is None:
+        working_size_px = BudgetSpec().working_size_px
+    if isinstance(deadline, Deadline):
+        return _trace(mask, spec, deadline, working_size_px, prior_uv, box, pieces)
+    budget_s = BudgetSpec().frame_s if deadline is None else float(deadline)
+    try:
+        return _trace(mask, spec, Deadline(budget_s), working_size_px, prior_uv, box, pieces)
+    except BudgetExceeded as e:
+        return Centreline(np.zeros((0, 2)), False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int),
+                          str(e))
+
+
+def _trace(mask: np.ndarray, spec: CentrelineSpec | None, deadline: Deadline,
+           working_size_px: int, prior_uv: np.ndarray | None,
+           box: tuple[int, int, int, int] | None, pieces: int | None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
@@ -442,7 +475,6 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     mask (`Segmentation.box`, `.pieces`).
     """
     spec = spec or CentrelineSpec()
-    deadline = deadline or UNBOUNDED
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
@@ -456,7 +488,7 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
         sx0, sy0 = size[0] / mask.shape[1], size[1] / mask.shape[0]
         small_prior = None if prior_uv is None else \
             (np.asarray(prior_uv, np.float64) + 0.5) * np.array([sx0, sy0]) - 0.5
-        line = trace_centreline(small, spec, deadline, prior_uv=small_prior)
+        line = _trace(small, spec, deadline, 0, small_prior, None, None)
         sx, sy = mask.shape[1] / size[0], mask.shape[0] / size[1]
         line.points = (line.points + 0.5) * np.array([sx, sy]) - 0.5
         line.width_px *= 0.5 * (sx + sy)
