@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import shlex
+import signal
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import typer
 
+from dlo_data.errors import DloDataError
+from dlo_data.sim.interrupt import exit_code
 from dlo_data.urls import is_url
+
+if TYPE_CHECKING:
+    from dlo_data.sim.generate import GenerateSummary
 
 # `dlo_data.sim.recipe.SOLVER_PATHS`, spelled out so `--help` needs no sim import
 # (tests/test_core_cli.py checks the two agree)
@@ -56,11 +63,26 @@ def generate(
     ),
 ) -> None:
     """Generate episodes: per transition the grasped segment(s) are lifted, moved by delta,
-    lowered and released, then the rope settles and the state is recorded."""
+    lowered and released, then the rope settles and the state is recorded.
+
+    Ctrl-C (or SIGTERM) stops within seconds: every finished episode is committed, and the
+    command prints what it kept and the exact command that continues the run.
+    """
+    from dlo_data.out_folder import check_no_live_writer, refuse_url
     from dlo_data.sim.generate import check_run_arguments
 
-    local_out = Path(out) if ray is None or not is_url(out) else Path(".")
-    check_run_arguments(local_out, episodes, device, worlds)  # before Newton loads
+    if commit_every < 0:
+        raise DloDataError(f"--commit-every must be >= 0 seconds (got {commit_every:g})")
+    if ray is None:
+        refuse_url(out, supported="a URL --out needs --ray (the Ray driver mirrors to it)")
+    url_out = ray is not None and is_url(out)
+    if actors is not None and actors < 1:
+        raise DloDataError(f"--actors must be >= 1 (got {actors})")
+    # before Newton loads: ranges, device, the output-folder rule, a live writer's name
+    check_run_arguments(None if url_out else Path(out), episodes, device, worlds, seed=seed,
+                        resume=resume)
+    if not url_out:
+        check_no_live_writer(Path(out))
     if ray is not None:
         if solver_path is not None:
             raise typer.BadParameter(
@@ -75,24 +97,75 @@ def generate(
     r = load_recipe(recipe)
     if solver_path is not None:
         r = with_overrides(r, [f"solver.path={solver_path}"])
+
+    def again(s: GenerateSummary) -> str:
+        return resume_command(recipe, out, episodes=episodes, seed=seed, device=device,
+                              worlds=worlds, solver_path=solver_path, commit_every=commit_every)
+
+    def on_stop(s: GenerateSummary) -> None:  # the watchdog's exit (the loop could not stop)
+        for line in stop_report(s, again(s)):
+            typer.echo(line, err=True)
+
     s = generate_dataset(
         r, Path(out), episodes=episodes, seed=seed, device=device, worlds=worlds, resume=resume,
-        commit_interval_s=commit_every,
+        commit_interval_s=commit_every, handle_signals=True, on_stop=on_stop,
+        say=lambda line: typer.echo(line, err=True),
     )
-    verb = "interrupted after" if s.interrupted else "wrote"
+    if s.interrupted:
+        for line in stop_report(s, again(s)):
+            typer.echo(line, err=True)
+        raise typer.Exit(exit_code(s.signal or signal.SIGINT))
     typer.echo(
-        f"{verb} {s.episodes_done} episodes ({s.transitions} transitions) in {s.seconds:.0f} s "
+        f"wrote {s.episodes_done} episodes ({s.transitions} transitions) in {s.seconds:.0f} s "
         f"on {s.device} with {s.worlds} worlds"
         + (f"; {s.episodes_skipped} already committed" if s.episodes_skipped else "")
         + (f"; {s.regenerated} regenerated" if s.regenerated else "")
     )
     typer.echo(f"data: {s.out.resolve()}")
-    if s.interrupted:
-        typer.echo(f"continue with: dlo-data generate --recipe {recipe} --out {out} --resume")
-    typer.echo(f"look at it:    dlo-data info {out}")
-    typer.echo(f"check it:      dlo-data validate {out}")
-    if s.interrupted:
-        raise typer.Exit(130)
+    typer.echo(f"look at it:    dlo-data info {_q(out)}")
+    typer.echo(f"check it:      dlo-data validate {_q(out)}")
+
+
+def _q(arg: str) -> str:
+    return shlex.quote(str(arg))
+
+
+def resume_command(recipe: str, out: str, *, episodes: int | None, seed: int | None,
+                   device: str, worlds: int | None, solver_path: str | None,
+                   commit_every: float) -> str:
+    """The command line that continues this run exactly: the user's own options that decide
+    which episodes are made (recipe, solver path, episodes, seed) and how (device, worlds),
+    plus --resume; an option left out takes, on resume, the dataset's recorded value."""
+    parts = ["dlo-data", "generate", "--recipe", recipe, "--out", str(out), "--resume"]
+    if episodes is not None:
+        parts += ["--episodes", str(episodes)]
+    if seed is not None:
+        parts += ["--seed", str(seed)]
+    parts += ["--device", device]
+    if worlds is not None:
+        parts += ["--worlds", str(worlds)]
+    if solver_path is not None:
+        parts += ["--solver-path", solver_path]
+    if commit_every != 60.0:
+        parts += ["--commit-every", f"{commit_every:g}"]
+    return " ".join(_q(p) for p in parts)
+
+
+def stop_report(s: GenerateSummary, again: str) -> list[str]:
+    """What an interrupted run says: what was committed, where, and how to go on."""
+    name = {signal.SIGINT: "Ctrl-C (SIGINT)", signal.SIGTERM: "SIGTERM"}.get(
+        s.signal or signal.SIGINT, f"signal {s.signal}")
+    if s.removed or (not s.committed and not s.episodes_skipped):
+        return [f"stopped by {name} before any episode finished: nothing was kept"
+                + (f" ({s.out} removed)" if s.removed else ""),
+                f"start again with: {again.replace(' --resume', '', 1)}"]
+    left = s.episodes_total - s.committed
+    return [
+        f"stopped by {name} after {s.episodes_done} new episodes ({s.transitions} transitions)"
+        f": {s.committed} of {s.episodes_total} episodes committed in {s.out.resolve()}, "
+        f"{left} to go; every committed episode is readable",
+        f"continue with: {again}",
+    ]
 
 
 def _generate_on_ray(

@@ -7,6 +7,7 @@ attempt number, i.e. a fresh, recorded sub-seed. Output order follows completion
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -31,6 +32,11 @@ class _Slot:
 
 EventSink = Callable[[str, dict[str, Any]], None]
 
+# Longest host-device round trip of one poll: on a GPU, frames are queued without waiting, so a
+# stop request waits for the frames already queued; polls that take longer than this get fewer
+# frames (a 2,048-world batch ran ~1.2 s per 20 frames, the fused path ~6 s).
+MAX_POLL_S = 1.0
+
 
 def run_episodes(
     recipe: Recipe,
@@ -47,9 +53,12 @@ def run_episodes(
 ) -> Iterator[EpisodeRecord]:
     """Yield finished, rule-abiding episode records while keeping all worlds busy.
 
-    `stop()` is asked after every poll; when it says True the loop ends, leaving unfinished
-    episodes unrecorded (a resumed run redoes them from their seeds). `check=False` yields
-    finished episodes even when they break the dataset rules (for diagnostics, never for data).
+    `stop()` is asked before every frame; when it says True the loop harvests the worlds that
+    have finished and ends, leaving unfinished episodes unrecorded (a resumed run redoes them
+    from their seeds). A poll (frames between two reads of the worlds' phases) is cut to about
+    `MAX_POLL_S` of wall time, so a stop never waits for many queued GPU frames.
+    `check=False` yields finished episodes even when they break the dataset rules (for
+    diagnostics, never for data).
     `first_attempt` starts an episode at a recorded attempt instead of 0: re-simulating a stored
     episode (`dlo-data verify --resimulate`) must replay the sub-seed that produced it.
     """
@@ -96,13 +105,25 @@ def run_episodes(
         free.append(w)
 
     fill()
-    while slots:
-        if stop is not None and stop():
+    frames = max(1, int(poll_frames))
+    stopping = False
+    while slots and not stopping:
+        t0 = time.perf_counter()
+        ran = 0
+        for _ in range(frames):
+            if stop is not None and stop():
+                stopping = True
+                break
+            runner.run_frames(1)
+            ran += 1
+        if ran == 0:
             break
-        runner.run_frames(poll_frames)
         if on_frames:
-            on_frames(poll_frames)
-        phase = runner.phases()
+            on_frames(ran)
+        phase = runner.phases()  # waits for the queued frames
+        took = time.perf_counter() - t0
+        if took > MAX_POLL_S and frames > 1:
+            frames = max(1, int(frames * MAX_POLL_S / took))
         finished = np.flatnonzero((phase == DONE) | (phase == FAILED))
         if finished.size == 0:
             continue
@@ -123,4 +144,5 @@ def run_episodes(
             del slots[w]
             free.append(w)
             yield rec
-        fill()
+        if not stopping and not (stop is not None and stop()):
+            fill()

@@ -8,15 +8,20 @@ the episodes since the last commit (`commit_interval_s`), never a committed one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from dlo_data.errors import DloDataError, MissingDependencyError
-from dlo_data.outputs import check_output_folder
+from dlo_data.out_folder import check_dataset_out, remove_unused_dataset
+from dlo_data.sim.interrupt import StopSignals
 from dlo_data.sim.recipe import Recipe
 
 STIFFNESS_DECISION = (
@@ -38,6 +43,10 @@ class GenerateSummary:
     interrupted: bool
     device: str
     worlds: int
+    seed: int | None = None
+    signal: int | None = None  # the signal that stopped the run (SIGINT, SIGTERM)
+    committed: int = 0  # episodes the dataset holds after the run (earlier runs included)
+    removed: bool = False  # nothing was committed: the new, empty dataset folder is gone
 
 
 def default_worlds(device: str, remaining: int) -> int:
@@ -73,12 +82,20 @@ def run_defaults(out: Path, recipe: Recipe, seed: int | None, episodes: int | No
 DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
 
 
-def check_run_arguments(out: Path, episodes: int | None, device: str, worlds: int | None) -> None:
-    """Refuse bad arguments before Newton and Warp load and before anything is written."""
+def check_run_arguments(out: Path | None, episodes: int | None, device: str,
+                        worlds: int | None, *, seed: int | None = None,
+                        resume: bool = False) -> None:
+    """Refuse bad arguments before Newton and Warp load and before anything is written;
+    `out` (None: a URL the caller checks) must be new, empty, or a dataset with `resume`
+    (dlo_data/out_folder.py)."""
     if episodes is not None and episodes < 1:
         raise DloDataError(f"--episodes must be >= 1 (got {episodes})")
+    if seed is not None and not 0 <= seed < 2**63:
+        # numpy's SeedSequence takes no negative entropy (a 60-line traceback before)
+        raise DloDataError(f"--seed must be >= 0 (got {seed})")
     check_device_arguments(device, worlds)
-    check_output_folder(out)
+    if out is not None:
+        check_dataset_out(out, resume=resume)
 
 
 def check_device_arguments(device: str, worlds: int | None) -> None:
@@ -122,6 +139,18 @@ def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
     }
 
 
+# Finished episodes held in memory before a commit is forced: what one commit writes in about
+# this many seconds (measured on each commit), so a stop never waits long for its last commit
+# (the writer alone would buffer up to a 128 MB shard, ~30 s of writing with MCAP on one core).
+COMMIT_BUDGET_S = 3.0
+FIRST_COMMIT_ROWS = 20_000
+MIN_COMMIT_ROWS = 5_000
+# Runs projected to take longer than this get a warning with the projected time, from the
+# frame rate measured over the first ESTIMATE_AFTER_S seconds of simulation.
+LONG_RUN_S = 3600.0
+ESTIMATE_AFTER_S = 10.0
+
+
 def generate_dataset(
     recipe: Recipe,
     out: Path,
@@ -134,19 +163,95 @@ def generate_dataset(
     commit_interval_s: float = 60.0,
     progress: bool = True,
     poll_frames: int | None = None,
+    handle_signals: bool = False,
+    on_stop: Callable[[GenerateSummary], None] | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> GenerateSummary:
-    """Simulate the missing episodes of `out` and commit them; returns what was done."""
-    check_run_arguments(Path(out), episodes, device, worlds)
+    """Simulate the missing episodes of `out` and commit them; returns what was done.
+
+    `handle_signals` (the CLI sets it; it needs the main thread): SIGINT/SIGTERM stop the run
+    between frames instead of raising KeyboardInterrupt (dlo_data/sim/interrupt.py); every
+    finished episode is committed and `summary.interrupted` set. If the loop cannot stop in
+    time (a long kernel compile, a stuck device call, a second Ctrl-C) the finished episodes
+    are committed from the watchdog thread, `on_stop(summary)` prints what was kept, and the
+    process ends with 128 + the signal number. A run that ends (stopped or failed) before its
+    first episode is committed removes the dataset files it made in a new or empty folder: an
+    empty dataset is not a result and would block the rerun. `say` gets one-line notes for the
+    user (the projected duration of a long run).
+    """
+    check_run_arguments(Path(out), episodes, device, worlds, seed=seed, resume=resume)
+    out = Path(out)
+    fresh = not (out / "manifest.json").is_file()
+    created = not out.exists()
+    state: dict[str, Any] = {"writer": None, "summary": None}
+    lock = threading.Lock()  # the writer's one user at a time: the loop or the watchdog
+
+    def forced(signum: int) -> None:
+        """The watchdog's way out: commit what is finished, say so, clean an empty run."""
+        with lock:
+            w, summary = state["writer"], state["summary"]
+            if w is not None:
+                try:
+                    w.close()
+                except Exception as exc:  # noqa: BLE001 - the process ends right after
+                    _note(say, f"error: the last commit failed ({exc})")
+            if summary is None:
+                summary = GenerateSummary(out, episodes or recipe.episodes, 0, 0, 0, 0, 0.0,
+                                          True, device, worlds or 0, seed=seed)
+            summary.interrupted = True
+            summary.signal = signum
+            summary.committed = _committed(out)
+            if fresh and not summary.committed:
+                summary.removed = remove_unused_dataset(out, created=created)
+            if on_stop is not None:
+                on_stop(summary)
+
+    stops = StopSignals(forced) if handle_signals else None
+    try:
+        with stops if stops is not None else contextlib.nullcontext():
+            summary = _generate(recipe, out, episodes, seed, device, worlds, resume,
+                                commit_interval_s, progress, poll_frames, stops, state, lock,
+                                say)
+    except BaseException:
+        if fresh and not _committed(out):
+            remove_unused_dataset(out, created=created)
+        raise
+    summary.committed = _committed(out)
+    if fresh and not summary.committed:
+        summary.removed = remove_unused_dataset(out, created=created)
+    return summary
+
+
+def _committed(out: Path) -> int:
+    """Episodes the manifest on disk names now (0 when there is none or it cannot be read)."""
+    from dlo_data.store.manifest import load_manifest
+
+    try:
+        return len(load_manifest(out).episodes.id) if (out / "manifest.json").is_file() else 0
+    except DloDataError:
+        return 0
+
+
+def _note(say: Callable[[str], None] | None, line: str) -> None:
+    if say is not None:
+        say(line)
+
+
+def _generate(
+    recipe: Recipe, out: Path, episodes: int | None, seed: int | None, device: str,
+    worlds: int | None, resume: bool, commit_interval_s: float, progress: bool,
+    poll_frames: int | None, stops: StopSignals | None, state: dict[str, Any],
+    lock: threading.Lock, say: Callable[[str], None] | None,
+) -> GenerateSummary:
     _require_sim()
     wp = warp_setup()
     import newton
     from tqdm import tqdm
 
-    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.batch import DONE, INIT_SETTLE, SETTLE, BatchRunner
     from dlo_data.sim.driver import run_episodes
     from dlo_data.store.writer import DatasetWriter
 
-    out = Path(out)
     seed, episodes = run_defaults(out, recipe, seed, episodes, resume)
     if episodes < 1:
         raise DloDataError("--episodes must be >= 1")
@@ -168,6 +273,9 @@ def generate_dataset(
         writer.manifest.producer["worlds"] = n_worlds
         summary = GenerateSummary(out, episodes, 0, episodes - len(todo), 0, 0, 0.0, False,
                                   device, n_worlds)
+        summary.seed = seed
+        with lock:
+            state["writer"], state["summary"] = writer, summary
         if not todo:
             summary.seconds = time.perf_counter() - t0
             return summary
@@ -175,32 +283,112 @@ def generate_dataset(
                    desc=f"generate {recipe.name}")
         bar.set_postfix_str("building worlds / compiling kernels")
         runner = BatchRunner(recipe, min(n_worlds, len(todo)), device)
+        if stops is not None:
+            stops.phase = "simulating"
         t_sim = time.perf_counter()
-        counts = {"records": 0}
+        counts = {"records": 0, "frames": 0, "estimated": False}
+        pending = {"rows": 0, "cap": FIRST_COMMIT_ROWS}
 
         def on_event(name: str, detail: dict[str, Any]) -> None:
             summary.regenerated += 1
             writer.record_event(name, 1, detail)
 
-        def on_frames(_n: int) -> None:
+        def on_frames(n: int) -> None:
+            counts["frames"] += n
+            elapsed = time.perf_counter() - t_sim
+            if not counts["estimated"] and elapsed >= ESTIMATE_AFTER_S:
+                counts["estimated"] = True
+                line = long_run_note(recipe, len(todo), runner.n_worlds, device,
+                                     counts["frames"] / elapsed)
+                if line:
+                    if progress:
+                        bar.write(line, file=sys.stderr)
+                    else:
+                        _note(say, line)
             if not progress:
                 return
-            done_tr = counts["records"] * recipe.transitions + int(runner.steps().sum())
-            rate = done_tr / max(time.perf_counter() - t_sim, 1e-9)
-            bar.set_postfix_str(f"{done_tr} transitions, {rate:.2f} tr/s", refresh=False)
+            # finished episodes' transitions, and apart those of episodes still running (a
+            # parked or finished world's counter is not counted again)
+            phase, steps = runner.phases(), runner.steps()
+            busy = (phase >= INIT_SETTLE) & (phase <= SETTLE)
+            running = int(steps[busy].sum())
+            finished = summary.transitions + int(steps[phase == DONE].sum())  # DONE: not
+            rate = (finished + running) / max(elapsed, 1e-9)  # harvested yet
+            bar.set_postfix_str(f"{finished} transitions in finished episodes, "
+                                f"{running} in running ones, {rate:.2f} tr/s", refresh=False)
 
         poll = poll_frames or (20 if device.startswith("cuda") else 1)
         try:
             for rec in run_episodes(recipe, seed, todo, runner, poll_frames=poll,
-                                    on_event=on_event, on_frames=on_frames):
-                writer.add(rec)
-                counts["records"] += 1
-                summary.episodes_done += 1
-                summary.transitions += rec.n_transitions
+                                    on_event=on_event, on_frames=on_frames, stop=stops):
+                with lock:
+                    shards = len(writer.manifest.shards)
+                    t_add = time.perf_counter()
+                    writer.add(rec)
+                    pending["rows"] += rec.states.shape[0]
+                    if len(writer.manifest.shards) != shards:
+                        _measured(pending, time.perf_counter() - t_add)
+                    elif pending["rows"] >= pending["cap"]:
+                        t_add = time.perf_counter()
+                        writer.commit()
+                        _measured(pending, time.perf_counter() - t_add)
+                    counts["records"] += 1
+                    summary.episodes_done += 1
+                    summary.transitions += rec.n_transitions
                 bar.update(1)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # a library call without handle_signals
             summary.interrupted = True
         finally:
             bar.close()
+            if stops is not None:
+                stops.phase = "finishing"
+        if stops is not None and stops.requested():
+            summary.interrupted = True
+            summary.signal = stops.signum
+        with lock:
+            writer.close()  # commits the buffered episodes
         summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _measured(pending: dict[str, int], seconds: float) -> None:
+    """After a commit: the next one is forced at what this one wrote in COMMIT_BUDGET_S."""
+    rows = pending["rows"]
+    pending["rows"] = 0
+    if rows and seconds > 0:
+        pending["cap"] = max(MIN_COMMIT_ROWS, int(rows / seconds * COMMIT_BUDGET_S))
+
+
+def frames_per_transition(recipe: Recipe) -> float:
+    """Frames one transition takes: manipulation plus a typical settle (measured on forwarddlo:
+    ~43 frames, 103 in all); at least the settle test's minimum."""
+    st = recipe.settle
+    settle = max(st.window_frames * st.quiet_windows, 43)
+    return float(recipe.manip_frames + min(settle, st.max_frames))
+
+
+def long_run_note(recipe: Recipe, episodes: int, worlds: int, device: str,
+                  frames_per_s: float) -> str | None:
+    """One line when the run, at the measured frame rate, takes longer than LONG_RUN_S."""
+    if frames_per_s <= 0:
+        return None
+    per_episode = recipe.transitions * frames_per_transition(recipe)
+    seconds = episodes * per_episode / (frames_per_s * worlds)
+    if seconds < LONG_RUN_S:
+        return None
+    tr_s = frames_per_s * worlds / frames_per_transition(recipe)
+    hint = (" A GPU runs it hundreds of times faster (--device cuda:0, docs/generate.md); "
+            "Ctrl-C stops and keeps what is finished, --resume continues."
+            if not device.startswith("cuda") else
+            " Ctrl-C stops and keeps what is finished, --resume continues.")
+    return (f"note: at the measured {frames_per_s:.1f} frames/s x {worlds} worlds on {device} "
+            f"(~{tr_s:.2f} transitions/s), these {episodes:,} episodes take about "
+            f"{_duration(seconds)}.{hint}")
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 2 * 86400:
+        return f"{seconds / 86400:.0f} days"
+    if seconds >= 2 * 3600:
+        return f"{seconds / 3600:.0f} hours"
+    return f"{seconds / 60:.0f} minutes"
