@@ -14,6 +14,26 @@ import typer
 from dlo_data.commands import COMMAND_MODULES
 from dlo_data.errors import DloDataError
 
+def _flags_show_no_type() -> None:
+    """typer 0.29 prints every flag as `--json <bool>` in --help, which invites `--json true`
+    (then refused as "unexpected extra argument"). A flag takes no value: show none. (typer is
+    pinned below 0.30; tests/test_first_hour.py checks the help text.)"""
+    try:
+        from typer.core import TyperOption
+    except ImportError:  # pragma: no cover - another typer layout: leave its help as it is
+        return
+    shown = TyperOption.display_type_rich
+
+    def display_type_rich(self: TyperOption, ctx: object) -> str | None:
+        if getattr(self, "is_flag", False) and self.metavar is None:
+            return None
+        return shown(self, ctx)  # type: ignore[arg-type]
+
+    TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
+
+
+_flags_show_no_type()
+
 app = typer.Typer(
     name="dlo-data",
     help="Generate, ingest, validate, load and publish rope (DLO) dynamics datasets.",
@@ -53,11 +73,24 @@ def _root(
     """Generate, ingest, validate, load and publish rope (DLO) dynamics datasets."""
 
 
+def _command_name(argv: list[str]) -> str:
+    """The sub-command a command line runs (for messages): its first word not an option."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main() -> None:
     try:
         rc = app(standalone_mode=False)
         if isinstance(rc, int) and rc:
             sys.exit(rc)
+    except ImportError as exc:  # an optional extra a command did not check for itself
+        from dlo_data.commands.extras import from_import_error
+
+        err = from_import_error(_command_name(sys.argv[1:]), exc)
+        if err is None:
+            raise
+        typer.secho(f"error: {err}", fg="red", err=True)
+        sys.exit(err.exit_code)
     except DloDataError as exc:
         typer.secho(f"error: {exc}", fg="red", err=True)
         sys.exit(exc.exit_code)

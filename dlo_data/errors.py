@@ -51,9 +51,8 @@ class RecipeError(DloDataError):
 
 
 class MissingDependencyError(DloDataError):
-    """An optional extra (sim, vision, torch, ...) is needed but not installed."""
-
-    exit_code = 1
+    """An optional extra (sim, vision, torch, ...) is needed but not installed: exit 2, like
+    any other thing the user can fix before running the command again."""
 
 
 class RegenerationLimitError(DloDataError):

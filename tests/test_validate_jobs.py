@@ -38,8 +38,12 @@ def test_parallel_report_equals_the_serial_one(sharded: Path) -> None:
     assert a == b and any("sha256" in x for x in a) and any("CRC-32" in x for x in a)
 
 
-def test_cli_jobs_zero_means_one_per_core(sharded: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "dlo_data.cli", "validate", str(sharded),
-                          "--jobs", "0"], capture_output=True, text=True, timeout=120)
+def test_cli_jobs_default_is_one_per_core_and_zero_is_refused(sharded: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "dlo_data.cli", "validate", str(sharded)],
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
     assert ": OK (" in res.stdout
+    res = subprocess.run([sys.executable, "-m", "dlo_data.cli", "validate", str(sharded),
+                          "--jobs", "0"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "'--jobs'" in res.stderr and "greater than or equal to 1" in res.stderr

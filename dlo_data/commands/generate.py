@@ -83,6 +83,12 @@ def generate(
                         resume=resume)
     if not url_out:
         check_no_live_writer(Path(out))
+    from dlo_data.commands.extras import require
+
+    if ray is not None:  # the actors need Newton; the driver only Ray
+        require("generate", "ray", why=" --ray")
+    else:
+        require("generate", "newton", "warp")
     if ray is not None:
         if solver_path is not None:
             raise typer.BadParameter(

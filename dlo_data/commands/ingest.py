@@ -25,7 +25,9 @@ def ingest(
     fmt: Format = typer.Option(
         "auto", "--format", "-f", help="Recording layout; auto detects it from SRC.",
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="New dataset folder to write."),
+    out: str = typer.Option(
+        ..., "--out", "-o",
+        help="New (or empty) dataset folder to write; an existing dataset only with --resume."),
     perception: str = typer.Option(
         "default", "--perception", help="Perception profile name (perception/*.toml) or path."
     ),
@@ -83,6 +85,13 @@ def ingest(
     A bad recording is reported and skipped (--strict stops at the first); nothing is ever
     half-written. Ends with a summary: recordings, episodes, transitions, frames rejected by reason.
     """
+    from dlo_data.out_folder import check_dataset_out, check_no_live_writer
+
+    # before any recording is read: the output-folder rule, a live writer, the extras
+    check_dataset_out(out, resume=resume)
+    check_no_live_writer(Path(out))
+    _require_extras(src, fmt, ray)
+    out_path = Path(out)
     from tqdm import tqdm
 
     from dlo_data.ingest.pipeline import ingest as run_ingest
@@ -117,7 +126,7 @@ def ingest(
         executor = ray_executor(ray)
     try:
         summary = run_ingest(
-            src, out, fmt=fmt, perception=perception, rope=rope, strict=strict,
+            src, out_path, fmt=fmt, perception=perception, rope=rope, strict=strict,
             workers=workers, progress=progress, on_start=on_start, executor=executor,
             resume=resume, commit_every_s=commit_every, profile=profile,
         )
@@ -132,6 +141,25 @@ def ingest(
         typer.echo(f"{out}: nothing ingested: no recording gave an episode (reasons above)",
                    err=True)
         raise typer.Exit(2)
+
+
+def _require_extras(src: Path, fmt: str, ray: str | None) -> None:
+    """The extra a layout reads with, asked before the first recording (without it, rgbd
+    reported every recording as bad: "cannot read (ModuleNotFoundError ...)")."""
+    from dlo_data.commands.extras import FORMAT_MODULES, require
+    from dlo_data.errors import DloDataError
+
+    if ray is not None:
+        require("ingest", "ray", why=" --ray")
+    if fmt == "auto":
+        from dlo_data.ingest.formats import detect_format
+
+        try:
+            fmt = detect_format(src)
+        except DloDataError:
+            return  # the pipeline says what is wrong with SRC, in its own words
+    if fmt in FORMAT_MODULES:
+        require("ingest", *FORMAT_MODULES[fmt], why=f" --format {fmt}")
 
 
 def recording_report(outcome: RecordingOutcome, first: int = SHOW_REJECTIONS) -> list[str]:

@@ -16,11 +16,23 @@ def info(
         help="Also read every episode's diagnostics: grasp error, settle times and timeouts, "
              "motion at record time, event details (a pass over the data)."),
 ) -> None:
-    """Summarise a dataset: episodes, transitions, sources, ropes, action split, sizes."""
+    """Summarise a dataset: episodes, transitions, sources, ropes, action split, sizes.
+
+    Answered from the manifest (and the shards' sizes and footers), which is fast for any
+    size; the data itself is not read or checked: `dlo-data validate` does that.
+    """
     from dlo_data.info import dataset_info, format_info
 
     data = dataset_info(path, physics=physics)
-    typer.echo(json.dumps(data, indent=2) if as_json else format_info(data))
+    read = ("the manifest and every episode's diagnostics (--physics)" if physics else
+            "the manifest and the shards' sizes and footers")
+    note = (f"answered from {read}; the states and actions were not checked: "
+            f"dlo-data validate {path} checks them")
+    if as_json:
+        typer.echo(json.dumps({**data, "answered_from": note}, indent=2))
+    else:
+        typer.echo(format_info(data))
+        typer.echo(f"note: {note}")
     if data["file_problems"]:
         raise typer.Exit(1)
 
@@ -29,9 +41,9 @@ def validate(
     path: Path = typer.Argument(..., help="Dataset folder to check."),
     as_json: bool = typer.Option(False, "--json", help="Print a machine-readable report."),
     no_mcap: bool = typer.Option(False, "--no-mcap", help="Skip the MCAP agreement check."),
-    jobs: int = typer.Option(
-        0, "--jobs", "-j", min=0,
-        help="Shards checked in parallel processes; 0 = one per CPU core (at most 8)."),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1,
+        help="Shards checked in parallel processes; default: one per CPU core (at most 8)."),
 ) -> None:
     """Check every rule of a dataset; exit 0 only when all hold.
 
@@ -41,8 +53,14 @@ def validate(
     from dlo_data.errors import DloDataError
     from dlo_data.validate import validate_dataset
 
-    if not Path(path).is_dir():  # a usage error (exit 2, as info and stats), not a bad dataset
+    # usage errors (exit 2, as info and stats), not a bad dataset
+    if Path(path).is_file():
+        raise DloDataError(f"{path}: is a file, not a dataset folder")
+    if not Path(path).is_dir():
         raise DloDataError(f"{path}: dataset folder does not exist")
+    if not (Path(path) / "manifest.json").is_file():
+        raise DloDataError(f"{path}: not a dataset folder (no manifest.json); the dataset "
+                           "commands write one at their first commit")
     from dlo_data.heap import keep_freed_memory
     from dlo_data.jobs import resolve_jobs
 

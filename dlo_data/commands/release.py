@@ -36,9 +36,9 @@ def release(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing release."),
     push: str | None = typer.Option(None, "--push", help="Upload to this Hub dataset repo id."),
     private: bool = typer.Option(False, "--private", help="Create the Hub repo private."),
-    jobs: int = typer.Option(
-        0, "--jobs", "-j", min=0,
-        help="Processes writing and verifying shards; 0 = one per CPU core (at most 8). "
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1,
+        help="Processes writing and verifying shards; default: one per CPU core (at most 8). "
              "The release is the same bytes for any number."),
     shard_mb: float = typer.Option(
         128.0, "--shard-mb", min=1.0, help="Target size of one shard's rows, in MB."),
@@ -48,13 +48,19 @@ def release(
     The release is built beside --out and verified before it takes that name (a release that
     fails its check leaves nothing); with --push it is then uploaded (resumable).
     """
+    from dlo_data.commands.extras import require
+
+    if not no_figures:
+        require("release", "matplotlib", why=" (its card figures; --no-figures skips them)")
+    if push:
+        require("release", "huggingface_hub", why=" --push")
     from dlo_data.release.build import ReleaseOptions, build_release
 
     opts = ReleaseOptions(
         name=name, version=version, pretty_name=pretty_name, license=license,
         test_share=test_share, val_share=val_share, seed=seed, group_real_by=group_real_by,
         mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push,
-        jobs=jobs, target_shard_bytes=int(shard_mb * (1 << 20)))
+        jobs=jobs or 0, target_shard_bytes=int(shard_mb * (1 << 20)))
     from dlo_data.heap import keep_freed_memory
     from dlo_data.outputs import check_output_folder
 
@@ -98,9 +104,10 @@ def verify(
         help="Largest state difference that passes --resimulate, in mm (bit-identical is "
              "reported separately)."),
     pick_seed: int = typer.Option(0, "--pick-seed", help="Seed of the episode draw."),
-    jobs: int = typer.Option(
-        0, "--jobs", "-j", min=0,
-        help="Processes hashing files and checking shards; 0 = one per CPU core (at most 8)."),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1,
+        help="Processes hashing files and checking shards; default: one per CPU core (at most "
+             "8)."),
     full: bool = typer.Option(
         False, "--full",
         help="Run every check even when this installation already verified these exact "
@@ -120,9 +127,11 @@ def verify(
     keep_freed_memory()
     n_jobs = resolve_jobs(jobs)
     if resimulate:  # argument errors before anything slow
+        from dlo_data.commands.extras import require
         from dlo_data.sim.generate import check_device_arguments
 
         check_device_arguments(device, worlds)
+        require("verify", "newton", "warp", why=" --resimulate")
     if resimulate and not _is_release_folder(path):
         from dlo_data.validate import validate_dataset
 
@@ -220,6 +229,9 @@ def view(
         None, "--out", "-o", help="Image to write: .png (all steps), .gif or .mp4 (animated)."),
 ) -> None:
     """Draw one episode: rope states over time, grasp points, commanded deltas per hand."""
+    from dlo_data.commands.extras import require
+
+    require("view", "matplotlib")
     from dlo_data.views.episode import view_episode
 
     target = out or Path(f"episode-{episode}.png")
@@ -232,6 +244,9 @@ def plot(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for the PNG figures."),
 ) -> None:
     """Write the card figures: action split, |delta| and grasp-index histograms, examples."""
+    from dlo_data.commands.extras import require
+
+    require("plot", "matplotlib")
     from dlo_data.views.figures import write_card_figures
 
     for p in write_card_figures(path, out):

@@ -67,15 +67,12 @@ def serve(
                                 "port (about one per core for many clients)."),
     log_level: LogLevel = typer.Option("info", "--log-level", help="uvicorn log level."),
 ) -> None:
-    try:
-        from dlo_data.serve.catalog import Catalog
-        from dlo_data.serve.runner import run
-    except ModuleNotFoundError as exc:
-        from dlo_data.errors import MissingDependencyError
+    from dlo_data.commands.extras import require
 
-        raise MissingDependencyError(f"dlo-data serve needs {exc.name}; install starlette and "
-                                     "uvicorn (pip install -e '.[serve]')") from exc
+    require("serve", "starlette", "uvicorn")
     from dlo_data.errors import DloDataError
+    from dlo_data.serve.catalog import Catalog
+    from dlo_data.serve.runner import run
 
     token = _token(token_file, token)
     cat = Catalog(list(paths))  # refuses a path that is not a folder

@@ -53,6 +53,17 @@ def format_report(rep: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def stats_note(path: Path, *, recompute: bool, split: str | None) -> str:
+    """Where the figures come from, and what was not checked."""
+    if recompute:
+        return (f"recomputed from the shards' rows; dlo-data validate {path} checks every rule "
+                "of the data")
+    where = (f"the release's meta/stats.json (split {split})" if split else
+             "the manifest (recorded at each commit)")
+    return (f"answered from {where}; the shards were not read: --recompute reads them, "
+            f"dlo-data validate {path} checks them")
+
+
 def stats(
     path: Path = typer.Argument(..., help="Dataset folder (holds manifest.json)."),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON."),
@@ -66,7 +77,9 @@ def stats(
     Zero-variance dimensions are flagged: normalisers divide them by 1, never by ~0.
     """
     rep = stats_report(path, recompute=recompute, split=split)
-    typer.echo(json.dumps(rep, indent=2) if as_json else format_report(rep))
+    note = stats_note(path, recompute=recompute, split=split)
+    typer.echo(json.dumps({**rep, "answered_from": note}, indent=2) if as_json
+               else format_report(rep) + f"\nnote: {note}")
     if not recompute and not split and (Path(path) / "manifest.json").is_file():
         from dlo_data.info import file_problems
         from dlo_data.store.manifest import load_manifest

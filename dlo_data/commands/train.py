@@ -12,6 +12,19 @@ Checkpoint = Literal["best", "last"]
 EvalEpisodes = Literal["auto", "val", "test", "all"]
 
 
+def windows_text(train: int, val: int, window: int) -> str:
+    """'1,565 train / 200 validation episodes, whole (--window 0)' rather than 'windows of 0'."""
+    if window == 0:
+        return f"{train:,} train / {val:,} validation episodes, each one whole window (--window 0)"
+    return f"{train:,} train / {val:,} validation windows of {window} transitions"
+
+
+def _check_device(device: str) -> None:
+    from dlo_data.sim.generate import check_device_arguments
+
+    check_device_arguments(device, None)
+
+
 def _threads(n: int | None) -> None:
     if n:
         import torch
@@ -22,20 +35,23 @@ def _threads(n: int | None) -> None:
 def train(
     dataset: Path = typer.Argument(..., help="Dataset folder to train on."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, metrics.jsonl."),
-    epochs: int = typer.Option(200, "--epochs", help="Epoch budget (paper: 200)."),
-    batch_size: int = typer.Option(32, "--batch-size", help="Windows per batch (paper: 32)."),
+    epochs: int = typer.Option(200, "--epochs", min=1, help="Epoch budget (paper: 200)."),
+    batch_size: int = typer.Option(
+        32, "--batch-size", min=1, help="Windows per batch (paper: 32)."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     window: int = typer.Option(
-        0, "--window", help="K transitions per training window; 0 = whole episodes (paper)."
+        0, "--window", min=0,
+        help="K transitions per training window; 0 = whole episodes (paper)."
     ),
     lr: float = typer.Option(5e-4, "--lr", help="Adam learning rate (paper: 5e-4)."),
-    beta_epochs: float = typer.Option(5.0, "--beta-epochs", help="KL weight 0 -> 1 over these."),
-    seed: int = typer.Option(0, "--seed", help="Seed of split, init, batches and sampling."),
+    beta_epochs: float = typer.Option(
+        5.0, "--beta-epochs", min=0.0, help="KL weight 0 -> 1 over these."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of split, init, batches and sampling."),
     train_fraction: float = typer.Option(
         1.0, "--train-fraction",
         help="Train on this seeded share of the training episodes (nested, same held-out set); "
              "for data-scaling curves."),
-    max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many steps."),
+    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps."),
     max_minutes: float = typer.Option(
         None, "--max-minutes", help="Stop after this many minutes of this call."
     ),
@@ -43,17 +59,25 @@ def train(
     layout: Layout = typer.Option(
         "table2", "--layout", help="Action inputs: table2 (paper counts) or loaders."
     ),
-    threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
+    threads: int = typer.Option(None, "--threads", min=1, help="CPU threads for torch."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Train ForwardDLO (paper Sec. IV-B) on K-step windows; resumable, logs metrics.jsonl."""
+    from dlo_data.commands.extras import require
     from dlo_data.errors import DloDataError
+
+    if not 0.0 < train_fraction <= 1.0:
+        raise DloDataError(f"--train-fraction must be in (0, 1], not {train_fraction}")
+    if not lr > 0:
+        raise DloDataError(f"--lr must be > 0 (got {lr:g})")
+    if max_minutes is not None and not max_minutes > 0:
+        raise DloDataError(f"--max-minutes must be > 0 (got {max_minutes:g})")
+    _check_device(device)
+    require("train", "torch")
     from dlo_data.models.forwarddlo import ForwardDLOConfig
     from dlo_data.models.train import TrainConfig
     from dlo_data.models.train import train as run_training
 
-    if not 0.0 < train_fraction <= 1.0:
-        raise DloDataError(f"--train-fraction must be in (0, 1], not {train_fraction}")
     _threads(threads)
     cfg = TrainConfig(
         epochs=epochs, batch_size=batch_size, lr=lr, window=window, beta_epochs=beta_epochs,
@@ -61,10 +85,11 @@ def train(
         train_fraction=train_fraction,
         model=ForwardDLOConfig(layout=layout).to_dict(),
     )
+
     def opening(info: dict) -> None:  # one line; per-epoch figures go to the bar and the log
         again = f", resuming at step {info['resumed_at_step']}" if info["resumed_at_step"] else ""
-        typer.echo(f"training ForwardDLO on {dataset}: {info['train_windows']:,} train / "
-                   f"{info['val_windows']:,} validation windows of {window}, "
+        typer.echo(f"training ForwardDLO on {dataset}: "
+                   f"{windows_text(info['train_windows'], info['val_windows'], window)}, "
                    f"{info['params']:,} parameters, batch {batch_size}, up to {epochs} epochs, "
                    f"on {info['device']}{again}; metrics: {Path(out) / 'metrics.jsonl'}")
 
@@ -84,7 +109,7 @@ def train(
 def evaluate(
     run: Path = typer.Argument(..., help="Run folder written by dlo-data train."),
     dataset: Path = typer.Argument(..., help="Dataset folder to roll out on."),
-    horizon: int = typer.Option(50, "--horizon", help="Open-loop steps (paper: 50)."),
+    horizon: int = typer.Option(50, "--horizon", min=1, help="Open-loop steps (paper: 50)."),
     episodes: EvalEpisodes = typer.Option(
         "auto", "--episodes",
         help="auto (the run's held-out episodes if DATASET is its training set, else all), "
@@ -93,10 +118,14 @@ def evaluate(
     checkpoint: Checkpoint = typer.Option("best", "--checkpoint", help="Which checkpoint."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
     out: Path = typer.Option(None, "--out", help="Report folder; default RUN/eval/<dataset>."),
-    threads: int = typer.Option(None, "--threads", help="CPU threads for torch."),
+    threads: int = typer.Option(None, "--threads", min=1, help="CPU threads for torch."),
 ) -> None:
     """Open-loop rollouts (paper Sec. V-A): RMSE per step vs zero-order hold, table and plot."""
+    from dlo_data.commands.extras import require
     from dlo_data.errors import DloDataError
+
+    _check_device(device)
+    require("eval", "torch", "matplotlib")
     from dlo_data.models.evaluate import open_loop, write_report
     from dlo_data.models.forwarddlo import load_model
     from dlo_data.models.train import load_checkpoint
