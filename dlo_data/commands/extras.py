@@ -51,7 +51,7 @@ COMMAND_EXTRAS: dict[str, str] = {
     "release": "plot (none with --no-figures; + hf with --push)",
     "verify": "none (sim with --resimulate)",
     "export": "none",
-    "view": "plot (+ video for .mp4)",
+    "view": "plot",
     "plot": "plot",
     "serve": "serve",
     "train": "torch",
