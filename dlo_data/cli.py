@@ -14,6 +14,7 @@ import typer
 from dlo_data.commands import COMMAND_MODULES
 from dlo_data.errors import DloDataError
 
+
 def _flags_show_no_type() -> None:
     """typer 0.29 prints every flag as `--json <bool>` in --help, which invites `--json true`
     (then refused as "unexpected extra argument"). A flag takes no value: show none. (typer is
