@@ -18,20 +18,28 @@ runs, printing each `dlo-data` command before it runs it (the sequence a user ca
              transitions, the paper's 22.3 mm at t = 50 drawn on it), trainer throughput and the
              projected wall time of the paper's regime: WORK/report/scaling.{md,png,json}.
 
-Every stage resumes, so the sequence can run over several short GPU sessions. What the figures
-depend on: the number of generated episodes (data size), the minutes of training per run (the
-paper trains 200 epochs over 2.42 M transitions), the card, and the recipe (forwarddlo).
+Every stage resumes, so the sequence can run over several short GPU sessions. A generate stage
+that committed episodes goes on to the next stage however it ended (stopped late, SIGTERMed or
+killed: what is committed is whole); only a generate that committed nothing is an error. Each
+stage prints where the run is; the report (WORK/report/run.json, and a "run" section in
+scaling.md) names the card, the code commit, the data size and the minutes of every stage.
+What the figures depend on: the number of generated episodes (data size), the minutes of
+training per run (the paper trains 200 epochs over 2.42 M transitions), the card, and the recipe
+(forwarddlo).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import platform
 import shlex
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,20 +47,36 @@ sys.path.insert(0, str(REPO))
 CLI = [sys.executable, "-m", "dlo_data.cli"]
 
 
-def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (0,)) -> int:
-    """Run one dlo-data command, printed first; SIGINT at `minutes` (it then commits/saves)."""
+STOPPED = (130, 143, -signal.SIGINT, -signal.SIGTERM)  # stopped by us: what it committed holds
+STOP_WAIT_S = 60  # generate stops within ~10 s of SIGINT; past this it gets SIGTERM, then -9
+
+
+def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (0,),
+       check: bool = True) -> int:
+    """Run one dlo-data command, printed first; SIGINT at `minutes` (it then commits/saves),
+    SIGTERM and SIGKILL if it does not stop. With `check`, an exit outside `ok` (and the
+    stop codes) ends the script."""
     print("$ dlo-data " + " ".join(shlex.quote(a) for a in args[len(CLI):]), flush=True)
     proc = subprocess.Popen(args)
     try:
         proc.wait(timeout=None if minutes is None else minutes * 60)
     except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=120)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    if proc.returncode not in ok + (130, -signal.SIGINT):
+        print(f"science_proof: {minutes:g} min are up: SIGINT (it commits and stops)",
+              flush=True)
+        for sig, wait in ((signal.SIGINT, STOP_WAIT_S), (signal.SIGTERM, 15), (None, None)):
+            if sig is None:
+                print("science_proof: still running: SIGKILL (committed episodes stay)",
+                      flush=True)
+                proc.kill()
+                proc.wait()
+                break
+            proc.send_signal(sig)
+            try:
+                proc.wait(timeout=wait)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+    if check and proc.returncode not in ok + STOPPED:
         raise SystemExit(f"error: command failed with exit {proc.returncode}")
     return proc.returncode
 
@@ -61,7 +85,16 @@ def manifest(path: Path) -> dict:
     return json.loads((path / "manifest.json").read_text())
 
 
-def generate(a: argparse.Namespace, data: Path) -> None:
+def committed(data: Path) -> tuple[int, int]:
+    """(episodes, transitions) the dataset's manifest names (0, 0 when there is none)."""
+    try:
+        t = manifest(data)["totals"]
+    except (OSError, ValueError, KeyError):
+        return 0, 0
+    return int(t.get("episodes", 0)), int(t.get("transitions", 0))
+
+
+def generate(a: argparse.Namespace, data: Path) -> str:
     args = CLI + ["generate", "--recipe", a.recipe, "--out", str(data), "--episodes",
                   str(a.episodes), "--device", a.device, "--commit-every", "30",
                   "--solver-path", a.solver_path]
@@ -69,7 +102,105 @@ def generate(a: argparse.Namespace, data: Path) -> None:
         args += ["--worlds", str(a.worlds)]
     if (data / "manifest.json").exists():
         args.append("--resume")
-    sh(args, minutes=a.gen_minutes)
+    rc = sh(args, minutes=a.gen_minutes, check=False)
+    n, tr = committed(data)
+    if rc == 0:
+        return f"finished: {n:,} episodes, {tr:,} transitions"
+    if n == 0:
+        raise SystemExit(f"error: generate ended with exit {rc} and committed no episode in "
+                         f"{data}")
+    how = "stopped at --gen-minutes" if rc in STOPPED else f"ended with exit {rc}"
+    print(f"science_proof: generate {how}; {n:,} episodes ({tr:,} transitions) are committed "
+          "in it: going on with them", flush=True)
+    return f"{how}: {n:,} episodes, {tr:,} transitions committed"
+
+
+class Stages:
+    """Where the run is, and the minutes of each stage, kept in WORK/stages.json across
+    resumed invocations (a stage run twice adds its minutes)."""
+
+    def __init__(self, work: Path, names: list[str]) -> None:
+        self.path = work / "stages.json"
+        self.names = names
+        self.t0 = time.monotonic()
+        try:
+            self.done: dict[str, dict] = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            self.done = {}
+
+    def run(self, name: str, fn: Callable[[], str | None]) -> None:
+        i = self.names.index(name) + 1
+        print(f"\n== science_proof: stage {i}/{len(self.names)} {name} (this call: "
+              f"{(time.monotonic() - self.t0) / 60:.1f} min so far) ==", flush=True)
+        t = time.monotonic()
+        note = fn()
+        minutes = (time.monotonic() - t) / 60
+        rec = self.done.setdefault(name, {"minutes": 0.0, "calls": 0})
+        rec["minutes"] = round(rec["minutes"] + minutes, 2)
+        rec["calls"] += 1
+        rec["last"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        if note:
+            rec["note"] = note
+        self.path.write_text(json.dumps(self.done, indent=2))
+        print(f"== science_proof: {name} done in {minutes:.1f} min"
+              + (f" ({note})" if note else ""), flush=True)
+
+
+def card(device: str) -> str:
+    """The accelerator the figures were made on, by name."""
+    if device.startswith("cuda"):
+        try:
+            import torch
+
+            return torch.cuda.get_device_name(torch.device(device))
+        except Exception as exc:  # noqa: BLE001 - the report says it could not tell
+            return f"{device} (name unknown: {exc})"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"cpu: {line.split(':', 1)[1].strip()}"
+    except OSError:
+        pass
+    return f"cpu: {platform.processor() or platform.machine()}"
+
+
+def code_commit() -> str:
+    """The checkout's commit, marked when the working tree has changes."""
+    try:
+        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], text=True,
+                              capture_output=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain",
+                                "--untracked-files=no"], text=True, capture_output=True,
+                               check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return head + (" (with uncommitted changes)" if dirty else "")
+
+
+def run_info(a: argparse.Namespace, data: Path, stages: Stages) -> dict:
+    n, tr = committed(data)
+    size = sum(p.stat().st_size for p in data.rglob("*") if p.is_file()) if data.is_dir() else 0
+    return {
+        "card": card(a.device), "device": a.device, "commit": code_commit(),
+        "date": datetime.date.today().isoformat(), "recipe": a.recipe,
+        "solver_path": a.solver_path, "worlds": a.worlds,
+        "data": {"path": str(data), "episodes": n, "transitions": tr, "bytes": size},
+        "stages": stages.done,
+    }
+
+
+def run_section(info: dict) -> str:
+    d = info["data"]
+    lines = ["", "## Run", "",
+             f"- card: {info['card']} ({info['device']}); code commit {info['commit']}; "
+             f"{info['date']}",
+             f"- data: {d['episodes']:,} episodes, {d['transitions']:,} transitions, "
+             f"{d['bytes'] / 1e9:.2f} GB on disk ({info['recipe']} recipe, "
+             f"{info['solver_path']} path, {info['worlds']} worlds)",
+             "- minutes per stage: " + ", ".join(
+                 f"{k} {v['minutes']:.1f}" + (f" ({v['calls']} calls)" if v["calls"] > 1 else "")
+                 for k, v in info["stages"].items())]
+    return "\n".join(lines) + "\n"
 
 
 def release(a: argparse.Namespace, data: Path, rel: Path) -> None:
@@ -113,17 +244,19 @@ def main() -> None:
     minutes = [float(x) for x in a.train_minutes.split(",")]
     if len(minutes) != len(fractions):
         p.error("--train-minutes needs one value per --fractions entry")
-    stages = set(a.stages.split(","))
+    order = ["generate", "release", "train", "eval", "report"]
+    wanted = a.stages.split(",")
+    unknown = [x for x in wanted if x not in order]
+    if unknown:
+        p.error(f"--stages: unknown stage(s) {', '.join(unknown)}; known: {', '.join(order)}")
     work = a.work
     data, rel, report = work / "data", work / "release", work / "report"
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    if "generate" in stages:
-        generate(a, data)
-    if "release" in stages:
-        release(a, data, rel)
+    stages = Stages(work, [x for x in order if x in wanted])
     runs = {f: work / f"run-{f:g}" for f in fractions}
-    if "train" in stages:
+
+    def train() -> str:
         for f, m in zip(fractions, minutes):
             run = runs[f]
             args = CLI + ["train", str(rel), "--out", str(run), "--device", a.device,
@@ -132,11 +265,15 @@ def main() -> None:
             if (run / "last.pt").exists():
                 args.append("--resume")
             sh(args)
-    if "eval" in stages:
+        return f"{len(fractions)} run(s)"
+
+    def evaluate() -> str:
         for f in fractions:
             sh(CLI + ["eval", str(runs[f]), str(rel), "--episodes", "test", "--horizon", "50",
                       "--device", a.device, "--out", str(work / f"eval-{f:g}")])
-    if "report" in stages:
+        return f"{len(fractions)} run(s)"
+
+    def write_report() -> str:
         from dlo_data.models import scaling
 
         pts = [scaling.point(runs[f], work / f"eval-{f:g}" / "rmse.json",
@@ -145,11 +282,27 @@ def main() -> None:
         if not pts:
             raise SystemExit("error: no evaluated run yet; run the train and eval stages")
         paths = scaling.write(pts, report, title=f"{a.recipe}: data scaling")
+        info = run_info(a, data, stages)
+        # every run carries what it was made on (docs/results/scaling-<card>-<date>.json)
+        runs_json = json.loads(paths["json"].read_text())
+        for r in runs_json:
+            r.update(card=info["card"], date=info["date"], commit=info["commit"])
+        paths["json"].write_text(json.dumps(runs_json, indent=2))
+        (report / "run.json").write_text(json.dumps(info, indent=2))
+        paths["run"] = report / "run.json"
+        with paths["md"].open("a") as md:
+            md.write(run_section(info))
         print(paths["md"].read_text(), flush=True)
         if a.results:
             a.results.mkdir(parents=True, exist_ok=True)
             for path in paths.values():
                 (a.results / path.name).write_bytes(path.read_bytes())
+        return f"{len(pts)} point(s) -> {report}"
+
+    steps = {"generate": lambda: generate(a, data), "release": lambda: release(a, data, rel),
+             "train": train, "eval": evaluate, "report": write_report}
+    for name in stages.names:
+        stages.run(name, steps[name])
     print(f"science_proof: done in {(time.monotonic() - t0) / 60:.1f} min", flush=True)
 
 
