@@ -17,15 +17,17 @@ from dlo_data.serve import BackgroundServer
 
 expect = playwright_api.expect
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# scripts/test.sh points DLO_DATA_CHROMIUM at Playwright's own build where no chromium is on PATH
+CHROMIUM = (os.environ.get("DLO_DATA_CHROMIUM") or shutil.which("chromium")
+            or shutil.which("chromium-browser"))
 ROPE_RGB = np.array([0xE0, 0x7B, 0x00])  # COLORS.rope in viewer.js
 LEFT_RGB = np.array([0x1D, 0x4E, 0xD8])
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
          "--disable-dev-shm-usage"]
 
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed "
-                                "(apt-get install -y chromium)")
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium: none on PATH and "
+                                "DLO_DATA_CHROMIUM unset (scripts/test.sh finds or installs one)")
 
 
 def _count(png: Path, rgb: np.ndarray, tol: int = 40) -> int:
