@@ -3,7 +3,7 @@
 # installed system package for it (scripts/test.sh sources this; tests/test_test_command.py
 # runs it with a fake apt-get):
 #   1. DLO_DATA_CHROMIUM, or a chromium on PATH;
-#   2. Playwright's own build, downloaded into $PLAYWRIGHT_BROWSERS_PATH (no root, ~170 MB),
+#   2. Playwright's own build, downloaded into $PLAYWRIGHT_BROWSERS_PATH (no root),
 #      if it starts here (it needs the usual X/NSS libraries);
 #   3. as root with apt-get: Debian's chromium, only when `apt-get install -s` shows that no
 #      installed package would be upgraded on the way (a fresh Debian image upgraded systemd

@@ -248,3 +248,19 @@ def test_the_trainer_says_whole_episodes_not_windows_of_0():
     assert windows_text(1565, 200, 0) == ("1,565 train / 200 validation episodes, each one "
                                           "whole window (--window 0)")
     assert windows_text(10, 2, 5) == "10 train / 2 validation windows of 5 transitions"
+
+
+def test_the_readme_snippet_shows_data_on_the_readme_quick_dataset(tmp_path, capsys):
+    """The snippet runs on a dataset shaped like the README's own `out/quick` (2 episodes of 3
+    transitions) and each loop shows something (`ds.windows(10)` used to yield nothing)."""
+    text = (REPO / "README.md").read_text()
+    code = next(block for block in re.findall(r"```python\n(.*?)```", text, re.S)
+                if 'open_dataset("out/quick")' in block)
+    root = tmp_path / "quick"
+    with DatasetWriter(root, source={"kind": "test"}) as w:
+        for e in range(2):
+            w.add(random_episode(e, t=3, seed=4))
+    exec(code.replace('"out/quick"', repr(str(root))), {})
+    shown = capsys.readouterr().out.splitlines()
+    assert "0 (3, 70, 3) (3, 70, 3)" in shown and "0 (2, 3, 70, 3)" in shown
+    assert len(shown) == 4
