@@ -120,3 +120,22 @@ def remove_unused_dataset(out: Path, *, created: bool) -> bool:
     if created:
         out.rmdir()
     return True
+
+
+def check_replaceable_out(out: Path, *, overwrite: bool, is_ours: bool, what: str,
+                          flag: str = "--out") -> None:
+    """The rule for commands that build a whole folder and may replace an earlier one of theirs
+    (release, export): a new or empty folder, or with --overwrite exactly such an earlier
+    folder. A folder of something else is refused without suggesting --overwrite (which the
+    builder would then refuse too)."""
+    check_output_folder(out, flag)
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if is_ours:
+        if not overwrite:
+            raise DloDataError(f"{flag} {out}: an earlier {what} is here; pass --overwrite to "
+                               "replace it, or name a new folder")
+        return
+    shown = ", ".join(sorted(p.name for p in out.iterdir())[:3])
+    raise DloDataError(f"{flag} {out}: the folder exists and is not a {what} (it holds "
+                       f"{shown}); name a new or empty folder")

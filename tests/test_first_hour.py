@@ -264,3 +264,30 @@ def test_the_readme_snippet_shows_data_on_the_readme_quick_dataset(tmp_path, cap
     shown = capsys.readouterr().out.splitlines()
     assert "0 (3, 70, 3) (3, 70, 3)" in shown and "0 (2, 3, 70, 3)" in shown
     assert len(shown) == 4
+
+
+@pytest.mark.parametrize("command", ["release", "export"])
+def test_a_folder_of_user_files_is_refused_without_suggesting_overwrite(command, small,
+                                                                         tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "a.txt").write_text("mine")
+    extra = ["--no-figures", "--no-mcap"] if command == "release" else []
+    for more in ([], ["--overwrite"]):
+        line = _one_line_error(_run(command, str(small), "--out", str(mine), *extra, *more))
+        assert "a.txt" in line and "--overwrite" not in line, line
+    assert [p.name for p in mine.iterdir()] == ["a.txt"]
+
+
+def test_a_live_writer_is_named_at_once_not_after_newton_loads(small):
+    import time
+
+    holder = DatasetWriter(small, resume=True)  # this process holds the folder's lock
+    try:
+        t0 = time.monotonic()
+        line = _one_line_error(_run("generate", "--out", str(small), "--resume"))
+        took = time.monotonic() - t0
+    finally:
+        holder.close()
+    assert "another writer is using this dataset folder" in line and "pid" in line
+    assert took < 4.0, f"{took:.1f} s"  # Newton and Warp took 5-12 s to load before the check

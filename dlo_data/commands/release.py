@@ -62,9 +62,11 @@ def release(
         mcap=not no_mcap, figures=not no_figures, overwrite=overwrite, repo_id=push,
         jobs=jobs or 0, target_shard_bytes=int(shard_mb * (1 << 20)))
     from dlo_data.heap import keep_freed_memory
-    from dlo_data.outputs import check_output_folder
+    from dlo_data.out_folder import check_replaceable_out
 
-    check_output_folder(out)  # before any source is read
+    # before any source is read
+    check_replaceable_out(out, overwrite=overwrite, is_ours=_is_release_folder(out),
+                          what="release")
     keep_freed_memory()
     m = build_release(sources, out, opts)
     from dlo_data.release.block import release_info
@@ -215,7 +217,11 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing export."),
 ) -> None:
     """Export a dataset to another layout (LeRobot v3)."""
-    from dlo_data.export.lerobot import export_lerobot
+    from dlo_data.export.lerobot import INFO_PATH, export_lerobot
+    from dlo_data.out_folder import check_replaceable_out
+
+    check_replaceable_out(out, overwrite=overwrite, is_ours=(out / INFO_PATH).is_file(),
+                          what="LeRobot export")
 
     info = export_lerobot(src, out, fps=fps, overwrite=overwrite)
     typer.echo(f"lerobot v3: {info['total_episodes']:,} episodes, {info['total_frames']:,} "
