@@ -52,6 +52,8 @@ def check_dataset_out(out: str | Path, *, resume: bool = False, overwrite: bool 
     `again` names the option that continues an existing dataset (for the message).
     """
     if isinstance(out, str):
+        if not out.strip():
+            raise DloDataError(f"{flag} is empty: name the folder to write")
         refuse_url(out, flag)
     out = Path(out)
     check_output_folder(out, flag)

@@ -79,7 +79,7 @@ def generate(
     if actors is not None and actors < 1:
         raise DloDataError(f"--actors must be >= 1 (got {actors})")
     # before Newton loads: ranges, device, the output-folder rule, a live writer's name
-    check_run_arguments(None if url_out else Path(out), episodes, device, worlds, seed=seed,
+    check_run_arguments(None if url_out else out, episodes, device, worlds, seed=seed,
                         resume=resume)
     if not url_out:
         check_no_live_writer(Path(out))

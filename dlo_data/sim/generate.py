@@ -82,7 +82,7 @@ def run_defaults(out: Path, recipe: Recipe, seed: int | None, episodes: int | No
 DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
 
 
-def check_run_arguments(out: Path | None, episodes: int | None, device: str,
+def check_run_arguments(out: str | Path | None, episodes: int | None, device: str,
                         worlds: int | None, *, seed: int | None = None,
                         resume: bool = False) -> None:
     """Refuse bad arguments before Newton and Warp load and before anything is written;
@@ -90,9 +90,11 @@ def check_run_arguments(out: Path | None, episodes: int | None, device: str,
     (dlo_data/out_folder.py)."""
     if episodes is not None and episodes < 1:
         raise DloDataError(f"--episodes must be >= 1 (got {episodes})")
-    if seed is not None and not 0 <= seed < 2**63:
+    if seed is not None and seed < 0:
         # numpy's SeedSequence takes no negative entropy (a 60-line traceback before)
         raise DloDataError(f"--seed must be >= 0 (got {seed})")
+    if seed is not None and seed >= 2**63:  # the manifest stores it as a JSON/int64 number
+        raise DloDataError(f"--seed must be below 2**63 (got {seed})")
     check_device_arguments(device, worlds)
     if out is not None:
         check_dataset_out(out, resume=resume)

@@ -139,7 +139,7 @@ class StopSignals:
 
     def _say_stopping(self) -> None:
         if self.phase == "simulating":
-            _err("stopping: finishing the current frame and committing every finished episode "
+            _err("\nstopping: finishing the current frame and committing every finished episode "
                  "(Ctrl-C again to stop at once, keeping the finished episodes)")
 
     def _force(self) -> None:
