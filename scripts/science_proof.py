@@ -230,13 +230,18 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=REPO / "out" / "science")
     p.add_argument("--device", default="cuda:0")
     p.add_argument("--recipe", default="forwarddlo")
-    p.add_argument("--episodes", type=int, default=2000, help="episodes to generate")
+    p.add_argument("--episodes", type=int, default=4096,
+                   help="episodes to ask for (the --gen-minutes stop usually comes first)")
     p.add_argument("--worlds", type=int, default=2048)
     p.add_argument("--solver-path", default="newton", choices=("newton", "fused"))
-    p.add_argument("--gen-minutes", type=float, default=8.0)
+    p.add_argument("--gen-minutes", type=float, default=8.5)
     p.add_argument("--test-share", type=float, default=0.10)
     p.add_argument("--fractions", default="1,0.1,0.01")
-    p.add_argument("--train-minutes", default="6,2,1", help="per fraction, same order")
+    p.add_argument("--train-minutes", default="5,1,0.5", help="per fraction, same order")
+    p.add_argument("--epochs", type=int, default=100_000,
+                   help="epoch cap per run; the default lets --train-minutes decide. The paper's "
+                        "200 epochs assume 2.42 M transitions: on ~1,200 episodes they end after "
+                        "1.5 min, at 25.6 mm where 5 min reach 20.3 mm (H100, 2026-12-22)")
     p.add_argument("--stages", default="generate,release,train,eval,report")
     p.add_argument("--results", type=Path, help="copy the report files here too")
     a = p.parse_args()
@@ -261,7 +266,7 @@ def main() -> None:
             run = runs[f]
             args = CLI + ["train", str(rel), "--out", str(run), "--device", a.device,
                           "--train-fraction", f"{f:g}", "--max-minutes", f"{m:g}", "--epochs",
-                          "200", "--quiet"]
+                          str(a.epochs), "--quiet"]
             if (run / "last.pt").exists():
                 args.append("--resume")
             sh(args)

@@ -172,7 +172,6 @@ class BeliefRecursion(torch.autograd.Function):
             da1 = torch.ops.aten.elu_backward(da2 @ w2, 1.0, 1.0, 1.0, True, e1s[t])
             dh = torch.addmm(dh_direct, dgh, whh).addmm_(da1, w1h).add_(d_hs[t])
             da1s[t], da2s[t], dos[t], dgis[t], dghs[t] = da1, da2, do, dgi, dgh
-        ctx.gates = None
         # every weight gradient at once: one matmul over all K x B rows each
         da1_all = torch.stack(da1s).view(k * b, -1)
         da2_all = torch.stack(da2s).view(k * b, -1)

@@ -86,8 +86,14 @@ def table(points: list[ScalingPoint]) -> str:
     return "\n".join(rows)
 
 
-def plot(points: list[ScalingPoint], path: Path, title: str = "") -> Path:
-    """RMSE at t = 1, 10, 50 against training transitions (log x), hold dashed, paper marked."""
+def plot(points: list[ScalingPoint], path: Path, title: str = "",
+         longer: list[ScalingPoint] | None = None, longer_label: str = "longer training"
+         ) -> Path:
+    """RMSE at t = 1, 10, 50 against training transitions (log x), hold dashed, paper marked.
+
+    `longer`: runs on the same data trained for longer, drawn as open markers at their own
+    transitions, so the figure shows whether data or training time limits the error.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -105,6 +111,12 @@ def plot(points: list[ScalingPoint], path: Path, title: str = "") -> Path:
                     marker="o", color=colour, capsize=3, label=f"ForwardDLO, t = {t}")
         ax.plot(xs, [p.zoh_mm[t] for p in have], ls="--", color=colour, alpha=0.6,
                 label=f"zero-order hold, t = {t}")
+    for t, colour in zip(STEPS, ("#1d4ed8", "#059669", "#c026d3")):
+        have = [p for p in (longer or []) if t in p.rmse_mm]
+        if have:
+            ax.errorbar([p.train_transitions for p in have], [p.rmse_mm[t] for p in have],
+                        yerr=[p.rmse_se_mm[t] for p in have], marker="s", mfc="white",
+                        color=colour, capsize=3, ls="none", label=f"{longer_label}, t = {t}")
     ax.plot([PAPER_TRANSITIONS], [PAPER_T50_MM], marker="*", ms=14, color="#c026d3", ls="none",
             label=f"paper, t = 50 ({PAPER_T50_MM} mm at 2.42 M)")
     ax.axhline(PAPER_T50_MM, color="#c026d3", lw=0.8, alpha=0.4)
