@@ -24,6 +24,7 @@ No host synchronisation anywhere: the step can be captured in a CUDA graph.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,9 +60,14 @@ def _gru_gates(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor
     return n + u * (h - n), r, u, n, h_n
 
 
+_ATEN = torch.ops.aten
+
+
 def _use_fused_gru(x: torch.Tensor) -> bool:
-    # ATen's fused GRU cell (one kernel forward, one backward) exists for CUDA tensors only
-    return x.is_cuda and hasattr(torch, "_thnn_fused_gru_cell")
+    """ATen's fused GRU cell (one kernel forward, one backward; what nn.GRUCell runs on CUDA)
+    exists for CUDA tensors only; `DLO_DATA_FUSED_GRU=0` takes the elementwise path there too."""
+    return (x.is_cuda and hasattr(_ATEN, "_thnn_fused_gru_cell")
+            and os.environ.get("DLO_DATA_FUSED_GRU", "1") != "0")
 
 
 def reference_recursion(
@@ -112,7 +118,7 @@ class BeliefRecursion(torch.autograd.Function):
             gi = torch.addmm(g[t], z, wz_t)
             gh = torch.addmm(bhh, h, whh_t)
             if fused:
-                h, work = torch._thnn_fused_gru_cell(gi, gh, h)
+                h, work = _ATEN._thnn_fused_gru_cell(gi, gh, h)
                 gates.append(work)
             else:
                 h, r, u, n, h_n = _gru_gates(gi, gh, h)
@@ -152,7 +158,7 @@ class BeliefRecursion(torch.autograd.Function):
         dghs: list[torch.Tensor] = [None] * k  # type: ignore[list-item]
         for t in range(k - 1, -1, -1):
             if ctx.fused:
-                dgi, dgh, dh_direct, _, _ = torch._thnn_fused_gru_cell_backward(
+                dgi, dgh, dh_direct, _, _ = _ATEN._thnn_fused_gru_cell_backward(
                     dh, ctx.gates[t], False)
             else:
                 r, u, n, h_n = ctx.gates[t]
