@@ -8,13 +8,22 @@ H100, i.e. >= 1,350 transitions/s.
 
     python benchmarks/generate.py --device cpu                # W = 1, 8, 64, ~1 min each
     python benchmarks/generate.py --device cuda:0             # W = 64, 512, 2048, 8192
+    python benchmarks/generate.py --device cuda:0 --worlds 2048 --json generate-h100-DATE.json
+
+`--json FILE` writes one object per W (card, date, commit, W, path, ms_per_substep, tr_per_s
+measured, tr_per_s_est and the rest of the row), rewritten after each W so a run cut short keeps
+what it measured.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
+import math
 import os
+import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -89,6 +98,31 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
     }
 
 
+def card(device: str) -> str:
+    """The device's name as people say it (GPU model, else the CPU)."""
+    if device.startswith("cuda"):
+        import warp as wp
+
+        return str(wp.get_device(device).name)
+    return platform.processor() or platform.machine()
+
+
+def commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def json_rows(rows: list[dict], recipe, device: str) -> list[dict]:  # noqa: ANN001
+    """The rows as JSON objects: NaN (nothing measured) becomes null."""
+    meta = {"card": card(device), "date": time.strftime("%Y-%m-%d"), "commit": commit(),
+            "device": device, "recipe": recipe.name, "path": recipe.solver.path}
+    return [{**meta, **{k: (None if isinstance(v, float) and math.isnan(v) else v)
+                        for k, v in r.items()}} for r in rows]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
@@ -98,6 +132,8 @@ def main() -> None:
     ap.add_argument("--poll", type=int, default=None, help="frames between host polls")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a recipe value, e.g. --set solver.broad_phase=sap")
+    ap.add_argument("--json", type=Path, metavar="FILE",
+                    help="write the measured rows here (card, date, commit, W, path, ...)")
     a = ap.parse_args()
     from dlo_data.sim.generate import warp_setup
 
@@ -124,6 +160,8 @@ def main() -> None:
             hint = r["fpt"]
         rows.append(r)
         print(f"  W={w}: {r}", flush=True)
+        if a.json:
+            a.json.write_text(json.dumps(json_rows(rows, recipe, a.device), indent=2))
     head = (f"{'W':>6} {'build s':>8} {'compile s':>9} {'substeps/tr':>11} {'ms/substep':>10} "
             f"{'tr done':>8} {'tr/s meas':>9} {'tr/s est':>9} {'GPU GiB':>8}")
     print("\n" + head)
