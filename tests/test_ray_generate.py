@@ -153,3 +153,29 @@ def test_driver_killed_then_resumed(single_process, tmp_path):
     assert sorted(ds.episode_ids.tolist()) == list(range(N_EPISODES))
     assert validate_dataset(out).ok
     _assert_same(single_process, out, exact_states=True)
+
+
+def test_ray_applies_recipe_overrides_and_records_its_worlds(ray_local, tmp_path):
+    """--solver-path and other overrides reach the actors: the Ray dataset equals a local run
+    of the overridden recipe, and both manifests name the same recipe and the worlds used."""
+    from dlo_data.distributed.ray_generate import generate_on_ray
+    from dlo_data.sim.batch import BatchRunner
+    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.recipe import load_recipe, with_overrides
+    from dlo_data.store.manifest import load_manifest
+    from dlo_data.store.writer import DatasetWriter
+
+    overrides = ["rope.friction=0.3"]  # physics the actors must simulate, not the file's 0.8
+    recipe = with_overrides(load_recipe(RECIPE), overrides)
+    local = tmp_path / "local"
+    with DatasetWriter(local, source={"kind": "sim"}, rules=recipe.rules()) as w:
+        for rec in run_episodes(recipe, 0, range(2), BatchRunner(recipe, 1, "cpu")):
+            w.add(rec)
+    out = tmp_path / "ray"
+    generate_on_ray(RECIPE, str(out), episodes=2, seed=0, worlds=1, progress=False,
+                    overrides=overrides)
+    _assert_same(local, out, exact_states=True)
+    m = load_manifest(out)
+    assert m.source["recipe"] == recipe.to_dict()
+    assert m.source["recipe"]["rope"]["friction"] == 0.3
+    assert m.producer["worlds"] == 1

@@ -12,7 +12,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,14 +55,17 @@ class _FrameLog:
 class GeneratorWorker:
     """Body of the Ray actor: a warm Newton model that turns units into episode records."""
 
-    def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str) -> None:
+    def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str,
+                 overrides: tuple[str, ...] = ()) -> None:
         from dlo_data.sim.generate import warp_setup
-        from dlo_data.sim.recipe import load_recipe
+        from dlo_data.sim.recipe import load_recipe, with_overrides
 
         warp_setup()
         _log(f"up: device {device}, {worlds} worlds, "
              f"CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES', '')!r}")
-        self.recipe = load_recipe(recipe_ref)
+        # the driver's recipe exactly (overrides such as --solver-path included): the manifest
+        # records that recipe, so every actor must simulate it
+        self.recipe = with_overrides(load_recipe(recipe_ref), list(overrides))
         self.seed = seed
         self.worlds = worlds
         self.device = device
@@ -157,14 +160,20 @@ def generate_on_ray(
     staging: str | None = None,
     progress: bool = True,
     on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
+    overrides: Sequence[str] = (),
 ) -> RaySummary:
-    """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL)."""
+    """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL).
+
+    `overrides` ("section.key=value", e.g. "solver.path=fused") change the recipe as they do
+    for local generation; the actors apply the same ones, and the manifest records the result.
+    """
     from dlo_data.sim.generate import default_worlds, run_defaults, source_info, warp_setup
-    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.recipe import load_recipe, with_overrides
     from dlo_data.store.writer import DatasetWriter
 
     warp_setup()  # also sets the kernel-cache default that local Ray workers inherit
-    recipe = load_recipe(recipe_ref)
+    overrides = tuple(overrides)
+    recipe = with_overrides(load_recipe(recipe_ref), list(overrides))
     mirror = None
     local = Path(out)
     if is_url(out):
@@ -195,6 +204,8 @@ def generate_on_ray(
     todo = [e for e in range(n_episodes) if e not in done]
     worlds = worlds or default_worlds(device, len(todo))
     size = unit_size or default_unit_size(len(todo), worlds, n_actors)
+    # as local generation records it: the worlds each actor batches (None before, 2026-12-22)
+    writer.manifest.producer["worlds"] = min(worlds, size)
     units = make_units(todo, size)
     summary = RaySummary(out=str(out), units=len(units), workers=n_actors)
     if not units:
@@ -207,7 +218,7 @@ def generate_on_ray(
         num_cpus=0 if gpu else 1, num_gpus=1 if gpu else 0, max_restarts=4, max_task_retries=4,
     )
     actor_device = "cuda:0" if gpu else device  # Ray pins one GPU per actor
-    pool = [remote_cls.remote(recipe_ref, seed, min(worlds, size), actor_device)
+    pool = [remote_cls.remote(recipe_ref, seed, min(worlds, size), actor_device, overrides)
             for _ in range(min(n_actors, len(units)))]
     queue = list(units)
     inflight: dict[Any, tuple[Unit, int]] = {}
