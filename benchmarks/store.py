@@ -100,7 +100,7 @@ def main() -> None:
     # Checksum cost alone: the CRC-32 pass over every row group and footer, without decoding,
     # against decoding the same shards (interleaved, best of N: the CPUs are shared).
     from dlo_data.store.checksums import check_footer_of
-    from dlo_data.store.parquet_shard import GroupChecker, open_parquet_shard
+    from dlo_data.store.shard_reader import GroupChecker, ShardReader
 
     root = args.out / "dlo-data_parquet"
     ds = open_dataset(root)
@@ -110,16 +110,17 @@ def main() -> None:
         t0 = time.perf_counter()
         for path, footer in shards:
             check_footer_of(path, footer)
-            checker = GroupChecker(open_parquet_shard(path), path, footer_crc32=footer)
-            for g in range(len(checker.spans or [])):
-                checker.check(g)
-            checker.close()
+            with ShardReader(path) as reader:
+                checker = GroupChecker(reader.file, path, footer_crc32=footer)
+                for g in range(len(checker.spans or [])):
+                    checker.check(g)
+                checker.close()
         t_crc = min(t_crc, time.perf_counter() - t0)
         t0 = time.perf_counter()
         for path, _ in shards:
-            pf = open_parquet_shard(path)
-            for g in range(pf.num_row_groups):
-                pf.read_row_group(g)
+            with ShardReader(path) as reader:  # read_group would check the CRC-32s again
+                for g in range(reader.num_row_groups):
+                    reader.file.read_row_group(g)
         t_dec = min(t_dec, time.perf_counter() - t0)
     for what, times in (("read", reads), ("decode", decodes)):
         with_, without = times["dlo-data parquet"], times["parquet, no read checksums"]

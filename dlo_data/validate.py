@@ -28,6 +28,7 @@ from dlo_data.stats import StatsAccumulator
 from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
+from dlo_data.store.shard_reader import ShardOpenError, ShardReader
 
 _LABELS = ("source", "rope_id", "recipe_id")
 
@@ -91,18 +92,25 @@ def _facts(table: pa.Table, rows: int) -> ShardFacts | None:
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
                          acc: StatsAccumulator, rules_of: RulesOf | None = None
                          ) -> tuple[list[Violation], ShardFacts | None]:
-    from dlo_data.shard_checks import check_rows
-    from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard, read_row_groups
-
-    path = root / s.parquet.path
     rel = s.parquet.path
-    v: list[Violation] = []
-    try:  # footer CRC-32 is the file rules' job (store/integrity.py): not checked twice here
-        pf = open_checked_shard(path, name=rel)
+    try:  # opened without the footer CRC-32 first: an unreadable footer is named as such
+        pf = ShardReader(root / rel, name=rel)
     except SchemaVersionError as exc:
         return [Violation("schema_version", exc.reason, rel)], None
     except ShardOpenError as exc:
         return [Violation(exc.rule, exc.reason, rel)], None
+    with pf:
+        return _check_opened_shard(pf, s, rules, acc, rules_of)
+
+
+def _check_opened_shard(pf: ShardReader, s: ShardEntry, rules: ActionRules,
+                        acc: StatsAccumulator, rules_of: RulesOf | None
+                        ) -> tuple[list[Violation], ShardFacts | None]:
+    """The column, row-count and row rules on a shard `_check_parquet_shard` opened."""
+    from dlo_data.shard_checks import check_rows
+
+    rel = s.parquet.path
+    v: list[Violation] = []
     schema = current_schema()
     for f in schema.fields:
         if f.name not in pf.schema_arrow.names:
@@ -117,8 +125,9 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
     if pf.metadata.num_rows != s.rows:
         v.append(Violation("row_count", f"{pf.metadata.num_rows} rows, manifest says {s.rows}",
                            rel))
-    try:  # each row group checked against its CRC-32 before decoding: damage is named, not read
-        groups = read_row_groups(path, footer_crc32=s.footer_crc32)
+    try:  # the footer's CRC-32, then each row group's before decoding: damage is named, not read
+        pf.check_footer(s.footer_crc32)
+        groups = pf.read_groups()
         table = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
     except DloDataError as exc:
         return [*v, Violation("parquet_data", exc.reason, rel)], None

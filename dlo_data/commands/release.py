@@ -174,14 +174,9 @@ def verify(
 
 
 def _is_release_folder(path: Path) -> bool:
-    from dlo_data.errors import DloDataError
-    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
+    from dlo_data.store.manifest import is_release_folder
 
-    try:  # bounded: a 100,000-deep manifest is not a release (and no RecursionError)
-        doc = read_json(path / "manifest.json", what="manifest", max_bytes=MANIFEST_MAX_BYTES)
-    except DloDataError:
-        return False
-    return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
+    return is_release_folder(path)  # bounded: a 100,000-deep manifest is not a release
 
 
 def _echo_resimulation(resim) -> None:  # noqa: ANN001 - ResimulationReport, imported lazily

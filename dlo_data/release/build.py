@@ -33,7 +33,7 @@ from dlo_data.schema import current_schema
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.atomic import sha256_file, work_dir_for, write_bytes_atomic
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX
-from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry
+from dlo_data.store.manifest import EpisodeIndex, Manifest, ShardEntry, is_release_folder
 from dlo_data.store.mcap_shard import EPISODE_GAP_S
 from dlo_data.store.oserrors import one_line_os_errors
 from dlo_data.store.provenance import ReleaseSource
@@ -372,23 +372,13 @@ def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[st
     }
 
 
-def _is_release(path: Path) -> bool:
-    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
-
-    try:
-        doc = read_json(path / MANIFEST, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
-    except DloDataError:
-        return False
-    return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
-
-
 def _check_output(out: Path, overwrite: bool) -> None:
     """May the release be written to `out`? Checked under the output lock (`claim_output`)."""
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise DloDataError("output folder exists and is not empty (pass --overwrite)",
                                file=str(out))
-        if not _is_release(out):  # --overwrite replaces the folder: only ever an old release
+        if not is_release_folder(out):  # --overwrite replaces the folder: only ever an old release
             raise DloDataError("--overwrite replaces only an earlier release, and this folder "
                                "is not one; choose another output folder", file=str(out))
 

@@ -91,6 +91,7 @@ def split_input_shard(shard: InputShard, row: np.ndarray, rows: np.ndarray, orig
     """
     from dlo_data.store.atomic import sha256_file
     from dlo_data.store.row_groups import RowGroupCache
+    from dlo_data.store.shard_reader import ShardReader
 
     for file, want in ((shard.parquet, shard.parquet_sha256), (shard.mcap, shard.mcap_sha256)):
         if file is not None and sha256_file(Path(file)) != want:
@@ -103,11 +104,12 @@ def split_input_shard(shard: InputShard, row: np.ndarray, rows: np.ndarray, orig
     pending_rows: dict[int, int] = {}
     filled: dict[int, int] = {}
     out = Path(parts_dir)
-    path = Path(shard.parquet)
+    # the one checked open: footer CRC-32 from the manifest, schema version, then each group's
+    reader = ShardReader(shard.parquet, footer_crc32=shard.footer_crc32)
     try:
         for j in np.argsort(row, kind="stable").tolist():
             d = int(dest[j])
-            t = cache.rows(path, int(row[j]), int(rows[j]))  # each group's CRC-32 checked
+            t = cache.rows(reader, int(row[j]), int(rows[j]))  # each group's CRC-32 checked
             if t.num_rows != rows[j] or not np.array_equal(
                     t.column("episode_id").to_numpy(), np.full(t.num_rows, orig_id[j])):
                 raise DatasetCorruptError("rows named by the episode index hold another "
@@ -125,6 +127,7 @@ def split_input_shard(shard: InputShard, row: np.ndarray, rows: np.ndarray, orig
         for d in list(pending):
             _flush(writers, pending, d, out, tag)
     finally:
+        reader.close()
         for f, _sink, w in writers.values():
             w.close()
             f.close()

@@ -131,23 +131,24 @@ def _split_files(root: Path, rel: dict[str, Any], m: Manifest, report: VerifyRep
 
 def _read_facts(p: Path, f: str, footer_crc32: int | None, err: Any
                 ) -> tuple[int, set[int], list[str]] | None:
-    """(rows, episode ids, sorted sources) of one Parquet file, through the store's checked
-    open and row-group reads (footer, version, CRC-32s); None, reported, when unreadable."""
+    """(rows, episode ids, sorted sources) of one Parquet file, through the store's one checked
+    open (`ShardReader`: footer, version, CRC-32s); None, reported, when unreadable."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
+    from dlo_data.store.shard_reader import ShardReader
 
     try:
-        pf = open_checked_shard(p, footer_crc32=footer_crc32, name=f)
-        groups = read_row_groups(p, ["episode_id", "source"], footer_crc32=footer_crc32)
-        t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
+        with ShardReader(p, footer_crc32=footer_crc32, name=f) as pf:
+            groups = pf.read_groups(["episode_id", "source"])
+            t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
+            rows = pf.num_rows
         ids = {int(x) for x in pc.unique(t.column("episode_id")).to_pylist()}
         sources = sorted(str(x) for x in pc.unique(t.column("source")).to_pylist())
     except Exception as exc:
         err(f"{f}: unreadable Parquet ({exc})")
         return None
-    return pf.metadata.num_rows, ids, sources
+    return rows, ids, sources
 
 
 def _card(root: Path, m: Manifest, report: VerifyReport) -> None:

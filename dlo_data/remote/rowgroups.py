@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.fetch import RetryPolicy, fetch_range
 from dlo_data.store.checksums import Span, check_span, chunk_bounds, recorded_spans
-from dlo_data.store.parquet_shard import check_footer_version
+from dlo_data.store.shard_reader import check_footer_version
 
 FOOTER_GUESS = 64 << 10
 

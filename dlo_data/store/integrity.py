@@ -6,15 +6,15 @@ Keeping one implementation means the reader and the validator name a fault in th
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from dlo_data.errors import SchemaVersionError
 from dlo_data.store.atomic import sha256_file
 from dlo_data.store.layout import MANIFEST, TMP_PREFIX, WRITER_LOCK
-from dlo_data.store.manifest import Manifest
-from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard
+from dlo_data.store.manifest import Manifest, ShardEntry
+from dlo_data.store.shard_reader import ShardOpenError, ShardReader
 
 # Files a dataset folder may hold beside its shards (a release adds a card and checksums).
 # The writer's lock file stays between writers (store/lock.py says why).
@@ -81,12 +81,17 @@ def file_violations(root: Path, m: Manifest, *, hash_files: bool = True) -> Iter
             yield Violation("file_extra", "file not named in the manifest", rel)
 
 
-def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
+def footer_violations(root: Path, m: Manifest,
+                      open_shard: Callable[[ShardEntry], ShardReader] | None = None
+                      ) -> Iterator[Violation]:
     """Every Parquet footer readable, of a schema version this reader accepts and, where the
     manifest records one, matching its CRC-32 (a few KB read per shard); its row count equal
     to the shard entry's and to the rows the episode index places in it (an episode dropped
     from the index opened as 39 of 40 episodes, issue 33). A shard without read checksums
-    (written before them) is a warning: its corruption reads silently wrong."""
+    (written before them) is a warning: its corruption reads silently wrong.
+
+    `open_shard` (the reader's block source) opens each shard and keeps it for the reads that
+    follow, so a footer is checked once per open; without it each is opened and closed here."""
     from dlo_data.store.checksums import ROW_GROUP_KEY
 
     indexed: dict[int, int] = {}
@@ -97,14 +102,17 @@ def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
         if not p.exists():
             continue
         try:
-            pf = open_checked_shard(p, footer_crc32=s.footer_crc32, name=s.parquet.path)
+            reader = (open_shard(s) if open_shard is not None else
+                      ShardReader(p, footer_crc32=s.footer_crc32, name=s.parquet.path))
         except SchemaVersionError as exc:
             yield Violation("schema_version", exc.reason, s.parquet.path)
             continue
         except ShardOpenError as exc:
             yield Violation(exc.rule, exc.reason, s.parquet.path)
             continue
-        rows = pf.metadata.num_rows
+        rows, kv = reader.num_rows, reader.metadata.metadata or {}
+        if open_shard is None:
+            reader.close()
         if rows != s.rows:
             yield Violation("shard_totals", f"the file holds {rows} rows, its manifest entry "
                             f"says {s.rows}", s.parquet.path)
@@ -112,7 +120,7 @@ def footer_violations(root: Path, m: Manifest) -> Iterator[Violation]:
             yield Violation("episode_index", f"the episode index places {indexed.get(s.id, 0)} "
                             f"rows in this shard, which holds {rows} (an episode missing from "
                             "or added to the index)", s.parquet.path)
-        if s.footer_crc32 is None and ROW_GROUP_KEY.encode() not in (pf.metadata.metadata or {}):
+        if s.footer_crc32 is None and ROW_GROUP_KEY.encode() not in kv:
             yield Violation("no_read_checksums", "written before read checksums: a corrupted "
                             "byte in it reads silently wrong (dlo-data validate checks its "
                             "sha256)", s.parquet.path, severity="warning")

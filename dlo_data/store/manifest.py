@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,13 @@ from dlo_data.records import ActionRules
 from dlo_data.schema import check_readable
 from dlo_data.store.atomic import write_bytes_atomic
 from dlo_data.store.layout import FORMAT_NAME, MANIFEST
-from dlo_data.store.provenance import Producer, Source, parse_producer, parse_source
+from dlo_data.store.provenance import (
+    Producer,
+    ReleaseSource,
+    Source,
+    parse_producer,
+    parse_source,
+)
 
 
 def _now() -> str:
@@ -130,6 +137,10 @@ class Manifest:
     created: str = field(default_factory=_now)
     updated: str = field(default_factory=_now)
     extra: dict[str, Any] = field(default_factory=dict)  # unknown top-level keys, kept verbatim
+    # as read from disk, not written back: the file it came from (named by errors) and its
+    # `totals` block (validate compares it with the shard entries; to_dict writes fresh totals)
+    file: str | None = field(default=None, compare=False, repr=False)
+    recorded_totals: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def provenance(self) -> Source:
@@ -145,6 +156,23 @@ class Manifest:
     def action_rules(self) -> ActionRules:
         """`rules` as the one rules type (unknown keys ignored, missing ones the defaults)."""
         return ActionRules.from_dict(self.rules)
+
+    @property
+    def is_release(self) -> bool:
+        """Made by `dlo-data release` (source.kind "release")."""
+        return isinstance(self.provenance, ReleaseSource)
+
+    def split_ids(self, split: str) -> list[int] | None:
+        """Episode ids of `split` (None: no such split); see `split_episode_ids`."""
+        return split_episode_ids(self.extra.get("splits"), self.provenance, split,
+                                 file=self.file)
+
+    @property
+    def splits(self) -> dict[str, list[int]]:
+        """Episode ids of every split the manifest names ({} for a plain dataset)."""
+        names = dict.fromkeys(_split_names(self.extra.get("splits"), self.provenance))
+        found = {n: self.split_ids(n) for n in names}
+        return {n: ids for n, ids in found.items() if ids is not None}
 
     @property
     def recipe_or_kind(self) -> str | None:
@@ -208,6 +236,8 @@ class Manifest:
                 created=d.get("created", ""),
                 updated=d.get("updated", ""),
                 extra={k: v for k, v in d.items() if k not in _KNOWN_KEYS},
+                file=file,
+                recorded_totals=dict(d.get("totals") or {}),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetCorruptError(f"malformed manifest: {exc!r}", file=file) from exc
@@ -216,6 +246,70 @@ class Manifest:
         self.updated = _now()
         data = json.dumps(self.to_dict(), indent=1, sort_keys=False).encode()
         write_bytes_atomic(root / MANIFEST, data)
+
+
+def _ids(v: Any, where: str, file: str | None) -> list[int] | None:
+    """The episode ids a split entry lists: a list, or {"episode_ids": [...]} (a release) or
+    {"episodes": [...]}; None when it lists none; an id that is not an integer is an error."""
+    if isinstance(v, Mapping):
+        v = v.get("episode_ids", v.get("episodes"))
+    if not isinstance(v, (list, tuple)):
+        return None
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not float(x).is_integer():
+            raise DatasetCorruptError(f"malformed manifest: {where} must list integer episode "
+                                      f"ids, not {x!r:.40}", file=file)
+        out.append(int(x))
+    return out
+
+
+def _release_splits(source: Source) -> Mapping[str, Any]:
+    """`source.release.splits`: typed for a release; a release block written by hand into
+    another kind of source (tests and scripts do) is read the same way."""
+    if isinstance(source, ReleaseSource):
+        return source.release.splits if source.release is not None else {}
+    rel = source.raw.get("release")
+    splits = rel.get("splits") if isinstance(rel, Mapping) else None
+    return splits if isinstance(splits, Mapping) else {}
+
+
+def _split_names(top: Any, source: Source) -> list[str]:
+    names = list(top) if isinstance(top, Mapping) else []
+    for config in _release_splits(source).values():
+        if isinstance(config, Mapping):
+            names += list(config)
+    return [str(n) for n in names]
+
+
+def split_episode_ids(top: Any, source: Source, split: str, *,
+                      file: str | None = None) -> list[int] | None:
+    """Episode ids of `split`, parsed here only: a top-level `splits` block {split: ids} wins;
+    else a release's `source.release.splits` {config: {split: {episode_ids: [...]}}}, every
+    config that has the split (all must list ids). None when neither names it."""
+    if isinstance(top, Mapping) and split in top:
+        return _ids(top[split], f"splits.{split}", file)
+    by_config = _release_splits(source)
+    found = [_ids(c[split], f"source.release.splits.{name}.{split}", file)
+             for name, c in by_config.items() if isinstance(c, Mapping) and split in c]
+    if found and all(f is not None for f in found):
+        return [i for f in found for i in f]  # type: ignore[union-attr]
+    return None
+
+
+def is_release_folder(root: Path) -> bool:
+    """Does `root` hold a release's manifest (source.kind "release")? Read bounded and not
+    checked further, so a damaged release is still one (`--overwrite` may replace it, `verify`
+    reports what is wrong); no readable manifest is not a release."""
+    from dlo_data.errors import DloDataError
+    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
+
+    try:
+        doc = read_json(root / MANIFEST, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
+    except DloDataError:
+        return False
+    source = doc.get("source") if isinstance(doc, dict) else None
+    return isinstance(source, dict) and source.get("kind") == "release"
 
 
 def load_manifest(root: Path) -> Manifest:

@@ -110,7 +110,9 @@ class Dataset:
         problems = [v for v in file_violations(self.root, self.manifest, hash_files=full)
                     if v.severity == "error"]
         unchecked: list[Violation] = []
-        for v in footer_violations(self.root, self.manifest):
+        # opened through the source, which keeps them open: the reads check no footer again
+        opener = self.source.open_shard if isinstance(self.source, LocalShards) else None
+        for v in footer_violations(self.root, self.manifest, opener):
             (problems if v.severity == "error" else unchecked).append(v)
         if unchecked and not problems and not full:
             warnings.warn(UncheckedShardsWarning(
@@ -150,6 +152,10 @@ class Dataset:
     def blocks(self, shard_id: int) -> list[Block]:
         """Decoded row groups of one shard (the source caches them)."""
         return self.source.shard_blocks(self._shards[shard_id])
+
+    def iter_blocks(self, shard_id: int) -> Iterator[Block]:
+        """Decoded row groups of one shard in turn, none kept (stream a dataset once)."""
+        return self.source.iter_blocks(self._shards[shard_id])
 
     def _locate(self, episode_id: int) -> tuple[Block, int, int]:
         """The block holding an episode, the episode's first row in it, and its row count."""

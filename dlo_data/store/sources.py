@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -26,8 +27,8 @@ from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.schema import current_schema
 from dlo_data.store.arrow_table import decode_rows
 from dlo_data.store.manifest import ShardEntry
-from dlo_data.store.parquet_shard import open_checked_shard, read_row_groups
-from dlo_data.store.row_groups import RowGroupCache
+from dlo_data.store.row_groups import Lru, RowGroupCache
+from dlo_data.store.shard_reader import ShardReader
 
 N_SEG = current_schema().n_segments
 
@@ -47,7 +48,12 @@ class Block:
 
     @classmethod
     def from_table(cls, table: pa.Table, first_row: int) -> Block:
-        rows = decode_rows(table, N_SEG)
+        """The block of one decoded row group; columns not as the schema lays them out are
+        `DatasetCorruptError`."""
+        try:
+            rows = decode_rows(table, N_SEG)
+        except (KeyError, pa.ArrowInvalid) as exc:
+            raise DatasetCorruptError(f"column layout differs from the schema ({exc})") from exc
         return cls(table=table, first_row=first_row, states=rows.states,
                    episode_id=rows.episode_id, step=rows.step, active=rows.active,
                    index=rows.index, delta=rows.delta)
@@ -62,6 +68,11 @@ class BlockSource(Protocol):
 
     def shard_blocks(self, shard: ShardEntry) -> list[Block]:
         """Every row group of the shard, decoded (whole-dataset reads such as `arrays()`)."""
+        ...
+
+    def iter_blocks(self, shard: ShardEntry) -> Iterator[Block]:
+        """Every row group of the shard decoded in turn and not kept (streaming whole datasets
+        once, as the torch column cache does, without a decoded shard in memory)."""
         ...
 
     def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
@@ -129,39 +140,64 @@ class ShardCache:
             self.bytes -= freed
 
 
+OPEN_SHARDS = 32  # shards one source keeps open (footers parsed and checked; a file each)
+
+
+def _blocks_of(reader: ShardReader) -> Iterator[Block]:
+    """Each row group of an opened shard as a Block, its CRC-32 checked before decoding."""
+    for g in range(reader.num_row_groups):
+        table = reader.read_group(g)
+        try:
+            yield Block.from_table(table, reader.starts[g])
+        except DatasetCorruptError as exc:
+            raise DatasetCorruptError(exc.reason, file=reader.name) from exc
+
+
 def decode_shard(path: Path, footer_crc32: int | None) -> list[Block]:
     """Every row group of one shard file as Blocks: footer CRC-32 and schema version checked
     first, each group's CRC-32 before it is decoded, the columns against the schema."""
-    open_checked_shard(path, footer_crc32=footer_crc32)
-    blocks, first = [], 0
-    for t in read_row_groups(path, footer_crc32=footer_crc32):
-        try:
-            blocks.append(Block.from_table(t, first))
-        except (KeyError, pa.ArrowInvalid) as exc:
-            raise DatasetCorruptError(f"column layout differs from the schema ({exc})",
-                                      file=str(path)) from exc
-        first += t.num_rows
-    return blocks
+    with ShardReader(path, footer_crc32=footer_crc32) as reader:
+        return list(_blocks_of(reader))
 
 
 class LocalShards:
     """The default source: shard files under a dataset folder, each decoded whole on first read
-    and kept in a `ShardCache` (`$DLO_DATA_READER_CACHE_MB`)."""
+    and kept in a `ShardCache` (`$DLO_DATA_READER_CACHE_MB`).
+
+    Each shard is opened once (`open_shard`: the footer's CRC-32 and schema version checked)
+    and kept open, the last `OPEN_SHARDS` of them: `open_dataset`'s footer check opens them
+    through here, so the first read of an episode parses and checks no footer again.
+    """
 
     def __init__(self, root: str | Path, *, cache_bytes: int | None = None) -> None:
         self.root = Path(root)
         self.shards = ShardCache(reader_cache_bytes() if cache_bytes is None else cache_bytes)
+        self.open_shards: Lru[int, ShardReader] = Lru(OPEN_SHARDS, drop=ShardReader.close)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.root)!r})"
 
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)  # open files do not travel: a copy opens (checks) again
+        state["open_shards"] = Lru(OPEN_SHARDS, drop=ShardReader.close)
+        return state
+
     def shard_path(self, shard: ShardEntry) -> Path:
         return self.root / shard.parquet.path
+
+    def open_shard(self, shard: ShardEntry) -> ShardReader:
+        """The shard opened and checked (footer CRC-32 from the manifest, schema version), once
+        while it stays among the last `OPEN_SHARDS` opened."""
+        return self.open_shards.get(shard.id, lambda: ShardReader(
+            self.shard_path(shard), footer_crc32=shard.footer_crc32))
+
+    def iter_blocks(self, shard: ShardEntry) -> Iterator[Block]:
+        return _blocks_of(self.open_shard(shard))
 
     def shard_blocks(self, shard: ShardEntry) -> list[Block]:
         cached = self.shards.get(shard.id)
         if cached is None:
-            cached = decode_shard(self.shard_path(shard), shard.footer_crc32)
+            cached = list(self.iter_blocks(shard))
             self.shards.put(shard.id, cached)
         return cached
 
@@ -190,9 +226,9 @@ class RowGroupShards(LocalShards):
         self.groups: RowGroupCache[Block] = RowGroupCache(Block.from_table, keep=keep)
 
     def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
-        path = self.shard_path(shard)
-        block = self.groups.group(path, self.groups.group_of(path, row))
+        reader = self.open_shard(shard)
+        block = self.groups.group(reader, self.groups.group_of(reader, row))
         if row - block.first_row + rows > len(block.step):
             raise DatasetCorruptError(f"episode {episode_id} crosses a row group boundary",
-                                      file=str(path))
+                                      file=reader.name)
         return block

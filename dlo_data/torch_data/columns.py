@@ -32,12 +32,11 @@ from typing import Any, Literal
 import numpy as np
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
-from dlo_data.schema import check_readable, current_schema
+from dlo_data.schema import current_schema
 from dlo_data.store.layout import MANIFEST
-from dlo_data.store.manifest import Manifest
-from dlo_data.store.parquet_shard import open_parquet_shard, read_row_groups
+from dlo_data.store.manifest import Manifest, load_manifest, split_episode_ids
+from dlo_data.store.provenance import parse_source
 from dlo_data.store.reader import Dataset, open_dataset
-from dlo_data.store.sources import Block
 
 CACHE_VERSION = "1"
 N_SEG = current_schema().n_segments
@@ -211,29 +210,27 @@ def _decode_into(
     datasets: Sequence[Dataset], states: np.ndarray, action: np.ndarray, meta: np.ndarray,
     snapshot: Sequence[Manifest] | None = None,
 ) -> None:
-    """Stream every shard's row groups into the preallocated column arrays.
+    """Stream every shard's row groups into the preallocated column arrays, through the
+    store's reader (`Dataset.iter_blocks`: footer CRC-32 and schema version checked when the
+    shard is opened, each row group's CRC-32 before it is decoded).
 
     `snapshot` (the manifests the arrays were sized from) says which shards: a writer that
     commits between sizing and filling adds shards the arrays have no room for (`could not
     broadcast (7,70,3) into shape (0,70,3)`, issue 33), so only the snapshot's are read, and
-    each must still be in the dataset unchanged (a writer only appends)."""
+    each must still be in the dataset's manifest on disk unchanged (a writer only appends)."""
     row = 0
     for d, ds in enumerate(datasets):
         shards = (snapshot[d] if snapshot is not None else ds.manifest).shards
-        now = {s.id: s for s in ds.manifest.shards}
+        now = {s.id: s for s in (load_manifest(ds.root).shards if snapshot is not None
+                                 else shards)}
         for s in sorted(shards, key=lambda s: s.id):
             cur = now.get(s.id)
             if cur is None or cur.parquet.sha256 != s.parquet.sha256:
                 raise DatasetCorruptError(
                     f"shard {s.id} was replaced or removed since the dataset was opened; "
                     "open it again", file=str(ds.root))
-            path = ds.shard_path(s.id)
-            version = (open_parquet_shard(path).schema_arrow.metadata or {}).get(
-                b"dlo_data.schema_version", b"?")
-            check_readable(version.decode(), file=str(path))
             got = 0
-            for table in read_row_groups(path):
-                b = Block.from_table(table, got)
+            for b in ds.iter_blocks(s.id):
                 n = len(b.step)
                 sl = slice(row + got, row + got + n)
                 states[sl] = b.states
@@ -246,7 +243,8 @@ def _decode_into(
                 got += n
             if got != s.rows:
                 raise DatasetCorruptError(
-                    f"shard holds {got} rows, the manifest says {s.rows}", file=str(path))
+                    f"shard holds {got} rows, the manifest says {s.rows}",
+                    file=str(ds.shard_path(s.id)))
             row += got
             _drop_resident(states, action, meta)
 
@@ -312,12 +310,22 @@ class ColumnStore:
         self.roots = as_paths(paths)
         self.storage = storage
         self.cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        datasets = [open_dataset(r) for r in self.roots]
-        self.manifests_raw = [_raw_manifest(r) for r in self.roots]
-        self.snapshot = [ds.manifest for ds in datasets]  # what the arrays are sized from
-        self.episodes, self.n_rows = _episode_table(datasets)
-        self.key = _cache_key(datasets)
+        # opened once here (footers checked) and kept for the fill; a worker opens its own
+        self._datasets: list[Dataset] | None = [open_dataset(r) for r in self.roots]
+        self.snapshot = [ds.manifest for ds in self._datasets]  # what the arrays are sized from
+        self.episodes, self.n_rows = _episode_table(self._datasets)
+        self.key = _cache_key(self._datasets)
         self._arrays: dict[str, np.ndarray] | None = None
+
+    @property
+    def manifests(self) -> list[Manifest]:
+        """The typed manifests of the folders, as opened (splits: `Manifest.split_ids`)."""
+        return list(self.snapshot)
+
+    @property
+    def manifests_raw(self) -> list[dict[str, Any]]:
+        """The manifests as JSON dicts, for code written before `manifests`; prefer that."""
+        return [m.to_dict() for m in self.snapshot]
 
     # -- lifecycle ------------------------------------------------------------------------
     @property
@@ -355,7 +363,7 @@ class ColumnStore:
         return out
 
     def _fill(self, out: dict[str, np.ndarray]) -> None:
-        datasets = [open_dataset(r) for r in self.roots]
+        datasets = self._datasets or [open_dataset(r) for r in self.roots]
         _decode_into(datasets, out["states"], out["action"], out["meta"], self.snapshot)
         _check_rows(self.episodes, out["meta"], self.roots)
 
@@ -395,6 +403,7 @@ class ColumnStore:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_arrays"] = None  # workers reopen (memory-map) instead of unpickling arrays
+        state["_datasets"] = None  # open files do not travel; a worker that decodes reopens
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -420,7 +429,7 @@ class ColumnStore:
         if episodes is not None:
             keep &= _id_mask(t, episodes)
         if split is not None:
-            keep &= _split_mask(t, split, splits, self.roots, self.manifests_raw)
+            keep &= _split_mask(t, split, splits, self.roots, self.snapshot)
         elif splits is not None:
             raise DloDataError("splits given without a split name to pick")
         return np.flatnonzero(keep)
@@ -436,38 +445,15 @@ def _id_mask(t: EpisodeTable, episodes: Sequence[int] | Mapping[int, Sequence[in
     return np.isin(t.episode_id, np.asarray(list(episodes), np.int64))
 
 
-def _raw_manifest(root: Path) -> dict[str, Any]:
-    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
-
-    try:  # bounded (store/jsonread.py); open_dataset just read the same file
-        doc = read_json(root / MANIFEST, what="manifest", max_bytes=MANIFEST_MAX_BYTES)
-    except DloDataError:
-        return {}
-    return doc if isinstance(doc, dict) else {}
-
-
-def _ids_of(v: Any) -> list[int] | None:
-    if isinstance(v, Mapping):  # {"episode_ids": [...]} (release) or {"episodes": [...]}
-        v = v.get("episode_ids", v.get("episodes"))
-    if isinstance(v, (list, tuple)):
-        return [int(x) for x in v]
-    return None
-
-
-def split_ids(manifest: Mapping[str, Any], split: str) -> list[int] | None:
-    """Episode ids of `split` from a manifest: a top-level `splits` block {split: ids}, or a
-    release's `source.release.splits` {config: {split: {episode_ids: [...]}}} (all configs)."""
-    top = manifest.get("splits")
-    if isinstance(top, Mapping) and split in top:
-        return _ids_of(top[split])
-    release = (manifest.get("source") or {}).get("release") or {}
-    by_config = release.get("splits")
-    if isinstance(by_config, Mapping):
-        found = [_ids_of(c[split]) for c in by_config.values()
-                 if isinstance(c, Mapping) and split in c]
-        if found and all(f is not None for f in found):
-            return [i for f in found for i in f]  # type: ignore[union-attr]
-    return None
+def split_ids(manifest: Manifest | Mapping[str, Any], split: str) -> list[int] | None:
+    """Episode ids of `split` from a manifest (typed, or as its JSON dict): a top-level `splits`
+    block {split: ids}, or a release's `source.release.splits` {config: {split: {episode_ids:
+    [...]}}} (all configs); None when it names no such split. Parsed by the store
+    (`dlo_data.store.manifest.split_episode_ids`); ids that are not integers are an error."""
+    if isinstance(manifest, Manifest):
+        return manifest.split_ids(split)
+    return split_episode_ids(manifest.get("splits"), parse_source(manifest.get("source")),
+                             split)
 
 
 def _split_mask(
@@ -475,7 +461,7 @@ def _split_mask(
     split: str,
     splits: Mapping[str, Sequence[int]] | None,
     roots: Sequence[Path],
-    manifests: Sequence[Mapping[str, Any]],
+    manifests: Sequence[Manifest],
 ) -> np.ndarray:
     """An explicit {split: ids} mapping wins; else each folder's manifest `splits` block."""
     if splits is not None:
@@ -484,7 +470,7 @@ def _split_mask(
         return np.isin(t.episode_id, np.asarray(list(splits[split]), np.int64))
     keep = np.zeros(len(t), dtype=bool)
     for d, (root, m) in enumerate(zip(roots, manifests)):
-        ids = split_ids(m, split)
+        ids = m.split_ids(split)
         if ids is None:
             raise DloDataError(
                 f"no split {split!r} in the manifest (neither 'splits' nor "
