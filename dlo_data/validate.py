@@ -139,7 +139,10 @@ def _check_opened_shard(pf: ShardReader, s: ShardEntry, rules: ActionRules,
 
 def _labels_from_file(path: Path) -> ShardFacts | None:
     """The facts `_check_index` needs, read from the file (a shard whose rows could not be
-    checked: its labels may still be readable, and an index edit is still worth naming)."""
+    checked: its labels may still be readable, and an index edit is still worth naming).
+
+    Read past the store's checks on purpose: the shard is already reported as damaged, and
+    these labels are only compared with the index, never returned as data."""
     import pyarrow.parquet as pq
 
     try:
@@ -214,10 +217,12 @@ def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
     """The manifest's `totals` block equals the sums of its shard entries and index."""
     from dlo_data.store.manifest import read_manifest_doc
 
-    doc = read_manifest_doc(root)  # bounded and checked (store/jsonread.py)
+    # the block as read from disk with the manifest (one built in memory: read it now)
+    recorded = m.recorded_totals if m.file is not None else (
+        read_manifest_doc(root).get("totals") or {})
     want = {"episodes": m.n_episodes, "transitions": m.n_transitions, "rows": m.n_rows,
             "shards": len(m.shards)}
-    for k, v in (doc.get("totals") or {}).items():
+    for k, v in recorded.items():
         if k in want and v != want[k]:
             yield Violation("manifest_totals", f"totals.{k} is {v}, the shard entries add up "
                             f"to {want[k]}", MANIFEST)
@@ -295,15 +300,16 @@ def json_text(v: Any) -> str:
 def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     """MCAP readable (CRCs) and holding exactly the Parquet states: the point clouds of a
     chunk at a time against the Parquet rows they name (one array comparison per chunk)."""
-    import pyarrow.parquet as pq
-
     from dlo_data.store.arrow_table import scalar_view, states_of
     from dlo_data.store.mcap_shard import iter_mcap_state_batches
 
     if s.mcap is None or not (root / s.mcap.path).exists():
         return
-    try:
-        t = pq.read_table(root / s.parquet.path, columns=["episode_id", "step", "state"])
+    try:  # the Parquet side read checked, as every read of a shard is
+        cols = ["episode_id", "step", "state"]
+        with ShardReader(root / s.parquet.path, footer_crc32=s.footer_crc32) as pf:
+            groups = pf.read_groups(cols)
+            t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table().select(cols)
         states = states_of(t, n_seg)
         eid = scalar_view(t.column("episode_id")).astype(np.int64)
         step = scalar_view(t.column("step")).astype(np.int64)

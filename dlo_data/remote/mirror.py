@@ -39,6 +39,7 @@ from dlo_data.remote.errors import DownloadError, RemoteError
 from dlo_data.remote.fetch import RetryPolicy, fetch_verified, read_small
 from dlo_data.remote.paths import check_dataset_path
 from dlo_data.store.atomic import remove_stale_tmp, write_bytes_atomic
+from dlo_data.store.jsonread import loads_bounded
 from dlo_data.store.layout import MANIFEST, MCAP_DIR, PARQUET_DIR
 from dlo_data.store.manifest import FileEntry, Manifest
 
@@ -163,11 +164,11 @@ class Mirror:
                 raise
             log.warning("%s; using the cached manifest of %s", exc, self.root)
             raw = local.read_bytes()
-        try:
-            doc = json.loads(raw)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise DatasetCorruptError(f"remote manifest is not valid JSON ({exc})",
-                                      file=url) from exc
+        # bounded as every manifest read is (store/jsonread.py): a 100,000-deep document is
+        # one error line, not a RecursionError
+        doc = loads_bounded(raw, file=url, what="remote manifest")
+        if not isinstance(doc, dict):
+            raise DatasetCorruptError("remote manifest is not a JSON object", file=url)
         manifest = Manifest.from_dict(doc, file=url)
         for s in manifest.shards:
             for e in (s.parquet, s.mcap):
