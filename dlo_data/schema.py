@@ -3,6 +3,35 @@
 Builds the Arrow schema used by every writer and reader and enforces the compatibility rule:
 a reader accepts any minor version of its own major version (older minors lack optional columns)
 and refuses a newer major version, naming the version it would need.
+
+Adding a column (issue 32): what follows the schema by itself and what does not.
+
+Derived from the schema entry alone: the Arrow schema of every shard, the column and type rules
+of `dlo-data validate`, the footer's type check on every open (`store/shard_reader.py`), the
+release's column conforming and null filling (`release/shards.py` `_conform`,
+`release/rows.py`) and HF `Features` (`torch_data/hf.py` `hf_features`).
+
+A diagnostic (scope "diagnostic", one value per transition) or quality (scope "quality", one
+per state) column needs two places: its entry in `schemas/transition-v1.json` (nullable, with
+a minor version bump: older shards lack it) and its name in `records.DIAGNOSTIC_SHAPES` (with
+its per-row shape) or `records.QUALITY_FIELDS`. The writer (`store/arrow_table.py`
+`records_to_table`) then writes it from `EpisodeRecord.diagnostics` / `.quality`, null where a
+record lacks it, and readers get it in `Episode.diagnostics` (`arrow_table.diagnostics_of`).
+It is not in MCAP (which carries states and actions) nor in the torch column cache.
+
+A step or transition column that readers hand out as arrays (as `state` and the per-hand
+actions are) is still spelled out in each layer; it needs, beyond the schema entry:
+1. `records.EpisodeRecord` (the field) and `checks.py` (its rules, if any);
+2. `store/arrow_table.py`: `records_to_table` (the `per_step` dict, or the per-hand loop for
+   transition columns), `RowArrays` and `decode_rows`, `table_to_record`;
+3. `store/sources.py` `Block` and `store/reader.py` `Episode`, `Transitions`, `Windows`,
+   `Dataset.arrays()`;
+4. `torch_data/columns.py` `_FILES` and `_decode_into` (bump `CACHE_VERSION`), and the items
+   of `torch_data/datasets.py`; `torch_data/hf.py` `hf_transition_batch` if HF batches carry it;
+5. `store/mcap_shard.py` and `store/mcap_schemas.py` if Foxglove should show it (`validate`'s
+   `_check_mcap` compares states only);
+6. `store/statistics.py` if it is normalised (`dlo-data stats`, the loaders' normaliser).
+Deriving layers 2-4 from the schema (one codec per column) is left to its own issue.
 """
 
 from __future__ import annotations

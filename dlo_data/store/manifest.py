@@ -237,7 +237,7 @@ class Manifest:
                 updated=d.get("updated", ""),
                 extra={k: v for k, v in d.items() if k not in _KNOWN_KEYS},
                 file=file,
-                recorded_totals=dict(d.get("totals") or {}),
+                recorded_totals=dict(d["totals"]) if isinstance(d.get("totals"), dict) else {},
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetCorruptError(f"malformed manifest: {exc!r}", file=file) from exc

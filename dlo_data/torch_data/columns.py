@@ -336,6 +336,7 @@ class ColumnStore:
         """states (R, 70, 3), action (R, 2, 4), meta (R, 3); opened lazily, once per process."""
         if self._arrays is None:
             self._arrays = self._open()
+            self._datasets = None  # filled: their open shard files are not needed any more
         return self._arrays
 
     def _open(self) -> dict[str, np.ndarray]:
