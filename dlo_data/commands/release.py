@@ -116,6 +116,7 @@ def verify(
     from dlo_data.heap import keep_freed_memory
     from dlo_data.jobs import resolve_jobs
     from dlo_data.release.verify import verify_release
+    from dlo_data.store.manifest import is_release_folder
 
     keep_freed_memory()
     n_jobs = resolve_jobs(jobs)
@@ -123,7 +124,7 @@ def verify(
         from dlo_data.sim.generate import check_device_arguments
 
         check_device_arguments(device, worlds)
-    if resimulate and not _is_release_folder(path):
+    if resimulate and not is_release_folder(path):  # bounded: a 100,000-deep one is not
         from dlo_data.validate import validate_dataset
 
         vr = validate_dataset(path, check_mcap=not no_mcap, jobs=n_jobs)
@@ -171,12 +172,6 @@ def verify(
         typer.echo(f"{path}: {verdict} ({files}, {checked.get('episodes', 0)} episodes, "
                    f"{checked.get('transitions', 0)} transitions)")
     raise typer.Exit(0 if ok else 1)
-
-
-def _is_release_folder(path: Path) -> bool:
-    from dlo_data.store.manifest import is_release_folder
-
-    return is_release_folder(path)  # bounded: a 100,000-deep manifest is not a release
 
 
 def _echo_resimulation(resim) -> None:  # noqa: ANN001 - ResimulationReport, imported lazily
