@@ -203,3 +203,10 @@ def test_a_release_is_known_by_its_manifest(tmp_path: Path) -> None:
     assert load_manifest(root).is_release and is_release_folder(root)
     (root / "manifest.json").write_text("[" * 100_000)  # unreadable: not a release, no crash
     assert not is_release_folder(root)
+
+
+def test_a_missing_shard_read_without_the_open_checks_is_one_error(two_shards: Path) -> None:
+    ds = open_dataset(two_shards, verify="none")
+    (two_shards / ds.manifest.shards[0].parquet.path).unlink()
+    with pytest.raises(ShardOpenError, match="cannot read the shard"):
+        ds.episode(int(ds.episode_ids[0]))

@@ -139,6 +139,9 @@ class ShardReader:
             if rule is None:
                 raise
             raise ShardOpenError(rule, exc.reason, file=self.name) from exc
+        except OSError as exc:  # missing or unreadable: one line, not a traceback
+            raise ShardOpenError("parquet_footer", f"cannot read the shard "
+                                 f"({exc.strerror or exc})", file=self.name) from exc
         self.footer_crc32 = crc32
 
     def check_footer(self, crc32: int | None) -> None:
