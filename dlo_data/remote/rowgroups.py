@@ -4,9 +4,10 @@ For looking at a few episodes of a large remote dataset without downloading whol
 footer and the byte span of one row group are fetched (two ranged reads), nothing else. A file's
 sha256 cannot vouch for part of it, so shards written with read checksums are checked by the
 row group's own CRC-32 (recorded in the footer) and the footer's (recorded in the manifest, when
-the caller passes it); older shards are checked structurally (footer readable, schema version,
-row count equal to the manifest's, the episode's id and steps at the rows the manifest's index
-names). Training reads whole, sha256-verified shards.
+the caller passes it); older shards are checked structurally (footer readable, column types and
+schema version as `store.shard_reader` checks every open, row count equal to the manifest's,
+the episode's id and steps at the rows the manifest's index names). Training reads whole,
+sha256-verified shards.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import pyarrow.parquet as pq
 from dlo_data.errors import DatasetCorruptError
 from dlo_data.remote.fetch import RetryPolicy, fetch_range
 from dlo_data.store.checksums import Span, check_span, chunk_bounds, recorded_spans
-from dlo_data.store.shard_reader import check_footer_version
+from dlo_data.store.shard_reader import check_footer_schema
 
 FOOTER_GUESS = 64 << 10
 
@@ -99,7 +100,7 @@ class RowGroupReader:
             self.pf = pq.ParquetFile(self.file)
         except Exception as exc:
             raise DatasetCorruptError(f"unreadable Parquet footer ({exc})", file=url) from exc
-        check_footer_version(self.pf.schema_arrow.metadata, file=url)
+        check_footer_schema(self.pf.schema_arrow, file=url)  # types and version, as any open
         md = self.pf.metadata
         if md.num_rows != rows:
             raise DatasetCorruptError(f"{md.num_rows} rows in the footer, the manifest says "

@@ -66,6 +66,18 @@ def _column_type_problem(schema: pa.Schema) -> str:
     return ""
 
 
+def check_footer_schema(schema: pa.Schema, *, file: str | None) -> None:
+    """A parsed footer as this installation reads it: each column the transition schema knows
+    of its type (else `ShardOpenError`, rule "parquet_footer"), a readable schema version (else
+    `SchemaVersionError`). Every open makes this check: `ShardReader`, and the remote
+    byte-range reader (`dlo_data.remote.rowgroups`), which parses a footer it fetched."""
+    wrong = _column_type_problem(schema)
+    if wrong:
+        raise ShardOpenError("parquet_footer", f"footer damaged or not a dlo-data shard: {wrong}",
+                             file=file)
+    check_footer_version(schema.metadata, file=file)
+
+
 class GroupChecker:
     """Checks row groups of one opened shard against the CRC-32s its footer records.
 
@@ -121,12 +133,7 @@ class ShardReader:
             raise ShardOpenError("parquet_footer", f"unreadable Parquet footer ({exc})",
                                  file=self.name) from exc
         if schema:
-            wrong = _column_type_problem(arrow_schema)
-            if wrong:
-                raise ShardOpenError("parquet_footer",
-                                     f"footer damaged or not a dlo-data shard: {wrong}",
-                                     file=self.name)
-            check_footer_version(arrow_schema.metadata, file=self.name)
+            check_footer_schema(arrow_schema, file=self.name)
         self._checker: GroupChecker | None = None
         self._starts: list[int] | None = None
 
