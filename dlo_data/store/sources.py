@@ -153,13 +153,6 @@ def _blocks_of(reader: ShardReader) -> Iterator[Block]:
             raise DatasetCorruptError(exc.reason, file=reader.name) from exc
 
 
-def decode_shard(path: Path, footer_crc32: int | None) -> list[Block]:
-    """Every row group of one shard file as Blocks: footer CRC-32 and schema version checked
-    first, each group's CRC-32 before it is decoded, the columns against the schema."""
-    with ShardReader(path, footer_crc32=footer_crc32) as reader:
-        return list(_blocks_of(reader))
-
-
 class LocalShards:
     """The default source: shard files under a dataset folder, each decoded whole on first read
     and kept in a `ShardCache` (`$DLO_DATA_READER_CACHE_MB`).
