@@ -28,6 +28,7 @@ from dlo_data.stats import StatsAccumulator
 from dlo_data.store.integrity import Violation, file_violations
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, ShardEntry, load_manifest
+from dlo_data.store.shard_reader import ShardOpenError, ShardReader
 
 _LABELS = ("source", "rope_id", "recipe_id")
 
@@ -91,18 +92,25 @@ def _facts(table: pa.Table, rows: int) -> ShardFacts | None:
 def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
                          acc: StatsAccumulator, rules_of: RulesOf | None = None
                          ) -> tuple[list[Violation], ShardFacts | None]:
-    from dlo_data.shard_checks import check_rows
-    from dlo_data.store.parquet_shard import ShardOpenError, open_checked_shard, read_row_groups
-
-    path = root / s.parquet.path
     rel = s.parquet.path
-    v: list[Violation] = []
-    try:  # footer CRC-32 is the file rules' job (store/integrity.py): not checked twice here
-        pf = open_checked_shard(path, name=rel)
+    try:  # opened without the footer CRC-32 first: an unreadable footer is named as such
+        pf = ShardReader(root / rel, name=rel)
     except SchemaVersionError as exc:
         return [Violation("schema_version", exc.reason, rel)], None
     except ShardOpenError as exc:
         return [Violation(exc.rule, exc.reason, rel)], None
+    with pf:
+        return _check_opened_shard(pf, s, rules, acc, rules_of)
+
+
+def _check_opened_shard(pf: ShardReader, s: ShardEntry, rules: ActionRules,
+                        acc: StatsAccumulator, rules_of: RulesOf | None
+                        ) -> tuple[list[Violation], ShardFacts | None]:
+    """The column, row-count and row rules on a shard `_check_parquet_shard` opened."""
+    from dlo_data.shard_checks import check_rows
+
+    rel = s.parquet.path
+    v: list[Violation] = []
     schema = current_schema()
     for f in schema.fields:
         if f.name not in pf.schema_arrow.names:
@@ -117,8 +125,9 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
     if pf.metadata.num_rows != s.rows:
         v.append(Violation("row_count", f"{pf.metadata.num_rows} rows, manifest says {s.rows}",
                            rel))
-    try:  # each row group checked against its CRC-32 before decoding: damage is named, not read
-        groups = read_row_groups(path, footer_crc32=s.footer_crc32)
+    try:  # the footer's CRC-32, then each row group's before decoding: damage is named, not read
+        pf.check_footer(s.footer_crc32)
+        groups = pf.read_groups()
         table = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table()
     except DloDataError as exc:
         return [*v, Violation("parquet_data", exc.reason, rel)], None
@@ -130,7 +139,10 @@ def _check_parquet_shard(root: Path, s: ShardEntry, rules: ActionRules,
 
 def _labels_from_file(path: Path) -> ShardFacts | None:
     """The facts `_check_index` needs, read from the file (a shard whose rows could not be
-    checked: its labels may still be readable, and an index edit is still worth naming)."""
+    checked: its labels may still be readable, and an index edit is still worth naming).
+
+    Read past the store's checks on purpose: the shard is already reported as damaged, and
+    these labels are only compared with the index, never returned as data."""
     import pyarrow.parquet as pq
 
     try:
@@ -205,10 +217,12 @@ def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
     """The manifest's `totals` block equals the sums of its shard entries and index."""
     from dlo_data.store.manifest import read_manifest_doc
 
-    doc = read_manifest_doc(root)  # bounded and checked (store/jsonread.py)
+    # the block as read from disk with the manifest (one built in memory: read it now)
+    recorded = m.recorded_totals if m.file is not None else (
+        read_manifest_doc(root).get("totals") or {})
     want = {"episodes": m.n_episodes, "transitions": m.n_transitions, "rows": m.n_rows,
             "shards": len(m.shards)}
-    for k, v in (doc.get("totals") or {}).items():
+    for k, v in recorded.items():
         if k in want and v != want[k]:
             yield Violation("manifest_totals", f"totals.{k} is {v}, the shard entries add up "
                             f"to {want[k]}", MANIFEST)
@@ -286,15 +300,16 @@ def json_text(v: Any) -> str:
 def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     """MCAP readable (CRCs) and holding exactly the Parquet states: the point clouds of a
     chunk at a time against the Parquet rows they name (one array comparison per chunk)."""
-    import pyarrow.parquet as pq
-
     from dlo_data.store.arrow_table import scalar_view, states_of
     from dlo_data.store.mcap_shard import iter_mcap_state_batches
 
     if s.mcap is None or not (root / s.mcap.path).exists():
         return
-    try:
-        t = pq.read_table(root / s.parquet.path, columns=["episode_id", "step", "state"])
+    try:  # the Parquet side read checked, as every read of a shard is
+        cols = ["episode_id", "step", "state"]
+        with ShardReader(root / s.parquet.path, footer_crc32=s.footer_crc32) as pf:
+            groups = pf.read_groups(cols)
+            t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table().select(cols)
         states = states_of(t, n_seg)
         eid = scalar_view(t.column("episode_id")).astype(np.int64)
         step = scalar_view(t.column("step")).astype(np.int64)

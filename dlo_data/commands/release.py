@@ -63,9 +63,10 @@ def release(
         jobs=jobs or 0, target_shard_bytes=int(shard_mb * (1 << 20)))
     from dlo_data.heap import keep_freed_memory
     from dlo_data.out_folder import check_replaceable_out
+    from dlo_data.store.manifest import is_release_folder
 
     # before any source is read
-    check_replaceable_out(out, overwrite=overwrite, is_ours=_is_release_folder(out),
+    check_replaceable_out(out, overwrite=overwrite, is_ours=is_release_folder(out),
                           what="release")
     keep_freed_memory()
     m = build_release(sources, out, opts)
@@ -125,6 +126,7 @@ def verify(
     from dlo_data.heap import keep_freed_memory
     from dlo_data.jobs import resolve_jobs
     from dlo_data.release.verify import verify_release
+    from dlo_data.store.manifest import is_release_folder
 
     keep_freed_memory()
     n_jobs = resolve_jobs(jobs)
@@ -134,7 +136,7 @@ def verify(
 
         check_device_arguments(device, worlds)
         require("verify", "newton", "warp", why=" --resimulate")
-    if resimulate and not _is_release_folder(path):
+    if resimulate and not is_release_folder(path):  # bounded: a 100,000-deep one is not
         from dlo_data.validate import validate_dataset
 
         vr = validate_dataset(path, check_mcap=not no_mcap, jobs=n_jobs)
@@ -182,17 +184,6 @@ def verify(
         typer.echo(f"{path}: {verdict} ({files}, {checked.get('episodes', 0)} episodes, "
                    f"{checked.get('transitions', 0)} transitions)")
     raise typer.Exit(0 if ok else 1)
-
-
-def _is_release_folder(path: Path) -> bool:
-    from dlo_data.errors import DloDataError
-    from dlo_data.store.jsonread import MANIFEST_MAX_BYTES, read_json
-
-    try:  # bounded: a 100,000-deep manifest is not a release (and no RecursionError)
-        doc = read_json(path / "manifest.json", what="manifest", max_bytes=MANIFEST_MAX_BYTES)
-    except DloDataError:
-        return False
-    return isinstance(doc, dict) and (doc.get("source") or {}).get("kind") == "release"
 
 
 def _echo_resimulation(resim) -> None:  # noqa: ANN001 - ResimulationReport, imported lazily
