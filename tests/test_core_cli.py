@@ -135,13 +135,14 @@ def test_cli_choices_agree_with_the_library():
 
     from dlo_data.commands import generate, ingest
     from dlo_data.ingest.formats import FORMATS
-    from dlo_data.ingest.rope_profile import SOURCES, UNITS
+    from dlo_data.ingest.rope_profile import MEASURED_BY, SOURCES, UNITS
     from dlo_data.sim.recipe import SOLVER_PATHS
 
     assert get_args(generate.SolverPath) == SOLVER_PATHS
     assert get_args(ingest.Format) == ("auto", *FORMATS)
     assert get_args(ingest.Units) == tuple(UNITS)
     assert get_args(ingest.SourceKind) == SOURCES
+    assert get_args(ingest.MeasuredBy) == MEASURED_BY
 
 
 def test_cli_choices_of_the_extras_agree_with_their_libraries():

@@ -17,6 +17,7 @@ if TYPE_CHECKING:
 Format = Literal["auto", "tuples", "rgbd", "aloha-hdf5", "lerobot", "rosbag", "states"]
 Units = Literal["m", "cm", "mm"]
 SourceKind = Literal["real", "sim"]
+MeasuredBy = Literal["perception", "motion-capture", "simulation"]
 
 SHOW_REJECTIONS = 3  # rejection reasons printed per recording (all are counted in the table)
 
@@ -63,6 +64,9 @@ def ingest(
         None, "--z-offset", help="Metres added to every recorded height (table height fix)."),
     source_kind: SourceKind | None = typer.Option(
         None, "--source", help="Mark the episodes as real (default) or sim."),
+    measured_by: MeasuredBy | None = typer.Option(
+        None, "--measured-by",
+        help="How the recorded states were measured (the release card says so)."),
     segment_length: float | None = typer.Option(
         None, "--segment-length", help="Rule: this rope's point spacing in metres (0.01)."),
     spacing_tolerance: float | None = typer.Option(
@@ -109,7 +113,7 @@ def ingest(
     profile = RopeProfile.load(rope_profile) if rope_profile is not None else RopeProfile()
     profile = profile.with_options(
         units=units, resample=resample, z_offset=z_offset, source=source_kind,
-        segment_length=segment_length, spacing_tolerance=spacing_tolerance,
+        measured_by=measured_by, segment_length=segment_length, spacing_tolerance=spacing_tolerance,
         workspace_radius=workspace, table_z_min=table_z_min, max_move=max_move,
         target_xy_max=target_xy_max, target_z_min=target_z_min, target_z_max=target_z_max,
         action_hook=action_hook, states_key=states_key, actions_key=actions_key,

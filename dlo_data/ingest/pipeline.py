@@ -40,6 +40,7 @@ from dlo_data.jobs import die_with_parent
 from dlo_data.records import ActionRules, EpisodeRecord
 
 DEFAULT_COMMIT_EVERY_S = 10.0
+RECORDED_STATES = ("tuples", "states")  # layouts whose states are read, never perceived
 
 
 MAX_REJECTION_DETAILS = 20  # per reason in the manifest's events (counts are always kept)
@@ -292,7 +293,7 @@ def ingest(
     summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
     created = not out.exists()
     source = {"kind": profile.source, "format": fmt, "src": str(src.resolve()),
-              "perception": perception if fmt != "tuples" else None,
+              "perception": perception if fmt not in RECORDED_STATES else None,
               "rope": profile.geometry()}
     # The writer never commits on its own: the loop below commits between recordings only.
     writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules,

@@ -10,6 +10,8 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     resample = true            # any point count -> 70 points equally spaced by arc length
     z_offset = 0.004           # metres added to every recorded height (after units)
     source = "real"            # or "sim": what the episodes are marked as
+    measured_by = "motion-capture"   # how the recorded states were measured: perception,
+                               # motion-capture or simulation (the release card says so)
     segment_length = 0.01493   # rules the dataset records and `dlo-data validate` checks
     spacing_tolerance = 0.05
     workspace_radius = 5.0
@@ -44,6 +46,7 @@ from dlo_data.records import ActionRules
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 SOURCES = ("real", "sim")
+MEASURED_BY = ("perception", "motion-capture", "simulation")
 RULE_KEYS = ("segment_length", "spacing_tolerance", "workspace_radius", "table_z_min")
 
 
@@ -54,6 +57,7 @@ class RopeProfile:
     resample: bool = False
     z_offset: float = 0.0
     source: str = "real"
+    measured_by: str | None = None
     segment_length: float | None = None
     spacing_tolerance: float | None = None
     workspace_radius: float | None = None
@@ -73,6 +77,9 @@ class RopeProfile:
                               reason="bad_option")
         if self.source not in SOURCES:
             raise IngestError(f"source {self.source!r}: expected real or sim", reason="bad_option")
+        if self.measured_by is not None and self.measured_by not in MEASURED_BY:
+            raise IngestError(f"measured_by {self.measured_by!r}: expected one of "
+                              f"{', '.join(MEASURED_BY)}", reason="bad_option")
         for k in ("z_offset", *RULE_KEYS, *LIMIT_KEYS):
             v = getattr(self, k)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))

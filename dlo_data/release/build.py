@@ -349,6 +349,21 @@ def _copy_recipes_and_profiles(root: Path, inputs: list[_Input]) -> dict[str, li
     return copied
 
 
+def _public_rope(rope: Any) -> dict | None:
+    """An ingested input's mapping (units, resampling, z offset, hook, action bounds: the
+    manifest's `source.rope`) for the card; a hook named by file keeps only the file's name,
+    never the ingesting machine's folders."""
+    if not isinstance(rope, dict):
+        return None
+    out = dict(rope)
+    hook = out.get("action_hook")
+    if isinstance(hook, str) and ":" in hook:
+        where, _, func = hook.rpartition(":")
+        if where.endswith(".py"):
+            out["action_hook"] = f"{Path(where).name}:{func}"
+    return out
+
+
 def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[str]]) -> dict:
     ins = []
     for inp in inputs:
@@ -358,7 +373,7 @@ def _provenance(inputs: list[_Input], plan: SplitPlan, copied: dict[str, list[st
             "name": inp.name, "kind": src.get("kind"), "format": src.get("format"),
             "recipe_name": src.get("recipe_name"), "seed": src.get("seed"),
             "perception": src.get("perception"), "recipe": src.get("recipe"),
-            "episodes": m.n_episodes,
+            "rope": _public_rope(src.get("rope")), "episodes": m.n_episodes,
             "transitions": m.n_transitions, "schema_version": m.schema_version,
             "producer": m.producer, "manifest_sha256": inp.manifest_sha256,
             "rules": m.rules, "events": {k: v.get("count", 0) for k, v in m.events.items()},
