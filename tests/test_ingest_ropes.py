@@ -163,7 +163,7 @@ def test_action_hook_maps_a_foreign_action(tmp_path):
     with pytest.raises(IngestError, match="--action-hook .* cannot be loaded"):
         ingest(tmp_path / "rig", tmp_path / "x", fmt="tuples",
                profile=RopeProfile(action_hook="no_such_module_xyz:f"))
-    with pytest.raises(IngestError, match="--action-hook applies to the tuples and rgbd"):
+    with pytest.raises(IngestError, match="--action-hook applies to the tuples, rgbd, states"):
         ingest(tmp_path / "rig", tmp_path / "x", fmt="aloha-hdf5", profile=profile)
 
 

@@ -11,8 +11,13 @@ per transition:
 row of `actions.jsonl` / `frames.jsonl` (`rgbd`), or row k of a state-array file's arrays with
 `action`, `step`, `time` and `<states>_next` (`states`; see dlo_data/ingest/states.py).
 `state` is the (70, 3) state in metres the action leaves (after --units, --z-offset and
---resample). The hook returns the action in the schema's form, in metres and indices of the 70
-stored points:
+--resample). Every length the hook sees is in metres (SI after --units), as the state: the
+points a layout knows (`s_obs`, `s_next`, `tgtA`/`tgtB`, `target`, the states array and
+`<states>_next`) with --units and --z-offset applied, deltas (`delta`, `left_delta`,
+`right_delta`) and the rope profile's `hook_lengths` with --units; they keep the recorded point
+count (only `state` is resampled) and arrive as float64 arrays. Other fields (forces,
+quaternions, flags, `time` in seconds) are passed as recorded. The hook returns the action in
+the schema's form, in metres and indices of the 70 stored points:
 
     {"left_active": True, "left_index": 12, "left_delta": [0.01, -0.004],
      "right_active": False}

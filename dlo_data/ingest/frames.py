@@ -185,7 +185,8 @@ def episodes_from_frames(
             try:
                 step = actions[k]
                 if step.raw is not None and ctx.action_hook is not None:
-                    step = hook_step(ctx.action_hook, step.raw, ep.states[-1], step.timestamp)
+                    step = hook_step(ctx.action_hook, ctx.geometry.hook_fields(step.raw),
+                                     ep.states[-1], step.timestamp)
                 else:
                     step = ctx.geometry.step(step, last_raw)
                 if perceived and flip is None:

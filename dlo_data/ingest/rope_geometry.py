@@ -10,7 +10,9 @@ points moves to the resampled point at the same arc length.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -18,6 +20,9 @@ from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.rope_action import HandCommand, StepAction
 from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.schema import N_SEGMENTS
+
+HOOK_POSITIONS = ("s_obs", "s_next", "tgtA", "tgtB", "target")  # (..., 3) points: scale + z
+HOOK_LENGTHS = ("delta", "left_delta", "right_delta")  # lengths: scale only
 
 
 def arc_positions(points: np.ndarray) -> np.ndarray:
@@ -116,3 +121,30 @@ class RopeGeometry:
                 + p.z_offset)
             hands.append(HandCommand(True, index, delta, target, cmd.executed))
         return replace(step, left=hands[0], right=hands[1], problem=problem)
+
+    def hook_fields(self, fields: Mapping[str, Any]) -> dict[str, Any]:
+        """A recording's fields as an --action-hook sees them: in metres, like its state.
+
+        With --units mm the hook used to get the recording's fields in mm beside a state in
+        metres. Points the layouts know (`s_obs`/`s_next`, targets, the states array and its
+        `<states>_next`) get the units and the z offset; deltas and the profile's
+        `hook_lengths` the units only; any other field (forces, quaternions, flags, `time` in
+        s) is passed as recorded. Converted values are float64 arrays (NaN stays NaN)."""
+        p = self.profile
+        if p.scale == 1.0 and p.z_offset == 0.0:
+            return dict(fields)
+        points = (*HOOK_POSITIONS, p.states_key, f"{p.states_key}_next")
+        lengths = (*HOOK_LENGTHS, *p.hook_lengths)
+        out = dict(fields)
+        for name, value in fields.items():
+            if value is None or isinstance(value, (str, bool)) or (
+                    name not in points and name not in lengths):
+                continue
+            try:
+                a = np.asarray(value, dtype=np.float64) * p.scale
+            except (TypeError, ValueError):
+                continue  # not numbers: the hook sees it as recorded and decides
+            if name in points and a.ndim >= 1 and a.shape[-1] == 3:
+                a[..., 2] += p.z_offset
+            out[name] = a
+        return out

@@ -21,6 +21,8 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     target_z_min = -0.05
     target_z_max = 0.5
     action_hook = "my_rig:to_rope_action"   # see dlo_data/ingest/action_hook.py
+    hook_lengths = ["ee_pos"]  # further fields a hook reads that are lengths in `units`: the
+                               # hook gets them in metres, like the fields the layout knows
     states_key = "states"      # --format states: the array names in the file
     actions_key = "actions"
     timestamps_key = "timestamps"
@@ -67,6 +69,7 @@ class RopeProfile:
     target_z_min: float | None = None
     target_z_max: float | None = None
     action_hook: str | None = None
+    hook_lengths: tuple[str, ...] = ()
     states_key: str = "states"
     actions_key: str = "actions"
     timestamps_key: str = "timestamps"
@@ -94,6 +97,12 @@ class RopeProfile:
             v = getattr(self, k)
             if not isinstance(v, str) or not v:
                 raise IngestError(f"{k} must be an array name, got {v!r}", reason="bad_option")
+        names = self.hook_lengths
+        if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
+                isinstance(n, str) and n for n in names):
+            raise IngestError(f"hook_lengths must be a list of field names, got {names!r}",
+                              reason="bad_option")
+        object.__setattr__(self, "hook_lengths", tuple(names))  # a TOML list, kept hashable
         lim = self.limits()
         if not lim.target_z_min < lim.target_z_max:
             raise IngestError(f"target_z_min ({lim.target_z_min:g}) must be below target_z_max "
@@ -121,7 +130,9 @@ class RopeProfile:
 
     def geometry(self) -> dict[str, Any]:
         """What the manifest's source records of how recordings were mapped (not the rules)."""
-        return {k: v for k, v in asdict(self).items() if k not in RULE_KEYS}
+        out = {k: v for k, v in asdict(self).items() if k not in RULE_KEYS}
+        out["hook_lengths"] = list(self.hook_lengths)  # as JSON reads it back (resume compares)
+        return out
 
     def with_options(self, **options: Any) -> RopeProfile:
         """This profile with the command-line options that were given (None: not given)."""

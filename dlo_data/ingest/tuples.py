@@ -154,7 +154,7 @@ def read(
         rope = None if rope is None else str(rope)
         try:
             if ctx.action_hook is not None:
-                step = hook_step(ctx.action_hook, data, s_obs)
+                step = hook_step(ctx.action_hook, ctx.geometry.hook_fields(data), s_obs)
             else:
                 step = ctx.geometry.step(rig_step(
                     {k: _scalar(data, k) for k in
