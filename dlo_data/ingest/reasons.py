@@ -29,6 +29,8 @@ REASONS: dict[str, str] = {
     "mode_mismatch": "the recorded mode disagrees with which hands are active",
     "hook_error": "--action-hook raised or returned something that is not a schema action",
     "hook_dropped": "--action-hook returned None for the step",
+    "bad_timestamps": "a tuple's t_obs/t_next that are not two finite times with t_next after "
+                      "t_obs (or only one of them)",
     "duplicate": "a second copy of a tuple already read (same arrays)",
     # states (the state is dropped with the steps into and out of it; the episode splits)
     "nan_state": "a state with NaN or infinite values",

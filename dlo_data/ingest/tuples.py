@@ -8,6 +8,12 @@ are the chains where s_next of one tuple equals s_obs of the next. A flagged tup
 hand not executed, a target off the table, a NaN state, a duplicate, an unreadable file) is
 dropped and reported; dropping it splits its chain, so no episode ever holds a transition that
 did not happen.
+
+Optional `t_obs` and `t_next` (seconds, scalars) are the times of the two states; when every
+tuple of a chain has both, the episode keeps them as its timestamps (a motion-capture clock
+used to become 0, 1, 2, ...). A tuple with only one of them, non-finite times or `t_next` not
+after `t_obs` is dropped (`bad_timestamps`); a tuple whose `t_obs` is before the chain's last
+time starts a new chain.
 """
 
 from __future__ import annotations
@@ -35,7 +41,8 @@ DESCRIPTION = "the rig's tuple_*.npz folders (one per collect_* run)"
 PATTERN = "tuple_*.npz"
 REQUIRED = ("s_obs", "s_next", "tgtA", "tgtB", "linkA", "linkB")
 IDENTITY = (*REQUIRED, "step")  # a repeated command on a resting rope differs in `step`
-OPTIONAL = ("execA", "execB", "rc", "mode", "rope", "step")
+OPTIONAL = ("execA", "execB", "rc", "mode", "rope", "step", "t_obs", "t_next")
+TIMES = ("t_obs", "t_next")
 CHAIN_ATOL_M = 1e-6  # s_next and the next s_obs are the same array saved twice
 
 
@@ -65,6 +72,7 @@ class _Chain:
     index: list[np.ndarray] = field(default_factory=list)
     delta: list[np.ndarray] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    times: list[float | None] = field(default_factory=list)  # one per state
     rope: str | None = None
 
 
@@ -134,6 +142,7 @@ def read(
                                   file=str(path), reason="nan_state")
             s_obs = ctx.geometry.state(raw_obs, file=str(path))
             s_next = ctx.geometry.state(raw_next, file=str(path))
+            times = _times(data, path)
         except IngestError as e:
             ctx.reject(e.kind, e.reason, file=path, frame=None)
             yield from close()
@@ -171,21 +180,46 @@ def read(
                        file=path, frame=None)
             yield from close()
             continue
+        last_time = chain.times[-1] if chain.times else None
         continues = (
             chain.states
             and rope == chain.rope
             and np.allclose(chain.states[-1], s_obs, rtol=0.0, atol=CHAIN_ATOL_M)
+            and (times is None or last_time is None or times[0] >= last_time)
         )
         if not continues:
             yield from close()
             chain.states.append(s_obs)
+            chain.times.append(None if times is None else times[0])
             chain.rope = rope
         chain.active.append(active)
         chain.index.append(index)
         chain.delta.append(delta)
         chain.states.append(s_next)
+        chain.times.append(None if times is None else times[1])
         chain.files.append(path.name)
     yield from close()
+
+
+def _times(data: dict[str, Any], path: Path) -> tuple[float, float] | None:
+    """(t_obs, t_next) in seconds, None when the tuple has neither; IngestError otherwise."""
+    have = [k for k in TIMES if k in data]
+    if not have:
+        return None
+    if len(have) == 1:
+        raise IngestError(f"has {have[0]} but not {'t_next' if have[0] == 't_obs' else 't_obs'}"
+                          ": both times or neither", file=str(path), reason="bad_timestamps")
+    t = []
+    for k in TIMES:
+        a = real_array(data[k], k, file=str(path))
+        if a.size != 1 or not np.isfinite(a).all():
+            raise IngestError(f"{k} must be one finite time in seconds, got {a.tolist()!r}",
+                              file=str(path), reason="bad_timestamps")
+        t.append(float(a.reshape(())))
+    if not t[1] > t[0]:
+        raise IngestError(f"t_next ({t[1]!r} s) is not after t_obs ({t[0]!r} s)",
+                          file=str(path), reason="bad_timestamps")
+    return t[0], t[1]
 
 
 def _bad_state(
@@ -224,4 +258,6 @@ def _episode(
         rope_id=ctx.rope_id(chain.rope),
         recipe_id=recording.recording_id,
         meta={"recording": recording.recording_id, "format": FORMAT, "tuples": chain.files},
+        timestamps=(None if any(t is None for t in chain.times)
+                    else np.asarray(chain.times, dtype=np.float64)),
     )
