@@ -244,6 +244,7 @@ def ingest(
     resume: bool = False,
     commit_every_s: float = DEFAULT_COMMIT_EVERY_S,
     profile: RopeProfile | None = None,
+    source_label: str | None = None,
 ) -> IngestSummary:
     """Ingest every recording under `src` into a new dataset at `out`.
 
@@ -252,6 +253,8 @@ def ingest(
     `resume` continues a dataset an earlier (killed) ingest of the same `src` left at `out`:
     recordings it committed are not read again. `profile` maps another rope's recordings
     (units, point count, table height, sim/real, action hook) and gives the dataset's rules.
+    `source_label` is recorded as the source's `src` (and the summary's) instead of `src`'s
+    path: `from_arrays` reads from a temporary folder that is gone afterwards.
     Raises IngestError before anything is written for an unknown layout, an empty folder, or an
     existing dataset without `resume`, and at the first bad recording or frame under `strict`
     (episodes of earlier recordings that were already committed stay valid). A new dataset that
@@ -290,9 +293,10 @@ def ingest(
             "the same recordings, or choose another --out", file=str(out), reason="exists")
     options = IngestOptions(perception=perception, rope=rope, strict=strict, profile=profile)
     rules = profile.rules()
-    summary = IngestSummary(format=fmt, src=str(src), out=str(out), recordings=len(recordings))
+    summary = IngestSummary(format=fmt, src=source_label or str(src), out=str(out),
+                            recordings=len(recordings))
     created = not out.exists()
-    source = {"kind": profile.source, "format": fmt, "src": str(src.resolve()),
+    source = {"kind": profile.source, "format": fmt, "src": source_label or str(src.resolve()),
               "perception": perception if fmt not in RECORDED_STATES else None,
               "rope": profile.geometry()}
     # The writer never commits on its own: the loop below commits between recordings only.
