@@ -14,6 +14,18 @@ from dlo_data.schema import HANDS
 
 HAND_COLORS = ("#1d4ed8", "#c026d3")  # left, right: as the viewer (viewer.js) and MCAP markers
 HAND_NAMES = HANDS
+# An episode of 6,000 steps took minutes to draw and came out solid black: at most this many
+# states and actions are drawn, evenly spaced with the first and last always among them.
+MAX_DRAWN_STATES = 60
+MAX_DRAWN_ACTIONS = 30
+
+
+def drawn_steps(n: int, limit: int) -> np.ndarray:
+    """The indices of 0 .. n-1 that are drawn: all of them up to `limit`, else `limit` evenly
+    spaced ones including both ends (drawing time and ink stay bounded, whatever n)."""
+    if n <= limit:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, limit).round().astype(np.int64))
 
 
 def pyplot() -> Any:
@@ -57,16 +69,24 @@ def draw_actions(ax: Any, state: np.ndarray, active: np.ndarray, index: np.ndarr
 
 def draw_episode(ax: Any, states: np.ndarray, active: np.ndarray, index: np.ndarray,
                  delta: np.ndarray, *, title: str | None = None, legend: bool = False) -> None:
-    """All states light (t = 0) to dark (t = T), with every action drawn on its start state."""
+    """The states light (t = 0) to dark (t = T), each action drawn on its start state; a long
+    episode is subsampled to `MAX_DRAWN_STATES` states and `MAX_DRAWN_ACTIONS` actions (the
+    title says how many were drawn)."""
+    from matplotlib.collections import LineCollection
+
     plt = pyplot()
     n = states.shape[0]
     cmap = plt.get_cmap("Greys")
-    for t in range(n):
-        c = cmap(0.25 + 0.75 * t / max(n - 1, 1))
-        ax.plot(states[t, :, 0], states[t, :, 1], "-", color=c, lw=1.2, zorder=2)
+    shown = drawn_steps(n, MAX_DRAWN_STATES)
+    colors = [cmap(0.25 + 0.75 * t / max(n - 1, 1)) for t in shown]
+    ax.add_collection(LineCollection(list(states[shown, :, :2]), colors=colors, linewidths=1.2,
+                                     zorder=2))
     ax.plot(states[0, 0, 0], states[0, 0, 1], "o", ms=3, color="#2ca02c", zorder=3)
-    for t in range(active.shape[0]):
+    acts = drawn_steps(active.shape[0], MAX_DRAWN_ACTIONS)
+    for t in acts:
         draw_actions(ax, states[t], active[t], index[t], delta[t], alpha=0.85, size=14)
+    if title and len(shown) < n:
+        title = f"{title}\n({len(shown)} of {n} states, {len(acts)} actions drawn)"
     (x0, x1), (y0, y1) = limits(states)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

@@ -2,7 +2,9 @@
 
 The still overlays every state (light to dark over time) with each action drawn on the state it
 leaves; an animation shows one transition per frame: s_t solid, s_t+1 dashed, the grasp points
-and the commanded delta arrows of u_t, left hand blue, right hand orange.
+and the commanded delta arrows of u_t, left hand blue, right hand orange. Long episodes are
+subsampled (`draw.MAX_DRAWN_STATES` states in a still, `MAX_FRAMES` transitions in an
+animation, evenly spaced, first and last kept), so drawing time is bounded.
 """
 
 from __future__ import annotations
@@ -15,15 +17,23 @@ import numpy as np
 
 from dlo_data.errors import DloDataError, MissingDependencyError
 from dlo_data.store.atomic import tmp_path_for
-from dlo_data.views.draw import HAND_COLORS, HAND_NAMES, draw_actions, draw_episode, limits, pyplot
+from dlo_data.views.draw import (
+    HAND_COLORS,
+    HAND_NAMES,
+    draw_actions,
+    draw_episode,
+    drawn_steps,
+    limits,
+    pyplot,
+)
 
 _FRAME_MS = 600
+MAX_FRAMES = 60  # an animation shows at most this many transitions, evenly spaced
 
 
-def _frame(ep: Any, t: int, box: Any, title: str) -> Any:
-    """The figure of transition t (or of the last state when t == T)."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 5), layout="constrained")
+def _frame(ep: Any, t: int, box: Any, title: str, ax: Any) -> None:
+    """Draw transition t (or the last state when t == T) on `ax`, cleared first."""
+    ax.clear()
     s = np.asarray(ep.states)
     ax.plot(s[t, :, 0], s[t, :, 1], "-", color="0.15", lw=2.0, label=f"s_{t}")
     ax.plot(s[t, 0, 0], s[t, 0, 1], "o", ms=4, color="#2ca02c")
@@ -44,13 +54,13 @@ def _frame(ep: Any, t: int, box: Any, title: str) -> Any:
     ax.set_ylabel("y (m)")
     ax.set_title(f"{title} · step {t}/{ep.n_transitions}", fontsize=9)
     ax.legend(fontsize=7, loc="upper right")
-    return fig
 
 
-def _png_bytes(fig: Any) -> bytes:
+def _png_bytes(fig: Any, *, close: bool = True) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
-    pyplot().close(fig)
+    if close:
+        pyplot().close(fig)
     return buf.getvalue()
 
 
@@ -58,10 +68,17 @@ def _frames(ep: Any, title: str) -> list[Any]:
     from PIL import Image
 
     box = limits(np.asarray(ep.states))
+    # one figure, redrawn; fixed margins: a constrained layout per frame was half the time
+    fig, ax = pyplot().subplots(figsize=(5, 5))
+    fig.subplots_adjust(left=0.15, right=0.97, bottom=0.1, top=0.94)
     imgs = []
-    for t in range(ep.n_transitions + 1):
-        img = Image.open(io.BytesIO(_png_bytes(_frame(ep, t, box, title))))
-        imgs.append(img.convert("RGB"))
+    try:
+        for t in drawn_steps(ep.n_transitions + 1, MAX_FRAMES):  # bounded for long episodes
+            _frame(ep, int(t), box, title, ax)
+            img = Image.open(io.BytesIO(_png_bytes(fig, close=False)))
+            imgs.append(img.convert("RGB"))
+    finally:
+        pyplot().close(fig)
     return imgs
 
 
