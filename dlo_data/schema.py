@@ -19,6 +19,7 @@ from dlo_data.resources import resource_dir
 SCHEMA_MAJOR = 1
 N_SEGMENTS = 70
 HANDS = ("left", "right")
+FIELDS_KEY = "dlo_data.fields"  # Parquet file key: {column: {unit, shape, layout, frame}}
 
 _SCALAR_TYPES = {
     "int64": pa.int64(),
@@ -61,6 +62,33 @@ class FieldSpec:
     def nullable(self) -> bool:
         return self.scope != "step"
 
+    @property
+    def frame(self) -> str | None:
+        """The frame of a position or displacement: every length vector is in the table frame
+        (x, y on the support surface, z up from it)."""
+        return "table" if self.unit == "m" and self.shape else None
+
+    def facts(self) -> dict[str, object]:
+        """Unit, shape, frame and storage of the column, for the Parquet field metadata."""
+        out: dict[str, object] = {}
+        if self.unit:
+            out["unit"] = self.unit
+        if self.shape:
+            out["shape"] = list(self.shape)
+            out["layout"] = (f"flat row-major, reshape to ({', '.join(map(str, self.shape))})"
+                             + (": (point, xyz)" if self.shape == (N_SEGMENTS, 3) else ""))
+        if self.frame:
+            out["frame"] = self.frame
+        return out
+
+    def arrow_field(self) -> pa.Field:
+        """The Arrow field, carrying `facts()` and the description as field metadata, so a
+        pyarrow user sees that `state` is metres, flat (70, 3), table frame."""
+        meta = {k: json.dumps(v) if isinstance(v, list) else str(v)
+                for k, v in self.facts().items()}
+        meta["description"] = self.description
+        return pa.field(self.name, self.arrow_type, nullable=self.nullable, metadata=meta)
+
 
 @dataclass(frozen=True)
 class TransitionSchema:
@@ -89,11 +117,15 @@ class TransitionSchema:
         return [f.name for f in self.fields]
 
     def arrow(self) -> pa.Schema:
-        meta = {b"dlo_data.schema_version": self.version.encode()}
-        return pa.schema(
-            [pa.field(f.name, f.arrow_type, nullable=f.nullable) for f in self.fields],
-            metadata=meta,
-        )
+        """The Arrow schema every shard is written with. Units, shapes and frames ride twice:
+        per field (`unit`, `shape`, `frame`, `layout`, `description`, read by pyarrow) and as
+        the file key `dlo_data.fields` (JSON {column: facts}), which readers that show only a
+        Parquet file's key/value metadata (duckdb `parquet_kv_metadata`, polars
+        `read_parquet_metadata`, `pq.read_metadata(...).metadata`) show too."""
+        fields_doc = {f.name: f.facts() for f in self.fields if f.facts()}
+        meta = {b"dlo_data.schema_version": self.version.encode(),
+                FIELDS_KEY.encode(): json.dumps(fields_doc, separators=(",", ":")).encode()}
+        return pa.schema([f.arrow_field() for f in self.fields], metadata=meta)
 
 
 def _parse(doc: dict) -> TransitionSchema:
