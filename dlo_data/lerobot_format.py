@@ -14,6 +14,9 @@ from dlo_data.schema import HANDS
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
 IS_REAL = "dlo.is_real"  # bool feature: real episode (else simulated); ingest reads it back
+# LeRobot hands a float64 scalar feature out as float32 (`torch.tensor` of a Python float), so
+# absolute Unix times in `dlo.timestamp` collapsed; the same time as int64 nanoseconds survives.
+TIMESTAMP_NS = "dlo.timestamp_ns"
 STATS_PATH = "meta/stats.json"
 TASKS_PATH = "meta/tasks.parquet"
 CHUNK_FILE_PATTERN = "chunk-{chunk_index:03d}/file-{file_index:03d}"
@@ -31,6 +34,7 @@ FEATURES: dict[str, dict[str, Any]] = {
     "next.done": {"dtype": "bool", "shape": [1], "names": None},
     "dlo.episode_id": {"dtype": "int64", "shape": [1], "names": None},
     "dlo.timestamp": {"dtype": "float64", "shape": [1], "names": None},
+    "dlo.timestamp_ns": {"dtype": "int64", "shape": [1], "names": None},
     "dlo.is_real": {"dtype": "bool", "shape": [1], "names": None},
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
     "frame_index": {"dtype": "int64", "shape": [1], "names": None},

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dlo_data.export.lerobot import export_lerobot
+from dlo_data.export.lerobot import export_lerobot, to_nanoseconds
 from dlo_data.store.reader import open_dataset
 from dlo_data.store.writer import DatasetWriter
 from dlo_data.synthetic import random_episode
@@ -49,7 +49,9 @@ work = Path(sys.argv[1])
 with DatasetWriter(work / "ds", source={"kind": "mixed"}, write_mcap=False) as w:
     for e in range(6):
         src = "real" if e % 2 else "sim"
-        w.add(random_episode(e, 3 + e % 3, seed=9, source=src, rope_id=src))
+        ep = random_episode(e, 3 + e % 3, seed=9, source=src, rope_id=src)
+        ep.timestamps = 1766390400.0 + 60.0 * e + 0.001 * np.arange(len(ep.states)) + 1e-6
+        w.add(ep)  # absolute Unix times: LeRobot's float32 would collapse them
 info = export_lerobot(work / "ds", work / "lr")
 ds = open_dataset(work / "ds")
 eps = [ds.episode(e) for e in sorted(ds.episode_ids)]
@@ -57,6 +59,7 @@ expect = {
     "frames": info["total_frames"], "episodes": info["total_episodes"], "fps": info["fps"],
     "states": [ep.states.reshape(len(ep.states), -1).tolist() for ep in eps],
     "timestamps": [ep.timestamps.tolist() for ep in eps],
+    "timestamps_ns": [to_nanoseconds(ep.timestamps).tolist() for ep in eps],
     "is_real": [ep.source == "real" for ep in eps],
 }
 (work / "expect.json").write_text(json.dumps(expect))
@@ -83,7 +86,9 @@ for e, states in enumerate(want["states"]):
         item = ds[k]
         assert int(item["episode_index"]) == e and int(item["frame_index"]) == t
         assert torch.equal(item["observation.state"], torch.tensor(state, dtype=torch.float32))
-        assert float(item["dlo.timestamp"]) == want["timestamps"][e][t]
+        ns = item["dlo.timestamp_ns"]  # float64 scalars come out float32: the int64 is exact
+        assert ns.dtype == torch.int64 and int(ns) == want["timestamps_ns"][e][t]
+        assert abs(int(ns) / 1e9 - want["timestamps"][e][t]) < 1e-6
         assert bool(item["dlo.is_real"]) == want["is_real"][e]
         assert abs(float(item["timestamp"]) - t / ds.fps) < 1e-6
         assert tuple(item["action"].shape) == (8,) and "rope" in item["task"]
@@ -91,5 +96,6 @@ for e, states in enumerate(want["states"]):
 loader = torch.utils.data.DataLoader(ds, batch_size=4)
 assert sum(len(b["index"]) for b in loader) == want["frames"]
 print(f"test_lerobot: OK, LeRobotDataset (lerobot 0.7.1) read {k} frames of "
-      f"{ds.num_episodes} episodes, states bit for bit, sim/real by dlo.is_real")
+      f"{ds.num_episodes} episodes, states bit for bit, sim/real by dlo.is_real, "
+      "absolute times to the nanosecond by dlo.timestamp_ns")
 PYEOF

@@ -12,8 +12,11 @@ Timing: LeRobot's `timestamp` must be frame_index / fps with one integer `fps` p
 a state is recorded when the rope is at rest after an action, so a step lasts a variable settle
 time (seconds in sim; robot and perception time for real data), and longer than one frame at the
 smallest integer rate (1 fps). So `timestamp` stays frame_index / fps (one frame per step), and
-the real step time is written as `dlo.timestamp` (seconds, the dlo-data timestamp), which
-`dlo-data ingest` reads back. `dlo.is_real` (bool) tells real episodes from simulated ones,
+the real step time is written as `dlo.timestamp` (seconds, the dlo-data timestamp, float64 in
+the Parquet files), which `dlo-data ingest` reads back, and as `dlo.timestamp_ns` (int64
+nanoseconds): LeRobot 0.7.1 hands float64 scalars out as float32 (absolute Unix times all read
+1766390400.0), int64 exactly, so `item["dlo.timestamp_ns"] / 1e9` is the full-precision time.
+`dlo.is_real` (bool) tells real episodes from simulated ones,
 beside the task string; `dlo.episode_id` keeps the dlo-data episode id. Episodes of a release
 are ordered train, validation, test so `info.json` `splits` are episode ranges.
 """
@@ -41,6 +44,7 @@ from dlo_data.lerobot_format import (
     INFO_PATH,
     STATS_PATH,
     TASKS_PATH,
+    TIMESTAMP_NS,
 )
 from dlo_data.store.atomic import work_dir_for, write_bytes_atomic
 from dlo_data.store.oserrors import one_line_os_errors
@@ -52,6 +56,14 @@ from dlo_data.store.sources import LocalShards
 ROW_GROUP_ROWS = 16_384  # rows per block / row group: ~15 MB of frames, bounded memory
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(),
           "bool": pa.bool_()}
+
+
+def to_nanoseconds(seconds: np.ndarray) -> np.ndarray:
+    """float64 seconds as int64 nanoseconds, rounded from the exact value of each float
+    (whole seconds and the fraction apart: `t * 1e9` alone rounds 1.77e18 to 256 ns)."""
+    t = np.asarray(seconds, dtype=np.float64)
+    whole = np.floor(t)
+    return whole.astype(np.int64) * 1_000_000_000 + np.rint((t - whole) * 1e9).astype(np.int64)
 
 
 def _schema() -> pa.Schema:
@@ -208,6 +220,7 @@ class _Block:
             "next.done": last,
             "dlo.episode_id": np.repeat(np.asarray(self.eids, dtype=np.int64), lens),
             "dlo.timestamp": np.concatenate(self.timestamps).astype(np.float64, copy=False),
+            TIMESTAMP_NS: to_nanoseconds(np.concatenate(self.timestamps)),
             "dlo.is_real": np.repeat(np.asarray(self.is_real, dtype=bool), lens),
             "timestamp": (frame / fps).astype(np.float32),
             "frame_index": frame,
