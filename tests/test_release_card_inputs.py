@@ -96,3 +96,22 @@ def test_measured_by_is_checked() -> None:
 
     with pytest.raises(IngestError, match="measured_by 'eyes'"):
         RopeProfile(measured_by="eyes")
+
+
+def test_a_release_built_before_keeps_its_tags(release: Path, tmp_path: Path
+                                                           ) -> None:
+    """A release whose provenance inputs have no `rope` key (built before the card told inputs
+    apart) keeps the tags by config its card carries: `verify` re-derives them."""
+    import json
+    import shutil
+
+    from dlo_data.release.card import card_metadata
+
+    old = tmp_path / "OLD"
+    shutil.copytree(release, old)
+    doc = json.loads((old / "manifest.json").read_text())
+    for inp in doc["source"]["release"]["provenance"]["inputs"]:
+        del inp["rope"]
+    (old / "manifest.json").write_text(json.dumps(doc))
+    tags = card_metadata(old, load_manifest(old))["tags"]
+    assert "newton-physics" in tags and "real-robot" in tags

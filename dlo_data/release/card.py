@@ -183,8 +183,15 @@ def _stories(rel: dict[str, Any]) -> list[tuple[dict[str, Any], InputStory]]:
     return [(i, story(i)) for i in rel["provenance"]["inputs"]]
 
 
+# The tags by config that releases built before the card told inputs apart carry; `verify`
+# re-derives the YAML, so those releases (whose provenance inputs have no `rope` key) keep them.
+LEGACY_CONFIG_TAGS = {"sim": ["simulation", "newton-physics"], "real": ["real-robot"]}
+
+
 def input_tags(rel: dict[str, Any]) -> list[str]:
     """The Hub tags the inputs earn (a MuJoCo rope ingested as sim is no Newton run)."""
+    if any("rope" not in i for i in rel["provenance"]["inputs"]):
+        return [t for c in L.CONFIGS if c in rel["splits"] for t in LEGACY_CONFIG_TAGS.get(c, [])]
     out: list[str] = []
     for _, s in _stories(rel):
         out += [t for t in s.tags if t not in out]
