@@ -85,3 +85,25 @@ def test_hook_lengths_must_be_field_names() -> None:
     with pytest.raises(IngestError, match="hook_lengths must be a list of field names"):
         RopeProfile(hook_lengths="ee_pos")  # type: ignore[arg-type]
     assert RopeProfile(hook_lengths=["a"]).geometry()["hook_lengths"] == ["a"]
+
+
+def test_a_dataset_ingested_before_the_new_profile_keys_resumes(tmp_path: Path) -> None:
+    """source.rope written without measured_by / hook_lengths (before they existed) is the
+    same mapping as today's defaults: --resume is not refused for it."""
+    import json
+
+    rng = np.random.default_rng(6)
+    folder = tmp_path / "raw" / "collect_00"
+    folder.mkdir(parents=True)
+    s = rope_state(rng)
+    s2 = nudge(s, rng)
+    write_tuple(folder / "tuple_000.npz", s, s2, link_a=9, tgt_a=np.r_[s[9, :2], 0.05],
+                mode="A")
+    ingest(tmp_path / "raw", tmp_path / "ds", fmt="tuples")
+    man = tmp_path / "ds" / "manifest.json"
+    doc = json.loads(man.read_text())
+    for k in ("measured_by", "hook_lengths"):
+        del doc["source"]["rope"][k]
+    man.write_text(json.dumps(doc))
+    again = ingest(tmp_path / "raw", tmp_path / "ds", fmt="tuples", resume=True)
+    assert again.resumed == 1

@@ -384,7 +384,9 @@ def _record_rejection(writer: Any, rej: Rejection) -> None:
 
 def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:
     """A resume must read the same recordings the same way, under the same rules."""
-    old = manifest.source
+    old = dict(manifest.source)
+    if isinstance(old.get("rope"), dict):  # keys added since it was written take their defaults
+        old["rope"] = {**RopeProfile().geometry(), **old["rope"]}
     for key in ("format", "src", "perception", "kind", "rope"):
         if key in old and old.get(key) != source.get(key):
             raise IngestError(
