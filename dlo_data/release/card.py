@@ -243,7 +243,7 @@ def _ingested(inp: dict[str, Any], s: InputStory) -> str:
                   "`dlo.timestamp` holds the recording's clock where it had one.")
     return (f"### {head}: `{inp['name']}`\n\nIngested by `dlo-data ingest` (layout "
             f"`{inp.get('format')}`) from {what}. {states_text(s, inp)} "
-            f"{mapping_text(rope) if s.states_by != 'dlo-perception' else ''}".rstrip()
+            f"{mapping_text(rope) if s.states_by not in ('dlo-perception', 'rig') else ''}".rstrip()
             + f" {action}" + _ingest_events(inp.get("events") or {}))
 
 
