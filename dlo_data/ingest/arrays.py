@@ -122,7 +122,8 @@ def from_arrays(
     staged = {n: _recording(n, arrays, prof.states_key) for n, arrays in recordings.items()}
     with tempfile.TemporaryDirectory(prefix="dlo-from-arrays-") as tmp:
         folder = Path(tmp)
+        savez: Any = np.savez  # its stubs type the ** of member arrays as its own keywords
         for n, arrays in staged.items():
-            np.savez(folder / f"{n}.npz", **arrays)
+            savez(folder / f"{n}.npz", **arrays)
         return ingest(folder, out, fmt="states", profile=prof, strict=strict, rope=rope,
                       source_label=SOURCE_LABEL)
