@@ -10,6 +10,8 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     resample = true            # any point count -> 70 points equally spaced by arc length
     z_offset = 0.004           # metres added to every recorded height (after units)
     source = "real"            # or "sim": what the episodes are marked as
+    measured_by = "motion-capture"   # how the recorded states were measured: perception,
+                               # motion-capture or simulation (the release card says so)
     segment_length = 0.01493   # rules the dataset records and `dlo-data validate` checks
     spacing_tolerance = 0.05
     workspace_radius = 5.0
@@ -19,6 +21,8 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     target_z_min = -0.05
     target_z_max = 0.5
     action_hook = "my_rig:to_rope_action"   # see dlo_data/ingest/action_hook.py
+    hook_lengths = ["ee_pos"]  # further fields a hook reads that are lengths in `units`: the
+                               # hook gets them in metres, like the fields the layout knows
     states_key = "states"      # --format states: the array names in the file
     actions_key = "actions"
     timestamps_key = "timestamps"
@@ -44,6 +48,7 @@ from dlo_data.records import ActionRules
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 SOURCES = ("real", "sim")
+MEASURED_BY = ("perception", "motion-capture", "simulation")
 RULE_KEYS = ("segment_length", "spacing_tolerance", "workspace_radius", "table_z_min")
 
 
@@ -54,6 +59,7 @@ class RopeProfile:
     resample: bool = False
     z_offset: float = 0.0
     source: str = "real"
+    measured_by: str | None = None
     segment_length: float | None = None
     spacing_tolerance: float | None = None
     workspace_radius: float | None = None
@@ -63,6 +69,7 @@ class RopeProfile:
     target_z_min: float | None = None
     target_z_max: float | None = None
     action_hook: str | None = None
+    hook_lengths: tuple[str, ...] = ()
     states_key: str = "states"
     actions_key: str = "actions"
     timestamps_key: str = "timestamps"
@@ -73,6 +80,9 @@ class RopeProfile:
                               reason="bad_option")
         if self.source not in SOURCES:
             raise IngestError(f"source {self.source!r}: expected real or sim", reason="bad_option")
+        if self.measured_by is not None and self.measured_by not in MEASURED_BY:
+            raise IngestError(f"measured_by {self.measured_by!r}: expected one of "
+                              f"{', '.join(MEASURED_BY)}", reason="bad_option")
         for k in ("z_offset", *RULE_KEYS, *LIMIT_KEYS):
             v = getattr(self, k)
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
@@ -87,6 +97,12 @@ class RopeProfile:
             v = getattr(self, k)
             if not isinstance(v, str) or not v:
                 raise IngestError(f"{k} must be an array name, got {v!r}", reason="bad_option")
+        names = self.hook_lengths
+        if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
+                isinstance(n, str) and n for n in names):
+            raise IngestError(f"hook_lengths must be a list of field names, got {names!r}",
+                              reason="bad_option")
+        object.__setattr__(self, "hook_lengths", tuple(names))  # a TOML list, kept hashable
         lim = self.limits()
         if not lim.target_z_min < lim.target_z_max:
             raise IngestError(f"target_z_min ({lim.target_z_min:g}) must be below target_z_max "
@@ -114,7 +130,9 @@ class RopeProfile:
 
     def geometry(self) -> dict[str, Any]:
         """What the manifest's source records of how recordings were mapped (not the rules)."""
-        return {k: v for k, v in asdict(self).items() if k not in RULE_KEYS}
+        out = {k: v for k, v in asdict(self).items() if k not in RULE_KEYS}
+        out["hook_lengths"] = list(self.hook_lengths)  # as JSON reads it back (resume compares)
+        return out
 
     def with_options(self, **options: Any) -> RopeProfile:
         """This profile with the command-line options that were given (None: not given)."""
