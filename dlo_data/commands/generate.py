@@ -79,10 +79,10 @@ def generate(
     if actors is not None and actors < 1:
         raise DloDataError(f"--actors must be >= 1 (got {actors})")
     # before Newton loads: ranges, device, the output-folder rule, a live writer's name
+    if not url_out:  # a live writer is named first: --resume would not help
+        check_no_live_writer(Path(out))
     check_run_arguments(None if url_out else out, episodes, device, worlds, seed=seed,
                         resume=resume)
-    if not url_out:
-        check_no_live_writer(Path(out))
     from dlo_data.commands.extras import require
 
     if ray is not None:  # the actors need Newton; the driver only Ray

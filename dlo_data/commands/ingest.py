@@ -110,8 +110,8 @@ def ingest(
     from dlo_data.out_folder import check_dataset_out, check_no_live_writer
 
     # before any recording is read: the output-folder rule, a live writer, the extras
+    check_no_live_writer(Path(out))  # a live writer is named first: --resume would not help
     check_dataset_out(out, resume=resume)
-    check_no_live_writer(Path(out))
     _require_extras(src, fmt, ray)
     out_path = Path(out)
     from tqdm import tqdm

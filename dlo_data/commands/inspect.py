@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import typer
@@ -58,7 +59,8 @@ def validate(
         raise DloDataError(f"{path}: is a file, not a dataset folder")
     if not Path(path).is_dir():
         raise DloDataError(f"{path}: dataset folder does not exist")
-    if not (Path(path) / "manifest.json").is_file():
+    # a manifest.json that is there but not a file is a damaged dataset: validate reports it
+    if not os.path.lexists(Path(path) / "manifest.json"):
         raise DloDataError(f"{path}: not a dataset folder (no manifest.json); the dataset "
                            "commands write one at their first commit")
     from dlo_data.heap import keep_freed_memory
