@@ -43,8 +43,9 @@ MODULE_EXTRA: dict[str, tuple[str, str]] = {
 # command -> the extras it needs, as the README's column says it
 COMMAND_EXTRAS: dict[str, str] = {
     "generate": "sim (+ ray with --ray)",
-    "ingest": "tuples, states: none (HDF5 states: ingest); rgbd: vision; aloha-hdf5, rosbag: ingest; lerobot: none (vision "
-              "for image features, + video for video ones); + ray with --ray",
+    "ingest": "tuples, states: none (HDF5 states: ingest); rgbd: vision; aloha-hdf5, rosbag: "
+              "ingest; lerobot: none (vision for image features, + video for video ones); + ray "
+              "with --ray",
     "validate": "none",
     "info": "none",
     "stats": "none",
