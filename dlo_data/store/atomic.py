@@ -17,8 +17,8 @@ def tmp_path_for(final: Path) -> Path:
 
 def work_dir_for(out: Path) -> Path:
     """The temporary sibling a whole folder (a release, an export) is built in before
-    `publish_dir`: named by host and pid, so a later build can tell a killed builder's
-    leftovers (`remove_dead_work_dirs`) from a live one's."""
+    `store.publish.publish_folder` swaps it in: named by host and pid, so a later build can
+    tell a killed builder's leftovers (`remove_dead_work_dirs`) from a live one's."""
     return out.with_name(f"{TMP_PREFIX}{socket.gethostname()}-{os.getpid()}-{out.name}")
 
 
@@ -103,13 +103,6 @@ def remove_quietly(path: Path) -> None:
         os.unlink(path)
     except OSError:
         pass
-
-
-def publish_dir(work: Path, out: Path) -> None:
-    """Swap a finished folder built under a temporary name into place; see store/publish.py."""
-    from dlo_data.store.publish import publish_folder
-
-    publish_folder(work, out)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
