@@ -40,20 +40,30 @@ def remove_dead_work_dirs(out: Path) -> list[Path]:
     folders named by `work_dir_for` for this host and a dead pid are removed: another host's
     build on a shared disk, or a live one here, is left alone.
     """
-    prefix = f"{TMP_PREFIX}{socket.gethostname()}-"
     removed: list[Path] = []
-    if not out.parent.is_dir():
-        return removed
-    for p in out.parent.iterdir():
-        name = p.name
-        if not (name.startswith(prefix) and name.endswith(f"-{out.name}")):
-            continue
-        pid = name[len(prefix):len(name) - len(out.name) - 1]
-        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+    for p, pid in host_siblings(out, TMP_PREFIX):
+        if pid == os.getpid() or _alive(pid):
             continue
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p)
     return removed
+
+
+def host_siblings(out: Path, prefix: str) -> list[tuple[Path, int]]:
+    """The siblings of `out` named `{prefix}{this host}-{pid}-{out.name}`, with their pid: the
+    work and aside folders of builds of `out` on this host."""
+    head = f"{prefix}{socket.gethostname()}-"
+    found: list[tuple[Path, int]] = []
+    if not out.parent.is_dir():
+        return found
+    for p in out.parent.iterdir():
+        name = p.name
+        if not (name.startswith(head) and name.endswith(f"-{out.name}")):
+            continue
+        pid = name[len(head):len(name) - len(out.name) - 1]
+        if pid.isdigit():
+            found.append((p, int(pid)))
+    return found
 
 
 def fsync_path(path: Path) -> None:

@@ -32,7 +32,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from dlo_data.store.atomic import _alive, fsync_path, remove_dead_work_dirs
+from dlo_data.store.atomic import _alive, fsync_path, host_siblings, remove_dead_work_dirs
 from dlo_data.store.lock import OutputLock
 
 ASIDE_PREFIX = ".old-"  # the old output during a rename-aside swap: .old-HOST-PID-NAME
@@ -80,17 +80,8 @@ def _stale_asides(out: Path) -> list[Path]:
     """Aside folders of `out` left by dead builds on this host, or by an earlier publish of
     this process whose removal failed (the caller holds the output lock: none of this
     process's swaps of `out` is under way), newest first."""
-    prefix = f"{ASIDE_PREFIX}{socket.gethostname()}-"
-    found: list[Path] = []
-    if not out.parent.is_dir():
-        return found
-    for p in out.parent.iterdir():
-        name = p.name
-        if not (name.startswith(prefix) and name.endswith(f"-{out.name}")):
-            continue
-        pid = name[len(prefix):len(name) - len(out.name) - 1]
-        if pid.isdigit() and (int(pid) == os.getpid() or not _alive(int(pid))):
-            found.append(p)
+    found = [p for p, pid in host_siblings(out, ASIDE_PREFIX)
+             if pid == os.getpid() or not _alive(pid)]
     return sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
 
 
