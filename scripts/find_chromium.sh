@@ -11,7 +11,7 @@
 #   otherwise one line says why the browser test will be skipped.
 note() { echo "test.sh: $*"; }
 playwright_chromium() {  # Playwright's build, if it is (or can be) here and starts
-    python3 -m playwright install chromium >/dev/null 2>&1 || return 1
+    timeout 300 python3 -m playwright install chromium >/dev/null 2>&1 || return 1  # offline: fails in seconds
     python3 - <<'PYEOF' 2>/dev/null
 from playwright.sync_api import sync_playwright
 with sync_playwright() as p:
