@@ -67,12 +67,12 @@ def test_second_writer_refuses_naming_the_first(tmp_path):
         assert socket.gethostname() in msg and str(root) in msg and "\n" not in msg
         holder = json.loads((root / WRITER_LOCK).read_text())
         assert holder["pid"] == os.getpid() and holder["started"]
-    # the first closed: the lock is free and its file empty (no stale holder)
-    assert (root / WRITER_LOCK).read_text() == ""
+    # the first closed: the lock is free and its file gone (no stale holder, no empty file)
+    assert not (root / WRITER_LOCK).exists()
     with DatasetWriter(root, resume=True) as w2:
         w2.add(random_episode(1, t=4))
     assert list(open_dataset(root).episode_ids) == [0, 1]
-    assert validate_dataset(root).ok  # the lock file is part of a dataset folder
+    assert validate_dataset(root).ok
 
 
 def test_a_failed_writer_gives_the_lock_back(tmp_path):
@@ -126,3 +126,23 @@ def test_a_forked_child_does_not_keep_its_dead_parents_lock(tmp_path):
             os.kill(child, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def test_a_closed_writer_leaves_no_lock_file_and_a_second_open_waits_on_the_live_one(tmp_path):
+    """The lock file goes with its holder (issue 36: an empty .writer.lock stayed in every
+    dataset); while held, a second writer is refused; once released, a new writer gets it."""
+    from dlo_data.errors import DloDataError
+    from dlo_data.store.layout import WRITER_LOCK
+    from dlo_data.store.lock import FolderLock
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root) as w:
+        w.add(random_episode(0, t=4, seed=0))
+        assert (root / WRITER_LOCK).is_file()
+        with pytest.raises(DloDataError, match="another writer"):
+            FolderLock(root).acquire()
+    assert not (root / WRITER_LOCK).exists()
+    assert validate_dataset(root).ok
+    with DatasetWriter(root, resume=True) as w:  # the next writer takes the folder at once
+        w.add(random_episode(1, t=4, seed=1))
+    assert not (root / WRITER_LOCK).exists()

@@ -308,8 +308,9 @@ def _check_output(out: Path, overwrite: bool) -> None:
     """May the export be written to `out`? Checked under the output lock (`claim_output`)."""
     if out.exists() and any(out.iterdir()):
         if not overwrite:
-            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
-                               file=str(out))
+            raise DloDataError("output folder exists and is not empty; choose a new folder"
+                               + (" or pass --overwrite to replace this earlier export"
+                                  if (out / INFO_PATH).is_file() else ""), file=str(out))
         if not (out / INFO_PATH).is_file():  # --overwrite replaces: only an earlier export
             raise DloDataError("--overwrite replaces only an earlier LeRobot export (with "
                                f"{INFO_PATH}); choose another output folder", file=str(out))

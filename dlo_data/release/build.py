@@ -391,8 +391,9 @@ def _check_output(out: Path, overwrite: bool) -> None:
     """May the release be written to `out`? Checked under the output lock (`claim_output`)."""
     if out.exists() and any(out.iterdir()):
         if not overwrite:
-            raise DloDataError("output folder exists and is not empty (pass --overwrite)",
-                               file=str(out))
+            raise DloDataError("output folder exists and is not empty; choose a new folder"
+                               + (" or pass --overwrite to replace this earlier release"
+                                  if is_release_folder(out) else ""), file=str(out))
         if not is_release_folder(out):  # --overwrite replaces the folder: only ever an old release
             raise DloDataError("--overwrite replaces only an earlier release, and this folder "
                                "is not one; choose another output folder", file=str(out))

@@ -42,99 +42,49 @@ def _close_in_child() -> None:
 os.register_at_fork(after_in_child=_close_in_child)
 
 
-class FolderLock:
-    """An exclusive, non-blocking flock on `<root>/.writer.lock`; `release()` or process exit
-    drops it."""
+class _FlockFile:
+    """An exclusive, non-blocking flock on a lock file that is removed on release.
 
-    def __init__(self, root: Path) -> None:
-        self.path = root / WRITER_LOCK
-        self._fd: int | None = None
-
-    def acquire(self) -> FolderLock:
-        try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        except OSError as exc:
-            raise DloDataError(f"cannot create the writer lock ({exc.strerror})",
-                               file=str(self.path)) from exc
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _describe(fd)
-            os.close(fd)
-            raise DloDataError(
-                f"another writer is using this dataset folder ({holder}); wait for it to finish "
-                "or write elsewhere (one writer per folder)",
-                file=str(self.path.parent)) from None
-        except OSError as exc:
-            os.close(fd)
-            raise DloDataError(f"cannot lock the dataset folder ({exc.strerror})",
-                               file=str(self.path.parent)) from exc
-        _record_holder(fd)
-        self._fd = fd
-        _HELD.add(fd)
-        return self
-
-    @property
-    def held(self) -> bool:
-        return self._fd is not None
-
-    def release(self) -> None:
-        if self._fd is None:
-            return
-        fd, self._fd = self._fd, None
-        _HELD.discard(fd)
-        try:
-            os.ftruncate(fd, 0)  # no holder now; the next writer writes its own line
-            fcntl.flock(fd, fcntl.LOCK_UN)
-        finally:
-            os.close(fd)
-
-
-class OutputLock:
-    """An exclusive, non-blocking flock on `<parent>/.<name>.lock`, beside an output folder
-    that a release or an export builds elsewhere and then swaps in (store/publish.py).
-
-    The lock cannot live inside the output: the folder it is in is exchanged at publish. It is
-    held from the check that the output may be written to the publish, so two builds of one
-    output never both pass the check and the later silently replace the earlier. The lock file
-    is removed on release (while still locked): a process that opened it just before then
-    finds, once it holds its flock, that the name now points elsewhere (or nowhere), and tries
-    again on the current file, so the removal never lets two holders in. A killed holder leaves
-    the file; the next build takes it over and removes it.
+    The file is removed while still locked: a process that opened it just before then finds,
+    once it holds its flock, that the name now points elsewhere (or nowhere), and tries again
+    on the current file, so the removal never lets two holders in. A killed holder leaves the
+    file (the kernel drops its flock); the next holder takes it over and removes it.
+    Subclasses name the file and word the refusals.
     """
 
-    def __init__(self, out: Path) -> None:
-        self.out = out
-        self.path = out.with_name(f".{out.name}.lock")
-        self._fd: int | None = None
+    path: Path
 
-    def acquire(self) -> OutputLock:
+    def _where(self) -> Path:  # the folder the refusals name
+        raise NotImplementedError
+
+    def _busy(self, holder: str) -> str:
+        raise NotImplementedError
+
+    def acquire(self) -> _FlockFile:
         for _ in range(100):  # a new file each time a holder removed the one opened
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             except OSError as exc:
-                raise DloDataError(f"cannot create the output lock {self.path.name} "
-                                   f"({exc.strerror})", file=str(self.out)) from exc
+                raise DloDataError(f"cannot create the lock {self.path.name} ({exc.strerror})",
+                                   file=str(self._where())) from exc
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = _describe(fd)
                 os.close(fd)
-                raise DloDataError(
-                    f"another release or export is writing this output ({holder}); wait for "
-                    "it to finish or choose another output folder", file=str(self.out)) from None
+                raise DloDataError(self._busy(holder), file=str(self._where())) from None
             except OSError as exc:
                 os.close(fd)
-                raise DloDataError(f"cannot lock the output ({exc.strerror})",
-                                   file=str(self.out)) from exc
+                raise DloDataError(f"cannot lock {self._where().name} ({exc.strerror})",
+                                   file=str(self._where())) from exc
             if _same_file(fd, self.path):
                 _record_holder(fd)
                 self._fd = fd
                 _HELD.add(fd)
                 return self
             os.close(fd)
-        raise DloDataError("cannot lock the output: its lock file keeps being replaced",
-                           file=str(self.out))
+        raise DloDataError(f"cannot lock {self._where().name}: its lock file keeps being "
+                           "replaced", file=str(self._where()))
 
     @property
     def held(self) -> bool:
@@ -149,16 +99,54 @@ class OutputLock:
             try:
                 os.unlink(self.path)  # still locked: see the class docstring
             except OSError:
-                pass  # a leftover lock file is harmless: the next build takes it over
+                pass  # a leftover lock file is harmless: the next holder takes it over
             fcntl.flock(fd, fcntl.LOCK_UN)
         finally:
             os.close(fd)
 
-    def __enter__(self) -> OutputLock:
+    def __enter__(self) -> _FlockFile:
         return self.acquire()
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+class FolderLock(_FlockFile):
+    """The one writer of a dataset folder: a flock on `<root>/.writer.lock`, which `release()`
+    removes (a finished dataset keeps no empty lock file); process exit drops the flock."""
+
+    def __init__(self, root: Path) -> None:
+        self.path = root / WRITER_LOCK
+        self._fd: int | None = None
+
+    def _where(self) -> Path:
+        return self.path.parent
+
+    def _busy(self, holder: str) -> str:
+        return (f"another writer is using this dataset folder ({holder}); wait for it to "
+                "finish or write elsewhere (one writer per folder)")
+
+
+class OutputLock(_FlockFile):
+    """A flock on `<parent>/.<name>.lock`, beside an output folder that a release or an export
+    builds elsewhere and then swaps in (store/publish.py).
+
+    The lock cannot live inside the output: the folder it is in is exchanged at publish. It is
+    held from the check that the output may be written to the publish, so two builds of one
+    output never both pass the check and the later silently replace the earlier.
+    """
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.path = out.with_name(f".{out.name}.lock")
+        self._fd: int | None = None
+
+    def _where(self) -> Path:
+        return self.out
+
+    def _busy(self, holder: str) -> str:
+        return (f"another release or export is writing this output ({holder}); wait for it "
+                "to finish or choose another output folder")
 
 
 def _same_file(fd: int, path: Path) -> bool:

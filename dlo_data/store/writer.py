@@ -100,8 +100,8 @@ class DatasetWriter:
         manifest_path = self.root / MANIFEST
         if manifest_path.exists() and not (resume or overwrite):
             raise DloDataError(
-                "a dataset already exists here; pass resume to continue it or choose another "
-                "output folder",
+                "a dataset already exists here; pass --resume (resume=True) to continue it or "
+                "choose another output folder",
                 file=str(self.root),
             )
         if manifest_path.exists() and resume:
