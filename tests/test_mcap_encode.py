@@ -74,7 +74,7 @@ def _assert_same_as_reference(path: Path, records, starts=None) -> None:
 def test_fast_encoder_writes_the_reference_documents(tmp_path: Path) -> None:
     recs = [_episode(e) for e in range(7)]
     path = tmp_path / "a.mcap"
-    M.write_mcap_shard(recs, path)
+    M.write_mcap_shard(recs, path, encoding="json")
     _assert_same_as_reference(path, recs)
 
 
@@ -84,7 +84,7 @@ def test_large_coordinates_and_packed_starts(tmp_path: Path) -> None:
     recs = [_episode(e, t=40, scale=(60.0 if e == 2 else 1.0)) for e in range(60)]
     starts, _ = M.packed_starts(recs, 5.0)
     path = tmp_path / "b.mcap"
-    M.write_mcap_shard(recs, path, starts)
+    M.write_mcap_shard(recs, path, starts, encoding="json")
     _assert_same_as_reference(path, recs, starts)
     with open(path, "rb") as f:
         summary = mcap_reader.make_reader(f).get_summary()
@@ -97,15 +97,15 @@ def test_reference_encoder_for_what_columns_cannot_hold(tmp_path: Path) -> None:
     """Coordinates beyond the fixed-point range go through json.dumps; same documents."""
     recs = [_episode(0), _episode(1, scale=2e7)]
     path = tmp_path / "c.mcap"
-    M.write_mcap_shard(recs, path)
+    M.write_mcap_shard(recs, path, encoding="json")
     _assert_same_as_reference(path, recs)
 
 
 def test_output_is_the_same_for_any_number_of_threads(tmp_path: Path) -> None:
     recs = [_episode(e, t=30) for e in range(80)]
     one, four = tmp_path / "1.mcap", tmp_path / "4.mcap"
-    M.write_mcap_shard(recs, one, workers=1)
-    M.write_mcap_shard(recs, four, workers=4)
+    M.write_mcap_shard(recs, one, workers=1, encoding="json")
+    M.write_mcap_shard(recs, four, workers=4, encoding="json")
     assert one.read_bytes() == four.read_bytes()
 
 
@@ -116,7 +116,7 @@ def test_foxglove_content(tmp_path: Path) -> None:
 
     rec = _episode(4)
     path = tmp_path / "d.mcap"
-    M.write_mcap_shard([rec], path)
+    M.write_mcap_shard([rec], path, encoding="json")
     got = _read(path)
     names = {topic: schema for topic, schema, *_ in got}
     assert names == {"/rope/points": "foxglove.PointCloud", "/rope/scene": "foxglove.SceneUpdate",

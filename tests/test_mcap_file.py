@@ -90,7 +90,8 @@ def test_old_point_clouds_without_ids_still_validate() -> None:
     assert sum(1 for s in report.checked for _ in [s]) > 0
 
 
-def test_validate_names_a_state_that_differs(tmp_path: Path) -> None:
+@pytest.mark.parametrize("encoding", ["protobuf", "json"])
+def test_validate_names_a_state_that_differs(tmp_path: Path, encoding: str) -> None:
     from dlo_data.store.manifest import load_manifest
     from dlo_data.store.writer import DatasetWriter
 
@@ -102,7 +103,8 @@ def test_validate_names_a_state_that_differs(tmp_path: Path) -> None:
     mc = root / m.shards[0].mcap.path
     bad = [random_episode(e, 5, seed=2) for e in range(4)]
     bad[2].states[3, 10, 0] += 0.001
-    M.write_mcap_shard(bad[:3] + [random_episode(3, 4, seed=2)], mc)  # one state short too
+    M.write_mcap_shard(bad[:3] + [random_episode(3, 4, seed=2)], mc,  # one state short too
+                       encoding=encoding)
     report = validate_dataset(root)
     rules = [(v.rule, v.message, v.episode, v.step) for v in report.errors]
     assert ("mcap_agreement", "state differs from the Parquet shard", 2, 3) in rules

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _mcap_helpers import messages
 
 from dlo_data.release.build import ReleaseOptions, build_release
 from dlo_data.store.manifest import load_manifest
@@ -24,23 +25,27 @@ def _ranges(paths: list[Path]) -> tuple[dict[int, tuple[int, int]], dict[str, in
     topics: dict[str, int] = {}
     lines = []
     for p in paths:
-        with open(p, "rb") as f:
-            reader = mcap_reader.make_reader(f, validate_crcs=True)
-            for schema, channel, msg in reader.iter_messages():
-                doc = json.loads(msg.data)
-                topics[channel.topic] = topics.get(channel.topic, 0) + 1
-                if channel.topic == "/tf":
-                    assert schema.name == "foxglove.FrameTransform"
-                    assert (doc["parent_frame_id"], doc["child_frame_id"]) == ("world", "table")
-                    continue
-                e = doc["episode_id"]
-                r = ranges.setdefault(e, [msg.log_time, msg.log_time])
-                r[0], r[1] = min(r[0], msg.log_time), max(r[1], msg.log_time)
-                if channel.topic == "/rope/scene":
-                    assert schema.name == "foxglove.SceneUpdate"
-                    rope = doc["entities"][0]
-                    assert rope["id"] == "rope" and rope["frame_id"] == "table"
-                    lines.append((e, doc["step"], rope["lines"][0]))
+        state_times, point_times = set(), set()
+        for schema, topic, msg, doc in messages(p):
+            topics[topic] = topics.get(topic, 0) + 1
+            if topic == "/tf":
+                assert schema == "foxglove.FrameTransform"
+                assert (doc["parent_frame_id"], doc["child_frame_id"]) == ("world", "table")
+                continue
+            if topic == "/rope/points" and "episode_id" not in doc:  # protobuf: no ids,
+                point_times.add(msg.log_time)  # its /rope/state (same log time) has them
+                continue
+            if topic == "/rope/state":
+                state_times.add(msg.log_time)
+            e = doc["episode_id"]
+            r = ranges.setdefault(e, [msg.log_time, msg.log_time])
+            r[0], r[1] = min(r[0], msg.log_time), max(r[1], msg.log_time)
+            if topic == "/rope/scene":
+                assert schema == "foxglove.SceneUpdate"
+                rope = doc["entities"][0]
+                assert rope["id"] == "rope" and rope["frame_id"] == "table"
+                lines.append((e, doc["step"], rope["lines"][0]))
+        assert point_times <= state_times
     return {e: (a, b) for e, (a, b) in ranges.items()}, topics, lines
 
 

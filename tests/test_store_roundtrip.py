@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import base64
 import json
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from _mcap_helpers import messages
 
 from dlo_data import DatasetWriter, open_dataset
 from dlo_data.synthetic import random_episode
@@ -101,32 +101,26 @@ def test_hf_datasets_loads_parquet_shards(dataset, tmp_path):
 
 
 def test_mcap_reader_reads_same_states(dataset):
-    from mcap.reader import make_reader
-
     root, eps = dataset
     by_id = {r.episode_id: r for r in eps}
     n_points = 0
     topics = set()
     for path in sorted((root / "mcap").glob("*.mcap")):
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            summary = reader.get_summary()
-            schemas = {s.name for s in summary.schemas.values()}
-            assert {"foxglove.PointCloud", "foxglove.SceneUpdate"} <= schemas
-            steps = {}
-            for _s, ch, msg in reader.iter_messages():
-                topics.add(ch.topic)
-                doc = json.loads(msg.data)
-                if ch.topic == "/rope/state":
-                    steps[msg.log_time] = (doc["episode_id"], doc["step"])
-                elif ch.topic == "/rope/points":
-                    pts = np.frombuffer(base64.b64decode(doc["data"]), "<f4").reshape(-1, 3)
-                    steps.setdefault(("pts", msg.log_time), pts)
-            for key, value in list(steps.items()):
-                if isinstance(key, tuple):
-                    e, s = steps[key[1]]
-                    np.testing.assert_array_equal(value, by_id[e].states[s])
-                    n_points += 1
+        steps: dict = {}
+        clouds: dict = {}
+        schemas = set()
+        for schema, topic, msg, doc in messages(path):
+            topics.add(topic)
+            schemas.add(schema)
+            if topic == "/rope/state":
+                steps[msg.log_time] = (doc["episode_id"], doc["step"])
+            elif topic == "/rope/points":
+                clouds[msg.log_time] = np.frombuffer(doc["data"], "<f4").reshape(-1, 3)
+        assert {"foxglove.PointCloud", "foxglove.SceneUpdate"} <= schemas
+        for t, pts in clouds.items():
+            e, s = steps[t]
+            np.testing.assert_array_equal(pts, by_id[e].states[s])
+            n_points += 1
     assert {"/rope/points", "/rope/scene", "/rope/state", "/rope/action"} <= topics
     assert n_points == sum(r.n_transitions + 1 for r in eps)
 

@@ -217,9 +217,13 @@ _STRIP_DECIMALS = 5
 _ORDER = ("/rope/points", "/rope/scene", "/rope/state", "/tf", "/rope/action")
 
 
+ENCODINGS = ("protobuf", "json")
+DEFAULT_ENCODING = "protobuf"
+
+
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                      starts: Mapping[int, float] | None = None, *,
-                     workers: int | None = None) -> None:
+                     workers: int | None = None, encoding: str = DEFAULT_ENCODING) -> None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
@@ -229,17 +233,33 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
     (|x| too large, non-finite) go through the reference dict builders and `json.dumps`. The
     JSON documents are the same either way (tests/test_mcap_encode.py). `workers` threads
     (default `default_workers()`) encode batches at once; the file is the same for any count.
+
+    `encoding`: "protobuf" (the default: Foxglove's own protobuf schemas and ours,
+    `store/mcap_proto.py`, `store/proto_schemas.py`) or "json" (what every file was before;
+    still read and validated).
     """
     if workers is None:
         workers = default_workers()
+    if encoding not in ENCODINGS:
+        raise ValueError(f"MCAP encoding {encoding!r}: one of {', '.join(ENCODINGS)}")
     from dlo_data.store.mcap_file import ChunkedWriter
 
     with open(path, "wb") as f:
         w = ChunkedWriter(f)
-        w.start(profile="", library="dlo-data")
-        channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
-                                      schema_encoding="jsonschema", message_encoding="json")
-                    for topic, (name, schema) in TOPICS.items()}
+        if encoding == "protobuf":
+            from dlo_data.store.proto_schemas import topics
+
+            w.start(profile="", library="dlo-data")
+            channels = {topic: w.register(topic, name, fds, schema_encoding="protobuf",
+                                          message_encoding="protobuf")
+                        for topic, (name, fds) in topics().items()}
+            encode_rows = _encode_rows_proto
+        else:
+            w.start(profile="", library="dlo-data")
+            channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
+                                          schema_encoding="jsonschema", message_encoding="json")
+                        for topic, (name, schema) in TOPICS.items()}
+            encode_rows = _encode_rows
         ids = [channels[t] for t in _ORDER]
         timeline: dict[str, list[int]] = {}
         logs = []
@@ -253,7 +273,8 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             logs.append(log)
 
         def encode(batch: list[int]) -> list:
-            return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids)
+            return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids,
+                                 encode_rows)
 
         for built in _in_order(encode, list(_batches(records)), workers):
             for chunk in built:
@@ -300,10 +321,12 @@ def _in_order(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[A
                 fut.cancel()
 
 
-def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]) -> list:
+def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int],
+                  encode_rows: Callable[..., tuple[memoryview, np.ndarray]]) -> list:
     from dlo_data.store.mcap_file import build_chunk
 
-    return [build_chunk(c, compression_level=ZSTD_LEVEL) for c in _encode_chunks(recs, logs, ids)]
+    return [build_chunk(c, compression_level=ZSTD_LEVEL)
+            for c in _encode_chunks(recs, logs, ids, encode_rows)]
 
 
 def _batches(records: Sequence[EpisodeRecord]) -> Iterator[list[int]]:
@@ -321,13 +344,15 @@ def _batches(records: Sequence[EpisodeRecord]) -> Iterator[list[int]]:
         yield batch
 
 
-def _encode_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]
+def _encode_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int],
+                   encode_rows: Callable[..., tuple[memoryview, np.ndarray]] | None = None
                    ) -> Iterator:
     """The batch's message records cut into chunks of whole episodes (~CHUNK_BYTES each)."""
     from dlo_data.store.mcap_file import ChunkMessages
 
     log = np.concatenate(logs)
-    flat, sizes = _encode_rows(recs, log, ids)  # sizes: (rows, 5) record bytes, 0 = absent
+    # sizes: (rows, 5) record bytes, 0 = absent
+    flat, sizes = (encode_rows or _encode_rows)(recs, log, ids)
     row_end = np.cumsum(sizes.sum(axis=1))
     msg_off = (row_end - sizes.sum(axis=1))[:, None] + np.cumsum(sizes, axis=1) - sizes
     ep_end = np.cumsum([r.states.shape[0] for r in recs])
@@ -380,6 +405,17 @@ def _encodable(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> bool:
             and J.fixed_fits(rows["delta"] * 1.5, _MARKER_DECIMALS)  # arrow lengths too
             and all(0 <= i < r.states.shape[1] for r in recs for i in (r.index.min(initial=0),
                                                                           r.index.max(initial=0))))
+
+
+def _encode_rows_proto(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
+                       ) -> tuple[memoryview, np.ndarray]:
+    """`_encode_rows` in protobuf (store/mcap_proto.py): one layout for any values."""
+    from dlo_data.store.mcap_proto import encode_rows
+
+    per_episode = {k: [getattr(r, k).encode() for r in recs]
+                   for k in ("source", "rope_id", "recipe_id")}
+    return encode_rows(_rows(recs), recs[0].states.shape[1], log, ids, per_episode,
+                       [r.states.shape[0] for r in recs])
 
 
 def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
@@ -634,6 +670,11 @@ def iter_mcap_state_batches(path: Path
                 return
             points = next((c for c in summary.channels.values()
                            if c.topic == "/rope/points"), None)
+            if points is not None and points.message_encoding == "protobuf":
+                from dlo_data.store.mcap_proto import iter_state_batches
+
+                yield from iter_state_batches(f, summary)
+                return
             schema = summary.schemas.get(points.schema_id) if points is not None else None
             if points is None or schema is None or b'"episode_id"' not in schema.data:
                 yield from _batched(_iter_states_paired(path))

@@ -1,0 +1,394 @@
+"""The MCAP twin's messages in protobuf: built for a batch of states at once, and one at a time.
+
+`encode_rows` writes every message record of a batch (the MCAP record header and the protobuf
+message) as numpy byte columns (`store/proto_columns.py`); `reference_messages` builds the same
+messages one state at a time with the official classes (`foxglove_schemas_protobuf`, and
+`dlo_data.RopeState` / `dlo_data.BimanualAction` of `store/proto_schemas.py`): the definition
+of the content, which tests/test_mcap_proto.py holds the fast path to.
+
+Content (docs/interop.md): `/rope/points` the exact float32 state; `/rope/scene` the rope as a
+line strip (its entity's metadata: `episode_id`, `step`) through the segment centres rounded
+to 2^-17 m (7.6 um, for drawing; a dyadic grid keeps the doubles short after zstd) and, per
+active hand, a sphere on the grasped segment and an arrow along its delta (exact doubles);
+`/tf` world -> table once per episode;
+`/rope/state` and `/rope/action` every field of the Parquet row they stand for.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from dlo_data.records import EpisodeRecord
+from dlo_data.schema import HANDS
+from dlo_data.store import proto_columns as P
+
+FRAME = "table"
+ROOT_FRAME = "world"
+STRIP_SCALE = 2.0 ** 17  # the line strip's grid: 1 / 2^17 m
+ROPE_COLOR = (0.2, 0.2, 0.2, 1.0)
+HAND_COLORS = {"left": (0x1D / 255, 0x4E / 255, 0xD8 / 255, 1.0),
+               "right": (0xC0 / 255, 0x26 / 255, 0xD3 / 255, 1.0)}
+LINE_THICKNESS = 0.004
+SPHERE_SIZE = 0.015
+SHAFT_DIAMETER, HEAD_DIAMETER = 0.003, 0.008
+# message order within a state: points, scene, state, tf, action
+ORDER = ("/rope/points", "/rope/scene", "/rope/state", "/tf", "/rope/action")
+
+
+def strip_points(points: np.ndarray) -> np.ndarray:
+    """The line strip's vertices: the state on the 2^-17 m grid (float64)."""
+    return np.round(np.asarray(points, np.float64) * STRIP_SCALE) / STRIP_SCALE
+
+
+def arrow_values(delta: np.ndarray) -> list[np.ndarray]:
+    """(..., 2) deltas -> [qz, qw, shaft length, head length] of the arrows along them."""
+    d = np.asarray(delta, np.float64)
+    length = np.hypot(d[..., 0], d[..., 1])
+    yaw = np.arctan2(d[..., 1], d[..., 0])
+    return [np.sin(yaw / 2), np.cos(yaw / 2), np.maximum(length * 0.7, 1e-4),
+            np.maximum(length * 0.3, 1e-4)]
+
+
+def _marker_on(active: np.ndarray, index: np.ndarray, n_seg: int) -> np.ndarray:
+    """Hands that get a marker: active and grasping a segment that exists."""
+    return active & (index >= 0) & (index < n_seg)
+
+
+# -- one state at a time, with the official classes ------------------------------------------
+def _classes() -> Any:
+    import foxglove_schemas_protobuf as F  # noqa: F401
+    from foxglove_schemas_protobuf.ArrowPrimitive_pb2 import ArrowPrimitive
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.Pose_pb2 import Pose
+    from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+    from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+    from google.protobuf.duration_pb2 import Duration
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    return dict(ArrowPrimitive=ArrowPrimitive, Color=Color, FrameTransform=FrameTransform,
+                LinePrimitive=LinePrimitive, PackedElementField=PackedElementField,
+                Point3=Point3, PointCloud=PointCloud, Pose=Pose, Quaternion=Quaternion,
+                SceneEntity=SceneEntity, SceneUpdate=SceneUpdate,
+                SpherePrimitive=SpherePrimitive, Vector3=Vector3, Duration=Duration,
+                Timestamp=Timestamp)
+
+
+def _color(c: Any, rgba: tuple[float, float, float, float]) -> Any:
+    return c["Color"](r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def _identity(c: Any) -> Any:
+    return c["Pose"](position=c["Vector3"](), orientation=c["Quaternion"](w=1.0))
+
+
+def _fields(c: Any) -> list:
+    return [c["PackedElementField"](name=n, offset=4 * i, type=7) for i, n in enumerate("xyz")]
+
+
+def _where(c: Any, episode_id: int, step: int) -> list:
+    """The rope entity's metadata: its episode and step (shown by Foxglove on selection)."""
+    from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+
+    return [KeyValuePair(key="episode_id", value=str(episode_id)),
+            KeyValuePair(key="step", value=str(step))]
+
+
+def _entity(c: Any, t: Any, name: str) -> Any:
+    return c["SceneEntity"](timestamp=t, frame_id=FRAME, id=name, lifetime=c["Duration"]())
+
+
+def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str, Any]]:
+    """topic -> protobuf message of every state of `rec` at log times `log` (ns)."""
+    from dlo_data.store.proto_schemas import rope_class
+
+    c = _classes()
+    state_cls, action_cls, hand_cls = (rope_class(n) for n in
+                                       ("RopeState", "BimanualAction", "HandAction"))
+    ts = rec.timestamps_or_default()
+    n_seg = rec.states.shape[1]
+    for t in range(rec.states.shape[0]):
+        t_ns = int(log[t])
+        stamp = c["Timestamp"](seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
+        pts = rec.states[t]
+        msgs: dict[str, Any] = {"/rope/points": c["PointCloud"](
+            timestamp=stamp, frame_id=FRAME, pose=_identity(c), point_stride=12,
+            fields=_fields(c), data=np.ascontiguousarray(pts, dtype="<f4").tobytes())}
+        rope = _entity(c, stamp, "rope")
+        rope.metadata.extend(_where(c, rec.episode_id, t))
+        rope.lines.append(c["LinePrimitive"](
+            type=0, pose=_identity(c), thickness=LINE_THICKNESS,
+            points=[c["Point3"](x=x, y=y, z=z) for x, y, z in strip_points(pts).tolist()],
+            color=_color(c, ROPE_COLOR)))
+        grasps = _entity(c, stamp, "grasps")
+        has_action = t < rec.n_transitions
+        for h, hand in enumerate(HANDS):
+            if not has_action:
+                continue
+            idx = int(rec.index[t, h])
+            if not _marker_on(np.asarray(rec.active[t, h]), np.asarray(idx), n_seg):
+                continue
+            x, y, z = np.asarray(pts[idx], np.float64).tolist()
+            qz, qw, shaft, head = (float(v) for v in arrow_values(rec.delta[t, h]))
+            grasps.arrows.append(c["ArrowPrimitive"](
+                pose=c["Pose"](position=c["Vector3"](x=x, y=y, z=z),
+                               orientation=c["Quaternion"](z=qz, w=qw)),
+                shaft_length=shaft, shaft_diameter=SHAFT_DIAMETER, head_length=head,
+                head_diameter=HEAD_DIAMETER, color=_color(c, HAND_COLORS[hand])))
+            grasps.spheres.append(c["SpherePrimitive"](
+                pose=c["Pose"](position=c["Vector3"](x=x, y=y, z=z),
+                               orientation=c["Quaternion"](w=1.0)),
+                size=c["Vector3"](x=SPHERE_SIZE, y=SPHERE_SIZE, z=SPHERE_SIZE),
+                color=_color(c, HAND_COLORS[hand])))
+        msgs["/rope/scene"] = c["SceneUpdate"](entities=[rope, grasps])
+        msgs["/rope/state"] = state_cls(
+            episode_id=rec.episode_id, step=t, source=rec.source, rope_id=rec.rope_id,
+            recipe_id=rec.recipe_id, timestamp=float(ts[t]), n_segments=n_seg)
+        if t == 0:
+            msgs["/tf"] = c["FrameTransform"](
+                timestamp=stamp, parent_frame_id=ROOT_FRAME, child_frame_id=FRAME,
+                translation=c["Vector3"](), rotation=c["Quaternion"](w=1.0))
+        if has_action:
+            hands = {hand: hand_cls(active=bool(rec.active[t, h]), index=int(rec.index[t, h]),
+                                    delta=[float(v) for v in rec.delta[t, h]])
+                     for h, hand in enumerate(HANDS)}
+            msgs["/rope/action"] = action_cls(episode_id=rec.episode_id, step=t, **hands)
+        yield msgs
+
+
+# -- a batch at once, as byte columns --------------------------------------------------------
+@lru_cache(maxsize=1)
+def _constants() -> dict[str, bytes]:
+    """The constant parts of the messages, serialized by the official classes (a message
+    with only some fields set serializes to exactly those fields, in number order)."""
+    c = _classes()
+    ident = _identity(c)
+    out = {
+        # PointCloud fields 2-5 (frame_id, pose, point_stride, fields)
+        "cloud_mid": c["PointCloud"](frame_id=FRAME, pose=ident, point_stride=12,
+                                     fields=_fields(c)).SerializeToString(),
+        # SceneEntity fields 2-4 (frame_id, id, lifetime)
+        "rope_mid": _entity(c, None, "rope").SerializeToString(),
+        "grasps_mid": _entity(c, None, "grasps").SerializeToString(),
+        # LinePrimitive fields 1-3 (type LINE_STRIP = 0, the default: not written), and 6
+        "line_head": c["LinePrimitive"](type=0, pose=ident,
+                                        thickness=LINE_THICKNESS).SerializeToString(),
+        "line_color": c["LinePrimitive"](color=_color(c, ROPE_COLOR)).SerializeToString(),
+        # FrameTransform fields 2-5
+        "tf_rest": c["FrameTransform"](parent_frame_id=ROOT_FRAME, child_frame_id=FRAME,
+                                       translation=c["Vector3"](),
+                                       rotation=c["Quaternion"](w=1.0)).SerializeToString(),
+        # SpherePrimitive: pose.orientation (Pose field 2); fields 2-3 (size, colour)
+        "identity_orientation": c["Pose"](orientation=c["Quaternion"](w=1.0))
+        .SerializeToString(),
+    }
+    for hand in HANDS:
+        color = _color(c, HAND_COLORS[hand])
+        out[f"sphere_tail_{hand}"] = c["SpherePrimitive"](
+            size=c["Vector3"](x=SPHERE_SIZE, y=SPHERE_SIZE, z=SPHERE_SIZE),
+            color=color).SerializeToString()
+        out[f"arrow_color_{hand}"] = c["ArrowPrimitive"](color=color).SerializeToString()
+    return out
+
+
+def _timestamp(sec: np.ndarray, nsec: np.ndarray) -> P.Msg:
+    """google.protobuf.Timestamp {seconds = 1, nanos = 2}."""
+    return [P.const(P.tag(1, P.VARINT)), P.varint(sec), P.const(P.tag(2, P.VARINT)),
+            P.varint(nsec)]
+
+
+def _d(field: int) -> bytes:
+    return P.tag(field, P.I64)
+
+
+def _position(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[bytes | np.ndarray]:
+    """Pose.position = Vector3 {x, y, z} (pieces of a fixed record)."""
+    return [P.tag(1, P.LEN) + bytes([27]), _d(1), x, _d(2), y, _d(3), z]
+
+
+def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: list[int],
+                per_episode: dict[str, list[bytes]], counts: list[int]
+                ) -> tuple[memoryview, np.ndarray]:
+    """Every message record of a batch, state after state in `ORDER`: the bytes and
+    (rows, 5) record sizes (0 where a state has no such message). `rows` as
+    `mcap_shard._rows`; `per_episode` the source, rope_id and recipe_id of each episode and
+    `counts` its states."""
+    from dlo_data.store.mcap_file import MSG_HEADER_BYTES, message_headers
+
+    k = _constants()
+    n = len(log)
+    step = rows["step"]
+    log = log.astype(np.uint64)
+    sec, nsec = (a.astype(np.int64) for a in np.divmod(log, np.uint64(1_000_000_000)))
+    stamp = P.field(1, _timestamp(sec, nsec), n)
+    pts = rows["states"]
+
+    # /rope/points: foxglove.PointCloud
+    raw = np.ascontiguousarray(pts, dtype="<f4").reshape(n, -1).view(np.uint8)
+    points: P.Msg = [*stamp, P.const(k["cloud_mid"]),
+                     P.const(P.tag(6, P.LEN) + P._varint_bytes(raw.shape[1])), P.block(raw)]
+
+    # /rope/scene: foxglove.SceneUpdate {entities = 2: [rope, grasps]}
+    strip = strip_points(pts)
+    vertex = P.record(n * n_seg, [P.tag(5, P.LEN) + bytes([27]), _d(1), strip[..., 0].ravel(),
+                                  _d(2), strip[..., 1].ravel(), _d(3), strip[..., 2].ravel()])
+    line: P.Msg = [P.const(k["line_head"]), P.block(vertex.reshape(n, -1)),
+                   P.const(k["line_color"])]
+    where: P.Msg = []
+    for key, value in (("episode_id", rows["episode"]), ("step", step)):
+        kv = [P.const(P.tag(1, P.LEN) + P._varint_bytes(len(key)) + key.encode()
+                      + P.tag(2, P.LEN)), P.decimals(value)]
+        where += P.field(6, kv, n)
+    rope = [*stamp, P.const(k["rope_mid"]), *where, *P.field(11, line, n)]
+    grasps: P.Msg = [*stamp, P.const(k["grasps_mid"])]
+    on = _marker_on(rows["active"], rows["index"], n_seg) & rows["has_action"][:, None]
+    arrows, spheres = [], []
+    for h, hand in enumerate(HANDS):
+        p = pts[np.arange(n), np.clip(rows["index"][:, h], 0, n_seg - 1)].astype(np.float64)
+        pos = _position(p[:, 0], p[:, 1], p[:, 2])
+        qz, qw, shaft, head = arrow_values(rows["delta"][:, h])
+        orient: list[bytes | np.ndarray] = [P.tag(2, P.LEN) + bytes([18]), _d(3), qz, _d(4), qw]
+        pose = P.tag(1, P.LEN) + bytes([29 + 20])
+        arrow = P.record(n, [pose, *pos, *orient, _d(2), shaft,
+                             _d(3) + np.float64(SHAFT_DIAMETER).tobytes(), _d(4), head,
+                             _d(5) + np.float64(HEAD_DIAMETER).tobytes()])
+        arrow_msg = [P.block(arrow), P.const(k[f"arrow_color_{hand}"])]
+        arrows += P.only(P.field(7, arrow_msg, n), on[:, h])
+        ident = k["identity_orientation"]
+        sphere = P.record(n, [P.tag(1, P.LEN) + bytes([29 + len(ident)]), *pos, ident])
+        sphere_msg = [P.block(sphere), P.const(k[f"sphere_tail_{hand}"])]
+        spheres += P.only(P.field(9, sphere_msg, n), on[:, h])
+    grasps += arrows + spheres
+    scene = P.field(2, rope, n) + P.field(2, grasps, n)
+
+    # /rope/state: dlo_data.RopeState
+    ep_rows = np.repeat(np.arange(len(counts)), counts)
+    strs = [P.rows_of(P.texts(per_episode[key]), ep_rows)
+            for key in ("source", "rope_id", "recipe_id")]
+    state: P.Msg = [P.const(P.tag(1, P.VARINT)), P.varint(rows["episode"]),
+                    P.const(P.tag(2, P.VARINT)), P.varint(step)]
+    for f, s in zip((3, 4, 5), strs):
+        state += [P.const(P.tag(f, P.LEN)), s]
+    state += [P.block(P.record(n, [_d(6), rows["timestamp"].astype(np.float64),
+                                   P.tag(7, P.VARINT)])),
+              P.varint(np.full(n, n_seg, np.int64))]
+
+    # /tf: foxglove.FrameTransform, on each episode's first state
+    tf = [*stamp, P.const(k["tf_rest"])]
+
+    # /rope/action: dlo_data.BimanualAction, on every state but an episode's last
+    action: P.Msg = [P.const(P.tag(1, P.VARINT)), P.varint(rows["episode"]),
+                     P.const(P.tag(2, P.VARINT)), P.varint(step)]
+    for h in range(len(HANDS)):
+        d = rows["delta"][:, h].astype(np.float64)
+        hand_msg = [P.block(P.record(n, [P.tag(1, P.VARINT), rows["active"][:, h].astype(
+                        np.uint8), P.tag(2, P.VARINT)])),
+                    P.varint(rows["index"][:, h]),
+                    P.block(P.record(n, [P.tag(3, P.LEN) + bytes([16]), d[:, 0], d[:, 1]]))]
+        action += P.field(3 + h, hand_msg, n)
+
+    present = [np.ones(n, bool), np.ones(n, bool), np.ones(n, bool), step == 0,
+               rows["has_action"]]
+    messages = []
+    for j, msg in enumerate((points, scene, state, tf, action)):
+        size = P.length(msg, n)
+        header = P.block(message_headers(ids[j], size, step, log))
+        messages.append(P.only([header, *msg], present[j]))
+    flat, sizes = P.assemble(messages, n)
+    assert (sizes[:, :3] > MSG_HEADER_BYTES).all()
+    return flat, sizes
+
+
+# -- reading for checks ----------------------------------------------------------------------
+_NUMERIC = {7: "<f4", 8: "<f8"}  # foxglove.NumericType FLOAT32, FLOAT64
+
+
+def cloud_points(cloud: Any) -> np.ndarray:
+    """(N, 3) float32 x/y/z of a decoded foxglove.PointCloud (x, y, z fields of FLOAT32 or
+    FLOAT64 at any offsets and stride); ValueError for anything else."""
+    by_name = {f.name: f for f in cloud.fields}
+    if not {"x", "y", "z"} <= by_name.keys() or cloud.point_stride == 0:
+        raise ValueError("point cloud without x, y, z fields")
+    stride = int(cloud.point_stride)
+    data = cloud.data
+    if len(data) % stride:
+        raise ValueError(f"point cloud data of {len(data)} bytes, stride {stride}")
+    if (stride == 12 and [(by_name[c].offset, by_name[c].type) for c in "xyz"]
+            == [(0, 7), (4, 7), (8, 7)]):
+        return np.frombuffer(data, "<f4").reshape(-1, 3)
+    try:
+        dt = np.dtype({"names": list("xyz"), "formats": [_NUMERIC[by_name[c].type] for c in "xyz"],
+                       "offsets": [by_name[c].offset for c in "xyz"], "itemsize": stride})
+    except KeyError as exc:
+        raise ValueError("point cloud field of a type other than FLOAT32/FLOAT64") from exc
+    rec = np.frombuffer(data, dt)
+    return np.stack([rec[c] for c in "xyz"], axis=1).astype(np.float32)
+
+
+def iter_state_batches(stream: Any, summary: Any
+                       ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(episode ids, steps, points (k, N, 3) float32) of a protobuf twin, chunk by chunk in
+    file order (CRCs checked): `/rope/points` paired with the `/rope/state` message of the
+    same log time (which names the episode and step), both decoded with the classes built
+    from the file's own schemas. A point cloud whose state is in a later chunk waits for it.
+    """
+    from dlo_data.store.mcap_file import chunk_messages, iter_chunks
+    from dlo_data.store.proto_schemas import message_class
+
+    by_topic = {c.topic: c for c in summary.channels.values()}
+    if "/rope/points" not in by_topic or "/rope/state" not in by_topic:
+        raise ValueError("no /rope/points or /rope/state channel")
+    pc, st = by_topic["/rope/points"], by_topic["/rope/state"]
+    classes = []
+    for ch in (pc, st):
+        schema = summary.schemas[ch.schema_id]
+        if schema.encoding != "protobuf":
+            raise ValueError(f"{ch.topic}: schema encoding {schema.encoding!r}")
+        classes.append(message_class(schema.name, schema.data))
+    cloud_cls, state_cls = classes
+    where: dict[int, tuple[int, int]] = {}  # log time -> (episode, step), not yet paired
+    waiting: dict[int, np.ndarray] = {}  # log time -> points, not yet paired
+    stream.seek(0)
+    for data, _ in iter_chunks(stream):
+        got: list[tuple[int, int, np.ndarray]] = []
+        for channel, log_time, msg in chunk_messages(data, {pc.id, st.id}):
+            if channel == st.id:
+                s = state_cls.FromString(msg)
+                key = (int(s.episode_id), int(s.step))
+                if log_time in waiting:
+                    got.append((*key, waiting.pop(log_time)))
+                else:
+                    where[log_time] = key
+            else:
+                pts = cloud_points(cloud_cls.FromString(msg))
+                if log_time in where:
+                    got.append((*where.pop(log_time), pts))
+                else:
+                    waiting[log_time] = pts
+        if got:
+            yield _stacked(got)
+    if waiting:
+        raise ValueError(f"{len(waiting)} point clouds without a /rope/state message")
+
+
+def _stacked(got: list[tuple[int, int, np.ndarray]]
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e = np.array([g[0] for g in got], np.int64)
+    s = np.array([g[1] for g in got], np.int64)
+    pts = [g[2] for g in got]
+    if len({p.shape for p in pts}) == 1:
+        return e, s, np.stack(pts)
+    out = np.empty(len(pts), dtype=object)  # mixed sizes: one array per state
+    out[:] = pts
+    return e, s, out

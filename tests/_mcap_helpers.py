@@ -1,0 +1,50 @@
+"""MCAP messages as plain dicts through the official readers, whatever the file's encoding.
+
+JSON messages are `json.loads`; protobuf ones are decoded by `mcap_protobuf`'s decoder (classes
+built from the file's own schemas) and turned into the same shape: field names as in the
+schema, bytes as bytes, a point cloud's `data` as bytes either way (JSON's base64 decoded), and
+the episode and step of a scene from its rope entity's metadata.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+
+def to_dict(msg: Any) -> dict:
+    out: dict = {}
+    for f in msg.DESCRIPTOR.fields:
+        v = getattr(msg, f.name)
+        if f.message_type is not None:
+            out[f.name] = [to_dict(x) for x in v] if f.is_repeated else to_dict(v)
+        else:
+            out[f.name] = list(v) if f.is_repeated else v
+    return out
+
+
+def messages(path: Path) -> Iterator[tuple[str, str, Any, dict]]:
+    """(schema name, topic, mcap message, document) of every message, CRCs checked."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        for schema, ch, msg in reader.iter_messages():
+            if ch.message_encoding == "json":
+                doc = json.loads(msg.data)
+                if ch.topic == "/rope/points":
+                    doc["data"] = base64.b64decode(doc["data"])
+            else:
+                if schema.id not in decoders:
+                    decoders[schema.id] = factory.decoder_for(ch.message_encoding, schema)
+                doc = to_dict(decoders[schema.id](msg.data))
+                if ch.topic == "/rope/scene":
+                    meta = {kv["key"]: kv["value"] for kv in doc["entities"][0]["metadata"]}
+                    doc["episode_id"], doc["step"] = int(meta["episode_id"]), int(meta["step"])
+            yield schema.name, ch.topic, msg, doc

@@ -1,0 +1,150 @@
+"""The MCAP twin in protobuf (issue 34), read back with the official readers only.
+
+The file is read by `mcap.reader` (CRCs validated) with `mcap_protobuf`'s decoder, which builds
+the message classes from the schemas the file carries; each message must equal, field for
+field, the one `mcap_proto.reference_messages` builds with the official classes of
+`foxglove_schemas_protobuf` (and ours). The schemas must be Foxglove's own descriptors.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dlo_data.records import EpisodeRecord
+from dlo_data.store import mcap_proto as MP
+from dlo_data.store import mcap_shard as M
+from dlo_data.synthetic import random_episode
+
+mcap_reader = pytest.importorskip("mcap.reader")
+decoder = pytest.importorskip("mcap_protobuf.decoder")
+pytest.importorskip("foxglove_schemas_protobuf")
+
+
+def _decoded(path: Path) -> list:
+    with open(path, "rb") as f:
+        reader = mcap_reader.make_reader(f, validate_crcs=True,
+                                         decoder_factories=[decoder.DecoderFactory()])
+        return [(schema, ch, msg, dec) for schema, ch, msg, dec in
+                reader.iter_decoded_messages(log_time_order=False)]
+
+
+def _canonical(msg) -> bytes:
+    return msg.SerializeToString(deterministic=True)
+
+
+def _expected(recs: list[EpisodeRecord], starts=None) -> list[tuple[str, int, int, bytes]]:
+    out = []
+    for rec in recs:
+        e = rec.episode_id
+        log = (M._log_times(rec, float(starts[e]), None) if starts is not None else
+               M._log_times(rec, M.episode_start_s(e), M.EPISODE_SLOT_S - M.EPISODE_GAP_S))
+        for t, msgs in enumerate(MP.reference_messages(rec, log)):
+            for topic in MP.ORDER:
+                if topic in msgs:
+                    out.append((topic, int(log[t]), t, _canonical(msgs[topic])))
+    return out
+
+
+def _odd_episodes() -> list[EpisodeRecord]:
+    """Varied layouts: long episodes (steps >= 128: 2-byte varints), large ids, both hands,
+    no hands, a grasp index out of range, odd timestamps, a far coordinate, NaN."""
+    recs = [random_episode(e, t, seed=5) for e, t in ((0, 3), (1, 140), (200, 5), (70000, 2))]
+    r = recs[2]
+    r.active[:] = True
+    r.index[1, 0] = 99  # no such segment: no marker, the action keeps it
+    r.states[2, 4] = [1234.5, -0.25, 3e-9]
+    r.states[3, 0, 0] = np.nan
+    ts = np.cumsum(np.random.default_rng(0).uniform(0.001, 3.0, r.states.shape[0]))
+    recs[2] = EpisodeRecord.from_actions(r.episode_id, r.states, r.active, r.index, r.delta,
+                                         source="real", rope_id="rope-é", recipe_id="",
+                                         timestamps=ts)
+    recs[3].active[:] = False
+    return recs
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_messages_decode_to_the_reference(tmp_path: Path, packed: bool) -> None:
+    recs = _odd_episodes()
+    starts = M.packed_starts(recs, 12345.678)[0] if packed else None
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path, starts)
+    got = [(ch.topic, msg.log_time, msg.sequence, _canonical(dec))
+           for _s, ch, msg, dec in _decoded(path)]
+    want = _expected(recs, starts)
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert g == w
+
+
+def test_schemas_are_foxglove_own(tmp_path: Path) -> None:
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from google.protobuf import descriptor_pb2
+
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard([random_episode(0, 4, seed=1)], path)
+    with open(path, "rb") as f:
+        summary = mcap_reader.make_reader(f, validate_crcs=True).get_summary()
+    by_topic = {c.topic: (summary.schemas[c.schema_id], c) for c in summary.channels.values()}
+    official = {"/rope/points": PointCloud, "/rope/scene": SceneUpdate, "/tf": FrameTransform}
+    for topic, cls in official.items():
+        schema, ch = by_topic[topic]
+        assert (schema.name, schema.encoding, ch.message_encoding) == (
+            cls.DESCRIPTOR.full_name, "protobuf", "protobuf")
+        files = {fd.name: fd for fd in descriptor_pb2.FileDescriptorSet.FromString(
+            schema.data).file}
+        own = descriptor_pb2.FileDescriptorProto()
+        cls.DESCRIPTOR.file.CopyToProto(own)
+        assert files[own.name] == own
+    for topic, name in (("/rope/state", "dlo_data.RopeState"),
+                        ("/rope/action", "dlo_data.BimanualAction")):
+        assert by_topic[topic][0].name == name and by_topic[topic][0].encoding == "protobuf"
+
+
+def test_scene_draws_the_rope_and_the_grasps(tmp_path: Path) -> None:
+    rec = random_episode(3, 6, seed=2)
+    rec.active[0] = [True, False]
+    rec.active[1] = [True, True]
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard([rec], path)
+    scenes = [dec for _s, ch, _m, dec in _decoded(path) if ch.topic == "/rope/scene"]
+    rope, grasps = scenes[1].entities
+    assert (rope.id, rope.frame_id, grasps.id) == ("rope", "table", "grasps")
+    assert {kv.key: kv.value for kv in rope.metadata} == {"episode_id": "3", "step": "1"}
+    pts = np.array([[p.x, p.y, p.z] for p in rope.lines[0].points])
+    np.testing.assert_allclose(pts, rec.states[1], atol=2.0 ** -18)
+    assert np.all(pts * 2**17 == np.round(pts * 2**17))  # on the 2^-17 m grid
+    assert len(grasps.spheres) == len(grasps.arrows) == 2
+    i = int(rec.index[1, 1])
+    s = grasps.spheres[1].pose.position
+    assert (s.x, s.y, s.z) == tuple(float(v) for v in rec.states[1, i])
+    assert len(scenes[0].entities[1].spheres) == 1 and not scenes[-1].entities[1].spheres
+
+
+def test_checks_read_the_states_back(tmp_path: Path) -> None:
+    recs = _odd_episodes()
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path)
+    by_id = {r.episode_id: r for r in recs}
+    n = 0
+    for e, st, pts in M.iter_mcap_state_batches(path):
+        for i in range(len(e)):
+            np.testing.assert_array_equal(pts[i], by_id[int(e[i])].states[int(st[i])])
+            n += 1
+    assert n == sum(r.states.shape[0] for r in recs)
+
+
+def test_encoding_choice_is_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="one of protobuf, json"):
+        M.write_mcap_shard([random_episode(0, 2)], tmp_path / "a.mcap", encoding="cbor")
+
+
+def test_same_file_for_any_thread_count(tmp_path: Path) -> None:
+    recs = [random_episode(e, 56, seed=0) for e in range(80)]
+    M.write_mcap_shard(recs, tmp_path / "one.mcap", workers=1)
+    M.write_mcap_shard(recs, tmp_path / "four.mcap", workers=4)
+    assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "four.mcap").read_bytes()
