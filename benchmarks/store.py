@@ -2,7 +2,9 @@
 
 The anchor is the same data saved as raw float32 `.npy` (np.save / np.load with mmap) in the
 same run. Also the cost of read checksums: the same data written with and without them, read
-the same way. Usage: python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
+the same way. The MCAP twin in protobuf (the default) and in JSON (before issue 34), with
+its size against the Parquet shards. Usage:
+python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
 """
 
 from __future__ import annotations
@@ -68,17 +70,24 @@ def main() -> None:
             ds.blocks(s.id)
         return time.perf_counter() - t0
 
-    variants = (("dlo-data parquet", False, True), ("parquet, no read checksums", False, False),
-                ("dlo-data parquet+mcap", True, True))
+    variants = (("dlo-data parquet", False, True, "protobuf"),
+                ("parquet, no read checksums", False, False, "protobuf"),
+                ("dlo-data parquet+mcap", True, True, "protobuf"),
+                ("parquet+mcap json (before)", True, True, "json"))
     written = []
-    for label, mcap, checksums in variants:
-        root = args.out / label.replace(" ", "_").replace("+", "_").replace(",", "")
+    mcap_bytes = {}
+    for label, mcap, checksums, encoding in variants:
+        root = args.out / (label.replace(" ", "_").replace("+", "_").replace(",", "")
+                           .replace("(", "").replace(")", ""))
         t0 = time.perf_counter()
         with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap,
-                           checksums=checksums) as w:
+                           checksums=checksums, mcap_encoding=encoding) as w:
             for r in eps:
                 w.add(r)
         written.append((label, root, time.perf_counter() - t0))
+        if mcap:
+            mcap_bytes[label] = (sum(p.stat().st_size for p in root.rglob("*.mcap")),
+                                 sum(p.stat().st_size for p in root.rglob("*.parquet")))
     # reads interleaved across variants, best of --repeats: the CPUs are shared
     reads = {label: float("inf") for label, _, _ in written}
     decodes = dict(reads)
@@ -97,6 +106,9 @@ def main() -> None:
         print(f"{label:<28}{n_tr / tw:>12,.0f}{raw_bytes / 1e6 / tw:>12.1f}{n_tr / tr:>12,.0f}"
               f"{raw_bytes / 1e6 / tr:>11.1f}{size / n_tr:>14.0f}{size / anchor:>13.2f}")
     print("MB/s are of raw array bytes; read = open_dataset + every (s_t, s_t+1) touched.")
+    for label, (mc, pq_bytes) in mcap_bytes.items():
+        print(f"{label}: MCAP {mc / 1e6:.2f} MB = {mc / pq_bytes:.2f}x its Parquet "
+              f"({pq_bytes / 1e6:.2f} MB)")
     # Checksum cost alone: the CRC-32 pass over every row group and footer, without decoding,
     # against decoding the same shards (interleaved, best of N: the CPUs are shared).
     from dlo_data.store.checksums import check_footer_of

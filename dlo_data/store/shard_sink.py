@@ -18,7 +18,7 @@ import pyarrow as pa
 from dlo_data.records import EpisodeRecord
 from dlo_data.store.atomic import commit_file, remove_quietly, sha256_file, tmp_path_for
 from dlo_data.store.manifest import FileEntry, ShardEntry
-from dlo_data.store.mcap_shard import write_mcap_shard
+from dlo_data.store.mcap_shard import DEFAULT_ENCODING, write_mcap_shard
 from dlo_data.store.parquet_shard import write_parquet_shard
 
 BYTES_PER_ROW = 900  # estimate of one stored row: ~0.8 KB of state plus action and diagnostics
@@ -42,7 +42,8 @@ def row_group_bounds(rows_per_episode: Sequence[int],
 
 def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
                 mc_tmp: Path | None, bounds: list[int], metadata: Mapping[str, str],
-                checksums: bool, mcap_starts: Mapping[int, float] | None) -> int | None:
+                checksums: bool, mcap_starts: Mapping[int, float] | None,
+                mcap_encoding: str = DEFAULT_ENCODING) -> int | None:
     """Both temporaries written (the footer's CRC-32 returned): pyarrow's write runs outside
     the GIL beside the MCAP encoder."""
     if mc_tmp is None:
@@ -54,7 +55,7 @@ def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
         parquet = pool.submit(write_parquet_shard, table, pq_tmp, bounds, dict(metadata),
                               checksums=checksums)
         try:
-            write_mcap_shard(records, mc_tmp, mcap_starts)
+            write_mcap_shard(records, mc_tmp, mcap_starts, encoding=mcap_encoding)
         finally:
             footer = parquet.result()  # its error first: the shard is the Parquet
     return footer
@@ -72,12 +73,14 @@ def write_shard(
     row_group_bytes: int = DEFAULT_ROW_GROUP_BYTES,
     checksums: bool = True,
     mcap_starts: Mapping[int, float] | None = None,
+    mcap_encoding: str = DEFAULT_ENCODING,
 ) -> ShardEntry:
     """Write and commit one shard under `root`; returns its manifest entry (not yet saved).
 
     `table` holds the stored rows of `records` in the same order (one row per state); the
     records feed the MCAP twin (skipped when `mcap_path` is None) at `mcap_starts` on its log
-    clock. Paths are relative to `root`, folders are created as needed.
+    clock, in `mcap_encoding` ("protobuf" or "json"). Paths are relative to `root`, folders are
+    created as needed.
     """
     bounds = row_group_bounds([r.states.shape[0] for r in records], row_group_bytes)
     pq_final = root / parquet_path
@@ -87,7 +90,7 @@ def write_shard(
     mc_tmp = tmp_path_for(mc_final) if mc_final is not None else None
     try:
         footer_crc32 = _write_both(table, records, pq_tmp, mc_tmp, bounds, metadata,
-                                   checksums, mcap_starts)
+                                   checksums, mcap_starts, mcap_encoding)
         commit_file(pq_tmp, pq_final)
         mcap_entry = None
         if mc_final is not None and mc_tmp is not None and mcap_path is not None:

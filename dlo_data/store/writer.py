@@ -62,6 +62,7 @@ class DatasetWriter:
         commit_interval_s: float = 60.0,
         write_mcap: bool = True,
         checksums: bool = True,
+        mcap_encoding: str = "protobuf",
     ) -> None:
         self.root = Path(root)
         self.schema = current_schema()
@@ -69,6 +70,11 @@ class DatasetWriter:
         self.row_group_bytes = row_group_bytes
         self.commit_interval_s = commit_interval_s
         self.write_mcap = write_mcap
+        from dlo_data.store.mcap_shard import ENCODINGS
+
+        if mcap_encoding not in ENCODINGS:
+            raise ValueError(f"MCAP encoding {mcap_encoding!r}: one of {', '.join(ENCODINGS)}")
+        self.mcap_encoding = mcap_encoding  # "protobuf" (Foxglove's schemas) or "json"
         self.checksums = checksums  # row-group CRC-32s checked on every read (store/checksums)
         self._buffer: list[EpisodeRecord] = []
         self._buffer_rows = 0
@@ -199,6 +205,7 @@ class DatasetWriter:
             mcap_path=mcap_shard_path(shard_id) if self.write_mcap else None,
             metadata={"dlo_data.shard_id": str(shard_id)},
             row_group_bytes=self.row_group_bytes, checksums=self.checksums,
+            mcap_encoding=self.mcap_encoding,
         )
         try:
             self._record(records, shard_id, entry)
