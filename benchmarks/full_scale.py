@@ -109,7 +109,8 @@ def w_write(a: argparse.Namespace) -> dict[str, Any]:
     spent, cpu, n_tr = 0.0, 0.0, 0
     size = shard_bytes(a)
     kw = {"target_shard_bytes": size} if size else {}
-    with DatasetWriter(a.ds, source=SOURCE, overwrite=True, **kw) as w:
+    with DatasetWriter(a.ds, source=SOURCE, overwrite=True, mcap_encoding=a.mcap_encoding,
+                       **kw) as w:
         for first in range(0, a.episodes, CHUNK):
             recs = synthetic_chunk(first, min(CHUNK, a.episodes - first))
             t0, c0 = time.perf_counter(), time.process_time()  # process: all its threads
@@ -121,8 +122,12 @@ def w_write(a: argparse.Namespace) -> dict[str, Any]:
         t0, c0 = time.perf_counter(), time.process_time()
     spent += time.perf_counter() - t0  # the final commit
     cpu += time.process_time() - c0
+    mcap = sum(p.stat().st_size for p in _files(a.ds, "*.mcap"))
+    parquet = sum(p.stat().st_size for p in _files(a.ds, "*.parquet"))
     return {"seconds": spent, "transitions": n_tr, "cpu_seconds": cpu,
-            "note": f"generation excluded; {cpu:.1f} CPU-s, {n_tr / cpu:,.0f} tr per CPU-s"}
+            "note": f"generation excluded; {cpu:.1f} CPU-s, {n_tr / cpu:,.0f} tr per CPU-s; "
+                    f"MCAP ({a.mcap_encoding}) {mcap / 1e9:.2f} GB = {mcap / parquet:.2f}x "
+                    f"the Parquet {parquet / 1e9:.2f} GB"}
 
 
 def w_anchor_write(a: argparse.Namespace) -> dict[str, Any]:
@@ -495,7 +500,8 @@ class Rehearsal:
     def worker(self, name: str, target: Path | None = None) -> tuple[dict[str, Any], int, str]:
         argv = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--out",
                 str(self.a.out), "--episodes", str(self.a.episodes),
-                *(["--shard-scale"] if self.a.shard_scale else [])]
+                *(["--shard-scale"] if self.a.shard_scale else []),
+                "--mcap-encoding", self.a.mcap_encoding]
         if target is not None:
             argv += ["--target", str(target)]
         res_file = self.a.out / "results" / f"{name}.json"
@@ -707,6 +713,8 @@ def main() -> None:
     ap.add_argument("--shard-scale", action="store_true",
                     help="scale the shard size with --episodes (the dataset and the release "
                          "then have as many shards as at full size: what --jobs spreads over)")
+    ap.add_argument("--mcap-encoding", choices=["protobuf", "json"], default="protobuf",
+                    help="the MCAP twin's encoding (json: as before issue 34, for an A/B)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--target", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--result", type=Path, help=argparse.SUPPRESS)

@@ -68,18 +68,14 @@ def _rope_file() -> Any:
     for name, fields in _ROPE_MESSAGES.items():
         msg = fdp.message_type.add(name=name)
         for fname, number, ftype, repeated in fields:
-            f = msg.field.add(name=fname, number=number, json_name=_camel(fname))
+            # no json_name: protobufjs (Foxglove) would show it instead of the field's name
+            f = msg.field.add(name=fname, number=number)
             f.label = f.LABEL_REPEATED if repeated else f.LABEL_OPTIONAL
             if ftype.startswith("."):
                 f.type, f.type_name = f.TYPE_MESSAGE, ftype
             else:
                 f.type = _T[ftype]
     return fdp
-
-
-def _camel(name: str) -> str:
-    head, *rest = name.split("_")
-    return head + "".join(p.title() for p in rest)
 
 
 def _descriptor_set(file_descriptor: Any) -> bytes:
