@@ -1,4 +1,6 @@
-"""JSON Schemas of the MCAP topics; the foxglove.* names make Foxglove draw them natively."""
+"""JSON Schemas of the MCAP topics of a JSON twin (`write_mcap_shard(encoding="json")`, and every
+file from before issue 34); the foxglove.* names make Foxglove draw them natively. The default
+protobuf twin uses the schemas of `store/proto_schemas.py`."""
 
 from __future__ import annotations
 

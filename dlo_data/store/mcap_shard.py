@@ -3,17 +3,24 @@
 Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, float32 x/y/z, exact copy of the
 state), `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
 delta arrow per active hand), `/tf` (foxglove.FrameTransform world -> table, identity: the 3D
-panel has its frame without setup), `/rope/state` and `/rope/action` (readable JSON).
+panel has its frame without setup), `/rope/state` and `/rope/action` (dlo_data.RopeState and
+dlo_data.BimanualAction: every field of the row).
 
 One timeline for all shards: every episode owns its own time range on the log clock, so opening
 several shards of a dataset in Foxglove lays them side by side instead of on top of each other.
 Episode e starts at `episode_start_s(e)` = e x 3600 s unless the caller passes its own starts
 (a release packs its episodes end to end, 1 s apart, in file order across all its shards);
 within an episode the log time is the start plus the state's timestamp minus the episode's first
-timestamp. Each message carries `episode_id` and `step`, `/rope/state` also the original
-`timestamp`, and every shard holds a `dlo_data.timeline` metadata record (episode id -> start
-and end, ns) with the rule; docs/interop.md has the details. Encoding: JSON (with the point
-buffer in base64), the documented choice; its cost is measured in docs/interop.md.
+timestamp. `/rope/state` and `/rope/action` name their episode and step (and `/rope/state` the
+original `timestamp`), the rope entity of `/rope/scene` carries them as metadata, and every
+shard holds a `dlo_data.timeline` metadata record (episode id -> start and end, ns) with the
+rule; docs/interop.md has the details.
+
+Encoding (issue 34): protobuf by default, Foxglove's own schemas for the Foxglove topics and
+ours (`store/proto_schemas.py`) registered in the file, the messages written as numpy byte
+columns (`store/mcap_proto.py`, `store/proto_columns.py`). `encoding="json"` writes the JSON
+twin every file had before (JSON Schemas of `store/mcap_schemas.py`, the point buffer in
+base64); both are read and validated (`iter_mcap_state_batches`).
 """
 
 from __future__ import annotations
@@ -228,15 +235,14 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
     `packed_starts` over every episode of a release. Messages are encoded many states at a
-    time (`_encode_rows`, numpy text columns) and written a chunk at a time
-    (`store/mcap_file.py`); episodes whose values the fixed-point columns cannot hold exactly
-    (|x| too large, non-finite) go through the reference dict builders and `json.dumps`. The
-    JSON documents are the same either way (tests/test_mcap_encode.py). `workers` threads
-    (default `default_workers()`) encode batches at once; the file is the same for any count.
-
+    time as numpy byte columns and written a chunk at a time (`store/mcap_file.py`).
     `encoding`: "protobuf" (the default: Foxglove's own protobuf schemas and ours,
-    `store/mcap_proto.py`, `store/proto_schemas.py`) or "json" (what every file was before;
-    still read and validated).
+    `_encode_rows_proto`, one layout for any values; tests/test_mcap_proto.py holds it to the
+    official classes) or "json" (what every file was before, `_encode_rows`: episodes whose
+    values its fixed-point columns cannot hold exactly, |x| too large or non-finite, go
+    through the reference dict builders and `json.dumps`, the same documents either way,
+    tests/test_mcap_encode.py). `workers` threads (default `default_workers()`) encode
+    batches at once; the file is the same for any count.
     """
     if workers is None:
         workers = default_workers()

@@ -151,16 +151,14 @@ def assemble(messages: Sequence[Msg], n: int) -> tuple[memoryview, np.ndarray]:
     have markers, absent messages) share one layout: each kind's rows are cut out of the
     padded (n, width) block as a few contiguous column spans, and the rows are joined in
     order (one slice per row)."""
-    datas, lens, topic = [], [], []
+    sizes = np.zeros((n, len(messages)), np.int64)
+    datas, lens = [], []
     for j, msg in enumerate(messages):
-        for seg in _merged(msg):
+        for seg in _runs(_merged(msg), n):
             datas.append(seg.data)
             lens.append(np.broadcast_to(np.asarray(seg.lens, np.int64), (n,)))
-            topic.append(j)
+            sizes[:, j] += lens[-1]
     L = np.stack(lens, axis=1)  # (n, segments)
-    sizes = np.zeros((n, len(messages)), np.int64)
-    for col, j in enumerate(topic):
-        sizes[:, j] += L[:, col]
     row_start = np.concatenate([[0], np.cumsum(L.sum(axis=1))])
     view = np.empty(int(row_start[-1]), np.uint8).data
     varying = np.flatnonzero((L != L[:1]).any(axis=0))
@@ -197,6 +195,43 @@ def assemble(messages: Sequence[Msg], n: int) -> tuple[memoryview, np.ndarray]:
                                 row_start[rows[last_p - 1] + 1].tolist()):
             view[a:b] = flat[p0 * width:p1 * width]
     return view, sizes
+
+
+def _runs(msg: Msg, n: int) -> Msg:
+    """Adjacent segments that are, row by row, all there or all absent together (a fixed
+    block, or a whole message or field present in some rows) as one segment: fewer, wider
+    copies in `assemble`."""
+    out: Msg = []
+    group: Msg = []
+    key: bytes | None = None
+
+    def flush() -> None:
+        if len(group) == 1:
+            out.append(group[0])
+        elif group:
+            w = sum(g.data.shape[1] for g in group)
+            data = np.concatenate([np.broadcast_to(g.data, (n, g.data.shape[1]))
+                                   for g in group], axis=1)
+            first = group[0]
+            on = np.asarray(first.lens) == first.data.shape[1]
+            out.append(Seg(data, w if isinstance(first.lens, int) else np.where(on, w, 0)))
+
+    for seg in msg:
+        w = seg.data.shape[1]
+        lens = np.asarray(seg.lens)
+        full = lens == w
+        binary = bool((full | (lens == 0)).all()) if lens.ndim else True
+        k = np.packbits(np.broadcast_to(full, (n,))).tobytes() if binary else None
+        if k is None or k != key:
+            flush()
+            group = []
+        group.append(seg)
+        key = k
+        if k is None:
+            flush()
+            group = []
+    flush()
+    return out
 
 
 def _merged(msg: Msg) -> Msg:
