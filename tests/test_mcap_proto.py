@@ -148,3 +148,57 @@ def test_same_file_for_any_thread_count(tmp_path: Path) -> None:
     M.write_mcap_shard(recs, tmp_path / "one.mcap", workers=1)
     M.write_mcap_shard(recs, tmp_path / "four.mcap", workers=4)
     assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "four.mcap").read_bytes()
+
+
+@pytest.mark.parametrize("message_indexes", [True, False])
+def test_checks_read_other_writers_files(tmp_path: Path, message_indexes: bool) -> None:
+    """A protobuf twin from the `mcap` library's Writer: small chunks (a state's point cloud
+    and its /rope/state in different chunks), the state written first every other time, with
+    or without message indexes (then each chunk's records are scanned)."""
+    from mcap.writer import IndexType, Writer
+
+    from dlo_data.store.proto_schemas import topics
+
+    recs = [random_episode(e, 9, seed=3) for e in range(4)]
+    path = tmp_path / "other.mcap"
+    index = IndexType.ALL if message_indexes else IndexType.CHUNK | IndexType.METADATA
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=3000, index_types=index)
+        w.start()
+        ids = {}
+        for topic, (name, fds) in topics().items():
+            sid = w.register_schema(name=name, encoding="protobuf", data=fds)
+            ids[topic] = w.register_channel(topic, message_encoding="protobuf", schema_id=sid)
+        for rec in recs:
+            log = M._log_times(rec, M.episode_start_s(rec.episode_id), 3599.0)
+            for t, msgs in enumerate(MP.reference_messages(rec, log)):
+                order = ["/rope/state", "/rope/points"] if t % 2 else ["/rope/points",
+                                                                      "/rope/state"]
+                for topic in order:
+                    w.add_message(ids[topic], log_time=int(log[t]), publish_time=int(log[t]),
+                                  data=msgs[topic].SerializeToString(), sequence=t)
+        w.finish()
+    by_id = {r.episode_id: r for r in recs}
+    seen = set()
+    for e, st, pts in M.iter_mcap_state_batches(path):
+        for i in range(len(e)):
+            np.testing.assert_array_equal(pts[i], by_id[int(e[i])].states[int(st[i])])
+            seen.add((int(e[i]), int(st[i])))
+    assert len(seen) == sum(r.states.shape[0] for r in recs)
+
+
+def test_a_wrong_message_index_is_a_corrupt_file(tmp_path: Path) -> None:
+    from dlo_data.errors import DatasetCorruptError
+    from dlo_data.store.mcap_file import MSG_HEADER_BYTES
+
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard([random_episode(0, 4, seed=1)], path)
+    raw = bytearray(path.read_bytes())
+    with open(path, "rb") as f:
+        summary = mcap_reader.make_reader(f).get_summary()
+    points = next(c.id for c in summary.channels.values() if c.topic == "/rope/points")
+    at = summary.chunk_indexes[0].message_index_offsets[points]
+    raw[at + 15 + 8] += MSG_HEADER_BYTES  # the first point cloud's offset, into its data
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetCorruptError, match="message index"):
+        list(M.iter_mcap_state_batches(path))

@@ -144,8 +144,8 @@ _KILL_SCRIPT = textwrap.dedent(
     import dlo_data.store.writer as W
     from dlo_data.synthetic import random_episode
     real = S.write_mcap_shard  # the store's one shard sink writes every MCAP twin
-    def slow(records, path, starts=None):
-        real(records, path, starts)
+    def slow(records, path, starts=None, **kw):
+        real(records, path, starts, **kw)
         if records[0].episode_id >= 6:          # the third shard: stop mid-commit
             Path(sys.argv[2]).write_text("ready")
             time.sleep(60)

@@ -242,15 +242,23 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
 def iter_chunks(stream: IO[bytes]) -> Iterator[tuple[bytes, Mapping[int, object]]]:
     """(records, channels by id) of every chunk in file order, decompressed and CRC checked.
     Needs a chunk index (every file the store writes has one); ValueError when there is none."""
-    from mcap.data_stream import ReadDataStream
     from mcap.reader import make_reader
-    from mcap.records import Chunk
 
-    reader = make_reader(stream, validate_crcs=True)
-    summary = reader.get_summary()
+    summary = make_reader(stream, validate_crcs=True).get_summary()
     if summary is None or not summary.chunk_indexes:
         raise ValueError("no chunk index")
-    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+    for _ci, data in iter_indexed_chunks(stream, summary):
+        yield data, summary.channels
+
+
+def iter_indexed_chunks(stream: IO[bytes], summary: object) -> Iterator[tuple[object, bytes]]:
+    """(chunk index, records) of every chunk of `summary` in file order, decompressed and CRC
+    checked."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    for ci in sorted(summary.chunk_indexes,  # type: ignore[attr-defined]
+                     key=lambda c: c.chunk_start_offset):
         stream.seek(ci.chunk_start_offset + 1 + 8)
         chunk = Chunk.read(ReadDataStream(stream))
         data = _decompress(chunk.compression, chunk.data, chunk.uncompressed_size)
@@ -259,7 +267,38 @@ def iter_chunks(stream: IO[bytes]) -> Iterator[tuple[bytes, Mapping[int, object]
                              f"expected {chunk.uncompressed_size}")
         if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
             raise ValueError(f"chunk at {ci.chunk_start_offset}: CRC mismatch")
-        yield data, summary.channels
+        yield ci, data
+
+
+def indexed_messages(stream: IO[bytes], chunk_index: object, data: bytes, channel: int
+                     ) -> tuple[np.ndarray, list[bytes]] | None:
+    """(log times, data) of `channel`'s messages in one chunk (`data`: its records), found
+    through the chunk's message index record instead of a scan of every record; None when the
+    chunk has no message index for the channel. ValueError when the index points at anything
+    but that channel's message records."""
+    at = chunk_index.message_index_offsets.get(channel)  # type: ignore[attr-defined]
+    if at is None:
+        return None
+    stream.seek(at)
+    head = stream.read(15)
+    op, _length, ch, size = struct.unpack("<BQHI", head)
+    if op != _OP_MESSAGE_INDEX or ch != channel or size % 16:
+        raise ValueError(f"no message index of channel {channel} at {at}")
+    pairs = np.frombuffer(stream.read(size), "<u8").reshape(-1, 2)
+    if len(pairs) * 16 != size:
+        raise ValueError(f"message index at {at} cut short")
+    offs = pairs[:, 1].astype(np.int64)
+    buf = np.frombuffer(data, np.uint8)
+    if len(offs) and (offs.min() < 0 or offs.max() + MSG_HEADER_BYTES > len(buf)):
+        raise ValueError("message index points outside its chunk")
+    heads = buf[offs[:, None] + np.arange(MSG_HEADER_BYTES)].copy().view(_MSG_HEADER).ravel()
+    ends = offs + 9 + heads["len"].astype(np.int64)
+    if ((heads["op"] != _OP_MESSAGE).any() or (heads["channel"] != channel).any()
+            or (heads["len"] < MSG_HEADER_BYTES - 9).any() or (ends > len(buf)).any()
+            or (heads["log"] != pairs[:, 0]).any()):
+        raise ValueError(f"message index of channel {channel} does not match its chunk")
+    starts = (offs + MSG_HEADER_BYTES).tolist()
+    return heads["log"], [data[a:b] for a, b in zip(starts, ends.tolist())]
 
 
 def chunk_messages(data: bytes, channels: set[int] | None = None

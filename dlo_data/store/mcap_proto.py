@@ -341,9 +341,11 @@ def iter_state_batches(stream: Any, summary: Any
     """(episode ids, steps, points (k, N, 3) float32) of a protobuf twin, chunk by chunk in
     file order (CRCs checked): `/rope/points` paired with the `/rope/state` message of the
     same log time (which names the episode and step), both decoded with the classes built
-    from the file's own schemas. A point cloud whose state is in a later chunk waits for it.
+    from the file's own schemas. Only those two topics are read, through each chunk's message
+    indexes (a scan of the chunk's records where it has none). A point cloud whose state is in
+    a later chunk waits for it.
     """
-    from dlo_data.store.mcap_file import chunk_messages, iter_chunks
+    from dlo_data.store.mcap_file import chunk_messages, indexed_messages, iter_indexed_chunks
     from dlo_data.store.proto_schemas import message_class
 
     by_topic = {c.topic: c for c in summary.channels.values()}
@@ -359,27 +361,63 @@ def iter_state_batches(stream: Any, summary: Any
     cloud_cls, state_cls = classes
     where: dict[int, tuple[int, int]] = {}  # log time -> (episode, step), not yet paired
     waiting: dict[int, np.ndarray] = {}  # log time -> points, not yet paired
-    stream.seek(0)
-    for data, _ in iter_chunks(stream):
-        got: list[tuple[int, int, np.ndarray]] = []
-        for channel, log_time, msg in chunk_messages(data, {pc.id, st.id}):
-            if channel == st.id:
-                s = state_cls.FromString(msg)
-                key = (int(s.episode_id), int(s.step))
-                if log_time in waiting:
-                    got.append((*key, waiting.pop(log_time)))
+    layout: list = []  # the fields of a plain float32 x/y/z cloud, once one is seen
+    for ci, data in iter_indexed_chunks(stream, summary):
+        found = [indexed_messages(stream, ci, data, ch.id) for ch in (pc, st)]
+        if found[0] is None or found[1] is None:
+            scanned: dict[int, tuple[list[int], list[bytes]]] = {pc.id: ([], []), st.id: ([], [])}
+            for channel, log_time, msg in chunk_messages(data, {pc.id, st.id}):
+                scanned[channel][0].append(log_time)
+                scanned[channel][1].append(msg)
+            found = [(np.array(scanned[c][0], np.uint64), scanned[c][1]) for c in (pc.id, st.id)]
+        (t_pc, m_pc), (t_st, m_st) = found  # type: ignore[misc]
+        if not m_pc and not m_st:
+            continue
+        states = [state_cls.FromString(m) for m in m_st]
+        keys = [(int(s.episode_id), int(s.step)) for s in states]
+        clouds = _clouds([cloud_cls.FromString(m) for m in m_pc], layout)
+        if len(t_pc) == len(t_st) and np.array_equal(t_pc, t_st) and not where and not waiting:
+            got = [(*k, p) for k, p in zip(keys, clouds)]  # our files: one of each per state
+        else:
+            got = []
+            for t, k in zip(t_st.tolist(), keys):
+                if t in waiting:
+                    got.append((*k, waiting.pop(t)))
                 else:
-                    where[log_time] = key
-            else:
-                pts = cloud_points(cloud_cls.FromString(msg))
-                if log_time in where:
-                    got.append((*where.pop(log_time), pts))
+                    where[t] = k
+            for t, p in zip(t_pc.tolist(), clouds):
+                if t in where:
+                    got.append((*where.pop(t), p))
                 else:
-                    waiting[log_time] = pts
+                    waiting[t] = p
         if got:
             yield _stacked(got)
     if waiting:
         raise ValueError(f"{len(waiting)} point clouds without a /rope/state message")
+
+
+def _clouds(clouds: list, layout: list) -> list[np.ndarray]:
+    """The points of decoded point clouds: plain float32 x/y/z clouds (stride 12; the fields
+    compared with the first such cloud's, in upb) as views of one buffer, others through
+    `cloud_points`."""
+    if not layout:
+        for c in clouds:
+            try:
+                plain = c.point_stride == 12 and cloud_points(c).dtype == np.float32 and [
+                    (f.name, f.offset, f.type) for f in c.fields] == [
+                    ("x", 0, 7), ("y", 4, 7), ("z", 8, 7)]
+            except ValueError:
+                plain = False
+            if plain:
+                layout.append(c.fields)
+                break
+    if layout and all(c.point_stride == 12 and c.fields == layout[0] for c in clouds):
+        datas = [c.data for c in clouds]
+        if len({len(d) for d in datas}) == 1 and datas and len(datas[0]) % 12 == 0:
+            flat = np.frombuffer(b"".join(datas), "<f4").reshape(len(datas), -1, 3)
+            return list(flat)
+        return [np.frombuffer(d, "<f4").reshape(-1, 3) for d in datas]
+    return [cloud_points(c) for c in clouds]
 
 
 def _stacked(got: list[tuple[int, int, np.ndarray]]
