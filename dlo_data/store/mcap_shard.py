@@ -38,13 +38,14 @@ import numpy as np
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import HANDS
+from dlo_data.store.mcap_proto import HAND_COLORS
 from dlo_data.store.mcap_schemas import TOPICS
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
 _LINE_STRIP = 0  # foxglove.LineType.LINE_STRIP
-# the viewer's (viewer.js) and the PNG/GIF views' hand colours, #1d4ed8 and #c026d3
-_HAND_COLORS = {"left": {"r": 0x1D / 255, "g": 0x4E / 255, "b": 0xD8 / 255, "a": 1.0},
-                "right": {"r": 0xC0 / 255, "g": 0x26 / 255, "b": 0xD3 / 255, "a": 1.0}}
+# the viewer's (viewer.js) and the PNG/GIF views' hand colours, #1d4ed8 and #c026d3 (one
+# definition for both encodings: store/mcap_proto.py)
+_HAND_COLORS = {hand: dict(zip("rgba", rgba)) for hand, rgba in HAND_COLORS.items()}
 _ROPE_COLOR = {"r": 0.2, "g": 0.2, "b": 0.2, "a": 1.0}
 EPISODE_SLOT_S = 3600.0  # default: episode e starts at e hours on the log clock
 EPISODE_GAP_S = 1.0  # between packed episodes (a release), and the slack inside a slot
