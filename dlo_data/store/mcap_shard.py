@@ -3,17 +3,24 @@
 Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, float32 x/y/z, exact copy of the
 state), `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
 delta arrow per active hand), `/tf` (foxglove.FrameTransform world -> table, identity: the 3D
-panel has its frame without setup), `/rope/state` and `/rope/action` (readable JSON).
+panel has its frame without setup), `/rope/state` and `/rope/action` (dlo_data.RopeState and
+dlo_data.BimanualAction: every field of the row).
 
 One timeline for all shards: every episode owns its own time range on the log clock, so opening
 several shards of a dataset in Foxglove lays them side by side instead of on top of each other.
 Episode e starts at `episode_start_s(e)` = e x 3600 s unless the caller passes its own starts
 (a release packs its episodes end to end, 1 s apart, in file order across all its shards);
 within an episode the log time is the start plus the state's timestamp minus the episode's first
-timestamp. Each message carries `episode_id` and `step`, `/rope/state` also the original
-`timestamp`, and every shard holds a `dlo_data.timeline` metadata record (episode id -> start
-and end, ns) with the rule; docs/interop.md has the details. Encoding: JSON (with the point
-buffer in base64), the documented choice; its cost is measured in docs/interop.md.
+timestamp. `/rope/state` and `/rope/action` name their episode and step (and `/rope/state` the
+original `timestamp`), the rope entity of `/rope/scene` carries them as metadata, and every
+shard holds a `dlo_data.timeline` metadata record (episode id -> start and end, ns) with the
+rule; docs/interop.md has the details.
+
+Encoding (issue 34): protobuf by default, Foxglove's own schemas for the Foxglove topics and
+ours (`store/proto_schemas.py`) registered in the file, the messages written as numpy byte
+columns (`store/mcap_proto.py`, `store/proto_columns.py`). `encoding="json"` writes the JSON
+twin every file had before (JSON Schemas of `store/mcap_schemas.py`, the point buffer in
+base64); both are read and validated (`iter_mcap_state_batches`).
 """
 
 from __future__ import annotations
@@ -31,13 +38,14 @@ import numpy as np
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import HANDS
+from dlo_data.store.mcap_proto import HAND_COLORS
 from dlo_data.store.mcap_schemas import TOPICS
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
 _LINE_STRIP = 0  # foxglove.LineType.LINE_STRIP
-# the viewer's (viewer.js) and the PNG/GIF views' hand colours, #1d4ed8 and #c026d3
-_HAND_COLORS = {"left": {"r": 0x1D / 255, "g": 0x4E / 255, "b": 0xD8 / 255, "a": 1.0},
-                "right": {"r": 0xC0 / 255, "g": 0x26 / 255, "b": 0xD3 / 255, "a": 1.0}}
+# the viewer's (viewer.js) and the PNG/GIF views' hand colours, #1d4ed8 and #c026d3 (one
+# definition for both encodings: store/mcap_proto.py)
+_HAND_COLORS = {hand: dict(zip("rgba", rgba)) for hand, rgba in HAND_COLORS.items()}
 _ROPE_COLOR = {"r": 0.2, "g": 0.2, "b": 0.2, "a": 1.0}
 EPISODE_SLOT_S = 3600.0  # default: episode e starts at e hours on the log clock
 EPISODE_GAP_S = 1.0  # between packed episodes (a release), and the slack inside a slot
@@ -217,29 +225,48 @@ _STRIP_DECIMALS = 5
 _ORDER = ("/rope/points", "/rope/scene", "/rope/state", "/tf", "/rope/action")
 
 
+ENCODINGS = ("protobuf", "json")
+DEFAULT_ENCODING = "protobuf"
+
+
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                      starts: Mapping[int, float] | None = None, *,
-                     workers: int | None = None) -> None:
+                     workers: int | None = None, encoding: str = DEFAULT_ENCODING) -> None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
     `packed_starts` over every episode of a release. Messages are encoded many states at a
-    time (`_encode_rows`, numpy text columns) and written a chunk at a time
-    (`store/mcap_file.py`); episodes whose values the fixed-point columns cannot hold exactly
-    (|x| too large, non-finite) go through the reference dict builders and `json.dumps`. The
-    JSON documents are the same either way (tests/test_mcap_encode.py). `workers` threads
-    (default `default_workers()`) encode batches at once; the file is the same for any count.
+    time as numpy byte columns and written a chunk at a time (`store/mcap_file.py`).
+    `encoding`: "protobuf" (the default: Foxglove's own protobuf schemas and ours,
+    `_encode_rows_proto`, one layout for any values; tests/test_mcap_proto.py holds it to the
+    official classes) or "json" (what every file was before, `_encode_rows`: episodes whose
+    values its fixed-point columns cannot hold exactly, |x| too large or non-finite, go
+    through the reference dict builders and `json.dumps`, the same documents either way,
+    tests/test_mcap_encode.py). `workers` threads (default `default_workers()`) encode
+    batches at once; the file is the same for any count.
     """
     if workers is None:
         workers = default_workers()
+    if encoding not in ENCODINGS:
+        raise ValueError(f"MCAP encoding {encoding!r}: one of {', '.join(ENCODINGS)}")
     from dlo_data.store.mcap_file import ChunkedWriter
 
     with open(path, "wb") as f:
         w = ChunkedWriter(f)
-        w.start(profile="", library="dlo-data")
-        channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
-                                      schema_encoding="jsonschema", message_encoding="json")
-                    for topic, (name, schema) in TOPICS.items()}
+        if encoding == "protobuf":
+            from dlo_data.store.proto_schemas import topics
+
+            w.start(profile="", library="dlo-data")
+            channels = {topic: w.register(topic, name, fds, schema_encoding="protobuf",
+                                          message_encoding="protobuf")
+                        for topic, (name, fds) in topics().items()}
+            encode_rows = _encode_rows_proto
+        else:
+            w.start(profile="", library="dlo-data")
+            channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
+                                          schema_encoding="jsonschema", message_encoding="json")
+                        for topic, (name, schema) in TOPICS.items()}
+            encode_rows = _encode_rows
         ids = [channels[t] for t in _ORDER]
         timeline: dict[str, list[int]] = {}
         logs = []
@@ -253,7 +280,8 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             logs.append(log)
 
         def encode(batch: list[int]) -> list:
-            return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids)
+            return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids,
+                                 encode_rows)
 
         for built in _in_order(encode, list(_batches(records)), workers):
             for chunk in built:
@@ -300,10 +328,12 @@ def _in_order(fn: Callable[[Any], Any], items: list, workers: int) -> Iterator[A
                 fut.cancel()
 
 
-def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]) -> list:
+def _build_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int],
+                  encode_rows: Callable[..., tuple[memoryview, np.ndarray]]) -> list:
     from dlo_data.store.mcap_file import build_chunk
 
-    return [build_chunk(c, compression_level=ZSTD_LEVEL) for c in _encode_chunks(recs, logs, ids)]
+    return [build_chunk(c, compression_level=ZSTD_LEVEL)
+            for c in _encode_chunks(recs, logs, ids, encode_rows)]
 
 
 def _batches(records: Sequence[EpisodeRecord]) -> Iterator[list[int]]:
@@ -321,13 +351,15 @@ def _batches(records: Sequence[EpisodeRecord]) -> Iterator[list[int]]:
         yield batch
 
 
-def _encode_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int]
+def _encode_chunks(recs: list[EpisodeRecord], logs: list[np.ndarray], ids: list[int],
+                   encode_rows: Callable[..., tuple[memoryview, np.ndarray]] | None = None
                    ) -> Iterator:
     """The batch's message records cut into chunks of whole episodes (~CHUNK_BYTES each)."""
     from dlo_data.store.mcap_file import ChunkMessages
 
     log = np.concatenate(logs)
-    flat, sizes = _encode_rows(recs, log, ids)  # sizes: (rows, 5) record bytes, 0 = absent
+    # sizes: (rows, 5) record bytes, 0 = absent
+    flat, sizes = (encode_rows or _encode_rows)(recs, log, ids)
     row_end = np.cumsum(sizes.sum(axis=1))
     msg_off = (row_end - sizes.sum(axis=1))[:, None] + np.cumsum(sizes, axis=1) - sizes
     ep_end = np.cumsum([r.states.shape[0] for r in recs])
@@ -380,6 +412,17 @@ def _encodable(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> bool:
             and J.fixed_fits(rows["delta"] * 1.5, _MARKER_DECIMALS)  # arrow lengths too
             and all(0 <= i < r.states.shape[1] for r in recs for i in (r.index.min(initial=0),
                                                                           r.index.max(initial=0))))
+
+
+def _encode_rows_proto(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
+                       ) -> tuple[memoryview, np.ndarray]:
+    """`_encode_rows` in protobuf (store/mcap_proto.py): one layout for any values."""
+    from dlo_data.store.mcap_proto import encode_rows
+
+    per_episode = {k: [getattr(r, k).encode() for r in recs]
+                   for k in ("source", "rope_id", "recipe_id")}
+    return encode_rows(_rows(recs), recs[0].states.shape[1], log, ids, per_episode,
+                       [r.states.shape[0] for r in recs])
 
 
 def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
@@ -634,6 +677,11 @@ def iter_mcap_state_batches(path: Path
                 return
             points = next((c for c in summary.channels.values()
                            if c.topic == "/rope/points"), None)
+            if points is not None and points.message_encoding == "protobuf":
+                from dlo_data.store.mcap_proto import iter_state_batches
+
+                yield from iter_state_batches(f, summary)
+                return
             schema = summary.schemas.get(points.schema_id) if points is not None else None
             if points is None or schema is None or b'"episode_id"' not in schema.data:
                 yield from _batched(_iter_states_paired(path))
