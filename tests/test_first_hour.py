@@ -291,3 +291,10 @@ def test_a_live_writer_is_named_at_once_not_after_newton_loads(small):
         holder.close()
     assert "another writer is using this dataset folder" in line and "pid" in line
     assert took < 4.0, f"{took:.1f} s"  # Newton and Warp took 5-12 s to load before the check
+
+
+# -- found on the fresh-clone probe of 2026-12-22 ---------------------------------------------
+def test_verify_on_a_plain_dataset_names_validate_not_two_release_errors(small):
+    line = _one_line_error(_run("verify", str(small)))
+    assert "a dataset, not a release" in line and f"dlo-data validate {small}" in line
+    assert "dlo-data release" in line

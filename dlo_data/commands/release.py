@@ -123,6 +123,7 @@ def verify(
     published dataset is what its recipe makes. A plain generated dataset (not a release) gets
     `validate`'s checks instead of the release checks.
     """
+    from dlo_data.errors import DloDataError
     from dlo_data.heap import keep_freed_memory
     from dlo_data.jobs import resolve_jobs
     from dlo_data.release.verify import verify_release
@@ -136,6 +137,12 @@ def verify(
 
         check_device_arguments(device, worlds)
         require("verify", "newton", "warp", why=" --resimulate")
+    if (not resimulate and (Path(path) / "manifest.json").is_file()
+            and not (Path(path) / "checksums.sha256").exists() and not is_release_folder(path)):
+        # a plain dataset is not a broken release: a usage error that names the right command
+        raise DloDataError(f"{path}: a dataset, not a release; `dlo-data validate {path}` "
+                           f"checks it, `dlo-data release {path} --out REL` builds a release, "
+                           "and `--resimulate K` re-runs its episodes")
     if resimulate and not is_release_folder(path):  # bounded: a 100,000-deep one is not
         from dlo_data.validate import validate_dataset
 
