@@ -28,8 +28,12 @@ def to_dict(msg: Any) -> dict:
 
 def messages(path: Path) -> Iterator[tuple[str, str, Any, dict]]:
     """(schema name, topic, mcap message, document) of every message, CRCs checked."""
+    import pytest
     from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
+
+    # the official protobuf decoder is a dev/all extra: a core-only install (the 3.10 check)
+    # skips the tests that read messages through it
+    DecoderFactory = pytest.importorskip("mcap_protobuf.decoder").DecoderFactory  # noqa: N806
 
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}

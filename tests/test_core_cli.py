@@ -194,7 +194,8 @@ def test_generate_out_under_a_file_is_refused(sub, tmp_path):
 def test_release_out_under_a_file_is_refused(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
-    out = _run("release", str(tmp_path), "--out", str(f / "rel"))
+    # --no-figures: the check needs no plot extra (the core-only 3.10 install has none)
+    out = _run("release", str(tmp_path), "--out", str(f / "rel"), "--no-figures")
     assert out.returncode == 2 and "is a file, not a folder" in out.stderr
     assert "Traceback" not in out.stderr
 
