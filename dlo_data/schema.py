@@ -150,7 +150,7 @@ class TransitionSchema:
         per field (`unit`, `shape`, `frame`, `layout`, `description`, read by pyarrow) and as
         the file key `dlo_data.fields` (JSON {column: facts}), which readers that show only a
         Parquet file's key/value metadata (duckdb `parquet_kv_metadata`, polars
-        `read_parquet_metadata`, `pq.read_metadata(...).metadata`) show too."""
+        `read_parquet_metadata`, pyarrow's `read_metadata` of the file) show too."""
         fields_doc = {f.name: f.facts() for f in self.fields if f.facts()}
         meta = {b"dlo_data.schema_version": self.version.encode(),
                 FIELDS_KEY.encode(): json.dumps(fields_doc, separators=(",", ":")).encode()}
