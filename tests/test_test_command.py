@@ -7,10 +7,9 @@ is installed: it must simulate first and install only when no installed package 
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 from pathlib import Path
-
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "find_chromium.sh"
@@ -28,12 +27,18 @@ def _fake_bin(tmp: Path, simulated: str) -> Path:
     (bin_dir / "python3").write_text("#!/bin/sh\nexit 1\n")  # Playwright's browser: none
     for f in bin_dir.iterdir():
         f.chmod(0o755)
+    # only the tools the script uses, not /usr/bin: a Chromium installed on this machine (CI's
+    # test.sh installs Debian's before pytest runs) must not be found by the script under test
+    for tool in ("bash", "sh", "awk", "tr", "cat", "timeout"):
+        found = shutil.which(tool)
+        assert found, tool
+        (bin_dir / tool).symlink_to(found)
     return bin_dir
 
 
 def _run(tmp: Path, simulated: str) -> tuple[str, list[str]]:
     bin_dir = _fake_bin(tmp, simulated)
-    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "HOME": str(tmp)}
+    env = {"PATH": str(bin_dir), "HOME": str(tmp)}
     out = subprocess.run(["bash", "-c", f"source {SCRIPT}; echo \"found=$DLO_DATA_CHROMIUM\""],
                          capture_output=True, text=True, env=env, cwd=tmp, timeout=60)
     assert out.returncode == 0, out.stderr
@@ -41,8 +46,6 @@ def _run(tmp: Path, simulated: str) -> tuple[str, list[str]]:
     return out.stdout, log
 
 
-@pytest.mark.skipif(any((Path(d) / "chromium").exists() for d in ("/usr/bin", "/bin")),
-                    reason="a chromium is installed here: the script rightly does nothing")
 def test_chromium_is_not_installed_when_it_would_upgrade_installed_packages(tmp_path):
     said, log = _run(tmp_path, "Inst libnss3 (2:3.87 Debian:12)\n"
                                "Inst systemd [252.30-1] (252.36-1 Debian:12)\n"
@@ -52,8 +55,6 @@ def test_chromium_is_not_installed_when_it_would_upgrade_installed_packages(tmp_
     assert not [x for x in log if x.startswith("install") and " -s " not in f" {x} "], log
 
 
-@pytest.mark.skipif(any((Path(d) / "chromium").exists() for d in ("/usr/bin", "/bin")),
-                    reason="a chromium is installed here: the script rightly does nothing")
 def test_chromium_is_installed_without_upgrades_when_nothing_installed_changes(tmp_path):
     said, log = _run(tmp_path, "Inst libnss3 (2:3.87 Debian:12)\nInst chromium (131.0 Debian:12)")
     installs = [x for x in log if x.startswith("install -y")]

@@ -53,6 +53,7 @@ class _FlockFile:
     """
 
     path: Path
+    _fd: int | None
 
     def _where(self) -> Path:  # the folder the refusals name
         raise NotImplementedError
