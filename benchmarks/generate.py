@@ -22,13 +22,13 @@ import itertools
 import json
 import math
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _provenance import stamp  # noqa: E402 - benchmarks/ is on sys.path
+
 os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
 
 GOAL = 1350.0
@@ -98,27 +98,9 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
     }
 
 
-def card(device: str) -> str:
-    """The device's name as people say it (GPU model, else the CPU)."""
-    if device.startswith("cuda"):
-        import warp as wp
-
-        return str(wp.get_device(device).name)
-    return platform.processor() or platform.machine()
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def json_rows(rows: list[dict], recipe, device: str) -> list[dict]:  # noqa: ANN001
     """The rows as JSON objects: NaN (nothing measured) becomes null."""
-    meta = {"card": card(device), "date": time.strftime("%Y-%m-%d"), "commit": commit(),
-            "device": device, "recipe": recipe.name, "path": recipe.solver.path}
+    meta = {**stamp(device), "device": device, "recipe": recipe.name, "path": recipe.solver.path}
     return [{**meta, **{k: (None if isinstance(v, float) and math.isnan(v) else v)
                         for k, v in r.items()}} for r in rows]
 

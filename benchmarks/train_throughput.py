@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import time
 from pathlib import Path
 
 import torch
+from _provenance import stamp  # benchmarks/ is on sys.path
 
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization
 from dlo_data.models.train_step import PRECISIONS, TrainStep, make_optimizer
@@ -48,12 +47,6 @@ def batch(device: torch.device, b: int, k: int, seed: int = 0) -> dict[str, torc
     mask = torch.ones(b, k, dtype=torch.bool)
     return {n: v.to(device) for n, v in dict(states=states, active=active, index=index,
                                               delta=delta, mask=mask).items()}
-
-
-def eager(model: ForwardDLO, opt: torch.optim.Optimizer, x: dict[str, torch.Tensor],
-          beta: float) -> None:
-    """The plain step (the trainer's eager mode), kept for callers of this module."""
-    TrainStep(model, opt, 100.0, "eager", x["states"].shape[0])(x, beta)
 
 
 VARIANTS = {  # name -> (belief recursion: the autograd loop?, step mode)
@@ -122,19 +115,6 @@ def timed(step, device: torch.device, seconds: float) -> tuple[float, int]:  # n
     return n / (time.perf_counter() - t0), n
 
 
-def _card(device: torch.device) -> str:
-    return torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() \
-        or platform.machine()
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -155,7 +135,8 @@ def main() -> None:
                            if m != "graph" or device.type == "cuda"]
     x = batch(device, a.batch, a.window)
     xs = [batch(device, a.batch, a.window, seed=i) for i in range(a.check_steps)]
-    card, commit, date = _card(device), _commit(), time.strftime("%Y-%m-%d")
+    meta = stamp(str(device))
+    card, commit = meta["card"], meta["commit"]
     print(f"{card}, batch {a.batch}, window {a.window}, commit {commit}",
           flush=True)
     print(f"gradient check (float64, fused backward vs autograd loop): max rel diff "
@@ -174,7 +155,7 @@ def main() -> None:
             continue
         ref_losses = ref_losses or losses
         rel = max(abs(u - v) / max(abs(v), 1e-12) for u, v in zip(losses, ref_losses))
-        row = {"card": card, "date": date, "commit": commit, "device": str(device),
+        row = {**meta, "device": str(device),
                "variant": name, "precision": precision, "batch": a.batch, "window": a.window,
                "steps": n, "steps_per_s": sps, "transitions_per_s": sps * a.batch * a.window,
                "paper_regime_h": PAPER_STEPS / sps / 3600, "first_losses": losses,

@@ -83,11 +83,12 @@ def train(
     from dlo_data.models.forwarddlo import ForwardDLOConfig
     from dlo_data.models.train import TrainConfig
     from dlo_data.models.train import train as run_training
+    from dlo_data.models.train_step import PRECISIONS, STEP_MODES
 
-    if step not in ("auto", "eager", "graph"):
-        raise DloDataError(f"--step must be auto, eager or graph, not {step!r}")
-    if precision not in ("fp32", "tf32", "bf16"):
-        raise DloDataError(f"--precision must be fp32, tf32 or bf16, not {precision!r}")
+    if step not in STEP_MODES:
+        raise DloDataError(f"--step must be {', '.join(STEP_MODES)}, not {step!r}")
+    if precision not in PRECISIONS:
+        raise DloDataError(f"--precision must be {', '.join(PRECISIONS)}, not {precision!r}")
     if step == "graph" and not device.startswith("cuda"):
         raise DloDataError(f"--step graph needs a CUDA --device, not {device!r}")
     _threads(threads)

@@ -24,6 +24,7 @@ from dlo_data.models.forwarddlo import ForwardDLO
 
 Batch = dict[str, torch.Tensor]
 StepMode = Literal["auto", "eager", "graph"]
+STEP_MODES = ("auto", "eager", "graph")
 Precision = Literal["fp32", "tf32", "bf16"]
 PRECISIONS = ("fp32", "tf32", "bf16")
 BATCH_KEYS = ("states", "active", "index", "delta", "mask")
@@ -32,7 +33,7 @@ WARMUP_STEPS = 3
 
 def resolve_mode(mode: str, device: torch.device) -> Literal["eager", "graph"]:
     """'auto' is a graph on CUDA and eager elsewhere; 'graph' off CUDA is an error."""
-    if mode not in ("auto", "eager", "graph"):
+    if mode not in STEP_MODES:
         raise ValueError(f"step mode must be auto, eager or graph, not {mode!r}")
     if mode == "graph" and device.type != "cuda":
         raise ValueError("a CUDA-graph training step needs a CUDA device")

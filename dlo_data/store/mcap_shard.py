@@ -38,7 +38,7 @@ import numpy as np
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.records import EpisodeRecord
 from dlo_data.schema import HANDS
-from dlo_data.store.mcap_proto import HAND_COLORS
+from dlo_data.store.mcap_proto import HAND_COLORS, arrow_values
 from dlo_data.store.mcap_schemas import TOPICS
 
 _FLOAT32 = 7  # foxglove.NumericType.FLOAT32
@@ -167,15 +167,6 @@ def _sphere_doc(hand: str, position: list) -> dict:
             "size": {"x": 0.015, "y": 0.015, "z": 0.015}, "color": _HAND_COLORS[hand]}
 
 
-def _arrow_values(delta: np.ndarray) -> list[np.ndarray]:
-    """(..., 2) deltas -> [qz, qw, shaft length, head length] of the arrows along them."""
-    d = np.asarray(delta, np.float64)
-    length = np.hypot(d[..., 0], d[..., 1])
-    yaw = np.arctan2(d[..., 1], d[..., 0])
-    return [np.sin(yaw / 2), np.cos(yaw / 2), np.maximum(length * 0.7, 1e-4),
-            np.maximum(length * 0.3, 1e-4)]
-
-
 def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, step: int
            ) -> dict:
     """The rope as a line strip through the segment centres (rounded to 10 um, for drawing;
@@ -191,7 +182,7 @@ def _scene(points: np.ndarray, t_ns: int, action: dict | None, episode_id: int, 
             continue
         pos = np.round(np.asarray(points[a["index"]], np.float64), _MARKER_DECIMALS).tolist()
         vals = [float(np.round(v, _MARKER_DECIMALS))
-                for v in _arrow_values(np.asarray(a["delta"], np.float64))]
+                for v in arrow_values(np.asarray(a["delta"], np.float64))]
         arrows.append(_arrow_doc(hand, pos, vals))
         spheres.append(_sphere_doc(hand, pos))
     return _scene_doc(_time(t_ns), strip, _time(t_ns), arrows, spheres, episode_id, step)
@@ -502,7 +493,7 @@ def _scene_text(rows: dict[str, np.ndarray], log: np.ndarray) -> np.ndarray:
     for h, hand in enumerate(HANDS):
         idx = rows["index"][:, h]
         p = pts[np.arange(n), idx].astype(np.float64)
-        arrow = _arrow_values(rows["delta"][:, h])
+        arrow = arrow_values(rows["delta"][:, h])
         atpl = J.Template(_arrow_doc(hand, [J.hole(i) for i in range(3)],
                                      [J.hole(i) for i in range(3, 7)]))
         pos = [J.fixed(p[:, c], _MARKER_DECIMALS) for c in range(3)]
