@@ -39,6 +39,7 @@ from newton._src.solvers.vbd import rigid_vbd_kernels as rk
 from newton._src.solvers.vbd.solver_vbd import SolverVBD
 
 NUM_CONTACT_PARTS = 4  # Newton's _NUM_CONTACT_THREADS_PER_BODY: partial sums per body, in order
+COLORS = 2  # world.py colours a chain's bodies even / odd
 
 
 @wp.func_native("WP_TILE_SYNC();")
@@ -61,13 +62,20 @@ def accumulate_contacts(
     contact_counts: wp.array[wp.int32], contact_indices: wp.array[wp.int32],
     body_forces: wp.array[wp.vec3], body_torques: wp.array[wp.vec3],
     h_ll_out: wp.array[wp.mat33], h_al_out: wp.array[wp.mat33], h_aa_out: wp.array[wp.mat33],
+    parts: int,
 ):
-    """One body's rigid-contact force and Hessian, summed as Newton's per-body kernel sums it."""
+    """One body's rigid-contact force and Hessian, summed as Newton's per-body kernel sums it.
+
+    `parts` is NUM_CONTACT_PARTS passed as a runtime value: a constant bound would make Warp
+    unroll the loop (it unrolls fixed ranges up to 16) and inline the contact evaluation four
+    times, which with the colour loop gave a 1.1 MB kernel that thrashed the instruction cache
+    (docs/generate.md; `benchmarks/kernel_resources.py` reads the compiled sizes).
+    """
     if body_inv_mass[body_id] <= 0.0:
         return
     num = wp.min(contact_counts[body_id], buffer_size)
     count = rigid_contact_count[0]
-    for part in range(NUM_CONTACT_PARTS):
+    for part in range(parts):
         f_acc = wp.vec3(0.0)
         t_acc = wp.vec3(0.0)
         ll = wp.mat33(0.0)
@@ -76,7 +84,7 @@ def accumulate_contacts(
         i = part
         while i < num:
             c = contact_indices[body_id * buffer_size + i]
-            i += NUM_CONTACT_PARTS
+            i += parts
             if c >= count:
                 continue
             s0 = shape0[c]
@@ -455,8 +463,14 @@ def fused_iterations(
     jt: Joints,
     ct: Contacts,
     adjacency: rk.RigidForceElementAdjacencyInfo,
+    colors: int,
+    contact_parts: int,
 ):
-    """All rigid VBD iterations of one substep for one world (one block; lanes stride bodies)."""
+    """All rigid VBD iterations of one substep for one world (one block; lanes stride bodies).
+
+    `colors` (2) and `contact_parts` (NUM_CONTACT_PARTS) are runtime values so that Warp keeps
+    their loops as loops instead of unrolling them (see `accumulate_contacts`).
+    """
     w, lane = wp.tid()
     lanes = wp.block_dim()
     first = w * bodies_per_world
@@ -471,7 +485,7 @@ def fused_iterations(
             bd.h_aa[b] = wp.mat33(0.0)
             i += lanes
         block_sync()
-        for color in range(2):  # even segments, then odd (world.py's two colours)
+        for color in range(colors):  # even segments, then odd (world.py's two colours)
             i = color + 2 * lane
             while i < bodies_per_world:
                 accumulate_contacts(
@@ -481,7 +495,7 @@ def fused_iterations(
                     ct.count, ct.shape0, ct.shape1, ct.point0, ct.point1, ct.surface_velocity,
                     ct.offset0, ct.offset1, ct.normal, ct.margin0, ct.margin1, bd.shape_body,
                     ct.buffer_size, ct.body_counts, ct.body_indices, bd.forces, bd.torques,
-                    bd.h_ll, bd.h_al, bd.h_aa,
+                    bd.h_ll, bd.h_al, bd.h_aa, contact_parts,
                 )
                 i += 2 * lanes
             block_sync()
@@ -617,7 +631,8 @@ class FusedCableVBD(SolverVBD):
         wp.launch_tiled(
             fused_iterations, dim=[self.n_worlds],
             inputs=[self.iterations, self.bodies_per_world, self.joints_per_world, float(dt),
-                    float(self.friction_epsilon), alm, bd, jt, ct, self.rigid_adjacency],
+                    float(self.friction_epsilon), alm, bd, jt, ct, self.rigid_adjacency,
+                    COLORS, NUM_CONTACT_PARTS],
             block_dim=self.lanes, device=self.device,
         )
         if contacts is not None and contacts.rigid_contact_max > 0:
