@@ -35,6 +35,7 @@ import datetime
 import json
 import platform
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -49,6 +50,7 @@ CLI = [sys.executable, "-m", "dlo_data.cli"]
 
 STOPPED = (130, 143, -signal.SIGINT, -signal.SIGTERM)  # stopped by us: what it committed holds
 STOP_WAIT_S = 60  # generate stops within ~10 s of SIGINT; past this it gets SIGTERM, then -9
+LAST_STOP: dict[str, float] = {}  # seconds from the SIGINT to the exit of the last stopped command
 
 
 def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (0,),
@@ -63,6 +65,7 @@ def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (
     except subprocess.TimeoutExpired:
         print(f"science_proof: {minutes:g} min are up: SIGINT (it commits and stops)",
               flush=True)
+        t_stop = time.monotonic()
         for sig, wait in ((signal.SIGINT, STOP_WAIT_S), (signal.SIGTERM, 15), (None, None)):
             if sig is None:
                 print("science_proof: still running: SIGKILL (committed episodes stay)",
@@ -76,6 +79,9 @@ def sh(args: list[str], *, minutes: float | None = None, ok: tuple[int, ...] = (
                 break
             except subprocess.TimeoutExpired:
                 continue
+        LAST_STOP["seconds"] = time.monotonic() - t_stop
+        print(f"science_proof: it stopped {LAST_STOP['seconds']:.1f} s after the SIGINT",
+              flush=True)
     if check and proc.returncode not in ok + STOPPED:
         raise SystemExit(f"error: command failed with exit {proc.returncode}")
     return proc.returncode
@@ -110,6 +116,8 @@ def generate(a: argparse.Namespace, data: Path) -> str:
         raise SystemExit(f"error: generate ended with exit {rc} and committed no episode in "
                          f"{data}")
     how = "stopped at --gen-minutes" if rc in STOPPED else f"ended with exit {rc}"
+    if "seconds" in LAST_STOP:
+        how += f" ({LAST_STOP['seconds']:.1f} s after the SIGINT)"
     print(f"science_proof: generate {how}; {n:,} episodes ({tr:,} transitions) are committed "
           "in it: going on with them", flush=True)
     return f"{how}: {n:,} episodes, {tr:,} transitions committed"
@@ -212,8 +220,25 @@ def release(a: argparse.Namespace, data: Path, rel: Path) -> None:
     if n < 20:
         raise SystemExit(f"error: only {n} episodes committed in {data}; generate more first")
     share = min(0.5, max(a.test_share, 200 / n))
+    # a validation split picks best.pt, so that the test episodes are used only by eval
+    val = min(0.2, max(a.val_share, 100 / n))
     sh(CLI + ["release", str(data), "--out", str(rel), "--test-share", f"{share:.4f}",
+              "--val-share", f"{val:.4f}",
               "--no-mcap", "--no-figures", "--overwrite", "--name", "science-proof"])
+
+
+def trained_minutes(run: Path) -> float:
+    """Minutes a run has trained so far (its last metrics line; 0 before the first)."""
+    try:
+        lines = (run / "metrics.jsonl").read_text().splitlines()
+    except OSError:
+        return 0.0
+    for line in reversed(lines):
+        try:
+            return float(json.loads(line).get("elapsed_s", 0.0)) / 60
+        except (ValueError, AttributeError):
+            continue
+    return 0.0
 
 
 def train_transitions(run: Path, rel: Path) -> int:
@@ -236,6 +261,9 @@ def main() -> None:
     p.add_argument("--solver-path", default="newton", choices=("newton", "fused"))
     p.add_argument("--gen-minutes", type=float, default=8.5)
     p.add_argument("--test-share", type=float, default=0.10)
+    p.add_argument("--val-share", type=float, default=0.03,
+                   help="validation episodes (at least 100 where the data allows): they choose "
+                        "best.pt; the test episodes are only evaluated")
     p.add_argument("--fractions", default="1,0.1,0.01")
     p.add_argument("--train-minutes", default="5,1,0.5", help="per fraction, same order")
     p.add_argument("--epochs", type=int, default=100_000,
@@ -259,34 +287,59 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     stages = Stages(work, [x for x in order if x in wanted])
-    runs = {f: work / f"run-{f:g}" for f in fractions}
+    pairs = list(zip(fractions, minutes))
+    if len(set(pairs)) != len(pairs):
+        p.error("--fractions/--train-minutes: each (fraction, minutes) pair once")
+    # a fraction trained twice (e.g. 1 for 5 and for 10 min: does data or time limit the error?)
+    # gets its minutes in the run's name
+    twice = {f for f in fractions if fractions.count(f) > 1}
+    runs = {(f, m): work / (f"run-{f:g}-{m:g}min" if f in twice else f"run-{f:g}")
+            for f, m in pairs}
+    evals = {k: work / ("eval-" + run.name[len("run-"):]) for k, run in runs.items()}
 
     def train() -> str:
-        for f, m in zip(fractions, minutes):
-            run = runs[f]
+        # shorter runs first: the longer run of a fraction trained twice starts from a copy of the
+        # shorter one and trains on (the same first minutes, then more)
+        for f, m in sorted(pairs, key=lambda fm: (fm[0] not in twice, fm[1])):
+            run = runs[(f, m)]
+            shorter = [runs[(g, n)] for g, n in pairs if g == f and n < m]
+            if not (run / "last.pt").exists() and shorter and (shorter[-1] / "last.pt").exists():
+                shutil.copytree(shorter[-1], run)
+                print(f"science_proof: {run.name} goes on from a copy of {shorter[-1].name}",
+                      flush=True)
+            left = m - trained_minutes(run)
+            if left < 0.05:
+                print(f"science_proof: {run.name} has its {m:g} min", flush=True)
+                continue
             args = CLI + ["train", str(rel), "--out", str(run), "--device", a.device,
-                          "--train-fraction", f"{f:g}", "--max-minutes", f"{m:g}", "--epochs",
-                          str(a.epochs), "--quiet"]
+                          "--train-fraction", f"{f:g}", "--max-minutes", f"{left:.2f}",
+                          "--epochs", str(a.epochs), "--quiet"]
             if (run / "last.pt").exists():
                 args.append("--resume")
             sh(args)
-        return f"{len(fractions)} run(s)"
+        return f"{len(runs)} run(s)"
 
     def evaluate() -> str:
-        for f in fractions:
-            sh(CLI + ["eval", str(runs[f]), str(rel), "--episodes", "test", "--horizon", "50",
-                      "--device", a.device, "--out", str(work / f"eval-{f:g}")])
-        return f"{len(fractions)} run(s)"
+        for k, run in runs.items():
+            sh(CLI + ["eval", str(run), str(rel), "--episodes", "test", "--horizon", "50",
+                      "--device", a.device, "--out", str(evals[k])])
+        return f"{len(runs)} run(s)"
 
     def write_report() -> str:
         from dlo_data.models import scaling
 
-        pts = [scaling.point(runs[f], work / f"eval-{f:g}" / "rmse.json",
-                             train_transitions(runs[f], rel))
-               for f in fractions if (work / f"eval-{f:g}" / "rmse.json").exists()]
-        if not pts:
+        done = [k for k in runs if (evals[k] / "rmse.json").exists()]
+        if not done:
             raise SystemExit("error: no evaluated run yet; run the train and eval stages")
-        paths = scaling.write(pts, report, title=f"{a.recipe}: data scaling")
+        # of a fraction trained twice, the shorter run is on the scaling curve, the longer beside
+        longest = {f: max(m for g, m in done if g == f) for f in twice}
+        is_longer = {k: k[0] in twice and k[1] == longest[k[0]] and
+                     sum(1 for g, _ in done if g == k[0]) > 1 for k in done}
+        pts = {k: scaling.point(runs[k], evals[k] / "rmse.json", train_transitions(runs[k], rel))
+               for k in done}
+        paths = scaling.write([pts[k] for k in done if not is_longer[k]], report,
+                              title=f"{a.recipe}: data scaling",
+                              longer=[pts[k] for k in done if is_longer[k]])
         info = run_info(a, data, stages)
         # every run carries what it was made on (docs/results/scaling-<card>-<date>.json)
         runs_json = json.loads(paths["json"].read_text())

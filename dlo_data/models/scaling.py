@@ -133,17 +133,23 @@ def plot(points: list[ScalingPoint], path: Path, title: str = "",
     return path
 
 
-def write(points: list[ScalingPoint], out: Path, title: str = "") -> dict[str, Path]:
-    """scaling.json, scaling.md (the table plus the paper-regime projection) and scaling.png."""
+def write(points: list[ScalingPoint], out: Path, title: str = "",
+          longer: list[ScalingPoint] | None = None) -> dict[str, Path]:
+    """scaling.json, scaling.md (the table plus the paper-regime projection) and scaling.png.
+
+    `longer`: runs on the same data as some of `points` trained for longer; they are in the
+    table and the JSON (with `"longer": true`) and drawn as open markers."""
     out.mkdir(parents=True, exist_ok=True)
+    longer = longer or []
     paths = {"json": out / "scaling.json", "md": out / "scaling.md", "png": out / "scaling.png"}
-    paths["json"].write_text(json.dumps([asdict(p) for p in points], indent=2))
+    rows = [asdict(p) for p in points] + [{**asdict(p), "longer": True} for p in longer]
+    paths["json"].write_text(json.dumps(rows, indent=2))
     full = max(points, key=lambda q: q.train_transitions)
-    lines = [table(points), "",
+    lines = [table(points + longer), "",
              f"trainer throughput (largest run): {full.steps_per_s:.1f} steps/s, "
              f"{full.transitions_per_s:,.0f} transitions/s; the paper's regime (200 epochs over "
              f"{PAPER_EPISODES:,} episodes, batch 32) projects to "
              f"{paper_regime_hours(full):.2f} h at that rate"]
     paths["md"].write_text("\n".join(lines) + "\n")
-    plot(points, paths["png"], title)
+    plot(points, paths["png"], title, longer=longer)
     return paths

@@ -10,7 +10,9 @@
 #   calls 3...: bash tools/device/gpu_science.sh poll
 # The fused solver path is tried first (never run on CUDA before); if its generation fails the
 # Newton path makes the data instead. Knobs: EPISODES (2000), WORLDS (2048), GEN_MIN (6),
-# TRAIN_MIN (per fraction 1,0.1,0.01: 3.5,1.2,0.6), PATHS_TO_TRY ("fused newton"), POLL_S (540).
+# FRACTIONS (1,0.1,0.01; a fraction twice = the same data trained longer), TRAIN_MIN (per
+# fraction: 3.5,1.2,0.6), PATHS_TO_TRY ("fused newton"), POLL_S (540), BENCH_AFTER (0: 1 runs
+# benchmarks/generate.py after the proof, fused and newton, BENCH_W worlds, into results/).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 W=${SCI_WORK:-/tmp/sci}
@@ -32,10 +34,21 @@ for path in ${PATHS_TO_TRY:-fused newton}; do
   echo "== science proof, solver path \$path, \$(date -u +%H:%M:%S)"
   if python scripts/science_proof.py --work "$W/\$path" --solver-path "\$path" --device cuda:0 \
       --episodes ${EPISODES:-2000} --worlds ${WORLDS:-2048} --gen-minutes ${GEN_MIN:-6} \
-      --train-minutes ${TRAIN_MIN:-3.5,1.2,0.6} --results "$W/results"; then
+      --fractions ${FRACTIONS:-1,0.1,0.01} --train-minutes ${TRAIN_MIN:-3.5,1.2,0.6} \
+      --results "$W/results"; then
     break
   fi
 done
+echo "== proof finished \$(date -u +%H:%M:%S)"
+if [[ ${BENCH_AFTER:-0} == 1 ]]; then
+  for w in ${BENCH_W:-2048}; do
+    for path in fused newton; do
+      echo "== benchmarks/generate.py \$path W=\$w"
+      timeout 240 python benchmarks/generate.py --device cuda:0 --worlds \$w --seconds 20 \
+        --set solver.path=\$path --json "$W/results/generate-\$path-\$w.json"
+    done
+  done
+fi
 echo "== finished \$(date -u +%H:%M:%S)"
 touch "$W/finished"
 EOF
