@@ -96,3 +96,69 @@ def test_unknown_stages_are_refused(sp, monkeypatch, capsys):
     with pytest.raises(SystemExit) as e:
         sp.main()
     assert e.value.code == 2 and "trian" in capsys.readouterr().err
+
+
+def test_trained_minutes_come_from_the_runs_last_metrics_line(sp, tmp_path):
+    assert sp.trained_minutes(tmp_path / "none") == 0.0
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text('{"step": 1, "elapsed_s": 30}\n'
+                                       '{"epoch": 1, "elapsed_s": 90}\n')
+    assert sp.trained_minutes(run) == pytest.approx(1.5)
+
+
+def _fake_train(calls: list[list[str]]):
+    """An `sh` that records each command and, for `train`, leaves what the trainer leaves:
+    last.pt and a metrics line with the minutes trained so far."""
+    def sh(args, **_kw):
+        calls.append(list(args))
+        if "train" in args:
+            out = Path(args[args.index("--out") + 1])
+            out.mkdir(parents=True, exist_ok=True)
+            before = 0.0
+            if (out / "metrics.jsonl").exists():
+                before = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])[
+                    "elapsed_s"]
+            minutes = float(args[args.index("--max-minutes") + 1])
+            with (out / "metrics.jsonl").open("a") as f:
+                f.write(json.dumps({"elapsed_s": before + 60 * minutes}) + "\n")
+            (out / "last.pt").write_bytes(b"ckpt")
+        return 0
+    return sh
+
+
+def test_a_fraction_trained_twice_goes_on_from_the_shorter_run(sp, monkeypatch, tmp_path):
+    calls: list[list[str]] = []
+    monkeypatch.setattr(sp, "sh", _fake_train(calls))
+    monkeypatch.setattr(sys, "argv", ["science_proof.py", "--work", str(tmp_path), "--stages",
+                                      "train", "--fractions", "1,1,0.1",
+                                      "--train-minutes", "3.5,7,1"])
+    sp.main()
+    trains = [c for c in calls if "train" in c]
+    outs = [Path(c[c.index("--out") + 1]).name for c in trains]
+    assert outs == ["run-1-3.5min", "run-1-7min", "run-0.1"]
+    minutes = [float(c[c.index("--max-minutes") + 1]) for c in trains]
+    assert minutes == pytest.approx([3.5, 3.5, 1.0])  # the longer run trains only what it lacks
+    assert "--resume" in trains[1] and "--resume" not in trains[0]
+    assert sp.trained_minutes(tmp_path / "run-1-7min") == pytest.approx(7.0)
+    calls.clear()
+    sp.main()  # resumed with every run complete: nothing trains again
+    assert not [c for c in calls if "train" in c]
+
+
+def test_a_pair_named_twice_is_refused(sp, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["science_proof.py", "--stages", "train", "--fractions",
+                                      "1,1", "--train-minutes", "2,2"])
+    with pytest.raises(SystemExit) as e:
+        sp.main()
+    assert e.value.code == 2 and "pair once" in capsys.readouterr().err
+
+
+def test_the_release_holds_out_a_validation_split_for_best_pt(sp, monkeypatch, tmp_path):
+    data = _dataset(tmp_path / "data", 40)
+    calls: list[list[str]] = []
+    monkeypatch.setattr(sp, "sh", lambda args, **k: calls.append(list(args)) or 0)
+    sp.release(argparse.Namespace(test_share=0.1, val_share=0.03), data, tmp_path / "rel")
+    (cmd,) = calls
+    assert float(cmd[cmd.index("--val-share") + 1]) == pytest.approx(0.2)  # 100 / 40, capped
+    assert float(cmd[cmd.index("--test-share") + 1]) == pytest.approx(0.5)

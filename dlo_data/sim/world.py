@@ -35,12 +35,14 @@ class World:
 
 
 def fused_lanes(device: str) -> int:
-    """Threads per world on the fused path: a warp on CUDA, one on CPU (a block's threads are
-    fibers there). `DLO_DATA_FUSED_LANES` overrides it (benchmarks; tests of the barriers)."""
+    """Threads per world on the fused path: two warps on CUDA, one on CPU (a block's threads are
+    fibers there). 64 lanes cover a colour's 35 bodies in one pass where 32 need two: 13.52 against
+    17.39 ms per substep at W = 2048 on an H100 (docs/generate.md). `DLO_DATA_FUSED_LANES`
+    overrides it (benchmarks; tests of the barriers)."""
     env = os.environ.get("DLO_DATA_FUSED_LANES")
     if env:
         return int(env)
-    return 32 if device.startswith("cuda") else 1
+    return 64 if device.startswith("cuda") else 1
 
 
 def straight_nodes(recipe: Recipe) -> np.ndarray:
