@@ -111,11 +111,20 @@ def main() -> None:
     except Exception as exc:  # click usage errors and the like
         usage, abort = _click_exception_types()
         if isinstance(exc, usage):
-            exc.show()
+            typer.secho(f"error: {_usage_line(exc)}", fg="red", err=True)
             sys.exit(exc.exit_code)
         if isinstance(exc, abort):
             sys.exit(130)
         raise
+
+
+def _usage_line(exc: Exception) -> str:
+    """A usage error as one line: click's message and where the options are listed (click's
+    own form is four lines: usage, a hint, a blank line and the message)."""
+    message = " ".join(str(exc.format_message()).split())  # type: ignore[attr-defined]
+    ctx = getattr(exc, "ctx", None)
+    path = getattr(ctx, "command_path", None) or "dlo-data"
+    return f"{message} (`{path} --help` lists the options)"
 
 
 def _click_exception_types() -> tuple[tuple[type, ...], tuple[type, ...]]:

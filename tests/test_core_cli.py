@@ -89,8 +89,8 @@ def test_usage_errors_are_short_and_exit_2(args, tmp_path):
                          text=True, cwd=tmp_path)
     assert out.returncode == 2, out.stderr
     assert "Traceback" not in out.stderr
-    assert "Usage: " in out.stderr and "Error: " in out.stderr
-    assert len(out.stderr.splitlines()) <= 6
+    (line,) = out.stderr.splitlines()  # one line: the message and where the options are
+    assert line.startswith("error: ") and "--help` lists the options" in line
     assert not (tmp_path / "x").exists()
 
 
@@ -122,8 +122,8 @@ def test_choices_are_listed_in_help_and_a_wrong_one_is_one_clear_line(args, opti
     out = subprocess.run([sys.executable, "-m", "dlo_data.cli", *args, option, "banana"],
                          capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr
-    errors = [line for line in out.stderr.splitlines() if line.startswith("Error: ")]
-    assert len(errors) == 1 and f"'{option}'" in errors[0]
+    errors = out.stderr.splitlines()
+    assert len(errors) == 1 and errors[0].startswith("error: ") and f"'{option}'" in errors[0]
     assert "'banana' is not one of " + ", ".join(f"'{c}'" for c in choices) in errors[0]
     assert not (tmp_path / "x").exists()
 

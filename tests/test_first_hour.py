@@ -135,7 +135,7 @@ def test_counts_below_their_range_are_usage_errors(args, small, tmp_path):
             for a in args]
     res = _run(*args)
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert [x for x in res.stderr.splitlines() if x.startswith("Error: Invalid value for")]
+    assert [x for x in res.stderr.splitlines() if x.startswith("error: Invalid value for")]
     assert not (tmp_path / "rel").exists()
 
 
