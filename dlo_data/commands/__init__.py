@@ -12,4 +12,5 @@ COMMAND_MODULES = (
     "release",
     "serve",
     "train",
+    "upgrade",
 )

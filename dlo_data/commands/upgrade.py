@@ -1,0 +1,304 @@
+"""`dlo-data upgrade DIR [--out NEW]`: rewrite an old dataset in the current format, no release.
+
+Datasets written before row-group checksums (e.g. `tests/data/newton_short`) read silently wrong
+when a byte flips (21 of 30 flips, issue 33), and their MCAP twins each start their clock at 0,
+so two shards opened together in Foxglove lie on top of each other (issue 35). A release fixes
+both but renumbers, splits and adds a card; `upgrade` keeps the dataset what it is: the same
+episodes (ids, rows, every column), manifest provenance, rules, episode metadata, events and
+side files, in shards with row-group CRC-32s and a footer CRC, MCAP on the one timeline.
+
+Safety, in order: the input must pass `validate` (an upgrade must never bless corrupted bytes
+with fresh checksums); no writer may hold it (its folder lock is held throughout) and no other
+build may write the output (`store.publish.claim_output`); the new folder is built beside the
+output, its rows compared with the input's column by column, validated, and only then swapped
+in (`store.publish.publish_folder`: an in-place upgrade exchanges the two folders, so a crash
+leaves the old dataset or the new one, never neither). Anything wrong is one line, exit 2.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import typer
+
+from dlo_data.errors import DloDataError
+
+if TYPE_CHECKING:
+    import pyarrow as pa
+
+    from dlo_data.records import EpisodeRecord
+    from dlo_data.store.manifest import Manifest
+    from dlo_data.validate import Report
+
+_WHAT = "row-group checksums, footer CRC, MCAP on one timeline"
+
+
+@dataclass
+class UpgradeResult:
+    """What `upgrade_dataset` did."""
+
+    source: Path
+    out: Path
+    episodes: int
+    shards: int
+    was_current: bool  # the input already carried checksums (it was rewritten all the same)
+    notes: list[str]
+    idle_values_normalised: int = 0  # idle hands' diagnostics stored as NaN, now zeros / null
+
+
+def _refuse(message: str, path: Path) -> DloDataError:
+    return DloDataError(f"{message}; nothing written", file=str(path))
+
+
+def _check_arguments(src: Path, out: Path) -> None:
+    """Bad arguments, before anything is locked or read."""
+    from dlo_data.store.layout import MANIFEST
+    from dlo_data.store.manifest import is_release_folder
+
+    if src.is_file():
+        raise _refuse("is a file, not a dataset folder", src)
+    if not src.is_dir():
+        raise _refuse("dataset folder does not exist", src)
+    if not os.path.lexists(src / MANIFEST):
+        raise _refuse(f"not a dataset folder (no {MANIFEST})", src)
+    if is_release_folder(src):
+        raise _refuse("a release: build it again with `dlo-data release` (upgrade rewrites "
+                      "plain datasets, a release's card, splits and checksum list would be lost)",
+                      src)
+    if out.resolve() == src.resolve():
+        return
+    if out.resolve().is_relative_to(src.resolve()):
+        raise _refuse("--out lies inside the dataset it upgrades", out)
+    if out.is_file() or (out.exists() and any(out.iterdir())):
+        raise _refuse("--out exists and is not an empty folder; choose a new folder", out)
+
+
+def _first_error(report: Report, root: Path, what: str) -> DloDataError | None:
+    errors = report.errors
+    if not errors:
+        return None
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return _refuse(f"{what} fails validate: {errors[0]}{more}; run dlo-data validate {root}",
+                   root)
+
+
+def _side_files(src: Path) -> list[Path]:
+    """Files of `src` that are neither its manifest, nor shards, nor lock or temporaries:
+    copied as they are (a README, `profiles/`, `recipes/`, `meta/`, ...)."""
+    from dlo_data.store.layout import MANIFEST, MCAP_DIR, PARQUET_DIR, TMP_PREFIX, WRITER_LOCK
+
+    keep = []
+    for p in sorted(src.rglob("*")):
+        rel = p.relative_to(src)
+        if not p.is_file() or p.is_symlink() or rel.parts[0] in (PARQUET_DIR, MCAP_DIR):
+            continue
+        if rel.as_posix() in (MANIFEST, WRITER_LOCK) or p.name.startswith(TMP_PREFIX):
+            continue
+        keep.append(rel)
+    return keep
+
+
+def _records(table: pa.Table, meta: dict[str, Any]) -> list[EpisodeRecord]:
+    """The episodes of one shard's table as records, diagnostics and quality included."""
+    import numpy as np
+
+    from dlo_data.store.arrow_table import diagnostics_of, table_to_record
+
+    out = []
+    ids = table.column("episode_id").to_numpy()
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    ends = np.r_[starts[1:], len(ids)]
+    for a, b in zip(starts, ends):
+        t = table.slice(int(a), int(b - a))
+        rec = table_to_record(t)
+        for name, v in diagnostics_of(t).items():
+            if name.startswith("perception"):
+                rec.quality[name] = v
+            else:
+                rec.diagnostics[name] = v[:-1]
+        rec.meta = dict(meta.get(str(rec.episode_id), {}))
+        out.append(rec)
+    return out
+
+
+def _idle_values_normalised(a: pa.ChunkedArray, b: pa.ChunkedArray) -> int | None:
+    """How many rows of a float diagnostic held NaN in `a` (the old idle-hand convention) and
+    hold the current one in `b` (schemas/transition-v1.json: a vector (0, 0, 0), a scalar
+    null), every other row equal; None when they differ otherwise."""
+    import numpy as np
+    import pyarrow as pa
+
+    if a.type != b.type:
+        return None
+    if pa.types.is_fixed_size_list(a.type) and pa.types.is_floating(a.type.value_type):
+        x = np.asarray(a.combine_chunks().flatten()).reshape(len(a), -1)
+        y = np.asarray(b.combine_chunks().flatten()).reshape(len(b), -1)
+        idle = np.isnan(x).all(axis=1) & (y == 0).all(axis=1)
+        same = np.array_equal(x[~idle], y[~idle], equal_nan=True)
+    elif pa.types.is_floating(a.type):
+        x = a.to_numpy(zero_copy_only=False)  # nulls as NaN
+        y = b.to_numpy(zero_copy_only=False)
+        y_null = np.asarray(b.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+        a_null = np.asarray(a.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+        idle = np.isnan(x) & ~a_null & y_null
+        same = (np.array_equal(a_null[~idle], y_null[~idle])
+                and np.array_equal(x[~idle], y[~idle], equal_nan=True))
+    else:
+        return None
+    return int(idle.sum()) if same else None
+
+
+def _same_rows(old_path: Path, new_path: Path) -> tuple[str, int]:
+    """('', n) when the new shard holds the old one's rows (every column, nulls included, in
+    episode and step order; n idle-hand values NaN -> the current convention), else the
+    first difference."""
+    import pyarrow.parquet as pq
+
+    from dlo_data.records import DIAGNOSTIC_SHAPES
+
+    old, new = pq.read_table(old_path), pq.read_table(new_path)
+    keys = [("episode_id", "ascending"), ("step", "ascending")]
+    old, new = old.sort_by(keys), new.sort_by(keys)
+    if old.num_rows != new.num_rows:
+        return f"{old.num_rows} rows became {new.num_rows}", 0
+    normalised = 0
+    for name in old.column_names:
+        if name not in new.column_names:
+            return f"column {name} would be dropped", 0
+        a, b = old.column(name), new.column(name)
+        if a.type == b.type and a.equals(b):
+            continue
+        n = _idle_values_normalised(a, b) if name in DIAGNOSTIC_SHAPES else None
+        if n is None:
+            return f"column {name} would change", 0
+        normalised += n
+    for name in set(new.column_names) - set(old.column_names):
+        if new.column(name).null_count != new.num_rows:
+            return f"new column {name} would hold values", 0
+    return "", normalised
+
+
+def _rewrite(src: Path, work: Path, m: Manifest) -> int:
+    """Write the episodes of manifest `m` (of `src`) into `work`, one new shard per old one
+    (same episodes, in the same order); returns the number of shards."""
+    import copy
+
+    import pyarrow.parquet as pq
+
+    from dlo_data import __version__
+    from dlo_data.store.writer import DatasetWriter
+
+    mcap = any(s.mcap is not None for s in m.shards)
+    with DatasetWriter(work, producer=m.producer, source=m.source, rules=m.action_rules,
+                       target_shard_bytes=1 << 62, commit_interval_s=float("inf"),
+                       write_mcap=mcap, checksums=True) as w:
+        man = w.manifest  # provenance as it was: what made the data, not what rewrote it
+        man.producer, man.rules = copy.deepcopy(m.producer), copy.deepcopy(m.rules)
+        man.created = m.created or man.created
+        man.events, man.extra = copy.deepcopy(m.events), copy.deepcopy(m.extra)
+        w.record_event("upgraded", detail={
+            "by": f"dlo-data {__version__}",
+            "at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "what": _WHAT})
+        for s in m.shards:
+            for rec in _records(pq.read_table(src / s.parquet.path), m.episode_meta):
+                w.add(rec)
+            w.commit()
+        man.episode_meta = copy.deepcopy(m.episode_meta)  # saved by close()
+    return len(m.shards)
+
+
+def _note_normalised(work: Path, normalised: int) -> None:
+    """Say in the manifest's `upgraded` event which values the current convention changed."""
+    from dlo_data.store.manifest import load_manifest
+
+    m = load_manifest(work)
+    m.events["upgraded"]["details"][-1]["idle_hand_values_normalised"] = normalised
+    m.save(work)
+
+
+def upgrade_dataset(src: str | Path, out: str | Path | None = None, *,
+                    jobs: int = 1) -> UpgradeResult:
+    """Rewrite dataset `src` in the current format at `out` (default: in place); see the
+    module docstring. Raises `DloDataError` (one line) and leaves no output on any failure."""
+    from dlo_data.store.atomic import work_dir_for
+    from dlo_data.store.lock import FolderLock
+    from dlo_data.store.manifest import load_manifest
+    from dlo_data.store.oserrors import one_line_os_errors
+    from dlo_data.store.publish import claim_output, publish_folder
+    from dlo_data.validate import validate_dataset
+
+    src = Path(src)
+    dest = Path(out) if out is not None else src
+    _check_arguments(src, dest)
+    with one_line_os_errors(file=dest), FolderLock(src), claim_output(dest) as notes:
+        report = validate_dataset(src, jobs=jobs)
+        err = _first_error(report, src, "the dataset")
+        if err is not None:
+            raise err
+        m = load_manifest(src)
+        was_current = all(s.footer_crc32 is not None for s in m.shards)
+        needed = sum(f.bytes for s in m.shards for f in (s.parquet, s.mcap) if f is not None)
+        work = work_dir_for(dest)
+        shutil.rmtree(work, ignore_errors=True)
+        try:
+            with one_line_os_errors(file=dest, needed_bytes=needed):
+                n = _rewrite(src, work, m)
+                new = load_manifest(work)
+                normalised = 0
+                for a, b in zip(m.shards, new.shards):
+                    why, n_norm = _same_rows(src / a.parquet.path, work / b.parquet.path)
+                    if why:
+                        raise _refuse(f"rewriting {a.parquet.path} would change its data: {why}"
+                                      " (please report this)", src)
+                    normalised += n_norm
+                if normalised:
+                    _note_normalised(work, normalised)
+                for rel in _side_files(src):
+                    (work / rel).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(src / rel, work / rel)
+                err = _first_error(validate_dataset(work, jobs=jobs), dest, "the upgraded copy")
+                if err is not None:
+                    raise err
+                publish_folder(work, dest)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+    return UpgradeResult(src, dest, m.n_episodes, n, was_current, list(notes), normalised)
+
+
+def upgrade(
+    path: Path = typer.Argument(..., help="Dataset folder to upgrade (holds manifest.json)."),
+    out: Path | None = typer.Option(
+        None, "--out", help="Write the upgraded dataset here (a new or empty folder) and leave "
+                            "PATH as it is; default: replace PATH (atomically)."),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1,
+        help="Shards validated in parallel processes; default: one per CPU core (at most 8)."),
+) -> None:
+    """Rewrite an old dataset in the current format: row-group checksums, footer CRC, MCAP on
+    one timeline. Same episodes and values; no release. The input must pass validate."""
+    from dlo_data.jobs import resolve_jobs
+
+    r = upgrade_dataset(path, out, jobs=resolve_jobs(jobs))
+    for note in r.notes:
+        typer.echo(note)
+    where = str(r.out) if r.out != r.source else f"{r.out} (in place)"
+    typer.echo(f"upgraded {r.source} -> {where}: {r.episodes:,} episodes in {r.shards} "
+               f"shard(s), {_WHAT}; validate passes"
+               + (" (it already had checksums: rewritten all the same)" if r.was_current
+                  else ""))
+    if r.idle_values_normalised:
+        typer.echo(f"note: {r.idle_values_normalised:,} diagnostic values of idle hands were NaN "
+                   "(the old convention) and are now what the schema says ((0, 0, 0) for a "
+                   "position, null for an error); states, actions and every other value are "
+                   "unchanged")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("upgrade")(upgrade)
