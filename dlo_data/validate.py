@@ -213,6 +213,17 @@ def _check_index(root: Path, m: Manifest, facts: Mapping[str, ShardFacts] | None
                                     f"rows say {got!r}", s.parquet.path, e)
 
 
+def _unchecked_shards(root: Path, m: Manifest) -> Iterator[Violation]:
+    """One warning for shards written before read checksums (issue 33): validate checks their
+    sha256 now, but readers cannot check them at every read; `dlo-data upgrade` adds them."""
+    old = [s for s in m.shards if s.footer_crc32 is None]
+    if old:
+        yield Violation("no_read_checksums", f"{len(old)} of {len(m.shards)} shard(s) carry no "
+                        "read checksums (written before them): readers cannot detect a "
+                        f"corrupted byte in them; `dlo-data upgrade {root}` rewrites them with "
+                        "checksums", old[0].parquet.path, severity="warning")
+
+
 def _check_totals(root: Path, m: Manifest) -> Iterator[Violation]:
     """The manifest's `totals` block equals the sums of its shard entries and index."""
     from dlo_data.store.manifest import read_manifest_doc
@@ -457,6 +468,7 @@ def validate_dataset(path: str | Path, *, check_mcap: bool = True, jobs: int = 1
                     if r.facts is not None}
     v += _check_index(root, m, report.facts)
     v += _check_totals(root, m)
+    v += _unchecked_shards(root, m)
     if not report.errors:  # stats of damaged shards would only repeat what is reported
         v += _check_stats(m, acc)
     report.checked = {"shards": len(m.shards), "episodes": m.n_episodes,

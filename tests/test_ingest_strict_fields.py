@@ -48,6 +48,16 @@ def test_a_misstated_rig_field_drops_its_tuple_named(tmp_path, fields, words):
     assert (summary.episodes, summary.transitions) == (2, 4)  # split at the dropped tuple
 
 
+def test_an_unknown_mode_drops_its_tuple_named(tmp_path):
+    """The rig writes mode A, B or bimanual; "zzz" was accepted silently (issue 33 re-run)."""
+    src = _rig_with(tmp_path, mode=np.str_("zzz"))
+    summary = ingest(src, tmp_path / "ds", fmt="tuples")
+    assert summary.rejected == {"mode_mismatch": 1}
+    rej = summary.rejections[0]
+    assert rej.file.endswith("tuple_002.npz") and "'zzz', not one of A, B, bimanual" in rej.message
+    assert (summary.episodes, summary.transitions) == (2, 4)
+
+
 def test_whole_and_numpy_typed_fields_still_read(tmp_path):
     src = _rig_with(tmp_path, linkA=np.float64(12.0), execA=np.int64(1), rc=np.int32(0))
     summary = ingest(src, tmp_path / "ds", fmt="tuples")

@@ -97,8 +97,10 @@ def old(tmp_path: Path) -> Path:
 def test_newton_short_upgrades_to_the_current_format(old: Path, tmp_path: Path) -> None:
     before = _episode_spans(old)
     assert _overlaps(before) > 0  # the old MCAP clocks: every shard from 0
-    with pytest.warns(UncheckedShardsWarning):
+    with pytest.warns(UncheckedShardsWarning, match="dlo-data upgrade"):
         open_dataset(old)
+    (warn,) = validate_dataset(old).warnings  # validate says so too, and what to run
+    assert warn.rule == "no_read_checksums" and f"dlo-data upgrade {old}" in warn.message
     new = tmp_path / "new"
     out = _cli(str(old), "--out", str(new), "-j", "1")
     assert out.returncode == 0, out.stderr

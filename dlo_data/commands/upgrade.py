@@ -20,6 +20,8 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -213,6 +215,22 @@ def _rewrite(src: Path, work: Path, m: Manifest) -> int:
     return len(m.shards)
 
 
+@contextmanager
+def _naming_the_output(work: Path, dest: Path, needed: int) -> Iterator[None]:
+    """A storage error of the writer names its folder, the work folder that is removed at
+    once: name the output instead, and about how much it needs."""
+    from dlo_data.store.oserrors import StorageError, _mb
+
+    try:
+        yield
+    except StorageError as exc:
+        if exc.file is None or not Path(exc.file).is_relative_to(work):
+            raise
+        raise StorageError(f"{exc.reason} (writing the upgraded copy beside it, about "
+                           f"{_mb(needed)} needed)", file=str(dest),
+                           errno_name=exc.errno_name) from exc
+
+
 def _note_normalised(work: Path, normalised: int) -> None:
     """Say in the manifest's `upgraded` event which values the current convention changed."""
     from dlo_data.store.manifest import load_manifest
@@ -247,7 +265,8 @@ def upgrade_dataset(src: str | Path, out: str | Path | None = None, *,
         work = work_dir_for(dest)
         shutil.rmtree(work, ignore_errors=True)
         try:
-            with one_line_os_errors(file=dest, needed_bytes=needed):
+            with _naming_the_output(work, dest, needed), \
+                    one_line_os_errors(file=dest, needed_bytes=needed):
                 n = _rewrite(src, work, m)
                 new = load_manifest(work)
                 normalised = 0
@@ -281,8 +300,11 @@ def upgrade(
         None, "--jobs", "-j", min=1,
         help="Shards validated in parallel processes; default: one per CPU core (at most 8)."),
 ) -> None:
-    """Rewrite an old dataset in the current format: row-group checksums, footer CRC, MCAP on
-    one timeline. Same episodes and values; no release. The input must pass validate."""
+    """Rewrite an old dataset in the current format (checksums, one MCAP timeline).
+
+    Row-group CRC-32s, a footer CRC and MCAP twins on one timeline; the same episodes and
+    values, no release. The input must pass validate; the result is validated before it
+    replaces PATH (or is written to --out)."""
     from dlo_data.jobs import resolve_jobs
 
     r = upgrade_dataset(path, out, jobs=resolve_jobs(jobs))

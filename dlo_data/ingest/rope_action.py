@@ -223,7 +223,11 @@ def rig_step(fields: Mapping[str, Any], *, timestamp: float | None = None) -> St
         mode = str(mode)
         want = {"A": (True, False), "B": (False, True), "bimanual": (True, True)}.get(mode)
         got = (hands[0].active, hands[1].active)
-        if want is not None and want != got:
+        if want is None:  # the rig writes only these (docs/findings.md); another value is
+            # another encoding, whose links may not mean what ours do (issue 33's re-run)
+            problem = ("mode_mismatch", f"mode is {mode[:40]!r}, not one of A, B, bimanual "
+                       f"(active hands (A, B) are {got})")
+        elif want != got:
             problem = ("mode_mismatch", f"mode is {mode!r} but active hands (A, B) are {got}")
     rc = strict_int(fields.get("rc", 0) if fields.get("rc") is not None else 0, "rc")
     return StepAction(hands[0], hands[1], rc=rc, timestamp=timestamp, problem=problem)

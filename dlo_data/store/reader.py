@@ -119,7 +119,8 @@ class Dataset:
                 f"{self.root}: {len(unchecked)} of {len(self.manifest.shards)} shard(s) carry no "
                 f"read checksums (written before them, e.g. {unchecked[0].file}): a corrupted "
                 "byte in them is read without an error; `dlo-data validate` and "
-                "open_dataset(verify=\"full\") check their sha256"), stacklevel=4)
+                "open_dataset(verify=\"full\") check their sha256, `dlo-data upgrade "
+                f"{self.root}` rewrites them with checksums"), stacklevel=4)
         if problems:
             p = problems[0]
             more = (f" (+{len(problems) - 1} more; run dlo-data validate)"
