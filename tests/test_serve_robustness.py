@@ -108,7 +108,7 @@ def test_a_bad_manifest_under_the_served_folder_is_skipped_with_one_warning(
 @pytest.mark.parametrize("host,status", [(b"[::1", b"421"), (b"[::1]evil", b"421"),
                                          (b"::1", b"421"), (b"[::1]:8642", b"200"),
                                          (b"localhost:", b"421"), (b"127.0.0.1:8642", b"200"),
-                                         (b"[127.0.0.1]", b"421")])
+                                         (b"[127.0.0.1]", b"421"), (b"localhost:99999", b"421")])
 def test_host_headers_are_parsed_strictly(lab: Path, host: bytes, status: bytes) -> None:
     with BackgroundServer([lab], token=TOKEN) as srv:
         answer = _raw(srv, _get("/api/health", host=host))
@@ -119,5 +119,9 @@ def test_strict_host_parse_and_policy() -> None:
     assert parse_host_header("[::1]evil") is None and parse_host_header("[::1") is None
     assert parse_host_header("[::1]:80") == "::1"
     assert parse_host_header("Lab.Example.:8642") == "lab.example"
+    assert parse_host_header("localhost:65535") == "localhost"
+    for port in ("65536", "99999", "123456"):  # no port at all: refused, not a loopback name
+        assert parse_host_header(f"localhost:{port}") is None
+        assert parse_host_header(f"[::1]:{port}") is None
     loop = HostPolicy.for_bind("127.0.0.1")
     assert not loop.allows("[::1]evil") and loop.allows("[::1]")

@@ -35,7 +35,8 @@ def host_name_of(header: str) -> str:
     return h.rstrip(".")
 
 
-_PORT = r"(?::[0-9]{1,5})?"
+# a port 0..65535 (99999 passed before the issue 33 re-run: five digits are not a port)
+_PORT = r"(?::(?:[0-9]{1,4}|[0-5][0-9]{4}|6[0-4][0-9]{3}|65[0-4][0-9]{2}|655[0-2][0-9]|6553[0-5]))?"
 _BRACKETED = re.compile(r"\[([0-9a-f:.]+)\]" + _PORT)
 _NAME = re.compile(r"([a-z0-9_]([a-z0-9_.-]*[a-z0-9_.])?)" + _PORT)
 
