@@ -56,6 +56,16 @@ def _call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
         return _Raised(type(exc), exc.reason, exc.file, exc.episode, exc.step)
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
 def die_with_parent(parent: int) -> None:
     """Worker initializer: end this worker when the process that started it dies.
 
@@ -65,8 +75,12 @@ def die_with_parent(parent: int) -> None:
     caller's stdout/stderr. On Linux
     the kernel signals them at once (PR_SET_PDEATHSIG); elsewhere a thread checks the parent
     twice a second. A worker a fork server started (another parent from the start) is left
-    as it is."""
+    as it is; one whose parent died before this ran (a spawned worker still starting up when
+    its ingest was killed: it had been reparented, and was taken for a fork server's and kept
+    waiting forever, issue 33's re-run) ends at once."""
     if os.getppid() != parent:
+        if not _pid_alive(parent):
+            os._exit(1)
         return
     try:
         import ctypes
