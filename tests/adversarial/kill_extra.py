@@ -127,11 +127,24 @@ for i in range(4):
     if not r:
         continue
     dt, n = r
-    rc, so, se, hung = cli(args, timeout=300)
-    ok = rc == 0 and verify_release(out).ok and not leftovers(W)
+    if out.exists():  # killed after its publish: the release must be whole (its lock file
+        # may stay: the next build of this output takes it over, docs/reliability.md)
+        ok, se = verify_release(out).ok, "published before the kill, fails verify"
+        ok = ok and not [x for x in leftovers(W) if x.endswith(f"-REL{i}")]
+        t.add(
+            f"release -j 2 SIGKILL #{i}",
+            "handled" if ok else "lost",
+            f"{n} workers gone in {dt:.1f} s; published before the kill, whole",
+        )
+        continue
+    else:  # killed before: a re-run builds it and removes the killed one's work folder
+        rc, so, se, hung = cli(args, timeout=300)
+        ok = rc == 0 and verify_release(out).ok
+    mine = [x for x in leftovers(W) if x.endswith(f"-REL{i}") or x == f".REL{i}.lock"]
+    ok = ok and not mine
     t.add(
         f"release -j 2 SIGKILL #{i}",
         "handled" if ok else "lost",
-        f"{n} workers gone in {dt:.1f} s; re-run {'ok' if ok else se[-200:] + str(leftovers(W))}",
+        f"{n} workers gone in {dt:.1f} s; re-run {'ok' if ok else se[-200:] + str(mine)}",
     )
 t.save()

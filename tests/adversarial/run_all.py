@@ -2,6 +2,9 @@
 
     python tests/adversarial/run_all.py [CLASS ...]
 
+(each class script runs with the repository, tests/ and this folder on PYTHONPATH; to run one
+alone, set that PYTHONPATH the same way.)
+
 Classes: storage (injected ENOSPC/EIO at spread call positions of release/export --overwrite,
 in-place upgrade, ingest), fulldisk (real ENOSPC on small tmpfs mounts: needs root to mount;
 skipped otherwise), sigkill (SIGKILL at spread call positions), workers (SIGKILL of
@@ -13,11 +16,12 @@ a 2-core machine. Not collected by pytest: the suite keeps the focused tests the
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
-from common import ENV, OUT
+from common import ENV, OUT, REPO, TESTS
 
 HERE = Path(__file__).resolve().parent
 CLASSES = {
@@ -38,7 +42,8 @@ def main(names: list[str]) -> int:
         script, arg, result = CLASSES[name]
         cmd = [sys.executable, "-W", "ignore", str(HERE / script), *([arg] if arg else [])]
         print(f"== {name}", flush=True)
-        subprocess.run(cmd, env=ENV, check=False)
+        env = {**ENV, "PYTHONPATH": os.pathsep.join([str(REPO), str(TESTS), str(HERE)])}
+        subprocess.run(cmd, env=env, check=False)
         p = OUT / f"result-{result}.json"
         if p.exists():
             rows.append(json.loads(p.read_text())["summary"])

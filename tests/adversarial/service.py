@@ -242,8 +242,8 @@ deadline = time.monotonic() + 30
 for s in socks:
     s.settimeout(max(0.1, deadline - time.monotonic()))
     try:
-        if s.recv(10) == b"" or True:
-            closed += 1
+        s.recv(10)  # EOF or the server's answer (408/400): the server gave up on it
+        closed += 1
     except TimeoutError:
         pass
     except OSError:
