@@ -190,6 +190,31 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, case: str) -> 
     assert after == before  # nothing written, nothing changed, nothing left
 
 
+def test_a_read_only_input_upgrades_with_out(tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """No writer lock can be created on a read-only disk (EROFS): with --out the upgrade
+    needs none; in place it is refused in one line."""
+    from dlo_data.store import lock as lock_mod
+
+    root = _old_plain(tmp_path / "ds")
+    real = lock_mod.FolderLock.acquire
+
+    def read_only(self):  # noqa: ANN001, ANN202
+        if self.path.parent == root:
+            try:
+                raise OSError(errno.EROFS, "Read-only file system", str(self.path))
+            except OSError as exc:
+                raise DloDataError("cannot create the lock .writer.lock (Read-only file "
+                                   "system)", file=str(root)) from exc
+        return real(self)
+
+    monkeypatch.setattr(lock_mod.FolderLock, "acquire", read_only)
+    r = upgrade_dataset(root, tmp_path / "new")
+    assert r.episodes == 4 and validate_dataset(tmp_path / "new").ok
+    with pytest.raises(DloDataError, match="Read-only"):
+        upgrade_dataset(root)
+
+
 def _whole(root: Path, keep: Path) -> str:
     """'old' or 'new' when `root` is one of the two whole datasets (else an assertion)."""
     report = validate_dataset(root)

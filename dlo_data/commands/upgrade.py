@@ -240,12 +240,34 @@ def _note_normalised(work: Path, normalised: int) -> None:
     m.save(work)
 
 
+@contextmanager
+def _input_lock(src: Path, dest: Path) -> Iterator[None]:
+    """The input's writer lock for the whole upgrade (no writer adds episodes meanwhile). An
+    input on a read-only disk cannot take it, and needs none (nothing can write there): with
+    --out it is upgraded all the same; in place it is refused by the lock's own line."""
+    import errno
+
+    from dlo_data.store.lock import FolderLock
+
+    lock = FolderLock(src)
+    try:
+        lock.acquire()
+    except DloDataError as exc:
+        cause = exc.__cause__
+        if dest == src or not (isinstance(cause, OSError)
+                               and cause.errno in (errno.EROFS, errno.EACCES, errno.EPERM)):
+            raise
+    try:
+        yield
+    finally:
+        lock.release()  # a no-op when it was not taken
+
+
 def upgrade_dataset(src: str | Path, out: str | Path | None = None, *,
                     jobs: int = 1) -> UpgradeResult:
     """Rewrite dataset `src` in the current format at `out` (default: in place); see the
     module docstring. Raises `DloDataError` (one line) and leaves no output on any failure."""
     from dlo_data.store.atomic import work_dir_for
-    from dlo_data.store.lock import FolderLock
     from dlo_data.store.manifest import load_manifest
     from dlo_data.store.oserrors import one_line_os_errors
     from dlo_data.store.publish import claim_output, publish_folder
@@ -254,7 +276,7 @@ def upgrade_dataset(src: str | Path, out: str | Path | None = None, *,
     src = Path(src)
     dest = Path(out) if out is not None else src
     _check_arguments(src, dest)
-    with one_line_os_errors(file=dest), FolderLock(src), claim_output(dest) as notes:
+    with one_line_os_errors(file=dest), _input_lock(src, dest), claim_output(dest) as notes:
         report = validate_dataset(src, jobs=jobs)
         err = _first_error(report, src, "the dataset")
         if err is not None:
@@ -302,9 +324,10 @@ def upgrade(
 ) -> None:
     """Rewrite an old dataset in the current format (checksums, one MCAP timeline).
 
-    Row-group CRC-32s, a footer CRC and MCAP twins on one timeline; the same episodes and
-    values, no release. The input must pass validate; the result is validated before it
-    replaces PATH (or is written to --out)."""
+    Row-group CRC-32s, a footer CRC and MCAP twins on one timeline;
+    the same episodes and values, no release. The input must pass
+    validate; the result is validated before it replaces PATH (or is
+    written to --out)."""
     from dlo_data.jobs import resolve_jobs
 
     r = upgrade_dataset(path, out, jobs=resolve_jobs(jobs))
