@@ -47,6 +47,7 @@ COMMAND_EXTRAS: dict[str, str] = {
               "ingest; lerobot: none (vision for image features, + video for video ones); + ray "
               "with --ray",
     "validate": "none",
+    "upgrade": "none",
     "info": "none",
     "stats": "none",
     "release": "plot (none with --no-figures; + hf with --push)",
