@@ -61,7 +61,13 @@ def test_mcap_core_and_protobufjs_decode_the_twin(tmp_path: Path) -> None:
             assert (msg["episode_id"], msg["source"], msg["n_segments"]) == (0, "sim", 70)
         if m["topic"] == "/rope/points":
             assert m["schema"] == ".foxglove.PointCloud"
-            pts = np.frombuffer(base64.b64decode(msg["data"]), "<f4").reshape(-1, 3)
+            # the fields as protobufjs decoded them: FLOAT64 (8) x, y, z in each point
+            fields = {f["name"]: (f["offset"], f["type"]) for f in msg["fields"]}
+            assert fields == {"x": (3, 8), "y": (12, 8), "z": (21, 8)}
+            raw = np.frombuffer(base64.b64decode(msg["data"]), np.uint8)
+            rows = raw.reshape(-1, msg["point_stride"])
+            pts = np.stack([rows[:, o:o + 8].copy().view("<f8")[:, 0]
+                            for o, _ in fields.values()], axis=1).astype(np.float32)
             t = [i for i in range(rec.states.shape[0])
                  if np.array_equal(rec.states[i], pts)]
             assert t, "point cloud is no state of the episode"

@@ -116,13 +116,55 @@ def test_scene_draws_the_rope_and_the_grasps(tmp_path: Path) -> None:
     assert (rope.id, rope.frame_id, grasps.id) == ("rope", "table", "grasps")
     assert {kv.key: kv.value for kv in rope.metadata} == {"episode_id": "3", "step": "1"}
     pts = np.array([[p.x, p.y, p.z] for p in rope.lines[0].points])
-    np.testing.assert_allclose(pts, rec.states[1], atol=2.0 ** -18)
-    assert np.all(pts * 2**17 == np.round(pts * 2**17))  # on the 2^-17 m grid
+    np.testing.assert_array_equal(pts, rec.states[1].astype(np.float64))  # exact
     assert len(grasps.spheres) == len(grasps.arrows) == 2
     i = int(rec.index[1, 1])
     s = grasps.spheres[1].pose.position
     assert (s.x, s.y, s.z) == tuple(float(v) for v in rec.states[1, i])
     assert len(scenes[0].entities[1].spheres) == 1 and not scenes[-1].entities[1].spheres
+
+
+def test_point_cloud_bytes_are_the_line_strip_points(tmp_path: Path) -> None:
+    """The cloud's data is the line strip's serialized points (stored once by zstd): its
+    FLOAT64 x/y/z fields at offsets 3, 12, 21 of each 29-byte point are the exact state."""
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+
+    rec = random_episode(1, 5, seed=4)
+    rec.states[2, 3] = [0.0, -0.0, 1234.5]  # zeros are written, not left out
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard([rec], path)
+    got = _decoded(path)
+    clouds = [dec for _s, ch, _m, dec in got if ch.topic == "/rope/points"]
+    scenes = [dec for _s, ch, _m, dec in got if ch.topic == "/rope/scene"]
+    for t, (cloud, scene) in enumerate(zip(clouds, scenes)):
+        assert cloud.point_stride == 29 and len(cloud.data) == 29 * rec.states.shape[1]
+        assert [(f.name, f.offset, f.type) for f in cloud.fields] == [
+            ("x", 3, 8), ("y", 12, 8), ("z", 21, 8)]
+        line = LinePrimitive.FromString(cloud.data)  # the bytes parse as LinePrimitive.points
+        assert ([(p.x, p.y, p.z) for p in line.points]
+                == [(p.x, p.y, p.z) for p in scene.entities[0].lines[0].points])
+        np.testing.assert_array_equal(MP.cloud_points(cloud), rec.states[t])
+        xyz = np.frombuffer(cloud.data, np.uint8).reshape(-1, 29)
+        np.testing.assert_array_equal(xyz[:, 3:11].copy().view("<f8")[:, 0],
+                                      rec.states[t, :, 0].astype(np.float64))
+
+
+def test_a_cloud_of_other_doubles_is_refused() -> None:
+    """FLOAT64 coordinates that are not float32 values are not the float32 state."""
+    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    fields = [PackedElementField(name=c, offset=8 * i, type=8) for i, c in enumerate("xyz")]
+    ok = PointCloud(point_stride=24, fields=fields,
+                    data=np.array([[0.5, -1.25, 3.0]], "<f8").tobytes())
+    np.testing.assert_array_equal(MP.cloud_points(ok), [[0.5, -1.25, 3.0]])
+    bad = PointCloud(point_stride=24, fields=fields,
+                     data=np.array([[0.1, 0.0, 0.0]], "<f8").tobytes())
+    with pytest.raises(ValueError, match="not a float32"):
+        MP.cloud_points(bad)
+    short = PointCloud(point_stride=16, fields=fields, data=bytes(32))
+    with pytest.raises(ValueError, match="outside"):
+        MP.cloud_points(short)
 
 
 def test_checks_read_the_states_back(tmp_path: Path) -> None:

@@ -6,12 +6,15 @@ messages one state at a time with the official classes (`foxglove_schemas_protob
 `dlo_data.RopeState` / `dlo_data.BimanualAction` of `store/proto_schemas.py`): the definition
 of the content, which tests/test_mcap_proto.py holds the fast path to.
 
-Content (docs/interop.md): `/rope/points` the exact float32 state; `/rope/scene` the rope as a
-line strip (its entity's metadata: `episode_id`, `step`) through the segment centres rounded
-to 2^-17 m (7.6 um, for drawing; a dyadic grid keeps the doubles short after zstd) and, per
-active hand, a sphere on the grasped segment and an arrow along its delta (exact doubles);
-`/tf` world -> table once per episode;
-`/rope/state` and `/rope/action` every field of the Parquet row they stand for.
+Content (docs/interop.md): `/rope/points` the exact float32 state, as doubles (FLOAT64 x/y/z
+fields) inside a 29-byte point that is byte for byte the line strip's serialized `Point3`
+(field tag, length, three tagged doubles): the cloud's data and the strip's points are the same
+bytes a few hundred bytes apart, which a chunk's zstd stores once; `/rope/scene` the rope as a
+line strip (its entity's metadata: `episode_id`, `step`) through the segment centres and, per
+active hand, a sphere on the grasped segment and an arrow along its delta (positions exact,
+the arrow's orientation and lengths rounded to float32: drawing only); `/tf` world -> table
+once per episode; `/rope/state` and `/rope/action` every field of the Parquet row they stand
+for.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from dlo_data.store import proto_columns as P
 
 FRAME = "table"
 ROOT_FRAME = "world"
-STRIP_SCALE = 2.0 ** 17  # the line strip's grid: 1 / 2^17 m
+POINT_STRIDE = 29  # a point of the cloud: the line strip's Point3 field (tag, length, 3 x 9)
+POINT_OFFSETS = (3, 12, 21)  # x, y, z (FLOAT64) in it
 ROPE_COLOR = (0.2, 0.2, 0.2, 1.0)
 HAND_COLORS = {"left": (0x1D / 255, 0x4E / 255, 0xD8 / 255, 1.0),
                "right": (0xC0 / 255, 0x26 / 255, 0xD3 / 255, 1.0)}
@@ -40,8 +44,18 @@ ORDER = ("/rope/points", "/rope/scene", "/rope/state", "/tf", "/rope/action")
 
 
 def strip_points(points: np.ndarray) -> np.ndarray:
-    """The line strip's vertices: the state on the 2^-17 m grid (float64)."""
-    return np.round(np.asarray(points, np.float64) * STRIP_SCALE) / STRIP_SCALE
+    """The line strip's vertices: the float32 state as doubles (exact)."""
+    return np.asarray(points, np.float32).astype(np.float64)
+
+
+def point_bytes(points: np.ndarray) -> bytes:
+    """The point cloud's data: each point as the line strip writes it (`LinePrimitive.points`,
+    field 5, 27 bytes: x, y, z tagged doubles), `POINT_STRIDE` bytes a point."""
+    import struct
+
+    one = struct.Struct("<3sdsdsd")
+    return b"".join(one.pack(b"\x2a\x1b\x09", x, b"\x11", y, b"\x19", z)
+                    for x, y, z in strip_points(points).reshape(-1, 3).tolist())
 
 
 def arrow_values(delta: np.ndarray) -> list[np.ndarray]:
@@ -51,6 +65,13 @@ def arrow_values(delta: np.ndarray) -> list[np.ndarray]:
     yaw = np.arctan2(d[..., 1], d[..., 0])
     return [np.sin(yaw / 2), np.cos(yaw / 2), np.maximum(length * 0.7, 1e-4),
             np.maximum(length * 0.3, 1e-4)]
+
+
+def drawn_arrow_values(delta: np.ndarray) -> list[np.ndarray]:
+    """`arrow_values` rounded to float32, as the protobuf twin draws them (drawing only, the
+    exact delta is in /rope/action; a double of a float32 value has 29 zero low bits, which
+    zstd packs)."""
+    return [np.asarray(v).astype(np.float32).astype(np.float64) for v in arrow_values(delta)]
 
 
 def _marker_on(active: np.ndarray, index: np.ndarray, n_seg: int) -> np.ndarray:
@@ -94,7 +115,8 @@ def _identity(c: Any) -> Any:
 
 
 def _fields(c: Any) -> list:
-    return [c["PackedElementField"](name=n, offset=4 * i, type=7) for i, n in enumerate("xyz")]
+    return [c["PackedElementField"](name=n, offset=o, type=8)
+            for n, o in zip("xyz", POINT_OFFSETS)]
 
 
 def _where(c: Any, episode_id: int, step: int) -> list:
@@ -123,8 +145,8 @@ def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str
         stamp = c["Timestamp"](seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
         pts = rec.states[t]
         msgs: dict[str, Any] = {"/rope/points": c["PointCloud"](
-            timestamp=stamp, frame_id=FRAME, pose=_identity(c), point_stride=12,
-            fields=_fields(c), data=np.ascontiguousarray(pts, dtype="<f4").tobytes())}
+            timestamp=stamp, frame_id=FRAME, pose=_identity(c), point_stride=POINT_STRIDE,
+            fields=_fields(c), data=point_bytes(pts))}
         rope = _entity(c, stamp, "rope")
         rope.metadata.extend(_where(c, rec.episode_id, t))
         rope.lines.append(c["LinePrimitive"](
@@ -140,7 +162,7 @@ def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str
             if not _marker_on(np.asarray(rec.active[t, h]), np.asarray(idx), n_seg):
                 continue
             x, y, z = np.asarray(pts[idx], np.float64).tolist()
-            qz, qw, shaft, head = (float(v) for v in arrow_values(rec.delta[t, h]))
+            qz, qw, shaft, head = (float(v) for v in drawn_arrow_values(rec.delta[t, h]))
             grasps.arrows.append(c["ArrowPrimitive"](
                 pose=c["Pose"](position=c["Vector3"](x=x, y=y, z=z),
                                orientation=c["Quaternion"](z=qz, w=qw)),
@@ -176,7 +198,7 @@ def _constants() -> dict[str, bytes]:
     ident = _identity(c)
     out = {
         # PointCloud fields 2-5 (frame_id, pose, point_stride, fields)
-        "cloud_mid": c["PointCloud"](frame_id=FRAME, pose=ident, point_stride=12,
+        "cloud_mid": c["PointCloud"](frame_id=FRAME, pose=ident, point_stride=POINT_STRIDE,
                                      fields=_fields(c)).SerializeToString(),
         # SceneEntity fields 2-4 (frame_id, id, lifetime)
         "rope_mid": _entity(c, None, "rope").SerializeToString(),
@@ -234,17 +256,20 @@ def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: l
     stamp = P.field(1, _timestamp(sec, nsec), n)
     pts = rows["states"]
 
-    # /rope/points: foxglove.PointCloud
-    raw = np.ascontiguousarray(pts, dtype="<f4").reshape(n, -1).view(np.uint8)
-    points: P.Msg = [*stamp, P.const(k["cloud_mid"]),
-                     P.const(P.tag(6, P.LEN) + P._varint_bytes(raw.shape[1])), P.block(raw)]
-
-    # /rope/scene: foxglove.SceneUpdate {entities = 2: [rope, grasps]}
+    # the line strip's points, which are also the point cloud's data (the same bytes twice,
+    # close together: zstd stores them once)
     strip = strip_points(pts)
     vertex = P.record(n * n_seg, [P.tag(5, P.LEN) + bytes([27]), _d(1), strip[..., 0].ravel(),
                                   _d(2), strip[..., 1].ravel(), _d(3), strip[..., 2].ravel()])
-    line: P.Msg = [P.const(k["line_head"]), P.block(vertex.reshape(n, -1)),
-                   P.const(k["line_color"])]
+    vertex = vertex.reshape(n, -1)
+
+    # /rope/points: foxglove.PointCloud
+    points: P.Msg = [*stamp, P.const(k["cloud_mid"]),
+                     P.const(P.tag(6, P.LEN) + P._varint_bytes(vertex.shape[1])),
+                     P.block(vertex)]
+
+    # /rope/scene: foxglove.SceneUpdate {entities = 2: [rope, grasps]}
+    line: P.Msg = [P.const(k["line_head"]), P.block(vertex), P.const(k["line_color"])]
     where: P.Msg = []
     for key, value in (("episode_id", rows["episode"]), ("step", step)):
         kv = [P.const(P.tag(1, P.LEN) + P._varint_bytes(len(key)) + key.encode()
@@ -257,7 +282,7 @@ def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: l
     for h, hand in enumerate(HANDS):
         p = pts[np.arange(n), np.clip(rows["index"][:, h], 0, n_seg - 1)].astype(np.float64)
         pos = _position(p[:, 0], p[:, 1], p[:, 2])
-        qz, qw, shaft, head = arrow_values(rows["delta"][:, h])
+        qz, qw, shaft, head = drawn_arrow_values(rows["delta"][:, h])
         orient: list[bytes | np.ndarray] = [P.tag(2, P.LEN) + bytes([18]), _d(3), qz, _d(4), qw]
         pose = P.tag(1, P.LEN) + bytes([29 + 20])
         arrow = P.record(n, [pose, *pos, *orient, _d(2), shaft,
@@ -314,26 +339,49 @@ def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: l
 _NUMERIC = {7: "<f4", 8: "<f8"}  # foxglove.NumericType FLOAT32, FLOAT64
 
 
-def cloud_points(cloud: Any) -> np.ndarray:
-    """(N, 3) float32 x/y/z of a decoded foxglove.PointCloud (x, y, z fields of FLOAT32 or
-    FLOAT64 at any offsets and stride); ValueError for anything else."""
+def _layout(cloud: Any) -> tuple[int, tuple[tuple[int, int], ...]]:
+    """(stride, ((offset, type) of x, y, z)) of a decoded foxglove.PointCloud; ValueError
+    unless it has x, y, z fields of FLOAT32 or FLOAT64 inside a non-zero stride."""
     by_name = {f.name: f for f in cloud.fields}
     if not {"x", "y", "z"} <= by_name.keys() or cloud.point_stride == 0:
         raise ValueError("point cloud without x, y, z fields")
     stride = int(cloud.point_stride)
-    data = cloud.data
+    xyz = tuple((int(by_name[c].offset), int(by_name[c].type)) for c in "xyz")
+    for offset, kind in xyz:
+        if kind not in _NUMERIC:
+            raise ValueError("point cloud field of a type other than FLOAT32/FLOAT64")
+        if offset + int(_NUMERIC[kind][-1]) > stride:
+            raise ValueError(f"point cloud field at {offset} outside its {stride}-byte stride")
+    return stride, xyz
+
+
+def _decode(data: bytes, layout: tuple[int, tuple[tuple[int, int], ...]]) -> np.ndarray:
+    """(points, 3) float32 of point cloud bytes (one cloud or several joined) of `layout`.
+    FLOAT64 coordinates must be float32 values exactly (the twin holds the float32 state):
+    ValueError otherwise."""
+    stride, xyz = layout
     if len(data) % stride:
         raise ValueError(f"point cloud data of {len(data)} bytes, stride {stride}")
-    if (stride == 12 and [(by_name[c].offset, by_name[c].type) for c in "xyz"]
-            == [(0, 7), (4, 7), (8, 7)]):
+    if xyz == ((0, 7), (4, 7), (8, 7)) and stride == 12:
         return np.frombuffer(data, "<f4").reshape(-1, 3)
-    try:
-        dt = np.dtype({"names": list("xyz"), "formats": [_NUMERIC[by_name[c].type] for c in "xyz"],
-                       "offsets": [by_name[c].offset for c in "xyz"], "itemsize": stride})
-    except KeyError as exc:
-        raise ValueError("point cloud field of a type other than FLOAT32/FLOAT64") from exc
+    dt = np.dtype({"names": list("xyz"), "formats": [_NUMERIC[k] for _, k in xyz],
+                   "offsets": [o for o, _ in xyz], "itemsize": stride})
     rec = np.frombuffer(data, dt)
-    return np.stack([rec[c] for c in "xyz"], axis=1).astype(np.float32)
+    out = np.empty((len(rec), 3), np.float32)
+    for i, c in enumerate("xyz"):
+        col = rec[c]
+        out[:, i] = col
+        if col.dtype == np.float64 and not np.array_equal(
+                out[:, i].astype(np.float64), col, equal_nan=True):
+            raise ValueError(f"point cloud {c} value that is not a float32")
+    return out
+
+
+def cloud_points(cloud: Any) -> np.ndarray:
+    """(N, 3) float32 x/y/z of a decoded foxglove.PointCloud (x, y, z fields of FLOAT32 or
+    FLOAT64, float32 values exactly, at any offsets and stride); ValueError for anything
+    else."""
+    return _decode(cloud.data, _layout(cloud))
 
 
 def iter_state_batches(stream: Any, summary: Any
@@ -361,7 +409,7 @@ def iter_state_batches(stream: Any, summary: Any
     cloud_cls, state_cls = classes
     where: dict[int, tuple[int, int]] = {}  # log time -> (episode, step), not yet paired
     waiting: dict[int, np.ndarray] = {}  # log time -> points, not yet paired
-    layout: list = []  # the fields of a plain float32 x/y/z cloud, once one is seen
+    layout: list = []  # (fields, layout) of the clouds seen last
     for ci, data in iter_indexed_chunks(stream, summary):
         found = [indexed_messages(stream, ci, data, ch.id) for ch in (pc, st)]
         if found[0] is None or found[1] is None:
@@ -397,26 +445,19 @@ def iter_state_batches(stream: Any, summary: Any
 
 
 def _clouds(clouds: list, layout: list) -> list[np.ndarray]:
-    """The points of decoded point clouds: plain float32 x/y/z clouds (stride 12; the fields
-    compared with the first such cloud's, in upb) as views of one buffer, others through
-    `cloud_points`."""
-    if not layout:
-        for c in clouds:
-            try:
-                plain = c.point_stride == 12 and cloud_points(c).dtype == np.float32 and [
-                    (f.name, f.offset, f.type) for f in c.fields] == [
-                    ("x", 0, 7), ("y", 4, 7), ("z", 8, 7)]
-            except ValueError:
-                plain = False
-            if plain:
-                layout.append(c.fields)
-                break
-    if layout and all(c.point_stride == 12 and c.fields == layout[0] for c in clouds):
-        datas = [c.data for c in clouds]
-        if len({len(d) for d in datas}) == 1 and datas and len(datas[0]) % 12 == 0:
-            flat = np.frombuffer(b"".join(datas), "<f4").reshape(len(datas), -1, 3)
-            return list(flat)
-        return [np.frombuffer(d, "<f4").reshape(-1, 3) for d in datas]
+    """The points of decoded point clouds. Clouds of one layout (the fields compared with the
+    first cloud's, in upb) and one size, as this module writes them, are decoded at once as
+    views of one array; others one by one (`cloud_points`)."""
+    if not clouds:
+        return []
+    if not layout or clouds[0].fields != layout[0][0]:
+        layout[:] = [(clouds[0].fields, _layout(clouds[0]))]
+    fields, shape = layout[0]
+    datas = [c.data for c in clouds]
+    if (all(c.point_stride == shape[0] and c.fields == fields for c in clouds)
+            and len({len(d) for d in datas}) == 1):
+        flat = _decode(b"".join(datas), shape)
+        return list(flat.reshape(len(datas), -1, 3))
     return [cloud_points(c) for c in clouds]
 
 

@@ -1,7 +1,8 @@
 """MCAP shards: the same episodes as the Parquet twin, for inspection in Foxglove.
 
-Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, float32 x/y/z, exact copy of the
-state), `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
+Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, the exact state: float32 x/y/z in
+the JSON twin, float32 values as FLOAT64 fields in the protobuf one, store/mcap_proto.py),
+`/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
 delta arrow per active hand), `/tf` (foxglove.FrameTransform world -> table, identity: the 3D
 panel has its frame without setup), `/rope/state` and `/rope/action` (dlo_data.RopeState and
 dlo_data.BimanualAction: every field of the row).
