@@ -21,10 +21,11 @@ checked, message records scanned without building a Python object per message.
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 
@@ -76,13 +77,33 @@ class BuiltChunk:
     uncompressed_size: int
 
 
-def build_chunk(chunk: ChunkMessages, *, compression_level: int = 1) -> BuiltChunk:
-    """Compress and frame one chunk (zstd) with its per-channel message indexes."""
+# zstd's "fast" strategy as level 1 has it, with a 4 KB hash table (hash_log 12 instead of
+# level 1's larger one) and 4-byte matches: on the twin's ~1 MiB chunks 3 % smaller and ~7 %
+# faster than level 1 (docs/interop.md); any zstd decoder reads it
+FAST_ZSTD = dict(window_log=19, hash_log=12, chain_log=12, search_log=1, min_match=4,
+                 target_length=0, strategy=1)
+_COMPRESSORS = threading.local()
+
+
+def _compressor(level: int | None) -> Any:
+    """This thread's zstd compressor for `level` (None: `FAST_ZSTD`), made once."""
     import zstandard
+
+    cache = _COMPRESSORS.__dict__
+    if level not in cache:
+        cache[level] = (zstandard.ZstdCompressor(level=level) if level is not None else
+                        zstandard.ZstdCompressor(
+                            compression_params=zstandard.ZstdCompressionParameters(**FAST_ZSTD)))
+    return cache[level]
+
+
+def build_chunk(chunk: ChunkMessages, *, compression_level: int | None = None) -> BuiltChunk:
+    """Compress and frame one chunk (zstd: `FAST_ZSTD`, or that level) with its per-channel
+    message indexes."""
     from mcap.records import Chunk
 
     data = chunk.records
-    compressed = zstandard.ZstdCompressor(level=compression_level).compress(data)
+    compressed = _compressor(compression_level).compress(data)
     record = _record(Chunk(
         compression="zstd", data=compressed, message_start_time=chunk.start_time,
         message_end_time=chunk.end_time, uncompressed_crc=zlib.crc32(data),

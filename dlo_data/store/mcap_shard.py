@@ -210,7 +210,7 @@ def _action_dict(rec: EpisodeRecord, t: int) -> dict:
 
 CHUNK_BYTES = 1 << 20  # uncompressed chunk size, as mcap's Writer (whole episodes per chunk)
 _BATCH_ROWS = 2048  # states encoded together (bounded memory: ~8 KB of columns per state)
-ZSTD_LEVEL = 1
+ZSTD_LEVEL: int | None = None  # mcap_file.FAST_ZSTD (None) or a zstd level
 _MARKER_DECIMALS = 9  # grasp markers: 1 nm / 1e-9, fixed point (the line strip: 5, 10 um)
 _STRIP_DECIMALS = 5
 # message order within a state, and whether each is there: points, scene, state, tf, action
