@@ -486,10 +486,15 @@ def _build(inputs: list[_Input], out: Path, opts: ReleaseOptions) -> Manifest:
         write_card(work)
         write_checksums(work, {f.path: f.sha256 for s in shards
                                for f in (s.parquet, s.mcap) if f is not None})
-        if opts.verify:  # in full (unless these exact bytes passed before): every file hashed
+        if opts.verify:  # in full (unless these exact bytes passed before)
             from dlo_data.release.verify import ReleaseCheckError, verify_release
 
-            report = verify_release(work, check_mcap=opts.mcap, jobs=resolve_jobs(opts.jobs))
+            # the shard files were hashed as they were committed (their manifest entries):
+            # not hashed a second time here; the deep checks read them all
+            known = {f.path: (f.bytes, f.sha256) for s in shards
+                     for f in (s.parquet, s.mcap) if f is not None}
+            report = verify_release(work, check_mcap=opts.mcap, jobs=resolve_jobs(opts.jobs),
+                                    known_sha256=known)
             if not report.ok:
                 raise ReleaseCheckError(report, file=str(out))
         publish_folder(work, out)

@@ -209,27 +209,37 @@ def _hash(root: Path, rel: str) -> str:
     return sha256_file(root / rel)
 
 
-def folder_digests(root: Path, jobs: int = 1) -> dict[str, str]:
+def folder_digests(root: Path, jobs: int = 1,
+                   known: Mapping[str, tuple[int, str]] | None = None) -> dict[str, str]:
     """sha256 of every file of the folder (relative posix path -> digest), `.cache/` (an
-    interrupted push's state, which no check reads) left out; `jobs` processes."""
+    interrupted push's state, which no check reads) left out; `jobs` processes. `known`
+    (path -> (size, sha256) its writer just hashed) is taken as is for files of that size."""
     from dlo_data.jobs import ordered_map
     from dlo_data.release.checksums import UPLOAD_CACHE
 
     files = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
     files = [f for f in files if not f.startswith(UPLOAD_CACHE)]
-    big = [f for f in files if (root / f).stat().st_size >= (1 << 20)]
+    size = {f: (root / f).stat().st_size for f in files}
+    out = {f: known[f][1] for f in files if known and f in known and known[f][0] == size[f]}
+    files = [f for f in files if f not in out]
+    big = [f for f in files if size[f] >= (1 << 20)]
     small = [f for f in files if f not in set(big)]
-    out = {f: _hash(root, f) for f in small}  # not worth a process each
+    out.update({f: _hash(root, f) for f in small})  # not worth a process each
     out.update(zip(big, ordered_map(_hash, [(root, f) for f in big], jobs)))
     return dict(sorted(out.items()))
 
 
 def verify_release(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
-                   full: bool = False) -> VerifyReport:
+                   full: bool = False,
+                   known_sha256: Mapping[str, tuple[int, str]] | None = None) -> VerifyReport:
     """Every check on a release folder. `jobs` processes hash files and check shards (the
     report is the same for any number). Unless `full`, a passing full verification of these
     exact bytes by this code (`dlo_data.release.verified`) is reported instead of repeating
-    the deep checks; `checked["reused"]` then says so."""
+    the deep checks; `checked["reused"]` then says so.
+
+    `known_sha256` (path -> (size, sha256)): digests the caller took of files it has just
+    written and read back (the release builder's shard entries), not hashed again; every
+    other file is. The deep checks still read every shard."""
     from dlo_data.release import verified
     from dlo_data.release.block import release_block
     from dlo_data.validate import validate_dataset
@@ -240,7 +250,8 @@ def verify_release(path: str | Path, *, check_mcap: bool = True, jobs: int = 1,
         report.error("release_folder", f"{root}: no such release folder")
         return report
     # not a release (no checksum list): said below without hashing a whole dataset first
-    digests = folder_digests(root, jobs) if (root / L.CHECKSUMS).exists() else {}
+    digests = (folder_digests(root, jobs, known_sha256) if (root / L.CHECKSUMS).exists()
+               else {})
     try:
         for problem in checksum_problems(root, digests):
             report.error("checksums", problem)
