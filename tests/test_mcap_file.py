@@ -109,3 +109,14 @@ def test_validate_names_a_state_that_differs(tmp_path: Path, encoding: str) -> N
     rules = [(v.rule, v.message, v.episode, v.step) for v in report.errors]
     assert ("mcap_agreement", "state differs from the Parquet shard", 2, 3) in rules
     assert any(r[0] == "mcap_agreement" and "states in MCAP" in r[1] for r in rules)
+
+
+def test_the_writer_hashes_the_file_as_it_writes_it(tmp_path: Path) -> None:
+    import hashlib
+
+    recs = [random_episode(e, 6, seed=2) for e in range(3)]
+    for encoding in ("protobuf", "json"):
+        path = tmp_path / f"{encoding}.mcap"
+        digest = M.write_mcap_shard(recs, path, encoding=encoding, sha256=True)
+        assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
+        assert M.write_mcap_shard(recs, tmp_path / "plain.mcap", encoding=encoding) is None

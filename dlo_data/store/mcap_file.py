@@ -134,10 +134,14 @@ def _record(rec: object) -> bytes:
 
 class ChunkedWriter:
     """Writes one MCAP file: `start`, `register` the channels, chunks (`write_chunk` of
-    `build_chunk`s, in order), metadata, `finish`."""
+    `build_chunk`s, in order), metadata, `finish`. With `sha256`, `digest()` after `finish` is
+    the file's sha256, taken while writing (no read-back)."""
 
-    def __init__(self, stream: IO[bytes]) -> None:
+    def __init__(self, stream: IO[bytes], *, sha256: bool = False) -> None:
+        import hashlib
+
         self._f = stream
+        self._hash = hashlib.sha256() if sha256 else None  # of every byte, as written
         self._pos = 0
         self._data_crc = 0
         self._schemas: list = []
@@ -150,6 +154,8 @@ class ChunkedWriter:
 
     def _write(self, data: bytes, *, data_section: bool = True) -> None:
         self._f.write(data)
+        if self._hash is not None:
+            self._hash.update(data)
         self._pos += len(data)
         if data_section:
             self._data_crc = zlib.crc32(data, self._data_crc)
@@ -243,6 +249,12 @@ class ChunkedWriter:
                                    summary_offset_start=summary_offset_start,
                                    summary_crc=crc)), data_section=False)
         self._write(MAGIC, data_section=False)
+
+    def digest(self) -> str:
+        """sha256 (hex) of everything written so far (`sha256=True` only)."""
+        if self._hash is None:
+            raise ValueError("ChunkedWriter made without sha256=True")
+        return self._hash.hexdigest()
 
 
 # -- reading: chunks in file order -----------------------------------------------------------

@@ -223,8 +223,11 @@ DEFAULT_ENCODING = "protobuf"
 
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                      starts: Mapping[int, float] | None = None, *,
-                     workers: int | None = None, encoding: str = DEFAULT_ENCODING) -> None:
+                     workers: int | None = None, encoding: str = DEFAULT_ENCODING,
+                     sha256: bool = False) -> str | None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
+    With `sha256`, returns the file's sha256 (hex), taken as it is written (a caller that
+    records the digest need not read the file back).
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
     `packed_starts` over every episode of a release. Messages are encoded many states at a
@@ -244,7 +247,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
     from dlo_data.store.mcap_file import ChunkedWriter
 
     with open(path, "wb") as f:
-        w = ChunkedWriter(f)
+        w = ChunkedWriter(f, sha256=sha256)
         if encoding == "protobuf":
             from dlo_data.store.proto_schemas import topics
 
@@ -285,6 +288,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             "episodes": json.dumps(timeline, separators=(",", ":")),
         })
         w.finish()
+    return w.digest() if sha256 else None
 
 
 def default_workers() -> int:
