@@ -84,9 +84,9 @@ def write_foxglove_sdk(recs: list[EpisodeRecord], path: Path) -> None:
                                        ("RopeState", "BimanualAction", "HandAction"))
     ident = F.Pose(position=F.Vector3(x=0, y=0, z=0),
                    orientation=F.Quaternion(x=0, y=0, z=0, w=1))
-    fields = [F.PackedElementField(name=n, offset=4 * i,
-                                   type=F.PackedElementFieldNumericType.Float32)
-              for i, n in enumerate("xyz")]
+    fields = [F.PackedElementField(name=n, offset=o,
+                                   type=F.PackedElementFieldNumericType.Float64)
+              for n, o in zip("xyz", MP.POINT_OFFSETS)]
     rope_color = F.Color(r=MP.ROPE_COLOR[0], g=MP.ROPE_COLOR[1], b=MP.ROPE_COLOR[2],
                          a=MP.ROPE_COLOR[3])
     hand_color = {h: F.Color(r=c[0], g=c[1], b=c[2], a=c[3]) for h, c in MP.HAND_COLORS.items()}
@@ -100,8 +100,8 @@ def write_foxglove_sdk(recs: list[EpisodeRecord], path: Path) -> None:
                 stamp = F.Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
                 pts = rec.states[t]
                 points_ch.log(F.PointCloud(timestamp=stamp, frame_id=MP.FRAME, pose=ident,
-                                           point_stride=12, fields=fields,
-                                           data=np.ascontiguousarray(pts, "<f4").tobytes()),
+                                           point_stride=MP.POINT_STRIDE, fields=fields,
+                                           data=MP.point_bytes(pts)),
                               log_time=t_ns)
                 strip = [F.Point3(x=x, y=y, z=z) for x, y, z in MP.strip_points(pts).tolist()]
                 rope = F.SceneEntity(
@@ -119,7 +119,8 @@ def write_foxglove_sdk(recs: list[EpisodeRecord], path: Path) -> None:
                         if not (rec.active[t, h] and 0 <= i < n_seg):
                             continue
                         x, y, z = np.asarray(pts[i], np.float64).tolist()
-                        qz, qw, shaft, head = (float(v) for v in MP.arrow_values(rec.delta[t, h]))
+                        qz, qw, shaft, head = (
+                            float(v) for v in MP.drawn_arrow_values(rec.delta[t, h]))
                         at = F.Vector3(x=x, y=y, z=z)
                         arrows.append(F.ArrowPrimitive(
                             pose=F.Pose(position=at, orientation=F.Quaternion(x=0, y=0, z=qz,
