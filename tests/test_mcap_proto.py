@@ -244,3 +244,52 @@ def test_a_wrong_message_index_is_a_corrupt_file(tmp_path: Path) -> None:
     path.write_bytes(bytes(raw))
     with pytest.raises(DatasetCorruptError, match="message index"):
         list(M.iter_mcap_state_batches(path))
+
+
+def test_clouds_of_other_layouts_in_one_chunk_read_back(tmp_path: Path) -> None:
+    """Point clouds of mixed layouts in one chunk (float32 stride 12, ours, the data field
+    written first), written by the `mcap` library's Writer: each reads back as its state."""
+    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from mcap.writer import Writer
+
+    from dlo_data.store import proto_columns as P
+    from dlo_data.store.proto_schemas import topics
+
+    rec = random_episode(5, 8, seed=6)
+    log = M._log_times(rec, M.episode_start_s(5), 3599.0)
+    f32 = [PackedElementField(name=c, offset=4 * i, type=7) for i, c in enumerate("xyz")]
+    path = tmp_path / "mixed.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20)
+        w.start()
+        ids = {}
+        for topic, (name, fds) in topics().items():
+            sid = w.register_schema(name=name, encoding="protobuf", data=fds)
+            ids[topic] = w.register_channel(topic, message_encoding="protobuf", schema_id=sid)
+        for t, msgs in enumerate(MP.reference_messages(rec, log)):
+            cloud = msgs["/rope/points"]
+            if t % 3 == 1:  # float32 x/y/z, stride 12
+                cloud = PointCloud(timestamp=cloud.timestamp, frame_id=cloud.frame_id,
+                                   point_stride=12, fields=f32,
+                                   data=rec.states[t].astype("<f4").tobytes())
+            raw = cloud.SerializeToString()
+            if t % 3 == 2:  # the same cloud, its data field first (valid protobuf)
+                data = P.tag(6, P.LEN) + P._varint_bytes(len(cloud.data)) + cloud.data
+                rest = PointCloud()
+                rest.CopyFrom(cloud)
+                rest.ClearField("data")
+                raw = data + rest.SerializeToString()
+                assert PointCloud.FromString(raw) == cloud
+            for topic, body in (("/rope/points", raw),
+                                ("/rope/state", msgs["/rope/state"].SerializeToString())):
+                w.add_message(ids[topic], log_time=int(log[t]), publish_time=int(log[t]),
+                              data=body, sequence=t)
+        w.finish()
+    got = {}
+    for e, st, pts in M.iter_mcap_state_batches(path):
+        for i in range(len(e)):
+            got[(int(e[i]), int(st[i]))] = pts[i]
+    assert sorted(got) == [(5, t) for t in range(rec.states.shape[0])]
+    for (_, t), p in got.items():
+        np.testing.assert_array_equal(p, rec.states[t])

@@ -423,9 +423,17 @@ def iter_state_batches(stream: Any, summary: Any
             continue
         states = [state_cls.FromString(m) for m in m_st]
         keys = [(int(s.episode_id), int(s.step)) for s in states]
-        clouds = _clouds([cloud_cls.FromString(m) for m in m_pc], layout)
-        if len(t_pc) == len(t_st) and np.array_equal(t_pc, t_st) and not where and not waiting:
-            got = [(*k, p) for k, p in zip(keys, clouds)]  # our files: one of each per state
+        plain = _same_layout_clouds(m_pc, cloud_cls)
+        trivial = (len(t_pc) == len(t_st) and np.array_equal(t_pc, t_st) and not where
+                   and not waiting)  # our files: one of each per state, in order
+        if trivial and plain is not None and keys:
+            e, st_ = (np.array(c, np.int64) for c in zip(*keys))
+            yield e, st_, plain
+            continue
+        clouds = (list(plain) if plain is not None else
+                  _clouds([cloud_cls.FromString(m) for m in m_pc], layout))
+        if trivial:
+            got = [(*k, p) for k, p in zip(keys, clouds)]
         else:
             got = []
             for t, k in zip(t_st.tolist(), keys):
@@ -442,6 +450,42 @@ def iter_state_batches(stream: Any, summary: Any
             yield _stacked(got)
     if waiting:
         raise ValueError(f"{len(waiting)} point clouds without a /rope/state message")
+
+
+def _same_layout_clouds(raw: list[bytes], cloud_cls: Any) -> np.ndarray | None:
+    """(k, N, 3) float32 of point cloud messages that differ only in their timestamp and data
+    (as this module writes them), or None for anything else (then each is decoded alone).
+
+    The first is decoded (upb); the others must be its bytes but for a timestamp field of
+    the same length first (field 1, `0a <len> ...`) and the data last (field 6, the same
+    length): then they parse to its fields, and the data is read straight out of the message
+    bytes, all clouds at once (no message object and no copy of its data per cloud).
+    The timestamps on this path are not decoded (nothing checks them)."""
+    if not raw:
+        return None
+    first = cloud_cls.FromString(raw[0])
+    size, data = len(raw[0]), first.data
+    head = raw[0][:2]
+    if (not data or head[0] != 0x0A or head[1] >= 0x80 or raw[0][size - len(data):] != data
+            or any(len(m) != size for m in raw)):
+        return None
+    p, q = 2 + head[1], size - len(data)  # the timestamp field's end, the data's start
+    middle = raw[0][p:q]
+    data_tag = P.tag(6, P.LEN) + P._varint_bytes(len(data))
+    if not middle.endswith(data_tag):
+        return None
+    try:  # whole fields up to the data's tag: the data is the last field, at q
+        cloud_cls.FromString(raw[0][:p] + middle[:-len(data_tag)])
+    except Exception:  # noqa: BLE001 - protobuf's DecodeError or upb's: not this layout
+        return None
+    if any(m[:2] != head or m[p:q] != middle for m in raw):
+        return None
+    try:
+        shape = _layout(first)
+    except ValueError:
+        return None
+    pts = _decode(b"".join([m[q:] for m in raw]), shape)
+    return pts.reshape(len(raw), -1, 3)
 
 
 def _clouds(clouds: list, layout: list) -> list[np.ndarray]:
