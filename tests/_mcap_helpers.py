@@ -52,3 +52,22 @@ def messages(path: Path) -> Iterator[tuple[str, str, Any, dict]]:
                     meta = {kv["key"]: kv["value"] for kv in doc["entities"][0]["metadata"]}
                     doc["episode_id"], doc["step"] = int(meta["episode_id"]), int(meta["step"])
             yield schema.name, ch.topic, msg, doc
+
+
+def cloud_xyz(doc: dict) -> Any:
+    """(N, 3) float32 of a point cloud document, read by its own `fields` and `point_stride`
+    (FLOAT32 = 7, FLOAT64 = 8 at any offsets: the JSON twin's 12-byte points and the protobuf
+    twin's 29-byte ones), FLOAT64 values required to be float32 values exactly."""
+    import numpy as np
+
+    stride = int(doc["point_stride"])
+    rows = np.frombuffer(doc["data"], np.uint8).reshape(-1, stride)
+    by_name = {f["name"]: (int(f["offset"]), int(f["type"])) for f in doc["fields"]}
+    cols = []
+    for c in "xyz":
+        offset, kind = by_name[c]
+        width, dt = {7: (4, "<f4"), 8: (8, "<f8")}[kind]
+        v = rows[:, offset:offset + width].copy().view(dt)[:, 0]
+        assert np.array_equal(v.astype(np.float32).astype(v.dtype), v, equal_nan=True)
+        cols.append(v.astype(np.float32))
+    return np.stack(cols, axis=1)

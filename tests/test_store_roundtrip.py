@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from _mcap_helpers import messages
+from _mcap_helpers import cloud_xyz, messages
 
 from dlo_data import DatasetWriter, open_dataset
 from dlo_data.synthetic import random_episode
@@ -115,7 +115,7 @@ def test_mcap_reader_reads_same_states(dataset):
             if topic == "/rope/state":
                 steps[msg.log_time] = (doc["episode_id"], doc["step"])
             elif topic == "/rope/points":
-                clouds[msg.log_time] = np.frombuffer(doc["data"], "<f4").reshape(-1, 3)
+                clouds[msg.log_time] = cloud_xyz(doc)
         assert {"foxglove.PointCloud", "foxglove.SceneUpdate"} <= schemas
         for t, pts in clouds.items():
             e, s = steps[t]
