@@ -197,10 +197,14 @@ def assemble(messages: Sequence[Msg], n: int) -> tuple[memoryview, np.ndarray]:
     return view, sizes
 
 
+WIDE = 256  # a segment this wide stays on its own in `_runs` (joining would copy it again)
+
+
 def _runs(msg: Msg, n: int) -> Msg:
     """Adjacent segments that are, row by row, all there or all absent together (a fixed
     block, or a whole message or field present in some rows) as one segment: fewer, wider
-    copies in `assemble`."""
+    copies in `assemble`. Wide blocks (the point data, `WIDE` bytes or more) are left alone:
+    joining one to its neighbours would copy its bytes once more for a copy call saved."""
     out: Msg = []
     group: Msg = []
     key: bytes | None = None
@@ -221,7 +225,8 @@ def _runs(msg: Msg, n: int) -> Msg:
         lens = np.asarray(seg.lens)
         full = lens == w
         binary = bool((full | (lens == 0)).all()) if lens.ndim else True
-        k = np.packbits(np.broadcast_to(full, (n,))).tobytes() if binary else None
+        k = (np.packbits(np.broadcast_to(full, (n,))).tobytes()
+             if binary and w < WIDE else None)
         if k is None or k != key:
             flush()
             group = []
