@@ -21,10 +21,11 @@ checked, message records scanned without building a Python object per message.
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 
@@ -76,13 +77,33 @@ class BuiltChunk:
     uncompressed_size: int
 
 
-def build_chunk(chunk: ChunkMessages, *, compression_level: int = 1) -> BuiltChunk:
-    """Compress and frame one chunk (zstd) with its per-channel message indexes."""
+# zstd's "fast" strategy as level 1 has it, with a 4 KB hash table (hash_log 12 instead of
+# level 1's larger one) and 4-byte matches: on the twin's ~1 MiB chunks 3 % smaller and ~7 %
+# faster than level 1 (docs/interop.md); any zstd decoder reads it
+FAST_ZSTD = dict(window_log=19, hash_log=12, chain_log=12, search_log=1, min_match=4,
+                 target_length=0, strategy=1)
+_COMPRESSORS = threading.local()
+
+
+def _compressor(level: int | None) -> Any:
+    """This thread's zstd compressor for `level` (None: `FAST_ZSTD`), made once."""
     import zstandard
+
+    cache = _COMPRESSORS.__dict__
+    if level not in cache:
+        cache[level] = (zstandard.ZstdCompressor(level=level) if level is not None else
+                        zstandard.ZstdCompressor(
+                            compression_params=zstandard.ZstdCompressionParameters(**FAST_ZSTD)))
+    return cache[level]
+
+
+def build_chunk(chunk: ChunkMessages, *, compression_level: int | None = None) -> BuiltChunk:
+    """Compress and frame one chunk (zstd: `FAST_ZSTD`, or that level) with its per-channel
+    message indexes."""
     from mcap.records import Chunk
 
     data = chunk.records
-    compressed = zstandard.ZstdCompressor(level=compression_level).compress(data)
+    compressed = _compressor(compression_level).compress(data)
     record = _record(Chunk(
         compression="zstd", data=compressed, message_start_time=chunk.start_time,
         message_end_time=chunk.end_time, uncompressed_crc=zlib.crc32(data),
@@ -113,10 +134,14 @@ def _record(rec: object) -> bytes:
 
 class ChunkedWriter:
     """Writes one MCAP file: `start`, `register` the channels, chunks (`write_chunk` of
-    `build_chunk`s, in order), metadata, `finish`."""
+    `build_chunk`s, in order), metadata, `finish`. With `sha256`, `digest()` after `finish` is
+    the file's sha256, taken while writing (no read-back)."""
 
-    def __init__(self, stream: IO[bytes]) -> None:
+    def __init__(self, stream: IO[bytes], *, sha256: bool = False) -> None:
+        import hashlib
+
         self._f = stream
+        self._hash = hashlib.sha256() if sha256 else None  # of every byte, as written
         self._pos = 0
         self._data_crc = 0
         self._schemas: list = []
@@ -129,6 +154,8 @@ class ChunkedWriter:
 
     def _write(self, data: bytes, *, data_section: bool = True) -> None:
         self._f.write(data)
+        if self._hash is not None:
+            self._hash.update(data)
         self._pos += len(data)
         if data_section:
             self._data_crc = zlib.crc32(data, self._data_crc)
@@ -222,6 +249,12 @@ class ChunkedWriter:
                                    summary_offset_start=summary_offset_start,
                                    summary_crc=crc)), data_section=False)
         self._write(MAGIC, data_section=False)
+
+    def digest(self) -> str:
+        """sha256 (hex) of everything written so far (`sha256=True` only)."""
+        if self._hash is None:
+            raise ValueError("ChunkedWriter made without sha256=True")
+        return self._hash.hexdigest()
 
 
 # -- reading: chunks in file order -----------------------------------------------------------

@@ -1,7 +1,8 @@
 """MCAP shards: the same episodes as the Parquet twin, for inspection in Foxglove.
 
-Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, float32 x/y/z, exact copy of the
-state), `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
+Topics: `/rope/points` (foxglove.PointCloud of the 70 segments, the exact state: float32 x/y/z in
+the JSON twin, float32 values as FLOAT64 fields in the protobuf one, store/mcap_proto.py),
+`/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
 delta arrow per active hand), `/tf` (foxglove.FrameTransform world -> table, identity: the 3D
 panel has its frame without setup), `/rope/state` and `/rope/action` (dlo_data.RopeState and
 dlo_data.BimanualAction: every field of the row).
@@ -209,7 +210,7 @@ def _action_dict(rec: EpisodeRecord, t: int) -> dict:
 
 CHUNK_BYTES = 1 << 20  # uncompressed chunk size, as mcap's Writer (whole episodes per chunk)
 _BATCH_ROWS = 2048  # states encoded together (bounded memory: ~8 KB of columns per state)
-ZSTD_LEVEL = 1
+ZSTD_LEVEL: int | None = None  # mcap_file.FAST_ZSTD (None) or a zstd level
 _MARKER_DECIMALS = 9  # grasp markers: 1 nm / 1e-9, fixed point (the line strip: 5, 10 um)
 _STRIP_DECIMALS = 5
 # message order within a state, and whether each is there: points, scene, state, tf, action
@@ -222,8 +223,11 @@ DEFAULT_ENCODING = "protobuf"
 
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                      starts: Mapping[int, float] | None = None, *,
-                     workers: int | None = None, encoding: str = DEFAULT_ENCODING) -> None:
+                     workers: int | None = None, encoding: str = DEFAULT_ENCODING,
+                     sha256: bool = False) -> str | None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
+    With `sha256`, returns the file's sha256 (hex), taken as it is written (a caller that
+    records the digest need not read the file back).
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
     `packed_starts` over every episode of a release. Messages are encoded many states at a
@@ -243,7 +247,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
     from dlo_data.store.mcap_file import ChunkedWriter
 
     with open(path, "wb") as f:
-        w = ChunkedWriter(f)
+        w = ChunkedWriter(f, sha256=sha256)
         if encoding == "protobuf":
             from dlo_data.store.proto_schemas import topics
 
@@ -284,6 +288,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             "episodes": json.dumps(timeline, separators=(",", ":")),
         })
         w.finish()
+    return w.digest() if sha256 else None
 
 
 def default_workers() -> int:
