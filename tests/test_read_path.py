@@ -55,6 +55,16 @@ def test_only_the_store_reads_manifest_json() -> None:
     assert found == sorted(MANIFEST_OUTSIDE_STORE), found
 
 
+def test_no_consumer_reads_the_manifest_as_a_raw_dict() -> None:
+    """`ColumnStore.manifests_raw` stays for old callers, but nothing in the package parses
+    the JSON dict: splits, release and producer questions go through the typed `Manifest`."""
+    raw = re.compile(r"manifests_raw|\.to_dict\(\)\.get\(|\.to_dict\(\)\[")
+    found = sorted(str(p.relative_to(PKG)) for p in _outside_store()
+                   if any(raw.search(line) and "def manifests_raw" not in line
+                          for line in p.read_text().splitlines()))
+    assert found == [], found
+
+
 class Counts:
     """Footer CRC-32 checks and ParquetFile opens, counted while patched in."""
 

@@ -74,13 +74,12 @@ def split_episodes(path: Path, val_fraction: float, seed: int) -> tuple[list[int
     """(train ids, validation ids): the manifest's or release's train/test split if present, else
     seeded."""
     from dlo_data.torch_data import ColumnStore
-    from dlo_data.torch_data.columns import split_ids
 
     store = ColumnStore(path)
     ids = [int(e) for e in store.episodes.episode_id]
-    raw = store.manifests_raw[0]  # a `splits` block, or a release's `source.release.splits`
-    held = next((h for h in ("val", "test") if split_ids(raw, h) is not None), None)
-    if held is not None and split_ids(raw, "train") is not None:
+    splits = store.manifests[0].splits  # a `splits` block or a release's, parsed by the store
+    held = next((h for h in ("val", "test") if h in splits), None)
+    if held is not None and "train" in splits:
         return ([ids[p] for p in store.select(split="train")],
                 [ids[p] for p in store.select(split=held)])
     if len(ids) < 2:
