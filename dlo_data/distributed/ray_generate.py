@@ -1,9 +1,13 @@
 """`dlo-data generate --ray`: Newton generation on a Ray cluster, one warm model per actor.
 
-Each actor (one per GPU, or one per CPU) builds its `BatchRunner` of W worlds once and runs units
-(episode ranges) on it. Actors only compute and return episode records; the driver validates,
-drops duplicates (a retried unit that also finished late), writes shards and commits the
-manifest, so `--resume` after a driver crash works exactly as on one machine.
+Each actor (one per GPU, or one per CPU) builds its runner of W worlds once
+(`dlo_data.sim.driver.make_runner`) and runs units (episode ranges) on it with the same
+`run_episodes` as local generation. Actors only compute and return episode records; the driver
+validates, drops duplicates (a retried unit that also finished late), writes shards and commits
+the manifest, so `--resume` after a driver crash works exactly as on one machine. The run's
+defaults, source, producer and writer come from the same `GenerationPlan` as local generation
+(`dlo_data/sim/generate.py`), so a Ray dataset's manifest is the local one's plus the Ray
+producer fields `mode` and `actors`.
 """
 
 from __future__ import annotations
@@ -15,11 +19,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dlo_data.distributed.mirror import FsspecMirror, is_url
 from dlo_data.distributed.units import Unit, default_unit_size, make_units
 from dlo_data.errors import DloDataError, MissingDependencyError
+
+if TYPE_CHECKING:
+    from dlo_data.sim.recipe import Recipe
 
 
 def _ray() -> Any:
@@ -55,7 +62,7 @@ class _FrameLog:
 class GeneratorWorker:
     """Body of the Ray actor: a warm Newton model that turns units into episode records."""
 
-    def __init__(self, recipe_ref: str, seed: int, worlds: int, device: str,
+    def __init__(self, recipe: Recipe | str, seed: int, worlds: int, device: str,
                  overrides: tuple[str, ...] = ()) -> None:
         from dlo_data.sim.generate import warp_setup
         from dlo_data.sim.recipe import load_recipe, with_overrides
@@ -64,8 +71,11 @@ class GeneratorWorker:
         _log(f"up: device {device}, {worlds} worlds, "
              f"CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES', '')!r}")
         # the driver's recipe exactly (overrides such as --solver-path included): the manifest
-        # records that recipe, so every actor must simulate it
-        self.recipe = with_overrides(load_recipe(recipe_ref), list(overrides))
+        # records that recipe, so every actor must simulate it. The driver sends the Recipe
+        # itself; a name or path (and overrides) is still taken, loaded here.
+        if isinstance(recipe, str):
+            recipe = load_recipe(recipe)
+        self.recipe = with_overrides(recipe, list(overrides)) if overrides else recipe
         self.seed = seed
         self.worlds = worlds
         self.device = device
@@ -75,12 +85,12 @@ class GeneratorWorker:
         return os.getpid()
 
     def run_unit(self, unit: Unit) -> dict[str, Any]:
-        from dlo_data.sim.batch import BatchRunner
-        from dlo_data.sim.driver import run_episodes
+        from dlo_data.sim.driver import make_runner, run_episodes
+        from dlo_data.sim.generate import engine_versions
 
         t0 = time.perf_counter()
         if self.runner is None:
-            self.runner = BatchRunner(self.recipe, self.worlds, self.device)
+            self.runner = make_runner(self.recipe, self.worlds, self.device)
             _log(f"{self.worlds} worlds built on {self.device} in {time.perf_counter() - t0:.1f} s")
         events: list[tuple[str, dict[str, Any]]] = []
         frames = _FrameLog(unit.unit_id)
@@ -92,7 +102,7 @@ class GeneratorWorker:
         seconds = time.perf_counter() - t0
         _log(f"unit {unit.unit_id}: {len(records)} episodes in {seconds:.1f} s")
         return {"unit": unit.unit_id, "records": records, "events": events, "pid": os.getpid(),
-                "seconds": seconds}
+                "seconds": seconds, "engine": engine_versions()}
 
 
 @dataclass
@@ -146,7 +156,7 @@ def _actors_alive(ray: Any, pool: list[Any]) -> int | None:
 
 
 def generate_on_ray(
-    recipe_ref: str,
+    recipe_ref: str | Recipe,
     out: str,
     *,
     episodes: int | None = None,
@@ -161,19 +171,24 @@ def generate_on_ray(
     progress: bool = True,
     on_unit_done: Callable[[dict[str, Any], list[Any]], None] | None = None,
     overrides: Sequence[str] = (),
+    solver_path: str | None = None,
+    commit_interval_s: float = 60.0,
 ) -> RaySummary:
     """Generate `episodes` episodes of a recipe on Ray and write them to `out` (path or URL).
 
-    `overrides` ("section.key=value", e.g. "solver.path=fused") change the recipe as they do
-    for local generation; the actors apply the same ones, and the manifest records the result.
+    `recipe_ref` is a `Recipe` (as `generate_dataset` takes) or a shipped name or path.
+    `overrides` ("section.key=value", e.g. "solver.path=fused") and `solver_path` (the CLI's
+    --solver-path) change the recipe as they do for local generation; the actors simulate the
+    resulting recipe, and the manifest records it. The driver commits after every unit, and
+    within one when the writer's policy says so (a shard's worth, `commit_interval_s`).
     """
-    from dlo_data.sim.generate import default_worlds, run_defaults, source_info, warp_setup
+    from dlo_data.sim.generate import GenerationPlan, warp_setup
     from dlo_data.sim.recipe import load_recipe, with_overrides
-    from dlo_data.store.writer import DatasetWriter
 
     warp_setup()  # also sets the kernel-cache default that local Ray workers inherit
-    overrides = tuple(overrides)
-    recipe = with_overrides(load_recipe(recipe_ref), list(overrides))
+    overrides = tuple(overrides) + ((f"solver.path={solver_path}",) if solver_path else ())
+    recipe = load_recipe(recipe_ref) if isinstance(recipe_ref, str) else recipe_ref
+    recipe = with_overrides(recipe, list(overrides)) if overrides else recipe
     mirror = None
     local = Path(out)
     if is_url(out):
@@ -181,7 +196,9 @@ def generate_on_ray(
         mirror = FsspecMirror(local, out)
         if resume:
             mirror.pull_manifest()
-    seed, n_episodes = run_defaults(local, recipe, seed, episodes, resume)
+    plan = GenerationPlan.make(recipe, local, episodes=episodes, seed=seed, device=device,
+                               worlds=worlds, resume=resume)
+    seed, n_episodes = plan.seed, plan.episodes
     ray = init_ray(address)
     gpu = device.startswith("cuda")
     resources = ray.cluster_resources()
@@ -191,21 +208,19 @@ def generate_on_ray(
                            f"(resources: {_resource_text(resources)}); start the workers on GPU "
                            "machines, or generate with --device cpu")
     n_actors = actors or max(1, int(resources.get("GPU" if gpu else "CPU", 1)))
-    writer = DatasetWriter(
-        local,
-        producer={"command": "generate", "mode": "ray", "device": device, "worlds": worlds,
-                  "actors": n_actors},
-        source=source_info(recipe, seed, n_episodes),
-        rules=recipe.rules(),
-        resume=resume and (local / "manifest.json").exists(),
-        commit_interval_s=float("inf"),
+    # the driver commits after each unit; within one only when the writer's policy says so
+    writer = plan.open_writer(
+        local, resume=resume and (local / "manifest.json").exists(),
+        producer=plan.producer(mode="ray", actors=n_actors),
+        commit="explicit", commit_interval_s=commit_interval_s,
     )
     done = writer.committed_episode_ids
-    todo = [e for e in range(n_episodes) if e not in done]
-    worlds = worlds or default_worlds(device, len(todo))
-    size = unit_size or default_unit_size(len(todo), worlds, n_actors)
+    todo = plan.todo(done)
+    asked = plan.batch_worlds(len(todo))
+    size = unit_size or default_unit_size(len(todo), asked, n_actors)
+    worlds = plan.batch_worlds(len(todo), size)
     # as local generation records it: the worlds each actor batches (None before, 2026-12-22)
-    writer.manifest.producer["worlds"] = min(worlds, size)
+    writer.set_producer(worlds=worlds)
     units = make_units(todo, size)
     summary = RaySummary(out=str(out), units=len(units), workers=n_actors)
     if not units:
@@ -218,7 +233,7 @@ def generate_on_ray(
         num_cpus=0 if gpu else 1, num_gpus=1 if gpu else 0, max_restarts=4, max_task_retries=4,
     )
     actor_device = "cuda:0" if gpu else device  # Ray pins one GPU per actor
-    pool = [remote_cls.remote(recipe_ref, seed, min(worlds, size), actor_device, overrides)
+    pool = [remote_cls.remote(recipe, seed, worlds, actor_device)
             for _ in range(min(n_actors, len(units)))]
     queue = list(units)
     inflight: dict[Any, tuple[Unit, int]] = {}
@@ -276,12 +291,15 @@ def generate_on_ray(
                     writer.record_event("duplicate_unit_dropped", 1, {"unit": unit.unit_id})
                 for name, detail in result["events"]:
                     writer.record_event(name, 1, detail)
+                writer.set_producer(**result.get("engine", {}))  # what the actors ran
                 for rec in fresh:
                     writer.add(rec)
                     written.add(rec.episode_id)
                     summary.episodes_written += 1
                     summary.transitions_written += rec.n_transitions
-                writer.commit()
+                    if writer.commit_due():
+                        writer.commit()
+                writer.commit()  # a unit's episodes are committed before the next is taken
                 if mirror:
                     mirror.sync()
                 pid = int(result["pid"])

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -261,7 +260,6 @@ def ingest(
     ends with no episode is removed.
     """
     from dlo_data.store.layout import MANIFEST
-    from dlo_data.store.shard_sink import BYTES_PER_ROW, DEFAULT_SHARD_BYTES
     from dlo_data.store.writer import DatasetWriter
 
     src, out = Path(src), Path(out)
@@ -299,10 +297,11 @@ def ingest(
     source = {"kind": profile.source, "format": fmt, "src": source_label or str(src.resolve()),
               "perception": perception if fmt not in RECORDED_STATES else None,
               "rope": profile.geometry()}
-    # The writer never commits on its own: the loop below commits between recordings only.
+    # Explicit commits: the writer's policy (a shard's worth, `commit_every_s` since the last
+    # commit) is applied by the loop below between recordings only, never inside one.
     writer = DatasetWriter(out, producer={"stage": "ingest"}, source=source, rules=rules,
-                           resume=existing, target_shard_bytes=1 << 62,
-                           commit_interval_s=float("inf"))
+                           resume=existing, commit="explicit",
+                           commit_interval_s=commit_every_s)
     if existing:
         _check_resume(writer.manifest, source, rules, out)
     done = CommittedRecordings.from_manifest(writer.manifest)
@@ -320,8 +319,7 @@ def ingest(
             todo.append(r)
     if on_start is not None:
         on_start(len(todo))
-    next_id = max(writer.manifest.episodes.id, default=-1) + 1
-    buffered_rows, last_commit = 0, time.monotonic()
+    next_id = max(writer.committed_episode_ids, default=-1) + 1
     try:
         with writer:
             for outcome in _outcomes(todo, options, workers, executor):
@@ -343,15 +341,12 @@ def ingest(
                     ep.episode_id = next_id
                     next_id += 1
                     writer.add(ep)
-                    buffered_rows += ep.states.shape[0]
-                if (time.monotonic() - last_commit >= commit_every_s
-                        or buffered_rows * BYTES_PER_ROW >= DEFAULT_SHARD_BYTES):
+                if writer.commit_due():  # between recordings: a recording is all or nothing
                     writer.commit()
-                    buffered_rows, last_commit = 0, time.monotonic()
                 if progress is not None:
                     progress(outcome)
     except BaseException:
-        if created and not writer.manifest.shards:
+        if created and not writer.committed_shards:
             shutil.rmtree(out, ignore_errors=True)  # nothing committed: leave no empty dataset
         raise
     if created and summary.episodes == 0:
@@ -375,11 +370,9 @@ class _RecordingKeys:
 def _record_rejection(writer: Any, rej: Rejection) -> None:
     """Count every rejection in the manifest; keep the details of the first few per reason."""
     name = f"rejected:{rej.reason}"
-    kept = len((writer.manifest.events.get(name) or {}).get("details", []))
     detail = ({"file": rej.file, "frame": rej.frame, "message": rej.message}
-              if kept < MAX_REJECTION_DETAILS else None)
-    writer.record_event(name, detail=detail)
-    writer.manifest.events[name]["meaning"] = explain(rej.reason)
+              if writer.event_details(name) < MAX_REJECTION_DETAILS else None)
+    writer.record_event(name, detail=detail, meaning=explain(rej.reason))
 
 
 def _check_resume(manifest: Any, source: dict[str, Any], rules: ActionRules, out: Path) -> None:

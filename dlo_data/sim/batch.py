@@ -14,21 +14,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dlo_data.sim.phases import (  # noqa: F401 - the host's names for the codes, kept here too
+    DONE,
+    FAILED,
+    FAULT_NAMES,
+    IDLE,
+    INIT_SETTLE,
+    MANIP,
+    SETTLE,
+    fault_text,
+)
 from dlo_data.sim.recipe import Recipe
 from dlo_data.sim.world import World, build_world
-
-IDLE, INIT_SETTLE, MANIP, SETTLE, DONE, FAILED = range(6)
-FAULT_NAMES = {
-    1: "non-finite state",
-    2: "segment below the table",
-    4: "segment far outside the workspace",
-    8: "neighbouring segments pulled apart",
-    16: "segment jumped (explosion)",
-}
-
-
-def fault_text(code: int) -> str:
-    return ", ".join(name for bit, name in FAULT_NAMES.items() if code & bit) or "unknown"
 
 
 @dataclass

@@ -11,16 +11,60 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from dlo_data.checks import check_record
 from dlo_data.errors import RegenerationLimitError
 from dlo_data.records import EpisodeRecord
-from dlo_data.sim.batch import DONE, FAILED, BatchRunner, fault_text
 from dlo_data.sim.episodes import episode_load, plan_episode, sub_seed, to_record
+from dlo_data.sim.phases import DONE, FAILED, fault_text
 from dlo_data.sim.recipe import Recipe
+
+if TYPE_CHECKING:
+    from dlo_data.sim.batch import BatchRunner, EpisodeLoad, Harvest
+
+
+@runtime_checkable
+class EpisodeRunner(Protocol):
+    """What `run_episodes` needs of a runner: W worlds that each run one loaded episode through
+    the phase machine (`dlo_data/sim/phases.py`) and hand back what they recorded.
+    `BatchRunner` is the one implementation (built by `make_runner`); a test stub, or another
+    engine, only has to provide these."""
+
+    n_worlds: int
+
+    def load(self, worlds: list[int], episodes: list[EpisodeLoad]) -> None:
+        """Start `episodes[i]` on world `worlds[i]` (INIT_SETTLE)."""
+
+    def park(self, worlds: list[int]) -> None:
+        """Leave `worlds` idle (IDLE): nothing left to give them."""
+
+    def run_frames(self, count: int) -> None:
+        """Advance every world `count` frames (may return before the device has)."""
+
+    def phases(self) -> np.ndarray:
+        """(W,) phase code per world; waits for the queued frames."""
+
+    def steps(self) -> np.ndarray:
+        """(W,) transitions recorded so far per world."""
+
+    def faults(self) -> np.ndarray:
+        """(W,) fault word per world (bits of `phases.FAULT_NAMES`)."""
+
+    def harvest(self, w: int) -> Harvest:
+        """World `w`'s recorded episode (after DONE), copied to the host."""
+
+
+def make_runner(recipe: Recipe, worlds: int, device: str, *, episodes: int | None = None,
+                use_graph: bool = True) -> BatchRunner:
+    """The one place generation builds its runner: `worlds` worlds of `recipe` on `device`, no
+    more than the `episodes` it will run (a world with no episode would only be parked)."""
+    from dlo_data.sim.batch import BatchRunner
+
+    n = max(1, min(worlds, episodes)) if episodes is not None else worlds
+    return BatchRunner(recipe, n, device, use_graph=use_graph)
 
 
 @dataclass
@@ -42,7 +86,7 @@ def run_episodes(
     recipe: Recipe,
     seed: int,
     episodes: Iterable[int],
-    runner: BatchRunner,
+    runner: EpisodeRunner,
     *,
     poll_frames: int = 10,
     on_event: EventSink | None = None,

@@ -141,12 +141,69 @@ def source_info(recipe: Recipe, seed: int, episodes: int) -> dict[str, Any]:
     }
 
 
+def engine_versions() -> dict[str, str]:
+    """The Newton and Warp versions this process simulates with (the manifest's producer)."""
+    import newton
+
+    wp = warp_setup()
+    return {"newton": newton.__version__, "warp": wp.config.version}
+
+
+@dataclass
+class GenerationPlan:
+    """What a generation run makes and how its manifest describes it, decided in one place for
+    the local path (`generate_dataset`) and the Ray path
+    (`dlo_data.distributed.ray_generate.generate_on_ray`), so the two write the same dataset
+    and the same manifest for the same recipe and options.
+
+    `seed` and `episodes` are the run's (given, else a resumed dataset's, else the recipe's);
+    `worlds` is what was asked (None: `default_worlds`)."""
+
+    recipe: Recipe
+    seed: int
+    episodes: int
+    device: str
+    worlds: int | None = None
+
+    @classmethod
+    def make(cls, recipe: Recipe, out: Path, *, episodes: int | None, seed: int | None,
+             device: str, worlds: int | None, resume: bool) -> GenerationPlan:
+        seed, n = run_defaults(out, recipe, seed, episodes, resume)
+        if n < 1:
+            raise DloDataError("--episodes must be >= 1")
+        return cls(recipe, seed, n, device, worlds)
+
+    def source(self) -> dict[str, Any]:
+        return source_info(self.recipe, self.seed, self.episodes)
+
+    def producer(self, **run: Any) -> dict[str, Any]:
+        """The manifest's producer block: command, device, the worlds asked (`batch_worlds`
+        replaces it with those batched), plus `run` (engine versions, Ray's mode and actors)."""
+        return {"command": "generate", "device": self.device, "worlds": self.worlds, **run}
+
+    def open_writer(self, out: Path, *, resume: bool, producer: dict[str, Any],
+                    **policy: Any) -> Any:
+        """The run's `DatasetWriter`; `policy` is its commit policy (mode, interval, budget)."""
+        from dlo_data.store.writer import DatasetWriter
+
+        return DatasetWriter(out, producer=producer, source=self.source(),
+                             rules=self.recipe.rules(), resume=resume, **policy)
+
+    def todo(self, committed: set[int]) -> list[int]:
+        """Episode ids still to simulate, in order (ids 0..N-1 not committed)."""
+        return [e for e in range(self.episodes) if e not in committed]
+
+    def batch_worlds(self, n_todo: int, cap: int | None = None) -> int:
+        """Worlds one runner batches: the asked (or default) count, no more than the episodes
+        it gets (`cap`: a Ray unit's size)."""
+        n = self.worlds or default_worlds(self.device, n_todo)
+        return max(1, min(n, cap if cap is not None else n))
+
+
 # Finished episodes held in memory before a commit is forced: what one commit writes in about
-# this many seconds (measured on each commit), so a stop never waits long for its last commit
-# (the writer alone would buffer up to a 128 MB shard, ~30 s of writing with MCAP on one core).
+# this many seconds (the writer's `commit_budget_s`, measured on each commit), so a stop never
+# waits long for its last commit (a 128 MB shard is ~30 s of writing with MCAP on one core).
 COMMIT_BUDGET_S = 3.0
-FIRST_COMMIT_ROWS = 20_000
-MIN_COMMIT_ROWS = 5_000
 # Runs projected to take longer than this get a warning with the projected time, from the
 # frame rate measured over the first ESTIMATE_AFTER_S seconds of simulation.
 LONG_RUN_S = 3600.0
@@ -250,29 +307,23 @@ def _generate(
     import newton
     from tqdm import tqdm
 
-    from dlo_data.sim.batch import DONE, INIT_SETTLE, SETTLE, BatchRunner
-    from dlo_data.sim.driver import run_episodes
-    from dlo_data.store.writer import DatasetWriter
+    from dlo_data.sim.driver import make_runner, run_episodes
+    from dlo_data.sim.phases import DONE, INIT_SETTLE, SETTLE
 
-    seed, episodes = run_defaults(out, recipe, seed, episodes, resume)
-    if episodes < 1:
-        raise DloDataError("--episodes must be >= 1")
+    plan = GenerationPlan.make(recipe, out, episodes=episodes, seed=seed, device=device,
+                               worlds=worlds, resume=resume)
+    seed, episodes = plan.seed, plan.episodes
     if device.startswith("cuda") and not wp.is_cuda_available():
         raise DloDataError(f"device {device!r} requested but Warp sees no CUDA device")
     t0 = time.perf_counter()
-    with DatasetWriter(
-        out,
-        producer={"command": "generate", "device": device, "worlds": worlds,
-                  "newton": newton.__version__, "warp": wp.config.version},
-        source=source_info(recipe, seed, episodes),
-        rules=recipe.rules(),
-        resume=resume,
-        commit_interval_s=commit_interval_s,
+    with plan.open_writer(
+        out, resume=resume,
+        producer=plan.producer(newton=newton.__version__, warp=wp.config.version),
+        commit_interval_s=commit_interval_s, commit_budget_s=COMMIT_BUDGET_S,
     ) as writer:
-        done_ids = writer.committed_episode_ids
-        todo = [e for e in range(episodes) if e not in done_ids]
-        n_worlds = worlds or default_worlds(device, len(todo))
-        writer.manifest.producer["worlds"] = n_worlds
+        todo = plan.todo(writer.committed_episode_ids)
+        n_worlds = plan.batch_worlds(len(todo), len(todo) or None)
+        writer.set_producer(worlds=n_worlds)  # the worlds batched, as Ray records them
         summary = GenerateSummary(out, episodes, 0, episodes - len(todo), 0, 0, 0.0, False,
                                   device, n_worlds)
         summary.seed = seed
@@ -284,12 +335,11 @@ def _generate(
         bar = tqdm(total=len(todo), unit="ep", disable=not progress, dynamic_ncols=True,
                    desc=f"generate {recipe.name}")
         bar.set_postfix_str("building worlds / compiling kernels")
-        runner = BatchRunner(recipe, min(n_worlds, len(todo)), device)
+        runner = make_runner(recipe, n_worlds, device, episodes=len(todo))
         if stops is not None:
             stops.phase = "simulating"
         t_sim = time.perf_counter()
         counts = {"records": 0, "frames": 0, "estimated": False}
-        pending = {"rows": 0, "cap": FIRST_COMMIT_ROWS}
 
         def on_event(name: str, detail: dict[str, Any]) -> None:
             summary.regenerated += 1
@@ -324,16 +374,7 @@ def _generate(
             for rec in run_episodes(recipe, seed, todo, runner, poll_frames=poll,
                                     on_event=on_event, on_frames=on_frames, stop=stops):
                 with lock:
-                    shards = len(writer.manifest.shards)
-                    t_add = time.perf_counter()
-                    writer.add(rec)
-                    pending["rows"] += rec.states.shape[0]
-                    if len(writer.manifest.shards) != shards:
-                        _measured(pending, time.perf_counter() - t_add)
-                    elif pending["rows"] >= pending["cap"]:
-                        t_add = time.perf_counter()
-                        writer.commit()
-                        _measured(pending, time.perf_counter() - t_add)
+                    writer.add(rec)  # commits by the writer's policy (interval, budget, size)
                     counts["records"] += 1
                     summary.episodes_done += 1
                     summary.transitions += rec.n_transitions
@@ -351,14 +392,6 @@ def _generate(
             writer.close()  # commits the buffered episodes
         summary.seconds = time.perf_counter() - t0
     return summary
-
-
-def _measured(pending: dict[str, int], seconds: float) -> None:
-    """After a commit: the next one is forced at what this one wrote in COMMIT_BUDGET_S."""
-    rows = pending["rows"]
-    pending["rows"] = 0
-    if rows and seconds > 0:
-        pending["cap"] = max(MIN_COMMIT_ROWS, int(rows / seconds * COMMIT_BUDGET_S))
 
 
 def frames_per_transition(recipe: Recipe) -> float:

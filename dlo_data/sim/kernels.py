@@ -10,18 +10,21 @@ from __future__ import annotations
 
 import warp as wp
 
-IDLE = wp.constant(0)
-INIT_SETTLE = wp.constant(1)
-MANIP = wp.constant(2)
-SETTLE = wp.constant(3)
-DONE = wp.constant(4)
-FAILED = wp.constant(5)
+from dlo_data.sim import phases
 
-FAULT_NONFINITE = wp.constant(1)
-FAULT_BELOW_TABLE = wp.constant(2)
-FAULT_FAR = wp.constant(4)
-FAULT_STRETCH = wp.constant(8)
-FAULT_JUMP = wp.constant(16)
+# the phase and fault codes of dlo_data/sim/phases.py (the host reads the same ones)
+IDLE = wp.constant(phases.IDLE)
+INIT_SETTLE = wp.constant(phases.INIT_SETTLE)
+MANIP = wp.constant(phases.MANIP)
+SETTLE = wp.constant(phases.SETTLE)
+DONE = wp.constant(phases.DONE)
+FAILED = wp.constant(phases.FAILED)
+
+FAULT_NONFINITE = wp.constant(phases.FAULT_NONFINITE)
+FAULT_BELOW_TABLE = wp.constant(phases.FAULT_BELOW_TABLE)
+FAULT_FAR = wp.constant(phases.FAULT_FAR)
+FAULT_STRETCH = wp.constant(phases.FAULT_STRETCH)
+FAULT_JUMP = wp.constant(phases.FAULT_JUMP)
 
 BODY_DYNAMIC = wp.constant(1)
 BODY_KINEMATIC = wp.constant(2)

@@ -6,6 +6,16 @@ One writer per folder: the writer holds an OS lock on the folder from constructi
 Commit protocol per shard: Parquet and MCAP written under temporary names, fsynced, renamed into
 place, then the manifest (the commit record) replaced atomically. A crash at any point leaves the
 previous manifest and every shard it names intact; stale temporaries are removed on reopen.
+
+Commit policy (the writer's, in one place, `commit_due`): a shard's worth buffered
+(`target_shard_bytes`), or `commit_interval_s` on the clock, or - with `commit_budget_s` - as many
+rows as the last commit wrote in that many seconds (so a stop never waits long for its last
+commit). `commit="auto"` applies it inside `add`; `commit="explicit"` never commits on its own:
+the caller commits at its own safe points (ingest between recordings, so a recording is never
+split across a commit; Ray after each unit) and asks `commit_due()` whether the policy says so.
+
+The manifest is the writer's: `writer.manifest` is there to read; producer fields, events and
+episode metadata go in through `set_producer`, `record_event` and `set_episode_meta`.
 """
 
 from __future__ import annotations
@@ -15,7 +25,7 @@ import time
 from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 from dlo_data import __version__
 from dlo_data.checks import check_record
@@ -44,6 +54,13 @@ from dlo_data.store.statistics import StatsAccumulator
 
 __all__ = ["DEFAULT_ROW_GROUP_BYTES", "DEFAULT_SHARD_BYTES", "DatasetWriter"]
 
+CommitMode = Literal["auto", "explicit"]
+COMMIT_MODES = ("auto", "explicit")
+# With a commit budget: rows buffered before the first commit (before any commit was timed), and
+# the fewest a budget may shrink the buffer to (tiny shards cost more than they save).
+FIRST_COMMIT_ROWS = 20_000
+MIN_COMMIT_ROWS = 5_000
+
 
 class DatasetWriter:
     """Append episodes to a dataset folder; use as a context manager."""
@@ -63,7 +80,15 @@ class DatasetWriter:
         write_mcap: bool = True,
         checksums: bool = True,
         mcap_encoding: str = "protobuf",
+        commit: CommitMode = "auto",
+        commit_budget_s: float | None = None,
     ) -> None:
+        if commit not in COMMIT_MODES:
+            raise ValueError(f"commit mode {commit!r}: one of {', '.join(COMMIT_MODES)}")
+        self.commit_mode: CommitMode = commit
+        self.commit_budget_s = commit_budget_s
+        self._budget_rows = FIRST_COMMIT_ROWS
+        self._last_commit = time.monotonic()
         self.root = Path(root)
         self.schema = current_schema()
         self.target_shard_bytes = target_shard_bytes
@@ -139,6 +164,32 @@ class DatasetWriter:
     def committed_episode_ids(self) -> set[int]:
         return set(self.manifest.episodes.id)
 
+    @property
+    def committed_shards(self) -> int:
+        """Shards the manifest names (on disk, committed)."""
+        return len(self.manifest.shards)
+
+    def set_producer(self, **fields: Any) -> None:
+        """Producer fields (worlds, device, engine versions...) into the manifest, saved at the
+        next commit; `tool` and `version` are the writer's own."""
+        mine = {"tool", "version"} & fields.keys()
+        if mine:
+            raise ValueError(f"producer field(s) {sorted(mine)} are set by the writer")
+        self.manifest.producer.update(fields)
+
+    def commit_due(self) -> bool:
+        """Does the commit policy say commit now? A shard's worth buffered, the commit interval
+        passed (auto: since the oldest buffered episode; explicit: since the last commit, so
+        events recorded while no episode comes are saved too), or the commit budget's rows."""
+        now = time.monotonic()
+        rows = self._buffer_rows
+        if rows * BYTES_PER_ROW >= self.target_shard_bytes:
+            return True
+        if self.commit_budget_s is not None and rows >= self._budget_rows:
+            return True
+        since = self._last_commit if self.commit_mode == "explicit" else self._buffer_since
+        return since is not None and now - since >= self.commit_interval_s
+
     def add(self, record: EpisodeRecord) -> None:
         """Validate one episode and buffer it; commits a shard when the buffer is full or old."""
         problems = check_record(record, self.rules)
@@ -159,21 +210,27 @@ class DatasetWriter:
         self._buffer_rows += record.states.shape[0]
         if self._buffer_since is None:
             self._buffer_since = time.monotonic()
-        if self._buffer_rows * BYTES_PER_ROW >= self.target_shard_bytes or (
-            time.monotonic() - self._buffer_since >= self.commit_interval_s
-        ):
+        if self.commit_mode == "auto" and self.commit_due():
             self.commit()
 
     def add_many(self, records: Iterable[EpisodeRecord]) -> None:
         for r in records:
             self.add(r)
 
-    def record_event(self, name: str, count: int = 1, detail: dict[str, Any] | None = None) -> None:
-        """Count an event (e.g. a regenerated episode) in the manifest at the next commit."""
+    def record_event(self, name: str, count: int = 1, detail: dict[str, Any] | None = None,
+                     *, meaning: str | None = None) -> None:
+        """Count an event (e.g. a regenerated episode) in the manifest at the next commit;
+        `meaning` is a line saying what the event is (kept once per name)."""
         ev = self.manifest.events.setdefault(name, {"count": 0, "details": []})
         ev["count"] += count
         if detail is not None and len(ev["details"]) < 10_000:
             ev["details"].append(detail)
+        if meaning is not None:
+            ev["meaning"] = meaning
+
+    def event_details(self, name: str) -> int:
+        """How many details the manifest keeps for event `name` (0 for an unseen one)."""
+        return len((self.manifest.events.get(name) or {}).get("details", []))
 
     def set_episode_meta(self, episode_id: int, meta: dict[str, Any]) -> None:
         self.manifest.episode_meta[str(episode_id)] = meta
@@ -190,8 +247,15 @@ class DatasetWriter:
             raise DloDataError(f"this writer failed to commit earlier ({self._broken}); open a "
                                "new one with resume to go on from what is committed",
                                file=str(self.root))
+        t0 = time.monotonic()
+        rows = self._buffer_rows
         with one_line_os_errors(file=self.root):
-            return self._commit()
+            entry = self._commit()
+        self._last_commit = now = time.monotonic()
+        if self.commit_budget_s is not None and entry is not None and now > t0:
+            # the next commit comes at what this one wrote in the budget
+            self._budget_rows = max(MIN_COMMIT_ROWS, int(rows / (now - t0) * self.commit_budget_s))
+        return entry
 
     def _commit(self) -> ShardEntry | None:
         if not self._buffer:
