@@ -179,3 +179,33 @@ def test_ray_applies_recipe_overrides_and_records_its_worlds(ray_local, tmp_path
     assert m.source["recipe"] == recipe.to_dict()
     assert m.source["recipe"]["rope"]["friction"] == 0.3
     assert m.producer["worlds"] == 1
+
+
+# How a run was scheduled, not what it made: Ray's producer adds these, and timestamps differ.
+SCHEDULING = {"created", "updated"}
+RAY_PRODUCER = {"mode", "actors"}
+
+
+def test_ray_writes_the_local_manifest(ray_local, tmp_path):
+    """One generation driver: the same recipe (a Recipe object, --solver-path included) and
+    options give the same manifest on Ray as locally - source, rules, producer (device, worlds
+    batched, Newton and Warp versions), episode index, shard checksums, statistics, events -
+    but for its timestamps and Ray's own `mode` and `actors`."""
+    from dlo_data.distributed.ray_generate import generate_on_ray
+    from dlo_data.sim.generate import generate_dataset
+    from dlo_data.sim.recipe import load_recipe, with_overrides
+    from dlo_data.store.manifest import load_manifest
+
+    recipe = with_overrides(load_recipe(RECIPE), ["solver.path=fused"])
+    local, on_ray = tmp_path / "local", tmp_path / "ray"
+    generate_dataset(recipe, local, episodes=2, seed=3, worlds=2, progress=False,
+                     commit_interval_s=3600)
+    generate_on_ray(load_recipe(RECIPE), str(on_ray), episodes=2, seed=3, worlds=2, actors=1,
+                    progress=False, solver_path="fused", commit_interval_s=3600)
+    a, b = load_manifest(local).to_dict(), load_manifest(on_ray).to_dict()
+    assert {k: b["producer"].pop(k) for k in RAY_PRODUCER} == {"mode": "ray", "actors": 1}
+    for k in SCHEDULING:
+        a.pop(k), b.pop(k)
+    assert a["producer"]["worlds"] == 2 and a["producer"]["newton"]
+    assert a["source"]["recipe"]["solver"]["path"] == "fused"
+    assert a == b
