@@ -91,7 +91,7 @@ def generate(
         require("generate", "newton", "warp")
     if ray is not None:
         _generate_on_ray(recipe, out, episodes, seed, device, worlds, resume, ray, actors,
-                         unit_episodes, solver_path)
+                         unit_episodes, solver_path, commit_every)
         return
     from dlo_data.sim.generate import generate_dataset
     from dlo_data.sim.recipe import load_recipe, with_overrides
@@ -173,14 +173,14 @@ def stop_report(s: GenerateSummary, again: str) -> list[str]:
 def _generate_on_ray(
     recipe: str, out: str, episodes: int | None, seed: int | None, device: str,
     worlds: int | None, resume: bool, address: str, actors: int | None,
-    unit_episodes: int | None, solver_path: str | None = None,
+    unit_episodes: int | None, solver_path: str | None = None, commit_every: float = 60.0,
 ) -> None:
     from dlo_data.distributed.ray_generate import generate_on_ray
 
     s = generate_on_ray(
         recipe, out, episodes=episodes, seed=seed, worlds=worlds, device=device,
         address=address, actors=actors, resume=resume, unit_size=unit_episodes,
-        overrides=[f"solver.path={solver_path}"] if solver_path is not None else [],
+        solver_path=solver_path, commit_interval_s=commit_every,
     )
     typer.echo(
         f"wrote {s.episodes_written} episodes ({s.transitions_written} transitions) in "
