@@ -165,6 +165,34 @@ ACTION_COLUMNS = _columns_of("transition")  # left_active, left_index, left_delt
 DIAGNOSTIC_COLUMNS = _columns_of("diagnostic", "quality")  # optional: may be absent or all null
 
 
+def column_layout(name: str) -> tuple[type, tuple[int, ...]]:
+    """(numpy dtype, per-row shape) of schema column `name`, from its schema entry alone; the
+    torch column cache lays an extra column out with it. Strings have no numeric layout."""
+    spec = current_schema().field(name)
+    if spec.type not in _NP_DTYPES:
+        raise ValueError(f"column {name!r} is {spec.type}: no numeric array layout")
+    return _NP_DTYPES[spec.type], spec.shape
+
+
+def column_values(table: pa.Table, name: str) -> np.ndarray:
+    """Schema column `name` of `table` as (rows, *shape) in its `column_layout`, as the reader
+    hands it out: a null float scalar reads as NaN (not applicable), a vector's not-applicable
+    rows as the zeros stored (`_fixed_list`), a null integer or bool as 0/False; a column the
+    table lacks (older shards) is all NaN / 0."""
+    dtype, shape = column_layout(name)
+    rows = table.num_rows
+    if name not in table.column_names:
+        return np.full((rows, *shape), np.nan if np.dtype(dtype).kind == "f" else 0, dtype)
+    c = table.column(name)
+    if shape:
+        out = fixed_list_view(c, shape).astype(dtype, copy=False)
+    elif np.dtype(dtype).kind == "f":
+        out = c.to_numpy(zero_copy_only=False).astype(dtype, copy=False)  # nulls: NaN
+    else:
+        out = scalar_view(c).astype(dtype, copy=False)
+    return out
+
+
 @dataclass
 class RowArrays:
     """The columns every reader needs, as numpy: states a zero-copy view, one entry per row."""
@@ -211,7 +239,9 @@ def diagnostics_of(table: pa.Table) -> dict[str, np.ndarray]:
     are left out. Diagnostics belong to transitions (drop the last row), quality to states.
     """
     out: dict[str, np.ndarray] = {}
-    for name in DIAGNOSTIC_COLUMNS:
+    # read from the schema on every call (not the import-time tuple): a column added to the
+    # schema is decoded with no second list to keep in step
+    for name in _columns_of("diagnostic", "quality"):
         if name not in table.column_names:
             continue
         c = table.column(name)

@@ -13,6 +13,11 @@ The cache is bounded: after every build, caches beyond `$DLO_DATA_COLUMN_CACHE_G
 
 `storage="memory"` skips the cache and keeps the decoded arrays in RAM (workers decode again).
 No torch import here: columns are numpy.
+
+`columns=(...)` adds schema columns beyond those three (a diagnostic such as `settle_time`, or
+a column a newer schema adds), each one more `.npy` file laid out from its schema entry alone
+(`dlo_data.store.arrow_table.column_layout`: dtype and per-row shape; a null float is NaN), so
+a new column reaches the loaders' column arrays with no code here.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.schema import current_schema
+from dlo_data.store.arrow_table import column_layout, column_values
 from dlo_data.store.layout import MANIFEST
 from dlo_data.store.manifest import Manifest, load_manifest, split_episode_ids
 from dlo_data.store.provenance import parse_source
@@ -186,7 +192,7 @@ def _episode_table(datasets: Sequence[Dataset]) -> tuple[EpisodeTable, int]:
     return EpisodeTable(**cols), offset
 
 
-def _cache_key(datasets: Sequence[Dataset]) -> str:
+def _cache_key(datasets: Sequence[Dataset], columns: Sequence[str] = ()) -> str:
     """The manifests' content (shard sha256s, episode index) and the shard files' identity.
 
     Content alone would let a corrupted copy of a dataset (same manifest, bad bytes) read the
@@ -195,6 +201,8 @@ def _cache_key(datasets: Sequence[Dataset]) -> str:
     own cache, built by a decode that checks every row group's sha256.
     """
     h = hashlib.sha256(f"dlo-data columns v{CACHE_VERSION}".encode())
+    if columns:  # the default cache keeps its key
+        h.update(json.dumps(list(columns)).encode())
     for ds in datasets:
         m = ds.manifest
         h.update(m.schema_version.encode())
@@ -208,7 +216,7 @@ def _cache_key(datasets: Sequence[Dataset]) -> str:
 
 def _decode_into(
     datasets: Sequence[Dataset], states: np.ndarray, action: np.ndarray, meta: np.ndarray,
-    snapshot: Sequence[Manifest] | None = None,
+    snapshot: Sequence[Manifest] | None = None, extra: Mapping[str, np.ndarray] | None = None,
 ) -> None:
     """Stream every shard's row groups into the preallocated column arrays, through the
     store's reader (`Dataset.iter_blocks`: footer CRC-32 and schema version checked when the
@@ -240,13 +248,15 @@ def _decode_into(
                 meta[sl, 0] = b.episode_id
                 meta[sl, 1] = b.step
                 meta[sl, 2] = d
+                for name, arr in (extra or {}).items():
+                    arr[sl] = column_values(b.table, name)
                 got += n
             if got != s.rows:
                 raise DatasetCorruptError(
                     f"shard holds {got} rows, the manifest says {s.rows}",
                     file=str(ds.shard_path(s.id)))
             row += got
-            _drop_resident(states, action, meta)
+            _drop_resident(states, action, meta, *(extra or {}).values())
 
 
 def _drop_resident(*arrays: np.ndarray) -> None:
@@ -295,6 +305,32 @@ _FILES = {"states": (np.float32, (N_SEG, 3)), "action": (np.float32, (2, 4)),
           "meta": (np.int64, (3,))}
 
 
+def _extra_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    """The asked schema columns beyond states/actions/ids, checked: each once, in the schema,
+    numeric (its `.npy` layout comes from its schema entry)."""
+    names = tuple(dict.fromkeys(str(c) for c in columns))
+    schema = current_schema()
+    base = {"episode_id", "step", "state", *(f.name for f in schema.fields
+                                             if f.scope == "transition")}
+    for name in names:
+        if name not in schema.names:
+            raise DloDataError(f"columns: {name!r} is not a column of schema {schema.version} "
+                               f"({', '.join(schema.names)})")
+        if name in base:
+            raise DloDataError(f"columns: {name!r} is always in the cache (states, action, "
+                               "meta); ask only for other columns")
+        try:
+            column_layout(name)
+        except ValueError as exc:
+            raise DloDataError(f"columns: {exc}") from None
+    return names
+
+
+def _files(columns: Sequence[str]) -> dict[str, tuple[Any, tuple[int, ...]]]:
+    """The cache's files: states, action, meta, then one per extra column (schema layout)."""
+    return {**_FILES, **{name: column_layout(name) for name in columns}}
+
+
 class ColumnStore:
     """Decoded columns of one or several dataset folders; picklable without its arrays."""
 
@@ -304,17 +340,19 @@ class ColumnStore:
         *,
         storage: Storage = "mmap",
         cache_dir: str | os.PathLike[str] | None = None,
+        columns: Sequence[str] = (),
     ) -> None:
         if storage not in ("mmap", "memory"):
             raise DloDataError(f"storage must be 'mmap' or 'memory', not {storage!r}")
         self.roots = as_paths(paths)
         self.storage = storage
         self.cache_root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self.columns = _extra_columns(columns)  # before any folder is opened: bad names fail fast
         # opened once here (footers checked) and kept for the fill; a worker opens its own
         self._datasets: list[Dataset] | None = [open_dataset(r) for r in self.roots]
         self.snapshot = [ds.manifest for ds in self._datasets]  # what the arrays are sized from
         self.episodes, self.n_rows = _episode_table(self._datasets)
-        self.key = _cache_key(self._datasets)
+        self.key = _cache_key(self._datasets, self.columns)
         self._arrays: dict[str, np.ndarray] | None = None
 
     @property
@@ -333,7 +371,8 @@ class ColumnStore:
         return self.cache_root / self.key
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """states (R, 70, 3), action (R, 2, 4), meta (R, 3); opened lazily, once per process."""
+        """states (R, 70, 3), action (R, 2, 4), meta (R, 3), and each of `columns` (R, *shape);
+        opened lazily, once per process."""
         if self._arrays is None:
             self._arrays = self._open()
             self._datasets = None  # filled: their open shard files are not needed any more
@@ -341,7 +380,8 @@ class ColumnStore:
 
     def _open(self) -> dict[str, np.ndarray]:
         if self.storage == "memory":
-            out = {k: np.empty((self.n_rows, *shp), dt) for k, (dt, shp) in _FILES.items()}
+            out = {k: np.empty((self.n_rows, *shp), dt)
+                   for k, (dt, shp) in _files(self.columns).items()}
             self._fill(out)
             return out
         if not (self.cache_path / "complete").exists():
@@ -350,7 +390,7 @@ class ColumnStore:
         else:
             _touch(self.cache_path / "complete")
         out = {}
-        for k in _FILES:
+        for k in _files(self.columns):
             p = self.cache_path / f"{k}.npy"
             try:
                 # copy-on-write mapping: writable for torch.from_numpy, never writes the file
@@ -365,7 +405,8 @@ class ColumnStore:
 
     def _fill(self, out: dict[str, np.ndarray]) -> None:
         datasets = self._datasets or [open_dataset(r) for r in self.roots]
-        _decode_into(datasets, out["states"], out["action"], out["meta"], self.snapshot)
+        _decode_into(datasets, out["states"], out["action"], out["meta"], self.snapshot,
+                     {k: out[k] for k in self.columns})
         _check_rows(self.episodes, out["meta"], self.roots)
 
     def _build_cache(self) -> None:
@@ -382,7 +423,7 @@ class ColumnStore:
             out = {
                 k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt,
                                              shape=(self.n_rows, *shp))
-                for k, (dt, shp) in _FILES.items()
+                for k, (dt, shp) in _files(self.columns).items()
             }
             self._fill(out)
             for a in out.values():
@@ -408,6 +449,7 @@ class ColumnStore:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("columns", ())  # pickled before extra columns existed
         self.__dict__.update(state)
 
     # -- selection --------------------------------------------------------------------------

@@ -1,0 +1,109 @@
+"""A column added to the schema (issue 32): one schema entry plus one codec line (its shape in
+`records.DIAGNOSTIC_SHAPES`), and it flows through write, validate, read, the torch column
+cache and HF `datasets`, with no other code touched. The MCAP twin is still written and valid;
+it carries states and actions only, so the new column is not in it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dlo_data import DatasetWriter, open_dataset, records, schema
+from dlo_data.schema import FieldSpec
+from dlo_data.synthetic import random_episode
+
+NAME = "rope_tension"
+T = 9
+
+
+@pytest.fixture
+def tension_column(monkeypatch: pytest.MonkeyPatch) -> FieldSpec:
+    """The schema with one more diagnostic column, as `schemas/transition-v1.json` would list
+    it, and its one codec line."""
+    base = schema.load_schema(schema.SCHEMA_MAJOR)
+    spec = FieldSpec(name=NAME, type="float32", shape=(2,), scope="diagnostic", unit="N",
+                     description="tension at the two grasped segments (a test column)")
+    patched = replace(base, fields=(*base.fields, spec))  # 1. the schema entry
+    monkeypatch.setattr(schema, "load_schema", lambda major=schema.SCHEMA_MAJOR: patched)
+    monkeypatch.setitem(records.DIAGNOSTIC_SHAPES, NAME, spec.shape)  # 2. the codec line
+    return spec
+
+
+def _episodes() -> list[records.EpisodeRecord]:
+    out = []
+    for e in range(4):
+        rec = random_episode(e, t=T)
+        v = np.random.default_rng(e).uniform(0, 5, (T, 2)).astype(np.float32)
+        v[1] = np.nan  # not applicable (an idle hand): a vector column stores zeros
+        rec.diagnostics[NAME] = v
+        out.append(rec)
+    return out
+
+
+def _stored(v: np.ndarray) -> np.ndarray:
+    """What a vector diagnostic reads back as: not applicable (NaN) is zeros (arrow_table.py
+    writes fixed-size lists without nulls, for older pyarrow)."""
+    return np.where(np.isnan(v), 0, v)
+
+
+def test_a_new_column_flows_through_write_read_torch_and_hf(tension_column: FieldSpec,
+                                                            tmp_path: Path) -> None:
+    from dlo_data.validate import validate_dataset
+
+    root = tmp_path / "ds"
+    eps = _episodes()
+    with DatasetWriter(root, source={"kind": "test"}, target_shard_bytes=20_000) as w:
+        for rec in eps:
+            w.add(rec)
+    report = validate_dataset(root)  # the footer, column and type rules, and the MCAP twin
+    assert report.ok, [str(v) for v in report.errors]
+
+    # read: the store's reader hands it out with the other diagnostics
+    ds = open_dataset(root)
+    assert len(ds.manifest.shards) >= 2
+    for rec in eps:
+        got = ds.episode(rec.episode_id).diagnostics[NAME][:T]
+        np.testing.assert_array_equal(got, _stored(rec.diagnostics[NAME]))
+    from dlo_data.store.shard_reader import ShardReader
+
+    with ShardReader(ds.shard_path(0)) as reader:  # the schema's facts ride in the file
+        assert reader.file.schema_arrow.field(NAME).metadata[b"unit"] == b"N"
+
+    # torch: the column cache lays it out from the schema entry (float32, (2,) per row)
+    from dlo_data.torch_data import ColumnStore
+
+    store = ColumnStore(root, cache_dir=tmp_path / "cache", columns=[NAME])
+    arr = store.arrays()[NAME]
+    assert arr.shape == (store.n_rows, 2) and arr.dtype == np.float32
+    meta = store.arrays()["meta"]
+    for rec in eps:
+        rows = np.flatnonzero(meta[:, 0] == rec.episode_id)
+        np.testing.assert_array_equal(arr[rows[:T]], _stored(rec.diagnostics[NAME]))
+        assert not arr[rows[T]].any()  # the last row has no transition: zeros
+    plain = ColumnStore(root, cache_dir=tmp_path / "cache")
+    assert NAME not in plain.arrays() and plain.key != store.key  # the default cache unchanged
+
+    # HF datasets: features from the schema, so the column is there, typed
+    pytest.importorskip("datasets")
+    from dlo_data.torch_data.hf import hf_features, load_hf_dataset
+
+    assert NAME in hf_features()
+    hf = load_hf_dataset(root, cache_dir=tmp_path / "hf")
+    rows = hf.filter(lambda r: r["episode_id"] == 0 and r["step"] == 0)
+    assert rows[0][NAME] == pytest.approx(_stored(eps[0].diagnostics[NAME])[0].tolist())
+
+
+def test_the_column_cache_refuses_a_column_it_cannot_lay_out(tmp_path: Path) -> None:
+    from dlo_data.errors import DloDataError
+    from dlo_data.torch_data import ColumnStore
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root, source={"kind": "test"}) as w:
+        w.add(random_episode(0, t=4))
+    for bad, why in (("tension", "is not a column of schema"), ("state", "always in the cache"),
+                     ("source", "is string: no numeric array layout")):
+        with pytest.raises(DloDataError, match=why):
+            ColumnStore(root, cache_dir=tmp_path / "c", columns=[bad])
