@@ -165,6 +165,20 @@ ACTION_COLUMNS = _columns_of("transition")  # left_active, left_index, left_delt
 DIAGNOSTIC_COLUMNS = _columns_of("diagnostic", "quality")  # optional: may be absent or all null
 
 
+_OPTIONAL: list = [None, ()]  # (the schema object, its optional columns), see below
+
+
+def _optional_columns() -> tuple[str, ...]:
+    """The diagnostic and quality columns of the schema in use, looked up again only when the
+    schema object changes (not the import-time tuple: a column added to the schema is decoded
+    with no second list to keep in step)."""
+    schema = current_schema()
+    if _OPTIONAL[0] is not schema:
+        _OPTIONAL[:] = [schema, tuple(f.name for f in schema.fields
+                                      if f.scope in ("diagnostic", "quality"))]
+    return _OPTIONAL[1]
+
+
 def column_layout(name: str) -> tuple[type, tuple[int, ...]]:
     """(numpy dtype, per-row shape) of schema column `name`, from its schema entry alone; the
     torch column cache lays an extra column out with it. Strings have no numeric layout."""
@@ -239,9 +253,7 @@ def diagnostics_of(table: pa.Table) -> dict[str, np.ndarray]:
     are left out. Diagnostics belong to transitions (drop the last row), quality to states.
     """
     out: dict[str, np.ndarray] = {}
-    # read from the schema on every call (not the import-time tuple): a column added to the
-    # schema is decoded with no second list to keep in step
-    for name in _columns_of("diagnostic", "quality"):
+    for name in _optional_columns():
         if name not in table.column_names:
             continue
         c = table.column(name)
