@@ -198,6 +198,7 @@ def column_values(table: pa.Table, name: str) -> np.ndarray:
     if name not in table.column_names:
         return np.full((rows, *shape), np.nan if np.dtype(dtype).kind == "f" else 0, dtype)
     c = table.column(name)
+    out: np.ndarray
     if shape:
         out = fixed_list_view(c, shape).astype(dtype, copy=False)
     elif np.dtype(dtype).kind == "f":

@@ -420,7 +420,7 @@ class ColumnStore:
                 "DLO_DATA_CACHE to a writable folder, or use storage='memory'",
                 file=str(self.cache_root)) from exc
         try:
-            out = {
+            out: dict[str, Any] = {  # np.memmap each (flushed below)
                 k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt,
                                              shape=(self.n_rows, *shp))
                 for k, (dt, shp) in _files(self.columns).items()
