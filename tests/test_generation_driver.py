@@ -185,3 +185,16 @@ def test_nothing_outside_the_store_mutates_a_writers_manifest() -> None:
                    if p.parent.name != "store" for line in p.read_text().splitlines()
                    if mutate.search(line))
     assert found == [], found
+
+
+def test_ray_only_options_without_ray_are_refused(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "ds"
+    for opt in (["--actors", "2"], ["--unit-episodes", "4"]):
+        p = subprocess.run([sys.executable, "-m", "dlo_data.cli", "generate", "--out", str(out),
+                            "--episodes", "1", *opt], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, p.stderr
+        assert "--actors and --unit-episodes apply with --ray only" in p.stderr
+        assert "Traceback" not in p.stderr and not out.exists()

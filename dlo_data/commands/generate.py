@@ -78,6 +78,9 @@ def generate(
     url_out = ray is not None and is_url(out)
     if actors is not None and actors < 1:
         raise DloDataError(f"--actors must be >= 1 (got {actors})")
+    if ray is None and (actors is not None or unit_episodes is not None):
+        # one driver, one set of options: the two that only Ray schedules are not dropped
+        raise DloDataError("--actors and --unit-episodes apply with --ray only")
     # before Newton loads: ranges, device, the output-folder rule, a live writer's name
     if not url_out:  # a live writer is named first: --resume would not help
         check_no_live_writer(Path(out))
