@@ -17,12 +17,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dlo_data.errors import DloDataError, MissingDependencyError
 from dlo_data.out_folder import check_dataset_out, remove_unused_dataset
 from dlo_data.sim.interrupt import StopSignals
 from dlo_data.sim.recipe import Recipe
+
+if TYPE_CHECKING:
+    from dlo_data.store.writer import DatasetWriter
 
 STIFFNESS_DECISION = (
     "Table I stiffness 0.005 read as a bending rigidity EI [N m^2] (Newton <= 1.1 convention), "
@@ -182,7 +185,7 @@ class GenerationPlan:
         return {"command": "generate", "device": self.device, "worlds": self.worlds, **run}
 
     def open_writer(self, out: Path, *, resume: bool, producer: dict[str, Any],
-                    **policy: Any) -> Any:
+                    **policy: Any) -> DatasetWriter:
         """The run's `DatasetWriter`; `policy` is its commit policy (mode, interval, budget)."""
         from dlo_data.store.writer import DatasetWriter
 
