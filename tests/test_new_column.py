@@ -19,8 +19,7 @@ NAME = "rope_tension"
 T = 9
 
 
-@pytest.fixture
-def tension_column(monkeypatch: pytest.MonkeyPatch) -> FieldSpec:
+def _add_column(monkeypatch: pytest.MonkeyPatch) -> FieldSpec:
     """The schema with one more diagnostic column, as `schemas/transition-v1.json` would list
     it, and its one codec line."""
     base = schema.load_schema(schema.SCHEMA_MAJOR)
@@ -30,6 +29,11 @@ def tension_column(monkeypatch: pytest.MonkeyPatch) -> FieldSpec:
     monkeypatch.setattr(schema, "load_schema", lambda major=schema.SCHEMA_MAJOR: patched)
     monkeypatch.setitem(records.DIAGNOSTIC_SHAPES, NAME, spec.shape)  # 2. the codec line
     return spec
+
+
+@pytest.fixture
+def tension_column(monkeypatch: pytest.MonkeyPatch) -> FieldSpec:
+    return _add_column(monkeypatch)
 
 
 def _episodes() -> list[records.EpisodeRecord]:
@@ -107,3 +111,20 @@ def test_the_column_cache_refuses_a_column_it_cannot_lay_out(tmp_path: Path) -> 
                      ("source", "is string: no numeric array layout")):
         with pytest.raises(DloDataError, match=why):
             ColumnStore(root, cache_dir=tmp_path / "c", columns=[bad])
+
+
+def test_shards_written_before_the_column_read_it_as_not_known(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch
+                                                               ) -> None:
+    """A folder written before the column existed still opens under the new schema; the column
+    cache fills the column with NaN (unknown), the reader leaves it out of `diagnostics`."""
+    from dlo_data.torch_data import ColumnStore
+
+    root = tmp_path / "old"
+    with DatasetWriter(root, source={"kind": "test"}) as w:
+        for e in range(2):
+            w.add(random_episode(e, t=T))
+    _add_column(monkeypatch)  # then the schema grows
+    assert NAME not in open_dataset(root).episode(0).diagnostics
+    arr = ColumnStore(root, cache_dir=tmp_path / "cache", columns=[NAME]).arrays()[NAME]
+    assert arr.shape == (2 * (T + 1), 2) and np.isnan(arr).all()
