@@ -17,7 +17,9 @@ a minor version bump: older shards lack it) and its name in `records.DIAGNOSTIC_
 its per-row shape) or `records.QUALITY_FIELDS`. The writer (`store/arrow_table.py`
 `records_to_table`) then writes it from `EpisodeRecord.diagnostics` / `.quality`, null where a
 record lacks it, and readers get it in `Episode.diagnostics` (`arrow_table.diagnostics_of`).
-It is not in MCAP (which carries states and actions) nor in the torch column cache.
+It is not in MCAP (which carries states and actions); the torch column cache takes it with
+`ColumnStore(..., columns=[name])` (how-to and test: `dlo_data/store/__init__.py`,
+`tests/test_new_column.py`).
 
 A step or transition column that readers hand out as arrays (as `state` and the per-hand
 actions are) is still spelled out in each layer; it needs, beyond the schema entry:
@@ -31,7 +33,8 @@ actions are) is still spelled out in each layer; it needs, beyond the schema ent
 5. `store/mcap_shard.py` and `store/mcap_schemas.py` if Foxglove should show it (`validate`'s
    `_check_mcap` compares states only);
 6. `store/statistics.py` if it is normalised (`dlo-data stats`, the loaders' normaliser).
-Deriving layers 2-4 from the schema (one codec per column) is left to its own issue.
+Layers 2-4 are not yet derived from the schema for such columns (only diagnostic and quality
+columns are, `store/arrow_table.py` `column_layout`).
 """
 
 from __future__ import annotations

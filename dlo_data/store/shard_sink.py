@@ -43,11 +43,13 @@ def row_group_bounds(rows_per_episode: Sequence[int],
 def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
                 mc_tmp: Path | None, bounds: list[int], metadata: Mapping[str, str],
                 checksums: bool, mcap_starts: Mapping[int, float] | None,
-                mcap_encoding: str = DEFAULT_ENCODING) -> int | None:
-    """Both temporaries written (the footer's CRC-32 returned): pyarrow's write runs outside
-    the GIL beside the MCAP encoder."""
+                mcap_encoding: str = DEFAULT_ENCODING) -> tuple[int | None, str | None]:
+    """Both temporaries written; returns the footer's CRC-32 and the MCAP file's sha256, taken
+    as it was written (no read-back). pyarrow's write runs outside the GIL beside the MCAP
+    encoder."""
     if mc_tmp is None:
-        return write_parquet_shard(table, pq_tmp, bounds, dict(metadata), checksums=checksums)
+        return write_parquet_shard(table, pq_tmp, bounds, dict(metadata),
+                                   checksums=checksums), None
     from concurrent.futures import ThreadPoolExecutor
 
     mc_tmp.parent.mkdir(parents=True, exist_ok=True)
@@ -55,10 +57,11 @@ def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
         parquet = pool.submit(write_parquet_shard, table, pq_tmp, bounds, dict(metadata),
                               checksums=checksums)
         try:
-            write_mcap_shard(records, mc_tmp, mcap_starts, encoding=mcap_encoding)
+            mcap_sha256 = write_mcap_shard(records, mc_tmp, mcap_starts, encoding=mcap_encoding,
+                                           sha256=True)
         finally:
             footer = parquet.result()  # its error first: the shard is the Parquet
-    return footer
+    return footer, mcap_sha256
 
 
 def write_shard(
@@ -89,13 +92,14 @@ def write_shard(
     mc_final = root / mcap_path if mcap_path is not None else None
     mc_tmp = tmp_path_for(mc_final) if mc_final is not None else None
     try:
-        footer_crc32 = _write_both(table, records, pq_tmp, mc_tmp, bounds, metadata,
-                                   checksums, mcap_starts, mcap_encoding)
+        footer_crc32, mcap_sha256 = _write_both(table, records, pq_tmp, mc_tmp, bounds,
+                                                metadata, checksums, mcap_starts, mcap_encoding)
         commit_file(pq_tmp, pq_final)
         mcap_entry = None
         if mc_final is not None and mc_tmp is not None and mcap_path is not None:
             commit_file(mc_tmp, mc_final)
-            mcap_entry = FileEntry(mcap_path, mc_final.stat().st_size, sha256_file(mc_final))
+            mcap_entry = FileEntry(mcap_path, mc_final.stat().st_size,
+                                   mcap_sha256 or sha256_file(mc_final))
         return ShardEntry(
             id=shard_id,
             rows=table.num_rows,
