@@ -34,7 +34,7 @@ def generate(
     seed: int = typer.Option(None, "--seed", help="Dataset seed; default: the recipe's."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda:0."),
     worlds: int = typer.Option(
-        None, "--worlds", help="Ropes simulated at once; default 8 on CPU, 4096 on GPU."
+        None, "--worlds", help="Ropes simulated at once; default 8 on CPU, 2048 on GPU."
     ),
     resume: bool = typer.Option(
         False, "--resume", help="Finish an interrupted run: skip committed episodes."

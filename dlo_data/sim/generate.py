@@ -53,8 +53,10 @@ class GenerateSummary:
 
 
 def default_worlds(device: str, remaining: int) -> int:
-    """Worlds to batch: on CPU few (Warp's CPU backend is one thread), on GPU thousands."""
-    cap = 4096 if device.startswith("cuda") else 8
+    """Worlds to batch: on CPU few (Warp's CPU backend is one thread), on GPU thousands. 2048 on
+    CUDA: per world-substep the H100 took 3.06 us at W = 2048 against 3.43 at 1024 and at 4096
+    (docs/generate.md), and a smaller batch loses fewer unfinished episodes at a stop."""
+    cap = 2048 if device.startswith("cuda") else 8
     return max(1, min(cap, remaining))
 
 
