@@ -8,7 +8,8 @@ inside the warp-lang wheel), and the cubin is an ELF file whose per-kernel secti
 That lets a kernel change be judged on a CPU-only machine before a GPU lease is spent on it.
 
     python benchmarks/kernel_resources.py                     # the fused path, sm_90 (H100/H200)
-    python benchmarks/kernel_resources.py --module newton     # Newton's rigid VBD kernels
+    python benchmarks/kernel_resources.py --module newton     # Newton's contact kernel
+    python benchmarks/kernel_resources.py --module newton-solve  # Newton's body solve
     python benchmarks/kernel_resources.py --json out.json
 
 Where the figures come from: a cubin's `.text.<kernel>` section is the kernel's code (its size
@@ -103,16 +104,19 @@ def _module(which: str):
         from dlo_data.sim import fused
 
         return fused.fused_iterations.module
-    if which == "newton":
-        from newton._src.solvers.vbd import rigid_vbd_kernels as rk
+    from newton._src.solvers.vbd import rigid_vbd_kernels as rk
 
+    if which == "newton":  # the contact kernel: 51.5 % of a substep on an H100
         return rk.accumulate_body_body_contacts_per_body.module
-    raise SystemExit(f"error: --module must be fused or newton, not {which!r}")
+    if which == "newton-solve":  # the body solve: 30.2 %
+        return rk.create_solve_rigid_body(False).module
+    raise SystemExit(f"error: --module must be fused, newton or newton-solve, not {which!r}")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--module", default="fused", help="fused (our path) or newton (contacts)")
+    p.add_argument("--module", default="fused",
+                   help="fused (our path), newton (its contact kernel), newton-solve (body solve)")
     p.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100/H200)")
     p.add_argument("--out", type=Path, default=Path("/tmp/dlo-kernel-resources"))
     p.add_argument("--json", type=Path, help="write the rows here")
