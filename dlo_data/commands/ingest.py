@@ -92,6 +92,10 @@ def ingest(
     actions_key: str | None = typer.Option(
         None, "--actions-key",
         help="--format states: the action array an --action-hook maps (actions)."),
+    states_columns: str | None = typer.Option(
+        None, "--states-columns",
+        help="--format states: columns START:STOP of a (T+1, C) row array that hold the "
+             "points, x y z each (e.g. 1:31)."),
     timestamps_key: str | None = typer.Option(
         None, "--timestamps-key", help="--format states: the (T+1,) times in s (timestamps)."),
     action_hook: str | None = typer.Option(
@@ -126,7 +130,7 @@ def ingest(
         workspace_radius=workspace, table_z_min=table_z_min, max_move=max_move,
         target_xy_max=target_xy_max, target_z_min=target_z_min, target_z_max=target_z_max,
         action_hook=action_hook, states_key=states_key, actions_key=actions_key,
-        timestamps_key=timestamps_key)
+        timestamps_key=timestamps_key, states_columns=states_columns)
     bar: list[tqdm] = []
 
     def on_start(n: int) -> None:

@@ -26,6 +26,9 @@ with `--rope-profile`, each key also a `dlo-data ingest` option that overrides i
     states_key = "states"      # --format states: the array names in the file
     actions_key = "actions"
     timestamps_key = "timestamps"
+    states_columns = "1:31"    # --format states with rows (T+1, C): columns START:STOP of each
+                               # row hold the points, x y z each (Obi rows: length, 10 points,
+                               # poses ...); the hook still gets the whole row
 
 The rules (segment length, tolerance, workspace, table bound) become the dataset's rules, the
 way the writer records them for every dataset; the other keys are kept in the manifest's source.
@@ -73,6 +76,7 @@ class RopeProfile:
     states_key: str = "states"
     actions_key: str = "actions"
     timestamps_key: str = "timestamps"
+    states_columns: str | None = None
 
     def __post_init__(self) -> None:
         if self.units not in UNITS:
@@ -97,6 +101,8 @@ class RopeProfile:
             v = getattr(self, k)
             if not isinstance(v, str) or not v:
                 raise IngestError(f"{k} must be an array name, got {v!r}", reason="bad_option")
+        if self.states_columns is not None:
+            object.__setattr__(self, "states_columns", _columns_spec(self.states_columns))
         names = self.hook_lengths
         if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
                 isinstance(n, str) and n for n in names):
@@ -107,6 +113,13 @@ class RopeProfile:
         if not lim.target_z_min < lim.target_z_max:
             raise IngestError(f"target_z_min ({lim.target_z_min:g}) must be below target_z_max "
                               f"({lim.target_z_max:g})", reason="bad_option")
+
+    def columns(self) -> slice | None:
+        """The point columns of a row array (`states_columns`), or None."""
+        if self.states_columns is None:
+            return None
+        start, stop = (int(v) for v in self.states_columns.split(":"))
+        return slice(start, stop)
 
     @property
     def scale(self) -> float:
@@ -174,3 +187,19 @@ class RopeProfile:
             raise IngestError(e.reason, file=str(p), reason="bad_option") from None
         except TypeError as e:
             raise IngestError(f"rope profile: {e}", file=str(p), reason="bad_option") from None
+
+
+def _columns_spec(value: Any) -> str:
+    """`states_columns` as "START:STOP" (a TOML/JSON [start, stop] list is accepted too)."""
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        value = f"{value[0]}:{value[1]}"
+    parts = value.split(":") if isinstance(value, str) else []
+    ok = len(parts) == 2 and all(p.strip().isdigit() for p in parts)
+    if not ok or not int(parts[0]) < int(parts[1]):
+        raise IngestError(f"states_columns {value!r}: expected START:STOP, the row columns "
+                          "[START, STOP) holding the points (e.g. 1:31)", reason="bad_option")
+    start, stop = int(parts[0]), int(parts[1])
+    if (stop - start) % 3:
+        raise IngestError(f"states_columns {value!r}: {stop - start} columns is not a multiple "
+                          "of 3 (x, y, z per point)", reason="bad_option")
+    return f"{start}:{stop}"

@@ -17,6 +17,11 @@ file.npz / file.npy / file.h5 / file.hdf5   (a folder: every such file is one re
                "time": t_k or None, "<states>_next": the recorded state after the step, and
                row k of every other numeric array with T or T+1 rows}, in recording units
   timestamps   optional (T+1,) seconds (key: --timestamps-key)
+  rows         a (T+1, C) array of flat rows (Obi: length, feature points, poses, ...) as the
+               states array: `--states-columns START:STOP` (key states_columns) names the
+               columns of the points, x y z each; the hook gets them as `<states>` (metres)
+               and the whole row as `<states>_row` (as recorded), and as `action` when
+               --actions-key names the same array
 ```
 Units, `--z-offset` and `--resample` apply as for every layout (`rope_geometry`), the action
 bounds and state rules too: a bad state or step is dropped and splits the episode, named by the
@@ -104,11 +109,15 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
         raise IngestError(f"no {p.states_key!r} array (the file has {', '.join(sorted(data))}): "
                           "name the states with --states-key", file=str(path),
                           reason="missing_keys")
+    check_real(data[p.states_key], p.states_key, path)
+    data = _points_of_rows(data, p.states_key, p.columns(), path)
     states = data[p.states_key]
-    check_real(states, p.states_key, path)
     if states.ndim != 3 or states.shape[2] != 3 or states.shape[0] < 2:
+        rows = (f"; rows of {states.shape[1]} numbers: name the point columns with the "
+                "rope-profile key states_columns (option --states-columns START:STOP)"
+                if states.ndim == 2 else "")
         raise IngestError(f"{p.states_key} has shape {states.shape}, expected (T+1, N, 3) with "
-                          "T >= 1", file=str(path), reason="bad_shape")
+                          f"T >= 1{rows}", file=str(path), reason="bad_shape")
     n = states.shape[0]
     times = None
     if p.timestamps_key in data:
@@ -126,6 +135,26 @@ def read(recording: Recording, ctx: IngestContext) -> Iterator[EpisodeRecord]:
                     timestamp=None if times is None else float(times[k])) for k in range(n))
     yield from episodes_from_frames(frames, actions, camera=None, recording=recording, ctx=ctx,
                                     actions_file=where, meta={"states_key": p.states_key})
+
+
+def _points_of_rows(data: dict[str, np.ndarray], key: str, cols: slice | None,
+                    path: Path) -> dict[str, np.ndarray]:
+    """With `states_columns`, the states array's rows (T+1, C) become their points (T+1, K, 3).
+
+    Simulators such as Obi log one flat row per step (length, feature points, end-effector
+    poses, ...). The hook keeps the whole row: under the actions key when it names the same
+    array, and as `<states>_row` (as recorded, no unit conversion)."""
+    if cols is None:
+        return data
+    rows = data[key]
+    if rows.ndim != 2 or rows.shape[1] < cols.stop:
+        raise IngestError(f"{key} has shape {rows.shape}: states_columns {cols.start}:{cols.stop} "
+                          f"needs rows (T+1, C) of at least {cols.stop} columns",
+                          file=str(path), reason="bad_shape")
+    out = dict(data)
+    out[key] = rows[:, cols].reshape(rows.shape[0], -1, 3)
+    out[f"{key}_row"] = rows
+    return out
 
 
 def _rows(a: np.ndarray, n: int, what: str, path: Path) -> np.ndarray:
@@ -184,8 +213,9 @@ def _hook_rows(data: Mapping[str, np.ndarray], n: int, times: np.ndarray | None,
     for k in range(n - 1):
         fields: dict[str, Any] = {name: v[k] for name, v in per_step.items()}
         fields[f"{states_key}_next"] = data[states_key][k + 1]
-        if actions_key in per_step:
-            fields["action"] = per_step[actions_key][k]
+        source = f"{states_key}_row" if actions_key == states_key else actions_key
+        if source in per_step:
+            fields["action"] = per_step[source][k]
         fields["step"] = k
         fields["time"] = None if times is None else float(times[k])
         steps.append(StepAction(IDLE, IDLE, raw=fields))

@@ -240,7 +240,8 @@ def _ingested(inp: dict[str, Any], s: InputStory) -> str:
                   "grasped point and its in-plane move). A state or step ingest rejected was "
                   "dropped and split its episode, so no episode holds a transition that was not "
                   "recorded. States are the recording's frames, not necessarily at rest; "
-                  "`dlo.timestamp` holds the recording's clock where it had one.")
+                  "the `timestamp` column holds the recording's clock where it had one "
+                  "(`dlo.timestamp_ns` in a LeRobot export).")
     return (f"### {head}: `{inp['name']}`\n\nIngested by `dlo-data ingest` (layout "
             f"`{inp.get('format')}`) from {what}. {states_text(s, inp)} "
             f"{mapping_text(rope) if s.states_by not in ('dlo-perception', 'rig') else ''}".rstrip()
@@ -259,8 +260,8 @@ def _quasi_static(rel: dict[str, Any]) -> str:
                     "forces.")
     if frames:
         out.append(f"- **Recorded frames** ({', '.join(frames)}): states are the recordings' "
-                   "frames as ingested, not necessarily at rest; read their clock from "
-                   "`dlo.timestamp`.")
+                   "frames as ingested, not necessarily at rest; read their clock from the "
+                   "`timestamp` column (`dlo.timestamp_ns` in a LeRobot export).")
     return "\n".join(out)
 
 
@@ -452,7 +453,21 @@ def render_card(root: Path, manifest: Manifest | None = None) -> str:
         stats_text=_stats_text(root), recipes_text=recipes_text,
         provenance=json.dumps(_public_provenance(prov), indent=2), license=meta["license"],
         real_limits=_real_limits(rel), quasi_static=_quasi_static(rel),
+        quick_config=next(iter(rel["splits"]), "sim"),
+        config_list=", ".join(f"`{c}`" for c in rel["splits"]), sim_to_real=_sim_to_real(rel),
     )
+
+
+def _sim_to_real(rel: dict[str, Any]) -> str:
+    """The sim-to-real use, with the paper's claim (one sim rope, stiffer real ropes) only where
+    it is true: generated runs beside the rig's recordings. Other labs' data says nothing of it."""
+    if not {"sim", "real"} <= set(rel["splits"]):
+        return ""
+    stories = [s for _, s in _stories(rel)]
+    if all(s.states_by in ("newton", "rig") for s in stories):
+        return ("; sim-to-real transfer studies (the `sim` config has one rope and one physics "
+                "configuration on purpose, the `real` ropes are stiffer than the simulated one)")
+    return "; sim-to-real transfer studies (compare the inputs' ropes under How it was made)"
 
 
 def _public_provenance(prov: dict[str, Any]) -> dict[str, Any]:

@@ -83,6 +83,9 @@ def mapping_text(rope: dict[str, Any]) -> str:
     if rope.get("z_offset"):
         parts.append(f"{rope['z_offset']:+g} m was added to every recorded height, so the "
                      "table is at z = 0.")
+    if rope.get("states_columns"):
+        parts.append(f"The states were read from columns {rope['states_columns']} of each "
+                     "recorded row (x, y, z per point).")
     if rope.get("resample"):
         parts.append("Each recorded state was resampled to 70 points equally spaced by arc "
                      "length from its first point to its last (grasp indices moved to the "
