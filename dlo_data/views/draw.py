@@ -95,9 +95,14 @@ def draw_episode(ax: Any, states: np.ndarray, active: np.ndarray, index: np.ndar
     if title:
         ax.set_title(title, fontsize=8)
     if legend:
-        from matplotlib.lines import Line2D
+        ax.legend(handles=legend_handles(), fontsize=7, loc="best")
 
-        handles = [Line2D([], [], color=HAND_COLORS[h], marker="o", lw=1.4,
-                          label=f"{HAND_NAMES[h]} hand") for h in range(2)]
-        handles.append(Line2D([], [], color="0.3", lw=1.2, label="rope, light to dark = time"))
-        ax.legend(handles=handles, fontsize=7, loc="best")
+
+def legend_handles() -> list[Any]:
+    """The hands' and the rope's legend entries of `draw_episode`."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=HAND_COLORS[h], marker="o", lw=1.4,
+                      label=f"{HAND_NAMES[h]} hand") for h in range(2)]
+    handles.append(Line2D([], [], color="0.3", lw=1.2, label="rope, light to dark = time"))
+    return handles

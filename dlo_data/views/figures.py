@@ -17,7 +17,7 @@ from dlo_data.release import layout as L
 from dlo_data.stats import StatsAccumulator
 from dlo_data.store.atomic import tmp_path_for
 from dlo_data.store.manifest import load_manifest
-from dlo_data.views.draw import draw_episode, pyplot
+from dlo_data.views.draw import draw_episode, legend_handles, pyplot
 
 CONFIG_COLORS = {"sim": "#4c72b0", "real": "#dd8452"}
 _EXAMPLES_PER_CONFIG = 4
@@ -127,7 +127,9 @@ def plot_examples(root: Path, path: Path) -> None:
     ds = open_dataset(root)
     picks = _example_ids(root)
     cols = max((len(v) for v in picks.values()), default=1)
-    fig, axes = plt.subplots(max(len(picks), 1), cols, figsize=(2.6 * cols, 2.7 * len(picks)),
+    # at least 5.4 in wide: the title of a one-episode release (a motion-capture take) was cut
+    fig, axes = plt.subplots(max(len(picks), 1), cols,
+                             figsize=(max(2.6 * cols, 5.4), 2.7 * max(len(picks), 1) + 0.3),
                              squeeze=False, layout="constrained")
     for r, (source, ids) in enumerate(picks.items()):
         for c in range(cols):
@@ -138,7 +140,10 @@ def plot_examples(root: Path, path: Path) -> None:
             ep = ds.episode(ids[c], diagnostics=False)
             draw_episode(ax, np.asarray(ep.states), ep.active, ep.index, ep.delta,
                          title=f"{source} · episode {ids[c]} · {ep.rope_id} · T={ep.n_transitions}",
-                         legend=(r == 0 and c == 0))
+                         legend=False)
+    # below the panels, never over a rope (with one panel "best" still covered the states)
+    fig.legend(handles=legend_handles(), fontsize=7, loc="outside lower center", ncol=3,
+               frameon=False)
     fig.suptitle("Example episodes (x, y in m; green dot: segment 0)", fontsize=9)
     _save(fig, path)
 
