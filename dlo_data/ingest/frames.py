@@ -100,11 +100,14 @@ def episodes_from_frames(
     track: pf.FrameTrack | None = None  # the recording's perception, prior = last accepted
     flip: bool | None = None  # reverse perceived states to the rig's end order; None: unknown
     last_raw: np.ndarray | None = None  # recorded state of the last frame (None if perceived)
+    ep_recorded = False  # the recording's frames hold their own states (no perception)
 
     def close() -> Iterator[EpisodeRecord]:
         nonlocal ep, local_id
         if ep.active:
-            order = {None: "perception", False: "targets", True: "targets (reversed)"}[flip]
+            # recorded states keep the recording's own point order (nothing was perceived)
+            order = ("recording" if ep_recorded else
+                     {None: "perception", False: "targets", True: "targets (reversed)"}[flip])
             yield _record(local_id, ep, recording, ctx, rope, {**(meta or {}), "end_order": order})
             local_id += 1
         elif ep.frames:  # a good frame between rejected ones: no transition, but counted
@@ -178,6 +181,7 @@ def episodes_from_frames(
             yield from close()
             continue
         perceived = fr.state is None
+        ep_recorded = not perceived
         if perceived and flip:
             state = state[::-1]
         if ep.frames and ep.frames[-1] == fr.index - 1:

@@ -32,6 +32,7 @@ from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
 from dlo_data.ingest.reasons import explain
+from dlo_data.ingest.notes import recording_notes
 from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
 from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.ingest.state_rules import rule_hint as state_rule_hint
@@ -62,6 +63,7 @@ class RecordingOutcome:
     frames: int = 0
     rejections: list[Rejection] = field(default_factory=list)
     warned: dict[str, int] = field(default_factory=dict)
+    notes: list[tuple[str, str]] = field(default_factory=list)  # (kind, message), kept anyway
     error: str | None = None
     error_reason: str | None = None
 
@@ -82,6 +84,7 @@ class IngestSummary:
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (recording, message)
     resumed: int = 0  # recordings found already committed (resume) and not read again
     examples: dict[str, Rejection] = field(default_factory=dict)  # reason -> first rejection
+    notes: list[tuple[str, str, str]] = field(default_factory=list)  # (recording, kind, message)
 
     def reasons(self) -> dict[str, dict[str, Any]]:
         """Every rejection reason: its count, what it means and its first example."""
@@ -102,6 +105,7 @@ class IngestSummary:
             "rejected": dict(self.rejected), "rejected_reasons": self.reasons(),
             "perception_warn": dict(self.warned),
             "skipped": [{"recording": r, "error": m} for r, m in self.skipped],
+            "notes": [{"recording": r, "kind": k, "message": m} for r, k, m in self.notes],
         }
 
     def table(self) -> str:
@@ -130,6 +134,8 @@ class IngestSummary:
                 lines.append(f"      e.g. {self.examples[reason]}")
         for rec, msg in self.skipped[:20]:
             lines.append(f"  skipped {rec}: {msg}")
+        for rec, _, msg in self.notes[:20]:
+            lines.append(f"  note {rec}: {msg}")
         return "\n".join(lines)
 
 
@@ -153,6 +159,7 @@ def read_recording(
                                   f"{rule_hint(p, ep, rules)}",
                                   file=str(recording.path), reason="invalid_record")
         out.episodes = episodes
+        out.notes = recording_notes(episodes)
     except DloDataError as e:
         out.error, out.error_reason = str(e), getattr(e, "kind", type(e).__name__)
     except MemoryError:  # a backstop: declared sizes are checked before loading
@@ -335,6 +342,9 @@ def ingest(
                 elif not outcome.episodes:
                     writer.record_event("empty_recording", detail={
                         "recording": rid, "recording_key": key})
+                for kind, msg in outcome.notes if outcome.error is None else []:
+                    writer.record_event(f"note:{kind}", detail={"recording": rid,
+                                                                "message": msg})
                 for ep in outcome.episodes if outcome.error is None else []:
                     ep.meta = {**ep.meta, "recording": rid, "recording_key": key,
                                "local_episode": ep.episode_id}
@@ -406,5 +416,6 @@ def _account(summary: IngestSummary, outcome: RecordingOutcome) -> None:
         summary.skipped.append((outcome.recording.recording_id, outcome.error))
         return
     summary.recordings_ok += 1
+    summary.notes += [(outcome.recording.recording_id, k, m) for k, m in outcome.notes]
     summary.episodes += len(outcome.episodes)
     summary.transitions += sum(e.n_transitions for e in outcome.episodes)
