@@ -31,8 +31,8 @@ from dlo_data.ingest.action_hook import HOOK_LAYOUTS, load_hook
 from dlo_data.ingest.base import IngestContext, Recording, Rejection
 from dlo_data.ingest.errors import IngestError
 from dlo_data.ingest.formats import detect_format, reader
-from dlo_data.ingest.reasons import explain
 from dlo_data.ingest.notes import recording_notes
+from dlo_data.ingest.reasons import explain
 from dlo_data.ingest.resume import CommittedRecordings, fingerprint, recording_files
 from dlo_data.ingest.rope_profile import RopeProfile
 from dlo_data.ingest.state_rules import rule_hint as state_rule_hint
