@@ -47,6 +47,13 @@ def rule_hint(rule: str, state: np.ndarray, rules: ActionRules) -> str:
                 if abs(med - rules.segment_length) > rules.spacing_tolerance
                 * rules.segment_length else
                 f"; the tolerance is spacing_tolerance = {rules.spacing_tolerance:g} (rope-profile"
-                " key spacing_tolerance, option --spacing-tolerance)")
+                " key spacing_tolerance, option --spacing-tolerance; this state needs at least "
+                f"{_needed(spacing, rules.segment_length):.2f})")
         return hint + mm
     return mm
+
+
+def _needed(spacing: np.ndarray, segment_length: float) -> float:
+    """A tolerance admitting every spacing of a state: the worst deviation, up to the next 0.01."""
+    worst = float(np.max(np.abs(spacing - segment_length))) / segment_length
+    return float(np.ceil(worst * 100 + 1e-9) / 100)
