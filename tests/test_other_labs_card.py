@@ -55,6 +55,7 @@ def test_no_claims_of_the_papers_ropes_and_the_clock_is_the_timestamp_column(car
         assert "stiffer than the simulated one" not in text
         assert "`dlo.timestamp`" not in text
     assert "`timestamp` column" in real_only
+    assert "hand it out as float32" in real_only  # HF's numpy/torch formats collapse Unix times
 
 
 def test_a_row_arrays_point_columns_are_said(card: str) -> None:

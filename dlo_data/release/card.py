@@ -261,7 +261,11 @@ def _quasi_static(rel: dict[str, Any]) -> str:
     if frames:
         out.append(f"- **Recorded frames** ({', '.join(frames)}): states are the recordings' "
                    "frames as ingested, not necessarily at rest; read their clock from the "
-                   "`timestamp` column (`dlo.timestamp_ns` in a LeRobot export).")
+                   "`timestamp` column (`dlo.timestamp_ns` in a LeRobot export). It is float64, "
+                   "but `with_format(\"numpy\")` and `with_format(\"torch\")` hand it out as "
+                   "float32, which collapses absolute (Unix) times: read it as "
+                   "`ds[\"timestamp\"]`, with pandas, or `with_format(\"numpy\", "
+                   "columns=[\"timestamp\"], dtype=np.float64)`.")
     return "\n".join(out)
 
 
