@@ -39,7 +39,7 @@ def test_a_rope_far_above_z0_is_kept_with_a_note_naming_z_offset(tmp_path):
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert doc["transitions"] == 5
-    (note,) = doc["notes"]
+    (note,) = [n for n in doc["notes"] if n["kind"] == "table_height"]
     assert note["recording"] == "take.npz"
     assert "770 mm above z = 0" in note["message"]
     assert "--z-offset -0.770" in note["message"] and "z_offset" in note["message"]
@@ -66,3 +66,15 @@ def test_recorded_states_keep_the_recordings_end_order_not_perceptions(tmp_path)
         states_key="markers", units="mm", resample=True, segment_length=0.6 / 69))
     meta = open_dataset(tmp_path / "ds").manifest.episode_meta["0"]
     assert meta["end_order"] == "recording"
+
+
+def test_a_segment_length_left_at_the_default_gets_a_note_with_the_measured_one(tmp_path):
+    """13 markers 50 mm apart resampled to 70: 8.70 mm, not the default 10 mm rule."""
+    path = _take(tmp_path, 5.0)
+    s = ingest(path, tmp_path / "a", fmt="states", profile=RopeProfile(
+        states_key="markers", units="mm", resample=True))
+    (note,) = [m for _, k, m in s.notes if k == "segment_length"]
+    assert "8.70 mm" in note and "--segment-length 0.0086956" in note
+    s = ingest(path, tmp_path / "b", fmt="states", profile=RopeProfile(
+        states_key="markers", units="mm", resample=True, segment_length=0.6 / 69))
+    assert not s.notes

@@ -159,7 +159,7 @@ def read_recording(
                                   f"{rule_hint(p, ep, rules)}",
                                   file=str(recording.path), reason="invalid_record")
         out.episodes = episodes
-        out.notes = recording_notes(episodes)
+        out.notes = recording_notes(episodes, rules)
     except DloDataError as e:
         out.error, out.error_reason = str(e), getattr(e, "kind", type(e).__name__)
     except MemoryError:  # a backstop: declared sizes are checked before loading
