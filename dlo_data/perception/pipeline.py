@@ -18,6 +18,14 @@ import numpy as np
 from dlo_data.perception.budget import BudgetExceeded, Deadline, working_scale
 from dlo_data.perception.camera import CameraModel
 from dlo_data.perception.centreline import Centreline, trace_centreline
+from dlo_data.perception.crossings import (
+    CrossingReport,
+    check_crossings,
+    off_mask_run,
+    raised_blobs,
+    unexplained_blobs,
+    unwalked_mask,
+)
 from dlo_data.perception.frames import check_frame
 from dlo_data.perception.lift3d import lift_chain
 from dlo_data.perception.profile import PerceptionProfile
@@ -119,10 +127,20 @@ class Perceiver:
             lifted_share = float((lifted.lift_weight > 0.5).mean())
             checks = check_chain(line.points, line.node_of_point, lifted, seg.mask, camera,
                                  rope.radius_m, box=seg.box)
+            crossing = check_crossings(line.points, lifted.surface_m, line.width_px,
+                                       rope.radius_m, line.node_of_point)
+            blobs = raised_blobs(depth, camera, seg.mask, rope.radius_m, line.width_px, seg.box)
+            crossing.n_raised = len(blobs)
+            crossing.problems += unexplained_blobs(blobs, line.points, crossing, line.width_px)
+            for off in (unwalked_mask(line.points, seg.mask, line.width_px, seg.box),
+                        off_mask_run(line.points, line.node_of_point, seg.mask, line.width_px)):
+                if off:
+                    crossing.problems.append(off)
         else:
             pts3 = np.zeros((1, 3))
             valid_share = lifted_share = 0.0
             checks = ChainChecks(0.0, 1.0)
+            crossing = CrossingReport()
         states = resample(pts3, n)
         length = arc_length(pts3) + 2 * rope.radius_m if len(line.points) >= 2 else 0.0
         flipped = False
@@ -142,12 +160,17 @@ class Perceiver:
         )
         q.flat_share, q.width_ratio = checks.flat_share, checks.width_ratio
         q.prior_decided = line.prior_decided
+        q.crossing_doubt = "; ".join(dict.fromkeys(crossing.problems))
+        q.depth_crossings = crossing.n_crossings
+        q.raised_patches = crossing.n_raised
         q.n_ropes = max(line.n_ropes, int(seg.info.get("whole_rope_pieces", 0)))
         if q.n_ropes == 1 and nominal > 0 and length >= 1.6 * nominal:
             q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
-        return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
+        res = PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
+        res.crossing_report = crossing
+        return res
 
 
 def _prior_pixels(previous: np.ndarray | None, camera: CameraModel) -> np.ndarray | None:

@@ -87,6 +87,11 @@ class QualitySpec:
     flat_share_fail: float = 0.3  # chain points at table height (a stripe, a stain): fail above
     width_ratio_min: float = 0.5  # mask width along the chain / expected rope width: fail outside
     width_ratio_max: float = 1.8
+    # crossings (issue 37): a frame whose crossings the depth contradicts (crossings.py), that
+    # is not one chain through a junction, or whose length is this far off with a crossing
+    # fails: a crossing read wrongly shifts every point after it along the rope
+    crossing_check: bool = True
+    crossing_length_fail: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,9 @@ class FrameQuality:
     width_ratio: float = 1.0  # mask width along the chain / the rope's width there
     prior_decided: int = 0  # 1 when the previous frame's state settled the crossing pairing
     jump_m: float = 0.0  # median point distance from the previous accepted state (tracking)
+    crossing_doubt: str = ""  # why the depth disagrees with the trace's crossings (crossings.py)
+    depth_crossings: int = 0  # self-crossings of the traced chain the depth check looked at
+    raised_patches: int = 0  # mask patches a strand above a lying one (a crossing's top)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -58,6 +61,20 @@ def assess(q: FrameQuality, spec: QualitySpec) -> FrameQuality:
             f"no single chain through the skeleton (coverage {q.chain_coverage:.2f})")
     elif q.chain_coverage < spec.coverage_warn:
         warns.append(f"chain covers {q.chain_coverage:.2f} of the skeleton")
+    crossed = q.n_junctions > 0 or q.depth_crossings > 0 or q.raised_patches > 0
+    if spec.crossing_check and crossed:
+        if q.crossing_doubt:
+            fails.append(f"crossing not resolved with confidence: {q.crossing_doubt}")
+        if not q.traversed and q.chain_coverage >= spec.coverage_fail:
+            fails.append("a crossing splits the skeleton into more than one chain")
+        if q.nominal_length_m > 0 and spec.length_fail >= q.length_error \
+                > spec.crossing_length_fail:
+            fails.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m "
+                         "with a crossing (a strand cut short or walked twice)")
+    if spec.crossing_check and q.nominal_length_m > 0 and spec.length_fail >= q.length_error \
+            > 4 * spec.crossing_length_fail and not crossed:
+        fails.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m "
+                     "(an end cut short or a stretch walked twice)")
     if q.nominal_length_m > 0:
         if q.length_error > spec.length_fail:
             fails.append(f"length {q.length_m:.3f} m vs nominal {q.nominal_length_m:.3f} m")
