@@ -2,7 +2,8 @@
 
 Success criteria, checked at the end of each set:
   median per-point error <= 2 mm, 95th percentile <= 5 mm (order-invariant), >= 97 % of frames
-  traversed end to end (every point within 20 mm), 0 frames stored (ok or warn) with a point
+  traversed end to end (every point within 20 mm; the frame sets also print "stored within
+  20 mm", which counts a rejected frame against it), 0 frames stored (ok or warn) with a point
   > 20 mm off; speed >= 30 frames/s per core at 640x480 (process CPU time, OpenCV on one thread),
   for perceive() alone and through `dlo-data ingest` (PNG decoding, checks, store writing).
 
@@ -55,6 +56,8 @@ def _print_row(name: str, row: dict) -> None:
         extra = (f"  max {row['max_cpu_s']:.2f} s CPU / {row['max_wall_s']:.2f} s wall a frame"
                  f"  upper strand at crossings median {row['upper_median_mm']:.2f} / p95 "
                  f"{row['upper_p95_mm']:.2f} mm")
+    if "stored_right" in row:
+        extra = f"  stored within 20 mm {row['stored_right']:6.1%}" + extra
     print(f"  {name:>22}: frames {row['frames']:4d}  median {row['median_mm']:5.2f} mm  "
           f"p95 {row['p95_mm']:6.2f} mm  traversed {row['traversed']:6.1%}  stored >20 mm off "
           f"{row['stored_wrong']}  ok/warn/fail {row['ok']}/{row['warn']}/{row['fail']}  "

@@ -74,3 +74,23 @@ def test_first_robustness_set_and_sequences_are_unchanged():
     seq = next(robustness_sequences(1, 3, 0))
     digest = hashlib.sha1(b"".join(f.frame.color.tobytes() for f in seq.frames)).hexdigest()
     assert digest.startswith("acbd7ee0894ae51e")
+
+
+def test_crossing_set_is_as_hard_as_issue_37_asks():
+    """2-3 crossings in most frames, shallow (< 30 deg) and steep (> 60 deg) crossings,
+    crossings near an end (< 60 mm), crossing frames >= 30 %: the ropes as crossing_frames
+    draws them (CROSSING_COUNTS, random_rope(crossings=k)), without rendering."""
+    rng = np.random.default_rng(5)
+    ropes = []
+    while len(ropes) < 30:
+        k = int(rng.choice(CROSSING_COUNTS))
+        try:
+            ropes.append(random_rope(rng, crossings=k, lift=False))
+        except RuntimeError:
+            continue
+    counts = np.array([r.crossings for r in ropes])
+    angles = np.concatenate([r.info["crossing_deg"] for r in ropes if r.crossings])
+    ends = np.concatenate([r.info["crossing_end_m"] for r in ropes if r.crossings])
+    assert (counts > 0).mean() >= 0.3 and (counts >= 2).mean() >= 0.5
+    assert (angles < 30).any() and (angles > 60).any()
+    assert (ends < 0.06).sum() >= 3

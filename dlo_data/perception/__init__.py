@@ -20,7 +20,7 @@ transformers; those load on first use, and a missing one raises MissingDependenc
                  mask_components, n_endpoints, n_junctions, n_crossings, crossings_resolved,
                  traversed, chain_coverage, length_m, nominal_length_m, length_error,
                  valid_depth_share, lifted_share, seconds, n_ropes, flat_share, width_ratio,
-                 prior_decided, jump_m)
+                 prior_decided, jump_m, crossing_doubt, depth_crossings, raised_patches)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
     trace_centreline(mask, spec=None, deadline=None (s or a Deadline), working_size_px=None,
                      prior_uv=None,
@@ -39,7 +39,8 @@ transformers; those load on first use, and a missing one raises MissingDependenc
 
 Stages: segment.py (classical default) / sam.py (SAM 2, SAM 3 adapters) -> skeleton_graph.py +
 centreline.py (mask pieces cut by an occluder are joined) -> lift3d.py -> resample.py ->
-selfcheck.py (flat share, width) -> quality.py, glued by pipeline.py; budget.py bounds the work
+selfcheck.py (flat share, width) + crossings.py (depth against the trace's crossings) ->
+quality.py, glued by pipeline.py; budget.py bounds the work
 per frame (working size, time budget); tracking.py follows a recording (Tracker); `dlo_data.heap`
 keeps frame buffers in the heap; numeric.py has norms and medians without NumPy's wrappers;
 frames.py checks inputs, table.py fits a missing table pose, render.py + synthetic.py +

@@ -82,7 +82,7 @@ def _events(found, ssub: np.ndarray, w: float) -> list[tuple[float, float, float
                 break
         else:
             events.append([sa, sa, sb, sb])
-    return [tuple(ev) for ev in events]
+    return [(ev[0], ev[1], ev[2], ev[3]) for ev in events]
 
 
 def _smoothed(h: np.ndarray, k: int) -> np.ndarray:

@@ -132,6 +132,12 @@ class RobustnessReport:
         kept = np.array([s != "fail" for s in self.status])
         return kept & ~self.end_to_end()
 
+    def stored_right(self) -> np.ndarray:
+        """Frames stored (ok or warn) with every point within 20 mm: traversal as a user of
+        the dataset sees it, a rejected frame counted against it."""
+        kept = np.array([s != "fail" for s in self.status])
+        return kept & self.end_to_end()
+
     def table(self, select: np.ndarray | None = None) -> dict[str, float]:
         sel = np.ones(self.n, bool) if select is None else select
         e = self.errors_m[sel] * 1000
@@ -139,6 +145,7 @@ class RobustnessReport:
         return {"frames": int(sel.sum()), "median_mm": float(np.median(e)),
                 "p95_mm": float(np.percentile(e, 95)),
                 "traversed": float(self.end_to_end()[sel].mean()),
+                "stored_right": float(self.stored_right()[sel].mean()),
                 "stored_wrong": int(self.stored_wrong()[sel].sum()),
                 "ok": st.count("ok"), "warn": st.count("warn"), "fail": st.count("fail"),
                 "fps_per_core": float(sel.sum() / self.cpu_seconds[sel].sum()),

@@ -43,6 +43,7 @@ class PerceptionResult:
     mask: np.ndarray  # (H, W) bool rope mask
     centreline_px: np.ndarray  # (M, 2) ordered (u, v) pixels, in the order of `points`
     flipped: bool  # reversed to match `previous` (or the canonical end)
+    crossing_report: CrossingReport | None = None  # what the depth said of the crossings
 
     @property
     def ok(self) -> bool:
@@ -168,9 +169,7 @@ class Perceiver:
             q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"
         q = assess(q, prof.quality)
         q.seconds = time.perf_counter() - t0
-        res = PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped)
-        res.crossing_report = crossing
-        return res
+        return PerceptionResult(states.astype(np.float32), q, seg.mask, cl, flipped, crossing)
 
 
 def _prior_pixels(previous: np.ndarray | None, camera: CameraModel) -> np.ndarray | None:
@@ -222,7 +221,8 @@ def _to_full_size(result: PerceptionResult, shape: tuple[int, int]) -> Perceptio
     mask = cv2.resize(result.mask.astype(np.uint8), (shape[1], shape[0]),
                       interpolation=cv2.INTER_NEAREST).astype(bool)
     cl = (result.centreline_px + 0.5) * np.array([shape[1] / w, shape[0] / h]) - 0.5
-    return PerceptionResult(result.points, result.quality, mask, cl, result.flipped)
+    return PerceptionResult(result.points, result.quality, mask, cl, result.flipped,
+                            result.crossing_report)
 
 
 @lru_cache(maxsize=4)
