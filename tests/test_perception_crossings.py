@@ -13,6 +13,8 @@ import pytest
 from dlo_data.perception.crossings import (
     check_crossings,
     off_mask_run,
+    raised_blobs,
+    unexplained_blobs,
     unwalked_mask,
 )
 from dlo_data.perception.profile import QualitySpec
@@ -73,15 +75,25 @@ def test_a_strand_changing_level_through_its_crossing_is_doubtful():
     assert any("changes level" in x for x in rep.problems), rep.problems
 
 
-def test_a_raised_stretch_without_a_crossing_is_doubtful():
-    """A strand lying on another that the trace walked as if flat (a rope end on a strand)."""
-    uv = np.column_stack([np.arange(0.0, 400.0), np.full(400, 50.0)])
-    h = np.full(400, 2 * R)
-    h[200:230] = 4 * R
-    rep = check_crossings(uv, h, W, R)
-    assert any("no crossing of the trace" in x for x in rep.problems)
-    h[200:230] = 12 * R  # far higher than a strand on a strand: a lifted stretch
-    assert not check_crossings(uv, h, W, R).problems
+def test_a_raised_patch_without_a_crossing_is_doubtful():
+    """A strand lying on another that the trace walked as if flat (a rope end on a strand):
+    depth of a camera looking straight down at 0.70 m, a horizontal rope 8 px wide."""
+    from dlo_data.perception.camera import CameraModel
+
+    cam = CameraModel.preset("d435", height_m=0.70)
+    mask = np.zeros((cam.height, cam.width), bool)
+    mask[236:245, 100:540] = True
+    top = np.where(mask, 2 * R, 0.0)
+    top[236:245, 300:330] = 4 * R  # a strand's top on another strand
+    depth = np.round((0.70 - top) / cam.depth_scale).astype(np.uint16)
+    uv = np.column_stack([np.arange(100.0, 540.0), np.full(440, 240.0)])
+    blobs = raised_blobs(depth, cam, mask, R, W)
+    assert len(blobs) == 1 and abs(blobs[0][0] - 314.5) < 3
+    rep = check_crossings(uv, np.full(len(uv), 2 * R), W, R)
+    assert any("no crossing" in x for x in unexplained_blobs(blobs, uv, rep, W))
+    top[236:245, 300:330] = 12 * R  # far higher than a strand on a strand: a lifted stretch
+    depth = np.round((0.70 - top) / cam.depth_scale).astype(np.uint16)
+    assert raised_blobs(depth, cam, mask, R, W) == []
 
 
 def test_mask_off_the_chain_and_chain_off_the_mask():

@@ -12,10 +12,14 @@ into one junction, stored as `ok`). Three disagreements make a frame doubtful:
 - **a strand that changes level through its crossing**: of the two strands through a crossing,
   the upper one is raised on both sides and the lower one on neither; a pairing that joins the
   upper strand's one side to the lower strand's other side is read the wrong way round;
-- **a raised stretch with no crossing**: a short run of the chain whose measured top stands a
-  diameter above a lying rope's, with no crossing of the trace in it, is a strand lying on
+- **a raised patch with no crossing**: a patch of the mask whose measured top stands a
+  diameter above a lying rope's, with no crossing of the trace next to it, is a strand lying on
   another one that the trace walked as if it were flat (a rope end on a strand read as a T, two
-  crossings merged into one junction).
+  crossings merged into one junction); `raised_blobs` + `unexplained_blobs`.
+
+(A fourth check on raised runs along the chain itself was tried and dropped: on 100 crossing
+frames of seeds 0 and 2 it caught no wrong frame the others missed, and D405 depth noise made it
+reject correct frames of the first robustness set.)
 
 Heights are measured surface heights along the dense chain (`LiftedChain.surface_m`: NaN where
 depth is missing or the point is occluded by the upper strand).
@@ -29,10 +33,9 @@ import numpy as np
 
 from dlo_data.perception.numeric import median, segment_lengths
 
-RAISED = 3.0  # surface above this many radii: on another strand or lifted (lying: 2 r)
 TOP_MIN = 3.2  # the top at a crossing of the trace: at least this many radii (stacked: 4 r)
 STEP = 1.2  # radii of level change through a crossing that a strand cannot make
-LIFT_RUN = 12.0  # a raised run longer than this many rope widths is a lifted stretch
+LIFT_RUN = 12.0  # a raised patch wider than this many rope widths is a lifted stretch
 LIFTED = 5.5  # radii: a raised patch reaching higher is (part of) a lifted stretch, not a
 # strand lying on a strand (its top is 4 r up); a gripper's occluder cuts lifted runs short
 
@@ -42,7 +45,7 @@ class CrossingReport:
     """What the depth says about the trace's crossings (all heights in metres)."""
 
     n_crossings: int = 0  # self-crossings of the traced chain in the image
-    n_raised: int = 0  # short raised runs (strand on a strand) along the chain
+    n_raised: int = 0  # raised patches of the mask (a strand on a strand: `raised_blobs`)
     problems: list[str] = field(default_factory=list)
     features: dict = field(default_factory=dict)
 
@@ -100,8 +103,8 @@ def _smoothed(h: np.ndarray, k: int) -> np.ndarray:
 
 def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: float,
                     radius_m: float, tags: np.ndarray | None = None) -> CrossingReport:
-    """The three checks of the module docstring on the dense chain uv (M, 2, ~1 px apart) and
-    its measured surface heights (M,); `tags` (the tracer's node_of_point) add the junctions
+    """The first two checks of the module docstring on the dense chain uv (M, 2, ~1 px apart)
+    and its measured surface heights (M,); `tags` (the tracer's node_of_point) add the junctions
     the chain passes twice as crossings where the smoothed path only touches itself."""
     rep = CrossingReport()
     if surface_m is None or len(uv) < 8:
@@ -152,26 +155,6 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
                     f"a strand changes level by {1000 * traced / 2:.0f} mm through a crossing "
                     "(the pairing joins the upper strand to the lower one)")
     rep.n_crossings = len(events)
-    # raised runs: valid points above RAISED r, a run ended only by a valid point below
-    valid = np.flatnonzero(np.isfinite(h))
-    if len(valid):
-        up = h[valid] > RAISED * r
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], up.astype(np.int8), [0]])))
-        for a, b in zip(edges[::2], edges[1::2] - 1):
-            ia, ib = valid[a], valid[b]
-            length = s[ib] - s[ia]
-            if length < 1.5 * w or length > LIFT_RUN * w:
-                continue  # noise, or a lifted stretch
-            run = h[ia:ib + 1]
-            level = median(run[np.isfinite(run)])
-            if level < TOP_MIN * r or float(np.nanmax(run)) > LIFTED * r:
-                continue
-            rep.n_raised += 1
-            if any(hi > s[ia] - 1.5 * w and lo < s[ib] + 1.5 * w for lo, hi in spans):
-                continue
-            rep.problems.append(f"a stretch of {length / w:.1f} rope widths lies "
-                                f"{1000 * (level - 2 * r):.0f} mm above a lying rope with no "
-                                "crossing of the trace under it")
     return rep
 
 
