@@ -17,6 +17,15 @@ Item keys (batched: a leading B), N = 70, dtypes float32 unless said:
     episode; padded states repeat the last state, padded actions are 0) plus length () int64.
   Optional `features`: "target" (.., 2, 3), "phi" (.., N, 12), "displacement" (.., N, 3) =
     s_t+1 - s_t; per transition, see features.py.
+  Optional `columns`: schema columns beyond those (a diagnostic such as `settle_time`, or a
+    column a newer schema adds, docs in dlo_data/store/__init__.py), each under its own name
+    in its schema layout (dtype, per-row shape `S`), raw (never normalised), laid out from
+    its schema entry alone: a "diagnostic" column belongs to a transition, like `action`:
+    TransitionDataset (S), WindowDataset (k, S), EpisodeDataset (T, S) with padded
+    transitions 0; any other scope (quality, timestamp) to a state, like `states`:
+    TransitionDataset (2, S) = (s_t, s_t+1), WindowDataset (k+1, S), EpisodeDataset (T+1, S)
+    padded by repeating the last state's value. Not asked for, nothing of it is built or
+    gathered (the default batch is unchanged).
 `normalizer=True` uses a release's train-only stats (meta/stats.json), else the manifests'.
 With a `normalizer`, states, target (re-zeroed for idle hands), delta and displacement are
 normalised; `action` stays raw; phi is built from the normalised target.
@@ -26,7 +35,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -35,31 +44,42 @@ from torch.utils.data import Dataset, get_worker_info
 
 import dlo_data.torch_data.features as F
 from dlo_data.errors import DloDataError
+from dlo_data.schema import current_schema
 from dlo_data.stats import Normalizer, training_stats
 from dlo_data.torch_data.columns import ColumnStore, PathsLike, Storage
 
 FEATURES = ("target", "phi", "displacement")
+# keys a batch may hold already: an extra column may not take one of them
+ITEM_KEYS = frozenset({"state", "next_state", "states", "action", "active", "index", "delta",
+                       "mask", "length", "episode_id", "step", "dataset", *FEATURES})
 Batch = dict[str, torch.Tensor]
+_BASE = ("states", "action", "meta")
 
 
 @dataclass
 class TorchColumns:
-    """The column arrays as torch tensors on one device (CPU views of the memory map, or GPU)."""
+    """The column arrays as torch tensors on one device (CPU views of the memory map, or GPU).
+
+    `extra`: the schema columns asked for beyond these (`columns=`), name -> (R, *shape)."""
 
     states: torch.Tensor  # (R, N, 3) float32
     action: torch.Tensor  # (R, 2, 4) float32
     meta: torch.Tensor  # (R, 3) int64
+    extra: dict[str, torch.Tensor] = field(default_factory=dict)
 
     @classmethod
     def from_numpy(cls, arrays: Mapping[str, np.ndarray]) -> TorchColumns:
-        return cls(*(torch.from_numpy(arrays[k]) for k in ("states", "action", "meta")))
+        return cls(*(torch.from_numpy(arrays[k]) for k in _BASE),
+                   {k: torch.from_numpy(v) for k, v in arrays.items() if k not in _BASE})
 
     def to(self, device: torch.device | str) -> TorchColumns:
-        return TorchColumns(self.states.to(device), self.action.to(device), self.meta.to(device))
+        return TorchColumns(self.states.to(device), self.action.to(device), self.meta.to(device),
+                            {k: v.to(device) for k, v in self.extra.items()})
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.states, self.action, self.meta))
+        return sum(t.numel() * t.element_size()
+                   for t in (self.states, self.action, self.meta, *self.extra.values()))
 
     def windows(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Strided views: states (R-k, k+1, N, 3) and actions (R-k+1, k, 2, 4), no copy."""
@@ -67,6 +87,14 @@ class TorchColumns:
         s = self.states.as_strided((max(r - k, 0), k + 1, n, 3), (n * 3, n * 3, 3, 1))
         a = self.action.as_strided((max(r - k + 1, 0), k, 2, 4), (8, 8, 4, 1))
         return s, a
+
+
+def _runs(col: torch.Tensor, k: int) -> torch.Tensor:
+    """Strided view (R-k+1, k, *shape) of a contiguous (R, *shape) column: run i is rows
+    i..i+k-1, no copy (as `TorchColumns.windows` for states and actions)."""
+    r, *shape = col.shape
+    row = col.stride(0)
+    return col.as_strided((max(r - k + 1, 0), k, *shape), (row, row, *col.stride()[1:]))
 
 
 class _BufferPool:
@@ -179,11 +207,21 @@ class _ColumnDataset(Dataset[Batch]):
         cache_dir: str | os.PathLike[str] | None = None,
         target_z: float | None = None,
         tau: float = F.TAU,
+        columns: Sequence[str] = (),
     ) -> None:
         unknown = set(features) - set(FEATURES)
         if unknown:
             raise DloDataError(f"unknown features {sorted(unknown)}; choose from {FEATURES}")
-        self.store = ColumnStore(paths, storage=storage, cache_dir=cache_dir)
+        if isinstance(columns, str):
+            columns = (columns,)
+        taken = sorted(ITEM_KEYS & set(columns))
+        if taken:
+            raise DloDataError(f"columns: {taken} would replace the item keys of that name")
+        self.store = ColumnStore(paths, storage=storage, cache_dir=cache_dir, columns=columns)
+        schema = current_schema()
+        # name -> True for a per-transition column (aligned with actions), False per state
+        self.extra_columns: dict[str, bool] = {
+            name: schema.field(name).scope == "diagnostic" for name in self.store.columns}
         self.episode_positions = self.store.select(
             source=source, rope=rope, recipe=recipe, episodes=episodes, split=split, splits=splits)
         self.features = tuple(features)
@@ -258,6 +296,37 @@ class _ColumnDataset(Dataset[Batch]):
         batch = self.gather(pos, self.columns(), self.tables())
         return _pack_shared(batch) if get_worker_info() is not None else batch
 
+    # -- extra columns (`columns=`) ------------------------------------------------------------
+    def _extra_runs(self, cols: TorchColumns, rows: torch.Tensor, k: int | None) -> Batch:
+        """Each extra column over the runs starting at `rows`: k transitions or k+1 states
+        (strided views, one gather each); k None is a transition batch: the row itself for
+        a per-transition column, (s_t, s_t+1) for a per-state one."""
+        out: Batch = {}
+        for name, per_transition in self.extra_columns.items():
+            col = cols.extra[name]
+            if k is None:
+                out[name] = _take(col, rows) if per_transition else _take(_runs(col, 2), rows)
+            else:
+                out[name] = _take(_runs(col, k if per_transition else k + 1), rows)
+        return out
+
+    def _extra_padded(self, cols: TorchColumns, srows: torch.Tensor, arows: torch.Tensor,
+                      mask: torch.Tensor) -> Batch:
+        """Each extra column at the padded rows of `_padded_rows`: per-state columns repeat
+        the last state's value, per-transition ones are 0 past the episode's end."""
+        out: Batch = {}
+        b, k = mask.shape
+        for name, per_transition in self.extra_columns.items():
+            col = cols.extra[name]
+            shape = col.shape[1:]
+            if per_transition:
+                v = _take(col, arows.reshape(-1)).view(b, k, *shape)
+                v.masked_fill_(~mask.view(b, k, *(1,) * len(shape)), 0)
+            else:
+                v = _take(col, srows.reshape(-1)).view(b, k + 1, *shape)
+            out[name] = v
+        return out
+
     # -- shared post-processing -------------------------------------------------------------
     def _finish(self, states: torch.Tensor, action: torch.Tensor, first: torch.Tensor,
                 pair: bool) -> Batch:
@@ -324,22 +393,27 @@ def _starts(start: np.ndarray, counts: np.ndarray, stride: int = 1) -> np.ndarra
     return np.repeat(start, counts) + stride * (np.arange(total, dtype=np.int64) - first)
 
 
-def _gather_padded(cols: TorchColumns, rows: torch.Tensor, lengths: torch.Tensor, k: int
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """k-transition sequences from rows with `lengths` <= k valid transitions each.
-
-    States past the end repeat the last valid state; actions past the end are 0.
-    """
-    b = rows.shape[0]
-    dev = rows.device
-    t = torch.arange(k + 1, device=dev)
+def _padded_rows(rows: torch.Tensor, lengths: torch.Tensor, k: int
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(state rows (B, k+1), transition rows (B, k), mask (B, k)) of k-transition sequences
+    from `rows` with `lengths` <= k valid transitions each: rows past the end repeat the last
+    valid one, `mask` marks the valid transitions."""
+    t = torch.arange(k + 1, device=rows.device)
     srows = rows[:, None] + torch.minimum(t[None, :], lengths[:, None])
-    states = _take(cols.states, srows.reshape(-1)).view(b, k + 1, *cols.states.shape[1:])
     mask = t[None, :k] < lengths[:, None]
     arows = rows[:, None] + torch.minimum(t[None, :k], (lengths[:, None] - 1).clamp(min=0))
+    return srows, arows, mask
+
+
+def _gather_padded(cols: TorchColumns, srows: torch.Tensor, arows: torch.Tensor,
+                   mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """States and actions at the rows of `_padded_rows`: states past the end repeat the last
+    valid state; actions past the end are 0."""
+    b, k = mask.shape
+    states = _take(cols.states, srows.reshape(-1)).view(b, k + 1, *cols.states.shape[1:])
     action = _take(cols.action, arows.reshape(-1)).view(b, k, 2, 4)
     action.mul_(mask[..., None, None].to(action.dtype))
-    return states, action, mask
+    return states, action
 
 
 class TransitionDataset(_ColumnDataset):
@@ -355,7 +429,10 @@ class TransitionDataset(_ColumnDataset):
         states = _take(pairs, rows)  # (B, 2, N, 3): s_t and s_t+1 are adjacent rows
         action = _take(cols.action, rows)
         first = _take(cols.meta, rows)
-        return self._finish(states, action, first, pair=True)
+        out = self._finish(states, action, first, pair=True)
+        if self.extra_columns:
+            out.update(self._extra_runs(cols, rows, None))
+        return out
 
 
 class WindowDataset(_ColumnDataset):
@@ -386,15 +463,22 @@ class WindowDataset(_ColumnDataset):
         pos = pos.to(tables["start"].device)
         rows = tables["start"].index_select(0, pos)
         k = self.k
+        extra: Batch = {}
         if self.pad and bool((tables["length"].index_select(0, pos) < k).any()):
             lengths = tables["length"].index_select(0, pos)
-            states, action, mask = _gather_padded(cols, rows, lengths, k)
+            srows, arows, mask = _padded_rows(rows, lengths, k)
+            states, action = _gather_padded(cols, srows, arows, mask)
+            if self.extra_columns:
+                extra = self._extra_padded(cols, srows, arows, mask)
         else:
             s_win, a_win = cols.windows(k)
             states, action = _take(s_win, rows), _take(a_win, rows)
             mask = torch.ones((rows.shape[0], k), dtype=torch.bool, device=rows.device)
+            if self.extra_columns:
+                extra = self._extra_runs(cols, rows, k)
         out = self._finish(states, action, _take(cols.meta, rows), pair=False)
         out["mask"] = mask
+        out.update(extra)
         return out
 
 
@@ -410,7 +494,10 @@ class EpisodeDataset(_ColumnDataset):
         rows = tables["start"].index_select(0, pos)
         lengths = tables["length"].index_select(0, pos)
         k = int(lengths.max()) if lengths.numel() else 0
-        states, action, mask = _gather_padded(cols, rows, lengths, k)
+        srows, arows, mask = _padded_rows(rows, lengths, k)
+        states, action = _gather_padded(cols, srows, arows, mask)
         out = self._finish(states, action, _take(cols.meta, rows), pair=False)
         out["mask"], out["length"] = mask, lengths.clone()
+        if self.extra_columns:
+            out.update(self._extra_padded(cols, srows, arows, mask))
         return out
