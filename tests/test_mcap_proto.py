@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from dlo_data.records import EpisodeRecord
+from dlo_data.store import mcap_columns as MC
 from dlo_data.store import mcap_proto as MP
 from dlo_data.store import mcap_shard as M
 from dlo_data.synthetic import random_episode
@@ -42,7 +43,7 @@ def _expected(recs: list[EpisodeRecord], starts=None) -> list[tuple[str, int, in
         log = (M._log_times(rec, float(starts[e]), None) if starts is not None else
                M._log_times(rec, M.episode_start_s(e), M.EPISODE_SLOT_S - M.EPISODE_GAP_S))
         for t, msgs in enumerate(MP.reference_messages(rec, log)):
-            for topic in MP.ORDER:
+            for topic in (*MP.ORDER, MC.TOPIC):
                 if topic in msgs:
                     out.append((topic, int(log[t]), t, _canonical(msgs[topic])))
     return out
@@ -293,3 +294,116 @@ def test_clouds_of_other_layouts_in_one_chunk_read_back(tmp_path: Path) -> None:
     assert sorted(got) == [(5, t) for t in range(rec.states.shape[0])]
     for (_, t), p in got.items():
         np.testing.assert_array_equal(p, rec.states[t])
+
+
+def _typed_table():
+    """Rows with a column of every carried type: scalars with nulls (absent), NaN, negative
+    and large integers, strings (empty, non-ASCII), vectors of floats, ints and bools."""
+    import pyarrow as pa
+
+    from dlo_data.schema import FieldSpec
+
+    def spec(name, type_, shape=(), scope="diagnostic"):
+        return FieldSpec(name=name, type=type_, shape=shape, scope=scope, unit=None,
+                         description="")
+
+    specs = (spec("f32", "float32"), spec("f64", "float64"), spec("i16", "int16"),
+             spec("i64", "int64"), spec("flag", "bool"), spec("label", "string", (), "quality"),
+             spec("v32", "float32", (3,)), spec("vi", "int32", (2,)), spec("vb", "bool", (2,)))
+    n = 7
+    table = pa.table({
+        "episode_id": pa.array([3] * 4 + [70000] * 3, pa.int64()),
+        "step": pa.array([0, 1, 2, 3, 0, 1, 2], pa.int32()),
+        "f32": pa.array([0.5, None, float("nan"), 0.0, -1e30, 3.25, None], pa.float32()),
+        "f64": pa.array([1 / 3, None, 0.0, -0.0, 1e300, 2.0, 5.0], pa.float64()),
+        "i16": pa.array([-1, 0, None, 32767, -32768, 7, 1], pa.int16()),
+        "i64": pa.array([2**62, -(2**62), 0, None, 1, 2, 3], pa.int64()),
+        "flag": pa.array([True, False, None, True, False, True, None], pa.bool_()),
+        "label": pa.array(["ok", "", None, "rope-é", "x" * 300, "b", None], pa.string()),
+        "v32": pa.FixedSizeListArray.from_arrays(
+            pa.array(np.arange(3 * n, dtype=np.float32) - 4.5), 3),
+        "vi": pa.FixedSizeListArray.from_arrays(
+            pa.array(np.arange(2 * n, dtype=np.int32) * 1000 - 6000), 2),
+        "vb": pa.FixedSizeListArray.from_arrays(pa.array(np.arange(2 * n) % 3 == 0), 2),
+    })
+    return table, specs
+
+
+def test_columns_messages_of_every_type_decode_to_the_reference() -> None:
+    """The byte columns of `mcap_columns.encode` are the messages the official class builds
+    field by field from pyarrow's own values, for every type, null and edge value."""
+    from dlo_data.store import proto_columns as P
+
+    table, specs = _typed_table()
+    cls = MC.message_class(specs)
+    values = MC.table_values(table, specs)
+    msg = MC.encode(table.column("episode_id").to_numpy().astype(np.int64),
+                    table.column("step").to_numpy().astype(np.int64), values, specs)
+    flat, sizes = P.assemble([msg], table.num_rows)
+    raw = bytes(flat)
+    ends = np.cumsum(sizes[:, 0])
+    got = [cls.FromString(raw[a:b]) for a, b in zip(np.r_[0, ends[:-1]], ends)]
+    want = list(MC.reference_messages(table, specs))
+    assert [_canonical(g) for g in got] == [_canonical(w) for w in want]
+    assert not got[1].HasField("f32") and got[2].HasField("f32") and np.isnan(got[2].f32)
+    assert got[3].HasField("f64") and got[3].f64 == 0.0 and not got[2].HasField("label")
+    assert got[1].HasField("label") and got[1].label == ""  # empty, not absent
+    assert list(got[6].vi) == [6000, 7000] and got[4].i16 == -32768
+    assert "optional float f32 = 3;" in MC.proto_text(specs)
+
+
+def test_columns_topic_reads_back_with_the_official_reader(tmp_path: Path) -> None:
+    """`/rope/columns` of a written twin, decoded by `mcap.reader` + `mcap_protobuf` from the
+    file's own schema: one message per state after its /rope/action, the diagnostics as the
+    records hold them (a transition's value, none on the last state)."""
+    recs = [random_episode(e, 5, seed=1) for e in range(3)]
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path)
+    got = [(ch.topic, msg.log_time, dec) for _s, ch, msg, dec in _decoded(path)]
+    cols = [(t, d) for topic, t, d in got if topic == MC.TOPIC]
+    assert len(cols) == sum(r.states.shape[0] for r in recs)
+    assert [topic for topic, _, _ in got[:6]] == [*MP.ORDER, MC.TOPIC]
+    for _, d in cols:
+        rec = recs[d.episode_id]
+        if d.step < rec.n_transitions:
+            assert d.settle_time == rec.diagnostics["settle_time"][d.step]  # exact float32
+            assert d.HasField("settle_timed_out")
+        else:
+            assert not d.HasField("settle_time")
+        assert not d.HasField("max_motion")  # the records have none
+        assert list(d.left_release_pos) == [0.0, 0.0, 0.0]  # a vector: stored zeros
+    with open(path, "rb") as f:
+        summary = mcap_reader.make_reader(f).get_summary()
+    (schema,) = [summary.schemas[c.schema_id] for c in summary.channels.values()
+                 if c.topic == MC.TOPIC]
+    assert (schema.name, schema.encoding) == (MC.MESSAGE, "protobuf")
+
+
+def test_json_twins_have_no_columns_topic(tmp_path: Path) -> None:
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard([random_episode(0, 3)], path, encoding="json")
+    assert MC.read_columns(path) is None
+    assert MC.column_disagreements(path, __import__("pyarrow").table({})) == []
+
+
+def test_column_disagreements_finds_what_differs(tmp_path: Path) -> None:
+    from dlo_data.store.arrow_table import records_to_table
+
+    recs = [random_episode(e, 4, seed=2) for e in range(2)]
+    table = records_to_table(recs)
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path, table=table)
+    assert MC.column_disagreements(path, table) == []
+    st = table.column("settle_time").to_pylist()
+    st[1] = st[1] + 1.0  # a value
+    st[2] = None  # present in MCAP only
+    other = table.set_column(table.schema.get_field_index("settle_time"), "settle_time",
+                             __import__("pyarrow").array(st, __import__("pyarrow").float32()))
+    found = MC.column_disagreements(path, other)
+    assert [(e, s) for _, e, s in found] == [(0, 1), (0, 2)]
+    assert all("'settle_time' differs" in why for why, _, _ in found)
+    extra = records_to_table([*recs, random_episode(9, 2)])
+    assert any("has no /rope/columns message" in why
+               for why, _, _ in MC.column_disagreements(path, extra))
+    with pytest.raises(ValueError, match="the table has"):
+        M.write_mcap_shard(recs, tmp_path / "b.mcap", table=table.slice(1))

@@ -14,12 +14,13 @@ line strip (its entity's metadata: `episode_id`, `step`) through the segment cen
 active hand, a sphere on the grasped segment and an arrow along its delta (positions exact,
 the arrow's orientation and lengths rounded to float32: drawing only); `/tf` world -> table
 once per episode; `/rope/state` and `/rope/action` every field of the Parquet row they stand
-for.
+for; `/rope/columns` (after them, every state) the row's other columns, diagnostics and
+quality, in a message generated from the schema (`store/mcap_columns.py`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from functools import lru_cache
 from typing import Any
 
@@ -131,10 +132,21 @@ def _entity(c: Any, t: Any, name: str) -> Any:
     return c["SceneEntity"](timestamp=t, frame_id=FRAME, id=name, lifetime=c["Duration"]())
 
 
-def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str, Any]]:
-    """topic -> protobuf message of every state of `rec` at log times `log` (ns)."""
+def reference_messages(rec: EpisodeRecord, log: np.ndarray, table: Any = None
+                       ) -> Iterator[dict[str, Any]]:
+    """topic -> protobuf message of every state of `rec` at log times `log` (ns).
+
+    `table`: the stored rows of `rec` (default: `records_to_table([rec])`), whose diagnostic
+    and quality columns `/rope/columns` carries (`mcap_columns.reference_messages`)."""
+    from dlo_data.store import mcap_columns as MC
     from dlo_data.store.proto_schemas import rope_class
 
+    specs = MC.carried()
+    if specs and table is None:
+        from dlo_data.store.arrow_table import records_to_table
+
+        table = records_to_table([rec])
+    columns = MC.reference_messages(table, specs) if specs else iter(())
     c = _classes()
     state_cls, action_cls, hand_cls = (rope_class(n) for n in
                                        ("RopeState", "BimanualAction", "HandAction"))
@@ -186,6 +198,8 @@ def reference_messages(rec: EpisodeRecord, log: np.ndarray) -> Iterator[dict[str
                                     delta=[float(v) for v in rec.delta[t, h]])
                      for h, hand in enumerate(HANDS)}
             msgs["/rope/action"] = action_cls(episode_id=rec.episode_id, step=t, **hands)
+        if specs:
+            msgs[MC.TOPIC] = next(columns)
         yield msgs
 
 
@@ -240,10 +254,11 @@ def _position(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> list[bytes | np.nd
 
 
 def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: list[int],
-                per_episode: dict[str, list[bytes]], counts: list[int]
-                ) -> tuple[memoryview, np.ndarray]:
-    """Every message record of a batch, state after state in `ORDER`: the bytes and
-    (rows, 5) record sizes (0 where a state has no such message). `rows` as
+                per_episode: dict[str, list[bytes]], counts: list[int],
+                extra: Sequence[P.Msg] = ()) -> tuple[memoryview, np.ndarray]:
+    """Every message record of a batch, state after state in `ORDER` and then the `extra`
+    messages (one on every state, channels `ids[5:]`: `/rope/columns`): the bytes and
+    (rows, 5 + extras) record sizes (0 where a state has no such message). `rows` as
     `mcap_shard._rows`; `per_episode` the source, rope_id and recipe_id of each episode and
     `counts` its states."""
     from dlo_data.store.mcap_file import MSG_HEADER_BYTES, message_headers
@@ -324,9 +339,9 @@ def encode_rows(rows: dict[str, np.ndarray], n_seg: int, log: np.ndarray, ids: l
         action += P.field(3 + h, hand_msg, n)
 
     present = [np.ones(n, bool), np.ones(n, bool), np.ones(n, bool), step == 0,
-               rows["has_action"]]
+               rows["has_action"], *(np.ones(n, bool) for _ in extra)]
     messages = []
-    for j, msg in enumerate((points, scene, state, tf, action)):
+    for j, msg in enumerate((points, scene, state, tf, action, *extra)):
         size = P.length(msg, n)
         header = P.block(message_headers(ids[j], size, step, log))
         messages.append(P.only([header, *msg], present[j]))

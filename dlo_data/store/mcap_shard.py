@@ -5,7 +5,9 @@ the JSON twin, float32 values as FLOAT64 fields in the protobuf one, store/mcap_
 `/rope/scene` (foxglove.SceneUpdate: the rope as a line strip, plus a grasp sphere and a
 delta arrow per active hand), `/tf` (foxglove.FrameTransform world -> table, identity: the 3D
 panel has its frame without setup), `/rope/state` and `/rope/action` (dlo_data.RopeState and
-dlo_data.BimanualAction: every field of the row).
+dlo_data.BimanualAction: every field of the row), and in the protobuf twin `/rope/columns`
+(dlo_data.RopeColumns, generated from the schema: the row's diagnostic and quality columns,
+any column the schema adds included; store/mcap_columns.py).
 
 One timeline for all shards: every episode owns its own time range on the log clock, so opening
 several shards of a dataset in Foxglove lays them side by side instead of on top of each other.
@@ -31,10 +33,12 @@ import json
 import os
 import re
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.records import EpisodeRecord
@@ -224,10 +228,17 @@ DEFAULT_ENCODING = "protobuf"
 def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                      starts: Mapping[int, float] | None = None, *,
                      workers: int | None = None, encoding: str = DEFAULT_ENCODING,
-                     sha256: bool = False) -> str | None:
+                     sha256: bool = False, table: pa.Table | None = None) -> str | None:
     """Write `records` to one MCAP file, each episode at its place on the shared timeline.
     With `sha256`, returns the file's sha256 (hex), taken as it is written (a caller that
     records the digest need not read the file back).
+
+    `table`: the stored rows of `records` (one per state, in order), i.e. the table the
+    Parquet twin is written from; the protobuf twin's `/rope/columns` carries its
+    diagnostic and quality columns (store/mcap_columns.py), so both files hold the same
+    values. Without it they are encoded from the records (`records_to_table`, which costs
+    about a tenth of the MCAP write); a release's records carry no diagnostics, so a caller
+    that has the table passes it.
 
     `starts` (episode id -> seconds) overrides the default `episode_start_s` layout, e.g. with
     `packed_starts` over every episode of a release. Messages are encoded many states at a
@@ -248,13 +259,21 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
 
     with open(path, "wb") as f:
         w = ChunkedWriter(f, sha256=sha256)
+        carried: tuple = ()
         if encoding == "protobuf":
+            from dlo_data.store import mcap_columns as MC
             from dlo_data.store.proto_schemas import topics
 
             w.start(profile="", library="dlo-data")
             channels = {topic: w.register(topic, name, fds, schema_encoding="protobuf",
                                           message_encoding="protobuf")
                         for topic, (name, fds) in topics().items()}
+            carried = MC.carried()
+            if carried:
+                channels[MC.TOPIC] = w.register(MC.TOPIC, MC.MESSAGE, MC.descriptor_set(carried),
+                                                schema_encoding="protobuf",
+                                                message_encoding="protobuf")
+                table = _stored_rows(records, table)
             encode_rows = _encode_rows_proto
         else:
             w.start(profile="", library="dlo-data")
@@ -262,7 +281,8 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                                           schema_encoding="jsonschema", message_encoding="json")
                         for topic, (name, schema) in TOPICS.items()}
             encode_rows = _encode_rows
-        ids = [channels[t] for t in _ORDER]
+        ids = [channels[t] for t in _ORDER] + ([channels[MC.TOPIC]] if carried else [])
+        row0 = np.cumsum([0] + [r.states.shape[0] for r in records]).tolist()
         timeline: dict[str, list[int]] = {}
         logs = []
         for rec in records:
@@ -275,8 +295,12 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
             logs.append(log)
 
         def encode(batch: list[int]) -> list:
+            rows = None
+            if carried and table is not None:  # the batch's stored rows (records in order)
+                a, b = row0[batch[0]], row0[batch[-1] + 1]
+                rows = (table.slice(a, b - a), carried)
             return _build_chunks([records[i] for i in batch], [logs[i] for i in batch], ids,
-                                 encode_rows)
+                                 partial(encode_rows, columns=rows) if rows else encode_rows)
 
         for built in _in_order(encode, list(_batches(records)), workers):
             for chunk in built:
@@ -289,6 +313,19 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
         })
         w.finish()
     return w.digest() if sha256 else None
+
+
+def _stored_rows(records: Sequence[EpisodeRecord], table: pa.Table | None) -> pa.Table:
+    """`table` checked to hold one row per state of `records`, else the records' own rows."""
+    rows = sum(r.states.shape[0] for r in records)
+    if table is None:
+        from dlo_data.store.arrow_table import records_to_table
+
+        return records_to_table(records) if records else pa.table({})
+    if table.num_rows != rows:
+        raise ValueError(f"MCAP twin: the table has {table.num_rows} rows, the records {rows} "
+                         "states")
+    return table
 
 
 def default_workers() -> int:
@@ -410,15 +447,26 @@ def _encodable(recs: list[EpisodeRecord], rows: dict[str, np.ndarray]) -> bool:
                                                                           r.index.max(initial=0))))
 
 
-def _encode_rows_proto(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]
+def _encode_rows_proto(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int],
+                       columns: tuple[pa.Table, Sequence[Any]] | None = None
                        ) -> tuple[memoryview, np.ndarray]:
-    """`_encode_rows` in protobuf (store/mcap_proto.py): one layout for any values."""
+    """`_encode_rows` in protobuf (store/mcap_proto.py): one layout for any values.
+    `columns`: the batch's stored rows and the columns `/rope/columns` carries of them
+    (store/mcap_columns.py), channel `ids[5]`."""
     from dlo_data.store.mcap_proto import encode_rows
 
     per_episode = {k: [getattr(r, k).encode() for r in recs]
                    for k in ("source", "rope_id", "recipe_id")}
-    return encode_rows(_rows(recs), recs[0].states.shape[1], log, ids, per_episode,
-                       [r.states.shape[0] for r in recs])
+    rows = _rows(recs)
+    extra = []
+    if columns is not None:
+        from dlo_data.store import mcap_columns as MC
+
+        table, specs = columns
+        extra.append(MC.encode(rows["episode"], rows["step"], MC.table_values(table, specs),
+                               specs))
+    return encode_rows(rows, recs[0].states.shape[1], log, ids, per_episode,
+                       [r.states.shape[0] for r in recs], extra)
 
 
 def _encode_rows(recs: list[EpisodeRecord], log: np.ndarray, ids: list[int]

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LEN, I64, VARINT = 2, 1, 0
+LEN, I64, I32, VARINT = 2, 1, 5, 0
 
 
 @dataclass
