@@ -58,7 +58,7 @@ def _write_both(table: pa.Table, records: Sequence[EpisodeRecord], pq_tmp: Path,
                               checksums=checksums)
         try:
             mcap_sha256 = write_mcap_shard(records, mc_tmp, mcap_starts, encoding=mcap_encoding,
-                                           sha256=True)
+                                           sha256=True, table=table)  # /rope/columns from it
         finally:
             footer = parquet.result()  # its error first: the shard is the Parquet
     return footer, mcap_sha256
