@@ -1,7 +1,7 @@
 """A column added to the schema (issue 32): one schema entry plus one codec line (its shape in
 `records.DIAGNOSTIC_SHAPES`), and it flows through write, validate, read, the torch column
-cache and HF `datasets`, with no other code touched. The MCAP twin is still written and valid;
-it carries states and actions only, so the new column is not in it."""
+cache and the loaders' batches, the MCAP twin (`/rope/columns`, decoded with the official
+`mcap` reader and `mcap_protobuf`) and HF `datasets`, with no other code touched."""
 
 from __future__ import annotations
 
@@ -90,6 +90,9 @@ def test_a_new_column_flows_through_write_read_torch_and_hf(tension_column: Fiel
     plain = ColumnStore(root, cache_dir=tmp_path / "cache")
     assert NAME not in plain.arrays() and plain.key != store.key  # the default cache unchanged
 
+    _in_torch_batches(root, tmp_path / "cache", eps)
+    _in_the_mcap_twin(root, eps)
+
     # HF datasets: features from the schema, so the column is there, typed
     pytest.importorskip("datasets")
     from dlo_data.torch_data.hf import hf_features, load_hf_dataset
@@ -98,6 +101,71 @@ def test_a_new_column_flows_through_write_read_torch_and_hf(tension_column: Fiel
     hf = load_hf_dataset(root, cache_dir=tmp_path / "hf")
     rows = hf.filter(lambda r: r["episode_id"] == 0 and r["step"] == 0)
     assert rows[0][NAME] == pytest.approx(_stored(eps[0].diagnostics[NAME])[0].tolist())
+
+
+def _in_torch_batches(root: Path, cache: Path, eps: list[records.EpisodeRecord]) -> None:
+    """The loaders hand the column out beside the action of the same transition: (B, 2) in a
+    transition batch, (B, k, 2) in windows, (E, T, 2) in episodes; one item the same."""
+    import torch
+
+    from dlo_data.torch_data import EpisodeDataset, TransitionDataset, WindowDataset, make_loader
+
+    by_id = {rec.episode_id: _stored(rec.diagnostics[NAME]) for rec in eps}
+    ds = TransitionDataset(root, cache_dir=cache, columns=[NAME])
+    batch = ds[np.arange(len(ds))]
+    assert batch[NAME].shape == (len(ds), 2) and batch[NAME].dtype == torch.float32
+    for e, t, v in zip(batch["episode_id"].tolist(), batch["step"].tolist(), batch[NAME]):
+        np.testing.assert_array_equal(v.numpy(), by_id[e][t])
+    item = ds[5]
+    np.testing.assert_array_equal(item[NAME].numpy(), by_id[int(item["episode_id"])][
+        int(item["step"])])
+    (first,) = [b for b, _ in zip(make_loader(ds, 4, seed=1), range(1))]
+    assert first[NAME].shape == (4, 2)
+    assert NAME not in TransitionDataset(root, cache_dir=cache)[0]  # only when asked
+
+    win = WindowDataset(root, 3, cache_dir=cache, columns=[NAME])
+    wb = win[np.arange(len(win))]
+    assert wb[NAME].shape == (len(win), 3, 2)
+    for e, t, v in zip(wb["episode_id"].tolist(), wb["step"].tolist(), wb[NAME]):
+        np.testing.assert_array_equal(v.numpy(), by_id[e][t:t + 3])
+
+    epi = EpisodeDataset(root, cache_dir=cache, columns=[NAME])
+    eb = epi[np.arange(len(epi))]
+    assert eb[NAME].shape == (len(eps), T, 2)
+    for e, v in zip(eb["episode_id"].tolist(), eb[NAME]):
+        np.testing.assert_array_equal(v.numpy(), by_id[e])
+
+
+def _in_the_mcap_twin(root: Path, eps: list[records.EpisodeRecord]) -> None:
+    """Every MCAP shard carries the column in `/rope/columns`, typed from its schema entry
+    (`repeated float`), decoded from the file alone by the official reader; and it agrees
+    with the Parquet rows (`mcap_columns.column_disagreements`, validate's check)."""
+    pytest.importorskip("mcap_protobuf")
+    import pyarrow as pa
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from dlo_data.store import mcap_columns as MC
+    from dlo_data.store.shard_reader import ShardReader
+
+    by_id = {rec.episode_id: _stored(rec.diagnostics[NAME]) for rec in eps}
+    m = open_dataset(root).manifest
+    seen = 0
+    for s in m.shards:
+        assert s.mcap is not None
+        with open(root / s.mcap.path, "rb") as f:
+            reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+            for _schema, _ch, _msg, dec in reader.iter_decoded_messages(topics=[MC.TOPIC]):
+                field = dec.DESCRIPTOR.fields_by_name[NAME]
+                assert field.is_repeated and field.type == field.TYPE_FLOAT
+                want = by_id[dec.episode_id][dec.step] if dec.step < T else np.zeros(2)
+                np.testing.assert_array_equal(np.array(getattr(dec, NAME), np.float32), want)
+                seen += 1
+        with ShardReader(root / s.parquet.path) as pf:
+            table = pa.concat_tables(pf.read_groups(None))
+        assert MC.column_disagreements(root / s.mcap.path, table) == []
+    assert seen == sum(rec.states.shape[0] for rec in eps)
+    assert f"repeated float {NAME} = " in MC.proto_text()
 
 
 def test_the_column_cache_refuses_a_column_it_cannot_lay_out(tmp_path: Path) -> None:
