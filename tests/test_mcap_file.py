@@ -36,10 +36,11 @@ def test_official_readers_accept_the_layout(tmp_path: Path) -> None:
     assert header.library == "dlo-data"
     n_states = sum(r.states.shape[0] for r in recs)
     stats = summary.statistics
-    assert stats.message_count == len(in_order) == 3 * n_states + len(recs) + sum(
+    # per state: points, scene, state, columns; per episode tf; per transition action
+    assert stats.message_count == len(in_order) == 4 * n_states + len(recs) + sum(
         r.n_transitions for r in recs)
     assert stats.chunk_count == len(summary.chunk_indexes) > 1
-    assert stats.channel_count == len(summary.channels) == 5
+    assert stats.channel_count == len(summary.channels) == 6
     assert stats.message_start_time == min(in_order) and stats.message_end_time == max(in_order)
     assert in_order == sorted(in_order)
     by_topic = {c.topic: c.id for c in summary.channels.values()}

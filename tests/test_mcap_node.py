@@ -51,7 +51,7 @@ def test_mcap_core_and_protobufjs_decode_the_twin(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout)
     assert got["counts"] == {"/rope/points": 18, "/rope/scene": 18, "/rope/state": 18,
-                             "/tf": 3, "/rope/action": 15}
+                             "/tf": 3, "/rope/action": 15, "/rope/columns": 18}
     first = got["first"]
     assert [m["topic"] for m in first[:5]] == list(MP.ORDER)
     rec = recs[0]
@@ -79,6 +79,11 @@ def test_mcap_core_and_protobufjs_decode_the_twin(tmp_path: Path) -> None:
             np.testing.assert_array_equal(line, MP.strip_points(rec.states[step]))
             if step == 1:
                 assert len(grasps["spheres"]) == len(grasps["arrows"]) == 2
+        if m["topic"] == "/rope/columns":  # proto3 optional and packed, as protobufjs reads them
+            step = int(msg["step"])
+            if step < rec.n_transitions:
+                assert msg["settle_time"] == float(rec.diagnostics["settle_time"][step])
+            assert msg["left_release_pos"] == [0, 0, 0]
         if m["topic"] == "/rope/action":
             hands = [msg["left"], msg["right"]]
             step = int(msg["step"])
