@@ -36,12 +36,14 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
+from dlo_data.errors import DatasetCorruptError
 from dlo_data.schema import FieldSpec, TransitionSchema, current_schema
 from dlo_data.store import proto_columns as P
 
@@ -61,6 +63,9 @@ _TYPES: dict[str, tuple[int, str, int, str | None]] = {
     "bool": (8, "bool", P.VARINT, "u1"),
     "string": (9, "string", P.LEN, None),
 }
+
+
+_NP_OF = {2: np.float32, 1: np.float64, 8: np.bool_}  # descriptor type -> numpy, else int64
 
 
 def carried(schema: TransitionSchema | None = None) -> tuple[FieldSpec, ...]:
@@ -245,11 +250,22 @@ class Read:
 
 
 def read_columns(path: str | Path) -> Read | None:
-    """`/rope/columns` of an MCAP file through the official reader (CRCs checked) and the
-    protobuf classes its schema record describes; None when the file has no such topic (a
-    JSON twin, a file written before the topic)."""
+    """`/rope/columns` of an MCAP file, decoded with the protobuf classes its own schema
+    record describes; None when the file has no such topic (a JSON twin, a file written
+    before the topic). The messages are found through each chunk's message index (a scan of
+    the chunk where it has none), chunks CRC-checked (`mcap_file`): the official reader's
+    record-by-record parse costs 4 x more (the tests read the topic with it).
+    DatasetCorruptError for a file that cannot be read."""
+    try:
+        return _read_columns(path)
+    except Exception as exc:  # any decode failure deep in mcap/zstd/protobuf: a corrupt file
+        raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
+
+
+def _read_columns(path: str | Path) -> Read | None:
     from mcap.reader import make_reader
 
+    from dlo_data.store.mcap_file import chunk_messages, indexed_messages, iter_indexed_chunks
     from dlo_data.store.proto_schemas import message_class as from_set
 
     with open(path, "rb") as fh:
@@ -257,25 +273,38 @@ def read_columns(path: str | Path) -> Read | None:
         summary = reader.get_summary()
         ch = next((c for c in (summary.channels.values() if summary else ())
                    if c.topic == TOPIC), None)
-        if ch is None or ch.message_encoding != "protobuf":
+        if summary is None or ch is None or ch.message_encoding != "protobuf":
             return None
         schema = summary.schemas[ch.schema_id]
         cls = from_set(schema.name, schema.data)
-        msgs = [cls.FromString(m.data) for _s, _c, m in
-                reader.iter_messages(topics=[TOPIC], log_time_order=False)]
+        raw: list[bytes] = []
+        if summary.chunk_indexes:
+            for ci, data in iter_indexed_chunks(fh, summary):
+                found = indexed_messages(fh, ci, data, ch.id)
+                raw += (found[1] if found is not None else
+                        [m for _c, _t, m in chunk_messages(data, {ch.id})])
+        else:
+            raw = [m.data for _s, _c, m in reader.iter_messages(topics=[TOPIC],
+                                                                log_time_order=False)]
+    msgs = [cls.FromString(m) for m in raw]
     n = len(msgs)
     out: dict[str, Values] = {}
     for fd in cls.DESCRIPTOR.fields:
         if fd.name in ("episode_id", "step"):
             continue
-        if fd.is_repeated:
-            rows = [list(getattr(m, fd.name)) for m in msgs]
-            sizes = {len(r) for r in rows}
-            arr = (np.array(rows) if len(sizes) <= 1 else np.array(rows, dtype=object))
+        vals = [getattr(m, fd.name) for m in msgs]
+        if fd.is_repeated:  # (n, size) when every message has the same size, else ragged
+            lens = np.fromiter(map(len, vals), np.int64, n)
+            if n and (lens == lens[0]).all() and fd.type != 9:
+                flat = np.fromiter(chain.from_iterable(vals), _NP_OF.get(fd.type, np.int64),
+                                   int(lens.sum()))
+                arr = flat.reshape(n, int(lens[0]))
+            else:
+                arr = np.empty(n, dtype=object)
+                arr[:] = [list(v) for v in vals]
             out[fd.name] = Values(arr, np.ones(n, bool))
         else:
             present = np.fromiter((m.HasField(fd.name) for m in msgs), bool, n)
-            vals = [getattr(m, fd.name) for m in msgs]
             out[fd.name] = Values([v.encode() for v in vals] if fd.type == 9 else
                                   np.array(vals), present)
     return Read(np.fromiter((m.episode_id for m in msgs), np.int64, n),
