@@ -310,15 +310,19 @@ def json_text(v: Any) -> str:
 
 def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     """MCAP readable (CRCs) and holding exactly the Parquet states: the point clouds of a
-    chunk at a time against the Parquet rows they name (one array comparison per chunk)."""
+    chunk at a time against the Parquet rows they name (one array comparison per chunk); and
+    the diagnostic and quality columns of its `/rope/columns` (protobuf twins written since
+    that topic) equal to the Parquet rows' (`store/mcap_columns.py`)."""
     from dlo_data.store.arrow_table import scalar_view, states_of
+    from dlo_data.store.mcap_columns import carried, column_disagreements
     from dlo_data.store.mcap_shard import iter_mcap_state_batches
 
     if s.mcap is None or not (root / s.mcap.path).exists():
         return
     try:  # the Parquet side read checked, as every read of a shard is
-        cols = ["episode_id", "step", "state"]
         with ShardReader(root / s.parquet.path, footer_crc32=s.footer_crc32) as pf:
+            cols = ["episode_id", "step", "state",
+                    *(f.name for f in carried() if f.name in pf.schema_arrow.names)]
             groups = pf.read_groups(cols)
             t = pa.concat_tables(groups) if groups else pf.schema_arrow.empty_table().select(cols)
         states = states_of(t, n_seg)
@@ -361,6 +365,12 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     if seen != len(eid):
         yield Violation("mcap_agreement", f"{seen} states in MCAP, {len(eid)} in Parquet",
                         s.mcap.path)
+        return
+    try:
+        for why, e, st in column_disagreements(root / s.mcap.path, t):
+            yield Violation("mcap_agreement", why, s.mcap.path, e, st)
+    except DloDataError as exc:
+        yield Violation("mcap_readable", exc.reason, s.mcap.path)
 
 
 def rules_per_episode(m: Manifest) -> dict[int, tuple[ActionRules, str]]:

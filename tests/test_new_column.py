@@ -196,3 +196,30 @@ def test_shards_written_before_the_column_read_it_as_not_known(tmp_path: Path,
     assert NAME not in open_dataset(root).episode(0).diagnostics
     arr = ColumnStore(root, cache_dir=tmp_path / "cache", columns=[NAME]).arrays()[NAME]
     assert arr.shape == (2 * (T + 1), 2) and np.isnan(arr).all()
+
+
+def test_validate_finds_a_twin_whose_column_differs(tension_column: FieldSpec,
+                                                    tmp_path: Path) -> None:
+    """`dlo-data validate` compares `/rope/columns` with the Parquet rows: a twin rewritten
+    with one value of the new column changed is an `mcap_agreement` violation naming it."""
+    import pyarrow as pa
+
+    from dlo_data.store.arrow_table import records_to_table
+    from dlo_data.store.mcap_shard import write_mcap_shard
+    from dlo_data.validate import validate_dataset
+
+    root = tmp_path / "ds"
+    eps = _episodes()[:2]
+    with DatasetWriter(root, source={"kind": "test"}) as w:
+        for rec in eps:
+            w.add(rec)
+    assert validate_dataset(root).ok
+    table = records_to_table(eps)
+    values = table.column(NAME).to_pylist()
+    values[3] = [99.0, 99.0]  # episode 0, step 3
+    bad = table.set_column(table.schema.get_field_index(NAME), NAME,
+                           pa.array(values, table.schema.field(NAME).type))
+    shard = open_dataset(root).manifest.shards[0]
+    write_mcap_shard(eps, root / shard.mcap.path, table=bad)
+    found = [v for v in validate_dataset(root).errors if v.rule == "mcap_agreement"]
+    assert [(NAME in v.message, v.episode, v.step) for v in found] == [(True, 0, 3)]
