@@ -18,9 +18,14 @@ From these alone: the writer encodes it (`arrow_table.records_to_table`, null wh
 lacks it, a vector's not-applicable rows zeros), the footer type check, `dlo-data validate`'s
 column rules, the reader's `Episode.diagnostics` (`arrow_table.diagnostics_of`), the torch
 column cache (`ColumnStore(..., columns=[name])`, laid out by `arrow_table.column_layout`),
-the release's conforming and HF `Features` (`dlo_data/torch_data/hf.py`). Not yet: the
-loaders' batches (`dlo_data/torch_data/datasets.py` items name their tensors) and the MCAP
-twin (states and actions only, `mcap_shard.py`). A column readers hand out as a named array
-on every record (as `state` and the per-hand actions are) still needs its field on
-`EpisodeRecord` and its decode in `arrow_table.decode_rows`, `sources.Block`, `reader.Episode`.
+the loaders' items and batches (`TransitionDataset(..., columns=[name])` and the window and
+episode datasets, `dlo_data/torch_data/datasets.py`: per transition for a diagnostic, per
+state otherwise), the MCAP twin (`/rope/columns`, a `dlo_data.RopeColumns` message generated
+from the schema with one typed field per diagnostic and quality column, written from the
+Parquet shard's table, read back by the official `mcap` reader and `mcap_protobuf`, and
+compared with the Parquet rows by `dlo-data validate`: `mcap_columns.py`; the JSON twin has
+no such topic), the release's conforming and HF `Features` (`dlo_data/torch_data/hf.py`).
+A column readers hand out as a named array on every record (as `state` and the per-hand
+actions are) still needs its field on `EpisodeRecord` and its decode in
+`arrow_table.decode_rows`, `sources.Block`, `reader.Episode`.
 """
