@@ -185,31 +185,58 @@ def _dtype(f: FieldSpec) -> Any:
 def encode(episode: np.ndarray, step: np.ndarray, values: dict[str, Values],
            specs: Sequence[FieldSpec]) -> P.Msg:
     """The `RopeColumns` message of every row, as protobuf byte columns (`proto_columns`):
-    fields in number order, a scalar only where present, a vector always (packed)."""
+    fields in number order, a scalar only where present, a vector always (packed).
+
+    Few segments, as `proto_columns.assemble`'s cost grows with them: neighbouring
+    fixed-width fields (floats, doubles, bools and vectors of them) present in the same rows
+    are one record block, and a scalar absent in every row of the batch writes nothing."""
     n = len(step)
     msg: P.Msg = [P.const(P.tag(1, P.VARINT)), P.varint(episode),
                   P.const(P.tag(2, P.VARINT)), P.varint(step)]
+    pieces: list[bytes | np.ndarray] = []  # the fixed-width fields of one presence
+    mask: list[np.ndarray | None] = [None]  # their presence (None: every row)
+
+    def flush() -> None:
+        if pieces:
+            block = [P.block(P.record(n, pieces))]
+            msg.extend(block if mask[0] is None else P.only(block, mask[0]))
+            pieces.clear()
+
+    def fixed(present: np.ndarray | None, parts: list[bytes | np.ndarray]) -> None:
+        same = (present is None and mask[0] is None) or (
+            present is not None and mask[0] is not None and np.array_equal(present, mask[0]))
+        if not same:
+            flush()
+            mask[0] = present
+        pieces.extend(parts)
+
     for i, f in enumerate(specs):
         number = FIRST_FIELD + i
-        _, _, wire, fixed = _TYPES[f.type]
+        _, _, wire, width = _TYPES[f.type]
         v = values[f.name]
+        if not f.shape and not v.present.any():
+            continue  # absent in every row: nothing to write
         if f.type == "string":
+            flush()
             msg += P.only([P.const(P.tag(number, P.LEN)), P.texts(v.values)], v.present)
             continue
         arr = np.asarray(v.values)
         if f.shape:
             flat = arr.reshape(n, -1)
-            if fixed is not None:  # packed fixed-width values: one block
-                body = np.ascontiguousarray(flat, dtype=fixed).view(np.uint8).reshape(n, -1)
-                msg += [P.const(P.tag(number, P.LEN) + P._varint_bytes(body.shape[1])),
-                        P.block(body)]
+            if width is not None:  # packed fixed-width values
+                size = flat.shape[1] * np.dtype(width).itemsize
+                fixed(None, [P.tag(number, P.LEN) + P._varint_bytes(size),
+                             *(flat[:, j].astype(width) for j in range(flat.shape[1]))])
             else:  # packed varints
+                flush()
                 msg += P.field(number, [P.varint(flat[:, j]) for j in range(flat.shape[1])], n)
-        elif fixed is not None:
-            msg += P.only([P.block(P.record(n, [P.tag(number, wire),
-                                                arr.astype(fixed, copy=False)]))], v.present)
+        elif width is not None:
+            present = None if v.present.all() else v.present
+            fixed(present, [P.tag(number, wire), arr.astype(width, copy=False)])
         else:
+            flush()
             msg += P.only([P.const(P.tag(number, P.VARINT)), P.varint(arr)], v.present)
+    flush()
     return msg
 
 
