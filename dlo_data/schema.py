@@ -17,8 +17,8 @@ a minor version bump: older shards lack it) and its name in `records.DIAGNOSTIC_
 its per-row shape) or `records.QUALITY_FIELDS`. The writer (`store/arrow_table.py`
 `records_to_table`) then writes it from `EpisodeRecord.diagnostics` / `.quality`, null where a
 record lacks it, and readers get it in `Episode.diagnostics` (`arrow_table.diagnostics_of`).
-It is not in MCAP (which carries states and actions); the torch column cache takes it with
-`ColumnStore(..., columns=[name])` (how-to and test: `dlo_data/store/__init__.py`,
+The MCAP twin carries it in `/rope/columns` (generated from the schema); the torch loaders take it
+with `columns=[name]` (how-to and test: `dlo_data/store/__init__.py`,
 `tests/test_new_column.py`).
 
 A step or transition column that readers hand out as arrays (as `state` and the per-hand
