@@ -218,7 +218,8 @@ def encode(episode: np.ndarray, step: np.ndarray, values: dict[str, Values],
             continue  # absent in every row: nothing to write
         if f.type == "string":
             flush()
-            msg += P.only([P.const(P.tag(number, P.LEN)), P.texts(v.values)], v.present)
+            texts: Sequence[bytes] = list(v.values)
+            msg += P.only([P.const(P.tag(number, P.LEN)), P.texts(texts)], v.present)
             continue
         arr = np.asarray(v.values)
         if f.shape:
@@ -320,11 +321,12 @@ def _read_columns(path: str | Path) -> Read | None:
         if fd.name in ("episode_id", "step"):
             continue
         vals = [getattr(m, fd.name) for m in msgs]
+        arr: np.ndarray
         if fd.is_repeated:  # (n, size) when every message has the same size, else ragged
             lens = np.fromiter(map(len, vals), np.int64, n)
             if n and (lens == lens[0]).all() and fd.type != 9:
-                flat = np.fromiter(chain.from_iterable(vals), _NP_OF.get(fd.type, np.int64),
-                                   int(lens.sum()))
+                flat: np.ndarray = np.fromiter(chain.from_iterable(vals),
+                                               _NP_OF.get(fd.type, np.int64), int(lens.sum()))
                 arr = flat.reshape(n, int(lens[0]))
             else:
                 arr = np.empty(n, dtype=object)

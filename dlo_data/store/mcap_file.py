@@ -89,7 +89,7 @@ def _compressor(level: int | None) -> Any:
     """This thread's zstd compressor for `level` (None: `FAST_ZSTD`), made once."""
     import zstandard
 
-    cache = _COMPRESSORS.__dict__
+    cache: dict[Any, Any] = _COMPRESSORS.__dict__
     if level not in cache:
         cache[level] = (zstandard.ZstdCompressor(level=level) if level is not None else
                         zstandard.ZstdCompressor(

@@ -274,7 +274,7 @@ def write_mcap_shard(records: Sequence[EpisodeRecord], path: Path,
                                                 schema_encoding="protobuf",
                                                 message_encoding="protobuf")
                 table = _stored_rows(records, table)
-            encode_rows = _encode_rows_proto
+            encode_rows: Callable[..., Any] = _encode_rows_proto
         else:
             w.start(profile="", library="dlo-data")
             channels = {topic: w.register(topic, name, json.dumps(schema).encode(),
