@@ -79,8 +79,32 @@ def _command_name(argv: list[str]) -> str:
     return next((a for a in argv if not a.startswith("-")), "")
 
 
+# Commands whose PATH arguments are local folders: typer's Path type turns `s3://b/x` into
+# `s3:/b/x`, which then "does not exist". A URL is refused as a URL, naming where URLs work.
+LOCAL_ONLY = frozenset({"info", "validate", "stats", "upgrade", "verify", "export", "view",
+                        "plot", "release", "serve", "train", "eval"})
+
+
+def refuse_urls(argv: list[str]) -> None:
+    """One line for a URL given to a command that reads and writes local folders only
+    (generate and ingest check their own: generate takes a URL --out with --ray)."""
+    from dlo_data.urls import is_url
+
+    command = _command_name(argv)
+    if command not in LOCAL_ONLY:
+        return
+    for arg in argv:
+        value = arg.split("=", 1)[1] if arg.startswith("--") and "=" in arg else arg
+        if is_url(value):
+            raise DloDataError(
+                f"{value}: dlo-data {command} works on local folders, not URLs; from Python "
+                f"dlo_data.open_dataset({value!r}) reads a URL dataset, and "
+                "dlo_data.remote.resolve_dataset_path mirrors it into a local folder")
+
+
 def main() -> None:
     try:
+        refuse_urls(sys.argv[1:])
         rc = app(standalone_mode=False)
         if isinstance(rc, int) and rc:
             sys.exit(rc)
@@ -110,6 +134,11 @@ def main() -> None:
         raise
     except Exception as exc:  # click usage errors and the like
         usage, abort = _click_exception_types()
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `dlo-data` alone: the help, no error
+            message = str(getattr(exc, "message", "") or "").strip()
+            if message:  # click prints the help into the message; typer's rich help is shown
+                typer.echo(message, err=True)
+            sys.exit(exc.exit_code)  # type: ignore[attr-defined]
         if isinstance(exc, usage):
             typer.secho(f"error: {_usage_line(exc)}", fg="red", err=True)
             sys.exit(exc.exit_code)

@@ -298,3 +298,56 @@ def test_verify_on_a_plain_dataset_names_validate_not_two_release_errors(small):
     line = _one_line_error(_run("verify", str(small)))
     assert "a dataset, not a release" in line and f"dlo-data validate {small}" in line
     assert "dlo-data release" in line
+
+
+# -- found on the fresh-clone probe of 2026-12-22, second pass --------------------------------
+def test_dlo_data_alone_shows_the_help_without_an_empty_error_line():
+    res = _run()
+    assert "Usage" in res.stdout + res.stderr and "generate" in res.stdout + res.stderr
+    assert "error:" not in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 2  # click's convention for "no command given"
+
+
+@pytest.mark.parametrize("args", [
+    ["info", "s3://bucket/x"],
+    ["validate", "https://example.org/d"],
+    ["stats", "gs://b/d"],
+    ["verify", "s3://bucket/rel"],
+    ["release", "DS", "--out=s3://bucket/rel", "--no-figures"],
+    ["export", "DS", "--out", "file:///tmp/x"],
+])
+def test_a_url_to_a_local_folder_command_is_named_as_a_url_not_mangled(args, small, tmp_path):
+    """typer's Path turned `s3://bucket/x` into `s3:/bucket/x`, which "does not exist"."""
+    args = [str(small) if a == "DS" else a for a in args]
+    url = next(a.split("=", 1)[-1] for a in args if "://" in a)
+    line = _one_line_error(_run(*args, cwd=tmp_path))
+    assert line.startswith(f"error: {url}: dlo-data {args[0]} works on local folders"), line
+    assert "open_dataset" in line
+    assert not [p for p in tmp_path.rglob("*") if ":" in p.name]  # no ./s3: folder
+
+
+@pytest.mark.parametrize("what", ["missing", "file"])
+def test_verify_on_no_folder_is_a_usage_error_on_stderr(what, tmp_path):
+    """It printed `error: ...` on stdout plus a FAILED line, exit 1, as if a release failed."""
+    p = tmp_path / what
+    if what == "file":
+        p.write_text("x")
+    line = _one_line_error(_run("verify", str(p)))
+    assert str(p) in line and ("is a file" in line if what == "file" else
+                               "does not exist" in line)
+
+
+def test_generate_on_cuda_without_a_driver_is_one_line_before_warp_loads(tmp_path, monkeypatch):
+    import ctypes
+
+    from dlo_data.commands import generate as cmd
+    from dlo_data.errors import DloDataError
+
+    def no_driver(name, *a, **k):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.setattr(ctypes, "CDLL", no_driver)
+    monkeypatch.setattr(cmd.sys, "platform", "linux")
+    with pytest.raises(DloDataError, match=r"--device cuda:0: this machine has no CUDA driver"):
+        cmd.check_cuda_driver("cuda:0")
+    cmd.check_cuda_driver("cpu")  # not asked for CUDA: nothing is loaded

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shlex
 import signal
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -84,6 +85,7 @@ def generate(
     # before Newton loads: ranges, device, the output-folder rule, a live writer's name
     if not url_out:  # a live writer is named first: --resume would not help
         check_no_live_writer(Path(out))
+    check_cuda_driver(device)
     check_run_arguments(None if url_out else out, episodes, device, worlds, seed=seed,
                         resume=resume)
     from dlo_data.commands.extras import require
@@ -129,6 +131,22 @@ def generate(
     typer.echo(f"data: {s.out.resolve()}")
     typer.echo(f"look at it:    dlo-data info {_q(out)}")
     typer.echo(f"check it:      dlo-data validate {_q(out)}")
+
+
+def check_cuda_driver(device: str) -> None:
+    """Refuse a CUDA device on a machine without the CUDA driver, before Warp loads: Warp's own
+    answer comes after its multi-line "Could not find or load the NVIDIA CUDA driver" warning
+    (Linux: the driver is libcuda.so.1; elsewhere Warp's own check decides)."""
+    if not device.startswith("cuda") or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        raise DloDataError(f"--device {device}: this machine has no CUDA driver (libcuda.so.1 "
+                           "cannot be loaded); use --device cpu, or run on a machine with an "
+                           "NVIDIA GPU") from None
 
 
 def _q(arg: str) -> str:

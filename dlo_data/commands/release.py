@@ -129,6 +129,11 @@ def verify(
     from dlo_data.release.verify import verify_release
     from dlo_data.store.manifest import is_release_folder
 
+    # usage errors (exit 2, as validate), not a failed release: there is nothing to check
+    if Path(path).is_file():
+        raise DloDataError(f"{path}: is a file, not a release folder")
+    if not Path(path).is_dir():
+        raise DloDataError(f"{path}: release folder does not exist")
     keep_freed_memory()
     n_jobs = resolve_jobs(jobs)
     if resimulate:  # argument errors before anything slow
