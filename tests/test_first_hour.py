@@ -110,6 +110,8 @@ def test_an_existing_dataset_is_refused_at_once_naming_resume(small):
 @pytest.mark.parametrize("args, message", [
     (["generate", "--seed", "-1", "--episodes", "1"], "--seed must be >= 0"),
     (["generate", "--commit-every", "-5"], "--commit-every must be >= 0"),
+    (["generate", "--commit-every", "nan"], "--commit-every must be >= 0"),  # ran, exit 0
+    (["generate", "--episodes", "99999999999999999999"], "--episodes must be at most"),  # OOM
     (["train", "DATA", "--lr", "0"], "--lr must be > 0"),
     (["train", "DATA", "--device", "gpu"], "--device must be cpu, cuda or cuda:N"),
     (["train", "DATA", "--max-minutes", "-1"], "--max-minutes must be > 0"),
@@ -147,6 +149,8 @@ MISSING = [
     (["view", "DS", "--episode", "0", "--out", "OUT/e.png"], ("matplotlib",), ".[plot]"),
     (["plot", "DS", "--out", "OUT"], ("matplotlib",), ".[plot]"),
     (["release", "DS", "--out", "OUT"], ("matplotlib",), ".[plot]"),
+    (["release", "DS", "--out", "OUT", "--no-figures"], ("yaml",), ".[hf]"),  # built, then
+    (["release", "DS", "--out", "OUT"], ("yaml",), ".[hf]"),  # refused by its own verify
     (["serve", "DS"], ("uvicorn",), ".[serve]"),
     (["generate", "--out", "OUT"], ("newton",), ".[sim]"),
     (["generate", "--out", "OUT", "--ray", "local"], ("ray",), ".[ray]"),
@@ -326,15 +330,17 @@ def test_a_url_to_a_local_folder_command_is_named_as_a_url_not_mangled(args, sma
     assert not [p for p in tmp_path.rglob("*") if ":" in p.name]  # no ./s3: folder
 
 
-@pytest.mark.parametrize("what", ["missing", "file"])
+@pytest.mark.parametrize("what", ["missing", "file", "empty"])
 def test_verify_on_no_folder_is_a_usage_error_on_stderr(what, tmp_path):
     """It printed `error: ...` on stdout plus a FAILED line, exit 1, as if a release failed."""
     p = tmp_path / what
     if what == "file":
         p.write_text("x")
+    elif what == "empty":
+        p.mkdir()
     line = _one_line_error(_run("verify", str(p)))
-    assert str(p) in line and ("is a file" in line if what == "file" else
-                               "does not exist" in line)
+    assert str(p) in line and {"file": "is a file", "missing": "does not exist",
+                               "empty": "not a release folder"}[what] in line
 
 
 def test_generate_on_cuda_without_a_driver_is_one_line_before_warp_loads(tmp_path, monkeypatch):
@@ -351,3 +357,11 @@ def test_generate_on_cuda_without_a_driver_is_one_line_before_warp_loads(tmp_pat
     with pytest.raises(DloDataError, match=r"--device cuda:0: this machine has no CUDA driver"):
         cmd.check_cuda_driver("cuda:0")
     cmd.check_cuda_driver("cpu")  # not asked for CUDA: nothing is loaded
+
+
+def test_verify_of_a_release_without_pyyaml_is_one_line(tmp_path):
+    """The card check read the YAML front matter with pyyaml: a deep ModuleNotFoundError."""
+    (tmp_path / "rel").mkdir()
+    (tmp_path / "rel" / "checksums.sha256").write_text("")
+    line = _one_line_error(_run("verify", str(tmp_path / "rel"), missing=("yaml",)))
+    assert "dlo-data verify" in line and "yaml" in line and 'pip install -e ".[hf]"' in line

@@ -21,6 +21,10 @@ if TYPE_CHECKING:
 # (tests/test_core_cli.py checks the two agree)
 SolverPath = Literal["newton", "fused"]
 
+# One run's episode ids are listed up front (which are left to do): 10**20 episodes was an
+# out-of-memory kill after the folder was made. 10 M is 230x the paper's 43,200 (weeks on a GPU).
+MAX_EPISODES = 10_000_000
+
 
 def generate(
     recipe: str = typer.Option(
@@ -72,8 +76,11 @@ def generate(
     from dlo_data.out_folder import check_no_live_writer, refuse_url
     from dlo_data.sim.generate import check_run_arguments
 
-    if commit_every < 0:
+    if not commit_every >= 0:  # nan too: it ran, committing at every chance
         raise DloDataError(f"--commit-every must be >= 0 seconds (got {commit_every:g})")
+    if episodes is not None and episodes > MAX_EPISODES:  # the id list alone filled the memory
+        raise DloDataError(f"--episodes must be at most {MAX_EPISODES:,} (got {episodes:,}; the "
+                           "full forwarddlo recipe is 43,200)")
     if ray is None:
         refuse_url(out, supported="a URL --out needs --ray (the Ray driver mirrors to it)")
     url_out = ray is not None and is_url(out)

@@ -50,8 +50,13 @@ def release(
     """
     from dlo_data.commands.extras import require
 
-    if not no_figures:
-        require("release", "matplotlib", why=" (its card figures; --no-figures skips them)")
+    # the card's YAML front matter is read back by the release's own verify: without pyyaml the
+    # whole release was built, then refused (a deep ModuleNotFoundError), even with --no-figures
+    if no_figures:
+        require("release", "yaml", why=" (the dataset card's YAML front matter)")
+    else:
+        require("release", "matplotlib", "yaml",
+                why=" (matplotlib: its card figures, --no-figures skips them; pyyaml: the card)")
     if push:
         require("release", "huggingface_hub", why=" --push")
     from dlo_data.release.build import ReleaseOptions, build_release
@@ -134,6 +139,9 @@ def verify(
         raise DloDataError(f"{path}: is a file, not a release folder")
     if not Path(path).is_dir():
         raise DloDataError(f"{path}: release folder does not exist")
+    if not any((Path(path) / name).exists() for name in ("checksums.sha256", "manifest.json")):
+        raise DloDataError(f"{path}: not a release folder (no checksums.sha256, no "
+                           f"manifest.json); `dlo-data release SRC --out {path}` builds one")
     keep_freed_memory()
     n_jobs = resolve_jobs(jobs)
     if resimulate:  # argument errors before anything slow
@@ -157,6 +165,9 @@ def verify(
         payload: dict = {"validate": vr.to_dict()}
         summary = f"{len(errors)} error(s)" if errors else ""
     else:
+        from dlo_data.commands.extras import require
+
+        require("verify", "yaml", why=" (a release's dataset card is YAML)")
         report = verify_release(path, check_mcap=not no_mcap, jobs=n_jobs, full=full)
         errors, warnings, checked = report.errors, report.warnings, report.checked
         payload = report.to_dict()
