@@ -365,3 +365,9 @@ def test_verify_of_a_release_without_pyyaml_is_one_line(tmp_path):
     (tmp_path / "rel" / "checksums.sha256").write_text("")
     line = _one_line_error(_run("verify", str(tmp_path / "rel"), missing=("yaml",)))
     assert "dlo-data verify" in line and "yaml" in line and 'pip install -e ".[hf]"' in line
+
+
+def test_a_resume_with_fewer_episodes_than_committed_is_refused(small):
+    """It exited 0 saying "1 already committed" while the dataset kept all 6 episodes."""
+    line = _one_line_error(_run("generate", "--out", str(small), "--resume", "--episodes", "2"))
+    assert "--episodes 2" in line and "4 episode(s) with ids >= 2" in line

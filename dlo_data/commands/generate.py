@@ -93,6 +93,8 @@ def generate(
     if not url_out:  # a live writer is named first: --resume would not help
         check_no_live_writer(Path(out))
     check_cuda_driver(device)
+    if resume and episodes is not None and not url_out:
+        check_resume_keeps_count(Path(out), episodes)
     check_run_arguments(None if url_out else out, episodes, device, worlds, seed=seed,
                         resume=resume)
     from dlo_data.commands.extras import require
@@ -138,6 +140,20 @@ def generate(
     typer.echo(f"data: {s.out.resolve()}")
     typer.echo(f"look at it:    dlo-data info {_q(out)}")
     typer.echo(f"check it:      dlo-data validate {_q(out)}")
+
+
+def check_resume_keeps_count(out: Path, episodes: int) -> None:
+    """A resume adds episodes, never drops them: `--resume --episodes 1` on a dataset of 2 said
+    "1 already committed", exit 0, and left both (ids 0..N-1 are the run's episodes)."""
+    from dlo_data.store.manifest import load_manifest
+
+    if not (out / "manifest.json").is_file():
+        return
+    beyond = sum(1 for e in load_manifest(out).episodes.id if int(e) >= episodes)
+    if beyond:
+        raise DloDataError(f"--episodes {episodes}: {out} already holds {beyond} episode(s) with "
+                           f"ids >= {episodes}; a resume only adds episodes (pass --episodes "
+                           "at least the committed count, or leave it out)")
 
 
 def check_cuda_driver(device: str) -> None:
