@@ -31,6 +31,20 @@ def _flags_show_no_type() -> None:
         return shown(self, ctx)  # type: ignore[arg-type]
 
     TyperOption.display_type_rich = display_type_rich  # type: ignore[method-assign]
+    try:
+        from typer.core import TyperArgument
+    except ImportError:  # pragma: no cover
+        return
+    shown_arg = TyperArgument.display_type_rich
+
+    def argument_type_rich(self: TyperArgument, ctx: object) -> str | None:
+        """`serve PATH <list[Path]>` is Python's annotation, not a user's word: `<path...>`."""
+        text = shown_arg(self, ctx)  # type: ignore[arg-type]
+        if isinstance(text, str) and text.startswith("<list[") and text.endswith("]>"):
+            return "<" + text[6:-2].lower() + "...>"
+        return text
+
+    TyperArgument.display_type_rich = argument_type_rich  # type: ignore[method-assign]
 
 
 _flags_show_no_type()

@@ -230,6 +230,9 @@ def test_help_shows_flags_without_a_value_type():
                           ("release", "--overwrite")):
         shown = _run(command, "--help").stdout
         assert flag in shown and "<bool>" not in shown, command
+    for command in ("serve", "release"):  # several folders: no Python annotation shown
+        shown = _run(command, "--help").stdout
+        assert "<path...>" in shown and "list[" not in shown, command
 
 
 @pytest.mark.parametrize("what", ["file", "empty", "foreign"])
