@@ -132,8 +132,8 @@ def generate(
             typer.echo(line, err=True)
         raise typer.Exit(exit_code(s.signal or signal.SIGINT))
     typer.echo(
-        f"wrote {s.episodes_done} episodes ({s.transitions} transitions) in {s.seconds:.0f} s "
-        f"on {s.device} with {s.worlds} worlds"
+        f"wrote {_n(s.episodes_done, 'episode')} ({_n(s.transitions, 'transition')}) in "
+        f"{s.seconds:.0f} s on {s.device} with {_n(s.worlds, 'world')}"
         + (f"; {s.episodes_skipped} already committed" if s.episodes_skipped else "")
         + (f"; {s.regenerated} regenerated" if s.regenerated else "")
     )
@@ -172,6 +172,11 @@ def check_cuda_driver(device: str) -> None:
                            "NVIDIA GPU") from None
 
 
+def _n(count: int, noun: str) -> str:
+    """`1 world`, `2 worlds`: the summary lines are read by people."""
+    return f"{count:,} {noun}{'' if count == 1 else 's'}"
+
+
 def _q(arg: str) -> str:
     return shlex.quote(str(arg))
 
@@ -207,7 +212,8 @@ def stop_report(s: GenerateSummary, again: str) -> list[str]:
                 f"start again with: {again.replace(' --resume', '', 1)}"]
     left = s.episodes_total - s.committed
     return [
-        f"stopped by {name} after {s.episodes_done} new episodes ({s.transitions} transitions)"
+        f"stopped by {name} after {_n(s.episodes_done, 'new episode')} "
+        f"({_n(s.transitions, 'transition')})"
         f": {s.committed} of {s.episodes_total} episodes committed in {s.out.resolve()}, "
         f"{left} to go; every committed episode is readable",
         f"continue with: {again}",
