@@ -110,6 +110,8 @@ def test_an_existing_dataset_is_refused_at_once_naming_resume(small):
 @pytest.mark.parametrize("args, message", [
     (["generate", "--seed", "-1", "--episodes", "1"], "--seed must be >= 0"),
     (["generate", "--commit-every", "-5"], "--commit-every must be >= 0"),
+    (["generate", "--commit-every", "nan"], "--commit-every must be >= 0"),  # ran, exit 0
+    (["generate", "--episodes", "99999999999999999999"], "--episodes must be at most"),  # OOM
     (["train", "DATA", "--lr", "0"], "--lr must be > 0"),
     (["train", "DATA", "--device", "gpu"], "--device must be cpu, cuda or cuda:N"),
     (["train", "DATA", "--max-minutes", "-1"], "--max-minutes must be > 0"),
@@ -147,6 +149,8 @@ MISSING = [
     (["view", "DS", "--episode", "0", "--out", "OUT/e.png"], ("matplotlib",), ".[plot]"),
     (["plot", "DS", "--out", "OUT"], ("matplotlib",), ".[plot]"),
     (["release", "DS", "--out", "OUT"], ("matplotlib",), ".[plot]"),
+    (["release", "DS", "--out", "OUT", "--no-figures"], ("yaml",), ".[hf]"),  # built, then
+    (["release", "DS", "--out", "OUT"], ("yaml",), ".[hf]"),  # refused by its own verify
     (["serve", "DS"], ("uvicorn",), ".[serve]"),
     (["generate", "--out", "OUT"], ("newton",), ".[sim]"),
     (["generate", "--out", "OUT", "--ray", "local"], ("ray",), ".[ray]"),
@@ -226,6 +230,9 @@ def test_help_shows_flags_without_a_value_type():
                           ("release", "--overwrite")):
         shown = _run(command, "--help").stdout
         assert flag in shown and "<bool>" not in shown, command
+    for command in ("serve", "release"):  # several folders: no Python annotation shown
+        shown = _run(command, "--help").stdout
+        assert "<path...>" in shown and "list[" not in shown, command
 
 
 @pytest.mark.parametrize("what", ["file", "empty", "foreign"])
@@ -298,3 +305,72 @@ def test_verify_on_a_plain_dataset_names_validate_not_two_release_errors(small):
     line = _one_line_error(_run("verify", str(small)))
     assert "a dataset, not a release" in line and f"dlo-data validate {small}" in line
     assert "dlo-data release" in line
+
+
+# -- found on the fresh-clone probe of 2026-12-22, second pass --------------------------------
+def test_dlo_data_alone_shows_the_help_without_an_empty_error_line():
+    res = _run()
+    assert "Usage" in res.stdout + res.stderr and "generate" in res.stdout + res.stderr
+    assert "error:" not in res.stderr and "Traceback" not in res.stderr
+    assert res.returncode == 2  # click's convention for "no command given"
+
+
+@pytest.mark.parametrize("args", [
+    ["info", "s3://bucket/x"],
+    ["validate", "https://example.org/d"],
+    ["stats", "gs://b/d"],
+    ["verify", "s3://bucket/rel"],
+    ["release", "DS", "--out=s3://bucket/rel", "--no-figures"],
+    ["export", "DS", "--out", "file:///tmp/x"],
+])
+def test_a_url_to_a_local_folder_command_is_named_as_a_url_not_mangled(args, small, tmp_path):
+    """typer's Path turned `s3://bucket/x` into `s3:/bucket/x`, which "does not exist"."""
+    args = [str(small) if a == "DS" else a for a in args]
+    url = next(a.split("=", 1)[-1] for a in args if "://" in a)
+    line = _one_line_error(_run(*args, cwd=tmp_path))
+    assert line.startswith(f"error: {url}: dlo-data {args[0]} works on local folders"), line
+    assert "open_dataset" in line
+    assert not [p for p in tmp_path.rglob("*") if ":" in p.name]  # no ./s3: folder
+
+
+@pytest.mark.parametrize("what", ["missing", "file", "empty"])
+def test_verify_on_no_folder_is_a_usage_error_on_stderr(what, tmp_path):
+    """It printed `error: ...` on stdout plus a FAILED line, exit 1, as if a release failed."""
+    p = tmp_path / what
+    if what == "file":
+        p.write_text("x")
+    elif what == "empty":
+        p.mkdir()
+    line = _one_line_error(_run("verify", str(p)))
+    assert str(p) in line and {"file": "is a file", "missing": "does not exist",
+                               "empty": "not a release folder"}[what] in line
+
+
+def test_generate_on_cuda_without_a_driver_is_one_line_before_warp_loads(tmp_path, monkeypatch):
+    import ctypes
+
+    from dlo_data.commands import generate as cmd
+    from dlo_data.errors import DloDataError
+
+    def no_driver(name, *a, **k):
+        raise OSError(f"{name}: cannot open shared object file")
+
+    monkeypatch.setattr(ctypes, "CDLL", no_driver)
+    monkeypatch.setattr(cmd.sys, "platform", "linux")
+    with pytest.raises(DloDataError, match=r"--device cuda:0: this machine has no CUDA driver"):
+        cmd.check_cuda_driver("cuda:0")
+    cmd.check_cuda_driver("cpu")  # not asked for CUDA: nothing is loaded
+
+
+def test_verify_of_a_release_without_pyyaml_is_one_line(tmp_path):
+    """The card check read the YAML front matter with pyyaml: a deep ModuleNotFoundError."""
+    (tmp_path / "rel").mkdir()
+    (tmp_path / "rel" / "checksums.sha256").write_text("")
+    line = _one_line_error(_run("verify", str(tmp_path / "rel"), missing=("yaml",)))
+    assert "dlo-data verify" in line and "yaml" in line and 'pip install -e ".[hf]"' in line
+
+
+def test_a_resume_with_fewer_episodes_than_committed_is_refused(small):
+    """It exited 0 saying "1 already committed" while the dataset kept all 6 episodes."""
+    line = _one_line_error(_run("generate", "--out", str(small), "--resume", "--episodes", "2"))
+    assert "--episodes 2" in line and "4 episode(s) with ids >= 2" in line

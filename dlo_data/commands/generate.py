@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shlex
 import signal
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -19,6 +20,10 @@ if TYPE_CHECKING:
 # `dlo_data.sim.recipe.SOLVER_PATHS`, spelled out so `--help` needs no sim import
 # (tests/test_core_cli.py checks the two agree)
 SolverPath = Literal["newton", "fused"]
+
+# One run's episode ids are listed up front (which are left to do): 10**20 episodes was an
+# out-of-memory kill after the folder was made. 10 M is 230x the paper's 43,200 (weeks on a GPU).
+MAX_EPISODES = 10_000_000
 
 
 def generate(
@@ -71,8 +76,11 @@ def generate(
     from dlo_data.out_folder import check_no_live_writer, refuse_url
     from dlo_data.sim.generate import check_run_arguments
 
-    if commit_every < 0:
+    if not commit_every >= 0:  # nan too: it ran, committing at every chance
         raise DloDataError(f"--commit-every must be >= 0 seconds (got {commit_every:g})")
+    if episodes is not None and episodes > MAX_EPISODES:  # the id list alone filled the memory
+        raise DloDataError(f"--episodes must be at most {MAX_EPISODES:,} (got {episodes:,}; the "
+                           "full forwarddlo recipe is 43,200)")
     if ray is None:
         refuse_url(out, supported="a URL --out needs --ray (the Ray driver mirrors to it)")
     url_out = ray is not None and is_url(out)
@@ -84,6 +92,9 @@ def generate(
     # before Newton loads: ranges, device, the output-folder rule, a live writer's name
     if not url_out:  # a live writer is named first: --resume would not help
         check_no_live_writer(Path(out))
+    check_cuda_driver(device)
+    if resume and episodes is not None and not url_out:
+        check_resume_keeps_count(Path(out), episodes)
     check_run_arguments(None if url_out else out, episodes, device, worlds, seed=seed,
                         resume=resume)
     from dlo_data.commands.extras import require
@@ -121,14 +132,49 @@ def generate(
             typer.echo(line, err=True)
         raise typer.Exit(exit_code(s.signal or signal.SIGINT))
     typer.echo(
-        f"wrote {s.episodes_done} episodes ({s.transitions} transitions) in {s.seconds:.0f} s "
-        f"on {s.device} with {s.worlds} worlds"
+        f"wrote {_n(s.episodes_done, 'episode')} ({_n(s.transitions, 'transition')}) in "
+        f"{s.seconds:.0f} s on {s.device} with {_n(s.worlds, 'world')}"
         + (f"; {s.episodes_skipped} already committed" if s.episodes_skipped else "")
         + (f"; {s.regenerated} regenerated" if s.regenerated else "")
     )
     typer.echo(f"data: {s.out.resolve()}")
     typer.echo(f"look at it:    dlo-data info {_q(out)}")
     typer.echo(f"check it:      dlo-data validate {_q(out)}")
+
+
+def check_resume_keeps_count(out: Path, episodes: int) -> None:
+    """A resume adds episodes, never drops them: `--resume --episodes 1` on a dataset of 2 said
+    "1 already committed", exit 0, and left both (ids 0..N-1 are the run's episodes)."""
+    from dlo_data.store.manifest import load_manifest
+
+    if not (out / "manifest.json").is_file():
+        return
+    beyond = sum(1 for e in load_manifest(out).episodes.id if int(e) >= episodes)
+    if beyond:
+        raise DloDataError(f"--episodes {episodes}: {out} already holds {beyond} episode(s) with "
+                           f"ids >= {episodes}; a resume only adds episodes (pass --episodes "
+                           "at least the committed count, or leave it out)")
+
+
+def check_cuda_driver(device: str) -> None:
+    """Refuse a CUDA device on a machine without the CUDA driver, before Warp loads: Warp's own
+    answer comes after its multi-line "Could not find or load the NVIDIA CUDA driver" warning
+    (Linux: the driver is libcuda.so.1; elsewhere Warp's own check decides)."""
+    if not device.startswith("cuda") or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        raise DloDataError(f"--device {device}: this machine has no CUDA driver (libcuda.so.1 "
+                           "cannot be loaded); use --device cpu, or run on a machine with an "
+                           "NVIDIA GPU") from None
+
+
+def _n(count: int, noun: str) -> str:
+    """`1 world`, `2 worlds`: the summary lines are read by people."""
+    return f"{count:,} {noun}{'' if count == 1 else 's'}"
 
 
 def _q(arg: str) -> str:
@@ -166,7 +212,8 @@ def stop_report(s: GenerateSummary, again: str) -> list[str]:
                 f"start again with: {again.replace(' --resume', '', 1)}"]
     left = s.episodes_total - s.committed
     return [
-        f"stopped by {name} after {s.episodes_done} new episodes ({s.transitions} transitions)"
+        f"stopped by {name} after {_n(s.episodes_done, 'new episode')} "
+        f"({_n(s.transitions, 'transition')})"
         f": {s.committed} of {s.episodes_total} episodes committed in {s.out.resolve()}, "
         f"{left} to go; every committed episode is readable",
         f"continue with: {again}",
