@@ -131,3 +131,16 @@ def test_malformed_state_files_are_one_clear_error(tmp_path, arrays, words):
     with pytest.raises(IngestError, match=words):
         ingest(tmp_path / "run.npz", tmp_path / "ds", fmt="states", strict=True)
     assert not (tmp_path / "ds").exists()
+
+
+def test_a_file_of_another_type_is_one_line_not_an_hdf5_error(tmp_path):
+    """`--format states` on a .txt said 'reading HDF5 needs h5py' on two lines (2026-12-22)."""
+    src = tmp_path / "afile.txt"
+    src.write_text("not arrays\n")
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "dlo_data.cli", "ingest", str(src), "--format",
+                          "states", "--out", str(out)], capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    (line,) = res.stderr.strip().splitlines()
+    assert "afile.txt" in line and ".npz" in line and "h5py" not in line
+    assert not out.exists()

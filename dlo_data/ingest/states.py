@@ -60,6 +60,10 @@ def detect(src: Path) -> bool:
 
 def discover(src: Path) -> list[Recording]:
     if src.is_file():
+        if src.suffix.lower() not in SUFFIXES:
+            raise IngestError(f"--format states reads {', '.join(SUFFIXES)} files, not "
+                              f"{src.suffix or 'a file without a suffix'}", file=str(src),
+                              reason="unreadable")
         return [Recording(src, FORMAT, src.name)]
     files = sorted(p for p in src.rglob("*") if p.suffix.lower() in SUFFIXES)
     return [Recording(p, FORMAT, str(p.relative_to(src))) for p in files]
