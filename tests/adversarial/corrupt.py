@@ -8,6 +8,7 @@ import json
 import random
 import shutil
 import warnings
+from pathlib import Path
 
 import numpy as np
 from common import TESTS, Table, cli, one_line_error, workdir
@@ -59,17 +60,23 @@ REF = {CLEAN: read_all(CLEAN)[0], OLD: read_all(OLD)[0]}
 t = Table("corruption")
 
 
+def _flipped_copy(src: Path, root: Path, rel: str, size: int) -> int:
+    """`src` copied to `root` with one random bit of `rel` flipped; returns the byte offset."""
+    shutil.copytree(src, root)
+    p = root / rel
+    b = bytearray(p.read_bytes())
+    pos = rnd.randrange(size)
+    b[pos] ^= 1 << rnd.randrange(8)
+    p.write_bytes(bytes(b))
+    return pos
+
+
 def flip_case(name, src, rel, n, *, must_validate=False):
     p0 = src / rel
     size = p0.stat().st_size
     for i in range(n):
         root = W / f"{name}-{i}"
-        shutil.copytree(src, root)
-        p = root / rel
-        b = bytearray(p.read_bytes())
-        pos = rnd.randrange(size)
-        b[pos] ^= 1 << rnd.randrange(8)
-        p.write_bytes(bytes(b))
+        pos = _flipped_copy(src, root, rel, size)
         case = f"{name} flip @{pos}"
         try:
             got, warned = read_all(root)
@@ -106,12 +113,7 @@ def validate_flip(name, src, rel, n):
     size = (src / rel).stat().st_size
     for i in range(n):
         root = W / f"{name}-{i}"
-        shutil.copytree(src, root)
-        p = root / rel
-        b = bytearray(p.read_bytes())
-        pos = rnd.randrange(size)
-        b[pos] ^= 1 << rnd.randrange(8)
-        p.write_bytes(bytes(b))
+        pos = _flipped_copy(src, root, rel, size)
         try:
             r = validate_dataset(root)
             t.add(

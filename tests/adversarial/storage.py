@@ -56,22 +56,15 @@ def tree(p: Path) -> dict:
 EXP_OLD = tree(EXP0)
 
 
+def overwrite_release_args(out: Path) -> list:
+    """`release SIM --out OUT --overwrite` as every overwrite case runs it."""
+    return ["release", SIM, "--out", out, "--overwrite", "--no-figures", "-j", "1", "--name",
+            "adv", "--version", "0.2.0"]
+
+
 def case_release(base: Path):
     shutil.copytree(REL0, base / "REL")
-    return [
-        "release",
-        SIM,
-        "--out",
-        base / "REL",
-        "--overwrite",
-        "--no-figures",
-        "-j",
-        "1",
-        "--name",
-        "adv",
-        "--version",
-        "0.2.0",
-    ]
+    return overwrite_release_args(base / "REL")
 
 
 def check_release(base: Path, rc):
@@ -287,20 +280,7 @@ def disk_runs(table):
                 free = shutil.disk_usage(mnt).free
                 filler.write_bytes(b"\0" * max(0, free - 60_000))
                 rc, so, se, hung = cli(
-                    [
-                        "release",
-                        SIM,
-                        "--out",
-                        mnt / "REL",
-                        "--overwrite",
-                        "--no-figures",
-                        "-j",
-                        "1",
-                        "--name",
-                        "adv",
-                        "--version",
-                        "0.2.0",
-                    ]
+                    overwrite_release_args(mnt / "REL")
                 )
                 case = "tmpfs full: release --overwrite"
                 if hung or "Traceback" in se:
