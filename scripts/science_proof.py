@@ -337,9 +337,11 @@ def main() -> None:
         if not done:
             raise SystemExit("error: no evaluated run yet; run the train and eval stages")
         # of a fraction trained twice, the shorter run is on the scaling curve, the longer beside
-        longest = {f: max(m for g, m in done if g == f) for f in twice}
-        is_longer = {k: k[0] in twice and k[1] == longest[k[0]] and
-                     sum(1 for g, _ in done if g == k[0]) > 1 for k in done}
+        minutes_done: dict[float, list[float]] = {}
+        for f, m in done:
+            minutes_done.setdefault(f, []).append(m)
+        is_longer = {(f, m): len(minutes_done[f]) > 1 and m == max(minutes_done[f])
+                     for f, m in done}
         pts = {k: scaling.point(runs[k], evals[k] / "rmse.json", train_transitions(runs[k], rel))
                for k in done}
         paths = scaling.write([pts[k] for k in done if not is_longer[k]], report,
