@@ -5,8 +5,9 @@
 
 runs, printing each `dlo-data` command before it runs it (the sequence a user can also type):
 
-1. generate  `dlo-data generate --recipe forwarddlo --episodes N` (resumed; stopped with SIGINT at
-             --gen-minutes, which commits every finished episode: the rest use what is committed);
+1. generate  `dlo-data generate --recipe forwarddlo --episodes N --max-minutes M` (resumed; starts
+             no episode that would not finish within --gen-minutes and ends when the started
+             ones are done; SIGINT, which commits every finished episode, only past a margin);
 2. release   `dlo-data release` of it: the release's split rule holds out the test episodes
              (--test-share, at least 200 episodes where the data allows);
 3. train     `dlo-data train --train-fraction F` for each fraction (default 1, 0.1, 0.01: the
@@ -102,17 +103,20 @@ def committed(data: Path) -> tuple[int, int]:
 
 
 def generate(a: argparse.Namespace, data: Path) -> str:
+    # --max-minutes: generate starts no episode that would not finish in the stage's minutes
+    # and ends when the started ones are done (a stop at the deadline would lose every running
+    # episode: about half an episode of each world's work); SIGINT only past a margin
     args = CLI + ["generate", "--recipe", a.recipe, "--out", str(data), "--episodes",
                   str(a.episodes), "--device", a.device, "--commit-every", "30",
-                  "--solver-path", a.solver_path]
+                  "--solver-path", a.solver_path, "--max-minutes", f"{a.gen_minutes:g}"]
     if a.worlds:
         args += ["--worlds", str(a.worlds)]
     if (data / "manifest.json").exists():
         args.append("--resume")
-    rc = sh(args, minutes=a.gen_minutes, check=False)
+    rc = sh(args, minutes=a.gen_minutes + max(2.0, 0.2 * a.gen_minutes), check=False)
     n, tr = committed(data)
     if rc == 0:
-        return f"finished: {n:,} episodes, {tr:,} transitions"
+        return f"ended within --max-minutes: {n:,} episodes, {tr:,} transitions"
     if n == 0:
         raise SystemExit(f"error: generate ended with exit {rc} and committed no episode in "
                          f"{data}")

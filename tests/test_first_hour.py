@@ -112,6 +112,8 @@ def test_an_existing_dataset_is_refused_at_once_naming_resume(small):
     (["generate", "--commit-every", "-5"], "--commit-every must be >= 0"),
     (["generate", "--commit-every", "nan"], "--commit-every must be >= 0"),  # ran, exit 0
     (["generate", "--episodes", "99999999999999999999"], "--episodes must be at most"),  # OOM
+    (["generate", "--max-minutes", "0"], "--max-minutes must be > 0"),
+    (["generate", "--max-minutes", "nan"], "--max-minutes must be > 0"),
     (["train", "DATA", "--lr", "0"], "--lr must be > 0"),
     (["train", "DATA", "--device", "gpu"], "--device must be cpu, cuda or cuda:N"),
     (["train", "DATA", "--max-minutes", "-1"], "--max-minutes must be > 0"),

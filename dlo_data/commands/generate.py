@@ -61,6 +61,12 @@ def generate(
         help="How the VBD iterations run: newton (SolverVBD's launches) or fused (one block per "
         "world, the same equations; docs/generate.md). Default: the recipe's [solver] path.",
     ),
+    max_minutes: float = typer.Option(
+        None, "--max-minutes",
+        help="Time budget: start no episode that would not finish within it (estimated from the "
+        "episodes finished so far), end when the started ones are done; --resume makes the "
+        "rest. For a leased GPU: a stop at a fixed time loses every running episode.",
+    ),
     unit_episodes: int = typer.Option(
         None, "--unit-episodes", min=1,
         help="With --ray: episodes per unit of work (what a killed worker redoes); default 4 x "
@@ -76,6 +82,11 @@ def generate(
     from dlo_data.out_folder import check_no_live_writer, refuse_url
     from dlo_data.sim.generate import check_run_arguments
 
+    if max_minutes is not None and not max_minutes > 0:
+        raise DloDataError(f"--max-minutes must be > 0 (got {max_minutes:g})")
+    if max_minutes is not None and ray is not None:
+        raise DloDataError("--max-minutes applies without --ray only (Ray schedules units of "
+                           "work; stop it with Ctrl-C)")
     if not commit_every >= 0:  # nan too: it ran, committing at every chance
         raise DloDataError(f"--commit-every must be >= 0 seconds (got {commit_every:g})")
     if episodes is not None and episodes > MAX_EPISODES:  # the id list alone filled the memory
@@ -125,7 +136,7 @@ def generate(
     s = generate_dataset(
         r, Path(out), episodes=episodes, seed=seed, device=device, worlds=worlds, resume=resume,
         commit_interval_s=commit_every, handle_signals=True, on_stop=on_stop,
-        say=lambda line: typer.echo(line, err=True),
+        say=lambda line: typer.echo(line, err=True), max_minutes=max_minutes,
     )
     if s.interrupted:
         for line in stop_report(s, again(s)):
@@ -138,6 +149,10 @@ def generate(
         + (f"; {s.regenerated} regenerated" if s.regenerated else "")
     )
     typer.echo(f"data: {s.out.resolve()}")
+    if s.budget_reached:
+        left = s.episodes_total - s.committed
+        typer.echo(f"--max-minutes {max_minutes:g}: {left:,} episodes were not started (none "
+                   f"would have finished in time); continue with: {again(s)}", err=True)
     typer.echo(f"look at it:    dlo-data info {_q(out)}")
     typer.echo(f"check it:      dlo-data validate {_q(out)}")
 

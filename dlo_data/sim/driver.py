@@ -72,6 +72,48 @@ class _Slot:
     episode: int
     attempt: int
     actions: Any
+    start_frame: int = 0
+
+
+class TimeBudget:
+    """Start no episode that would not finish before a deadline: a run on a leased GPU ends with
+    its last started episodes done instead of losing them to a stop at the deadline.
+
+    Why: on a GPU the worlds run in lockstep and an episode takes minutes (forwarddlo at W =
+    2048 on an H100: 56 transitions x ~1,030 substeps x 6.3 ms = ~6 min), so a stop at a fixed
+    time throws away about half an episode of every world's work (a quarter of a 13-minute
+    run). An episode's length is estimated as the median frame count of the episodes finished so
+    far times the recent seconds per frame (the first polls, which include kernel compiles, are
+    not used); until one episode has finished, every free world gets one.
+    """
+
+    def __init__(self, deadline: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.deadline, self.clock = deadline, clock
+        self.frames_per_episode: deque[int] = deque(maxlen=256)
+        self.seconds_per_frame: deque[float] = deque(maxlen=32)
+        self.reached = False  # an episode was held back: the run ends before its episodes do
+
+    def polled(self, frames: int, seconds: float) -> None:
+        if frames > 0:
+            self.seconds_per_frame.append(seconds / frames)
+
+    def finished(self, frames: int) -> None:
+        self.frames_per_episode.append(frames)
+
+    def expected_s(self) -> float | None:
+        """Seconds a new episode is expected to take; None before one has finished."""
+        if not self.frames_per_episode or not self.seconds_per_frame:
+            return None
+        return float(np.median(self.frames_per_episode) * np.median(self.seconds_per_frame))
+
+    def allows_start(self) -> bool:
+        expected = self.expected_s()
+        if expected is None:
+            return True
+        if self.clock() + expected <= self.deadline:
+            return True
+        self.reached = True
+        return False
 
 
 EventSink = Callable[[str, dict[str, Any]], None]
@@ -94,6 +136,7 @@ def run_episodes(
     stop: Callable[[], bool] | None = None,
     check: bool = True,
     first_attempt: Mapping[int, int] | None = None,
+    budget: TimeBudget | None = None,
 ) -> Iterator[EpisodeRecord]:
     """Yield finished, rule-abiding episode records while keeping all worlds busy.
 
@@ -105,6 +148,8 @@ def run_episodes(
     diagnostics, never for data).
     `first_attempt` starts an episode at a recorded attempt instead of 0: re-simulating a stored
     episode (`dlo-data verify --resimulate`) must replay the sub-seed that produced it.
+    `budget` holds back episodes that would not finish before its deadline (`TimeBudget`): the
+    loop then ends when the started ones are done, and the rest are left for a resumed run.
     """
     fresh = iter(episodes)
     retries: deque[tuple[int, int]] = deque()
@@ -112,9 +157,13 @@ def run_episodes(
     free = list(range(runner.n_worlds))
     rules = recipe.rules()
 
+    frame_no = 0  # frames run so far: an episode's length is frame_no at its end minus at load
+
     def fill() -> None:
         worlds, loads = [], []
         while free:
+            if budget is not None and not budget.allows_start():
+                break
             if retries:
                 e, attempt = retries.popleft()
             else:
@@ -125,7 +174,7 @@ def run_episodes(
                 attempt = int(first_attempt.get(e, 0)) if first_attempt else 0
             nodes, actions = plan_episode(recipe, seed, e, attempt)
             w = free.pop(0)
-            slots[w] = _Slot(e, attempt, actions)
+            slots[w] = _Slot(e, attempt, actions, frame_no)
             worlds.append(w)
             loads.append(episode_load(recipe, nodes, actions))
         runner.load(worlds, loads)
@@ -151,6 +200,7 @@ def run_episodes(
     fill()
     frames = max(1, int(poll_frames))
     stopping = False
+    t_poll: float | None = None
     while slots and not stopping:
         t0 = time.perf_counter()
         ran = 0
@@ -162,10 +212,16 @@ def run_episodes(
             ran += 1
         if ran == 0:
             break
+        frame_no += ran
         if on_frames:
             on_frames(ran)
         phase = runner.phases()  # waits for the queued frames
         took = time.perf_counter() - t0
+        if budget is not None:  # wall time between polls: the host's share (commits) counted
+            now = budget.clock()
+            if t_poll is not None and frame_no > 2 * frames:  # the first polls compile kernels
+                budget.polled(ran, now - t_poll)
+            t_poll = now
         if took > MAX_POLL_S and frames > 1:
             frames = max(1, int(frames * MAX_POLL_S / took))
         finished = np.flatnonzero((phase == DONE) | (phase == FAILED))
@@ -187,6 +243,8 @@ def run_episodes(
                 continue
             del slots[w]
             free.append(w)
+            if budget is not None:
+                budget.finished(frame_no - s.start_frame)
             yield rec
         if not stopping and not (stop is not None and stop()):
             fill()

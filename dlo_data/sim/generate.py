@@ -50,6 +50,7 @@ class GenerateSummary:
     signal: int | None = None  # the signal that stopped the run (SIGINT, SIGTERM)
     committed: int = 0  # episodes the dataset holds after the run (earlier runs included)
     removed: bool = False  # nothing was committed: the new, empty dataset folder is gone
+    budget_reached: bool = False  # --max-minutes held episodes back: the rest is for --resume
 
 
 def default_worlds(device: str, remaining: int) -> int:
@@ -230,6 +231,7 @@ def generate_dataset(
     handle_signals: bool = False,
     on_stop: Callable[[GenerateSummary], None] | None = None,
     say: Callable[[str], None] | None = None,
+    max_minutes: float | None = None,
 ) -> GenerateSummary:
     """Simulate the missing episodes of `out` and commit them; returns what was done.
 
@@ -241,8 +243,13 @@ def generate_dataset(
     process ends with 128 + the signal number. A run that ends (stopped or failed) before its
     first episode is committed removes the dataset files it made in a new or empty folder: an
     empty dataset is not a result and would block the rerun. `say` gets one-line notes for the
-    user (the projected duration of a long run).
+    user (the projected duration of a long run). `max_minutes` is a time budget from the call:
+    no episode starts that would not finish within it (`dlo_data.sim.driver.TimeBudget`), and
+    the run ends, committed, when the started ones are done.
     """
+    if max_minutes is not None and not max_minutes > 0:
+        raise DloDataError(f"--max-minutes must be > 0 (got {max_minutes:g})")
+    deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
     check_run_arguments(Path(out), episodes, device, worlds, seed=seed, resume=resume)
     out = Path(out)
     fresh = not (out / "manifest.json").is_file()
@@ -275,7 +282,7 @@ def generate_dataset(
         with stops if stops is not None else contextlib.nullcontext():
             summary = _generate(recipe, out, episodes, seed, device, worlds, resume,
                                 commit_interval_s, progress, poll_frames, stops, state, lock,
-                                say)
+                                say, deadline)
     except BaseException:
         if fresh and not _committed(out):
             remove_unused_dataset(out, created=created)
@@ -305,14 +312,14 @@ def _generate(
     recipe: Recipe, out: Path, episodes: int | None, seed: int | None, device: str,
     worlds: int | None, resume: bool, commit_interval_s: float, progress: bool,
     poll_frames: int | None, stops: StopSignals | None, state: dict[str, Any],
-    lock: threading.Lock, say: Callable[[str], None] | None,
+    lock: threading.Lock, say: Callable[[str], None] | None, deadline: float | None = None,
 ) -> GenerateSummary:
     _require_sim()
     wp = warp_setup()
     import newton
     from tqdm import tqdm
 
-    from dlo_data.sim.driver import make_runner, run_episodes
+    from dlo_data.sim.driver import TimeBudget, make_runner, run_episodes
     from dlo_data.sim.phases import DONE, INIT_SETTLE, SETTLE
 
     plan = GenerationPlan.make(recipe, out, episodes=episodes, seed=seed, device=device,
@@ -375,9 +382,17 @@ def _generate(
                                 f"{running} in running ones, {rate:.2f} tr/s", refresh=False)
 
         poll = poll_frames or (20 if device.startswith("cuda") else 1)
+        budget = TimeBudget(deadline) if deadline is not None else None
+        note = last_wave_note(len(todo), runner.n_worlds)
+        if note and budget is None:
+            if progress:
+                bar.write(note, file=sys.stderr)
+            else:
+                _note(say, note)
         try:
             for rec in run_episodes(recipe, seed, todo, runner, poll_frames=poll,
-                                    on_event=on_event, on_frames=on_frames, stop=stops):
+                                    on_event=on_event, on_frames=on_frames, stop=stops,
+                                    budget=budget):
                 with lock:
                     writer.add(rec)  # commits by the writer's policy (interval, budget, size)
                     counts["records"] += 1
@@ -393,6 +408,7 @@ def _generate(
         if stops is not None and stops.requested():
             summary.interrupted = True
             summary.signal = stops.signum
+        summary.budget_reached = budget is not None and budget.reached
         with lock:
             writer.close()  # commits the buffered episodes
         summary.seconds = time.perf_counter() - t0
@@ -424,6 +440,30 @@ def long_run_note(recipe: Recipe, episodes: int, worlds: int, device: str,
     return (f"note: at the measured {frames_per_s:.1f} frames/s x {worlds} worlds on {device} "
             f"(~{tr_s:.2f} transitions/s), these {episodes:,} episodes take about "
             f"{_duration(seconds)}.{hint}")
+
+
+# a last wave with more idle worlds than this share of the batch gets a note
+IDLE_NOTE_SHARE = 0.25
+
+
+def last_wave_note(episodes: int, worlds: int) -> str | None:
+    """One line when the episodes leave the last wave of the batch mostly idle.
+
+    Why: the worlds run in lockstep, so an idle world costs as much GPU time as a busy one; a
+    run of 5,000 episodes on 2,048 worlds spends its last third of a wave with 1,144 of them
+    idle. Episodes that are a multiple of the worlds (or `--max-minutes`) avoid it.
+    """
+    if worlds <= 1 or episodes <= worlds:
+        return None
+    waves = -(-episodes // worlds)
+    idle = waves * worlds - episodes
+    if idle <= IDLE_NOTE_SHARE * worlds:
+        return None
+    waste = idle / (waves * worlds)
+    return (f"note: {episodes:,} episodes on {worlds:,} worlds leave {idle:,} worlds idle in the "
+            f"last of {waves} waves (~{100 * waste:.0f} % of the GPU time, as the worlds run in "
+            f"lockstep); --episodes {waves * worlds:,} or {(waves - 1) * worlds:,} fills every "
+            "wave, --max-minutes bounds the run by time")
 
 
 def _duration(seconds: float) -> str:
