@@ -14,6 +14,7 @@ import re
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,6 +215,8 @@ COMMIT_BUDGET_S = 3.0
 # frame rate measured over the first ESTIMATE_AFTER_S seconds of simulation.
 LONG_RUN_S = 3600.0
 ESTIMATE_AFTER_S = 10.0
+# the progress bar's transitions/s are over about this many seconds of the run's recent past
+RATE_WINDOW_S = 60.0
 
 
 def generate_dataset(
@@ -352,6 +355,7 @@ def _generate(
             stops.phase = "simulating"
         t_sim = time.perf_counter()
         counts = {"records": 0, "frames": 0, "estimated": False}
+        history: deque[tuple[float, int]] = deque([(0.0, 0)])
 
         def on_event(name: str, detail: dict[str, Any]) -> None:
             summary.regenerated += 1
@@ -377,9 +381,17 @@ def _generate(
             busy = (phase >= INIT_SETTLE) & (phase <= SETTLE)
             running = int(steps[busy].sum())
             finished = summary.transitions + int(steps[phase == DONE].sum())  # DONE: not
-            rate = (finished + running) / max(elapsed, 1e-9)  # harvested yet
+            total = finished + running  # harvested yet
+            # the rate over the last minute: since the start it would include world building
+            # and kernel compiles (~1 min cold on a GPU), and the benchmark compares steady rates
+            history.append((elapsed, total))
+            while len(history) > 2 and elapsed - history[1][0] >= RATE_WINDOW_S:
+                history.popleft()
+            t_then, n_then = history[0]
+            rate = (total - n_then) / max(elapsed - t_then, 1e-9)
             bar.set_postfix_str(f"{finished} transitions in finished episodes, "
-                                f"{running} in running ones, {rate:.2f} tr/s", refresh=False)
+                                f"{running} in running ones, {rate:.2f} tr/s (last minute)",
+                                refresh=False)
 
         poll = poll_frames or (20 if device.startswith("cuda") else 1)
         budget = TimeBudget(deadline) if deadline is not None else None
