@@ -12,7 +12,10 @@
 # Newton path makes the data instead. Knobs: EPISODES (2000), WORLDS (2048), GEN_MIN (6),
 # FRACTIONS (1,0.1,0.01; a fraction twice = the same data trained longer), TRAIN_MIN (per
 # fraction: 3.5,1.2,0.6), PATHS_TO_TRY ("fused newton"), POLL_S (540), BENCH_AFTER (0: 1 runs
-# benchmarks/generate.py after the proof, fused and newton, BENCH_W worlds, into results/).
+# benchmarks/generate.py after the proof, fused and newton, BENCH_W worlds, into results/),
+# TT_ARGS / TT_SECONDS (the trainer benchmark's options), TRITON_CHECK (1: check the Triton
+# belief recursion first and train with it only if it passes), RESIM (K: verify --resimulate K
+# on the release after the proof). Other DLO_DATA_* variables in the environment reach the job.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 W=${SCI_WORK:-/tmp/sci}
@@ -28,8 +31,18 @@ if [[ $mode == start ]]; then
   mkdir -p "$W/results"
   cat > "$W/job.sh" <<EOF
 cd "$PWD"
+if [[ -f benchmarks/check_triton_recursion.py && ${TRITON_CHECK:-1} == 1 ]]; then
+  echo "== triton belief recursion against the torch path"
+  timeout 240 python benchmarks/check_triton_recursion.py > "$W/results/check_triton.txt" 2>&1
+  rc=\$?; cat "$W/results/check_triton.txt"
+  if [[ \$rc == 0 ]]; then
+    export DLO_DATA_TRITON_RECURSION=\${DLO_DATA_TRITON_RECURSION:-1}
+  else
+    echo "triton check FAILED: the trainer keeps the torch recursion"; export DLO_DATA_TRITON_RECURSION=0
+  fi
+fi
 echo "== trainer throughput, paper settings"
-[[ ${TT:-1} == 1 ]] && timeout 120 python benchmarks/train_throughput.py --device cuda --seconds 6 --json "$W/results/train_throughput.json"
+[[ ${TT:-1} == 1 ]] && timeout 180 python benchmarks/train_throughput.py --device cuda --seconds ${TT_SECONDS:-4} ${TT_ARGS:-} --json "$W/results/train_throughput.json"
 for path in ${PATHS_TO_TRY:-fused newton}; do
   echo "== science proof, solver path \$path, \$(date -u +%H:%M:%S)"
   if python scripts/science_proof.py --work "$W/\$path" --solver-path "\$path" --device cuda:0 \
@@ -40,6 +53,10 @@ for path in ${PATHS_TO_TRY:-fused newton}; do
   fi
 done
 echo "== proof finished \$(date -u +%H:%M:%S)"
+if [[ ${RESIM:-0} -gt 0 ]]; then
+  echo "== verify --resimulate ${RESIM:-0} on the generated data"
+  timeout 300 python -m dlo_data.cli verify "$W/newton/release" --resimulate ${RESIM:-0} --device cuda:0 2>&1 | tail -n 20 | tee "$W/results/resimulate.txt"
+fi
 if [[ ${BENCH_AFTER:-0} == 1 ]]; then
   for w in ${BENCH_W:-2048}; do
     for path in fused newton; do
