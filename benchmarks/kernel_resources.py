@@ -11,6 +11,14 @@ That lets a kernel change be judged on a CPU-only machine before a GPU lease is 
     python benchmarks/kernel_resources.py --module newton     # Newton's contact kernel
     python benchmarks/kernel_resources.py --module newton-solve  # Newton's body solve
     python benchmarks/kernel_resources.py --json out.json
+    python benchmarks/kernel_resources.py --max-registers accumulate_body_body_contacts_per_body=128
+    python benchmarks/kernel_resources.py --sweep 64,96,128,168   # Newton's 4 hot kernels, a table
+
+`--max-registers name=N,...` caps Newton kernels the way `DLO_DATA_CUDA_MAX_REGISTERS` does at
+generation time (dlo_data/sim/kernel_tuning.py) and prints the capped kernels. `--sweep` compiles
+each of Newton's hot kernels (`--kernels` to choose) uncapped and at each cap, and prints
+registers, frame bytes, spill (frame bytes above the uncapped kernel's) and code size: what a cap
+costs in local-memory traffic before a GPU times it.
 
 Where the figures come from: a cubin's `.text.<kernel>` section is the kernel's code (its size
 is the code size; its `sh_info` is the kernel's symbol index) and the global `.nv.info` section
@@ -113,32 +121,136 @@ def _module(which: str):
     raise SystemExit(f"error: --module must be fused, newton or newton-solve, not {which!r}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--module", default="fused",
-                   help="fused (our path), newton (its contact kernel), newton-solve (body solve)")
-    p.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100/H200)")
-    p.add_argument("--out", type=Path, default=Path("/tmp/dlo-kernel-resources"))
-    p.add_argument("--json", type=Path, help="write the rows here")
-    a = p.parse_args(argv)
+def _compile(module, arch: int, out: Path) -> tuple[list[dict], float]:
+    """AOT-compile one module for sm_<arch>; its forward kernels' rows and the seconds it took."""
     import warp as wp
 
-    wp.config.quiet = True
-    wp.init()
-    module = _module(a.module)
     t0 = time.perf_counter()
-    paths = wp.compile_aot_module(module, arch=a.arch, module_dir=a.out, use_ptx=False)
+    paths = wp.compile_aot_module(module, arch=arch, module_dir=out, use_ptx=False)
     seconds = time.perf_counter() - t0
-    rows = []
-    for path in paths:
-        for row in cubin_kernels(Path(path)):
-            rows.append({**row, "arch": a.arch, "compile_s": round(seconds, 1)})
+    rows = [r for path in paths for r in cubin_kernels(Path(path))
+            if r["kernel"].endswith("_cuda_kernel_forward")]
+    return rows, seconds
+
+
+def _rope_kernel(name: str):
+    """The Newton kernel object a rope world launches under this function name (for
+    solve_rigid_body: the variant without tendons, `model.tendon_count == 0`)."""
+    from newton._src.solvers.vbd import rigid_vbd_kernels as rk
+
+    from dlo_data.sim.kernel_tuning import newton_kernels
+
+    if name == "solve_rigid_body":
+        return rk.create_solve_rigid_body(False)
+    return newton_kernels()[name][0]
+
+
+def _print_rows(rows: list[dict]) -> None:
     for row in rows:
         print(
             f"{row['kernel'][:60]:60s} regs {row.get('registers', -1):3d}"
             f"  frame {row.get('frame_bytes', 0):6d} B  code {row['code_bytes'] / 1024:8.1f} KiB"
         )
-    print(f"compiled for sm_{a.arch} in {seconds:.1f} s (this machine)")
+
+
+def sweep(names: list[str], caps: list[int | None], arch: int, out: Path) -> list[dict]:
+    """Each kernel uncapped and at each cap: registers, frame, spill and code bytes."""
+    from dlo_data.sim.kernel_tuning import apply_register_caps, reset_register_caps
+
+    rows: list[dict] = []
+    print(f"{'kernel':40s} {'cap':>5s} {'regs':>5s} {'frame B':>8s} {'spill B':>8s} "
+          f"{'code KiB':>9s} {'compile s':>9s}", flush=True)
+    for name in names:
+        base_frame = None
+        for cap in [None, *[c for c in caps if c is not None]]:
+            reset_register_caps()
+            if cap is not None:
+                apply_register_caps({name: cap})
+            (row, *_), seconds = _compile(_rope_kernel(name).module, arch, out)
+            frame = row.get("frame_bytes", 0)
+            if base_frame is None:
+                base_frame = frame
+            rows.append({"name": name, "cap": cap, **row, "frame_bytes": frame,
+                         "spill_bytes": frame - base_frame, "arch": arch,
+                         "compile_s": round(seconds, 1)})
+            print(f"{name:40s} {cap or '-':>5} {row.get('registers', -1):>5d} {frame:>8d} "
+                  f"{frame - base_frame:>8d} {row['code_bytes'] / 1024:>9.1f} {seconds:>9.1f}",
+                  flush=True)
+    reset_register_caps()
+    return rows
+
+
+def _fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--module", default="fused",
+                   help="fused (our path), newton (its contact kernel), newton-solve (body solve)")
+    p.add_argument("--max-registers", metavar="NAME=N,...",
+                   help="cap Newton kernels by function name and print those kernels")
+    p.add_argument("--sweep", metavar="N,N,...",
+                   help="caps to compare, e.g. 64,96,128,168: a table per Newton hot kernel")
+    p.add_argument("--kernels", metavar="NAME,...",
+                   help="the Newton kernels --sweep compiles (default: the four hot ones)")
+    p.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100/H200)")
+    p.add_argument("--out", type=Path, default=Path("/tmp/dlo-kernel-resources"))
+    p.add_argument("--json", type=Path, help="write the rows here")
+    a = p.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from dlo_data.sim.kernel_tuning import (
+        HOT_KERNELS,
+        MAX_REGISTERS,
+        MIN_REGISTERS,
+        KernelTuningError,
+        apply_register_caps,
+        check_names,
+        parse_caps,
+    )
+
+    caps_sweep: list[int | None] = []
+    if a.sweep:
+        try:
+            caps_sweep = [int(c) for c in a.sweep.split(",") if c.strip()]
+        except ValueError:
+            return _fail(f"--sweep: {a.sweep!r} is not a comma-separated list of integers")
+        bad = [c for c in caps_sweep if not MIN_REGISTERS <= c <= MAX_REGISTERS]
+        if bad or not caps_sweep:
+            return _fail(f"--sweep: caps must be {MIN_REGISTERS}..{MAX_REGISTERS}, not {a.sweep!r}")
+    try:
+        caps = parse_caps(a.max_registers, source="--max-registers")
+    except KernelTuningError as exc:
+        return _fail(str(exc))
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    if a.sweep:
+        names = [n.strip() for n in (a.kernels or ",".join(HOT_KERNELS)).split(",") if n.strip()]
+        try:
+            check_names(names, source="--kernels")
+        except KernelTuningError as exc:
+            return _fail(str(exc))
+        rows = sweep(names, caps_sweep, a.arch, a.out)
+    elif caps:
+        try:
+            apply_register_caps(caps, source="--max-registers")
+        except KernelTuningError as exc:
+            return _fail(str(exc))
+        rows = []
+        for name, n in caps.items():
+            found, seconds = _compile(_rope_kernel(name).module, a.arch, a.out)
+            rows += [{"name": name, "cap": n, **r, "arch": a.arch, "compile_s": round(seconds, 1)}
+                     for r in found]
+        _print_rows(rows)
+    else:
+        found, seconds = _compile(_module(a.module), a.arch, a.out)
+        rows = [{**r, "arch": a.arch, "compile_s": round(seconds, 1)} for r in found]
+        _print_rows(rows)
+        print(f"compiled for sm_{a.arch} in {seconds:.1f} s (this machine)")
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
     return 0

@@ -83,6 +83,9 @@ def build_world(recipe: Recipe, n_worlds: int, device: str) -> World:
     """Finalize W ropes plus ground, the VBD solver and a sticky-contact collision pipeline."""
     import newton
 
+    from dlo_data.sim.kernel_tuning import apply_from_env
+
+    apply_from_env()  # DLO_DATA_CUDA_MAX_REGISTERS: per-kernel register caps, before any load
     t0 = time.perf_counter()
     r = recipe.rope
     main = newton.ModelBuilder()
