@@ -11,8 +11,15 @@ H100, i.e. >= 1,350 transitions/s.
     python benchmarks/generate.py --device cuda:0 --worlds 2048 --json generate-h100-DATE.json
 
 `--json FILE` writes one object per W (card, date, commit, W, path, ms_per_substep, tr_per_s
-measured, tr_per_s_est and the rest of the row), rewritten after each W so a run cut short keeps
-what it measured.
+measured, tr_per_s_est, max_registers and the rest of the row), rewritten after each W so a run
+cut short keeps what it measured.
+
+Register-cap variants side by side (dlo_data/sim/kernel_tuning.py): each variant runs in a fresh
+subprocess with `DLO_DATA_CUDA_MAX_REGISTERS` set to it, so Warp compiles that variant's kernels
+(once; they are cached after), and the table compares ms/substep and tr/s against the first:
+
+    python benchmarks/generate.py --device cuda:0 --worlds 2048 --seconds 40 \
+        --max-registers-variants "none;accumulate_body_body_contacts_per_body=128"
 """
 
 from __future__ import annotations
@@ -22,9 +29,12 @@ import itertools
 import json
 import math
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import NoReturn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _provenance import stamp  # noqa: E402 - benchmarks/ is on sys.path
@@ -32,6 +42,7 @@ from _provenance import stamp  # noqa: E402 - benchmarks/ is on sys.path
 os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-warp"))
 
 GOAL = 1350.0
+CAPS_ENV = "DLO_DATA_CUDA_MAX_REGISTERS"  # dlo_data.sim.kernel_tuning.ENV, without importing it
 
 
 def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint: float | None):
@@ -100,9 +111,88 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
 
 def json_rows(rows: list[dict], recipe, device: str) -> list[dict]:  # noqa: ANN001
     """The rows as JSON objects: NaN (nothing measured) becomes null."""
-    meta = {**stamp(device), "device": device, "recipe": recipe.name, "path": recipe.solver.path}
+    meta = {**stamp(device), "device": device, "recipe": recipe.name, "path": recipe.solver.path,
+            "max_registers": os.environ.get(CAPS_ENV, "").strip() or "none"}
     return [{**meta, **{k: (None if isinstance(v, float) and math.isnan(v) else v)
                         for k, v in r.items()}} for r in rows]
+
+
+def _fail(message: str) -> NoReturn:
+    """Bad input: one line on stderr, exit 2."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse_variants(text: str) -> list[str]:
+    """`"none;name=N,name=N;..."` -> the variants, each checked (syntax and kernel names) before
+    any of them runs, so a typo in the last one does not cost the first ones' GPU time."""
+    from dlo_data.sim.kernel_tuning import KernelTuningError, check_names, parse_caps
+
+    variants = [v.strip() for v in text.split(";") if v.strip()]
+    if not variants:
+        _fail("--max-registers-variants: no variant given (e.g. 'none;solve_rigid_body=168')")
+    try:
+        names = set()
+        for v in variants:
+            names |= set(parse_caps(v, source="--max-registers-variants"))
+        if names:
+            check_names(names, source="--max-registers-variants")
+    except KernelTuningError as exc:
+        _fail(str(exc))
+    if len(set(variants)) != len(variants):
+        _fail(f"--max-registers-variants: a variant is given twice in {text!r}")
+    return variants
+
+
+def run_variants(a: argparse.Namespace, variants: list[str]) -> None:
+    """Each variant in a fresh interpreter (Warp compiles a module once per process, so only a
+    new process sees a new cap), then one table with the ratio against the first variant."""
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="dlo-generate-variants-") as tmp:
+        for i, variant in enumerate(variants):
+            out = Path(tmp) / f"variant{i}.json"
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--device", a.device,
+                   "--recipe", a.recipe, "--json", str(out)]
+            if a.worlds:
+                cmd += ["--worlds", *map(str, a.worlds)]
+            if a.seconds is not None:
+                cmd += ["--seconds", str(a.seconds)]
+            if a.poll is not None:
+                cmd += ["--poll", str(a.poll)]
+            for item in a.set:
+                cmd += ["--set", item]
+            env = {**os.environ, CAPS_ENV: "" if variant.lower() == "none" else variant}
+            print(f"\n=== variant {i + 1}/{len(variants)}: {variant}", flush=True)
+            t0 = time.perf_counter()
+            rc = subprocess.run(cmd, env=env).returncode
+            wall = time.perf_counter() - t0
+            got = json.loads(out.read_text()) if out.exists() else []
+            for r in got:
+                r["variant"] = variant
+                r["process_s"] = round(wall, 1)
+            rows += got
+            if rc != 0:
+                print(f"variant {variant!r} exited {rc} after {wall:.0f} s", file=sys.stderr)
+            if a.json:
+                a.json.write_text(json.dumps(rows, indent=2))
+    first = {r["W"]: r for r in rows if r["variant"] == variants[0]}
+
+    def num(x: float | None) -> float:
+        return float("nan") if x is None else float(x)
+
+    print(f"\n{'variant':60s} {'W':>6} {'compile s':>9} {'ms/substep':>10} {'tr/s meas':>9} "
+          f"{'tr/s est':>9} {'speed-up':>8}")
+    for r in rows:
+        base = first.get(r["W"])
+        ratio = num(base["ms_per_substep"]) / num(r["ms_per_substep"]) if base else float("nan")
+        print(f"{r['variant'][:60]:60s} {r['W']:>6} {num(r['compile_s']):>9.1f} "
+              f"{num(r['ms_per_substep']):>10.2f} {num(r['tr_per_s']):>9.1f} "
+              f"{num(r['tr_per_s_est']):>9.1f} {ratio:>7.3f}x")
+    print(f"speed-up: the first variant's ms/substep over this one's, same W "
+          f"({variants[0]!r} = 1)")
+    missing = [v for v in variants if not any(r["variant"] == v for r in rows)]
+    if missing:
+        sys.exit(f"no figures from: {', '.join(missing)}")
 
 
 def main() -> None:
@@ -116,28 +206,43 @@ def main() -> None:
                     help="override a recipe value, e.g. --set solver.broad_phase=sap")
     ap.add_argument("--json", type=Path, metavar="FILE",
                     help="write the measured rows here (card, date, commit, W, path, ...)")
+    ap.add_argument("--max-registers-variants", metavar="'none;NAME=N,...;...'",
+                    help="run each register-cap variant (DLO_DATA_CUDA_MAX_REGISTERS) in a "
+                         "fresh process and compare them")
     a = ap.parse_args()
     from dlo_data.sim.generate import warp_setup
 
     warp_setup()  # our kernel cache, no banner
     from dlo_data.errors import RecipeError
+    from dlo_data.sim.kernel_tuning import KernelTuningError, parse_caps
     from dlo_data.sim.recipe import load_recipe, with_overrides
 
+    try:
+        recipe = with_overrides(load_recipe(a.recipe), a.set)
+    except RecipeError as exc:
+        _fail(str(exc))
+    if a.max_registers_variants is not None:
+        run_variants(a, parse_variants(a.max_registers_variants))
+        return
+    try:
+        parse_caps(os.environ.get(CAPS_ENV))
+    except KernelTuningError as exc:
+        _fail(str(exc))
     cuda = a.device.startswith("cuda")
     worlds = a.worlds or ([64, 512, 2048, 8192] if cuda else [1, 8, 64])
     seconds = a.seconds or (60.0 if cuda else 45.0)
     poll = a.poll or (20 if cuda else 1)
-    try:
-        recipe = with_overrides(load_recipe(a.recipe), a.set)
-    except RecipeError as exc:
-        sys.exit(f"error: {exc}")
-    print(f"overrides: {a.set or 'none'}; solver {recipe.solver}")
+    print(f"overrides: {a.set or 'none'}; register caps: "
+          f"{os.environ.get(CAPS_ENV, '').strip() or 'none'}; solver {recipe.solver}")
     print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
           f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "
           f"frames; device {a.device}; {seconds:g} s per W", flush=True)
     rows, hint = [], None
     for w in worlds:
-        r = bench(recipe, w, a.device, seconds, poll, hint)
+        try:
+            r = bench(recipe, w, a.device, seconds, poll, hint)
+        except KernelTuningError as exc:  # a name this Newton does not have
+            _fail(str(exc))
         if r["fpt"] == r["fpt"]:
             hint = r["fpt"]
         rows.append(r)
