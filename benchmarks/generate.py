@@ -180,16 +180,20 @@ def run_variants(a: argparse.Namespace, variants: list[str]) -> None:
     def num(x: float | None) -> float:
         return float("nan") if x is None else float(x)
 
-    print(f"\n{'variant':60s} {'W':>6} {'compile s':>9} {'ms/substep':>10} {'tr/s meas':>9} "
+    print()
+    for i, v in enumerate(variants):
+        print(f"v{i + 1}: {v}")
+    print(f"\n{'variant':>7} {'W':>6} {'compile s':>9} {'ms/substep':>10} {'tr/s meas':>9} "
           f"{'tr/s est':>9} {'speed-up':>8}")
     for r in rows:
         base = first.get(r["W"])
         ratio = num(base["ms_per_substep"]) / num(r["ms_per_substep"]) if base else float("nan")
-        print(f"{r['variant'][:60]:60s} {r['W']:>6} {num(r['compile_s']):>9.1f} "
+        print(f"{'v' + str(variants.index(r['variant']) + 1):>7} {r['W']:>6} "
+              f"{num(r['compile_s']):>9.1f} "
               f"{num(r['ms_per_substep']):>10.2f} {num(r['tr_per_s']):>9.1f} "
               f"{num(r['tr_per_s_est']):>9.1f} {ratio:>7.3f}x")
-    print(f"speed-up: the first variant's ms/substep over this one's, same W "
-          f"({variants[0]!r} = 1)")
+    print("speed-up: v1's ms/substep over this variant's, same W; compile s: kernel compile "
+          "(a new cap is compiled once, then cached) and graph capture")
     missing = [v for v in variants if not any(r["variant"] == v for r in rows)]
     if missing:
         sys.exit(f"no figures from: {', '.join(missing)}")

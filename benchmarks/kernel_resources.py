@@ -145,6 +145,18 @@ def _rope_kernel(name: str):
     return newton_kernels()[name][0]
 
 
+def configure_like_the_solver() -> dict:
+    """Build a one-rope forwarddlo world on CPU, so Newton's kernel modules carry the options
+    `SolverVBD` sets when it is built (fast_math on the body solve and the joint duals,
+    deterministic off): the cubin compiled here is then the one a generation run loads.
+    Returns the body solve's module options, for the record."""
+    from dlo_data.sim.recipe import load_recipe
+    from dlo_data.sim.world import build_world
+
+    world = build_world(load_recipe("forwarddlo"), 1, "cpu")
+    return dict(world.solver._solve_rigid_body_kernel.module.options)
+
+
 def _print_rows(rows: list[dict]) -> None:
     for row in rows:
         print(
@@ -228,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
+    if a.sweep or caps or a.module != "fused":
+        opts = configure_like_the_solver()
+        print(f"Newton's modules as SolverVBD sets them (body solve: fast_math="
+              f"{opts.get('fast_math')}, deterministic={opts.get('deterministic')})", flush=True)
     if a.sweep:
         names = [n.strip() for n in (a.kernels or ",".join(HOT_KERNELS)).split(",") if n.strip()]
         try:

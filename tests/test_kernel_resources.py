@@ -9,6 +9,7 @@ differ: a dynamically indexed local array needs a stack frame, a larger body mor
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -69,3 +70,37 @@ def test_a_file_that_is_not_elf_is_refused(tmp_path):
     bad.write_bytes(b"not an elf file at all")
     with pytest.raises(ValueError, match="ELF64"):
         _tool().cubin_kernels(bad)
+
+
+@pytest.mark.slow
+def test_a_register_cap_reaches_newtons_cubin(tmp_path, capsys):
+    """`--sweep` compiles Newton's contact kernel as SolverVBD configures it, uncapped and capped:
+    the cap must show in the cubin (<= 128 registers), and what no longer fits must go to the
+    stack (frame bytes grow: the spill the GPU then pays for in local-memory traffic)."""
+    pytest.importorskip("newton")
+    tool = _tool()
+    out = tmp_path / "rows.json"
+    try:
+        rc = tool.main(["--sweep", "128", "--kernels", "accumulate_body_body_contacts_per_body",
+                        "--out", str(tmp_path / "aot"), "--json", str(out)])
+    except Exception as exc:  # a Warp build without NVRTC cannot compile for a GPU here
+        pytest.skip(f"this Warp cannot compile CUDA ahead of time: {exc}")
+    assert rc == 0
+    plain, capped = json.loads(out.read_text())
+    assert plain["cap"] is None and capped["cap"] == 128
+    assert plain["registers"] > 128 >= capped["registers"]
+    assert capped["frame_bytes"] > plain["frame_bytes"]
+    assert capped["spill_bytes"] == capped["frame_bytes"] - plain["frame_bytes"]
+    assert capped["kernel"] != plain["kernel"]  # a different binary, not the cached one
+    assert "fast_math=True" in capsys.readouterr().out  # compiled as the solver compiles it
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--max-registers", "solve_rigid_body=300"], "--max-registers: solve_rigid_body=300"),
+    (["--sweep", "64,lots"], "--sweep: '64,lots' is not"),
+    (["--sweep", "8"], "--sweep: caps must be 16..255"),
+])
+def test_bad_caps_are_one_line_and_exit_2(args, says, capsys):
+    assert _tool().main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {says}") and "\n" not in err

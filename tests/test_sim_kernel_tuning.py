@@ -116,6 +116,20 @@ def test_generate_refuses_an_unknown_kernel_in_one_line(tmp_path):
     assert "Traceback" not in p.stderr
 
 
+def test_benchmark_variants_are_checked_before_any_runs():
+    pytest.importorskip("newton")
+    p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "generate.py"), "--device",
+                        "cpu", "--worlds", "1", "--max-registers-variants",
+                        "none;solve_rigid_body=168;update_duals_joints=96"],
+                       capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert p.returncode == 2, p.stderr
+    assert "=== variant" not in p.stdout  # not even the first variant ran
+    (line,) = [ln for ln in p.stderr.splitlines() if "CUDA driver" not in ln]
+    assert line.startswith("error: --max-registers-variants: no Newton rigid VBD kernel named "
+                           "update_duals_joints")
+
+
 @pytest.mark.slow
 def test_capped_kernels_give_the_same_episode_bit_for_bit_on_cpu(monkeypatch, restore):
     pytest.importorskip("newton")
