@@ -165,13 +165,26 @@ def _print_rows(rows: list[dict]) -> None:
         )
 
 
-def sweep(names: list[str], caps: list[int | None], arch: int, out: Path) -> list[dict]:
+def warps_per_sm(registers: int, block_dim: int = 256) -> int:
+    """Resident warps per SM on sm_80/sm_90 for a register count, at a block size (registers
+    are the only limit here: these kernels use no shared memory). Per SM: 65,536 registers,
+    allocated per warp in units of 256, at most 64 warps and 32 blocks. Newton launches its rigid
+    kernels with 256 threads per block at W = 2048 (`_select_rigid_block_dim`), so a block is
+    8 warps and a cap only helps once a second block fits: at <= 128 registers."""
+    warps_per_block = -(-block_dim // 32)
+    per_warp = -(-registers * 32 // 256) * 256
+    blocks = min(65536 // (per_warp * warps_per_block), 32, 64 // warps_per_block)
+    return blocks * warps_per_block
+
+
+def sweep(names: list[str], caps: list[int | None], arch: int, out: Path,
+          block_dim: int = 256) -> list[dict]:
     """Each kernel uncapped and at each cap: registers, frame, spill and code bytes."""
     from dlo_data.sim.kernel_tuning import apply_register_caps, reset_register_caps
 
     rows: list[dict] = []
     print(f"{'kernel':40s} {'cap':>5s} {'regs':>5s} {'frame B':>8s} {'spill B':>8s} "
-          f"{'code KiB':>9s} {'compile s':>9s}", flush=True)
+          f"{'code KiB':>9s} {'warps/SM':>8s} {'compile s':>9s}", flush=True)
     for name in names:
         base_frame = None
         for cap in [None, *[c for c in caps if c is not None]]:
@@ -182,12 +195,13 @@ def sweep(names: list[str], caps: list[int | None], arch: int, out: Path) -> lis
             frame = row.get("frame_bytes", 0)
             if base_frame is None:
                 base_frame = frame
+            warps = warps_per_sm(row["registers"], block_dim)
             rows.append({"name": name, "cap": cap, **row, "frame_bytes": frame,
-                         "spill_bytes": frame - base_frame, "arch": arch,
-                         "compile_s": round(seconds, 1)})
+                         "spill_bytes": frame - base_frame, "warps_per_sm": warps,
+                         "block_dim": block_dim, "arch": arch, "compile_s": round(seconds, 1)})
             print(f"{name:40s} {cap or '-':>5} {row.get('registers', -1):>5d} {frame:>8d} "
-                  f"{frame - base_frame:>8d} {row['code_bytes'] / 1024:>9.1f} {seconds:>9.1f}",
-                  flush=True)
+                  f"{frame - base_frame:>8d} {row['code_bytes'] / 1024:>9.1f} {warps:>8d} "
+                  f"{seconds:>9.1f}", flush=True)
     reset_register_caps()
     return rows
 
@@ -207,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="caps to compare, e.g. 64,96,128,168: a table per Newton hot kernel")
     p.add_argument("--kernels", metavar="NAME,...",
                    help="the Newton kernels --sweep compiles (default: the four hot ones)")
+    p.add_argument("--block-dim", type=int, default=256,
+                   help="threads per block for --sweep's warps/SM column (Newton's at W = 2048)")
     p.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100/H200)")
     p.add_argument("--out", type=Path, default=Path("/tmp/dlo-kernel-resources"))
     p.add_argument("--json", type=Path, help="write the rows here")
@@ -250,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             check_names(names, source="--kernels")
         except KernelTuningError as exc:
             return _fail(str(exc))
-        rows = sweep(names, caps_sweep, a.arch, a.out)
+        rows = sweep(names, caps_sweep, a.arch, a.out, a.block_dim)
     elif caps:
         try:
             apply_register_caps(caps, source="--max-registers")

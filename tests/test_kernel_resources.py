@@ -104,3 +104,13 @@ def test_bad_caps_are_one_line_and_exit_2(args, says, capsys):
     assert _tool().main(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {says}") and "\n" not in err
+
+
+def test_warps_per_sm_follow_the_register_file():
+    """65,536 registers per SM in units of 256 per warp, 256-thread blocks of 8 warps: a cap only
+    raises occupancy once another whole block fits, so 168 gains nothing over 235 and 128 does."""
+    warps = _tool().warps_per_sm
+    assert warps(255) == warps(235) == warps(168) == 8  # one block: 12.5 % of 64 warps
+    assert warps(128) == warps(96) == 16 and warps(80) == 24 and warps(64) == 32
+    assert warps(48) == 40 and warps(16) == 64  # the 64-warp ceiling
+    assert warps(168, block_dim=64) == 12  # smaller blocks fill in finer steps
