@@ -100,6 +100,22 @@ def test_a_cap_changes_the_module_hash_and_reset_puts_it_back(restore):
     assert kernel.module.get_module_hash() == plain
 
 
+def test_each_build_gets_the_caps_the_variable_names_now(restore):
+    pytest.importorskip("newton")
+    kernels = newton_kernels()
+    joint, solve = kernels["update_duals_joint"][0], kernels["solve_rigid_body"][0]
+    apply_from_env({ENV: "update_duals_joint=64"})
+    assert joint.options["cuda_max_registers"] == 64
+    with pytest.raises(KernelTuningError):
+        apply_from_env({ENV: "update_duals_joint=96,no_such_kernel=64"})
+    assert joint.options["cuda_max_registers"] == 64  # a bad setting changed nothing
+    apply_from_env({ENV: "solve_rigid_body=128"})
+    assert "cuda_max_registers" not in joint.options
+    assert solve.options["cuda_max_registers"] == 128
+    apply_from_env({})
+    assert "cuda_max_registers" not in solve.options
+
+
 def test_generate_refuses_an_unknown_kernel_in_one_line(tmp_path):
     pytest.importorskip("newton")
     out = tmp_path / "ds"

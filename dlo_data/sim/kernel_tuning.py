@@ -161,8 +161,16 @@ def reset_register_caps() -> None:
 
 
 def apply_from_env(environ: Mapping[str, str] | None = None) -> dict[str, int]:
-    """Read `DLO_DATA_CUDA_MAX_REGISTERS` and apply it; unset or empty changes nothing and
-    imports nothing."""
+    """Make the caps in force equal `DLO_DATA_CUDA_MAX_REGISTERS`.
+
+    Unset or empty in a process that never capped anything: nothing changes and nothing is
+    imported. A process that builds several worlds (tests, a Ray actor) gets what the variable
+    says at each build: caps set by an earlier build and no longer named are taken back.
+    """
     text = (os.environ if environ is None else environ).get(ENV, "")
     caps = parse_caps(text)
+    if caps:
+        check_names(caps)  # an error changes nothing, not even earlier caps
+    if _ORIGINAL:
+        reset_register_caps()
     return apply_register_caps(caps) if caps else {}
