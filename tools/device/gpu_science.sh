@@ -15,7 +15,9 @@
 # benchmarks/generate.py after the proof, fused and newton, BENCH_W worlds, into results/),
 # TT_ARGS / TT_SECONDS (the trainer benchmark's options), TRITON_CHECK (1: check the Triton
 # belief recursion first and train with it only if it passes), RESIM (K: verify --resimulate K
-# on the release after the proof). Other DLO_DATA_* variables in the environment reach the job.
+# on the release after the proof), GEN_VARIANTS (e.g. "none;rope": benchmarks/generate.py times
+# them first and tools/device/pick_generation.py sets the variant, WORLDS, EPISODES and GEN_MIN
+# for three full waves within GEN_MAX minutes). Other DLO_DATA_* variables reach the job.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 W=${SCI_WORK:-/tmp/sci}
@@ -31,6 +33,14 @@ if [[ $mode == start ]]; then
   mkdir -p "$W/results"
   cat > "$W/job.sh" <<EOF
 cd "$PWD"
+if [[ -n "${GEN_VARIANTS:-}" ]]; then
+  echo "== generation kernel variants side by side, W=2048, \$(date -u +%H:%M:%S)"
+  timeout 480 python benchmarks/generate.py --device cuda:0 --worlds 2048 --seconds ${GV_SECONDS:-20} \
+    --max-registers-variants "${GEN_VARIANTS:-}" --json "$W/results/generate-variants.json"
+  if picked=\$(python tools/device/pick_generation.py "$W/results/generate-variants.json" --gen-max ${GEN_MAX:-17}); then
+    eval "\$picked"; echo "picked: \$PICKED"
+  fi
+fi
 if [[ -f benchmarks/check_triton_recursion.py && ${TRITON_CHECK:-1} == 1 ]]; then
   echo "== triton belief recursion against the torch path"
   timeout 240 python benchmarks/check_triton_recursion.py > "$W/results/check_triton.txt" 2>&1
@@ -46,7 +56,7 @@ echo "== trainer throughput, paper settings"
 for path in ${PATHS_TO_TRY:-fused newton}; do
   echo "== science proof, solver path \$path, \$(date -u +%H:%M:%S)"
   if python scripts/science_proof.py --work "$W/\$path" --solver-path "\$path" --device cuda:0 \
-      --episodes ${EPISODES:-2000} --worlds ${WORLDS:-2048} --gen-minutes ${GEN_MIN:-6} \
+      --episodes \${EPISODES:-${EPISODES:-2000}} --worlds \${WORLDS:-${WORLDS:-2048}} --gen-minutes \${GEN_MIN:-${GEN_MIN:-6}} \
       --fractions ${FRACTIONS:-1,0.1,0.01} --train-minutes ${TRAIN_MIN:-3.5,1.2,0.6} \
       --results "$W/results"; then
     break
@@ -80,5 +90,5 @@ tr '\r' '\n' < "$W/log" | grep -v "Warning\|warnings.warn" | awk 'length < 400' 
   > "$OUT/science-log.txt"
 cp "$W"/results/* "$OUT/" 2>/dev/null
 cp "$W/gpu.txt" "$OUT/" 2>/dev/null
-grep -h "tr/s\|wrote\|interrupted\|stopped\|RMSE\|error\|==\|steps/s\|graph" "$OUT/science-log.txt" | tail -n 40
+grep -h "picked\|PASS\|FAIL\|tr/s\|wrote\|interrupted\|stopped\|RMSE\|error\|==\|steps/s\|graph" "$OUT/science-log.txt" | tail -n 40
 [[ -f $W/finished ]] && echo "JOB FINISHED" || echo "JOB STILL RUNNING"
