@@ -117,7 +117,10 @@ def build_world(recipe: Recipe, n_worlds: int, device: str) -> World:
         lanes = fused_lanes(str(device))
         solver = FusedCableVBD(model, bodies_per_world=r.segments, lanes=lanes, **options)
     else:
+        from dlo_data.sim.rod_kernels import apply_from_env as rope_kernels_from_env
+
         solver = newton.solvers.SolverVBD(model, **options)
+        rope_kernels_from_env(solver, model)  # DLO_DATA_ROPE_KERNELS=1: ROD-only kernels
     world = World(
         model=model,
         solver=solver,
