@@ -63,12 +63,12 @@ def test_off_by_default_changes_nothing():
 
 def _tiny_model(joint: str):
     b = newton.ModelBuilder()
-    body = b.add_body(xform=wp.transform((0.0, 0.0, 1.0), wp.quat_identity()))
+    xform = wp.transform((0.0, 0.0, 1.0), wp.quat_identity())
+    body = b.add_link(xform=xform) if joint == "revolute" else b.add_body(xform=xform)
     b.add_shape_sphere(body, radius=0.1)
     if joint == "revolute":
-        b.add_joint_revolute(-1, body, axis=(0.0, 0.0, 1.0))
-    else:
-        b.add_joint_free(body)
+        b.add_articulation([b.add_joint_revolute(-1, body, axis=(0.0, 0.0, 1.0))])
+    b.color()
     return b.finalize(device="cpu")
 
 
