@@ -20,6 +20,11 @@ subprocess with `DLO_DATA_CUDA_MAX_REGISTERS` set to it, so Warp compiles that v
 
     python benchmarks/generate.py --device cuda:0 --worlds 2048 --seconds 40 \
         --max-registers-variants "none;accumulate_body_body_contacts_per_body=128"
+
+A variant may also be `rope` (sets `DLO_DATA_ROPE_KERNELS=1`: the ROD-only body solve and joint
+duals of dlo_data/sim/rod_kernels.py) or `rope+CAPS`, e.g.
+`"none;rope;rope+accumulate_body_body_contacts_per_body=128;accumulate_body_body_contacts_per_body=128"`.
+Every other variant runs with `DLO_DATA_ROPE_KERNELS` unset, whatever the caller's environment.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "dlo-data-
 
 GOAL = 1350.0
 CAPS_ENV = "DLO_DATA_CUDA_MAX_REGISTERS"  # dlo_data.sim.kernel_tuning.ENV, without importing it
+ROPE_ENV = "DLO_DATA_ROPE_KERNELS"  # dlo_data.sim.rod_kernels.ENV
 
 
 def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint: float | None):
@@ -112,7 +118,8 @@ def bench(recipe, worlds: int, device: str, seconds: float, poll: int, fpt_hint:
 def json_rows(rows: list[dict], recipe, device: str) -> list[dict]:  # noqa: ANN001
     """The rows as JSON objects: NaN (nothing measured) becomes null."""
     meta = {**stamp(device), "device": device, "recipe": recipe.name, "path": recipe.solver.path,
-            "max_registers": os.environ.get(CAPS_ENV, "").strip() or "none"}
+            "max_registers": os.environ.get(CAPS_ENV, "").strip() or "none",
+            "rope_kernels": _rope_on()}
     return [{**meta, **{k: (None if isinstance(v, float) and math.isnan(v) else v)
                         for k, v in r.items()}} for r in rows]
 
@@ -121,6 +128,25 @@ def _fail(message: str) -> NoReturn:
     """Bad input: one line on stderr, exit 2."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def _rope_on() -> bool:
+    return os.environ.get(ROPE_ENV, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def split_variant(variant: str) -> tuple[bool, str]:
+    """`"rope+name=N,name=N"` -> (rope kernels on, the caps text); `"none"` -> (False, "")."""
+    rope, caps = False, []
+    for part in (p.strip() for p in variant.split("+")):
+        if not part:
+            _fail(f"--max-registers-variants: empty part in {variant!r} (e.g. 'rope+NAME=N')")
+        if part.lower() == "rope":
+            if rope:
+                _fail(f"--max-registers-variants: 'rope' is given twice in {variant!r}")
+            rope = True
+        elif part.lower() != "none":
+            caps.append(part)
+    return rope, ",".join(caps)
 
 
 def parse_variants(text: str) -> list[str]:
@@ -134,12 +160,12 @@ def parse_variants(text: str) -> list[str]:
     try:
         names = set()
         for v in variants:
-            names |= set(parse_caps(v, source="--max-registers-variants"))
+            names |= set(parse_caps(split_variant(v)[1], source="--max-registers-variants"))
         if names:
             check_names(names, source="--max-registers-variants")
     except KernelTuningError as exc:
         _fail(str(exc))
-    if len(set(variants)) != len(variants):
+    if len({split_variant(v) for v in variants}) != len(variants):
         _fail(f"--max-registers-variants: a variant is given twice in {text!r}")
     return variants
 
@@ -161,7 +187,8 @@ def run_variants(a: argparse.Namespace, variants: list[str]) -> None:
                 cmd += ["--poll", str(a.poll)]
             for item in a.set:
                 cmd += ["--set", item]
-            env = {**os.environ, CAPS_ENV: "" if variant.lower() == "none" else variant}
+            rope, caps = split_variant(variant)
+            env = {**os.environ, CAPS_ENV: caps, ROPE_ENV: "1" if rope else ""}
             print(f"\n=== variant {i + 1}/{len(variants)}: {variant}", flush=True)
             t0 = time.perf_counter()
             rc = subprocess.run(cmd, env=env).returncode
@@ -210,9 +237,10 @@ def main() -> None:
                     help="override a recipe value, e.g. --set solver.broad_phase=sap")
     ap.add_argument("--json", type=Path, metavar="FILE",
                     help="write the measured rows here (card, date, commit, W, path, ...)")
-    ap.add_argument("--max-registers-variants", metavar="'none;NAME=N,...;...'",
-                    help="run each register-cap variant (DLO_DATA_CUDA_MAX_REGISTERS) in a "
-                         "fresh process and compare them")
+    ap.add_argument("--max-registers-variants", metavar="'none;NAME=N,...;rope;rope+NAME=N'",
+                    help="run each variant in a fresh process and compare them: register caps "
+                         "(DLO_DATA_CUDA_MAX_REGISTERS), 'rope' (DLO_DATA_ROPE_KERNELS=1) or both "
+                         "joined by '+'")
     a = ap.parse_args()
     from dlo_data.sim.generate import warp_setup
 
@@ -237,7 +265,8 @@ def main() -> None:
     seconds = a.seconds or (60.0 if cuda else 45.0)
     poll = a.poll or (20 if cuda else 1)
     print(f"overrides: {a.set or 'none'}; register caps: "
-          f"{os.environ.get(CAPS_ENV, '').strip() or 'none'}; solver {recipe.solver}")
+          f"{os.environ.get(CAPS_ENV, '').strip() or 'none'}; rope kernels "
+          f"{'on' if _rope_on() else 'off'}; solver {recipe.solver}")
     print(f"recipe {recipe.name}: {recipe.solver.substeps} substeps x {recipe.solver.iterations} "
           f"iterations per 1/{recipe.solver.fps:g} s frame, {recipe.manip_frames} manipulation "
           f"frames; device {a.device}; {seconds:g} s per W", flush=True)

@@ -158,7 +158,7 @@ def rope_kernels(check_version: bool = True) -> tuple[Any, Any]:
 
     if check_version and not str(newton.__version__).startswith(NEWTON_SERIES):
         raise RopeKernelsUnavailable(
-            f"Newton {newton.__version__} is not the {NEWTON_SERIES}x the derivation was written for"
+            f"Newton {newton.__version__} is not the {NEWTON_SERIES}x the anchors were written for"
         )
     src = derive_sources(newton_sources())
     # Newton's module globals (its @wp.func helpers, JointType, wp), under our own module name,
