@@ -10,6 +10,9 @@ That lets a kernel change be judged on a CPU-only machine before a GPU lease is 
     python benchmarks/kernel_resources.py                     # the fused path, sm_90 (H100/H200)
     python benchmarks/kernel_resources.py --module newton     # Newton's contact kernel
     python benchmarks/kernel_resources.py --module newton-solve  # Newton's body solve
+    python benchmarks/kernel_resources.py --module rope-solve    # its ROD-only version
+    python benchmarks/kernel_resources.py --module newton-duals  # Newton's joint duals
+    python benchmarks/kernel_resources.py --module rope-duals    # their ROD-only version
     python benchmarks/kernel_resources.py --json out.json
     python benchmarks/kernel_resources.py --max-registers accumulate_body_body_contacts_per_body=128
     python benchmarks/kernel_resources.py --sweep 64,96,128,168   # Newton's 4 hot kernels, a table
@@ -107,6 +110,9 @@ def cubin_kernels(path: Path) -> list[dict]:
     return rows
 
 
+MODULES = ("fused", "newton", "newton-solve", "newton-duals", "rope-solve", "rope-duals")
+
+
 def _module(which: str):
     if which == "fused":
         from dlo_data.sim import fused
@@ -118,7 +124,16 @@ def _module(which: str):
         return rk.accumulate_body_body_contacts_per_body.module
     if which == "newton-solve":  # the body solve: 30.2 %
         return rk.create_solve_rigid_body(False).module
-    raise SystemExit(f"error: --module must be fused, newton or newton-solve, not {which!r}")
+    if which == "newton-duals":  # the joint duals: 7.8 %
+        return rk.update_duals_joint.module
+    if which in ("rope-solve", "rope-duals"):  # DLO_DATA_ROPE_KERNELS=1 (sim/rod_kernels.py)
+        from dlo_data.sim.rod_kernels import adopt_options, rope_kernels
+
+        solve, duals = rope_kernels()
+        adopt_options(solve, rk.create_solve_rigid_body(False))  # the solver's fast_math etc.
+        adopt_options(duals, rk.update_duals_joint)
+        return (solve if which == "rope-solve" else duals).module
+    raise SystemExit(f"error: --module must be one of {', '.join(MODULES)}, not {which!r}")
 
 
 def _compile(module, arch: int, out: Path) -> tuple[list[dict], float]:
@@ -213,8 +228,10 @@ def _fail(message: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--module", default="fused",
-                   help="fused (our path), newton (its contact kernel), newton-solve (body solve)")
+    p.add_argument("--module", default="fused", choices=MODULES,
+                   help="fused (our path), newton (its contact kernel), newton-solve (body "
+                        "solve), newton-duals (joint duals), rope-solve / rope-duals (their "
+                        "ROD-only versions, DLO_DATA_ROPE_KERNELS=1)")
     p.add_argument("--max-registers", metavar="NAME=N,...",
                    help="cap Newton kernels by function name and print those kernels")
     p.add_argument("--sweep", metavar="N,N,...",

@@ -144,7 +144,7 @@ def test_rope_kernels_compile_for_sm90_with_fewer_registers(tmp_path):
     solve, duals = rod_kernels.rope_kernels()
     for generic, rope in ((rk.create_solve_rigid_body(False), solve),
                           (rk.update_duals_joint, duals)):
-        rod_kernels._adopt_options(rope, generic)
+        rod_kernels.adopt_options(rope, generic)
         (g, *_), _ = tool._compile(generic.module, 90, tmp_path)
         (r, *_), _ = tool._compile(rope.module, 90, tmp_path)
         assert r["registers"] < g["registers"], (g, r)

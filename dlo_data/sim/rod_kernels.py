@@ -190,7 +190,7 @@ def refusal(model: Any) -> str | None:
     return None
 
 
-def _adopt_options(derived: Any, original: Any) -> None:
+def adopt_options(derived: Any, original: Any) -> None:
     """Give a derived kernel the module options the solver set on Newton's (fast_math,
     deterministic; not block_dim, which is the derived module's own) and Newton's kernel's
     register cap, if any."""
@@ -229,8 +229,8 @@ def install(solver: Any, model: Any, kernels: Callable[[], tuple[Any, Any]] = ro
         solve, duals = kernels()
     except RopeKernelsUnavailable as exc:
         return f"rope kernels: not applied, Newton's kernels run ({exc})"
-    _adopt_options(solve, solver._solve_rigid_body_kernel)
-    _adopt_options(duals, sv.update_duals_joint)
+    adopt_options(solve, solver._solve_rigid_body_kernel)
+    adopt_options(duals, sv.update_duals_joint)
     solver._solve_rigid_body_kernel = solve
     inner = solver._solve_rigid_body_iteration
 
