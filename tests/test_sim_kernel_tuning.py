@@ -146,6 +146,30 @@ def test_benchmark_variants_are_checked_before_any_runs():
                            "update_duals_joints")
 
 
+def test_benchmark_variants_name_the_rope_kernels_and_caps_joined_by_plus(monkeypatch):
+    import importlib.util
+
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))  # its _provenance, as when run
+
+    spec = importlib.util.spec_from_file_location("generate_bench",
+                                                  REPO / "benchmarks" / "generate.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.split_variant("none") == (False, "")
+    assert bench.split_variant("rope") == (True, "")
+    assert bench.split_variant("rope+accumulate_body_body_contacts_per_body=128") == (
+        True, "accumulate_body_body_contacts_per_body=128")
+    assert bench.split_variant("solve_rigid_body=168,update_duals_joint=96") == (
+        False, "solve_rigid_body=168,update_duals_joint=96")
+    assert bench.parse_variants("none;rope;rope+solve_rigid_body=168;solve_rigid_body=168") == [
+        "none", "rope", "rope+solve_rigid_body=168", "solve_rigid_body=168"]
+    for bad in ("rope+", "rope+rope", "rope;rope", "rope+solve_rigid_body=168;"
+                "solve_rigid_body=168+rope", "rope+solve_rigid_bodies=168"):
+        with pytest.raises(SystemExit) as exc:
+            bench.parse_variants(bad)
+        assert exc.value.code == 2
+
+
 @pytest.mark.slow
 def test_capped_kernels_give_the_same_episode_bit_for_bit_on_cpu(monkeypatch, restore):
     pytest.importorskip("newton")

@@ -34,7 +34,7 @@ def _states(monkeypatch, on: bool):
     runner = BatchRunner(recipe, 2, "cpu")
     swapped = getattr(runner.world.solver, "_dlo_rope_kernels", None)
     assert (swapped is not None) == on
-    records = list(run_episodes(recipe, 3, [0, 1], runner))
+    records = sorted(run_episodes(recipe, 3, [0, 1], runner), key=lambda r: r.episode_id)
     s = runner.world.state_0
     return records, s.body_q.numpy().copy(), s.body_qd.numpy().copy()
 
