@@ -167,7 +167,7 @@ def rope_kernels(check_version: bool = True) -> tuple[Any, Any]:
     namespace["__name__"] = _NAMESPACE
     module = types.ModuleType(_NAMESPACE)
     module.__dict__.update(namespace)
-    sys.modules.setdefault(_NAMESPACE, module)
+    sys.modules[_NAMESPACE] = module  # the derivation in force (a rebuild replaces it)
     namespace = module.__dict__
     _exec_source(src["force_hessian"], "evaluate_rod_joint_force_hessian", namespace)
     _exec_source(src["solve"], "create_solve_rod_body", namespace)
