@@ -123,6 +123,18 @@ def test_another_newton_version_is_refused(monkeypatch):
         rod_kernels.rope_kernels.cache_clear()
 
 
+def test_a_derived_source_that_does_not_build_is_refused(monkeypatch):
+    real = rod_kernels.derive_sources
+    monkeypatch.setattr(rod_kernels, "derive_sources",
+                        lambda s: {**real(s), "duals": "def update_duals_rod_joint(:\n"})
+    rod_kernels.rope_kernels.cache_clear()
+    try:
+        with pytest.raises(rod_kernels.RopeKernelsUnavailable, match="does not build: SyntaxError"):
+            rod_kernels.rope_kernels()
+    finally:
+        rod_kernels.rope_kernels.cache_clear()
+
+
 def test_derived_sources_keep_only_the_rod_branch():
     src = rod_kernels.derive_sources(rod_kernels.newton_sources())
     for text in (src["force_hessian"], src["duals"]):

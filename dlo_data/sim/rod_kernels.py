@@ -169,10 +169,15 @@ def rope_kernels(check_version: bool = True) -> tuple[Any, Any]:
     module.__dict__.update(namespace)
     sys.modules[_NAMESPACE] = module  # the derivation in force (a rebuild replaces it)
     namespace = module.__dict__
-    _exec_source(src["force_hessian"], "evaluate_rod_joint_force_hessian", namespace)
-    _exec_source(src["solve"], "create_solve_rod_body", namespace)
-    _exec_source(src["duals"], "update_duals_rod_joint", namespace)
-    return namespace["create_solve_rod_body"](False), namespace["update_duals_rod_joint"]
+    try:
+        _exec_source(src["force_hessian"], "evaluate_rod_joint_force_hessian", namespace)
+        _exec_source(src["solve"], "create_solve_rod_body", namespace)
+        _exec_source(src["duals"], "update_duals_rod_joint", namespace)
+        return namespace["create_solve_rod_body"](False), namespace["update_duals_rod_joint"]
+    except Exception as exc:  # noqa: BLE001 - any failure of the edited source: use Newton's
+        raise RopeKernelsUnavailable(
+            f"the derived source does not build: {type(exc).__name__}: {exc}"
+        ) from exc
 
 
 def refusal(model: Any) -> str | None:
