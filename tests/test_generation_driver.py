@@ -124,8 +124,8 @@ def test_run_episodes_needs_only_the_runner_interface() -> None:
 def test_the_runner_is_built_in_one_place() -> None:
     built = sorted(str(p.relative_to(PKG)) for p in PKG.rglob("*.py")
                    if "BatchRunner(" in p.read_text())
-    # driver.make_runner; resimulate.py rebuilds a stored run's worlds (not a generation run)
-    assert built == ["sim/driver.py", "sim/resimulate.py"], built
+    # driver.make_runner: generate, Ray and resimulate (a stored run's worlds) all go through it
+    assert built == ["sim/driver.py"], built
 
 
 # -- the writer's commit policy and manifest ---------------------------------------------------

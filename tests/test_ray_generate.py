@@ -34,14 +34,13 @@ def ray_local():
 @pytest.fixture(scope="module")
 def single_process(tmp_path_factory) -> Path:
     """The same recipe and seed generated in one process, the reference."""
-    from dlo_data.sim.batch import BatchRunner
-    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.driver import make_runner, run_episodes
     from dlo_data.sim.recipe import load_recipe
     from dlo_data.store.writer import DatasetWriter
 
     out = tmp_path_factory.mktemp("single") / "ds"
     recipe = load_recipe(RECIPE)
-    runner = BatchRunner(recipe, 2, "cpu")
+    runner = make_runner(recipe, 2, "cpu")
     with DatasetWriter(out, source={"kind": "sim", "recipe_name": recipe.name, "seed": 0},
                        rules=recipe.rules()) as w:
         for rec in run_episodes(recipe, 0, range(N_EPISODES), runner):
@@ -159,8 +158,7 @@ def test_ray_applies_recipe_overrides_and_records_its_worlds(ray_local, tmp_path
     """--solver-path and other overrides reach the actors: the Ray dataset equals a local run
     of the overridden recipe, and both manifests name the same recipe and the worlds used."""
     from dlo_data.distributed.ray_generate import generate_on_ray
-    from dlo_data.sim.batch import BatchRunner
-    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.driver import make_runner, run_episodes
     from dlo_data.sim.recipe import load_recipe, with_overrides
     from dlo_data.store.manifest import load_manifest
     from dlo_data.store.writer import DatasetWriter
@@ -169,7 +167,7 @@ def test_ray_applies_recipe_overrides_and_records_its_worlds(ray_local, tmp_path
     recipe = with_overrides(load_recipe(RECIPE), overrides)
     local = tmp_path / "local"
     with DatasetWriter(local, source={"kind": "sim"}, rules=recipe.rules()) as w:
-        for rec in run_episodes(recipe, 0, range(2), BatchRunner(recipe, 1, "cpu")):
+        for rec in run_episodes(recipe, 0, range(2), make_runner(recipe, 1, "cpu")):
             w.add(rec)
     out = tmp_path / "ray"
     generate_on_ray(RECIPE, str(out), episodes=2, seed=0, worlds=1, progress=False,

@@ -158,8 +158,7 @@ def resimulate(
     origins = {e: _origin(m, e, m.episodes.recipe_id[pos[e]], path) for e in chosen}
     _require_sim()
     warp_setup()
-    from dlo_data.sim.batch import BatchRunner
-    from dlo_data.sim.driver import run_episodes
+    from dlo_data.sim.driver import make_runner, run_episodes
 
     t0 = time.perf_counter()
     first = origins[chosen[0]]
@@ -175,7 +174,7 @@ def resimulate(
                                "the manifest was edited", file=str(path / "manifest.json"))
         report.solver_path = recipe.solver.path
         by_original = {origins[e].original: e for e in members}
-        runner = BatchRunner(recipe, min(worlds or len(members), len(members)), device)
+        runner = make_runner(recipe, worlds or len(members), device, episodes=len(members))
         attempts = {origins[e].original: origins[e].attempt for e in members}
         for rec in run_episodes(recipe, seed, sorted(by_original), runner, check=False,
                                 first_attempt=attempts):
