@@ -130,7 +130,8 @@ def records_to_table(
 def fixed_list_view(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) -> np.ndarray:
     """Zero-copy numpy view of a fixed_size_list column (one chunk), reshaped per row.
 
-    Null rows keep their (zeroed) child slots, so the view has one entry per row.
+    Null rows keep their (zeroed) child slots, so the view has one entry per row. Bools are
+    bit-packed in Arrow, so a bool vector is a (small) copy, one byte per value.
     """
     if isinstance(column, pa.ChunkedArray):
         arr = column.chunk(0) if column.num_chunks == 1 else column.combine_chunks()
@@ -138,10 +139,11 @@ def fixed_list_view(column: pa.ChunkedArray | pa.Array, shape: tuple[int, ...]) 
         arr = column
     size = arr.type.list_size
     values = arr.values.slice(arr.offset * size, len(arr) * size)
+    boolean = pa.types.is_boolean(values.type)
     if values.null_count:  # nullable columns (actions on last rows): small, copy with zeros
-        flat = values.fill_null(0).to_numpy(zero_copy_only=False)
+        flat = values.fill_null(False if boolean else 0).to_numpy(zero_copy_only=False)
     else:
-        flat = values.to_numpy(zero_copy_only=True)
+        flat = values.to_numpy(zero_copy_only=not boolean)
     return flat.reshape(len(arr), *shape)
 
 

@@ -157,8 +157,7 @@ def table_values(table: pa.Table, specs: Sequence[FieldSpec]) -> dict[str, Value
             continue
         col = table.column(f.name)
         if f.shape:
-            out[f.name] = Values(_vector(col, tuple(f.shape)) if f.type == "bool" else
-                                 fixed_list_view(col, tuple(f.shape)), np.ones(n, bool))
+            out[f.name] = Values(fixed_list_view(col, tuple(f.shape)), np.ones(n, bool))
             continue
         present = col.is_valid().to_numpy(zero_copy_only=False)
         if f.type == "string":
@@ -166,14 +165,6 @@ def table_values(table: pa.Table, specs: Sequence[FieldSpec]) -> dict[str, Value
         else:
             out[f.name] = Values(scalar_view(col), present)
     return out
-
-
-def _vector(col: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
-    """A fixed_size_list column of bools as (rows, *shape) (no zero-copy view of bits)."""
-    arr = col.combine_chunks()
-    size = arr.type.list_size
-    flat = arr.values.slice(arr.offset * size, len(arr) * size).fill_null(False)
-    return flat.to_numpy(zero_copy_only=False).reshape(len(arr), *shape)
 
 
 def _dtype(f: FieldSpec) -> Any:
