@@ -5,12 +5,19 @@ same run. Also the cost of read checksums: the same data written with and withou
 the same way. The MCAP twin in protobuf (the default) and in JSON (before issue 34), with
 its size against the Parquet shards. Usage:
 python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
+
+Against another tree, side by side in one run (`benchmarks/_side_by_side.py`): write (Parquet
++ MCAP twin, the default, and Parquet alone), read and decode, wall and CPU seconds, each
+tree's `dlo_data` running this same script, alternating, median of the paired ratios:
+python benchmarks/store.py --episodes 300 --against 7cb8f94 --rounds 7
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -24,12 +31,65 @@ def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def measure(episodes: int, out: Path) -> dict[str, float]:
+    """One round of the side-by-side comparison, with only the API every compared tree has
+    (`DatasetWriter(write_mcap=)`, `open_dataset`, `transitions`, `blocks`): wall and CPU
+    seconds of the default write (Parquet + MCAP twin), a Parquet-only write, a read of every
+    transition and a decode of every row group."""
+    from _side_by_side import imported_from
+
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    eps = [random_episode(e, t=56, seed=0) for e in range(episodes)]
+    got: dict[str, float] = {}
+
+    def timed(name: str, fn) -> None:  # noqa: ANN001 - a thunk
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        got[f"{name} wall_s"] = time.perf_counter() - w0
+        got[f"{name} cpu_s"] = time.process_time() - c0
+
+    def write(root: Path, mcap: bool) -> None:
+        with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap) as w:
+            for r in eps:
+                w.add(r)
+
+    def read(root: Path) -> None:
+        for tr in open_dataset(root).transitions():
+            float(tr.next_state.sum(dtype=np.float64))
+
+    def decode(root: Path) -> None:
+        ds = open_dataset(root)
+        for s in ds.manifest.shards:
+            ds.blocks(s.id)
+
+    timed("write parquet+mcap", lambda: write(out / "both", True))
+    timed("write parquet", lambda: write(out / "parquet", False))
+    timed("read", lambda: read(out / "both"))
+    timed("decode", lambda: decode(out / "both"))
+    got["dlo_data_from"] = imported_from()  # type: ignore[assignment]
+    shutil.rmtree(out, ignore_errors=True)
+    return got
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("/tmp/dlo-store-bench"))
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--against", metavar="REF", help="a git ref or folder: compare with it "
+                    "side by side (benchmarks/_side_by_side.py) instead of the full table")
+    ap.add_argument("--rounds", type=int, default=7, help="rounds per tree with --against")
+    ap.add_argument("--measure-json", type=Path, metavar="DIR", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.measure_json is not None:  # one round of a side-by-side run, as a child
+        print(json.dumps(measure(args.episodes, args.measure_json)))
+        return
+    if args.against is not None:
+        from _side_by_side import compare
+
+        sys.exit(compare(Path(__file__).resolve(), args.against,
+                         ["--episodes", str(args.episodes)], args.rounds, args.out))
     shutil.rmtree(args.out, ignore_errors=True)
     args.out.mkdir(parents=True)
     eps = [random_episode(e, t=56, seed=0) for e in range(args.episodes)]
