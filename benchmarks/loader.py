@@ -11,11 +11,19 @@ script prints both checks.
 
     python benchmarks/loader.py                      # builds 2,000 x 56 synthetic episodes
     python benchmarks/loader.py --root /data/sim     # an existing dataset
+
+Against another tree, side by side in one run (`benchmarks/_side_by_side.py`): the column
+cache build and dlo-data's 0-worker throughput (transitions, transitions + phi + normaliser,
+windows) at the largest `--batches`, wall and per CPU-second, each tree's `dlo_data` running
+this same script on a dataset it wrote itself, alternating, median of the paired ratios:
+
+    python benchmarks/loader.py --episodes 500 --batches 256 4096 --against 7cb8f94 --rounds 7
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -156,6 +164,36 @@ class _Synced:
             yield b
 
 
+def measure(args: argparse.Namespace, work: Path) -> dict[str, float]:
+    """One round of the side-by-side comparison with only the API every compared tree has: the
+    dataset is written once per tree (kept in `work` between rounds, not timed), the column
+    cache is built afresh each round (timed), then each 0-worker dlo-data cell for `--seconds`."""
+    from _side_by_side import imported_from
+
+    root = work / "ds"
+    if not (root / "manifest.json").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        build(root, args.episodes, args.transitions)
+    cache = work / "cache"
+    shutil.rmtree(cache, ignore_errors=True)
+    got: dict[str, float] = {}
+    w0, c0 = time.perf_counter(), time.process_time()
+    trans = TransitionDataset(root, cache_dir=cache)
+    trans.columns()
+    windows = WindowDataset(root, K, cache_dir=cache)
+    phi = TransitionDataset(root, cache_dir=cache, features=("phi",), normalizer=True)
+    got["column cache wall_s"] = time.perf_counter() - w0
+    got["column cache cpu_s"] = time.process_time() - c0
+    for what, ds in (("transitions", trans), ("trans.+phi,norm", phi), (f"windows k={K}", windows)):
+        for b in args.batches:
+            r, c = throughput(lambda ds=ds, b=b: make_loader(ds, b, seed=0), args.seconds)
+            got[f"{what} b={b} /s"] = r
+            got[f"{what} b={b} /cpu-s"] = c
+    shutil.rmtree(cache, ignore_errors=True)
+    got["dlo_data_from"] = imported_from()  # type: ignore[assignment]
+    return got
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, help="existing dataset folder (default: synthetic)")
@@ -167,8 +205,25 @@ def main() -> None:
     ap.add_argument("--device", default=None, help="also time the device-resident path (cuda)")
     ap.add_argument("--loaders", nargs="+", default=["dlo-data", "hf datasets", "pyarrow rows"],
                     help="subset of loaders to time (the ratio needs dlo-data and hf datasets)")
+    ap.add_argument("--against", metavar="REF", help="a git ref or folder: compare dlo-data's "
+                    "loader with it side by side (benchmarks/_side_by_side.py)")
+    ap.add_argument("--rounds", type=int, default=7, help="rounds per tree with --against")
+    ap.add_argument("--measure-json", type=Path, metavar="DIR", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.measure_json is not None:  # one round of a side-by-side run, as a child
+        print(json.dumps(measure(args, args.measure_json)))
+        return
+    if args.against is not None:
+        from _side_by_side import compare
+
+        argv = ["--episodes", str(args.episodes), "--transitions", str(args.transitions),
+                "--seconds", str(args.seconds), "--batches", *map(str, args.batches)]
+        work = Path(tempfile.mkdtemp(prefix="dlo-bench-sbs-"))
+        try:
+            sys.exit(compare(Path(__file__).resolve(), args.against, argv, args.rounds, work))
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     t_start = time.perf_counter()
     print(f"load average (1, 5, 15 min) at the start: {os.getloadavg()}; "
           f"{os.cpu_count()} CPUs; torch threads 1")

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dlo_data import DatasetWriter, open_dataset
+from dlo_data.records import EpisodeRecord
 from dlo_data.synthetic import random_episode
 
 
@@ -31,16 +32,34 @@ def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def measure(episodes: int, out: Path) -> dict[str, float]:
+def with_every_diagnostic(rec: EpisodeRecord, rng: np.random.Generator) -> EpisodeRecord:
+    """`rec` with every diagnostic of the schema filled, as a generated episode has them (the
+    synthetic one has two): what `/rope/columns` carries for simulated data."""
+    from dlo_data.records import DIAGNOSTIC_SHAPES
+    from dlo_data.schema import current_schema
+
+    t = rec.n_transitions
+    for name, shape in DIAGNOSTIC_SHAPES.items():
+        if current_schema().field(name).type == "bool":
+            rec.diagnostics[name] = rng.random((t, *shape)) < 0.1
+        else:
+            rec.diagnostics[name] = rng.uniform(0, 0.5, (t, *shape)).astype(np.float32)
+    return rec
+
+
+def measure(episodes: int, out: Path, full: bool) -> dict[str, float]:
     """One round of the side-by-side comparison, with only the API every compared tree has
     (`DatasetWriter(write_mcap=)`, `open_dataset`, `transitions`, `blocks`): wall and CPU
     seconds of the default write (Parquet + MCAP twin), a Parquet-only write, a read of every
-    transition and a decode of every row group."""
+    transition and a decode of every row group. `full`: every diagnostic filled."""
     from _side_by_side import imported_from
 
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
+    rng = np.random.default_rng(0)
     eps = [random_episode(e, t=56, seed=0) for e in range(episodes)]
+    if full:
+        eps = [with_every_diagnostic(r, rng) for r in eps]
     got: dict[str, float] = {}
 
     def timed(name: str, fn) -> None:  # noqa: ANN001 - a thunk
@@ -80,16 +99,19 @@ def main() -> None:
     ap.add_argument("--against", metavar="REF", help="a git ref or folder: compare with it "
                     "side by side (benchmarks/_side_by_side.py) instead of the full table")
     ap.add_argument("--rounds", type=int, default=7, help="rounds per tree with --against")
+    ap.add_argument("--every-diagnostic", action="store_true", help="with --against: fill every "
+                    "diagnostic column, as generated data has them (synthetic episodes have 2)")
     ap.add_argument("--measure-json", type=Path, metavar="DIR", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.measure_json is not None:  # one round of a side-by-side run, as a child
-        print(json.dumps(measure(args.episodes, args.measure_json)))
+        print(json.dumps(measure(args.episodes, args.measure_json, args.every_diagnostic)))
         return
     if args.against is not None:
         from _side_by_side import compare
 
-        sys.exit(compare(Path(__file__).resolve(), args.against,
-                         ["--episodes", str(args.episodes)], args.rounds, args.out))
+        argv = ["--episodes", str(args.episodes)] + (
+            ["--every-diagnostic"] if args.every_diagnostic else [])
+        sys.exit(compare(Path(__file__).resolve(), args.against, argv, args.rounds, args.out))
     shutil.rmtree(args.out, ignore_errors=True)
     args.out.mkdir(parents=True)
     eps = [random_episode(e, t=56, seed=0) for e in range(args.episodes)]
