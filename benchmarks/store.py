@@ -51,7 +51,8 @@ def measure(episodes: int, out: Path, full: bool) -> dict[str, float]:
     """One round of the side-by-side comparison, with only the API every compared tree has
     (`DatasetWriter(write_mcap=)`, `open_dataset`, `transitions`, `blocks`): wall and CPU
     seconds of the default write (Parquet + MCAP twin), a Parquet-only write, a read of every
-    transition and a decode of every row group. `full`: every diagnostic filled."""
+    transition and a decode of every row group (those two best of 3: they are short). `full`:
+    every diagnostic filled."""
     from _side_by_side import imported_from
 
     shutil.rmtree(out, ignore_errors=True)
@@ -62,11 +63,15 @@ def measure(episodes: int, out: Path, full: bool) -> dict[str, float]:
         eps = [with_every_diagnostic(r, rng) for r in eps]
     got: dict[str, float] = {}
 
-    def timed(name: str, fn) -> None:  # noqa: ANN001 - a thunk
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        got[f"{name} wall_s"] = time.perf_counter() - w0
-        got[f"{name} cpu_s"] = time.process_time() - c0
+    def timed(name: str, fn, best_of: int = 1) -> None:  # noqa: ANN001 - a thunk
+        """Wall and CPU seconds of `fn`, the least of `best_of` calls (reads are short)."""
+        walls, cpus = [], []
+        for _ in range(best_of):
+            w0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            walls.append(time.perf_counter() - w0)
+            cpus.append(time.process_time() - c0)
+        got[f"{name} wall_s"], got[f"{name} cpu_s"] = min(walls), min(cpus)
 
     def write(root: Path, mcap: bool) -> None:
         with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap) as w:
@@ -84,8 +89,8 @@ def measure(episodes: int, out: Path, full: bool) -> dict[str, float]:
 
     timed("write parquet+mcap", lambda: write(out / "both", True))
     timed("write parquet", lambda: write(out / "parquet", False))
-    timed("read", lambda: read(out / "both"))
-    timed("decode", lambda: decode(out / "both"))
+    timed("read", lambda: read(out / "both"), best_of=3)
+    timed("decode", lambda: decode(out / "both"), best_of=3)
     got["dlo_data_from"] = imported_from()  # type: ignore[assignment]
     shutil.rmtree(out, ignore_errors=True)
     return got
