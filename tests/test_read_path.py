@@ -8,6 +8,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -220,3 +221,34 @@ def test_a_missing_shard_read_without_the_open_checks_is_one_error(two_shards: P
     (two_shards / ds.manifest.shards[0].parquet.path).unlink()
     with pytest.raises(ShardOpenError, match="cannot read the shard"):
         ds.episode(int(ds.episode_ids[0]))
+
+
+def test_iter_blocks_decodes_only_the_columns_asked_yet_checks_every_byte(two_shards: Path
+                                                                          ) -> None:
+    """`Dataset.iter_blocks(columns=)`: a Block's own columns plus the ones named (those the
+    shard has), the same arrays as a full decode; the row group's CRC-32 still covers the
+    columns left undecoded, so a flipped byte in a string column is found either way."""
+    from dlo_data.store.sources import BLOCK_COLUMNS
+
+    ds = open_dataset(two_shards)
+    full = list(ds.iter_blocks(0))
+    some = list(ds.iter_blocks(0, columns=["settle_time", "a_column_written_later"]))
+    bare = list(ds.iter_blocks(0, columns=[]))
+    assert "source" in full[0].table.column_names
+    assert set(some[0].table.column_names) == {*BLOCK_COLUMNS, "settle_time"}
+    assert set(bare[0].table.column_names) == set(BLOCK_COLUMNS)
+    for a, b in zip(full, bare, strict=True):
+        assert a.first_row == b.first_row
+        for f in ("states", "episode_id", "step", "active", "index", "delta"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+    path = ds.shard_path(0)
+    md = pq.read_metadata(path)
+    (chunk,) = [md.row_group(0).column(j) for j in range(md.num_columns)
+                if md.row_group(0).column(j).path_in_schema == "source"]
+    raw = bytearray(path.read_bytes())
+    raw[chunk.data_page_offset + chunk.total_compressed_size // 2] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    for columns in (None, []):
+        with pytest.raises(DatasetCorruptError, match="(?i)crc"):
+            list(open_dataset(two_shards).iter_blocks(0, columns=columns))

@@ -10,7 +10,7 @@ facade `dlo_data.open_dataset` hands in a row-group or remote source instead.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -154,9 +154,15 @@ class Dataset:
         """Decoded row groups of one shard (the source caches them)."""
         return self.source.shard_blocks(self._shards[shard_id])
 
-    def iter_blocks(self, shard_id: int) -> Iterator[Block]:
-        """Decoded row groups of one shard in turn, none kept (stream a dataset once)."""
-        return self.source.iter_blocks(self._shards[shard_id])
+    def iter_blocks(self, shard_id: int, columns: Sequence[str] | None = None
+                    ) -> Iterator[Block]:
+        """Decoded row groups of one shard in turn, none kept (stream a dataset once).
+
+        `columns=None` decodes every column; a list decodes only what a `Block` needs
+        (`sources.BLOCK_COLUMNS`) and these, so a consumer that wants states and actions skips
+        decoding the strings and diagnostics (the torch column cache: `columns=[]`, or its extra
+        columns). A named column the shard lacks is absent from `Block.table`."""
+        return self.source.iter_blocks(self._shards[shard_id], columns)
 
     def _locate(self, episode_id: int) -> tuple[Block, int, int]:
         """The block holding an episode, the episode's first row in it, and its row count."""

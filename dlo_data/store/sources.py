@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -25,12 +25,14 @@ import pyarrow as pa
 
 from dlo_data.errors import DatasetCorruptError, DloDataError
 from dlo_data.schema import current_schema
-from dlo_data.store.arrow_table import decode_rows
+from dlo_data.store.arrow_table import ACTION_COLUMNS, decode_rows
 from dlo_data.store.manifest import ShardEntry
 from dlo_data.store.row_groups import Lru, RowGroupCache
 from dlo_data.store.shard_reader import ShardReader
 
 N_SEG = current_schema().n_segments
+# What every Block decodes (`decode_rows`); `iter_blocks(columns=)` adds only the ones named.
+BLOCK_COLUMNS = ("episode_id", "step", "timestamp", "state", *ACTION_COLUMNS)
 
 
 @dataclass
@@ -70,9 +72,11 @@ class BlockSource(Protocol):
         """Every row group of the shard, decoded (whole-dataset reads such as `arrays()`)."""
         ...
 
-    def iter_blocks(self, shard: ShardEntry) -> Iterator[Block]:
+    def iter_blocks(self, shard: ShardEntry,
+                    columns: Sequence[str] | None = None) -> Iterator[Block]:
         """Every row group of the shard decoded in turn and not kept (streaming whole datasets
-        once, as the torch column cache does, without a decoded shard in memory)."""
+        once, as the torch column cache does, without a decoded shard in memory). `columns`:
+        decode only `BLOCK_COLUMNS` and these (the ones the shard has) instead of every one."""
         ...
 
     def episode_block(self, shard: ShardEntry, episode_id: int, row: int, rows: int) -> Block:
@@ -143,10 +147,17 @@ class ShardCache:
 OPEN_SHARDS = 32  # shards one source keeps open (footers parsed and checked; a file each)
 
 
-def _blocks_of(reader: ShardReader) -> Iterator[Block]:
-    """Each row group of an opened shard as a Block, its CRC-32 checked before decoding."""
+def _blocks_of(reader: ShardReader, columns: Sequence[str] | None = None) -> Iterator[Block]:
+    """Each row group of an opened shard as a Block, its CRC-32 checked before decoding (the
+    whole group's bytes: a pushdown skips decoding columns, not checking them). `columns`:
+    `BLOCK_COLUMNS` and these, where the shard has them (one written before a column lacks
+    it: the block's table does too, as it would reading every column)."""
+    wanted: list[str] | None = None
+    if columns is not None:
+        have = set(reader.file.schema_arrow.names)
+        wanted = [c for c in dict.fromkeys((*BLOCK_COLUMNS, *columns)) if c in have]
     for g in range(reader.num_row_groups):
-        table = reader.read_group(g)
+        table = reader.read_group(g, wanted)
         try:
             yield Block.from_table(table, reader.starts[g])
         except DatasetCorruptError as exc:
@@ -184,8 +195,9 @@ class LocalShards:
         return self.open_shards.get(shard.id, lambda: ShardReader(
             self.shard_path(shard), footer_crc32=shard.footer_crc32))
 
-    def iter_blocks(self, shard: ShardEntry) -> Iterator[Block]:
-        return _blocks_of(self.open_shard(shard))
+    def iter_blocks(self, shard: ShardEntry,
+                    columns: Sequence[str] | None = None) -> Iterator[Block]:
+        return _blocks_of(self.open_shard(shard), columns)
 
     def shard_blocks(self, shard: ShardEntry) -> list[Block]:
         cached = self.shards.get(shard.id)

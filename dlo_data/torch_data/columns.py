@@ -220,7 +220,8 @@ def _decode_into(
 ) -> None:
     """Stream every shard's row groups into the preallocated column arrays, through the
     store's reader (`Dataset.iter_blocks`: footer CRC-32 and schema version checked when the
-    shard is opened, each row group's CRC-32 before it is decoded).
+    shard is opened, each row group's CRC-32 before it is decoded), only the columns the
+    cache lays out decoded (`columns=`: no strings, no diagnostics it was not asked for).
 
     `snapshot` (the manifests the arrays were sized from) says which shards: a writer that
     commits between sizing and filling adds shards the arrays have no room for (`could not
@@ -238,7 +239,7 @@ def _decode_into(
                     f"shard {s.id} was replaced or removed since the dataset was opened; "
                     "open it again", file=str(ds.root))
             got = 0
-            for b in ds.iter_blocks(s.id):
+            for b in ds.iter_blocks(s.id, columns=list(extra or ())):  # strings not decoded
                 n = len(b.step)
                 sl = slice(row + got, row + got + n)
                 states[sl] = b.states
