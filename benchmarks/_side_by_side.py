@@ -79,7 +79,8 @@ def imported_from() -> str:
 
 def compare(script: Path, ref: str, argv: list[str], rounds: int, work: Path) -> int:
     """Run `script` `rounds` times on this tree and on `ref`, alternating; print the paired
-    ratios. Returns 1 when a time-like median ratio is over `LIMIT`, else 0."""
+    ratios. Returns 1 when a metric is over `LIMIT` by both the paired median and the ratio of
+    the medians, else 0."""
     tree, name = tree_of(ref)
     print(f"side by side: this tree {THIS_TREE} vs {name}; {rounds} rounds, alternating; "
           f"args {' '.join(argv) or '(defaults)'}; load average at the start {os.getloadavg()}; "
@@ -91,17 +92,22 @@ def compare(script: Path, ref: str, argv: list[str], rounds: int, work: Path) ->
             runs[label].append(_child(script, t, argv, work / label))
         print(f"  round {r + 1}/{rounds} done, load {os.getloadavg()[0]:.1f}", flush=True)
     keys = [k for k in runs["this"][0] if k in runs["ref"][0]]
-    print(f"\n{'metric':34s}{'ref median':>12s}{'this median':>13s}{'ratio (median)':>16s}"
-          f"{'min..max':>16s}  (ratio = this/ref of the time; > 1 is slower)")
-    worst = 0.0
+    print(f"\n{'metric':32s}{'ref median':>11s}{'this median':>12s}{'paired':>8s}{'min..max':>12s}"
+          f"{'of medians':>11s}   (this/ref of the time: > 1 is slower)")
+    over = []
     for k in keys:
         a = [run[k] for run in runs["this"]]
         b = [run[k] for run in runs["ref"]]
         ratios = [(x / y if k.endswith("_s") else y / x) for x, y in zip(a, b)]
-        med = statistics.median(ratios)
-        worst = max(worst, med)
-        print(f"{k:34s}{statistics.median(b):12.4g}{statistics.median(a):13.4g}{med:16.3f}"
-              f"{f'{min(ratios):.2f}..{max(ratios):.2f}':>16s}"
-              f"{'' if med <= 1 + LIMIT else '  OVER 5 %'}")
+        med, ma, mb = statistics.median(ratios), statistics.median(a), statistics.median(b)
+        of_medians = ma / mb if k.endswith("_s") else mb / ma
+        if min(med, of_medians) > 1 + LIMIT:
+            over.append(k)
+        print(f"{k:32s}{mb:11.4g}{ma:12.4g}{med:8.3f}{f'{min(ratios):.2f}..{max(ratios):.2f}':>12s}"
+              f"{of_medians:11.3f}{'  OVER 5 %' if max(med, of_medians) > 1 + LIMIT else ''}")
+    print("paired = median over rounds of this/ref of one pair (run next to each other); "
+          "of medians = this tree's median / the ref's. The spread (min..max) is the noise of "
+          "this machine: a ratio inside it is not a measured difference.")
+    print(f"over 5 % by both estimators: {', '.join(over) if over else 'none'}")
     print(f"load average at the end {os.getloadavg()}")
-    return 1 if worst > 1 + LIMIT else 0
+    return 1 if over else 0
