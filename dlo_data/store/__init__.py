@@ -8,7 +8,7 @@ once per open, each row group's CRC-32 before it is decoded), and the manifest t
 `manifest.Manifest` (splits, release, producer, source typed). Nothing outside this package
 decodes dataset shards or reads `manifest.json` (tests/test_read_path.py).
 
-Adding a column (tests/test_new_column.py does it):
+Adding a column (tests/test_new_column.py does it, for a float32 and a bool vector column):
 1. its entry in `schemas/transition-v1.json` (name, type, shape, scope, unit, description;
    nullable scopes only, with a minor version bump: older shards lack it);
 2. one codec line: its per-row shape in `records.DIAGNOSTIC_SHAPES` (scope "diagnostic", one
