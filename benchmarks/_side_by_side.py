@@ -30,17 +30,23 @@ TREES = Path(tempfile.gettempdir()) / "dlo-bench-trees"
 LIMIT = 0.05  # the issue's "within 5 %"
 
 
+def _bad_argument(message: str) -> None:
+    """Bad input: one line naming the argument, exit 2."""
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
 def tree_of(ref: str) -> tuple[Path, str]:
     """(folder holding a `dlo_data` package, its name for the report) for a ref or a folder."""
     p = Path(ref)
     if p.is_dir():
         if not (p / "dlo_data").is_dir():
-            sys.exit(f"--against {ref}: no dlo_data/ in that folder")
+            _bad_argument(f"--against {ref}: no dlo_data/ in that folder")
         return p.resolve(), str(p.resolve())
     done = subprocess.run(["git", "-C", str(THIS_TREE), "rev-parse", "--verify", "-q",
                            f"{ref}^{{commit}}"], capture_output=True, text=True)
     if done.returncode != 0:
-        sys.exit(f"--against {ref}: neither a folder nor a commit of {THIS_TREE}")
+        _bad_argument(f"--against {ref}: neither a folder nor a commit of {THIS_TREE}")
     sha = done.stdout.strip()
     out = TREES / sha
     if not (out / ".complete").exists():
@@ -81,6 +87,8 @@ def compare(script: Path, ref: str, argv: list[str], rounds: int, work: Path) ->
     """Run `script` `rounds` times on this tree and on `ref`, alternating; print the paired
     ratios. Returns 1 when a metric is over `LIMIT` by both the paired median and the ratio of
     the medians, else 0."""
+    if rounds < 1:
+        _bad_argument(f"--rounds {rounds}: at least 1 round")
     tree, name = tree_of(ref)
     print(f"side by side: this tree {THIS_TREE} vs {name}; {rounds} rounds, alternating; "
           f"args {' '.join(argv) or '(defaults)'}; load average at the start {os.getloadavg()}; "
