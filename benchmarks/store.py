@@ -5,18 +5,26 @@ same run. Also the cost of read checksums: the same data written with and withou
 the same way. The MCAP twin in protobuf (the default) and in JSON (before issue 34), with
 its size against the Parquet shards. Usage:
 python benchmarks/store.py [--episodes 1000] [--out /tmp/store-bench]
+
+Against another tree, side by side in one run (`benchmarks/_side_by_side.py`): write (Parquet
++ MCAP twin, the default, and Parquet alone), read and decode, wall and CPU seconds, each
+tree's `dlo_data` running this same script, alternating, median of the paired ratios:
+python benchmarks/store.py --episodes 300 --against 7cb8f94 --rounds 7
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from dlo_data import DatasetWriter, open_dataset
+from dlo_data.records import EpisodeRecord
 from dlo_data.synthetic import random_episode
 
 
@@ -24,12 +32,91 @@ def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def with_every_diagnostic(rec: EpisodeRecord, rng: np.random.Generator) -> EpisodeRecord:
+    """`rec` with every diagnostic of the schema filled, as a generated episode has them (the
+    synthetic one has two): what `/rope/columns` carries for simulated data."""
+    from dlo_data.records import DIAGNOSTIC_SHAPES
+    from dlo_data.schema import current_schema
+
+    t = rec.n_transitions
+    for name, shape in DIAGNOSTIC_SHAPES.items():
+        if current_schema().field(name).type == "bool":
+            rec.diagnostics[name] = rng.random((t, *shape)) < 0.1
+        else:
+            rec.diagnostics[name] = rng.uniform(0, 0.5, (t, *shape)).astype(np.float32)
+    return rec
+
+
+def measure(episodes: int, out: Path, full: bool) -> dict[str, float]:
+    """One round of the side-by-side comparison, with only the API every compared tree has
+    (`DatasetWriter(write_mcap=)`, `open_dataset`, `transitions`, `blocks`): wall and CPU
+    seconds of the default write (Parquet + MCAP twin), a Parquet-only write, a read of every
+    transition and a decode of every row group (those two best of 3: they are short). `full`:
+    every diagnostic filled."""
+    from _side_by_side import imported_from
+
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    eps = [random_episode(e, t=56, seed=0) for e in range(episodes)]
+    if full:
+        eps = [with_every_diagnostic(r, rng) for r in eps]
+    got: dict[str, float] = {}
+
+    def timed(name: str, fn, best_of: int = 1) -> None:  # noqa: ANN001 - a thunk
+        """Wall and CPU seconds of `fn`, the least of `best_of` calls (reads are short)."""
+        walls, cpus = [], []
+        for _ in range(best_of):
+            w0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            walls.append(time.perf_counter() - w0)
+            cpus.append(time.process_time() - c0)
+        got[f"{name} wall_s"], got[f"{name} cpu_s"] = min(walls), min(cpus)
+
+    def write(root: Path, mcap: bool) -> None:
+        with DatasetWriter(root, source={"kind": "bench"}, write_mcap=mcap) as w:
+            for r in eps:
+                w.add(r)
+
+    def read(root: Path) -> None:
+        for tr in open_dataset(root).transitions():
+            float(tr.next_state.sum(dtype=np.float64))
+
+    def decode(root: Path) -> None:
+        ds = open_dataset(root)
+        for s in ds.manifest.shards:
+            ds.blocks(s.id)
+
+    timed("write parquet+mcap", lambda: write(out / "both", True))
+    timed("write parquet", lambda: write(out / "parquet", False))
+    timed("read", lambda: read(out / "both"), best_of=3)
+    timed("decode", lambda: decode(out / "both"), best_of=3)
+    got["dlo_data_from"] = imported_from()  # type: ignore[assignment]
+    shutil.rmtree(out, ignore_errors=True)
+    return got
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("/tmp/dlo-store-bench"))
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--against", metavar="REF", help="a git ref or folder: compare with it "
+                    "side by side (benchmarks/_side_by_side.py) instead of the full table")
+    ap.add_argument("--rounds", type=int, default=7, help="rounds per tree with --against")
+    ap.add_argument("--every-diagnostic", action="store_true", help="with --against: fill every "
+                    "diagnostic column, as generated data has them (synthetic episodes have 2)")
+    ap.add_argument("--measure-json", type=Path, metavar="DIR", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.measure_json is not None:  # one round of a side-by-side run, as a child
+        print(json.dumps(measure(args.episodes, args.measure_json, args.every_diagnostic)))
+        return
+    if args.against is not None:
+        from _side_by_side import compare
+
+        argv = ["--episodes", str(args.episodes)] + (
+            ["--every-diagnostic"] if args.every_diagnostic else [])
+        sys.exit(compare(Path(__file__).resolve(), args.against, argv, args.rounds, args.out))
     shutil.rmtree(args.out, ignore_errors=True)
     args.out.mkdir(parents=True)
     eps = [random_episode(e, t=56, seed=0) for e in range(args.episodes)]
