@@ -24,6 +24,7 @@ No host synchronisation anywhere: the step can be captured in a CUDA graph.
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -178,22 +179,79 @@ class BeliefRecursion(torch.autograd.Function):
             da1 = torch.ops.aten.elu_backward(da2 @ w2, 1.0, 1.0, 1.0, True, e1s[t])
             dh = torch.addmm(dh_direct, dgh, whh).addmm_(da1, w1h).add_(d_hs[t])
             da1s[t], da2s[t], dos[t], dgis[t], dghs[t] = da1, da2, do, dgi, dgh
-        # every weight gradient at once: one matmul over all K x B rows each
-        da1_all = torch.stack(da1s).view(k * b, -1)
-        da2_all = torch.stack(da2s).view(k * b, -1)
-        do_all = torch.stack(dos).view(k * b, -1)
-        dgi_all = torch.stack(dgis)
-        dgh_all = torch.stack(dghs).view(k * b, -1)
-        h_in = hs[:k].reshape(k * b, d)
-        grads = (
-            da1_all.t() @ h_in,
-            da2_all.t() @ e1s.view(k * b, -1), da2_all.sum(0),
-            do_all.t() @ e2s.view(k * b, -1), do_all.sum(0),
-            dgi_all.view(k * b, -1).t() @ zs.view(k * b, s),
-            dgh_all.t() @ h_in, dgh_all.sum(0),
-        )
-        grads = tuple(gr if wt.requires_grad else None for gr, wt in zip(grads, weights))
-        return (da1_all.view(k, b, -1), dgi_all, None, None, *grads)
+        da1_all, dgi_all = torch.stack(da1s), torch.stack(dgis)
+        grads = _weight_grads(da1_all, torch.stack(da2s), torch.stack(dos), dgi_all,
+                              torch.stack(dghs), hs, e1s, e2s, zs, ctx.needs_input_grad[4:])
+        return (da1_all, dgi_all, None, None, *grads)
+
+
+def _weight_grads(da1: torch.Tensor, da2: torch.Tensor, do: torch.Tensor, dgi: torch.Tensor,
+                  dgh: torch.Tensor, hs: torch.Tensor, e1s: torch.Tensor, e2s: torch.Tensor,
+                  zs: torch.Tensor, needs: tuple[bool, ...]
+                  ) -> tuple[torch.Tensor | None, ...]:
+    """Every weight gradient at once, one matmul over all K x B rows each, from the per-step
+    gradients (K, B, ...) the backward loop left (shared by the torch and the Triton loop)."""
+    k, b, d = hs.shape[0] - 1, hs.shape[1], hs.shape[2]
+    s = zs.shape[-1]
+    da1_all = da1.reshape(k * b, -1)
+    da2_all = da2.reshape(k * b, -1)
+    do_all = do.reshape(k * b, -1)
+    dgh_all = dgh.reshape(k * b, -1)
+    h_in = hs[:k].reshape(k * b, d)
+    grads = (
+        da1_all.t() @ h_in,
+        da2_all.t() @ e1s.reshape(k * b, -1), da2_all.sum(0),
+        do_all.t() @ e2s.reshape(k * b, -1), do_all.sum(0),
+        dgi.reshape(k * b, -1).t() @ zs.reshape(k * b, s),
+        dgh_all.t() @ h_in, dgh_all.sum(0),
+    )
+    return tuple(gr if need else None for gr, need in zip(grads, needs))
+
+
+TRITON_ENV = "DLO_DATA_TRITON_RECURSION"
+
+
+@functools.cache
+def _triton_module() -> Any:
+    """`dlo_data.models.belief_triton`, or None where triton does not import."""
+    try:
+        from dlo_data.models import belief_triton
+    except (ImportError, RuntimeError, OSError):
+        return None
+    return belief_triton
+
+
+def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...]) -> bool:
+    """Whether `belief_recursion` runs the Triton loops (`dlo_data.models.belief_triton`).
+
+    Env DLO_DATA_TRITON_RECURSION: unset (or anything else): yes for float32 CUDA tensors (or
+    CUDA under autocast, which casts the recursion to float32) where triton imports; "0": never;
+    "1": always, an error where impossible; "interpret": as "1" but CPU tensors allowed too, for
+    tests under Triton's CPU interpreter (TRITON_INTERPRET=1), never a default.
+    """
+    mode = os.environ.get(TRITON_ENV, "auto")
+    if mode == "0":
+        return False
+    forced = mode in ("1", "interpret")
+    interpret = mode == "interpret"
+    if interpret and os.environ.get("TRITON_INTERPRET") != "1":
+        raise RuntimeError(f"{TRITON_ENV}=interpret needs TRITON_INTERPRET=1 (Triton's CPU "
+                           "interpreter)")
+    device_ok = p.is_cuda or (interpret and p.device.type == "cpu")
+    floats = (torch.float32, torch.float16, torch.bfloat16)
+    dtype_ok = (all(x.dtype == torch.float32 for x in tensors)
+                or (p.is_cuda and torch.is_autocast_enabled("cuda")
+                    and all(x.dtype in floats for x in tensors)))
+    if not (device_ok and dtype_ok):
+        if forced:
+            raise RuntimeError(f"{TRITON_ENV}={mode}: the Triton belief recursion needs float32 "
+                               f"CUDA tensors, got {p.dtype} on {p.device}")
+        return False
+    if _triton_module() is None:
+        if forced:
+            raise RuntimeError(f"{TRITON_ENV}={mode}: triton does not import here")
+        return False
+    return True
 
 
 def belief_recursion(
@@ -201,9 +259,12 @@ def belief_recursion(
     *, reference: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(hs (K+1, B, D), qm, qs, z (K, B, S)) for time-major P (K, B, H1), G (K, B, 3D) and noise
-    eps (K, B, S) (zeros: the mean latents). `reference=True` runs the plain autograd loop."""
+    eps (K, B, S) (zeros: the mean latents). `reference=True` runs the plain autograd loop;
+    otherwise the Triton loops where `use_triton` says so, else `BeliefRecursion`."""
     if reference or not torch.is_grad_enabled():
         # no gradient wanted (validation, evaluation): the loop alone is the same forward
         return reference_recursion(p, g, eps, w, min_std)
-    return BeliefRecursion.apply(p.contiguous(), g.contiguous(), eps.contiguous(), min_std,
-                                 *w.tensors())
+    args = (p.contiguous(), g.contiguous(), eps.contiguous())
+    if use_triton(p, (*args, *w.tensors())):
+        return _triton_module().TritonBeliefRecursion.apply(*args, min_std, *w.tensors())
+    return BeliefRecursion.apply(*args, min_std, *w.tensors())
