@@ -1,21 +1,26 @@
 """ForwardDLO trainer throughput at the paper's settings, and what the paper's regime would take.
 
     python benchmarks/train_throughput.py                    # CPU, eager
-    python benchmarks/train_throughput.py --device cuda --json out.json   # + CUDA graph
+    python benchmarks/train_throughput.py --device cuda --json out.json   # + CUDA graph, Triton
+    python benchmarks/train_throughput.py --device cuda --precision tf32 \
+        --variants eager "cuda graph" "cuda graph, triton recursion"
 
 Paper settings (Sec. V): batch 32, whole-episode windows (56 transitions of the forwarddlo
 recipe), Adam 5e-4, gradient-norm clip 100 (ours). The batches are synthetic ropes of the right
 shapes (the step's cost does not depend on the values). Prints steps/s, transitions/s and the
 projected wall time of the paper's regime: 200 epochs over the training share (85 %) of 43,200
 episodes = 229,500 steps. On a GPU the step is a chain of small kernels (the belief recursion
-runs 56 steps one after the other), so launch overhead, not arithmetic, sets the pace. Three
+runs 56 steps one after the other), so launch overhead, not arithmetic, sets the pace. Five
 variants, each trained from seed 0:
 - "eager, autograd loop": the belief recursion as a plain loop autograd differentiates (the
   reference: every weight gradient per step, accumulated);
 - "eager": the trainer's recursion with its hand-written backward (`dlo_data.models.belief`:
   weight gradients as one matmul over all steps);
 - "cuda graph": that step captured whole (forward, backward, clip, Adam with
-  `capturable=True`) and replayed, the trainer's default on CUDA (`dlo_data.models.train_step`).
+  `capturable=True`) and replayed (`dlo_data.models.train_step`);
+- "eager, triton recursion" and "cuda graph, triton recursion": the same with the recursion's
+  forward and backward loops as two persistent Triton kernels (`dlo_data.models.belief_triton`,
+  the trainer's default on CUDA where triton imports); the three before force the torch loop.
 Each prints its first steps' losses against the first variant's (same seed, same batches: they
 agree to float rounding when the variants train alike).
 """
@@ -23,13 +28,17 @@ agree to float rounding when the variants train alike).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 from _provenance import stamp  # benchmarks/ is on sys.path
 
+from dlo_data.models.belief import TRITON_ENV
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization
 from dlo_data.models.train_step import PRECISIONS, TrainStep, make_optimizer
 
@@ -49,16 +58,33 @@ def batch(device: torch.device, b: int, k: int, seed: int = 0) -> dict[str, torc
                                               delta=delta, mask=mask).items()}
 
 
-VARIANTS = {  # name -> (belief recursion: the autograd loop?, step mode)
-    "eager, autograd loop": (True, "eager"),
-    "eager": (False, "eager"),
-    "cuda graph": (False, "graph"),
+VARIANTS = {  # name -> (belief recursion: the autograd loop?, step mode, DLO_DATA_TRITON_RECURSION)
+    "eager, autograd loop": (True, "eager", "0"),
+    "eager": (False, "eager", "0"),
+    "cuda graph": (False, "graph", "0"),
+    "eager, triton recursion": (False, "eager", "1"),
+    "cuda graph, triton recursion": (False, "graph", "1"),
 }
+
+
+@contextlib.contextmanager
+def recursion_env(name: str) -> Iterator[None]:
+    """The variant's belief recursion: the torch loop ("0") or the Triton kernels ("1", an
+    error where they cannot run), whatever the caller's environment says."""
+    saved = os.environ.get(TRITON_ENV)
+    os.environ[TRITON_ENV] = VARIANTS[name][2]
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(TRITON_ENV, None)
+        else:
+            os.environ[TRITON_ENV] = saved
 
 
 def build(name: str, device: torch.device, batch_size: int, precision: str = "fp32"
           ) -> TrainStep:
-    reference, mode = VARIANTS[name]
+    reference, mode, _ = VARIANTS[name]
     torch.manual_seed(0)
     model = ForwardDLO().to(device)
     model.set_normalization(Normalization([0.35, 0.0, 0.005], 0.2, 0.005))
@@ -131,8 +157,8 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     a = p.parse_args()
     device = torch.device(a.device)
-    names = a.variants or [n for n, (_, m) in VARIANTS.items()
-                           if m != "graph" or device.type == "cuda"]
+    names = a.variants or [n for n, (_, m, tr) in VARIANTS.items()
+                           if (m != "graph" and tr == "0") or device.type == "cuda"]
     x = batch(device, a.batch, a.window)
     xs = [batch(device, a.batch, a.window, seed=i) for i in range(a.check_steps)]
     meta = stamp(str(device))
@@ -147,16 +173,18 @@ def main() -> None:
     for name, precision in runs:
         label = f"{name} [{precision}]"
         try:
-            losses = first_losses(name, device, xs, precision)
-            step = build(name, device, a.batch, precision)
-            sps, n = timed(lambda s=step: s(x, 1.0), device, a.seconds)
+            with recursion_env(name):
+                losses = first_losses(name, device, xs, precision)
+                step = build(name, device, a.batch, precision)
+                sps, n = timed(lambda s=step: s(x, 1.0), device, a.seconds)
         except Exception as exc:  # a variant that cannot run here is reported, not fatal
             print(f"{label}: failed ({type(exc).__name__}: {exc})", flush=True)
             continue
         ref_losses = ref_losses or losses
         rel = max(abs(u - v) / max(abs(v), 1e-12) for u, v in zip(losses, ref_losses))
         row = {**meta, "device": str(device),
-               "variant": name, "precision": precision, "batch": a.batch, "window": a.window,
+               "variant": name, "recursion": "triton" if VARIANTS[name][2] == "1" else "torch",
+               "precision": precision, "batch": a.batch, "window": a.window,
                "steps": n, "steps_per_s": sps, "transitions_per_s": sps * a.batch * a.window,
                "paper_regime_h": PAPER_STEPS / sps / 3600, "first_losses": losses,
                "max_rel_loss_diff_vs_first": rel}

@@ -8,9 +8,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dlo_data.models.belief import (  # noqa: E402
+    TRITON_ENV,
     RecursionWeights,
     belief_recursion,
     reference_recursion,
+    use_triton,
 )
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization  # noqa: E402
 from dlo_data.models.train_step import TrainStep, make_optimizer, resolve_mode  # noqa: E402
@@ -115,3 +117,24 @@ def test_step_modes() -> None:
     m = _model()
     with pytest.raises(ValueError, match="precision"):
         TrainStep(m, make_optimizer(m, 5e-4, "eager"), 1.0, "eager", 4, "fp8")  # type: ignore[arg-type]
+
+
+def test_the_triton_recursion_is_chosen_only_where_it_can_run(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """CPU tensors take the torch loop unless forced; forcing where impossible is an error,
+    and the interpreter mode needs Triton's interpreter (never a default)."""
+    x = torch.zeros(2, 3, 4)
+    monkeypatch.delenv(TRITON_ENV, raising=False)
+    assert not use_triton(x, (x,))
+    monkeypatch.setenv(TRITON_ENV, "0")
+    assert not use_triton(x, (x,))
+    monkeypatch.setenv(TRITON_ENV, "1")
+    with pytest.raises(RuntimeError, match="CUDA"):
+        use_triton(x, (x,))
+    monkeypatch.setenv(TRITON_ENV, "interpret")
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    with pytest.raises(RuntimeError, match="TRITON_INTERPRET"):
+        use_triton(x, (x,))
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    with pytest.raises(RuntimeError, match="float32"):
+        use_triton(x.double(), (x.double(),))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -145,7 +146,7 @@ class BeliefRecursion(torch.autograd.Function):
                  ) -> tuple[torch.Tensor | None, ...]:
         hs, e1s, e2s, raws, zs, eps, *weights = ctx.saved_tensors
         w1h, w2, b2, w3, b3, wz, whh, bhh = weights
-        k, b, d = hs.shape[0] - 1, hs.shape[1], hs.shape[2]
+        k, b = hs.shape[0] - 1, hs.shape[1]
         s = wz.shape[1]
         d_hs = torch.zeros_like(hs) if d_hs is None else d_hs
         d_qm = torch.zeros_like(zs) if d_qm is None else d_qm
@@ -209,6 +210,7 @@ def _weight_grads(da1: torch.Tensor, da2: torch.Tensor, do: torch.Tensor, dgi: t
 
 
 TRITON_ENV = "DLO_DATA_TRITON_RECURSION"
+_WARNED: set[str] = set()
 
 
 @functools.cache
@@ -221,13 +223,16 @@ def _triton_module() -> Any:
     return belief_triton
 
 
-def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...]) -> bool:
+def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...], min_std: float = 0.1
+               ) -> bool:
     """Whether `belief_recursion` runs the Triton loops (`dlo_data.models.belief_triton`).
 
     Env DLO_DATA_TRITON_RECURSION: unset (or anything else): yes for float32 CUDA tensors (or
-    CUDA under autocast, which casts the recursion to float32) where triton imports; "0": never;
-    "1": always, an error where impossible; "interpret": as "1" but CPU tensors allowed too, for
-    tests under Triton's CPU interpreter (TRITON_INTERPRET=1), never a default.
+    CUDA under autocast, which casts the recursion to float32) where triton imports and the
+    kernels pass `belief_triton.self_test` (else a warning and the torch loop); "0": never;
+    "1": always, no self-test, an error where impossible; "interpret": as "1" but CPU tensors
+    allowed too, for tests under Triton's CPU interpreter (TRITON_INTERPRET=1), never a
+    default.
     """
     mode = os.environ.get(TRITON_ENV, "auto")
     if mode == "0":
@@ -247,10 +252,19 @@ def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...]) -> bool:
             raise RuntimeError(f"{TRITON_ENV}={mode}: the Triton belief recursion needs float32 "
                                f"CUDA tensors, got {p.dtype} on {p.device}")
         return False
-    if _triton_module() is None:
+    module = _triton_module()
+    if module is None:
         if forced:
             raise RuntimeError(f"{TRITON_ENV}={mode}: triton does not import here")
         return False
+    if not forced:  # chosen by itself: only once the kernels have matched the torch loop here
+        err = module.self_test(p, tensors[3:], min_std)
+        if err is not None:
+            if err not in _WARNED:
+                _WARNED.add(err)
+                warnings.warn(f"the Triton belief recursion is not used: {err}; the torch loop "
+                              f"runs instead (set {TRITON_ENV}=0 to silence)", stacklevel=3)
+            return False
     return True
 
 
@@ -265,6 +279,6 @@ def belief_recursion(
         # no gradient wanted (validation, evaluation): the loop alone is the same forward
         return reference_recursion(p, g, eps, w, min_std)
     args = (p.contiguous(), g.contiguous(), eps.contiguous())
-    if use_triton(p, (*args, *w.tensors())):
+    if use_triton(p, (*args, *w.tensors()), min_std):
         return _triton_module().TritonBeliefRecursion.apply(*args, min_std, *w.tensors())
     return BeliefRecursion.apply(*args, min_std, *w.tensors())

@@ -395,3 +395,64 @@ class TritonBeliefRecursion(torch.autograd.Function):
             ctx.prec)
         grads = _weight_grads(da1, da2, do, dgi, dgh, hs, e1, e2, z, ctx.needs_input_grad[4:])
         return (da1, dgi, None, None, *grads)
+
+
+# -- the first-use check (auto mode) -------------------------------------------------------------
+_VERIFIED: dict[tuple[Any, ...], str | None] = {}
+SELF_TEST_TOL = {"ieee": 1e-4, "tf32": 3e-2}
+
+
+def self_test(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float) -> str | None:
+    """None if the kernels, compiled for this device, precision and these weight shapes, give
+    the torch loop's outputs and gradients on a small case (K = 3, B = 5 or 16, as p's);
+    else why not. Cached per (device, precision, shapes). Why: where the trainer picks Triton by
+    itself, a kernel that fails to compile or computes wrongly on some GPU or Triton version
+    falls back to the torch loop with a warning instead of training a wrong model. Runs outside
+    CUDA-graph capture only (it synchronises); its noise comes from its own generator, so the
+    caller's random stream is untouched."""
+    prec = precision() if p.is_cuda else "ieee"
+    k, b = p.shape[:2]
+    key = (p.device, prec, launch_config(), tuple((tuple(w.shape), w.stride()) for w in weights),
+           k == 1, k % 16 == 0, b == 1, b % 16 == 0)
+    if key in _VERIFIED:
+        return _VERIFIED[key]
+    if p.is_cuda and torch.cuda.is_current_stream_capturing():
+        return "not checked yet (first use inside a CUDA-graph capture)"
+    try:
+        err = _compare(p, weights, min_std, SELF_TEST_TOL[prec])
+    except Exception as exc:  # a compile or launch failure is the answer, not a crash
+        err = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    _VERIFIED[key] = err
+    return err
+
+
+def _compare(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float, tol: float
+             ) -> str | None:
+    from dlo_data.models.belief import BeliefRecursion
+
+    gen = torch.Generator().manual_seed(0)
+    # Triton compiles integers divisible by 16 (and 1) apart: test the kernels the real call runs
+    k0, b0 = p.shape[:2]
+    k = 1 if k0 == 1 else 16 if k0 % 16 == 0 else 3
+    b = 1 if b0 == 1 else 16 if b0 % 16 == 0 else 5
+    d, h1, s = weights[6].shape[1], weights[1].shape[0], weights[5].shape[1]
+
+    def rnd(*shape: int) -> torch.Tensor:
+        return (torch.randn(*shape, generator=gen) * 0.7).to(p.device)
+
+    ws = [w.detach().requires_grad_() for w in weights]  # same strides as the real call
+    xs = [rnd(k, b, h1).requires_grad_(), rnd(k, b, 3 * d).requires_grad_()]
+    eps = rnd(k, b, s)
+    heads = [rnd(k + 1, b, d), rnd(k, b, s), rnd(k, b, s), rnd(k, b, s)]
+    results = []
+    with torch.enable_grad(), torch.autocast(p.device.type, enabled=False):
+        for fn in (BeliefRecursion, TritonBeliefRecursion):
+            outs = fn.apply(xs[0], xs[1], eps, min_std, *ws)
+            loss = sum((o * hd).sum() for o, hd in zip(outs, heads))
+            grads = torch.autograd.grad(loss, [*xs, *ws])
+            results.append([o.detach() for o in outs] + list(grads))
+    worst = max(float((a - r).abs().max()) / max(float(r.abs().max()), 1e-30)
+                for a, r in zip(*results[::-1]))
+    if not worst <= tol:  # NaN fails too
+        return f"differs from the torch loop by {worst:.1e} of the largest value (> {tol:.0e})"
+    return None
