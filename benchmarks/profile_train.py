@@ -1,25 +1,31 @@
 """Where a ForwardDLO training step's GPU time goes: kernels by total time, and launches.
 
-    python benchmarks/profile_train.py --device cuda [--precision tf32] [--steps 10]
+    python benchmarks/profile_train.py --device cuda [--precision tf32] [--steps 10] \
+        [--recursion auto|torch|triton]
 
-Profiles the trainer's step (batch 32, whole-episode windows of 56, the hand-written recursion
-backward) eagerly under torch.profiler and prints, per step, the number of kernels launched,
-the sum of their GPU times, and the 20 kernels that take the most. The CUDA-graph step runs
-the same kernels without the host's launch gaps, so "kernel time per step" is what a graph
-replay can at best come down to; the rest of a replay's wall time is the per-kernel latency
-of a few thousand tiny kernels.
+Profiles the trainer's step (batch 32, whole-episode windows of 56; the belief recursion as the
+trainer picks it, or forced: "torch" the loop with its hand-written backward, "triton" the two
+persistent kernels of `dlo_data.models.belief_triton`) eagerly under torch.profiler and
+prints, per step, the number of kernels launched, the sum of their GPU times, and the 20
+kernels that take the most. The CUDA-graph step runs the same kernels without the host's
+launch gaps, so "kernel time per step" is what a graph replay can at best come down to; the
+rest of a replay's wall time is the per-kernel latency of the many small kernels.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import os
 
 import torch
 from torch.profiler import ProfilerActivity, profile
 from train_throughput import batch, build, timed  # benchmarks/ is on sys.path
 
+from dlo_data.models.belief import TRITON_ENV
 from dlo_data.models.train_step import PRECISIONS
+
+RECURSION_ENV = {"auto": None, "torch": "0", "triton": "1"}
 
 
 def main() -> None:
@@ -28,7 +34,12 @@ def main() -> None:
     p.add_argument("--precision", default="fp32", choices=list(PRECISIONS))
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--top", type=int, default=20)
+    p.add_argument("--recursion", default="auto", choices=list(RECURSION_ENV),
+                   help="auto: as the trainer picks (Triton on CUDA where it imports and passes "
+                        "its self-test); torch or triton: forced")
     a = p.parse_args()
+    if RECURSION_ENV[a.recursion] is not None:
+        os.environ[TRITON_ENV] = RECURSION_ENV[a.recursion]
     device = torch.device(a.device)
     x = batch(device, 32, 56)
     step = build("eager", device, 32, a.precision)
@@ -48,7 +59,8 @@ def main() -> None:
     count = sum(len(v) for v in by_name.values()) / a.steps
     graph = build("cuda graph", device, 32, a.precision)
     sps, _ = timed(lambda: graph(x, 1.0), device, 5.0)
-    print(f"{torch.cuda.get_device_name(device)}, precision {a.precision}: {count:.0f} kernels "
+    print(f"{torch.cuda.get_device_name(device)}, precision {a.precision}, recursion "
+          f"{a.recursion}: {count:.0f} kernels "
           f"a step, kernel time {total / 1000:.2f} ms a step; graph replay {1000 / sps:.2f} ms "
           f"a step ({sps:.1f} steps/s): {(1000 / sps - total / 1000) * 1000 / count:.2f} us "
           "a kernel beyond its own time")
