@@ -214,11 +214,13 @@ def main() -> None:
         print("check_triton_recursion: no CUDA device", file=sys.stderr)
         sys.exit(2)
     try:
-        from dlo_data.models.belief_triton import TritonBeliefRecursion
+        import triton
+
+        import dlo_data.models.belief_triton  # noqa: F401  (the kernels: needs triton)
     except ImportError as exc:
         print(f"check_triton_recursion: triton does not import ({exc})", file=sys.stderr)
         sys.exit(2)
-    import triton
+    from dlo_data.models.belief import TritonBeliefRecursion
 
     card = "CPU (Triton interpreter)" if a.cpu_interpreter else torch.cuda.get_device_name()
     print(f"{card}, torch {torch.__version__}, triton "

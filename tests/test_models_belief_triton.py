@@ -7,7 +7,7 @@ with nonzero upstream gradients on all four outputs.
 
 Where there is no GPU the kernels run under Triton's CPU interpreter; run as
 
-    PYTHONPATH=$PWD:/path/to/triton TRITON_INTERPRET=1 python -m pytest -q \
+    PYTHONPATH=$PWD:<a triton install> TRITON_INTERPRET=1 python -m pytest -q \
         tests/test_models_belief_triton.py
 
 (exact fp32 dots there; ~1-2 min on 2 CPU cores). On CUDA the same tests run the compiled
@@ -46,10 +46,10 @@ from dlo_data.models.belief import (  # noqa: E402
     TRITON_ENV,
     BeliefRecursion,
     RecursionWeights,
+    TritonBeliefRecursion,
     belief_recursion,
     reference_recursion,
 )
-from dlo_data.models.belief_triton import TritonBeliefRecursion  # noqa: E402
 from dlo_data.models.forwarddlo import ForwardDLO, Normalization  # noqa: E402
 
 DEVICE = torch.device("cpu" if INTERPRET else "cuda")
@@ -186,3 +186,35 @@ def test_belief_recursion_picks_the_triton_loops(monkeypatch: pytest.MonkeyPatch
     monkeypatch.setenv(TRITON_ENV, "0")
     hs, *_ = belief_recursion(p, g, eps, RecursionWeights(*ws), 0.1)
     assert "TritonBeliefRecursion" not in type(hs.grad_fn).__name__
+
+
+def test_the_first_use_self_test_passes_and_catches_a_wrong_or_broken_kernel(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """What the trainer runs before it picks the Triton loops by itself (on CUDA)."""
+    import dlo_data.models.belief as belief
+    import dlo_data.models.belief_triton as bt
+
+    monkeypatch.setenv("DLO_DATA_TRITON_BLOCK_B", "16")
+    p, g, eps, *ws = _inputs(3, 5)
+    monkeypatch.setattr(belief, "_VERIFIED", {})
+    assert belief.triton_self_test(p, tuple(ws), 0.1) is None
+    assert list(belief._VERIFIED.values()) == [None]  # cached: checked once per configuration
+
+    real = bt.forward_kernel
+
+    def off_by_1e3(*args, **kw):  # noqa: ANN002, ANN003, ANN202
+        hs, *rest = real(*args, **kw)
+        return (hs * (1 + 1e-3), *rest)
+
+    monkeypatch.setattr(belief, "_VERIFIED", {})
+    monkeypatch.setattr(bt, "forward_kernel", off_by_1e3)
+    err = belief.triton_self_test(p, tuple(ws), 0.1)
+    assert err is not None and "differs from the torch loop" in err
+
+    def broken(*args, **kw):  # noqa: ANN002, ANN003, ANN202
+        raise RuntimeError("out of resources: shared memory")
+
+    monkeypatch.setattr(belief, "_VERIFIED", {})
+    monkeypatch.setattr(bt, "forward_kernel", broken)
+    assert belief.triton_self_test(p, tuple(ws), 0.1) == (
+        "RuntimeError: out of resources: shared memory")

@@ -209,6 +209,103 @@ def _weight_grads(da1: torch.Tensor, da2: torch.Tensor, do: torch.Tensor, dgi: t
     return tuple(gr if need else None for gr, need in zip(grads, needs))
 
 
+def _grad_or_zeros(x: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+    return torch.zeros_like(like) if x is None else x.contiguous()
+
+
+class TritonBeliefRecursion(torch.autograd.Function):
+    """`BeliefRecursion` with both loops as the persistent Triton kernels of
+    `dlo_data.models.belief_triton` (same inputs, outputs and gradients; needs triton)."""
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    def forward(ctx: Any, p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor,
+                min_std: float, *weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        tk = _triton_module()
+        if tk is None:
+            raise RuntimeError("the Triton belief recursion needs triton, which does not import")
+        prec = tk.precision() if p.is_cuda else "ieee"
+        weights = tk.kernel_weights(weights)
+        hs, e1, e2, raw, qm, qs, z, *gates = tk.forward_kernel(p, g, eps, min_std, weights, prec)
+        ctx.prec = prec
+        ctx.save_for_backward(hs, e1, e2, raw, z, eps, *gates, *weights)
+        return hs, qm, qs, z
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx: Any, d_hs: torch.Tensor | None, d_qm: torch.Tensor | None,
+                 d_qs: torch.Tensor | None, d_z: torch.Tensor | None
+                 ) -> tuple[torch.Tensor | None, ...]:
+        hs, e1, e2, raw, z, eps, gr, gu, gn, ghn, *weights = ctx.saved_tensors
+        d_hs, d_qm, d_qs, d_z = (_grad_or_zeros(gr_, like) for gr_, like in
+                                 ((d_hs, hs), (d_qm, z), (d_qs, z), (d_z, z)))
+        da1, da2, do, dgi, dgh = _triton_module().backward_kernel(
+            d_hs, d_qm, d_qs, d_z, eps, (hs, e1, e2, raw, gr, gu, gn, ghn), tuple(weights),
+            ctx.prec)
+        grads = _weight_grads(da1, da2, do, dgi, dgh, hs, e1, e2, z, ctx.needs_input_grad[4:])
+        return (da1, dgi, None, None, *grads)
+
+
+_VERIFIED: dict[tuple[Any, ...], str | None] = {}
+SELF_TEST_TOL = {"ieee": 1e-4, "tf32": 3e-2}
+
+
+def triton_self_test(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float
+                     ) -> str | None:
+    """None if the kernels, compiled for this device, precision and these weight shapes, give
+    the torch loop's outputs and gradients on a small case (K = 3, B = 5 or 16, as p's);
+    else why not. Cached per (device, precision, shapes). Why: where the trainer picks Triton by
+    itself, a kernel that fails to compile or computes wrongly on some GPU or Triton version
+    falls back to the torch loop with a warning instead of training a wrong model. Runs outside
+    CUDA-graph capture only (it synchronises); its noise comes from its own generator, so the
+    caller's random stream is untouched."""
+    tk = _triton_module()
+    prec = tk.precision() if p.is_cuda else "ieee"
+    k, b = p.shape[:2]
+    key = (p.device, prec, tk.launch_config(), tuple((tuple(w.shape), w.stride()) for w in weights),
+           k == 1, k % 16 == 0, b == 1, b % 16 == 0)
+    if key in _VERIFIED:
+        return _VERIFIED[key]
+    if p.is_cuda and torch.cuda.is_current_stream_capturing():
+        return "not checked yet (first use inside a CUDA-graph capture)"
+    try:
+        err = _compare(p, weights, min_std, SELF_TEST_TOL[prec])
+    except Exception as exc:  # a compile or launch failure is the answer, not a crash
+        err = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    _VERIFIED[key] = err
+    return err
+
+
+def _compare(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float, tol: float
+             ) -> str | None:
+    gen = torch.Generator().manual_seed(0)
+    # Triton compiles integers divisible by 16 (and 1) apart: test the kernels the real call runs
+    k0, b0 = p.shape[:2]
+    k = 1 if k0 == 1 else 16 if k0 % 16 == 0 else 3
+    b = 1 if b0 == 1 else 16 if b0 % 16 == 0 else 5
+    d, h1, s = weights[6].shape[1], weights[1].shape[0], weights[5].shape[1]
+
+    def rnd(*shape: int) -> torch.Tensor:
+        return (torch.randn(*shape, generator=gen) * 0.7).to(p.device)
+
+    ws = [w.detach().requires_grad_() for w in weights]  # same strides as the real call
+    xs = [rnd(k, b, h1).requires_grad_(), rnd(k, b, 3 * d).requires_grad_()]
+    eps = rnd(k, b, s)
+    heads = [rnd(k + 1, b, d), rnd(k, b, s), rnd(k, b, s), rnd(k, b, s)]
+    results = []
+    with torch.enable_grad(), torch.autocast(p.device.type, enabled=False):
+        for fn in (BeliefRecursion, TritonBeliefRecursion):
+            outs = fn.apply(xs[0], xs[1], eps, min_std, *ws)
+            loss = sum((o * hd).sum() for o, hd in zip(outs, heads))
+            grads = torch.autograd.grad(loss, [*xs, *ws])
+            results.append([o.detach() for o in outs] + list(grads))
+    worst = max(float((a - r).abs().max()) / max(float(r.abs().max()), 1e-30)
+                for a, r in zip(*results[::-1]))
+    if not worst <= tol:  # NaN fails too
+        return f"differs from the torch loop by {worst:.1e} of the largest value (> {tol:.0e})"
+    return None
+
+
 TRITON_ENV = "DLO_DATA_TRITON_RECURSION"
 _WARNED: set[str] = set()
 
@@ -217,7 +314,7 @@ _WARNED: set[str] = set()
 def _triton_module() -> Any:
     """`dlo_data.models.belief_triton`, or None where triton does not import."""
     try:
-        from dlo_data.models import belief_triton
+        import dlo_data.models.belief_triton as belief_triton
     except (ImportError, RuntimeError, OSError):
         return None
     return belief_triton
@@ -229,7 +326,7 @@ def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...], min_std: floa
 
     Env DLO_DATA_TRITON_RECURSION: unset (or anything else): yes for float32 CUDA tensors (or
     CUDA under autocast, which casts the recursion to float32) where triton imports and the
-    kernels pass `belief_triton.self_test` (else a warning and the torch loop); "0": never;
+    kernels pass `triton_self_test` (else a warning and the torch loop); "0": never;
     "1": always, no self-test, an error where impossible; "interpret": as "1" but CPU tensors
     allowed too, for tests under Triton's CPU interpreter (TRITON_INTERPRET=1), never a
     default.
@@ -258,7 +355,7 @@ def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...], min_std: floa
             raise RuntimeError(f"{TRITON_ENV}={mode}: triton does not import here")
         return False
     if not forced:  # chosen by itself: only once the kernels have matched the torch loop here
-        err = module.self_test(p, tensors[3:], min_std)
+        err = triton_self_test(p, tensors[3:], min_std)
         if err is not None:
             if err not in _WARNED:
                 _WARNED.add(err)
@@ -280,5 +377,5 @@ def belief_recursion(
         return reference_recursion(p, g, eps, w, min_std)
     args = (p.contiguous(), g.contiguous(), eps.contiguous())
     if use_triton(p, (*args, *w.tensors()), min_std):
-        return _triton_module().TritonBeliefRecursion.apply(*args, min_std, *w.tensors())
+        return TritonBeliefRecursion.apply(*args, min_std, *w.tensors())
     return BeliefRecursion.apply(*args, min_std, *w.tensors())

@@ -7,7 +7,9 @@ H100), and their fixed cost, not arithmetic, sets the pace. Here each program ow
 of the batch and runs every step t itself: the weights are read from L2 each step, and what one
 layer writes the next reads back after a CTA barrier (`tl.debug_barrier`), so the activations the
 backward needs are saved on the way for free. The weight gradients stay outside, as one matmul
-over all K x B rows each (`belief._weight_grads`, shared with the torch path).
+over all K x B rows each; the autograd function around these kernels, `TritonBeliefRecursion`,
+and the choice between them and the torch loop live in `dlo_data.models.belief`, which imports
+this module only where the Triton path is taken (it needs triton).
 
 The math is the torch path's, step for step (see `dlo_data.models.belief`): ELU (alpha 1),
 softplus with threshold 20, torch's GRUCell gate order (r, u, n), z = qm + qs * eps, qs =
@@ -23,13 +25,10 @@ allocation, so the kernels are captured in the trainer's CUDA graph like any oth
 from __future__ import annotations
 
 import os
-from typing import Any
 
 import torch
 import triton
 import triton.language as tl
-
-from dlo_data.models.belief import _weight_grads
 
 CHUNK = 32  # output columns a program computes per tl.dot
 
@@ -362,97 +361,3 @@ def backward_kernel(d_hs: torch.Tensor, d_qm: torch.Tensor, d_qs: torch.Tensor,
         w1h, w2, w3, wz, whh, dh, da1, da2, do, dgi, dgh, b, k, w1h.stride(0), wz.stride(0),
         BB=block_b, BN=CHUNK, PREC=prec, num_warps=warps, num_stages=1, **dims)
     return da1, da2, do, dgi, dgh
-
-
-def _grad_or_zeros(x: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
-    return torch.zeros_like(like) if x is None else x.contiguous()
-
-
-class TritonBeliefRecursion(torch.autograd.Function):
-    """`belief.BeliefRecursion` with both loops in Triton (same inputs, outputs, gradients)."""
-
-    @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
-    def forward(ctx: Any, p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor,
-                min_std: float, *weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        prec = precision() if p.is_cuda else "ieee"
-        weights = kernel_weights(weights)
-        hs, e1, e2, raw, qm, qs, z, *gates = forward_kernel(p, g, eps, min_std, weights, prec)
-        ctx.prec = prec
-        ctx.save_for_backward(hs, e1, e2, raw, z, eps, *gates, *weights)
-        return hs, qm, qs, z
-
-    @staticmethod
-    @torch.amp.custom_bwd(device_type="cuda")
-    def backward(ctx: Any, d_hs: torch.Tensor | None, d_qm: torch.Tensor | None,
-                 d_qs: torch.Tensor | None, d_z: torch.Tensor | None
-                 ) -> tuple[torch.Tensor | None, ...]:
-        hs, e1, e2, raw, z, eps, gr, gu, gn, ghn, *weights = ctx.saved_tensors
-        d_hs, d_qm, d_qs, d_z = (_grad_or_zeros(gr_, like) for gr_, like in
-                                 ((d_hs, hs), (d_qm, z), (d_qs, z), (d_z, z)))
-        da1, da2, do, dgi, dgh = backward_kernel(
-            d_hs, d_qm, d_qs, d_z, eps, (hs, e1, e2, raw, gr, gu, gn, ghn), tuple(weights),
-            ctx.prec)
-        grads = _weight_grads(da1, da2, do, dgi, dgh, hs, e1, e2, z, ctx.needs_input_grad[4:])
-        return (da1, dgi, None, None, *grads)
-
-
-# -- the first-use check (auto mode) -------------------------------------------------------------
-_VERIFIED: dict[tuple[Any, ...], str | None] = {}
-SELF_TEST_TOL = {"ieee": 1e-4, "tf32": 3e-2}
-
-
-def self_test(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float) -> str | None:
-    """None if the kernels, compiled for this device, precision and these weight shapes, give
-    the torch loop's outputs and gradients on a small case (K = 3, B = 5 or 16, as p's);
-    else why not. Cached per (device, precision, shapes). Why: where the trainer picks Triton by
-    itself, a kernel that fails to compile or computes wrongly on some GPU or Triton version
-    falls back to the torch loop with a warning instead of training a wrong model. Runs outside
-    CUDA-graph capture only (it synchronises); its noise comes from its own generator, so the
-    caller's random stream is untouched."""
-    prec = precision() if p.is_cuda else "ieee"
-    k, b = p.shape[:2]
-    key = (p.device, prec, launch_config(), tuple((tuple(w.shape), w.stride()) for w in weights),
-           k == 1, k % 16 == 0, b == 1, b % 16 == 0)
-    if key in _VERIFIED:
-        return _VERIFIED[key]
-    if p.is_cuda and torch.cuda.is_current_stream_capturing():
-        return "not checked yet (first use inside a CUDA-graph capture)"
-    try:
-        err = _compare(p, weights, min_std, SELF_TEST_TOL[prec])
-    except Exception as exc:  # a compile or launch failure is the answer, not a crash
-        err = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-    _VERIFIED[key] = err
-    return err
-
-
-def _compare(p: torch.Tensor, weights: tuple[torch.Tensor, ...], min_std: float, tol: float
-             ) -> str | None:
-    from dlo_data.models.belief import BeliefRecursion
-
-    gen = torch.Generator().manual_seed(0)
-    # Triton compiles integers divisible by 16 (and 1) apart: test the kernels the real call runs
-    k0, b0 = p.shape[:2]
-    k = 1 if k0 == 1 else 16 if k0 % 16 == 0 else 3
-    b = 1 if b0 == 1 else 16 if b0 % 16 == 0 else 5
-    d, h1, s = weights[6].shape[1], weights[1].shape[0], weights[5].shape[1]
-
-    def rnd(*shape: int) -> torch.Tensor:
-        return (torch.randn(*shape, generator=gen) * 0.7).to(p.device)
-
-    ws = [w.detach().requires_grad_() for w in weights]  # same strides as the real call
-    xs = [rnd(k, b, h1).requires_grad_(), rnd(k, b, 3 * d).requires_grad_()]
-    eps = rnd(k, b, s)
-    heads = [rnd(k + 1, b, d), rnd(k, b, s), rnd(k, b, s), rnd(k, b, s)]
-    results = []
-    with torch.enable_grad(), torch.autocast(p.device.type, enabled=False):
-        for fn in (BeliefRecursion, TritonBeliefRecursion):
-            outs = fn.apply(xs[0], xs[1], eps, min_std, *ws)
-            loss = sum((o * hd).sum() for o, hd in zip(outs, heads))
-            grads = torch.autograd.grad(loss, [*xs, *ws])
-            results.append([o.detach() for o in outs] + list(grads))
-    worst = max(float((a - r).abs().max()) / max(float(r.abs().max()), 1e-30)
-                for a, r in zip(*results[::-1]))
-    if not worst <= tol:  # NaN fails too
-        return f"differs from the torch loop by {worst:.1e} of the largest value (> {tol:.0e})"
-    return None
