@@ -32,7 +32,7 @@ from dlo_data.models.belief import BeliefRecursion
 Tensors = list[torch.Tensor]
 NAMES = ["hs", "qm", "qs", "z", "dP", "dG", "dW1h", "dW2", "db2", "dW3", "db3", "dWz", "dWhh",
          "dbhh"]
-CONFIGS = [(16, 4), (32, 4), (16, 8), (32, 8)]  # (BLOCK_B, num_warps)
+CONFIGS = [(16, 8), (32, 8), (16, 4), (32, 4)]  # (BLOCK_B, num_warps), the default first
 DEVICE = torch.device("cuda")
 
 
@@ -191,7 +191,7 @@ def timing(triton_fn: type, tf32: bool, seconds: float) -> None:
             print(f"TIME {prec} {label:>28}: forward + backward (K 56, batch 32) "
                   f"{eager:7.3f} ms eager, {graph:7.3f} ms as a CUDA graph", flush=True)
     finally:
-        set_config(16, 4)
+        set_config(16, 8)
         set_tf32(False)
 
 
@@ -231,7 +231,7 @@ def main() -> None:
         label = f"K56 B32 [BLOCK_B={bb} warps={w}]"
         checks.append((label, lambda bb=bb, w=w, label=label: (
             set_config(bb, w), check_fp32(label, 56, 32, fn))[1]))
-    checks += [("fp32 K3 B5", lambda: (set_config(16, 4), check_fp32("K3 B5", 3, 5, fn))[1]),
+    checks += [("fp32 K3 B5", lambda: (set_config(16, 8), check_fp32("K3 B5", 3, 5, fn))[1]),
                ("tf32 K56 B32", lambda: check_tf32("K56 B32", 56, 32, fn)),
                ("tf32 K3 B5", lambda: check_tf32("K3 B5", 3, 5, fn))]
     if a.cpu_interpreter:  # this script's own test: small shapes, no graphs, no timing
@@ -250,7 +250,7 @@ def main() -> None:
                   f"{str(exc).splitlines()[0] if str(exc) else ''}", flush=True)
         ok &= passed
         print(f"     ({label}: {time.perf_counter() - t0:.1f} s incl. compile)", flush=True)
-    set_config(16, 4)
+    set_config(16, 8)
     if not a.quick and not a.cpu_interpreter:
         timing(TritonBeliefRecursion, False, a.seconds)
         timing(TritonBeliefRecursion, True, a.seconds)

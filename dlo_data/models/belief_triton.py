@@ -38,10 +38,12 @@ def _pow2(n: int) -> int:
 
 
 def launch_config() -> tuple[int, int]:
-    """(BLOCK_B, num_warps): env DLO_DATA_TRITON_BLOCK_B / DLO_DATA_TRITON_WARPS, 16 and 4 by
-    default (two programs at batch 32: each reads the weights once a step)."""
+    """(BLOCK_B, num_warps): env DLO_DATA_TRITON_BLOCK_B / DLO_DATA_TRITON_WARPS, 16 and 8 by
+    default (two programs at batch 32: each reads the weights once a step). Why 8 warps: compiled
+    offline for sm_90 (triton 3.5, no GPU run), ptxas spilled ~1-2 KB a thread at 8 warps and up
+    to ~12 KB in the backward at 4."""
     block_b = int(os.environ.get("DLO_DATA_TRITON_BLOCK_B", "16"))
-    warps = int(os.environ.get("DLO_DATA_TRITON_WARPS", "4"))
+    warps = int(os.environ.get("DLO_DATA_TRITON_WARPS", "8"))
     if block_b < 16 or block_b & (block_b - 1):
         raise ValueError(f"DLO_DATA_TRITON_BLOCK_B must be a power of two >= 16, not {block_b}")
     return block_b, warps
@@ -64,10 +66,13 @@ def _st(base, rows, rmask, ld, c0, c_end, CP: tl.constexpr, val):
 
 
 @triton.jit
-def _w(w, sk, sj, k0, k_end, KP: tl.constexpr, c0, c_end, BN: tl.constexpr):
+def _w(zt, w, sk, sj, k0, k_end, KP: tl.constexpr, c0, c_end, BN: tl.constexpr):
     """(KP, BN) weight tile: w[(k0 + k) * sk + (c0 + j) * sj], masked to k0 + k < k_end and
-    c0 + j < c_end. sk = 1, sj = row length gives W^T (forward); sk = row length, sj = 1, W."""
-    k = k0 + tl.arange(0, KP)
+    c0 + j < c_end. sk = 1, sj = row length gives W^T (forward); sk = row length, sj = 1, W.
+    zt is 0 at run time but unknown to the compiler (step * the ZS argument): without it the
+    addresses of every weight element, the same each step, are hoisted out of the loop over t
+    and kept live in registers (hundreds of 64-bit values: ptxas spills them)."""
+    k = k0 + (tl.arange(0, KP) + zt) % KP
     j = c0 + tl.arange(0, BN)
     return tl.load(w + k[:, None] * sk + j[None, :] * sj,
                    mask=(k[:, None] < k_end) & (j[None, :] < c_end), other=0.0)
@@ -120,10 +125,10 @@ def _sigmoid(x):
 
 
 # -- the forward loop ----------------------------------------------------------------------------
-@triton.jit
+@triton.jit(do_not_specialize=["ZS"])
 def _belief_fwd(p, g, eps, w1h, w2, b2, w3, b3, wz, whh, bhh,
                 hs, e1, e2, raw, qm, qs, z, gr, gu, gn, ghn,
-                B, K, min_std, LW1, LWZ,
+                B, K, min_std, LW1, LWZ, ZS,
                 D: tl.constexpr, H1: tl.constexpr, S: tl.constexpr,
                 DP: tl.constexpr, HP: tl.constexpr, SP: tl.constexpr,
                 BB: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr):
@@ -134,13 +139,14 @@ def _belief_fwd(p, g, eps, w1h, w2, b2, w3, b3, wz, whh, bhh,
         _st(hs, rows, rmask, D, n0, D, BN, tl.zeros((BB, BN), dtype=tl.float32))
     tl.debug_barrier()
     for t in range(0, K):
+        zt = t * ZS
         h_t = hs + t * B * D
         h = _ld(h_t, rows, rmask, D, 0, D, DP)
         # e1 = elu(P[t] + h W1h^T)
         e1_t = e1 + t * B * H1
         p_t = p + t * B * H1
         for n0 in tl.static_range(0, H1, BN):
-            a = tl.dot(h, _w(w1h, 1, LW1, 0, D, DP, n0, H1, BN), input_precision=PREC)
+            a = tl.dot(h, _w(zt, w1h, 1, LW1, 0, D, DP, n0, H1, BN), input_precision=PREC)
             a = a + _ld(p_t, rows, rmask, H1, n0, H1, BN)
             _st(e1_t, rows, rmask, H1, n0, H1, BN, _elu(a))
         tl.debug_barrier()
@@ -148,15 +154,15 @@ def _belief_fwd(p, g, eps, w1h, w2, b2, w3, b3, wz, whh, bhh,
         x = _ld(e1_t, rows, rmask, H1, 0, H1, HP)
         e2_t = e2 + t * B * H1
         for n0 in tl.static_range(0, H1, BN):
-            a = tl.dot(x, _w(w2, 1, H1, 0, H1, HP, n0, H1, BN), input_precision=PREC)
+            a = tl.dot(x, _w(zt, w2, 1, H1, 0, H1, HP, n0, H1, BN), input_precision=PREC)
             a = a + _vec(b2, n0, H1, BN)
             _st(e2_t, rows, rmask, H1, n0, H1, BN, _elu(a))
         tl.debug_barrier()
         # o = e2 W3^T + b3 = (qm, raw); qs = softplus(raw) + min_std; z = qm + qs eps
         x = _ld(e2_t, rows, rmask, H1, 0, H1, HP)
-        m = tl.dot(x, _w(w3, 1, H1, 0, H1, HP, 0, S, SP), input_precision=PREC)
+        m = tl.dot(x, _w(zt, w3, 1, H1, 0, H1, HP, 0, S, SP), input_precision=PREC)
         m = m + _vec(b3, 0, S, SP)
-        rw = tl.dot(x, _w(w3, 1, H1, 0, H1, HP, S, 2 * S, SP), input_precision=PREC)
+        rw = tl.dot(x, _w(zt, w3, 1, H1, 0, H1, HP, S, 2 * S, SP), input_precision=PREC)
         rw = rw + _vec(b3, S, 2 * S, SP)
         sd = _softplus(rw) + min_std
         s_off = t * B * S
@@ -169,12 +175,12 @@ def _belief_fwd(p, g, eps, w1h, w2, b2, w3, b3, wz, whh, bhh,
         g_t = g + t * B * G3
         d_off = t * B * D
         for n0 in tl.static_range(0, D, BN):
-            i_r = tl.dot(zz, _w(wz, 1, LWZ, 0, S, SP, n0, D, BN), input_precision=PREC)
-            i_u = tl.dot(zz, _w(wz, 1, LWZ, 0, S, SP, D + n0, 2 * D, BN), input_precision=PREC)
-            i_n = tl.dot(zz, _w(wz, 1, LWZ, 0, S, SP, 2 * D + n0, G3, BN), input_precision=PREC)
-            h_r = tl.dot(h, _w(whh, 1, D, 0, D, DP, n0, D, BN), input_precision=PREC)
-            h_u = tl.dot(h, _w(whh, 1, D, 0, D, DP, D + n0, 2 * D, BN), input_precision=PREC)
-            h_n = tl.dot(h, _w(whh, 1, D, 0, D, DP, 2 * D + n0, G3, BN), input_precision=PREC)
+            i_r = tl.dot(zz, _w(zt, wz, 1, LWZ, 0, S, SP, n0, D, BN), input_precision=PREC)
+            i_u = tl.dot(zz, _w(zt, wz, 1, LWZ, 0, S, SP, D + n0, 2 * D, BN), input_precision=PREC)
+            i_n = tl.dot(zz, _w(zt, wz, 1, LWZ, 0, S, SP, 2 * D + n0, G3, BN), input_precision=PREC)
+            h_r = tl.dot(h, _w(zt, whh, 1, D, 0, D, DP, n0, D, BN), input_precision=PREC)
+            h_u = tl.dot(h, _w(zt, whh, 1, D, 0, D, DP, D + n0, 2 * D, BN), input_precision=PREC)
+            h_n = tl.dot(h, _w(zt, whh, 1, D, 0, D, DP, 2 * D + n0, G3, BN), input_precision=PREC)
             i_r = i_r + _ld(g_t, rows, rmask, G3, n0, D, BN)
             i_u = i_u + _ld(g_t, rows, rmask, G3, D + n0, 2 * D, BN)
             i_n = i_n + _ld(g_t, rows, rmask, G3, 2 * D + n0, G3, BN)
@@ -194,11 +200,11 @@ def _belief_fwd(p, g, eps, w1h, w2, b2, w3, b3, wz, whh, bhh,
 
 
 # -- the backward loop ---------------------------------------------------------------------------
-@triton.jit
+@triton.jit(do_not_specialize=["ZS"])
 def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
                 w1h, w2, w3, wz, whh,
                 dh, da1, da2, do, dgi, dgh,
-                B, K, LW1, LWZ,
+                B, K, LW1, LWZ, ZS,
                 D: tl.constexpr, H1: tl.constexpr, S: tl.constexpr,
                 DP: tl.constexpr, HP: tl.constexpr, SP: tl.constexpr,
                 BB: tl.constexpr, BN: tl.constexpr, PREC: tl.constexpr):
@@ -212,6 +218,7 @@ def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
     tl.debug_barrier()
     for i in range(0, K):
         t = K - 1 - i
+        zt = i * ZS
         d_off = t * B * D
         dh_next = dh + d_off + B * D  # dL/dh_{t+1}, complete
         dgi_t = dgi + t * B * G3
@@ -240,7 +247,7 @@ def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
         dz = _ld(d_z + s_off, rows, rmask, S, 0, S, SP)
         for gate in tl.static_range(0, 3):
             a = _ld(dgi_t, rows, rmask, G3, gate * D, gate * D + D, DP)
-            dz += tl.dot(a, _w(wz, LWZ, 1, gate * D, gate * D + D, DP, 0, S, SP),
+            dz += tl.dot(a, _w(zt, wz, LWZ, 1, gate * D, gate * D + D, DP, 0, S, SP),
                          input_precision=PREC)
         d_m = dz + _ld(d_qm + s_off, rows, rmask, S, 0, S, SP)
         gs = _ld(d_qs + s_off, rows, rmask, S, 0, S, SP) + dz * _ld(eps + s_off, rows, rmask, S,
@@ -255,8 +262,8 @@ def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
         e2_t = e2 + t * B * H1
         da2_t = da2 + t * B * H1
         for n0 in tl.static_range(0, H1, BN):
-            a = tl.dot(d_m, _w(w3, H1, 1, 0, S, SP, n0, H1, BN), input_precision=PREC)
-            a += tl.dot(d_r, _w(w3, H1, 1, S, S2, SP, n0, H1, BN), input_precision=PREC)
+            a = tl.dot(d_m, _w(zt, w3, H1, 1, 0, S, SP, n0, H1, BN), input_precision=PREC)
+            a += tl.dot(d_r, _w(zt, w3, H1, 1, S, S2, SP, n0, H1, BN), input_precision=PREC)
             e = _ld(e2_t, rows, rmask, H1, n0, H1, BN)
             _st(da2_t, rows, rmask, H1, n0, H1, BN, tl.where(e <= 0.0, a * (e + 1.0), a))
         tl.debug_barrier()
@@ -265,7 +272,7 @@ def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
         e1_t = e1 + t * B * H1
         da1_t = da1 + t * B * H1
         for n0 in tl.static_range(0, H1, BN):
-            a = tl.dot(x, _w(w2, H1, 1, 0, H1, HP, n0, H1, BN), input_precision=PREC)
+            a = tl.dot(x, _w(zt, w2, H1, 1, 0, H1, HP, n0, H1, BN), input_precision=PREC)
             e = _ld(e1_t, rows, rmask, H1, n0, H1, BN)
             _st(da1_t, rows, rmask, H1, n0, H1, BN, tl.where(e <= 0.0, a * (e + 1.0), a))
         tl.debug_barrier()
@@ -275,10 +282,10 @@ def _belief_bwd(d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
         g_u = _ld(dgh_t, rows, rmask, G3, D, 2 * D, DP)
         g_n = _ld(dgh_t, rows, rmask, G3, 2 * D, G3, DP)
         for n0 in tl.static_range(0, D, BN):
-            a = tl.dot(x, _w(w1h, LW1, 1, 0, H1, HP, n0, D, BN), input_precision=PREC)
-            a += tl.dot(g_r, _w(whh, D, 1, 0, D, DP, n0, D, BN), input_precision=PREC)
-            a += tl.dot(g_u, _w(whh, D, 1, D, 2 * D, DP, n0, D, BN), input_precision=PREC)
-            a += tl.dot(g_n, _w(whh, D, 1, 2 * D, G3, DP, n0, D, BN), input_precision=PREC)
+            a = tl.dot(x, _w(zt, w1h, LW1, 1, 0, H1, HP, n0, D, BN), input_precision=PREC)
+            a += tl.dot(g_r, _w(zt, whh, D, 1, 0, D, DP, n0, D, BN), input_precision=PREC)
+            a += tl.dot(g_u, _w(zt, whh, D, 1, D, 2 * D, DP, n0, D, BN), input_precision=PREC)
+            a += tl.dot(g_n, _w(zt, whh, D, 1, 2 * D, G3, DP, n0, D, BN), input_precision=PREC)
             a += _ld(dh_next, rows, rmask, D, n0, D, BN) * _ld(gu + d_off, rows, rmask, D, n0,
                                                                D, BN)
             a += _ld(d_hs + d_off, rows, rmask, D, n0, D, BN)
@@ -335,7 +342,7 @@ def forward_kernel(p: torch.Tensor, g: torch.Tensor, eps: torch.Tensor, min_std:
     block_b, warps = launch_config()
     _belief_fwd[(triton.cdiv(b, block_b),)](
         p, g, eps, *weights, hs, e1, e2, raw, qm, qs, z, *gates, b, k, float(min_std),
-        weights[0].stride(0), weights[5].stride(0),
+        weights[0].stride(0), weights[5].stride(0), 0,
         BB=block_b, BN=CHUNK, PREC=prec, num_warps=warps, num_stages=1, **dims)
     return (hs, e1, e2, raw, qm, qs, z, *gates)
 
@@ -358,6 +365,6 @@ def backward_kernel(d_hs: torch.Tensor, d_qm: torch.Tensor, d_qs: torch.Tensor,
     block_b, warps = launch_config()
     _belief_bwd[(triton.cdiv(b, block_b),)](
         d_hs, d_qm, d_qs, d_z, eps, hs, e1, e2, raw, gr, gu, gn, ghn,
-        w1h, w2, w3, wz, whh, dh, da1, da2, do, dgi, dgh, b, k, w1h.stride(0), wz.stride(0),
+        w1h, w2, w3, wz, whh, dh, da1, da2, do, dgi, dgh, b, k, w1h.stride(0), wz.stride(0), 0,
         BB=block_b, BN=CHUNK, PREC=prec, num_warps=warps, num_stages=1, **dims)
     return da1, da2, do, dgi, dgh
