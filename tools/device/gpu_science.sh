@@ -43,7 +43,7 @@ if [[ -n "${GEN_VARIANTS:-}" ]]; then
 fi
 if [[ -f benchmarks/check_triton_recursion.py && ${TRITON_CHECK:-1} == 1 ]]; then
   echo "== triton belief recursion against the torch path"
-  timeout 240 python benchmarks/check_triton_recursion.py > "$W/results/check_triton.txt" 2>&1
+  timeout 240 python benchmarks/check_triton_recursion.py ${TRITON_CHECK_ARGS:-} > "$W/results/check_triton.txt" 2>&1
   rc=\$?; cat "$W/results/check_triton.txt"
   if [[ \$rc == 0 ]]; then
     export DLO_DATA_TRITON_RECURSION=\${DLO_DATA_TRITON_RECURSION:-1}
