@@ -16,6 +16,9 @@ the real step time is written as `dlo.timestamp` (seconds, the dlo-data timestam
 the Parquet files), which `dlo-data ingest` reads back, and as `dlo.timestamp_ns` (int64
 nanoseconds): LeRobot 0.7.1 hands float64 scalars out as float32 (absolute Unix times all read
 1766390400.0), int64 exactly, so `item["dlo.timestamp_ns"] / 1e9` is the full-precision time.
+The same clock float32-safe: `dlo.episode_time` (float32 seconds since the episode's first
+state) and `dlo.episode_start_ns` (int64, that first state's time).
+Units, shapes and frames ride in the data files' Parquet field metadata (`FIELD_FACTS`).
 `dlo.is_real` (bool) tells real episodes from simulated ones,
 beside the task string; `dlo.episode_id` keeps the dlo-data episode id. Episodes of a release
 are ordered train, validation, test so `info.json` `splits` are episode ranges.
@@ -39,13 +42,17 @@ from dlo_data.lerobot_format import (
     CODEBASE_VERSION,
     DATA_FILE_MB,
     DATA_PATH,
+    EPISODE_START_NS,
+    EPISODE_TIME,
     EPISODES_PATH,
     FEATURES,
+    FIELD_FACTS,
     INFO_PATH,
     STATS_PATH,
     TASKS_PATH,
     TIMESTAMP_NS,
 )
+from dlo_data.schema import FIELDS_KEY
 from dlo_data.store.atomic import work_dir_for, write_bytes_atomic
 from dlo_data.store.oserrors import one_line_os_errors
 from dlo_data.store.plain_parquet import RollingParquetFiles, write_plain_parquet
@@ -67,11 +74,17 @@ def to_nanoseconds(seconds: np.ndarray) -> np.ndarray:
 
 
 def _schema() -> pa.Schema:
+    """The data files' schema: LeRobot's features, each with its `FIELD_FACTS` as field
+    metadata and all of them as the file key `dlo_data.fields` (what duckdb and polars show)."""
     fields = []
     for k, f in FEATURES.items():
         t = _ARROW[f["dtype"]]
-        fields.append(pa.field(k, pa.list_(t, f["shape"][0]) if f["shape"][0] > 1 else t))
-    return pa.schema(fields)
+        facts = FIELD_FACTS.get(k, {})
+        meta = {m: json.dumps(v) if isinstance(v, list) else str(v) for m, v in facts.items()}
+        fields.append(pa.field(k, pa.list_(t, f["shape"][0]) if f["shape"][0] > 1 else t,
+                               metadata=meta or None))
+    doc = json.dumps(FIELD_FACTS, separators=(",", ":")).encode()
+    return pa.schema(fields, metadata={FIELDS_KEY.encode(): doc})
 
 
 def _task(source: str, rope: str) -> str:
@@ -213,14 +226,18 @@ class _Block:
             action[moved, 4 * h] = active[:, h]
             action[moved, 4 * h + 1] = index[:, h]
             action[moved, 4 * h + 2 : 4 * h + 4] = delta[:, h]
+        times = np.concatenate(self.timestamps).astype(np.float64, copy=False)
+        first = np.repeat(times[starts], lens)
         return {
             "observation.state": np.concatenate(self.states).astype(np.float32, copy=False)
             .reshape(rows, 210),
             "action": action,
             "next.done": last,
             "dlo.episode_id": np.repeat(np.asarray(self.eids, dtype=np.int64), lens),
-            "dlo.timestamp": np.concatenate(self.timestamps).astype(np.float64, copy=False),
-            TIMESTAMP_NS: to_nanoseconds(np.concatenate(self.timestamps)),
+            "dlo.timestamp": times,
+            TIMESTAMP_NS: to_nanoseconds(times),
+            EPISODE_TIME: (times - first).astype(np.float32),
+            EPISODE_START_NS: to_nanoseconds(first),
             "dlo.is_real": np.repeat(np.asarray(self.is_real, dtype=bool), lens),
             "timestamp": (frame / fps).astype(np.float32),
             "frame_index": frame,
