@@ -32,7 +32,7 @@ from dlo_data.synthetic import random_episode
 from dlo_data.validate import validate_dataset
 
 REPO = Path(__file__).resolve().parents[1]
-NEWTON_SHORT = Path(__file__).parent / "data" / "newton_short"
+OLD_NEWTON_SHORT = Path(__file__).parent / "data" / "old_newton_short"  # before checksums
 
 
 @pytest.fixture(scope="module")
@@ -172,12 +172,12 @@ def test_an_episode_dropped_from_the_index_is_refused_at_open(clean: Path,
 
 def test_old_shards_without_checksums_warn_on_open(clean: Path) -> None:
     with pytest.warns(UncheckedShardsWarning, match="no read checksums"):
-        open_dataset(NEWTON_SHORT)
+        open_dataset(OLD_NEWTON_SHORT)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         open_dataset(clean)  # shards with checksums: no warning
-        open_dataset(NEWTON_SHORT, verify="full")  # hashed in full at open: no warning
-    info = dataset_info(NEWTON_SHORT)
+        open_dataset(OLD_NEWTON_SHORT, verify="full")  # hashed in full at open: no warning
+    info = dataset_info(OLD_NEWTON_SHORT)
     assert info["file_problems"] == []  # a warning, not a problem
 
 

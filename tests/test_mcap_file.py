@@ -83,9 +83,9 @@ def test_states_read_back_in_file_order(tmp_path: Path) -> None:
 
 
 def test_old_point_clouds_without_ids_still_validate() -> None:
-    """tests/data/newton_short: written by the mcap library's Writer, point clouds without
+    """tests/data/old_newton_short: written by the mcap library's Writer, point clouds without
     episode ids; its MCAP twins still agree with the Parquet shards."""
-    root = Path(__file__).parent / "data" / "newton_short"
+    root = Path(__file__).parent / "data" / "old_newton_short"
     report = validate_dataset(root)
     assert report.ok, [str(v) for v in report.errors]
     assert sum(1 for s in report.checked for _ in [s]) > 0

@@ -25,7 +25,7 @@ from dlo_data.synthetic import random_episode
 
 SEEDS = range(60)
 SHARD = "data/shard-00000.parquet"
-NEWTON_SHORT = Path(__file__).parent / "data" / "newton_short"
+OLD_NEWTON_SHORT = Path(__file__).parent / "data" / "old_newton_short"  # before checksums
 
 
 def _write(root: Path, *, checksums: bool = True) -> Path:
@@ -183,7 +183,7 @@ def test_stripped_checksums_are_corruption_not_an_old_file(clean, tmp_path):
 
 
 def test_old_datasets_without_checksums_still_open(tmp_path):
-    ds = open_dataset(NEWTON_SHORT)
+    ds = open_dataset(OLD_NEWTON_SHORT)
     assert all(s.footer_crc32 is None for s in ds.manifest.shards)
     assert ds.n_episodes > 0 and next(ds.transitions()).state.shape[1:] == (70, 3)
     old = _write(tmp_path / "old", checksums=False)

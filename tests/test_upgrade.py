@@ -1,9 +1,12 @@
 """`dlo-data upgrade DIR [--out NEW]` (issue 33 item 4, issue 35 item 9): an old dataset
 rewritten in the current format without a release.
 
-The committed fixture `tests/data/newton_short` is the old dataset (no row-group checksums,
-every MCAP shard's clock starting at 0): upgraded, it validates, opens without the unchecked-
-shards warning, holds the same episodes and values, and its MCAP episodes lie on one timeline.
+`tests/data/old_newton_short` is an old dataset as written before `upgrade` existed (no
+row-group checksums, every MCAP shard's clock starting at 0, idle hands' diagnostics NaN): three
+episodes of the committed `tests/data/newton_short`, shards 10 and 11 byte for byte with a
+manifest of just them, cut before that fixture itself was upgraded (issue 35 item 9). Upgraded,
+it validates, opens without the unchecked-shards warning, holds the same episodes and values,
+and its MCAP episodes lie on one timeline; `tests/data/newton_short` is that upgrade's output.
 Bad input is one line, exit 2, nothing written; a storage fault at any call of an in-place
 upgrade leaves the old dataset or the new one, whole.
 """
@@ -31,7 +34,9 @@ from dlo_data.store.writer import DatasetWriter
 from dlo_data.synthetic import random_episode
 from dlo_data.validate import validate_dataset
 
-NEWTON_SHORT = Path(__file__).parent / "data" / "newton_short"
+DATA = Path(__file__).parent / "data"
+OLD_NEWTON_SHORT = DATA / "old_newton_short"
+NEWTON_SHORT = DATA / "newton_short"
 pytestmark = pytest.mark.filterwarnings(  # the old copies warn at every open; one test checks it
     "ignore::dlo_data.store.reader.UncheckedShardsWarning")
 mcap_reader = pytest.importorskip("mcap.reader")
@@ -90,11 +95,11 @@ def _same_episodes(a: Path, b: Path) -> None:
 @pytest.fixture()
 def old(tmp_path: Path) -> Path:
     root = tmp_path / "old"
-    shutil.copytree(NEWTON_SHORT, root)
+    shutil.copytree(OLD_NEWTON_SHORT, root)
     return root
 
 
-def test_newton_short_upgrades_to_the_current_format(old: Path, tmp_path: Path) -> None:
+def test_old_newton_short_upgrades_to_the_current_format(old: Path, tmp_path: Path) -> None:
     before = _episode_spans(old)
     assert _overlaps(before) > 0  # the old MCAP clocks: every shard from 0
     with pytest.warns(UncheckedShardsWarning, match="dlo-data upgrade"):
@@ -117,10 +122,25 @@ def test_newton_short_upgrades_to_the_current_format(old: Path, tmp_path: Path) 
     m_old, m_new = load_manifest(old), load_manifest(new)
     for key in ("producer", "source", "rules", "episode_meta", "created"):
         assert getattr(m_old, key) == getattr(m_new, key), key
-    assert m_new.events["regenerated"] == m_old.events["regenerated"]
+    assert {k: v for k, v in m_new.events.items() if k != "upgraded"} == m_old.events
     (detail,) = m_new.events["upgraded"]["details"]
     assert detail["idle_hand_values_normalised"] > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["new", "old"]  # no work, no lock
+
+
+def test_the_committed_fixture_is_current() -> None:
+    """`tests/data/newton_short` was brought to the current format by `dlo-data upgrade`: read
+    checksums, one MCAP timeline, no warning at open or validate."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ds = open_dataset(NEWTON_SHORT)
+    assert all(s.footer_crc32 is not None for s in ds.manifest.shards)
+    report = validate_dataset(NEWTON_SHORT)
+    assert report.ok and not report.warnings, [str(v) for v in report.violations]
+    assert _overlaps(_episode_spans(NEWTON_SHORT)) == 0
+    assert ds.manifest.n_episodes == 40 and len(ds.manifest.shards) == 12
+    (detail,) = ds.manifest.events["upgraded"]["details"]
+    assert detail["idle_hand_values_normalised"] == 762
 
 
 def _old_plain(root: Path, n: int = 4) -> Path:

@@ -32,7 +32,7 @@ with DatasetWriter(CLEAN, source={"kind": "test"}, row_group_bytes=2 * 7 * 900) 
     w.commit()
     for e in range(8, 10):
         w.add(random_episode(e, t=6, seed=3))
-OLD = TESTS / "data" / "newton_short"
+OLD = TESTS / "data" / "old_newton_short"  # as written before read checksums
 
 
 def read_all(root):
@@ -106,7 +106,7 @@ def flip_case(name, src, rel, n, *, must_validate=False):
 
 
 flip_case("parquet", CLEAN, "data/shard-00000.parquet", 100, must_validate=True)
-flip_case("oldparquet", OLD, "data/shard-00000.parquet", 30, must_validate=True)
+flip_case("oldparquet", OLD, "data/shard-00010.parquet", 30, must_validate=True)
 
 
 def validate_flip(name, src, rel, n):
