@@ -165,6 +165,12 @@ def test_the_lerobot_export_reads_back_equal_in_hf_and_pandas_with_units(made) -
     files = [str(f) for f in sorted((made["lr"] / "data").rglob("*.parquet"))]
     hf = datasets.load_dataset("parquet", data_files=files, split="train").with_format("numpy")
     _check_frames(made, {k: np.asarray(hf[k]) for k in rows}, "HF datasets")
+    # a torch batch of HF datasets (as a DataLoader sees it): floats come out float32, which
+    # is why the clocks are int64 nanoseconds and a float32-safe episode time
+    batch = hf.with_format("torch")[0:len(hf)]
+    assert batch["dlo.timestamp"].dtype.is_floating_point and \
+        str(batch["dlo.timestamp"].dtype) == "torch.float32"
+    _check_frames(made, {k: batch[k].numpy() for k in rows}, "HF datasets torch batch")
     schema = pq.read_schema(files[0])
     state = schema.field("observation.state").metadata
     assert state[b"unit"] == b"m" and json.loads(state[b"shape"]) == [70, 3]
