@@ -51,3 +51,21 @@ def test_read_back_equal_in_hf_and_pandas_with_units(made: dict[str, Path]) -> N
     assert meta[b"unit"] == b"m" and json.loads(meta[b"shape"]) == [70, 3]
     assert json.loads(pq.read_metadata(real).metadata[b"dlo_data.fields"])["state"]["frame"] \
         == "table"
+
+
+@pytest.mark.slow
+def test_at_the_issues_sizes_each_kind_releases_in_under_a_minute_readably(
+        tmp_path: Path) -> None:
+    """Issue 35's own files were 4,297 MuJoCo steps, motion-capture takes of 500 frames and a
+    6,000-step Obi recording (876 s to release, a solid black example figure). Measured on the
+    2-core shared VM: ingest + release 17 s, of which the release 6.5 s."""
+    Image = pytest.importorskip("PIL.Image")
+    sizes = {"mujoco": 4297, "mocap": 500, "obi": 6000}
+    made = make_three(tmp_path, sizes)
+    for kind, steps in sizes.items():
+        assert validate_dataset(made[kind]).ok, kind
+        assert open_dataset(made[kind]).manifest.n_transitions == steps, kind
+    assert float((tmp_path / "release_s").read_text()) < 60
+    fig = made["rel"] / "figures" / "examples.png"
+    dark = (np.asarray(Image.open(fig).convert("L")) < 60).mean()
+    assert dark < 0.15, f"{dark:.0%} of the example figure is near black"
