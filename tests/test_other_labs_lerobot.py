@@ -7,9 +7,10 @@ full precision in LeRobot (item 5): `dlo.timestamp_ns` and `dlo.episode_start_ns
 `dlo.episode_time` (float32 seconds since the episode's first state) within float32's rounding.
 
 LeRobot 0.7.1 needs Python 3.12, so its part runs in its own venv: the interpreter named by
-$DLO_DATA_LEROBOT_PYTHON (scripts/test_lerobot.sh builds one), else `.cache/lerobot-venv`'s;
-without either that test SKIPs and says how to run it. A named interpreter that cannot import
-lerobot 0.7.1 fails the test (a CI that asked for the check never passes without it).
+$DLO_DATA_LEROBOT_PYTHON, else that of the venv scripts/test_lerobot.sh builds ($LEROBOT_VENV,
+default `.cache/lerobot-venv`); without either that test SKIPs and says how to run it. A named
+interpreter that cannot import lerobot 0.7.1 fails the test (a CI that asked for the check never
+passes without it).
 """
 
 from __future__ import annotations
@@ -183,11 +184,13 @@ def test_the_lerobot_export_reads_back_equal_in_hf_and_pandas_with_units(made) -
 
 
 def _lerobot_python() -> tuple[str, bool]:
-    """(interpreter, named): $DLO_DATA_LEROBOT_PYTHON, else the default venv's if it exists."""
+    """(interpreter, named): $DLO_DATA_LEROBOT_PYTHON, else the python of the venv
+    scripts/test_lerobot.sh builds ($LEROBOT_VENV, default `.cache/lerobot-venv`)."""
     named = os.environ.get("DLO_DATA_LEROBOT_PYTHON")
     if named:
         return named, True
-    return str(REPO / ".cache" / "lerobot-venv" / "bin" / "python"), False
+    venv = Path(os.environ.get("LEROBOT_VENV") or REPO / ".cache" / "lerobot-venv")
+    return str(venv / "bin" / "python"), False
 
 
 def test_each_kind_reads_back_equal_in_lerobot_071(made, tmp_path: Path) -> None:
