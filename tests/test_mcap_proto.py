@@ -407,3 +407,30 @@ def test_column_disagreements_finds_what_differs(tmp_path: Path) -> None:
                for why, _, _ in MC.column_disagreements(path, extra))
     with pytest.raises(ValueError, match="the table has"):
         M.write_mcap_shard(recs, tmp_path / "b.mcap", table=table.slice(1))
+
+
+def test_column_check_compares_bytes_first(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                           ) -> None:
+    """The writer's own messages equal the re-encoded Parquet rows byte for byte (over
+    several re-encoding batches), so nothing is decoded; a changed byte or a message out of
+    order is not the same bytes and goes to the value-by-value comparison."""
+    from dlo_data.store.arrow_table import records_to_table
+
+    recs = [random_episode(e, 9, seed=3) for e in range(5)]
+    table = records_to_table(recs)
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path, table=table)
+    name, data, raw = MC._raw_messages(path)
+    monkeypatch.setattr(MC, "_SAME_BATCH", 7)  # batch boundaries inside episodes
+    assert MC._same_bytes(data, raw, table)
+    flipped = [*raw]
+    flipped[3] = flipped[3][:-1] + bytes([flipped[3][-1] ^ 1])
+    assert not MC._same_bytes(data, flipped, table)
+    assert not MC._same_bytes(data, [raw[1], raw[0], *raw[2:]], table)
+    assert not MC._same_bytes(data, raw[:-1], table)
+
+    def no_decode(*_a: object) -> None:
+        raise AssertionError("decoded although the bytes agree")
+
+    monkeypatch.setattr(MC, "_decode", no_decode)
+    assert MC.column_disagreements(path, table) == []

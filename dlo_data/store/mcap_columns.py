@@ -291,10 +291,16 @@ def read_columns(path: str | Path) -> Read | None:
 
 
 def _read_columns(path: str | Path) -> Read | None:
+    raw = _raw_messages(path)
+    return None if raw is None else _decode(*raw)
+
+
+def _raw_messages(path: str | Path) -> tuple[str, bytes, list[bytes]] | None:
+    """The file's `/rope/columns` schema (name, data) and its messages' bytes in file order,
+    found through each chunk's message index (chunks CRC-checked); None without the topic."""
     from mcap.reader import make_reader
 
     from dlo_data.store.mcap_file import chunk_messages, indexed_messages, iter_indexed_chunks
-    from dlo_data.store.proto_schemas import message_class as from_set
 
     with open(path, "rb") as fh:
         reader = make_reader(fh, validate_crcs=True)
@@ -304,7 +310,6 @@ def _read_columns(path: str | Path) -> Read | None:
         if summary is None or ch is None or ch.message_encoding != "protobuf":
             return None
         schema = summary.schemas[ch.schema_id]
-        cls = from_set(schema.name, schema.data)
         raw: list[bytes] = []
         if summary.chunk_indexes:
             for ci, data in iter_indexed_chunks(fh, summary):
@@ -314,6 +319,13 @@ def _read_columns(path: str | Path) -> Read | None:
         else:
             raw = [m.data for _s, _c, m in reader.iter_messages(topics=[TOPIC],
                                                                 log_time_order=False)]
+    return schema.name, schema.data, raw
+
+
+def _decode(schema_name: str, schema_data: bytes, raw: list[bytes]) -> Read:
+    from dlo_data.store.proto_schemas import message_class as from_set
+
+    cls = from_set(schema_name, schema_data)
     msgs = [cls.FromString(m) for m in raw]
     n = len(msgs)
     out: dict[str, Values] = {}
@@ -340,16 +352,64 @@ def _read_columns(path: str | Path) -> Read | None:
                 np.fromiter((m.step for m in msgs), np.int64, n), out)
 
 
+_SAME_BATCH = 8192  # rows re-encoded at a time by `_same_bytes`
+
+
+def _same_bytes(schema_data: bytes, raw: list[bytes], table: pa.Table) -> bool:
+    """True when the messages are, byte for byte and in order, what `encode` makes of
+    `table`'s rows under the schema in use (the file's descriptor being that schema's): then
+    they hold exactly the Parquet values, with no message decoded. This is the writer's
+    own encoding, whose bytes are canonical per row (fields in number order, a scalar only
+    where present, every vector; batch boundaries change nothing), so any file this code
+    writes from these rows passes here; anything else (another writer, an older schema,
+    a real difference) returns False and is decoded value by value."""
+    from dlo_data.store.arrow_table import scalar_view
+
+    n = table.num_rows
+    if len(raw) != n or "episode_id" not in table.column_names or "step" not in \
+            table.column_names:
+        return False
+    specs = carried()
+    if schema_data != descriptor_set(specs):
+        return False
+    lens = np.fromiter(map(len, raw), np.int64, n)
+    got = b"".join(raw)
+    eid = scalar_view(table.column("episode_id")).astype(np.int64)
+    step = scalar_view(table.column("step")).astype(np.int64)
+    at = 0
+    for a in range(0, n, _SAME_BATCH):
+        b = min(n, a + _SAME_BATCH)
+        part = table.slice(a, b - a)
+        flat, sizes = P.assemble([encode(eid[a:b], step[a:b], table_values(part, specs),
+                                         specs)], b - a)
+        if not np.array_equal(sizes[:, 0], lens[a:b]) or \
+                got[at:at + len(flat)] != flat:
+            return False
+        at += len(flat)
+    return at == len(got)
+
+
 def column_disagreements(path: str | Path, table: pa.Table, *, limit: int = 20
                          ) -> list[tuple[str, int | None, int | None]]:
     """(reason, episode, step) where the MCAP file's `/rope/columns` and the Parquet rows of
     `table` (episode_id, step and the carried columns it has) differ: a state with no
     message, a value present on one side only, a different value (floats bit-exact, NaN
     equal to NaN), a column with values in Parquet that the file does not carry. Nothing for
-    a file without the topic (JSON twins, files written before it). At most `limit`."""
-    got = read_columns(path)
-    if got is None:
+    a file without the topic (JSON twins, files written before it). At most `limit`.
+
+    The messages are first compared, as bytes, with the re-encoded Parquet rows
+    (`_same_bytes`: ~5x cheaper than decoding them); only where that fails are they decoded
+    and compared value by value to name what differs."""
+    try:
+        raw = _raw_messages(path)
+    except Exception as exc:  # any read failure deep in mcap/zstd: a corrupt file
+        raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
+    if raw is None or _same_bytes(raw[1], raw[2], table):
         return []
+    try:
+        got = _decode(*raw)
+    except Exception as exc:  # a message protobuf cannot decode: a corrupt file
+        raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
     from dlo_data.store.arrow_table import scalar_view
 
     out: list[tuple[str, int | None, int | None]] = []
