@@ -314,7 +314,7 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     the diagnostic and quality columns of its `/rope/columns` (protobuf twins written since
     that topic) equal to the Parquet rows' (`store/mcap_columns.py`)."""
     from dlo_data.store.arrow_table import scalar_view, states_of
-    from dlo_data.store.mcap_columns import carried, column_disagreements
+    from dlo_data.store.mcap_columns import Gathered, carried, column_disagreements
     from dlo_data.store.mcap_shard import iter_mcap_state_batches
 
     if s.mcap is None or not (root / s.mcap.path).exists():
@@ -334,8 +334,9 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
     order = np.lexsort((step, eid))
     keys_e, keys_s = eid[order], step[order]
     seen = 0
+    gathered = Gathered()  # /rope/columns, read on the same pass over the chunks
     try:
-        for e, st, pts in iter_mcap_state_batches(root / s.mcap.path):
+        for e, st, pts in iter_mcap_state_batches(root / s.mcap.path, gathered):
             lo = np.searchsorted(keys_e, e, side="left")  # the episode's run of keys
             hi = np.searchsorted(keys_e, e, side="right")
             pos = lo + st  # where the step is when the episode's steps are 0, 1, 2, ...
@@ -367,7 +368,7 @@ def _check_mcap(root: Path, s: ShardEntry, n_seg: int) -> Iterator[Violation]:
                         s.mcap.path)
         return
     try:
-        for why, e, st in column_disagreements(root / s.mcap.path, t):
+        for why, e, st in column_disagreements(root / s.mcap.path, t, gathered=gathered):
             yield Violation("mcap_agreement", why, s.mcap.path, e, st)
     except DloDataError as exc:
         yield Violation("mcap_readable", exc.reason, s.mcap.path)

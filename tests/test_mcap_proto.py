@@ -434,3 +434,27 @@ def test_column_check_compares_bytes_first(tmp_path: Path, monkeypatch: pytest.M
 
     monkeypatch.setattr(MC, "_decode", no_decode)
     assert MC.column_disagreements(path, table) == []
+
+
+def test_state_pass_gathers_the_columns_topic(tmp_path: Path) -> None:
+    """validate's one pass over the chunks: the states and, on the way, `/rope/columns`
+    exactly as the topic's own read finds it; a JSON twin gathers nothing."""
+    from dlo_data.store.arrow_table import records_to_table
+
+    recs = [random_episode(e, 6, seed=4) for e in range(3)]
+    table = records_to_table(recs)
+    path = tmp_path / "a.mcap"
+    M.write_mcap_shard(recs, path, table=table)
+    got = MC.Gathered()
+    batches = list(M.iter_mcap_state_batches(path, got))
+    assert sum(len(b[0]) for b in batches) == table.num_rows
+    assert got.complete
+    assert (got.schema_name, got.schema_data, got.raw) == MC._raw_messages(path)
+    assert MC.column_disagreements(path, table, gathered=got) == []
+    got.raw[0] = got.raw[0][:-1] + bytes([got.raw[0][-1] ^ 1])  # what was gathered is used
+    assert MC.column_disagreements(path, table, gathered=got)
+    json_path = tmp_path / "b.mcap"
+    M.write_mcap_shard(recs, json_path, encoding="json")
+    none = MC.Gathered()
+    list(M.iter_mcap_state_batches(json_path, none))
+    assert not none.complete and none.raw == []

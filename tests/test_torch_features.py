@@ -197,3 +197,47 @@ def test_phi_paths_give_the_same_bits_for_every_hand_code() -> None:
         for got in (fresh, into):
             assert torch.equal(got, plain)
             assert torch.equal(torch.signbit(got), torch.signbit(plain))
+
+
+def test_phi_from_state_into_a_buffer_is_the_two_step_path_bit_for_bit() -> None:
+    """The loader's call (`out=`, fused on CPU: targets gathered into the reused tile) gives
+    the bits of `grasp_targets` + `phi(out=)`: contiguous and strided states (the loader's
+    s_t is a view into (s_t, s_t+1) pairs), both dtypes, every hand code, z given, leading
+    dims, NaN and signed-zero states, a second call reusing the buffers; an index out of
+    range and other dtypes take the two-step path. (NaN: as the two-step path into a
+    buffer has it, in the target slots only; the fresh `embedding_bag` path spreads a NaN
+    target over the item's row, 0 * NaN.)"""
+    from dlo_data.torch_data import features as F
+
+    codes = torch.cartesian_prod(torch.arange(N + 1), torch.arange(N + 1))
+    active = codes < N
+    index = torch.where(active, codes, 7)
+    m = len(codes)
+    g = torch.Generator().manual_seed(3)
+    for dtype in (torch.float32, torch.float64):
+        pairs = torch.randn(m, 2, N, 3, generator=g, dtype=dtype)
+        pairs[0, 0, 0, 0] = -0.0
+        pairs[5, 0, int(index[5, 0])] = float("nan")
+        delta = torch.randn(m, 2, 2, generator=g, dtype=dtype) * 0.03
+        for state in (pairs[:, 0].contiguous(), pairs[:, 0]):
+            for z in (None, 0.0):
+                want = phi(grasp_targets(state, index, delta, active, z=z), index, active,
+                           out=torch.empty(m, N, 12, dtype=dtype))
+                for _ in range(2):
+                    buf = torch.full((m, N, 12), 7.0, dtype=dtype)
+                    assert F._fused_ok(state, index, delta, active, buf)
+                    got = phi_from_state(state, index, delta, active, z=z, out=buf)
+                    assert got.data_ptr() == buf.data_ptr()
+                    assert torch.equal(got.isnan(), want.isnan())
+                    assert torch.equal(got.nan_to_num(), want.nan_to_num())
+                    assert torch.equal(torch.signbit(got), torch.signbit(want))
+    state, act, idx, delta = random_batch(24, seed=9)
+    lead = (2, 3, 4)
+    buf = torch.empty(*lead, N, 12)
+    got = phi_from_state(state.view(*lead, N, 3), idx.view(*lead, 2), delta.view(*lead, 2, 2),
+                         act.view(*lead, 2), out=buf)
+    assert torch.equal(got.view(24, N, 12), phi_from_state(state, idx, delta, act))
+    odd = idx.clone()
+    odd[0, 0], act[0, 0] = 90, True  # out of range: not written by the fused path
+    assert not F._phi_from_state_into(state, odd, delta, act, 5.0, None, buf.view(24, N, 12))
+    assert not F._fused_ok(state.half(), idx, delta.half(), act, buf.view(24, N, 12).half())

@@ -34,7 +34,7 @@ reads them back (official reader) and compares them with the Parquet rows. The J
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from itertools import chain
 from pathlib import Path
@@ -295,6 +295,19 @@ def _read_columns(path: str | Path) -> Read | None:
     return None if raw is None else _decode(*raw)
 
 
+@dataclass
+class Gathered:
+    """`/rope/columns` gathered by a pass that reads the file's chunks anyway
+    (`mcap_shard.iter_mcap_state_batches(..., columns=)`), so `column_disagreements` need not
+    decompress them again: the schema (name, data) and the messages' bytes in file order.
+    `complete` only once that pass has read every chunk."""
+
+    schema_name: str = ""
+    schema_data: bytes = b""
+    raw: list[bytes] = field(default_factory=list)
+    complete: bool = False
+
+
 def _raw_messages(path: str | Path) -> tuple[str, bytes, list[bytes]] | None:
     """The file's `/rope/columns` schema (name, data) and its messages' bytes in file order,
     found through each chunk's message index (chunks CRC-checked); None without the topic."""
@@ -389,7 +402,8 @@ def _same_bytes(schema_data: bytes, raw: list[bytes], table: pa.Table) -> bool:
     return at == len(got)
 
 
-def column_disagreements(path: str | Path, table: pa.Table, *, limit: int = 20
+def column_disagreements(path: str | Path, table: pa.Table, *, limit: int = 20,
+                         gathered: Gathered | None = None
                          ) -> list[tuple[str, int | None, int | None]]:
     """(reason, episode, step) where the MCAP file's `/rope/columns` and the Parquet rows of
     `table` (episode_id, step and the carried columns it has) differ: a state with no
@@ -399,9 +413,11 @@ def column_disagreements(path: str | Path, table: pa.Table, *, limit: int = 20
 
     The messages are first compared, as bytes, with the re-encoded Parquet rows
     (`_same_bytes`: ~5x cheaper than decoding them); only where that fails are they decoded
-    and compared value by value to name what differs."""
+    and compared value by value to name what differs. `gathered` (complete): the messages
+    as a pass over the same file already read them."""
     try:
-        raw = _raw_messages(path)
+        raw = ((gathered.schema_name, gathered.schema_data, gathered.raw)
+               if gathered is not None and gathered.complete else _raw_messages(path))
     except Exception as exc:  # any read failure deep in mcap/zstd: a corrupt file
         raise DatasetCorruptError(f"unreadable MCAP file ({exc!r})", file=str(path)) from exc
     if raw is None or _same_bytes(raw[1], raw[2], table):

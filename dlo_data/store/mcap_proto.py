@@ -399,7 +399,7 @@ def cloud_points(cloud: Any) -> np.ndarray:
     return _decode(cloud.data, _layout(cloud))
 
 
-def iter_state_batches(stream: Any, summary: Any
+def iter_state_batches(stream: Any, summary: Any, gather: Any = None
                        ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(episode ids, steps, points (k, N, 3) float32) of a protobuf twin, chunk by chunk in
     file order (CRCs checked): `/rope/points` paired with the `/rope/state` message of the
@@ -407,7 +407,12 @@ def iter_state_batches(stream: Any, summary: Any
     from the file's own schemas. Only those two topics are read, through each chunk's message
     indexes (a scan of the chunk's records where it has none). A point cloud whose state is in
     a later chunk waits for it.
+
+    `gather` (an `mcap_columns.Gathered`): the `/rope/columns` messages of the same chunks
+    are collected into it on the way (marked complete after the last chunk), so a check of
+    that topic does not decompress the file a second time.
     """
+    from dlo_data.store.mcap_columns import TOPIC as COLUMNS
     from dlo_data.store.mcap_file import chunk_messages, indexed_messages, iter_indexed_chunks
     from dlo_data.store.proto_schemas import message_class
 
@@ -422,10 +427,20 @@ def iter_state_batches(stream: Any, summary: Any
             raise ValueError(f"{ch.topic}: schema encoding {schema.encoding!r}")
         classes.append(message_class(schema.name, schema.data))
     cloud_cls, state_cls = classes
+    cols = by_topic.get(COLUMNS) if gather is not None else None
+    if cols is not None and cols.message_encoding == "protobuf":
+        schema = summary.schemas[cols.schema_id]
+        gather.schema_name, gather.schema_data = schema.name, schema.data
+    else:
+        cols = None
     where: dict[int, tuple[int, int]] = {}  # log time -> (episode, step), not yet paired
     waiting: dict[int, np.ndarray] = {}  # log time -> points, not yet paired
     layout: list = []  # (fields, layout) of the clouds seen last
     for ci, data in iter_indexed_chunks(stream, summary):
+        if cols is not None:
+            got_cols = indexed_messages(stream, ci, data, cols.id)
+            gather.raw += (got_cols[1] if got_cols is not None else
+                           [m for _c, _t, m in chunk_messages(data, {cols.id})])
         found = [indexed_messages(stream, ci, data, ch.id) for ch in (pc, st)]
         if found[0] is None or found[1] is None:
             scanned: dict[int, tuple[list[int], list[bytes]]] = {pc.id: ([], []), st.id: ([], [])}
@@ -465,6 +480,8 @@ def iter_state_batches(stream: Any, summary: Any
             yield _stacked(got)
     if waiting:
         raise ValueError(f"{len(waiting)} point clouds without a /rope/state message")
+    if cols is not None:
+        gather.complete = True
 
 
 def _same_layout_clouds(raw: list[bytes], cloud_cls: Any) -> np.ndarray | None:

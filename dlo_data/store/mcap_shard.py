@@ -698,7 +698,7 @@ def iter_mcap_states(path: Path) -> Iterator[tuple[int, int, np.ndarray]]:
 _POINTS_TAIL = re.compile(rb'","episode_id":(-?[0-9]+),"step":([0-9]+)}')
 
 
-def iter_mcap_state_batches(path: Path
+def iter_mcap_state_batches(path: Path, columns: Any = None
                             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """(episode ids, steps, points (k, N, 3) float32) of the states in each chunk, in file
     order, CRCs checked.
@@ -708,6 +708,10 @@ def iter_mcap_state_batches(path: Path
     buffers of a chunk are base64-decoded at once, anything else through json.loads. Files
     from before the ids were in the point clouds (e.g. tests/data/newton_short) pair each point
     cloud with the `/rope/state` message of the same log time.
+
+    `columns` (an `mcap_columns.Gathered`): a protobuf twin's `/rope/columns` messages are
+    collected into it on the same pass (`mcap_proto.iter_state_batches`), for
+    `mcap_columns.column_disagreements(..., gathered=)`.
     """
     from dlo_data.store.mcap_file import chunk_messages, iter_chunks
 
@@ -724,7 +728,7 @@ def iter_mcap_state_batches(path: Path
             if points is not None and points.message_encoding == "protobuf":
                 from dlo_data.store.mcap_proto import iter_state_batches
 
-                yield from iter_state_batches(f, summary)
+                yield from iter_state_batches(f, summary, columns)
                 return
             schema = summary.schemas.get(points.schema_id) if points is not None else None
             if points is None or schema is None or b'"episode_id"' not in schema.data:

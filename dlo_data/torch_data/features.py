@@ -221,6 +221,79 @@ def phi_from_state(
     z: float | None = None,
     out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """phi straight from (s_t, u_t): targets from the grasped segments, then Eq. 6."""
+    """phi straight from (s_t, u_t): targets from the grasped segments, then Eq. 6.
+
+    With `out` on CPU (the loader's call), `_phi_from_state_into`: the same bits in fewer
+    passes."""
+    if out is not None and _fused_ok(state, index, delta, active, out):
+        if _phi_from_state_into(state, index, delta, active, tau, z, out):
+            return out
     target = grasp_targets(state, index, delta, active, z=z)
     return phi(target, index, active, n_segments=state.shape[-2], tau=tau, out=out)
+
+
+def _fused_ok(state: torch.Tensor, index: torch.Tensor, delta: torch.Tensor,
+              active: torch.Tensor, out: torch.Tensor) -> bool:
+    """The inputs `_phi_from_state_into` takes: CPU, one float dtype throughout (no
+    promotion to keep), bool activity, a contiguous output of the right shape, no grad."""
+    return (state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64)
+            and delta.dtype == state.dtype and out.dtype == state.dtype
+            and active.dtype == torch.bool and out.is_contiguous() and index.numel() > 0
+            and state.shape[:-2] == index.shape[:-1] == active.shape[:-1]
+            and delta.shape == (*index.shape, 2) and state.shape[-1] == 3
+            and out.shape == (*index.shape[:-1], state.shape[-2], PHI_DIM)
+            and not (state.requires_grad or delta.requires_grad or out.requires_grad))
+
+
+def _phi_from_state_into(state: torch.Tensor, index: torch.Tensor, delta: torch.Tensor,
+                         active: torch.Tensor, tau: float, z: float | None,
+                         out: torch.Tensor) -> bool:
+    """`grasp_targets` + `phi(..., out=out)` with the targets gathered straight into the
+    first segment of the reused tile `_add_targets` adds (its zero slots made once, when the
+    buffer is, instead of every batch), the activity applied once (t * a * a is t * a, bit
+    for bit, for a in {0, 1}) and, for contiguous states, the grasped segments read by one
+    gather over the flat (m, N * 3) rows. About 10-15 % faster at batch 4096 on one thread
+    (docs/full-scale.md); tests/test_torch_features.py holds it to the two-step path.
+    False (nothing written) for an active index outside 0..N-1: the caller's path handles
+    it."""
+    n = state.shape[-2]
+    m = index.numel() // 2
+    idx = index.reshape(m, 2).long()
+    act = active.reshape(m, 2)
+    lo, hi = torch.aminmax(torch.where(act, idx, 0))
+    if bool((lo < 0) | (hi >= n)):
+        return False
+    dtype = state.dtype
+    k = _tile_width(n)
+    tile = _zero_tile(m, k * PHI_DIM, dtype)
+    clamped = idx.clamp(0, n - 1)
+    st = state.reshape(m, n, 3)
+    if st.is_contiguous():
+        cols = (clamped * 3).unsqueeze(-1) + torch.arange(3)
+        grasped = torch.gather(st.view(m, n * 3), 1, cols.view(m, 6)).view(m, 2, 3)
+    else:
+        grasped = torch.gather(st, -2, clamped[..., None].expand(m, 2, 3))
+    if z is not None:
+        grasped[..., 2] = float(z)
+    grasped[..., :2] += delta.reshape(m, 2, 2)
+    torch.mul(grasped, act[..., None].to(dtype), out=tile[:, :PHI_DIM].view(m, 2, 6)[..., :3])
+    width = PHI_DIM
+    while width < k * PHI_DIM:  # doubling copies, as in `_add_targets`
+        step = min(width, k * PHI_DIM - width)
+        tile[:, width : width + step].copy_(tile[:, :step])
+        width += step
+    table = _phi_table(n, float(tau), dtype, state.device)
+    code = torch.where(act, idx, n)
+    flat = out.view(m, n * PHI_DIM)
+    torch.index_select(table, 0, code[:, 0] * (n + 1) + code[:, 1], out=flat)
+    flat.view(m, n // k, k * PHI_DIM).add_(tile[:, None])
+    return True
+
+
+def _zero_tile(m: int, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """This thread's (m, width) target tile for `_phi_from_state_into`, zero where no target
+    is ever written (the index slots), so those need no clearing per batch."""
+    buf = getattr(_SCRATCH, "zero_tile", None)
+    if buf is None or buf.shape != (m, width) or buf.dtype != dtype:
+        buf = _SCRATCH.zero_tile = torch.zeros(m, width, dtype=dtype)
+    return buf
