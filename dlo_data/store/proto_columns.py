@@ -73,13 +73,19 @@ def varint(v: np.ndarray) -> Seg:
 
 
 def texts(values: Sequence[bytes]) -> Seg:
-    """One length-delimited payload per row: varint length + bytes (field tag not included)."""
-    payloads = [_varint_bytes(len(v)) + v for v in values]
+    """One length-delimited payload per row: varint length + bytes (field tag not included).
+
+    Each distinct value is serialized once and its rows take it by index: a column of a few
+    values over many rows (a release's `perception_status`, "" on every sim row) costs a
+    dict lookup a row, not a payload and a row copy in Python (7 us a row before)."""
+    codes: dict[bytes, int] = {}
+    at = np.fromiter((codes.setdefault(v, len(codes)) for v in values), np.int64, len(values))
+    payloads = [_varint_bytes(len(v)) + v for v in codes]
     lens = np.array([len(v) for v in payloads], np.int64)
-    body = np.zeros((len(values), int(lens.max(initial=0))), np.uint8)
+    body = np.zeros((len(payloads), int(lens.max(initial=0))), np.uint8)
     for i, v in enumerate(payloads):
         body[i, :len(v)] = np.frombuffer(v, np.uint8)
-    return Seg(body, lens)
+    return Seg(body[at], lens[at])
 
 
 def decimals(v: np.ndarray) -> Seg:
