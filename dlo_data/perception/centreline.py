@@ -41,6 +41,7 @@ class Centreline:
     reason: str = ""
     n_ropes: int = 1  # open strands of rope length found; 2+ means several ropes, not one
     prior_decided: int = 0  # 1 when the previous frame's state chose the crossing pairing
+    ends_at_junction: int = 0  # chain ends on a junction (a rope end at a crossing: a T)
 
 
     @property
@@ -102,22 +103,68 @@ def _greedy_matching(halves: list, dirs: dict) -> tuple[list, list]:
     return pairs, [h for h in halves if h not in used]
 
 
+def _half_level(g: SkeletonGraph, half: tuple[int, int]) -> float:
+    """Median measured height (rope radii) along a branch 0.9-2.5 rope widths from its node
+    (NaN without depth): outside the junction, where the lower strand is no longer hidden."""
+    if g.height is None:
+        return float("nan")
+    i, side = half
+    b = g.branches[i]
+    w = max(g.width_px, 2.0)
+    if b.a != b.b and g.nodes[b.a].junction and g.nodes[b.b].junction \
+            and b.length < SHARED_WIDTHS * w:
+        return float("nan")  # a stretch both strands share (two Y's of a shallow crossing)
+    p = b.pixels
+    if side == 1:
+        p = p[::-1]
+    cum = np.concatenate([[0.0], np.cumsum(segment_lengths(p))]) if len(p) > 1 else np.zeros(1)
+    sel = p[(cum >= 0.9 * w) & (cum <= 2.5 * w)]
+    if len(sel) < 3:
+        return float("nan")
+    H, W = g.height.shape
+    r = np.clip(np.round(sel[:, 0]).astype(int), 0, H - 1)
+    c = np.clip(np.round(sel[:, 1]).astype(int), 0, W - 1)
+    h = g.height[r, c]
+    h = h[np.isfinite(h)]
+    return float(np.median(h)) if len(h) >= 3 else float("nan")
+
+
+SHARED_WIDTHS = 6.0  # a junction-to-junction branch shorter than this may hold both strands
+DEPTH_WEIGHT = 0.6  # radians of bending one rope radius of level change through a pair is worth
+DEPTH_TOL = 0.4  # radii of level difference within a strand that depth noise explains
+DEPTH_CAP = 3.0  # radii: a level step counts at most this much (a lifted stretch, a bad pixel)
+
+
+def _level_cost(la: float, lb: float) -> float:
+    """Bending-equivalent cost of pairing two halves whose levels are la, lb (radii): a strand
+    keeps its level through a crossing (the upper one is raised a diameter on both sides)."""
+    if not (math.isfinite(la) and math.isfinite(lb)):
+        return 0.0
+    return DEPTH_WEIGHT * min(max(abs(la - lb) - DEPTH_TOL, 0.0), DEPTH_CAP)
+
+
 def _node_options(g: SkeletonGraph, n: int, reach: float, max_degree: int,
                   halves: list[tuple[int, int]] | None = None
                   ) -> list[tuple[float, list, list]]:
-    """Pairings of a junction's branches, least bending first (`halves`: `g.incident(n)` where
-    the caller has it from `SkeletonGraph.halves_by_node`).
+    """Pairings of a junction's branches, least cost first (`halves`: `g.incident(n)` where
+    the caller has it from `SkeletonGraph.halves_by_node`). A pair's cost is its bending plus,
+    where depth is known (`SkeletonGraph.height`), the level change it would make a strand go
+    through (`_level_cost`): continuity of direction and of height on both strands.
 
     A rope crossing has degree 4 (6 where three strands meet); a junction above `max_degree` is
     clutter, whose pairings (51!! at degree 52) cannot be enumerated: it gets the greedy one only.
     """
     halves = g.incident(n) if halves is None else halves
     dirs = {h: _direction(g, h, reach) for h in halves}
+    levels = ({h: _half_level(g, h) for h in halves} if g.height is not None
+              and len(halves) <= max_degree else None)
     opts = []
     matchings = (_matchings(halves, len(halves) % 2) if len(halves) <= max_degree
                  else [_greedy_matching(halves, dirs)])
     for pairs, single in matchings:
         cost = sum(_bend(dirs[a], dirs[b]) for a, b in pairs)
+        if levels is not None:
+            cost += sum(_level_cost(levels[a], levels[b]) for a, b in pairs)
         opts.append((cost + _UNPAIRED_COST * len(single), pairs, single))
     opts.sort(key=lambda o: o[0])
     return opts
@@ -396,8 +443,10 @@ def _smooth(p: np.ndarray, sigma: float) -> np.ndarray:
     return q[pad:pad + len(p)]
 
 
-def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float) -> np.ndarray:
-    """Points to add before p[0] so the chain ends at the cap centre of the mask's end."""
+def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float,
+                widths: float = 2.0) -> np.ndarray:
+    """Points to add before p[0] so the chain ends at the cap centre of the mask's end
+    (marching at most `widths` rope widths along the end's tangent)."""
     H, W = mask.shape
     seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
@@ -411,7 +460,7 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     # the march in Python floats: the same IEEE operations as on the 2-vectors, a fraction of
     # their overhead (up to 4 widths / 0.5 px steps a chain end)
     (p0, p1), (t0, t1) = p[0].tolist(), t.tolist()
-    while e < 4 * half_width + 2:
+    while e < 2 * widths * half_width + 2:
         s = e + 0.5
         r, c = int(round(p0 + s * t0)), int(round(p1 + s * t1))
         if not (0 <= r < H and 0 <= c < W):
@@ -427,6 +476,21 @@ def _extend_end(p: np.ndarray, mask: np.ndarray, half_width: float, reach: float
     return p[0] + t * np.linspace(ext, ext / n, n)[:, None]
 
 
+JUNCTION_END_WIDTHS = 4.0
+
+
+def _end_reach(g: SkeletonGraph, node: int) -> float:
+    """How far (rope widths) a chain end at `node` may be extended to the mask's end cap.
+
+    A free end: 2 widths (the skeleton stops about a half width short of the cap). A chain
+    that ends at a junction (an unpaired branch): a rope end lying along or across another
+    strand just past a crossing leaves no skeleton branch of its own (the two strands share
+    the skeleton there), and without the march the end was cut 1-3 widths short (issue 37:
+    the commonest "length 2-4 % short with a crossing"); across a strand at a T the march
+    leaves the mask within a half width and adds nothing."""
+    return JUNCTION_END_WIDTHS if g.nodes[node].junction else 2.0
+
+
 MAX_BRIDGE_ANGLE = np.radians(60)  # an occluded stretch leaves and enters about straight
 BRIDGED = -2  # node_of_point tag of points bridging a gap between mask pieces (occluded)
 
@@ -436,8 +500,13 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
                      working_size_px: int | None = None,
                      prior_uv: np.ndarray | None = None,
                      box: tuple[int, int, int, int] | None = None,
-                     pieces: int | None = None) -> Centreline:
+                     pieces: int | None = None,
+                     height: np.ndarray | None = None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see `_trace`.
+
+    `height` (the mask's shape): measured surface height above the table in rope radii, NaN
+    where unknown (`crossings.surface_radii`); with it a crossing's pairing keeps each strand
+    at its level (the upper strand one diameter higher on both sides).
 
     Every call is bounded (issue 37): `deadline` None or a number of seconds gives the call
     its own deadline (None: the default `BudgetSpec.frame_s`), and past it a failed Centreline
@@ -450,10 +519,11 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
     if working_size_px is None:
         working_size_px = BudgetSpec().working_size_px
     if isinstance(deadline, Deadline):
-        return _trace(mask, spec, deadline, working_size_px, prior_uv, box, pieces)
+        return _trace(mask, spec, deadline, working_size_px, prior_uv, box, pieces, height)
     budget_s = BudgetSpec().frame_s if deadline is None else float(deadline)
     try:
-        return _trace(mask, spec, Deadline(budget_s), working_size_px, prior_uv, box, pieces)
+        return _trace(mask, spec, Deadline(budget_s), working_size_px, prior_uv, box, pieces,
+                      height)
     except BudgetExceeded as e:
         return Centreline(np.zeros((0, 2)), False, 0, 0, 0, 0, 0.0, 0.0, np.zeros(0, int),
                           str(e))
@@ -461,7 +531,8 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
 
 def _trace(mask: np.ndarray, spec: CentrelineSpec | None, deadline: Deadline,
            working_size_px: int, prior_uv: np.ndarray | None,
-           box: tuple[int, int, int, int] | None, pieces: int | None) -> Centreline:
+           box: tuple[int, int, int, int] | None, pieces: int | None,
+           height: np.ndarray | None = None) -> Centreline:
     """Ordered centreline (u, v) of the rope in a boolean mask; see the module docstring.
 
     A mask in several pieces (the rope cut by an occluder) gives one chain per piece; the chains
@@ -481,6 +552,8 @@ def _trace(mask: np.ndarray, spec: CentrelineSpec | None, deadline: Deadline,
     from dlo_data.perception.budget import working_scale
 
     scale = working_scale(*mask.shape[:2], working_size_px)
+    if height is not None and height.shape != mask.shape[:2]:
+        height = None
     if scale < 1.0:
         h0, w0 = mask.shape[:2]
         size = (max(int(round(w0 * scale)), 1), max(int(round(h0 * scale)), 1))
@@ -504,14 +577,14 @@ def _trace(mask: np.ndarray, spec: CentrelineSpec | None, deadline: Deadline,
     if pieces is None:
         pieces = count_components(m8, 8)
     if pieces <= 1:  # one piece, the usual case: no stats needed
-        return _trace_piece(mask, spec, deadline, prior_uv, (x, y, w, h))
+        return _trace_piece(mask, spec, deadline, prior_uv, (x, y, w, h), height)
     n, labels, stats, _ = connected_components(m8, 8)
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA])[:5] + 1
     parts = []
     for i in order:
         piece = np.zeros(mask.shape, bool)
         piece[y:y + h, x:x + w] = labels == i
-        parts.append(_trace_piece(piece, spec, deadline))
+        parts.append(_trace_piece(piece, spec, deadline, height=height))
     parts = [p for p in parts if len(p.points) >= 2]
     if len(parts) <= 1:
         return parts[0] if parts else _trace_piece(mask, spec, deadline)
@@ -600,12 +673,14 @@ def _join(parts: list[Centreline], spec: CentrelineSpec, deadline: Deadline = UN
         reason="; ".join(p.reason for p in parts if p.reason)
         or f"{len(parts)} pieces joined across {len(parts) - 1} gap(s)",
         n_ropes=max(p.n_ropes for p in parts),
+        ends_at_junction=sum(p.ends_at_junction for p in parts),
     )
 
 
 def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UNBOUNDED,
                  prior_uv: np.ndarray | None = None,
-                 box: tuple[int, int, int, int] | None = None) -> Centreline:
+                 box: tuple[int, int, int, int] | None = None,
+                 height: np.ndarray | None = None) -> Centreline:
     empty = np.zeros((0, 2))
     from dlo_data.perception._deps import require
 
@@ -617,6 +692,8 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
     c0, c1 = max(bx - 2, 0), min(bx + bw + 2, mask.shape[1])
     crop = mask[r0:r1, c0:c1]
     g = build_graph(crop, spec.spur_factor, spec.merge_factor, deadline)
+    if height is not None:
+        g.height = height[r0:r1, c0:c1]
     n_end = sum(1 for nd in g.nodes.values() if not nd.junction)
     n_junc = sum(1 for nd in g.nodes.values() if nd.junction)
     if not g.branches:
@@ -641,9 +718,8 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
     b0, b1 = g.branches[first_end[0]], g.branches[last_end[0]]
     start_node = b0.a if first_end[1] == 0 else b0.b
     end_node = b1.b if last_end[1] == 0 else b1.a
-    head = _extend_end(uni, crop, half, reach) if not g.nodes[start_node].junction else uni[:0]
-    tail = (_extend_end(uni[::-1], crop, half, reach)[::-1]
-            if not g.nodes[end_node].junction else uni[:0])
+    head = _extend_end(uni, crop, half, reach, _end_reach(g, start_node))
+    tail = _extend_end(uni[::-1], crop, half, reach, _end_reach(g, end_node))[::-1]
     # _extend_end returns its points far-to-near (cap centre first): the head goes in as it is
     pts = np.concatenate([head, uni, tail])
     tags = np.concatenate([np.full(len(head), -1), utag, np.full(len(tail), -1)])
@@ -657,4 +733,5 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
         crossings_resolved=crossings if ok else 0, coverage=float(coverage),
         width_px=g.width_px, node_of_point=tags, reason=reason, n_ropes=n_ropes,
         prior_decided=decided,
+        ends_at_junction=int(g.nodes[start_node].junction) + int(g.nodes[end_node].junction),
     )

@@ -35,6 +35,10 @@ from dlo_data.perception.numeric import median, segment_lengths
 
 TOP_MIN = 3.2  # the top at a crossing of the trace: at least this many radii (stacked: 4 r)
 STEP = 1.2  # radii of level change through a crossing that a strand cannot make
+TIGHT_LOOP = 6.5  # rope widths of chain between a crossing's two passes: a shorter loop's
+# hole is about a width across or closed, and the path through its junction cuts the corner by
+# up to 2 cm (issue 37: 3 of the 4 frames stored > 20 mm off on seeds 0 and 2 after the depth
+# pairing, at a cost of 5 correct frames of 164)
 LIFT_RUN = 12.0  # a raised patch wider than this many rope widths is a lifted stretch
 LIFTED = 5.5  # radii: a raised patch reaching higher is (part of) a lifted stretch, not a
 # strand lying on a strand (its top is 4 r up); a gripper's occluder cuts lifted runs short
@@ -134,6 +138,9 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
     spans: list[tuple[float, float]] = []
     for a0s, a1s, b0s, b1s in events:
         spans += [(a0s, a1s), (b0s, b1s)]
+        if b0s - a1s < TIGHT_LOOP * w:
+            rep.problems.append(f"a loop of {(b0s - a1s) / w:.1f} rope widths closes at a "
+                                "crossing (too tight to trace through its junction)")
         near, far = 0.9 * w, 2.5 * w
         a0, a1 = _level(h, s, a0s - far, a0s - near), _level(h, s, a1s + near, a1s + far)
         b0, b1 = _level(h, s, b0s - far, b0s - near), _level(h, s, b1s + near, b1s + far)
@@ -158,30 +165,62 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
     return rep
 
 
-def raised_blobs(depth: np.ndarray, camera, mask: np.ndarray, radius_m: float, width_px: float,
-                 box: tuple[int, int, int, int] | None = None) -> list[np.ndarray]:
-    """Centres (u, v) of the mask's short raised patches: pixels whose measured surface is more
-    than TOP_MIN r above the table (a strand lying on another one), in patches of at least a
-    rope width square and at most LIFT_RUN widths across (longer: a lifted stretch).
-
-    Depth is median-filtered (5 x 5) first: single-pixel noise of a D405 at 0.6 m is ~3 mm."""
+def box_heights(depth: np.ndarray, camera, mask: np.ndarray,
+                box: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """Measured surface height above the table (m) of the mask's pixels in its bounding box
+    (x, y, w, h), 5 x 5 median-filtered, 0 off the mask and where depth is missing: single-pixel
+    noise of a D405 at 0.6 m is ~3 mm. Computed once a frame: the tracer pairs crossings by it
+    (`surface_radii`) and `raised_blobs` finds strands lying on strands in it."""
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
     x, y, bw, bh = box if box is not None else cv2.boundingRect(mask.view(np.uint8))
+    hgt = np.zeros((bh, bw), np.float32)
     if bw == 0 or bh == 0:
-        return []
+        return hgt, (x, y, bw, bh)
     m = mask[y:y + bh, x:x + bw]
     d = depth[y:y + bh, x:x + bw]
     vv, uu = np.nonzero(m & (d > 0))
     if not len(vv):
-        return []
+        return hgt, (x, y, bw, bh)
     uv = np.column_stack([uu + x, vv + y]).astype(np.float64)
     rays = camera.rays(uv)
     z = d[vv, uu].astype(np.float64) * camera.depth_scale
-    hgt = np.zeros(m.shape, np.float32)
     hgt[vv, uu] = camera.origin[2] + z * rays[:, 2]
-    hgt = cv2.medianBlur(hgt, 5)
+    return cv2.medianBlur(hgt, 5), (x, y, bw, bh)
+
+
+def surface_radii(heights: tuple[np.ndarray, tuple[int, int, int, int]], mask: np.ndarray,
+                  radius_m: float) -> np.ndarray:
+    """`box_heights` as a frame-sized image in rope radii, NaN off the mask and where depth is
+    missing: what `trace_centreline(height=)` reads a crossing's levels from."""
+    hgt, (x, y, bw, bh) = heights
+    out = np.full(mask.shape, np.nan, np.float32)
+    if bw and bh:
+        sub = hgt / np.float32(radius_m)
+        sub[(hgt <= 0) | ~mask[y:y + bh, x:x + bw]] = np.nan
+        out[y:y + bh, x:x + bw] = sub
+    return out
+
+
+def raised_blobs(depth: np.ndarray, camera, mask: np.ndarray, radius_m: float, width_px: float,
+                 box: tuple[int, int, int, int] | None = None,
+                 heights: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+                 ) -> list[np.ndarray]:
+    """Centres (u, v) of the mask's short raised patches: pixels whose measured surface is more
+    than TOP_MIN r above the table (a strand lying on another one), in patches of at least a
+    rope width square and at most LIFT_RUN widths across (longer: a lifted stretch).
+
+    `heights`: `box_heights` of the frame where the caller has it."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    hgt, (x, y, bw, bh) = heights if heights is not None else \
+        box_heights(depth, camera, mask, box)
+    if bw == 0 or bh == 0:
+        return []
+    m = mask[y:y + bh, x:x + bw]
     up = ((hgt > TOP_MIN * radius_m) & m).astype(np.uint8)
     n, lab, stats, cents = cv2.connectedComponentsWithStats(up, connectivity=8)
     w = max(float(width_px), 2.0)

@@ -20,9 +20,11 @@ from dlo_data.perception.camera import CameraModel
 from dlo_data.perception.centreline import Centreline, trace_centreline
 from dlo_data.perception.crossings import (
     CrossingReport,
+    box_heights,
     check_crossings,
     off_mask_run,
     raised_blobs,
+    surface_radii,
     unexplained_blobs,
     unwalked_mask,
 )
@@ -93,11 +95,14 @@ class Perceiver:
         try:
             seg = self.segmenter.segment(color, depth, camera)
             deadline.check("segmentation")
+            heights = box_heights(depth, camera, seg.mask, seg.box)
             # the frame is at its working size already (_to_working_size): no second scaling
             line = trace_centreline(seg.mask, prof.centreline, deadline, working_size_px=0,
                                     prior_uv=_prior_pixels(previous, camera), box=seg.box,
-                                    pieces=seg.pieces)
-            result = self._finish(seg, line, depth, camera, previous, t0)
+                                    pieces=seg.pieces,
+                                    height=surface_radii(heights, seg.mask,
+                                                         prof.rope.radius_m))
+            result = self._finish(seg, line, depth, camera, previous, t0, heights)
         except BudgetExceeded as e:
             result = self._failed(str(e), color.shape[:2], t0)
         if scale < 1.0 and full_shape is not None:
@@ -117,7 +122,9 @@ class Perceiver:
                                 np.zeros((0, 2)), False)
 
     def _finish(self, seg: Segmentation, line: Centreline, depth: np.ndarray,
-                camera: CameraModel, previous: np.ndarray | None, t0: float) -> PerceptionResult:
+                camera: CameraModel, previous: np.ndarray | None, t0: float,
+                heights: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+                ) -> PerceptionResult:
         prof, rope = self.profile, self.profile.rope
         n = rope.n_points
         if len(line.points) >= 2:
@@ -130,8 +137,14 @@ class Perceiver:
                                  rope.radius_m, box=seg.box)
             crossing = check_crossings(line.points, lifted.surface_m, line.width_px,
                                        rope.radius_m, line.node_of_point)
-            blobs = raised_blobs(depth, camera, seg.mask, rope.radius_m, line.width_px, seg.box)
+            blobs = raised_blobs(depth, camera, seg.mask, rope.radius_m, line.width_px, seg.box,
+                                 heights)
             crossing.n_raised = len(blobs)
+            if crossing.n_crossings > max(line.n_junctions, len(blobs)):
+                crossing.problems.append(
+                    f"the trace crosses itself {crossing.n_crossings} times through "
+                    f"{line.n_junctions} junction(s) and {len(blobs)} raised patch(es): two "
+                    "crossings merged into one junction")
             crossing.problems += unexplained_blobs(blobs, line.points, crossing, line.width_px)
             for off in (unwalked_mask(line.points, seg.mask, line.width_px, seg.box),
                         off_mask_run(line.points, line.node_of_point, seg.mask, line.width_px)):
@@ -164,6 +177,7 @@ class Perceiver:
         q.crossing_doubt = "; ".join(dict.fromkeys(crossing.problems))
         q.depth_crossings = crossing.n_crossings
         q.raised_patches = crossing.n_raised
+        q.ends_at_junction = line.ends_at_junction
         q.n_ropes = max(line.n_ropes, int(seg.info.get("whole_rope_pieces", 0)))
         if q.n_ropes == 1 and nominal > 0 and length >= 1.6 * nominal:
             q.n_ropes = int(round(length / nominal))  # pieces joined into one long "rope"

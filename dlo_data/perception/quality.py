@@ -44,6 +44,8 @@ class FrameQuality:
     crossing_doubt: str = ""  # why the depth disagrees with the trace's crossings (crossings.py)
     depth_crossings: int = 0  # self-crossings of the traced chain the depth check looked at
     raised_patches: int = 0  # mask patches a strand above a lying one (a crossing's top)
+    ends_at_junction: int = 0  # chain ends the trace left on a junction (a rope end at a
+    # crossing, read as a T: where the end lies is not known to a rope width)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -47,6 +47,10 @@ class SkeletonGraph:
     n_raw_endpoints: int
     n_raw_junctions: int
     lost_px: int = 0  # skeleton pixels no branch holds (walks that could not reach them)
+    # measured surface height above the table in rope radii, the graph's pixels (NaN where
+    # unknown); set by the tracer when depth is known: the upper strand of a crossing stands
+    # one diameter higher than the lower one on both sides (centreline._half_level)
+    height: np.ndarray | None = None
 
     def degree(self, n: int) -> int:
         return sum((b.a == n) + (b.b == n) for b in self.branches.values())
