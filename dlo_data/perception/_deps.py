@@ -24,3 +24,11 @@ def require(module: str, package: str, extra: str = "vision") -> ModuleType:
             f"perception needs {package!r} ({e}); install it with "
             f"`pip install 'dlo-data[{extra}]'` or `pip install {package}`"
         ) from None
+
+
+def load_classical() -> None:
+    """Import what the classical stages use (seconds on a cold start, once per process), so
+    that no frame's time budget pays for it."""
+    require("cv2", "opencv-python-headless")
+    require("skimage.morphology", "scikit-image")
+    import scipy.ndimage  # noqa: F401

@@ -518,6 +518,12 @@ def trace_centreline(mask: np.ndarray, spec: CentrelineSpec | None = None,
 
     if working_size_px is None:
         working_size_px = BudgetSpec().working_size_px
+    if not isinstance(deadline, Deadline):
+        # a process's first trace imports scikit-image and SciPy (~1 s on a loaded 2-core
+        # machine): that is start-up, not this mask's work, and must not eat its budget
+        from dlo_data.perception._deps import load_classical
+
+        load_classical()
     if isinstance(deadline, Deadline):
         return _trace(mask, spec, deadline, working_size_px, prior_uv, box, pieces, height)
     budget_s = BudgetSpec().frame_s if deadline is None else float(deadline)

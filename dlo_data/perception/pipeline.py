@@ -199,11 +199,9 @@ def _prior_pixels(previous: np.ndarray | None, camera: CameraModel) -> np.ndarra
 
 def _load_libraries() -> None:
     """Import what the classical stages use (seconds on a cold start, once per process)."""
-    from dlo_data.perception._deps import require
+    from dlo_data.perception._deps import load_classical
 
-    require("cv2", "opencv-python-headless")
-    require("skimage.morphology", "scikit-image")
-    import scipy.ndimage  # noqa: F401
+    load_classical()
 
 
 def _to_working_size(color, depth, camera, max_side_px: int):
