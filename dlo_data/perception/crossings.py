@@ -27,6 +27,7 @@ depth is missing or the point is occluded by the upper strand).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -105,11 +106,35 @@ def _smoothed(h: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+def _disk_top(heights: tuple[np.ndarray, tuple[int, int, int, int]] | None, uv: np.ndarray,
+               radius_px: float) -> float:
+    """90th percentile of the measured heights (m, `box_heights`) within `radius_px` of the
+    image point uv: the top of whatever lies there, however the chain passes through it."""
+    if heights is None:
+        return float("nan")
+    hgt, (x, y, bw, bh) = heights
+    cu, cv = float(uv[0]) - x, float(uv[1]) - y
+    rr = int(math.ceil(radius_px))
+    u0, u1 = max(int(cu) - rr, 0), min(int(cu) + rr + 2, bw)
+    v0, v1 = max(int(cv) - rr, 0), min(int(cv) + rr + 2, bh)
+    if u0 >= u1 or v0 >= v1:
+        return float("nan")
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    win = hgt[v0:v1, u0:u1][((uu - cu) ** 2 + (vv - cv) ** 2 <= radius_px ** 2)]
+    win = win[win > 0]
+    return float(np.percentile(win, 90)) if len(win) >= 3 else float("nan")
+
+
 def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: float,
-                    radius_m: float, tags: np.ndarray | None = None) -> CrossingReport:
+                    radius_m: float, tags: np.ndarray | None = None,
+                    heights: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+                    ) -> CrossingReport:
     """The first two checks of the module docstring on the dense chain uv (M, 2, ~1 px apart)
     and its measured surface heights (M,); `tags` (the tracer's node_of_point) add the junctions
-    the chain passes twice as crossings where the smoothed path only touches itself."""
+    the chain passes twice as crossings where the smoothed path only touches itself.
+    `heights` (`box_heights`): a crossing's top is also read off the height map around the
+    crossing point (the chain's own heights miss the upper strand's crown where the path runs
+    off its centre line)."""
     rep = CrossingReport()
     if surface_m is None or len(uv) < 8:
         return rep
@@ -145,6 +170,8 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
         a0, a1 = _level(h, s, a0s - far, a0s - near), _level(h, s, a1s + near, a1s + far)
         b0, b1 = _level(h, s, b0s - far, b0s - near), _level(h, s, b1s + near, b1s + far)
         tops = [_level(h, s, lo - 0.5 * w, hi + 0.5 * w) for lo, hi in ((a0s, a1s), (b0s, b1s))]
+        k = int(np.searchsorted(s, 0.5 * (a0s + a1s)).clip(0, len(uv) - 1))
+        tops.append(_disk_top(heights, uv[k], 0.75 * w))
         tops = [t for t in tops if np.isfinite(t)]
         top = max(tops) if tops else float("nan")
         levels = np.array([a0, a1, b0, b1])

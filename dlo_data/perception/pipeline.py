@@ -136,7 +136,7 @@ class Perceiver:
             checks = check_chain(line.points, line.node_of_point, lifted, seg.mask, camera,
                                  rope.radius_m, box=seg.box)
             crossing = check_crossings(line.points, lifted.surface_m, line.width_px,
-                                       rope.radius_m, line.node_of_point)
+                                       rope.radius_m, line.node_of_point, heights)
             blobs = raised_blobs(depth, camera, seg.mask, rope.radius_m, line.width_px, seg.box,
                                  heights)
             crossing.n_raised = len(blobs)
