@@ -17,6 +17,17 @@ into one junction, stored as `ok`). Three disagreements make a frame doubtful:
   another one that the trace walked as if it were flat (a rope end on a strand read as a T, two
   crossings merged into one junction); `raised_blobs` + `unexplained_blobs`.
 
+Two more make a frame doubtful (session 12): **a loop too tight to trace** (fewer than
+TIGHT_LOOP rope widths of chain between a crossing's two passes: its hole is about a width
+across or closed, and the path through the junction cuts the loop's corner by up to 2 cm), and
+**crossings merged into one junction** (`merged_crossings`: the chain crosses itself more often
+than it passes junctions and than depth shows raised patches).
+
+The tracer itself reads the same depth before any check: `box_heights` is computed once a frame,
+and `trace_centreline(height=surface_radii(...))` pairs a junction's branches by the level of
+each branch 0.9-2.5 widths out as well as by bending (centreline._level_cost), so that the
+upper strand's two sides are joined to each other.
+
 (A fourth check on raised runs along the chain itself was tried and dropped: on 100 crossing
 frames of seeds 0 and 2 it caught no wrong frame the others missed, and D405 depth noise made it
 reject correct frames of the first robustness set.)
@@ -288,6 +299,18 @@ def unexplained_blobs(blobs: list[np.ndarray], uv: np.ndarray, rep: CrossingRepo
         out.append(f"a strand lies on another at ({b[0]:.0f}, {b[1]:.0f}) px where the trace "
                    "has no crossing")
     return out
+
+
+def merged_crossings(n_crossings: int, n_junctions: int, n_raised: int) -> str:
+    """Why the trace's crossings outnumber what the skeleton and depth show ("" if they do
+    not): a chain that crosses itself more often than it passes junctions and than depth
+    shows raised patches went through two crossings (or a crossing and a tight loop) merged
+    into one junction, whose centre lies off both strands (issue 37, kind 1: paths 15-25 mm
+    off over a few points, stored as `ok` before)."""
+    if n_crossings <= max(n_junctions, n_raised):
+        return ""
+    return (f"the trace crosses itself {n_crossings} times through {n_junctions} junction(s) "
+            f"and {n_raised} raised patch(es): two crossings merged into one junction")
 
 
 def unwalked_mask(uv: np.ndarray, mask: np.ndarray, width_px: float,

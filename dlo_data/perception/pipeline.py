@@ -22,6 +22,7 @@ from dlo_data.perception.crossings import (
     CrossingReport,
     box_heights,
     check_crossings,
+    merged_crossings,
     off_mask_run,
     raised_blobs,
     surface_radii,
@@ -140,11 +141,9 @@ class Perceiver:
             blobs = raised_blobs(depth, camera, seg.mask, rope.radius_m, line.width_px, seg.box,
                                  heights)
             crossing.n_raised = len(blobs)
-            if crossing.n_crossings > max(line.n_junctions, len(blobs)):
-                crossing.problems.append(
-                    f"the trace crosses itself {crossing.n_crossings} times through "
-                    f"{line.n_junctions} junction(s) and {len(blobs)} raised patch(es): two "
-                    "crossings merged into one junction")
+            merged = merged_crossings(crossing.n_crossings, line.n_junctions, len(blobs))
+            if merged:
+                crossing.problems.append(merged)
             crossing.problems += unexplained_blobs(blobs, line.points, crossing, line.width_px)
             for off in (unwalked_mask(line.points, seg.mask, line.width_px, seg.box),
                         off_mask_run(line.points, line.node_of_point, seg.mask, line.width_px)):
