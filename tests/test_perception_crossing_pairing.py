@@ -144,3 +144,27 @@ def test_a_chain_end_at_a_junction_reaches_the_end_cap():
     junction = cl._extend_end(chain, mask, 0.5 * W, 2 * W, widths=cl.JUNCTION_END_WIDTHS)
     assert len(free) == 0 or free[0][1] < 140  # 2 widths (+2 px) stop short of the cap
     assert junction[0][1] == pytest.approx(149.5 - 0.5 * W, abs=1.0)
+
+
+def test_a_passage_through_a_junction_follows_the_strand_not_the_centre():
+    """Two crossings merged into one junction: its centre lies 6 px off the strand passing
+    through, and the chain walked through the centre (a 6 px kink). Redrawn from where the
+    strand leaves the junction's pixels along its tangents, it runs along the strand again;
+    the chain's ends and the points outside the junction stay as they were."""
+    row = 50.0
+    cols = np.arange(0.0, 201.0)
+    centre = np.array([row + 6.0, 100.0])
+    node_px = [(int(row) + dr, 100 + dc) for dr in range(0, 13, 3) for dc in (-4, 0, 4)]
+    nodes = {1: sg.Node(centre, True, node_px)}
+    g = sg.SkeletonGraph(nodes, {}, W, 2, 1)
+    pts = np.column_stack([np.full(len(cols), row), cols])
+    near = np.abs(cols - 100) <= 6
+    pts[near, 0] = row + 6.0 * (1 - np.abs(cols[near] - 100) / 6)  # through the centre
+    tags = np.where(np.abs(cols - 100) <= 3, 1, -1)
+    new, new_tags = cl._redraw_passages(g, pts, tags)
+    assert np.abs(new[:, 0] - row).max() < 1.0, np.abs(new[:, 0] - row).max()
+    assert np.array_equal(new[:10], pts[:10]) and np.array_equal(new[-10:], pts[-10:])
+    assert len(new) == len(new_tags) and (new_tags == 1).any()
+    end_run = np.where(np.arange(len(cols)) < 3, 1, -1)  # a run at the chain's end: kept
+    same, _ = cl._redraw_passages(g, pts, end_run)
+    assert np.array_equal(same, pts)

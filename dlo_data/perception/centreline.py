@@ -420,6 +420,72 @@ def _walk_points(g: SkeletonGraph, walk: list[tuple[int, int]]) -> tuple[np.ndar
     return np.concatenate(pts), np.concatenate(tags)
 
 
+PASSAGE_CUT = 0.0  # rope widths beyond a junction's pixels redrawn too (1.0 was measured
+# worse: 42.3 / 48.9 % of crossing frames stored on seeds 0 / 2 instead of 51.4 / 58.7 %)
+
+
+def _redraw_passages(g: SkeletonGraph, pts: np.ndarray, tags: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Each passage of the chain through a junction redrawn as a cubic Hermite curve from where
+    the incoming branch leaves the junction's pixels (+ PASSAGE_CUT widths) to where the
+    outgoing one does, along both branches' tangents, instead of through the junction's centre:
+    a merged junction's centre lies off both strands, and a path pulled through it lies off the
+    rope over a few points (issue 37, kind 1). The chain's ends are left as they are.
+
+    Measured with the depth pairing and checks (crossing frames stored within 20 mm, seeds
+    0 / 2 / 5): 50.3 / 52.2 / 54.7 % -> 51.4 / 58.7 / 54.7 %, still none stored > 20 mm off;
+    an earlier version without those checks (session 11) let two wrong frames through."""
+    w = max(g.width_px, 2.0)
+    out_p, out_t = [], []
+    k0 = 0
+    n = len(pts)
+    idx = np.flatnonzero(tags >= 0)
+    if not len(idx):
+        return pts, tags
+    cuts = np.flatnonzero(np.diff(idx) > 1)
+    runs = list(zip(np.concatenate([[idx[0]], idx[cuts + 1]]),
+                    np.concatenate([idx[cuts], [idx[-1]]])))
+    for a, b in runs:
+        if a <= 0 or b >= n - 1:
+            continue
+        node = int(tags[a])
+        nd = g.nodes.get(node)
+        if nd is None:
+            continue
+        px = np.asarray(nd.pixels, np.float64)
+        reach = PASSAGE_CUT * w + (float(row_norms(px - nd.centre).max()) if len(px) else 0.0)
+        d = row_norms(pts - nd.centre)
+        lo, hi = a, b
+        while lo > k0 + 1 and d[lo - 1] < reach:
+            lo -= 1
+        while hi < n - 2 and d[hi + 1] < reach:
+            hi += 1
+        lo, hi = lo - 1, hi + 1  # the last own points on either side
+        if lo <= k0 or hi >= n - 1:
+            continue
+        k = max(int(round(w)), 2)
+        t_in = pts[lo] - pts[max(lo - k, 0)]
+        t_out = pts[min(hi + k, n - 1)] - pts[hi]
+        gap = float(np.hypot(*(pts[hi] - pts[lo])))
+        if gap < 1.0 or not (np.any(t_in) and np.any(t_out)):
+            continue
+        t_in = t_in / float(np.hypot(*t_in)) * gap
+        t_out = t_out / float(np.hypot(*t_out)) * gap
+        m = max(int(np.ceil(gap)), 2)
+        u = np.linspace(0.0, 1.0, m + 1)[1:-1, None]
+        h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+        h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+        curve = h00 * pts[lo] + h10 * t_in + h01 * pts[hi] + h11 * t_out
+        out_p += [pts[k0:lo + 1], curve]
+        out_t += [tags[k0:lo + 1], np.full(len(curve), node)]
+        k0 = hi
+    if k0 == 0:
+        return pts, tags
+    out_p.append(pts[k0:])
+    out_t.append(tags[k0:])
+    return np.concatenate(out_p), np.concatenate(out_t)
+
+
 def _resample_uniform(p: np.ndarray, step: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     seg = segment_lengths(p)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
@@ -713,6 +779,7 @@ def _trace_piece(mask: np.ndarray, spec: CentrelineSpec, deadline: Deadline = UN
     total_len = sum(b.length for b in g.branches.values()) + g.lost_px  # lost: never walked
     coverage = _chain_length(g, walk) / total_len if total_len > 0 else 0.0
     pts, tags = _walk_points(g, walk)
+    pts, tags = _redraw_passages(g, pts, tags)
     # smooth at ~1 px spacing, then extend both ends to the caps
     uni, src = _resample_uniform(pts, 1.0)
     utag = tags[np.clip(np.round(src).astype(int), 0, len(tags) - 1)]
