@@ -123,6 +123,10 @@ def run_robustness(n: int, seed: int, source: str = "robustness") -> dict:
               f"{t['rope']} rope on {t['table']} (grain {t['grain']:.2f}), {t['camera']}: "
               f"{r.reasons[i][:90]}")
     print(f"  goals: {_verdict(total)}")
+    crossing = np.asarray([t["crossings"] > 0 for t in tags])
+    if crossing.any():  # issue 37: the goals hold on the crossing frames too
+        print(f"  goals on the {int(crossing.sum())} crossing frames: "
+              f"{_verdict(r.table(crossing))}")
     return total
 
 

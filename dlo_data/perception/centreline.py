@@ -115,8 +115,8 @@ def _half_level(g: SkeletonGraph, half: tuple[int, int]) -> float:
             and b.length < SHARED_WIDTHS * w:
         return float("nan")  # a stretch both strands share (two Y's of a shallow crossing)
     p = b.pixels
-    if side == 1:
-        p = p[::-1]
+    p = p[::-1] if side == 1 else p
+    p = p[:int(2.5 * w) + 3]  # pixels are >= 1 px apart: 2.5 widths of arc lie in these
     cum = np.concatenate([[0.0], np.cumsum(segment_lengths(p))]) if len(p) > 1 else np.zeros(1)
     sel = p[(cum >= 0.9 * w) & (cum <= 2.5 * w)]
     if len(sel) < 3:
@@ -454,7 +454,11 @@ def _redraw_passages(g: SkeletonGraph, pts: np.ndarray, tags: np.ndarray
             continue
         px = np.asarray(nd.pixels, np.float64)
         reach = PASSAGE_CUT * w + (float(row_norms(px - nd.centre).max()) if len(px) else 0.0)
-        d = row_norms(pts - nd.centre)
+        # points ~1 px apart: none farther along the chain than `reach` + 2 px can be nearer
+        span = int(reach) + 3
+        w0, w1 = max(a - span, 0), min(b + span + 1, n)
+        d = np.full(n, np.inf)
+        d[w0:w1] = row_norms(pts[w0:w1] - nd.centre)
         lo, hi = a, b
         while lo > k0 + 1 and d[lo - 1] < reach:
             lo -= 1
