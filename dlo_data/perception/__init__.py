@@ -20,12 +20,15 @@ transformers; those load on first use, and a missing one raises MissingDependenc
                  mask_components, n_endpoints, n_junctions, n_crossings, crossings_resolved,
                  traversed, chain_coverage, length_m, nominal_length_m, length_error,
                  valid_depth_share, lifted_share, seconds, n_ropes, flat_share, width_ratio,
-                 prior_decided, jump_m, crossing_doubt, depth_crossings, raised_patches)
+                 prior_decided, jump_m, crossing_doubt, depth_crossings, raised_patches,
+                 ends_at_junction)
     make_segmenter(profile) -> Segmenter (.segment(color, depth=None, camera=None) -> Segmentation)
     trace_centreline(mask, spec=None, deadline=None (s or a Deadline), working_size_px=None,
                      prior_uv=None,
-                     box=None, pieces=None) -> Centreline  # 2D path; box/pieces: the
-        segmenter's Segmentation.box/.pieces where known (spares scans of the mask)
+                     box=None, pieces=None, height=None) -> Centreline  # 2D path; box/pieces:
+        the segmenter's Segmentation.box/.pieces where known (spares scans of the mask);
+        height: surface heights in rope radii (crossings.surface_radii), so that a crossing's
+        pairing keeps each strand at its level
         (photos without depth); .n_ropes > 1: several ropes, never one chain; bounded: no
         deadline = the default budget (a failed Centreline past it), None = the default
         working size (segmenters downscale larger photos too)
