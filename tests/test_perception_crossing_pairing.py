@@ -168,3 +168,16 @@ def test_a_passage_through_a_junction_follows_the_strand_not_the_centre():
     end_run = np.where(np.arange(len(cols)) < 3, 1, -1)  # a run at the chain's end: kept
     same, _ = cl._redraw_passages(g, pts, end_run)
     assert np.array_equal(same, pts)
+
+
+def test_crossing_frames_are_stored_right_or_not_at_all():
+    """12 rendered frames of the crossing set (seed 2, every one with 1-3 self-crossings):
+    none stored (ok or warn) with a point > 20 mm off, and at least 5 stored within 20 mm
+    (main at 2570326: frame 7 stored `ok` 27 mm off, 3 stored right; this branch: 0 and 6)."""
+    from dlo_data.perception.evaluation import evaluate_robustness
+
+    r = evaluate_robustness(12, seed=2, source="crossings")
+    assert all(t["crossings"] > 0 for t in r.tags)
+    assert int(r.stored_wrong().sum()) == 0, [
+        (i, r.status[i], float(r.errors_m[i].max())) for i in np.flatnonzero(r.stored_wrong())]
+    assert int(r.stored_right().sum()) >= 5
