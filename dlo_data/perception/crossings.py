@@ -49,8 +49,8 @@ TOP_MIN = 3.2  # the top at a crossing of the trace: at least this many radii (s
 STEP = 1.2  # radii of level change through a crossing that a strand cannot make
 TIGHT_LOOP = 6.5  # rope widths of chain between a crossing's two passes: a shorter loop's
 # hole is about a width across or closed, and the path through its junction cuts the corner by
-# up to 2 cm (issue 37: 3 of the 4 frames stored > 20 mm off on seeds 0 and 2 after the depth
-# pairing, at a cost of 5 correct frames of 164)
+# up to 2 cm (issue 37: it alone rejects 2 frames of seed 2 stored 22 mm off otherwise, and
+# 4 correct frames of the 400 of seeds 0/2/5; docs/perception_crossings.md)
 LIFT_RUN = 12.0  # a raised patch wider than this many rope widths is a lifted stretch
 LIFTED = 5.5  # radii: a raised patch reaching higher is (part of) a lifted stretch, not a
 # strand lying on a strand (its top is 4 r up); a gripper's occluder cuts lifted runs short
