@@ -17,6 +17,17 @@ into one junction, stored as `ok`). Three disagreements make a frame doubtful:
   another one that the trace walked as if it were flat (a rope end on a strand read as a T, two
   crossings merged into one junction); `raised_blobs` + `unexplained_blobs`.
 
+Two more make a frame doubtful (session 12): **a loop too tight to trace** (fewer than
+TIGHT_LOOP rope widths of chain between a crossing's two passes: its hole is about a width
+across or closed, and the path through the junction cuts the loop's corner by up to 2 cm), and
+**crossings merged into one junction** (`merged_crossings`: the chain crosses itself more often
+than it passes junctions and than depth shows raised patches).
+
+The tracer itself reads the same depth before any check: `box_heights` is computed once a frame,
+and `trace_centreline(height=surface_radii(...))` pairs a junction's branches by the level of
+each branch 0.9-2.5 widths out as well as by bending (centreline._level_cost), so that the
+upper strand's two sides are joined to each other.
+
 (A fourth check on raised runs along the chain itself was tried and dropped: on 100 crossing
 frames of seeds 0 and 2 it caught no wrong frame the others missed, and D405 depth noise made it
 reject correct frames of the first robustness set.)
@@ -27,6 +38,7 @@ depth is missing or the point is occluded by the upper strand).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +47,10 @@ from dlo_data.perception.numeric import median, segment_lengths
 
 TOP_MIN = 3.2  # the top at a crossing of the trace: at least this many radii (stacked: 4 r)
 STEP = 1.2  # radii of level change through a crossing that a strand cannot make
+TIGHT_LOOP = 6.5  # rope widths of chain between a crossing's two passes: a shorter loop's
+# hole is about a width across or closed, and the path through its junction cuts the corner by
+# up to 2 cm (issue 37: it alone rejects 2 frames of seed 2 stored 22 mm off otherwise, and
+# 4 correct frames of the 400 of seeds 0/2/5; docs/perception_crossings.md)
 LIFT_RUN = 12.0  # a raised patch wider than this many rope widths is a lifted stretch
 LIFTED = 5.5  # radii: a raised patch reaching higher is (part of) a lifted stretch, not a
 # strand lying on a strand (its top is 4 r up); a gripper's occluder cuts lifted runs short
@@ -101,11 +117,35 @@ def _smoothed(h: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+def _disk_top(heights: tuple[np.ndarray, tuple[int, int, int, int]] | None, uv: np.ndarray,
+               radius_px: float) -> float:
+    """90th percentile of the measured heights (m, `box_heights`) within `radius_px` of the
+    image point uv: the top of whatever lies there, however the chain passes through it."""
+    if heights is None:
+        return float("nan")
+    hgt, (x, y, bw, bh) = heights
+    cu, cv = float(uv[0]) - x, float(uv[1]) - y
+    rr = int(math.ceil(radius_px))
+    u0, u1 = max(int(cu) - rr, 0), min(int(cu) + rr + 2, bw)
+    v0, v1 = max(int(cv) - rr, 0), min(int(cv) + rr + 2, bh)
+    if u0 >= u1 or v0 >= v1:
+        return float("nan")
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    win = hgt[v0:v1, u0:u1][((uu - cu) ** 2 + (vv - cv) ** 2 <= radius_px ** 2)]
+    win = win[win > 0]
+    return float(np.percentile(win, 90)) if len(win) >= 3 else float("nan")
+
+
 def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: float,
-                    radius_m: float, tags: np.ndarray | None = None) -> CrossingReport:
+                    radius_m: float, tags: np.ndarray | None = None,
+                    heights: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+                    ) -> CrossingReport:
     """The first two checks of the module docstring on the dense chain uv (M, 2, ~1 px apart)
     and its measured surface heights (M,); `tags` (the tracer's node_of_point) add the junctions
-    the chain passes twice as crossings where the smoothed path only touches itself."""
+    the chain passes twice as crossings where the smoothed path only touches itself.
+    `heights` (`box_heights`): a crossing's top is also read off the height map around the
+    crossing point (the chain's own heights miss the upper strand's crown where the path runs
+    off its centre line)."""
     rep = CrossingReport()
     if surface_m is None or len(uv) < 8:
         return rep
@@ -134,10 +174,15 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
     spans: list[tuple[float, float]] = []
     for a0s, a1s, b0s, b1s in events:
         spans += [(a0s, a1s), (b0s, b1s)]
+        if b0s - a1s < TIGHT_LOOP * w:
+            rep.problems.append(f"a loop of {(b0s - a1s) / w:.1f} rope widths closes at a "
+                                "crossing (too tight to trace through its junction)")
         near, far = 0.9 * w, 2.5 * w
         a0, a1 = _level(h, s, a0s - far, a0s - near), _level(h, s, a1s + near, a1s + far)
         b0, b1 = _level(h, s, b0s - far, b0s - near), _level(h, s, b1s + near, b1s + far)
         tops = [_level(h, s, lo - 0.5 * w, hi + 0.5 * w) for lo, hi in ((a0s, a1s), (b0s, b1s))]
+        k = int(np.searchsorted(s, 0.5 * (a0s + a1s)).clip(0, len(uv) - 1))
+        tops.append(_disk_top(heights, uv[k], 0.75 * w))
         tops = [t for t in tops if np.isfinite(t)]
         top = max(tops) if tops else float("nan")
         levels = np.array([a0, a1, b0, b1])
@@ -158,30 +203,62 @@ def check_crossings(uv: np.ndarray, surface_m: np.ndarray | None, width_px: floa
     return rep
 
 
-def raised_blobs(depth: np.ndarray, camera, mask: np.ndarray, radius_m: float, width_px: float,
-                 box: tuple[int, int, int, int] | None = None) -> list[np.ndarray]:
-    """Centres (u, v) of the mask's short raised patches: pixels whose measured surface is more
-    than TOP_MIN r above the table (a strand lying on another one), in patches of at least a
-    rope width square and at most LIFT_RUN widths across (longer: a lifted stretch).
-
-    Depth is median-filtered (5 x 5) first: single-pixel noise of a D405 at 0.6 m is ~3 mm."""
+def box_heights(depth: np.ndarray, camera, mask: np.ndarray,
+                box: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """Measured surface height above the table (m) of the mask's pixels in its bounding box
+    (x, y, w, h), 5 x 5 median-filtered, 0 off the mask and where depth is missing: single-pixel
+    noise of a D405 at 0.6 m is ~3 mm. Computed once a frame: the tracer pairs crossings by it
+    (`surface_radii`) and `raised_blobs` finds strands lying on strands in it."""
     from dlo_data.perception._deps import require
 
     cv2 = require("cv2", "opencv-python-headless")
     x, y, bw, bh = box if box is not None else cv2.boundingRect(mask.view(np.uint8))
+    hgt = np.zeros((bh, bw), np.float32)
     if bw == 0 or bh == 0:
-        return []
+        return hgt, (x, y, bw, bh)
     m = mask[y:y + bh, x:x + bw]
     d = depth[y:y + bh, x:x + bw]
     vv, uu = np.nonzero(m & (d > 0))
     if not len(vv):
-        return []
+        return hgt, (x, y, bw, bh)
     uv = np.column_stack([uu + x, vv + y]).astype(np.float64)
     rays = camera.rays(uv)
     z = d[vv, uu].astype(np.float64) * camera.depth_scale
-    hgt = np.zeros(m.shape, np.float32)
     hgt[vv, uu] = camera.origin[2] + z * rays[:, 2]
-    hgt = cv2.medianBlur(hgt, 5)
+    return cv2.medianBlur(hgt, 5), (x, y, bw, bh)
+
+
+def surface_radii(heights: tuple[np.ndarray, tuple[int, int, int, int]], mask: np.ndarray,
+                  radius_m: float) -> np.ndarray:
+    """`box_heights` as a frame-sized image in rope radii, NaN off the mask and where depth is
+    missing: what `trace_centreline(height=)` reads a crossing's levels from."""
+    hgt, (x, y, bw, bh) = heights
+    out = np.full(mask.shape, np.nan, np.float32)
+    if bw and bh:
+        sub = hgt / np.float32(radius_m)
+        sub[(hgt <= 0) | ~mask[y:y + bh, x:x + bw]] = np.nan
+        out[y:y + bh, x:x + bw] = sub
+    return out
+
+
+def raised_blobs(depth: np.ndarray, camera, mask: np.ndarray, radius_m: float, width_px: float,
+                 box: tuple[int, int, int, int] | None = None,
+                 heights: tuple[np.ndarray, tuple[int, int, int, int]] | None = None
+                 ) -> list[np.ndarray]:
+    """Centres (u, v) of the mask's short raised patches: pixels whose measured surface is more
+    than TOP_MIN r above the table (a strand lying on another one), in patches of at least a
+    rope width square and at most LIFT_RUN widths across (longer: a lifted stretch).
+
+    `heights`: `box_heights` of the frame where the caller has it."""
+    from dlo_data.perception._deps import require
+
+    cv2 = require("cv2", "opencv-python-headless")
+    hgt, (x, y, bw, bh) = heights if heights is not None else \
+        box_heights(depth, camera, mask, box)
+    if bw == 0 or bh == 0:
+        return []
+    m = mask[y:y + bh, x:x + bw]
     up = ((hgt > TOP_MIN * radius_m) & m).astype(np.uint8)
     n, lab, stats, cents = cv2.connectedComponentsWithStats(up, connectivity=8)
     w = max(float(width_px), 2.0)
@@ -222,6 +299,18 @@ def unexplained_blobs(blobs: list[np.ndarray], uv: np.ndarray, rep: CrossingRepo
         out.append(f"a strand lies on another at ({b[0]:.0f}, {b[1]:.0f}) px where the trace "
                    "has no crossing")
     return out
+
+
+def merged_crossings(n_crossings: int, n_junctions: int, n_raised: int) -> str:
+    """Why the trace's crossings outnumber what the skeleton and depth show ("" if they do
+    not): a chain that crosses itself more often than it passes junctions and than depth
+    shows raised patches went through two crossings (or a crossing and a tight loop) merged
+    into one junction, whose centre lies off both strands (issue 37, kind 1: paths 15-25 mm
+    off over a few points, stored as `ok` before)."""
+    if n_crossings <= max(n_junctions, n_raised):
+        return ""
+    return (f"the trace crosses itself {n_crossings} times through {n_junctions} junction(s) "
+            f"and {n_raised} raised patch(es): two crossings merged into one junction")
 
 
 def unwalked_mask(uv: np.ndarray, mask: np.ndarray, width_px: float,
