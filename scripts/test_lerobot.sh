@@ -6,6 +6,8 @@
 # CPU shared with other jobs: about 190 s and 6.1 GB (torch with CUDA wheels). Later runs:
 # about 18 s.
 # The export is written by this checkout with the default python (3.11); the venv only reads.
+# Then tests/test_other_labs_lerobot.py: issue 35's three kinds of other labs' data, ingested,
+# released and exported, read back equal through LeRobotDataset in this venv.
 # If the venv cannot be built (no Python 3.12, offline, pip fails) the test SKIPs with a
 # message and exit 0; a check that fails exits 1.
 set -euo pipefail
@@ -99,3 +101,7 @@ print(f"test_lerobot: OK, LeRobotDataset (lerobot 0.7.1) read {k} frames of "
       f"{ds.num_episodes} episodes, states bit for bit, sim/real by dlo.is_real, "
       "absolute times to the nanosecond by dlo.timestamp_ns")
 PYEOF
+
+# issue 35's three kinds of other labs' data through LeRobotDataset, in the venv above
+DLO_DATA_LEROBOT_PYTHON="$VENV/bin/python" "$PY" -m pytest -q -p no:cacheprovider \
+    tests/test_other_labs_lerobot.py

@@ -109,3 +109,14 @@ def test_last_wave_note() -> None:
     line = last_wave_note(5000, 2048)
     assert "1,144 worlds idle" in line and "--episodes 6,144" in line and "--max-minutes" in line
     assert last_wave_note(6000, 2048) is None  # 144 idle: under a quarter
+
+
+def test_the_estimate_is_a_high_quantile_of_the_lengths() -> None:
+    # the run ends when its slowest started episode does: a median would start episodes that
+    # overrun the budget whenever lengths spread (settle times do)
+    budget = TimeBudget(100.0, clock=_Clock())
+    for frames in [10] * 18 + [30, 40]:
+        budget.finished(frames)
+    budget.polled(10, 10.0)  # 1 s a frame
+    assert budget.expected_s() == pytest.approx(np.quantile([10] * 18 + [30, 40], 0.95))
+    assert budget.expected_s() > 30.0

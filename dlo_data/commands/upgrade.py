@@ -1,6 +1,6 @@
 """`dlo-data upgrade DIR [--out NEW]`: rewrite an old dataset in the current format, no release.
 
-Datasets written before row-group checksums (e.g. `tests/data/newton_short`) read silently wrong
+Datasets written before row-group checksums (e.g. `tests/data/old_newton_short`) read silently wrong
 when a byte flips (21 of 30 flips, issue 33), and their MCAP twins each start their clock at 0,
 so two shards opened together in Foxglove lie on top of each other (issue 35). A release fixes
 both but renumbers, splits and adds a card; `upgrade` keeps the dataset what it is: the same

@@ -324,15 +324,17 @@ def use_triton(p: torch.Tensor, tensors: tuple[torch.Tensor, ...], min_std: floa
                ) -> bool:
     """Whether `belief_recursion` runs the Triton loops (`dlo_data.models.belief_triton`).
 
-    Env DLO_DATA_TRITON_RECURSION: unset (or anything else): yes for float32 CUDA tensors (or
-    CUDA under autocast, which casts the recursion to float32) where triton imports and the
-    kernels pass `triton_self_test` (else a warning and the torch loop); "0": never;
-    "1": always, no self-test, an error where impossible; "interpret": as "1" but CPU tensors
-    allowed too, for tests under Triton's CPU interpreter (TRITON_INTERPRET=1), never a
-    default.
+    Env DLO_DATA_TRITON_RECURSION: unset or "0": never (the default: on an H100 the Triton
+    loops made a graphed training step only 1.04x faster, 159.0 against 152.7 steps/s,
+    2026-12-22, while their compile and first-use check add tens of seconds to every training
+    process, docs/models.md); "auto": yes for float32 CUDA tensors (or CUDA under autocast,
+    which casts the recursion to float32) where triton imports and the kernels pass
+    `triton_self_test` (else a warning and the torch loop); "1": always, no self-test, an error
+    where impossible; "interpret": as "1" but CPU tensors allowed too, for tests under Triton's
+    CPU interpreter (TRITON_INTERPRET=1).
     """
-    mode = os.environ.get(TRITON_ENV, "auto")
-    if mode == "0":
+    mode = os.environ.get(TRITON_ENV, "0")
+    if mode not in ("auto", "1", "interpret"):
         return False
     forced = mode in ("1", "interpret")
     interpret = mode == "interpret"

@@ -82,10 +82,15 @@ class TimeBudget:
     Why: on a GPU the worlds run in lockstep and an episode takes minutes (forwarddlo at W =
     2048 on an H100: 56 transitions x ~1,030 substeps x 6.3 ms = ~6 min), so a stop at a fixed
     time throws away about half an episode of every world's work (a quarter of a 13-minute
-    run). An episode's length is estimated as the median frame count of the episodes finished so
-    far times the recent seconds per frame (the first polls, which include kernel compiles, are
-    not used); until one episode has finished, every free world gets one.
+    run). An episode's length is estimated as a high quantile (`QUANTILE`) of the frame counts of
+    the episodes finished so far times the recent median seconds per frame (the first polls,
+    which include kernel compiles, are not used); until one episode has finished, every free
+    world gets one. A high quantile, not the median: forwarddlo episodes' settle times spread
+    their lengths widely, and the run ends when its slowest started episode does (an H100 run
+    at W = 2048 that used the median ran 3 minutes past a 14.5-minute budget, docs/generate.md).
     """
+
+    QUANTILE = 0.95
 
     def __init__(self, deadline: float, clock: Callable[[], float] = time.monotonic) -> None:
         self.deadline, self.clock = deadline, clock
@@ -104,7 +109,8 @@ class TimeBudget:
         """Seconds a new episode is expected to take; None before one has finished."""
         if not self.frames_per_episode or not self.seconds_per_frame:
             return None
-        return float(np.median(self.frames_per_episode) * np.median(self.seconds_per_frame))
+        frames = np.quantile(np.asarray(self.frames_per_episode), self.QUANTILE)
+        return float(frames * np.median(self.seconds_per_frame))
 
     def allows_start(self) -> bool:
         expected = self.expected_s()

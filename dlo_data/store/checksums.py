@@ -15,7 +15,7 @@ bits with certainty (so every single-byte flip), and any other damage but for 1 
 twice sha256's speed: reading costs a few percent more (`benchmarks/store.py` prints the ratio).
 Parquet's own page CRCs are written too but leave page headers and the footer unchecked.
 
-Shards written before this (e.g. tests/data/newton_short) have neither: they open as before and
+Shards written before this (e.g. tests/data/old_newton_short) have neither: they open as before and
 are checked by `validate` / verify="full" only. A shard whose manifest entry has a footer CRC
 but whose footer has no row-group CRCs is treated as corrupt (stripped), never as an old file.
 """

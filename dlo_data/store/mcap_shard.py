@@ -706,7 +706,7 @@ def iter_mcap_state_batches(path: Path, columns: Any = None
     Reads only `/rope/points`, whose messages name their episode and step (its schema says
     so); the compact layout this module writes is read from the message's tail and the point
     buffers of a chunk are base64-decoded at once, anything else through json.loads. Files
-    from before the ids were in the point clouds (e.g. tests/data/newton_short) pair each point
+    from before the ids were in the point clouds (e.g. tests/data/old_newton_short) pair each point
     cloud with the `/rope/state` message of the same log time.
 
     `columns` (an `mcap_columns.Gathered`): a protobuf twin's `/rope/columns` messages are

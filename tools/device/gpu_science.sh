@@ -54,7 +54,7 @@ fi
 echo "== trainer throughput, paper settings"
 [[ ${TT:-1} == 1 ]] && timeout 180 python benchmarks/train_throughput.py --device cuda --seconds ${TT_SECONDS:-4} ${TT_ARGS:-} --json "$W/results/train_throughput.json"
 if [[ ${TT_PICK:-0} == 1 && -f "$W/results/train_throughput.json" ]]; then  # the faster recursion trains
-  export DLO_DATA_TRITON_RECURSION=\$(python -c "import json; r={x['variant']: x['steps_per_s'] for x in json.load(open('$W/results/train_throughput.json'))['rows']}; print(1 if r.get('cuda graph, triton recursion', 0) > r.get('cuda graph', 0) else 0)")
+  export DLO_DATA_TRITON_RECURSION=\$(python -c "import json; r={x['variant']: x['steps_per_s'] for x in (lambda d: d['rows'] if isinstance(d, dict) else d)(json.load(open('$W/results/train_throughput.json')))}; print(1 if r.get('cuda graph, triton recursion', 0) > r.get('cuda graph', 0) else 0)")
   echo "picked: DLO_DATA_TRITON_RECURSION=\$DLO_DATA_TRITON_RECURSION"
 fi
 for path in ${PATHS_TO_TRY:-fused newton}; do
