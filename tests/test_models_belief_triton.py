@@ -36,8 +36,8 @@ if INTERPRET:
 
     _patch_tensor = _interp._patch_lang_tensor
 
-    def _patched(tensor):  # noqa: ANN001, ANN202
-        _patch_tensor(tensor)
+    def _patched(tensor, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        _patch_tensor(tensor, *args, **kwargs)  # triton >= 3.6 passes a patch scope too
         tensor.__index__ = lambda self: int(self.handle.data.reshape(-1)[0])
 
     _interp._patch_lang_tensor = _patched
