@@ -39,6 +39,13 @@ if ! python3 -c "import lerobot" 2>/dev/null; then
 fi
 
 python3 -m pytest -q --durations=15 "$@"
+# the Triton belief recursion's kernels under Triton's CPU interpreter (torch's Linux wheels bring
+# triton; without it the file skips and says so): in the main run they skip, as no GPU is here
+if python3 -c "import triton" 2>/dev/null; then
+    TRITON_INTERPRET=1 python3 -m pytest -q -p no:cacheprovider tests/test_models_belief_triton.py
+else
+    note "SKIP the Triton recursion's interpreter tests: triton does not import"
+fi
 # the oldest Python requires-python allows: the core package and its tests on 3.10
 bash scripts/test_py310.sh
 # LeRobot 0.7.1 needs Python 3.12: its check builds its own venv (~6 GB, built once, reused)
