@@ -167,9 +167,9 @@ def run_episodes(
 
     def fill() -> None:
         worlds, loads = [], []
-        while free:
-            if budget is not None and not budget.allows_start():
-                break
+        # one budget decision per fill: the worlds freed in one poll start at the same moment
+        allowed = budget is None or not free or budget.allows_start()
+        while free and allowed:
             if retries:
                 e, attempt = retries.popleft()
             else:

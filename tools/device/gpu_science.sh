@@ -17,7 +17,7 @@
 # belief recursion first and train with it only if it passes), RESIM (K: verify --resimulate K
 # on the release after the proof), GEN_VARIANTS (e.g. "none;rope": benchmarks/generate.py times
 # them first and tools/device/pick_generation.py sets the variant, WORLDS, EPISODES and GEN_MIN
-# for three full waves within GEN_MAX minutes). Other DLO_DATA_* variables reach the job.
+# for 3 x W episodes within GEN_MAX minutes, drain not included). Other DLO_DATA_* variables reach the job.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 W=${SCI_WORK:-/tmp/sci}

@@ -3,8 +3,10 @@
 run, the kernel variant and the generation settings for `scripts/science_proof.py` on this card.
 
 Why: a lease is ~30 minutes and generation is most of it. The science run wants >= 300 k
-transitions: three full waves of W worlds x 56 transitions (a part-filled wave costs a whole
-wave's GPU time, `docs/generate.md`). This picks the fastest variant (kept only when it beats the
+transitions: 3 x W episodes of 56 transitions. The "waves" are a sizing rule only: on an H100
+(2026-12-22) episode lengths spread so widely that worlds finish continuously, and the run ends
+with a drain of about one episode length (`docs/generate.md`), which the minutes here do not
+include. This picks the fastest variant (kept only when it beats the
 first, Newton's own kernels, by >= 3 %), then the largest W <= 2048 whose three waves fit in
 --gen-max minutes at that variant's measured rate (less the command's ~10 % overhead), and the
 --max-minutes budget for them with a margin (the episode count bounds the work; the budget only
